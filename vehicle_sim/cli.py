@@ -1,0 +1,153 @@
+"""`opener`: the command line of the rig.
+
+Every expected failure (bad cycle, bad parameter file, ...) ends in one line
+on stderr and a non-zero exit; a traceback means a bug.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+from .cycles import BUILTIN, CycleError, get_cycle, list_cycles, load_cycle_file
+from .parameters import ParameterError, load_params
+from .plant import PlantOptions
+
+EXIT_USAGE = 2
+
+
+class CliError(Exception):
+    """An expected failure: printed as one line, exit code attached."""
+
+    def __init__(self, message: str, code: int = EXIT_USAGE) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def _json_default(o: Any) -> Any:
+    if hasattr(o, "item"):
+        return o.item()
+    raise TypeError(type(o))
+
+
+def _clean(obj: Any) -> Any:
+    """JSON has no NaN/inf: turn them into null rather than emit invalid JSON."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+def print_json(obj: Any) -> None:
+    print(json.dumps(_clean(obj), default=_json_default, ensure_ascii=False))
+
+
+# -- shared options ------------------------------------------------------------------
+def add_cycle_args(p: argparse.ArgumentParser, required: bool = True) -> None:
+    g = p.add_mutually_exclusive_group(required=required)
+    g.add_argument("--cycle", metavar="NAME", help=f"shipped cycle: {', '.join(BUILTIN)} (aliases urban, extraurban, highway)")
+    g.add_argument("--cycle-file", metavar="FILE", type=Path, help="CSV with time_s,speed_kmh[,grade_pct]")
+    p.add_argument("--duration", metavar="S", type=float, help="drive only the first S seconds")
+
+
+def resolve_cycle(args: argparse.Namespace):
+    cyc = load_cycle_file(args.cycle_file) if args.cycle_file else get_cycle(args.cycle)
+    if getattr(args, "duration", None) is not None:
+        cyc = cyc.truncated(args.duration)
+    return cyc
+
+
+def add_plant_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file (default: the shipped prototype)")
+    p.add_argument("--sync", dest="sync", action=argparse.BooleanOptionalAction, default=True,
+                   help="model the front clutch's speed synchronisation (default on; --no-sync: ideal clutch of thesis §3.2)")
+    p.add_argument("--hold-temperatures", metavar="C", type=float, default=None,
+                   help="hold all motor temperatures at C °C (thesis ch. 3 uses 60) instead of running the thermal plant")
+    p.add_argument("--ambient", metavar="C", type=float, default=None, help="ambient temperature (default from the parameter file)")
+    p.add_argument("--soc", metavar="X", type=float, default=None, help="initial state of charge, 0-1")
+
+
+def resolve_plant(args: argparse.Namespace):
+    params = load_params(args.params)
+    if args.soc is not None and not (0.0 < args.soc <= 1.0):
+        raise CliError(f"--soc must lie in (0, 1], got {args.soc:g}")
+    opts = PlantOptions(sync=args.sync, hold_temperatures_c=args.hold_temperatures,
+                        ambient_c=args.ambient, initial_soc=args.soc)
+    return params, opts
+
+
+# -- commands ----------------------------------------------------------------------
+def cmd_cycles(args: argparse.Namespace) -> int:
+    cycles = list_cycles()
+    if args.json:
+        print_json([{"name": c.name, "duration_s": c.duration_s, "distance_km": c.distance_km,
+                     "max_speed_kmh": c.max_speed_kmh, "stand_in_for": c.stand_in_for or None,
+                     "source": c.source} for c in cycles])
+        return 0
+    print(f"{'cycle':22s} {'duration':>9s} {'distance':>9s} {'v_max':>9s}  notes")
+    for c in cycles:
+        note = f"stand-in for {c.stand_in_for}, with grade" if c.stand_in_for else c.description
+        print(f"{c.name:22s} {c.duration_s:7.0f} s {c.distance_km:6.2f} km {c.max_speed_kmh:5.1f} km/h  {note}")
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from .bench.simulate import JSON_KEYS, format_report, policy_factory, simulate
+
+    cyc = resolve_cycle(args)
+    params, opts = resolve_plant(args)
+    out = simulate(cyc, params, opts, policy_factory(args.policy), args.policy, reference=not args.no_reference)
+    if args.json:
+        m = out.report
+        obj = {k: m.get(k) for k in JSON_KEYS}
+        obj.update({k: v for k, v in m.items() if k not in obj})
+        print_json(obj)
+    else:
+        print(format_report(out.report, cyc))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="opener", description="Energy-manager HIL rehearsal rig (dual-motor EV, thesis Pfeifer 2013)")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    p = sub.add_parser("cycles", help="list the shipped driving cycles")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_cycles)
+
+    p = sub.add_parser("simulate", help="one offline run of the plant with a reference policy")
+    add_cycle_args(p)
+    p.add_argument("--policy", choices=("fifty", "oracle"), default="fifty",
+                   help="torque split: fifty = BM5 50:50, oracle = BM1 idea on the plant's own model")
+    add_plant_args(p)
+    p.add_argument("--no-reference", action="store_true", help="skip the BM5 reference run (no ΔSOC_imp)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_simulate)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (CliError, CycleError, ParameterError) as exc:
+        print(f"opener {args.command}: error: {exc}", file=sys.stderr)
+        return getattr(exc, "code", EXIT_USAGE)
+    except KeyboardInterrupt:
+        print(f"opener {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
