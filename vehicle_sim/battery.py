@@ -57,6 +57,20 @@ class Battery:
             return ocv / (2.0 * self.r), True
         return (ocv - math.sqrt(disc)) / (2.0 * self.r), False
 
+    def energy_between(self, soc_low: float, soc_high: float) -> float:
+        """∫ OCV dQ from soc_low to soc_high in J (exact for the piecewise-linear OCV).
+
+        An independent way to the battery's energy: from the SOC alone, not
+        from the step-by-step power integral."""
+        sign = 1.0
+        if soc_low > soc_high:
+            soc_low, soc_high, sign = soc_high, soc_low, -1.0
+        xs = [soc_low] + [x for x in self.ocv_soc if soc_low < x < soc_high] + [soc_high]
+        e = 0.0
+        for a, b in zip(xs, xs[1:]):
+            e += 0.5 * (self.ocv(a) + self.ocv(b)) * (b - a)
+        return sign * e * self.q_as
+
     def nominal_energy_wh(self) -> float:
         """∫ OCV dQ over SOC 0..1: the pack's energy content (trapezoid)."""
         e = 0.0

@@ -280,7 +280,10 @@ def params_from_dict(data: dict[str, Any], source: str = "<dict>", digest: str =
         for key in names:
             if key not in table:
                 raise ParameterError(f"{source}: missing key {name}.{key}")
-            kwargs[key] = _convert(name, key, table[key], hints[key])
+            try:
+                kwargs[key] = _convert(name, key, table[key], hints[key])
+            except ParameterError as exc:
+                raise ParameterError(f"{source}: {exc}") from None
         obj = cls(**kwargs)
         if name != "meta":
             try:

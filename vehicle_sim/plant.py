@@ -265,7 +265,7 @@ class Plant:
                     new_clutch = int(Clutch.CLOSED)
                 else:
                     timer -= dt
-                    if timer <= 0.0:
+                    if timer <= 1e-9:
                         new_clutch, timer = int(Clutch.OPEN), 0.0
             elif clutch == Clutch.OPEN:
                 if want or u.sync_request:
@@ -281,7 +281,7 @@ class Plant:
                     new_clutch = int(Clutch.OPEN)
                 else:
                     timer -= dt
-                    if timer <= 0.0:
+                    if timer <= 1e-9:
                         new_clutch, timer = int(Clutch.CLOSED), 0.0
             # Torque passes only through a closed clutch that stays closed.
             front_torque_ok = clutch == Clutch.CLOSED and new_clutch == Clutch.CLOSED
@@ -473,4 +473,7 @@ class Plant:
         out["d_kinetic"] = d_ke
         out["sinks"] = sinks
         out["residual"] = d["e_batt_chem"] - sinks
+        # Independent of the power integral: the charge that left, weighted by OCV.
+        out["e_batt_from_soc"] = self.battery.energy_between(s1.soc, s0.soc)
+        out["residual_soc"] = out["e_batt_from_soc"] - sinks
         return out

@@ -64,6 +64,8 @@ def run_metrics(series, s0, s1, balance, cycle, plant) -> dict[str, Any]:
         "gear_losses_kwh": balance["e_gear"] / J_PER_KWH,
         "battery_losses_kwh": balance["e_batt_loss"] / J_PER_KWH,
         "energy_balance_residual_pct": balance["residual"] / balance["e_batt_chem"] * 100.0 if balance["e_batt_chem"] else 0.0,
+        # Same balance with the battery side taken from ΔSOC (∫ OCV dQ) instead of the power integral.
+        "energy_balance_soc_residual_pct": balance["residual_soc"] / balance["e_batt_from_soc"] * 100.0 if balance["e_batt_from_soc"] else 0.0,
         "final_stator_c": [s1.t_stat_f, s1.t_stat_r],
         "battery_limit_violations": s1.n_discharge_violation + s1.n_charge_violation,
     }

@@ -1,0 +1,61 @@
+#!/usr/bin/env python3
+"""Validate the plant against the thesis: ΔSOC, improvement, energy balance,
+top speed, 0-100 km/h, and the plots of fig. 2.5, C.1 and 3.1.
+
+    python scripts/validate_plant.py [--params FILE] [--out docs/figures] [--no-plots]
+
+Exits non-zero when a bound of the plant issue does not hold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from vehicle_sim.bench import performance, plots
+from vehicle_sim.bench.validation import check, format_tables, validate_cycles
+from vehicle_sim.parameters import load_params
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--params", type=Path, default=None)
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "figures")
+    ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--jobs", type=int, default=None)
+    a = ap.parse_args()
+    params = load_params(a.params)
+    t0 = time.perf_counter()
+    results = validate_cycles(str(a.params) if a.params else None, jobs=a.jobs)
+    print(f"plant {params.meta.name} {params.meta.version} ({params.source}, sha256 {params.digest})\n")
+    print(format_tables(results, params))
+    vmax = performance.top_speed_kmh(params)
+    t100 = performance.acceleration_time_s(params)
+    print("")
+    print(f"Top speed {vmax:.1f} km/h (thesis 140 km/h, bound 135-145); 0-100 km/h {t100:.1f} s; "
+          f"80-120 km/h {performance.acceleration_time_s(params, 80, 120):.1f} s")
+    bad = check(results)
+    if not 135.0 <= vmax <= 145.0:
+        bad.append(f"top speed {vmax:.1f} km/h outside 140 ± 5 km/h")
+    if not a.no_plots:
+        a.out.mkdir(parents=True, exist_ok=True)
+        for p in (plots.efficiency_map(params, a.out / "fig2_5_efficiency_map.png"),
+                  plots.cycle_traces(a.out / "figC_1_cycles.png"),
+                  plots.oracle_split_map(params, a.out / "fig3_1_oracle_split.png")):
+            print(f"wrote {p}")
+    print(f"\n{len(results) * 2} runs in {time.perf_counter() - t0:.0f} s")
+    if bad:
+        print("\nBOUNDS NOT MET:")
+        for b in bad:
+            print(f"  - {b}")
+        return 1
+    print("all bounds of the plant validation hold")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,98 @@
+"""The plant's step API: explicit state, determinism, and physics at the step level."""
+
+import copy
+import math
+
+import pytest
+
+from vehicle_sim.bench.runner import run_offline
+from vehicle_sim.bench.simulate import policy_factory
+from vehicle_sim.cycles import get_cycle
+from vehicle_sim.plant import STATE_FIELDS, Clutch, Plant, PlantInputs, PlantOptions
+
+
+def test_step_is_a_pure_function_of_state_and_inputs(params):
+    plant = Plant(params)
+    s0 = plant.initial_state()
+    s0.v = 12.0
+    u = PlantInputs(30.0, 0.0, 40.0, 40.0, True, False, 2.0)
+    before = copy.deepcopy(s0)
+    a, sa = plant.step(s0, u, 0.01)
+    b, sb = plant.step(s0, u, 0.01)
+    assert [getattr(s0, f) for f in STATE_FIELDS] == [getattr(before, f) for f in STATE_FIELDS]  # input untouched
+    assert [getattr(a, f) for f in STATE_FIELDS] == [getattr(b, f) for f in STATE_FIELDS]      # bit for bit
+    assert sa == sb
+
+
+def test_acceleration_matches_eq_2_1(params):
+    plant = Plant(params, PlantOptions(sync=False, hold_temperatures_c=60.0))
+    s = plant.initial_state()
+    s.v = 10.0
+    s.m_front = s.m_rear = 50.0  # already at the commanded torque: no lag in this step
+    s1, _ = plant.step(s, PlantInputs(20.0, 0.0, 50.0, 50.0, True, False, 0.0), 0.01)
+    lon = plant.lon
+    roll, _ = lon.grade_forces(0.0)
+    f = 2 * lon.wheel_force(50.0) - lon.aero(10.0) - roll
+    assert (s1.v - 10.0) / 0.01 == pytest.approx(f / lon.equivalent_mass(True), rel=1e-9)
+    assert s1.x == pytest.approx(0.01 * (10.0 + s1.v) / 2)
+
+
+def test_first_order_torque_dynamics(params):
+    plant = Plant(params, PlantOptions(sync=False, hold_temperatures_c=60.0))
+    s = plant.initial_state()
+    s.v = 5.0
+    tau = params.driveline.torque_time_constant_s
+    for _ in range(int(round(tau / 0.01))):
+        s, _ = plant.step(s, PlantInputs(0.0, 0.0, 100.0, 100.0, True, False), 0.01)
+    assert s.m_rear == pytest.approx(100.0 * (1 - math.exp(-1)), rel=1e-6)  # 63 % after one time constant
+
+
+def test_torque_commands_are_clamped_to_the_envelope_and_nan_ignored(params):
+    plant = Plant(params, PlantOptions(sync=False, hold_temperatures_c=60.0))
+    s = plant.initial_state()
+    s.v = 30.0
+    for _ in range(100):
+        s.v = 30.0
+        s, sens = plant.step(s, PlantInputs(100.0, 0.0, float("nan"), 1e6, True, False), 0.01)
+    assert s.m_rear == pytest.approx(sens.max_torque_rear, rel=1e-3)
+    assert s.m_front == 0.0
+
+
+def test_voltage_sags_under_load_and_soc_falls(params):
+    plant = Plant(params, PlantOptions(sync=False, hold_temperatures_c=60.0))
+    s = plant.initial_state()
+    ocv = plant.battery.ocv(s.soc)
+    s.v = 20.0
+    s.m_front = s.m_rear = 150.0
+    s1, sens = plant.step(s, PlantInputs(100.0, 0.0, 150.0, 150.0, True, False), 0.01)
+    assert sens.v_dc == pytest.approx(ocv - params.battery.internal_resistance_ohm * sens.i_batt)
+    assert sens.v_dc < ocv - 10 and s1.soc < s.soc
+    assert sens.v_dc * sens.i_batt == pytest.approx(sens.p_el_front + sens.p_el_rear, rel=1e-9)
+
+
+def test_the_car_stops_and_holds_instead_of_rolling_back(params):
+    plant = Plant(params)
+    s = plant.initial_state()
+    s.v = 0.05
+    for _ in range(200):
+        s, _ = plant.step(s, PlantInputs(0.0, 0.0, 0.0, 0.0, True, False, 8.0), 0.01)  # uphill, no pedal
+        assert s.v >= 0.0
+    assert s.v == 0.0
+
+
+def test_thermal_plant_heats_with_losses_and_fan_cools(params):
+    plant = Plant(params)
+    s = plant.initial_state()
+    t0 = s.t_stat_r
+    for _ in range(3000):  # 30 s hard at 80 km/h, rear only
+        s.v = 80 / 3.6
+        s, _ = plant.step(s, PlantInputs(100.0, 0.0, 0.0, 100.0, False, False), 0.01)
+    assert s.t_stat_r > t0 + 3 and s.t_rot_r > t0 and s.t_cool > t0
+    assert s.t_stat_r > s.t_stat_f  # the unused front motor stays cooler
+
+
+def test_energy_balance_closes_on_a_segment(params):
+    r = run_offline(get_cycle("ftp75").truncated(400), policy_factory("oracle"), params, PlantOptions())
+    assert abs(r.metrics["energy_balance_residual_pct"]) < 1e-6
+    assert abs(r.metrics["energy_balance_soc_residual_pct"]) < 0.01
+    assert r.metrics["syncs"] > 0 and r.metrics["sync_kwh"] > 0
