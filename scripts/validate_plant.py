@@ -16,6 +16,7 @@ from pathlib import Path
 
 from vehicle_sim.bench import performance, plots
 from vehicle_sim.bench.validation import check, format_tables, validate_cycles
+from vehicle_sim.plant import PlantOptions
 from vehicle_sim.parameters import load_params
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,7 +39,14 @@ def main() -> int:
     print("")
     print(f"Top speed {vmax:.1f} km/h (thesis 140 km/h, bound 135-145); 0-100 km/h {t100:.1f} s; "
           f"80-120 km/h {performance.acceleration_time_s(params, 80, 120):.1f} s")
-    bad = check(results)
+    physical = validate_cycles(str(a.params) if a.params else None, jobs=a.jobs, options=PlantOptions())
+    print("\nPhysical set-up (clutch synchronisation on, thermal plant from the parameter file's 25 °C):")
+    print(f"  {'cycle':20s} {'50:50 ΔSOC %':>13s} {'oracle ΔSOC %':>14s} {'improvement %':>14s} {'#sw':>5s} {'syncs':>6s} {'sync Wh':>8s}")
+    for r in physical:
+        o = r.metrics["oracle"]
+        print(f"  {r.cycle:20s} {r.metrics['fifty']['dsoc_pct']:13.3f} {o['dsoc_pct']:14.3f} {r.improvement_pct:14.2f} "
+              f"{o['switches']:5d} {o['syncs']:6d} {o['sync_kwh'] * 1000:8.1f}")
+    bad = check(results) + [f"physical set-up: {b}" for b in check(physical)]
     if not 135.0 <= vmax <= 145.0:
         bad.append(f"top speed {vmax:.1f} km/h outside 140 ± 5 km/h")
     if not a.no_plots:
@@ -47,7 +55,7 @@ def main() -> int:
                   plots.cycle_traces(a.out / "figC_1_cycles.png"),
                   plots.oracle_split_map(params, a.out / "fig3_1_oracle_split.png")):
             print(f"wrote {p}")
-    print(f"\n{len(results) * 2} runs in {time.perf_counter() - t0:.0f} s")
+    print(f"\n{(len(results) + len(physical)) * 2} runs in {time.perf_counter() - t0:.0f} s")
     if bad:
         print("\nBOUNDS NOT MET:")
         for b in bad:

@@ -43,7 +43,7 @@ def test_open_spin_down_sync_engage_sequence(plant, params):
     assert all(sens.p_el_front == 0.0 for _, sens in spin)
     assert all(st.m_front == 0.0 for st, _ in spin)
 
-    # close: synchronise to the rear speed, engage (0.2 s), closed
+    # close: synchronise to the rear speed, settle, engage (0.35 s), closed
     e0 = s.e_sync
     s, closing = cruise(plant, s, True, 150)
     seq = [st.clutch for st, _ in closing]
@@ -66,11 +66,12 @@ def test_sync_from_standstill_rotor_takes_about_half_a_second_or_more(plant, par
     s, closing = cruise(plant, s, True, 200)
     i_closed = [st.clutch for st, _ in closing].index(Clutch.CLOSED)
     t = (i_closed + 1) * DT
-    # spin-up of J = rotor + gear to 362 rad/s at <= 35 Nm, then 0.2 s of travel
+    # spin-up of J = rotor + gear to 362 rad/s at <= 35 Nm, settle 0.1 s, then 0.35 s of travel
     j = params.pmsm.rotor_inertia_kgm2 + params.driveline.gear_inertia_kgm2
-    t_min = j * plant.lon.motor_speed(V) / params.clutch.sync_torque_nm + params.clutch.engage_time_s
+    c = params.clutch
+    t_min = j * plant.lon.motor_speed(V) / c.sync_torque_nm + c.sync_settle_time_s + c.engage_time_s
     assert t_min - 0.05 <= t <= t_min + 0.3
-    assert 0.4 < t < 1.2
+    assert 0.5 < t < 1.5
     # the energy drawn is at least the rotor's kinetic energy at axle speed
     assert s.e_sync >= 0.5 * j * plant.lon.motor_speed(V) ** 2
 

@@ -107,6 +107,7 @@ class ClutchParams:
     sync_torque_nm: float
     sync_speed_gain_per_s: float
     sync_tolerance_rad_s: float
+    sync_settle_time_s: float
     engage_time_s: float
     disengage_time_s: float
 

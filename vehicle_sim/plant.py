@@ -179,6 +179,7 @@ class Plant:
         self.sync_gain = c.sync_speed_gain_per_s
         self.sync_tol = c.sync_tolerance_rad_s
         self.t_engage = c.engage_time_s
+        self.t_settle = c.sync_settle_time_s
         self.t_disengage = c.disengage_time_s
         self.tau = params.driveline.torque_time_constant_s
         self.j_front = self.lon.j_motor_side
@@ -269,13 +270,18 @@ class Plant:
                         new_clutch, timer = int(Clutch.OPEN), 0.0
             elif clutch == Clutch.OPEN:
                 if want or u.sync_request:
-                    new_clutch = int(Clutch.SYNCHRONISING)
+                    new_clutch, timer = int(Clutch.SYNCHRONISING), 0.0
                     n_syncs += 1
             elif clutch == Clutch.SYNCHRONISING:
                 if not (want or u.sync_request):
-                    new_clutch = int(Clutch.OPEN)
-                elif want and abs(w_r0 - s.w_front) < self.sync_tol:
-                    new_clutch, timer = int(Clutch.ENGAGING), self.t_engage
+                    new_clutch, timer = int(Clutch.OPEN), 0.0
+                elif abs(w_r0 - s.w_front) < self.sync_tol:
+                    # The slip must stay inside the tolerance for a settle time before the teeth move.
+                    timer += dt
+                    if want and timer >= self.t_settle - 1e-9:
+                        new_clutch, timer = int(Clutch.ENGAGING), self.t_engage
+                else:
+                    timer = 0.0
             elif clutch == Clutch.ENGAGING:
                 if not want:
                     new_clutch = int(Clutch.OPEN)
