@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
+from firmware_py.calibration import CalibrationError
+
 from .cycles import BUILTIN, CycleError, get_cycle, list_cycles, load_cycle_file
 from .parameters import ParameterError, load_params
 from .plant import PlantOptions
@@ -98,19 +100,49 @@ def cmd_cycles(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_calibration_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ecu-calibration", metavar="FILE", type=Path, default=None,
+                   help="ECU calibration (default firmware_py/cal/ecu.toml)")
+    p.add_argument("--motor-map", metavar="FILE", type=Path, default=None,
+                   help="generated split tables (default firmware_py/cal/motor_map.npz)")
+
+
+def resolve_calibration(args: argparse.Namespace):
+    from firmware_py.calibration import load_calibration
+
+    cal = load_calibration(args.ecu_calibration, args.motor_map)
+    if getattr(args, "strategy", None):
+        cal.design(args.strategy)  # unknown strategy: one-line error now, not mid-run
+    return cal
+
+
+def strategy_name(cal, name: str) -> str:
+    return cal.design(name).name
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .bench.simulate import JSON_KEYS, format_report, policy_factory, simulate
 
     cyc = resolve_cycle(args)
     params, opts = resolve_plant(args)
-    out = simulate(cyc, params, opts, policy_factory(args.policy), args.policy, reference=not args.no_reference)
+    if args.strategy:
+        from .bench.ecu_adapter import ecu_factory
+
+        cal = resolve_calibration(args)
+        name = strategy_name(cal, args.strategy)
+        out = simulate(cyc, params, opts, ecu_factory(cal, name), name, label_key="strategy",
+                       reference=not args.no_reference, make_reference=ecu_factory(cal, "BM5"))
+        label_key = "strategy"
+    else:
+        out = simulate(cyc, params, opts, policy_factory(args.policy), args.policy, reference=not args.no_reference)
+        label_key = "policy"
     if args.json:
         m = out.report
-        obj = {k: m.get(k) for k in JSON_KEYS}
+        obj = {k: m.get(k) for k in JSON_KEYS if k in m or k not in ("policy", "strategy")}
         obj.update({k: v for k, v in m.items() if k not in obj})
         print_json(obj)
     else:
-        print(format_report(out.report, cyc))
+        print(format_report(out.report, cyc, label_key))
     return 0
 
 
@@ -123,11 +155,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_cycles)
 
-    p = sub.add_parser("simulate", help="one offline run of the plant with a reference policy")
+    p = sub.add_parser("simulate", help="one offline run: the ECU (--strategy) or a reference policy against the plant")
     add_cycle_args(p)
-    p.add_argument("--policy", choices=("fifty", "oracle"), default="fifty",
-                   help="torque split: fifty = BM5 50:50, oracle = BM1 idea on the plant's own model")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--strategy", metavar="BMx",
+                   help="run the real ECU code in-process with this design (BM1-BM20, BM13T, or any in the calibration)")
+    g.add_argument("--policy", choices=("fifty", "oracle"), default="fifty",
+                   help="bench reference instead of the ECU: fifty = 50:50, oracle = the plant's own optimum")
     add_plant_args(p)
+    add_calibration_args(p)
     p.add_argument("--no-reference", action="store_true", help="skip the BM5 reference run (no ΔSOC_imp)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_simulate)
@@ -139,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CliError, CycleError, ParameterError) as exc:
+    except (CliError, CycleError, ParameterError, CalibrationError) as exc:
         print(f"opener {args.command}: error: {exc}", file=sys.stderr)
         return getattr(exc, "code", EXIT_USAGE)
     except KeyboardInterrupt:

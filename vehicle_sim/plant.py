@@ -159,6 +159,7 @@ class Sensors:
     friction_force_n: float
     max_torque_front: float
     max_torque_rear: float
+    ambient_c: float = 25.0
 
 
 STATE_FIELDS = tuple(f.name for f in fields(PlantState))
@@ -463,6 +464,7 @@ class Plant:
             clutch=new_clutch, a_brake_req=a_req, regen_request_nm=regen_req,
             friction_force_n=friction,
             max_torque_front=mot.max_torque(w_f_meas, v_dc1), max_torque_rear=mot.max_torque(w_r1, v_dc1),
+            ambient_c=self.ambient,
         )
         return ns, sensors
 

@@ -30,7 +30,7 @@ def switch_metrics(t: np.ndarray, u_f: np.ndarray, duration_s: float) -> dict[st
     return {
         "switches": n,
         "switches_per_s": n / duration_s if duration_s > 0 else 0.0,
-        "min_dt_s": float(np.min(np.diff(ts))) if n >= 2 else None,
+        "min_dt_s": round(float(np.min(np.diff(ts))), 6) if n >= 2 else None,
     }
 
 

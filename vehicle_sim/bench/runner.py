@@ -57,6 +57,7 @@ def _initial_sensors(plant: Plant, s: PlantState) -> Sensors:
         soc=s.soc, discharge_limit_w=bat.discharge_limit(s.soc), charge_limit_w=bat.charge_limit(s.soc),
         clutch=s.clutch, a_brake_req=0.0, regen_request_nm=0.0, friction_force_n=0.0,
         max_torque_front=mot.max_torque(0.0, s.v_dc), max_torque_rear=mot.max_torque(0.0, s.v_dc),
+        ambient_c=plant.ambient,
     )
 
 

@@ -14,7 +14,7 @@ from .reference_controller import ReferenceController
 from .runner import RunResult, run_offline
 
 JSON_KEYS = (
-    "cycle", "policy", "duration_s", "distance_km", "dsoc_pct", "dsoc_imp_pct", "energy_kwh",
+    "cycle", "policy", "strategy", "duration_s", "distance_km", "dsoc_pct", "dsoc_imp_pct", "energy_kwh",
     "kwh_per_100km", "switches", "switches_per_s", "min_dt_s", "speed_rms_error_kmh",
     "speed_max_error_kmh", "friction_brake_kwh", "recuperated_wheel_kwh", "sync_kwh", "syncs",
     "energy_balance_residual_pct", "wall_s",
@@ -34,16 +34,18 @@ class SimulateOutcome:
 
 
 def simulate(cycle: Cycle, params: PlantParams, options: PlantOptions, make_controller, label: str,
-             label_key: str = "policy", reference: bool = True) -> SimulateOutcome:
-    """Run ``cycle`` with the controller, and BM5 (50:50) on the same set-up as reference."""
-    res = run_offline(cycle, make_controller, params, options)
+             label_key: str = "policy", reference: bool = True, make_reference=None,
+             driver=None) -> SimulateOutcome:
+    """Run ``cycle`` with the controller, and BM5 (50:50) on the same set-up as reference
+    (``make_reference``; the bench's fifty policy unless given)."""
+    res = run_offline(cycle, make_controller, params, options, driver=driver)
     ref = None
     m = dict(res.metrics)
     if reference:
         if label in ("fifty", "BM5"):
             m["dsoc_imp_pct"] = 0.0
         else:
-            ref = run_offline(cycle, policy_factory("fifty"), params, options)
+            ref = run_offline(cycle, make_reference or policy_factory("fifty"), params, options, driver=driver)
             m["dsoc_imp_pct"] = improvement_pct(m["dsoc_pct"], ref.metrics["dsoc_pct"])
             m["reference_dsoc_pct"] = ref.metrics["dsoc_pct"]
     m[label_key] = label

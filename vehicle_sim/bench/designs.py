@@ -1,0 +1,95 @@
+"""Run torque-split designs on cycles (software in the loop) and tabulate them like appendix B."""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Iterable
+
+from ..cycles import get_cycle
+from ..parameters import load_params
+from ..plant import PlantOptions
+from .metrics import improvement_pct
+from .runner import run_offline
+
+ORACLE = "oracle"
+
+
+@dataclass(frozen=True)
+class Job:
+    cycle: str
+    design: str               # a calibration design, or "oracle" for the bench's plant oracle
+    options: PlantOptions
+    params_path: str | None = None
+    ecu_path: str | None = None
+    map_path: str | None = None
+
+
+def run_job(job: Job) -> tuple[Job, dict[str, Any]]:
+    from .ecu_adapter import ecu_factory
+    from .simulate import policy_factory
+    from firmware_py.calibration import load_calibration
+
+    params = load_params(job.params_path)
+    if job.design == ORACLE:
+        factory = policy_factory("oracle")
+    else:
+        factory = ecu_factory(load_calibration(job.ecu_path, job.map_path), job.design)
+    r = run_offline(get_cycle(job.cycle), factory, params, job.options)
+    m = dict(r.metrics)
+    m["wall_s"] = r.wall_s
+    m["design"] = job.design
+    return job, m
+
+
+def run_jobs(jobs: list[Job], workers: int | None = None, progress=None) -> dict[tuple[str, str], dict[str, Any]]:
+    """Every job, in parallel over the machine's cores; results keyed (cycle, design)."""
+    workers = workers or os.cpu_count() or 1
+    out: dict[tuple[str, str], dict[str, Any]] = {}
+    if workers <= 1:
+        it: Iterable = map(run_job, jobs)
+        for job, m in it:
+            out[(job.cycle, job.design)] = m
+            if progress:
+                progress(job, m)
+        return out
+    with ProcessPoolExecutor(workers) as ex:
+        for job, m in ex.map(run_job, jobs):
+            out[(job.cycle, job.design)] = m
+            if progress:
+                progress(job, m)
+    return out
+
+
+def add_improvements(results: dict[tuple[str, str], dict[str, Any]], reference: str = "BM5") -> None:
+    """ΔSOC_imp against the reference design on the same cycle (in place)."""
+    for (cyc, des), m in results.items():
+        ref = results.get((cyc, reference))
+        if ref is not None:
+            m["dsoc_imp_pct"] = improvement_pct(m["dsoc_pct"], ref["dsoc_pct"])
+
+
+def _fmt(x, spec):
+    return "-" if x is None else format(x, spec)
+
+
+def appendix_b_table(results, cycle: str, designs: list[str], descriptions: dict[str, str] | None = None) -> str:
+    """Markdown table in the shape of appendix B: designs as columns, metrics as rows."""
+    descriptions = descriptions or {}
+    cols = [d for d in designs if (cycle, d) in results]
+    c = get_cycle(cycle)
+    head = f"{cycle} ({c.duration_s:.0f} s)"
+    lines = [f"| {head} | " + " | ".join(f"{d}" + (f" ({descriptions[d]})" if d in descriptions else "") for d in cols) + " |",
+             "|---|" + "---|" * len(cols)]
+    rows = [("ΔSOC [%]", "dsoc_pct", ".4f"), ("ΔSOC_imp [% cmp. BM5]", "dsoc_imp_pct", ".2f"),
+            ("#switches", "switches", "d"), ("#switches/s", "switches_per_s", ".4f"), ("min ΔT [s]", "min_dt_s", ".2f")]
+    for label, key, spec in rows:
+        lines.append(f"| {label} | " + " | ".join(_fmt(results[(cycle, d)].get(key), spec) for d in cols) + " |")
+    return "\n".join(lines)
+
+
+def csv_rows(results) -> list[dict[str, Any]]:
+    keys = ("cycle", "design", "dsoc_pct", "dsoc_imp_pct", "switches", "switches_per_s", "min_dt_s", "energy_kwh",
+            "kwh_per_100km", "distance_km", "duration_s", "speed_rms_error_kmh", "sync_kwh", "syncs", "wall_s")
+    return [{k: m.get(k) for k in keys} for (_, _), m in sorted(results.items())]
