@@ -46,12 +46,15 @@ class Inputs:
     rear_rotor_c: float = 25.0
     front_dc_current_a: float = 0.0
     rear_dc_current_a: float = 0.0
+    front_motor_state: int = 1
+    rear_motor_state: int = 1
     battery_voltage_v: float = 305.0
     battery_current_a: float = 0.0
     battery_soc_pct: float = 80.0
     discharge_limit_kw: float = 120.0
     charge_limit_kw: float = 60.0
     clutch_state: int = int(ClutchState.CLOSED)
+    rear_clutch_closed: bool = True
     brake_decel_request_ms2: float = 0.0
     regen_request_nm: float = 0.0
     friction_brake_active: bool = False

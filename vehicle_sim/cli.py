@@ -13,7 +13,11 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
+from dbc import DbcError
+from dbc.bus import BusError
 from firmware_py.calibration import CalibrationError
+
+from .bench.mcap_log import RecordingError
 
 from .cycles import BUILTIN, CycleError, get_cycle, list_cycles, load_cycle_file
 from .parameters import ParameterError, load_params
@@ -146,6 +150,140 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _passthrough_cycle(args) -> list[str]:
+    out = ["--cycle", args.cycle] if args.cycle else ["--cycle-file", str(args.cycle_file)]
+    if args.duration is not None:
+        out += ["--duration", str(args.duration)]
+    return out
+
+
+def _passthrough_plant(args) -> list[str]:
+    out = ["--sync" if args.sync else "--no-sync"]
+    for flag, val in (("--params", args.params), ("--hold-temperatures", args.hold_temperatures),
+                      ("--ambient", args.ambient), ("--soc", args.soc)):
+        if val is not None:
+            out += [flag, str(val)]
+    return out
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from dbc import bus as busmod
+
+    from .bench import rig
+    from .bench.simulate import JSON_KEYS, format_report
+
+    cyc = resolve_cycle(args)          # validate everything before starting anything
+    params, opts = resolve_plant(args)
+    cal = resolve_calibration(args)
+    strategy = strategy_name(cal, args.strategy or cal.ecu.strategy)
+    named = busmod.configured(args)
+    if named is None and not busmod.default_bus_available():
+        cfg_bus = None
+        note = ("no vcan0 here and no bus named: running the ECU, the plant and the recorder in this process "
+                "on python-can's virtual bus")
+    else:
+        cfg_bus = named or busmod.resolve(args)
+        note = f"ECU and plant as two processes on {busmod.describe(cfg_bus)}"
+    log_path = args.log or rig.default_log_path(cyc.name, strategy, args.mode)
+    cal_args = []
+    if args.ecu_calibration:
+        cal_args += ["--ecu-calibration", str(args.ecu_calibration)]
+    if args.motor_map:
+        cal_args += ["--motor-map", str(args.motor_map)]
+    cfg = rig.RigConfig(_passthrough_cycle(args), _passthrough_plant(args), cal_args, strategy, args.mode, cfg_bus,
+                        log_path, args.ack_timeout)
+    if not args.json:
+        print(f"opener run: {note}", flush=True)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    try:
+        if cfg_bus is None:
+            rep = rig.run_embedded(cfg, stop)
+        else:
+            busmod.open_bus(cfg_bus).shutdown()  # one-line error now if it cannot be opened
+            rep = rig.run_two_process(cfg, stop)
+    except rig.RigError as exc:
+        raise CliError(str(exc), 1) from None
+    rep["plant"] = f"{params.meta.name} {params.meta.version}"
+    rep["sync"], rep["hold_temperatures_c"] = opts.sync, opts.hold_temperatures_c
+    dur = rep.get("duration_s") or cyc.duration_s
+    rep["real_time_factor"] = dur / rep["wall_s"] if rep.get("wall_s") else None
+    if args.json:
+        obj = {k: rep.get(k) for k in JSON_KEYS if k != "policy"}
+        obj.update({k: v for k, v in rep.items() if k not in obj})
+        print_json(obj)
+    else:
+        from .cycles import Cycle
+
+        shown = cyc.truncated(dur) if rep.get("stopped_early") else cyc
+        print(format_report(rep, shown, "strategy"))
+        print(f"  mode                       {args.mode}, {rep['topology']} on {rep['bus']}")
+        print(f"  frames                     plant sent {rep['plant_tx_frames']}, ECU sent {rep.get('ecu_tx_frames', '?')}, "
+              f"recorded {rep['recorded_frames']} (+{rep['recorded_states']} ECU states)")
+        if args.mode == "realtime":
+            print(f"  ECU timing                 lateness p50 {rep.get('ecu_lateness_p50_us', float('nan')):.0f} us, "
+                  f"p99 {rep.get('ecu_lateness_p99_us', float('nan')):.0f} us, max {rep.get('ecu_lateness_max_us', float('nan')):.0f} us, "
+                  f"overruns {rep.get('ecu_overruns')}")
+        if rep.get("stopped_early"):
+            print("  stopped early (signal): the report covers the part driven")
+        if rep.get("recording_error"):
+            print(f"  RECORDING: {rep['recording_error']}")
+        print(f"log: {rep['log']}")
+    return 0
+
+
+def cmd_ecu(args: argparse.Namespace) -> int:
+    from firmware_py.__main__ import main as ecu_main
+
+    return ecu_main(args.rest, prog="opener ecu")
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from .__main__ import main as sim_main
+
+    return sim_main(args.rest, prog="opener sim")
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+    import time
+
+    import can
+
+    from dbc import bus as busmod
+
+    from .bench.mcap_log import McapLog, RecordingError
+    from .bench.rig import _Recorder
+
+    cfg = busmod.resolve(args)
+    bus = busmod.open_bus(cfg)
+    try:
+        log = McapLog(args.file, metadata={"bus": busmod.describe(cfg), "recorder": "opener record"})
+    except RecordingError as exc:
+        bus.shutdown()
+        raise CliError(str(exc), 1) from None
+    notifier = can.Notifier(bus, [_Recorder(log)], timeout=0.1)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    print(f"opener record: recording {busmod.describe(cfg)} to {args.file} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+    t0 = time.monotonic()
+    while not stop.wait(0.2):
+        if args.duration is not None and time.monotonic() - t0 >= args.duration:
+            break
+    notifier.stop()
+    bus.shutdown()
+    log.close()
+    print(f"opener record: {log.frames} frames to {args.file}" + (f"; {log.failed}" if log.failed else ""),
+          file=sys.stderr)
+    return 1 if log.failed else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="opener", description="Energy-manager HIL rehearsal rig (dual-motor EV, thesis Pfeifer 2013)")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -167,6 +305,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-reference", action="store_true", help="skip the BM5 reference run (no ΔSOC_imp)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_simulate)
+
+    from dbc.bus import add_bus_args
+
+    p = sub.add_parser("run", help="the main job: ECU + plant + recorder over CAN, one driving cycle, report and MCAP log")
+    add_cycle_args(p)
+    p.add_argument("--strategy", metavar="BMx", help="ECU design (default: the calibration's active one, BM13)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    add_bus_args(p)
+    p.add_argument("--log", type=Path, metavar="FILE", help="MCAP file (default logs/<time>_<cycle>_<strategy>_<mode>.mcap)")
+    p.add_argument("--ack-timeout", type=float, default=2.0, metavar="S", help="lock-step acknowledgement timeout")
+    add_plant_args(p)
+    add_calibration_args(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object (the keys of simulate --json, plus log)")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("ecu", help="the energy-manager process (same as python -m firmware_py)", add_help=False)
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(func=cmd_ecu)
+    p = sub.add_parser("sim", help="the vehicle-simulator process (same as python -m vehicle_sim)", add_help=False)
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("record", help="record any bus to an MCAP file until Ctrl-C")
+    add_bus_args(p)
+    p.add_argument("file", type=Path, metavar="FILE")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.set_defaults(func=cmd_record)
     return ap
 
 
@@ -175,7 +340,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CliError, CycleError, ParameterError, CalibrationError) as exc:
+    except (CliError, CycleError, ParameterError, CalibrationError, BusError, DbcError, RecordingError) as exc:
         print(f"opener {args.command}: error: {exc}", file=sys.stderr)
         return getattr(exc, "code", EXIT_USAGE)
     except KeyboardInterrupt:

@@ -7,30 +7,17 @@ the tick time; the ECU itself is unchanged from the process that runs on CAN.
 
 from __future__ import annotations
 
-import math
-
 from firmware_py.energy_manager import EnergyManager
-from firmware_py.signals import Inputs
+from firmware_py.signals import INPUT_FIELDS, Inputs
 
+from ..can_signals import sensor_signals
 from ..plant import DT, Sensors
 from .reference_controller import Commands
 
-RAD_S_TO_RPM = 30.0 / math.pi
-
-
 def sensors_to_inputs(s: Sensors) -> Inputs:
-    return Inputs(
-        accel_pedal_pct=s.accel_pedal_pct, brake_pedal_pct=s.brake_pedal_pct,
-        vehicle_speed_kmh=s.v * 3.6, road_grade_pct=s.grade_pct, ambient_c=s.ambient_c,
-        front_speed_rpm=s.w_front * RAD_S_TO_RPM, rear_speed_rpm=s.w_rear * RAD_S_TO_RPM,
-        front_torque_nm=s.m_front, rear_torque_nm=s.m_rear,
-        front_stator_c=s.t_stat_f, rear_stator_c=s.t_stat_r, front_rotor_c=s.t_rot_f, rear_rotor_c=s.t_rot_r,
-        front_dc_current_a=s.i_dc_front, rear_dc_current_a=s.i_dc_rear,
-        battery_voltage_v=s.v_dc, battery_current_a=s.i_batt, battery_soc_pct=s.soc * 100.0,
-        discharge_limit_kw=s.discharge_limit_w / 1000.0, charge_limit_kw=s.charge_limit_w / 1000.0,
-        clutch_state=s.clutch, brake_decel_request_ms2=s.a_brake_req, regen_request_nm=s.regen_request_nm,
-        friction_brake_active=s.friction_force_n > 0.0,
-    )
+    """The ECU's inputs as the bus would carry them (without the bus's quantisation)."""
+    sig = sensor_signals(s)
+    return Inputs(**{k: sig[k] for k in INPUT_FIELDS if k in sig})
 
 
 class EcuController:

@@ -70,10 +70,15 @@ def run_offline(
     driver: DriverParams | None = None,
     variation: DriverVariation | None = None,
     record: bool = True,
+    stop=None,
+    on_step=None,
 ) -> RunResult:
     """Drive ``cycle`` with the controller built by ``make_controller(plant)``.
 
-    The controller has ``step(sensors) -> Commands`` and a ``name``."""
+    The controller has ``step(sensors) -> Commands``, a ``name`` and optionally
+    ``close()`` (called at the end, also after an error). ``stop`` (a
+    threading.Event) ends the run early: the result then covers the part
+    driven. ``on_step(k, state)`` is called after every step."""
     plant = Plant(params, options)
     ctrl = make_controller(plant)
     t_grid, v_ref, grade = cycle.resample(dt)
@@ -91,25 +96,38 @@ def run_offline(
     v_target = drv._v
     g_list = grade.tolist()
     t0 = time.perf_counter()
-    for k in range(n):
-        accel, brake = drv_step(k, state.v)
-        sens.accel_pedal_pct = accel
-        sens.brake_pedal_pct = brake
-        sens.a_brake_req, sens.regen_request_nm = esp_request(state, brake)
-        cmd = ctrl_step(sens)
-        g = g_list[k]
-        inputs = PlantInputs(accel, brake, cmd.torque_front_nm, cmd.torque_rear_nm,
-                             cmd.front_clutch_close, cmd.sync_request, g, 0.0)
-        state, sens = step(state, inputs, dt)
-        if record:
-            append((
-                state.t, v_target[k], state.v, accel, brake, g, cmd.u_f, cmd.torque_demand_nm,
-                cmd.torque_front_nm, cmd.torque_rear_nm, state.m_front, state.m_rear, state.w_front,
-                sens.w_rear, state.clutch, state.soc, state.v_dc, state.i_batt, sens.p_el_front,
-                sens.p_el_rear, state.t_stat_f, state.t_rot_f, state.t_stat_r, state.t_rot_r,
-                state.t_cool, sens.friction_force_n, sens.regen_request_nm, state.x,
-            ))
+    done = n
+    try:
+        for k in range(n):
+            if stop is not None and stop.is_set():
+                done = k
+                break
+            accel, brake = drv_step(k, state.v)
+            sens.accel_pedal_pct = accel
+            sens.brake_pedal_pct = brake
+            sens.a_brake_req, sens.regen_request_nm = esp_request(state, brake)
+            cmd = ctrl_step(sens)
+            g = g_list[k]
+            inputs = PlantInputs(accel, brake, cmd.torque_front_nm, cmd.torque_rear_nm,
+                                 cmd.front_clutch_close, cmd.sync_request, g, 0.0)
+            state, sens = step(state, inputs, dt)
+            if record:
+                append((
+                    state.t, v_target[k], state.v, accel, brake, g, cmd.u_f, cmd.torque_demand_nm,
+                    cmd.torque_front_nm, cmd.torque_rear_nm, state.m_front, state.m_rear, state.w_front,
+                    sens.w_rear, state.clutch, state.soc, state.v_dc, state.i_batt, sens.p_el_front,
+                    sens.p_el_rear, state.t_stat_f, state.t_rot_f, state.t_stat_r, state.t_rot_r,
+                    state.t_cool, sens.friction_force_n, sens.regen_request_nm, state.x,
+                ))
+            if on_step is not None:
+                on_step(k, state)
+    finally:
+        closer = getattr(ctrl, "close", None)
+        if closer is not None:
+            closer()
     wall = time.perf_counter() - t0
+    if done < n:
+        cycle = cycle.truncated(max(done, 1) * dt)
     series: dict[str, np.ndarray] = {}
     if record:
         arr = np.array(rows, dtype=float)

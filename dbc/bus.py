@@ -1,0 +1,128 @@
+"""Bus options shared by every process of the rig, in python-can's own conventions.
+
+``-i/--interface``, ``-c/--channel``, ``-b/--bitrate`` as in ``python -m can.logger``;
+without them python-can's configuration applies (``CAN_INTERFACE``,
+``CAN_CHANNEL``, ``CAN_BITRATE``, ``CAN_CONFIG``, ``~/.canrc`` ...); without
+any, ``socketcan`` on ``vcan0``. Opening a bus that is not there is one line
+saying how to make it, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import os
+import socket
+from pathlib import Path
+from typing import Any
+
+DEFAULT = {"interface": "socketcan", "channel": "vcan0"}
+SETUP_HINT = "create it with: sudo scripts/setup_vcan.sh (or name another bus with -i/-c)"
+
+
+class BusError(RuntimeError):
+    """A bus that cannot be opened; the message is one line."""
+
+
+def add_bus_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("bus (python-can)")
+    g.add_argument("-i", "--interface", help="python-can interface (default socketcan, or python-can's config)")
+    g.add_argument("-c", "--channel", help="channel (default vcan0)")
+    g.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s (ignored by virtual buses)")
+
+
+def configured(args: argparse.Namespace | None = None) -> dict[str, Any] | None:
+    """The bus the user named (arguments, then python-can's config sources), or None."""
+    import can
+
+    given: dict[str, Any] = {}
+    if args is not None:
+        if getattr(args, "interface", None):
+            given["interface"] = args.interface
+        if getattr(args, "channel", None):
+            given["channel"] = args.channel
+        if getattr(args, "bitrate", None):
+            given["bitrate"] = args.bitrate
+    try:
+        cfg = can.util.load_config(config=dict(given))
+    except can.CanInterfaceNotImplementedError as exc:
+        if '"None"' not in str(exc):
+            raise BusError(f"bus configuration: {exc}") from None
+        if not given:
+            return None  # nothing named anywhere
+        given.setdefault("interface", DEFAULT["interface"])
+        try:
+            cfg = can.util.load_config(config=dict(given))
+        except Exception as exc2:
+            raise BusError(f"bus configuration: {exc2}") from None
+    except Exception as exc:
+        raise BusError(f"bus configuration: {exc}") from None
+    cfg = dict(cfg)
+    cfg.setdefault("interface", DEFAULT["interface"])
+    if cfg.get("channel") is None:
+        cfg["channel"] = DEFAULT["channel"] if cfg["interface"] == "socketcan" else 0
+    return cfg
+
+
+def resolve(args: argparse.Namespace | None = None) -> dict[str, Any]:
+    return configured(args) or dict(DEFAULT)
+
+
+def describe(cfg: dict[str, Any]) -> str:
+    return f"{cfg.get('interface')}:{cfg.get('channel')}"
+
+
+def interface_exists(name: str) -> bool:
+    return Path("/sys/class/net", name).exists()
+
+
+def socketcan_available() -> bool:
+    try:
+        s = socket.socket(socket.PF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except (OSError, AttributeError):
+        return False
+    s.close()
+    return True
+
+
+def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: int = 4 << 20):
+    """python-can bus for ``cfg``; BusError with a one-line reason when it cannot be opened."""
+    import can
+
+    cfg = dict(cfg)
+    interface = cfg.pop("interface")
+    channel = cfg.pop("channel")
+    if interface == "socketcan":
+        if not socketcan_available():
+            raise BusError(f"this kernel has no SocketCAN support (AF_CAN unavailable): cannot use {channel}; "
+                           "on such a machine run inside scripts/vcan_vm.sh, or use -i virtual")
+        if not interface_exists(str(channel)):
+            raise BusError(f"no CAN interface '{channel}' on this machine: {SETUP_HINT}")
+    try:
+        bus = can.Bus(interface=interface, channel=channel, receive_own_messages=receive_own_messages, **cfg)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        if isinstance(exc, OSError) and exc.errno == errno.ENODEV:
+            reason = f"no such device '{channel}': {SETUP_HINT}"
+        raise BusError(f"cannot open {interface}:{channel}: {reason}") from None
+    sock = getattr(bus, "socket", None)
+    if sock is not None and rcvbuf:
+        # A bigger receive buffer rides out bursts (the recorder, a slow guest).
+        for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+            if opt is None:
+                continue
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, opt, rcvbuf)
+                break
+            except OSError:
+                continue
+    return bus
+
+
+def default_bus_available() -> bool:
+    """Whether the default socketcan vcan0 can be used on this machine."""
+    return socketcan_available() and interface_exists(DEFAULT["channel"])
+
+
+def in_vm() -> bool:
+    return os.environ.get("OPENER_IN_VCAN_VM") == "1"

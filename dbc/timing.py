@@ -1,0 +1,49 @@
+"""Fixed-rate scheduling helpers shared by the rig's processes (the ECU's and the plant's shells).
+
+Deadlines are absolute (next = start + k x period): sleep until 1 ms before,
+then spin, which keeps wake-up lateness p99 near 15 µs on an idle machine
+where plain sleep gives ~0.8 ms (DESIGN.md §3).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import time
+
+SPIN_S = 0.001
+
+
+def realtime_setup(enable: bool = True, priority: int = 10) -> str:
+    """SCHED_FIFO and memory locking where the system allows; says what it got."""
+    if not enable:
+        return "real-time scheduling not requested"
+    notes = []
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        notes.append(f"SCHED_FIFO priority {priority}")
+    except (PermissionError, OSError, AttributeError) as exc:
+        notes.append(f"SCHED_FIFO not permitted ({getattr(exc, 'strerror', None) or exc}); normal scheduling")
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        if libc.mlockall(3) == 0:  # MCL_CURRENT | MCL_FUTURE
+            notes.append("memory locked")
+        else:
+            notes.append(f"mlockall not permitted ({os.strerror(ctypes.get_errno())})")
+    except OSError as exc:
+        notes.append(f"mlockall unavailable ({exc})")
+    return "; ".join(notes)
+
+
+def sleep_until(deadline: float) -> float:
+    """Wait until time.monotonic() >= deadline (sleep, then spin the last ms); returns the wake time."""
+    while True:
+        now = time.monotonic()
+        rest = deadline - now
+        if rest <= 0.0:
+            return now
+        if rest > SPIN_S:
+            time.sleep(rest - SPIN_S)
+
+

@@ -1,0 +1,128 @@
+"""``python -m firmware_py``: the energy manager as a process on a CAN bus.
+
+    python -m firmware_py [-i socketcan -c vcan0] [--mode lockstep|realtime] [--strategy BM13]
+
+In lock-step it waits for the plant's ticks (start the plant with
+``python -m vehicle_sim`` in another terminal); in real time it runs its own
+10 ms loop on whatever arrives. Ctrl-C or SIGTERM ends it cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from dbc import DbcError, load_database
+from dbc.bus import BusError, add_bus_args, describe, open_bus, resolve
+from dbc.codec import Codec
+
+from .calibration import CalibrationError, load_calibration
+from .energy_manager import EnergyManager
+from .runtime import EcuRuntime
+
+
+def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog, description="Energy-manager ECU process (10 ms step) on a CAN bus")
+    add_bus_args(ap)
+    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    ap.add_argument("--strategy", metavar="BMx", help="design to run (default: the calibration's strategy.active)")
+    ap.add_argument("--ecu-calibration", type=Path, metavar="FILE")
+    ap.add_argument("--motor-map", type=Path, metavar="FILE")
+    ap.add_argument("--dbc", type=Path, metavar="FILE", help="communication matrix (default dbc/opener.dbc)")
+    ap.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")
+    ap.add_argument("--exit-on-stop", action="store_true", help="lock-step: exit when the plant ends its run")
+    ap.add_argument("--idle-timeout", type=float, metavar="S", help="lock-step: exit after S seconds without frames")
+    ap.add_argument("--no-rt-priority", action="store_true", help="real time: do not ask for SCHED_FIFO / mlockall")
+    ap.add_argument("--emit-state", action="store_true", help="write the internal state per step as JSON lines to stdout")
+    ap.add_argument("--quiet", action="store_true")
+    return ap
+
+
+class StateWriter:
+    """JSON lines on stdout, written off the control thread."""
+
+    def __init__(self, stream) -> None:
+        import orjson
+
+        self._dumps = orjson.dumps
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.stream = stream
+        self.t = threading.Thread(target=self._run, daemon=True)
+        self.t.start()
+
+    def __call__(self, rec: dict) -> None:
+        self.q.put(rec)
+
+    def _run(self) -> None:
+        out = self.stream.buffer if hasattr(self.stream, "buffer") else self.stream
+        while True:
+            rec = self.q.get()
+            if rec is None:
+                break
+            try:
+                out.write(self._dumps(rec) + b"\n")  # orjson writes NaN as null
+            except BrokenPipeError:
+                break
+        try:
+            out.flush()
+        except BrokenPipeError:
+            pass
+
+    def close(self) -> None:
+        self.q.put(None)
+        self.t.join(timeout=10)
+
+
+def main(argv: list[str] | None = None, prog: str = "python -m firmware_py") -> int:
+    args = build_parser(prog).parse_args(argv)
+    log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    try:
+        cal = load_calibration(args.ecu_calibration, args.motor_map)
+        design = cal.design(args.strategy)
+        codec = Codec(load_database(args.dbc))
+        cfg = resolve(args)
+        bus = open_bus(cfg)
+    except (CalibrationError, DbcError, BusError) as exc:
+        print(f"ecu: error: {exc}", file=sys.stderr)
+        return 2
+    writer = StateWriter(sys.stdout) if args.emit_state else None
+    rt = EcuRuntime(EnergyManager(cal, design.name), codec, bus, state_sink=writer, log=log)
+
+    def _stop(signum, frame):
+        rt.stop_event.set()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    log(f"ecu: {design.name} on {describe(cfg)}, {args.mode}; waiting for the plant" if args.mode == "lockstep"
+        else f"ecu: {design.name} on {describe(cfg)}, real time")
+    try:
+        if args.mode == "lockstep":
+            summary = rt.run_lockstep(exit_on_stop=args.exit_on_stop, idle_timeout=args.idle_timeout)
+        else:
+            summary = rt.run_realtime(args.duration, rt=not args.no_rt_priority)
+    finally:
+        bus.shutdown()
+    t = summary.timing()
+    if writer is not None:
+        writer({"_summary": {"steps": summary.steps, "mode": summary.mode, "stopped_by": summary.stopped_by,
+                             "tx_by_id": {hex(k): v for k, v in summary.tx_by_id.items()},
+                             "rx_frames": summary.rx_frames, "duplicates": summary.duplicates, "gaps": summary.gaps,
+                             "overruns": summary.overruns, "rt_note": summary.rt_note, **t}})
+        writer.close()
+    msg = (f"ecu: {summary.steps} steps ({summary.stopped_by}); rx {summary.rx_frames} tx {summary.tx_frames} frames; "
+           f"step p50 {t['step_p50_us']:.1f} us p99 {t['step_p99_us']:.1f} us")
+    if summary.mode == "realtime":
+        msg += (f"; lateness p50 {t['lateness_p50_us']:.0f} us p99 {t['lateness_p99_us']:.0f} us "
+                f"max {t['lateness_max_us']:.0f} us; overruns {summary.overruns}")
+    else:
+        msg += f"; repeated ticks {summary.duplicates}, missed ticks {summary.gaps}"
+    log(msg)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

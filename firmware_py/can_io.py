@@ -1,0 +1,113 @@
+"""The ECU's side of the bus: frames -> ``Inputs``, ``Outputs`` -> frames.
+
+Which frames the ECU reads and sends, their ids, layout and rates all come
+from the DBC (``dbc.codec``): a message is an input when the EM is among its
+signals' receivers, an output when the EM sends it. Signal names equal the
+``Inputs`` / ``Outputs`` field names, so no list of names is kept here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import fields
+
+from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, Codec, MessageCodec
+
+from .signals import INPUT_FIELDS, Inputs, Outputs
+
+NODE = "EM"
+TICK_S = 0.01
+_BOOL_FIELDS = {f.name for f in fields(Inputs) if f.type in ("bool", bool)}
+_INT_FIELDS = {f.name for f in fields(Inputs) if f.type in ("int", int)}
+
+
+def input_messages(codec: Codec) -> tuple[MessageCodec, ...]:
+    """Messages with at least one signal the EM receives (sync frames excepted)."""
+    out = []
+    for m in codec.messages:
+        if NODE in m.senders or m.name == "SIM_Sync":
+            continue
+        sigs = {s.name for s in m.signals} - {CRC_SIGNAL, COUNTER_SIGNAL}
+        if sigs & set(INPUT_FIELDS):
+            out.append(m)
+    return tuple(out)
+
+
+def output_messages(codec: Codec) -> tuple[MessageCodec, ...]:
+    return tuple(m for m in codec.messages if NODE in m.senders and m.name != "EM_Ack")
+
+
+class InputAssembler:
+    """Keeps the latest value of every input signal; ``inputs()`` is one snapshot.
+
+    A frame updates its signals as a whole or not at all (decoding is all or
+    nothing here; supervision of timeouts and E2E sits on top of this)."""
+
+    def __init__(self, codec: Codec) -> None:
+        self.codec = codec
+        self.messages = input_messages(codec)
+        self.by_id = {m.frame_id: m for m in self.messages}
+        self.values: dict[str, float] = {f.name: getattr(Inputs(), f.name) for f in fields(Inputs)}
+        self._fields = {m.frame_id: tuple(n for n in m.signal_names if n in self.values) for m in self.messages}
+        self.received = {m.frame_id: 0 for m in self.messages}
+
+    def accepts(self, frame_id: int) -> bool:
+        return frame_id in self.by_id
+
+    def update(self, frame_id: int, data: bytes) -> dict[str, float] | None:
+        m = self.by_id.get(frame_id)
+        if m is None:
+            return None
+        decoded = m.decode(data)
+        vals = self.values
+        for name in self._fields[frame_id]:
+            vals[name] = decoded[name]
+        self.received[frame_id] += 1
+        return decoded
+
+    def inputs(self) -> Inputs:
+        v = dict(self.values)
+        for k in _BOOL_FIELDS:
+            x = v[k]
+            v[k] = bool(x) if x == x else False
+        for k in _INT_FIELDS:
+            x = v[k]
+            v[k] = int(x) if x == x else -1
+        return Inputs(**v)
+
+
+class OutputEncoder:
+    """Encodes the ECU's frames due at a tick, with alive counters and CRC (from the DBC)."""
+
+    def __init__(self, codec: Codec) -> None:
+        self.codec = codec
+        self.messages = output_messages(codec)
+        self.counters = {m.frame_id: 0 for m in self.messages}
+        self.ack = codec["EM_Ack"]
+        self.sent = {m.frame_id: 0 for m in self.messages}
+        self.sent[self.ack.frame_id] = 0
+
+    def period_ticks(self, m: MessageCodec) -> int:
+        return max(1, int(round(m.cycle_time_ms / 1000.0 / TICK_S))) if m.cycle_time_ms else 1
+
+    def frames(self, out: Outputs, extra: dict[str, float], tick: int) -> list[tuple[int, bytes]]:
+        """(id, data) of every output message due at ``tick``."""
+        values = {f.name: getattr(out, f.name) for f in fields(Outputs)}
+        values.update(extra)
+        result = []
+        for m in self.messages:
+            if tick % self.period_ticks(m):
+                continue
+            c = self.counters[m.frame_id]
+            result.append((m.frame_id, m.encode(values, c)))
+            self.counters[m.frame_id] = (c + 1) % 16
+            self.sent[m.frame_id] += 1
+        return result
+
+    def ack_frame(self, tick: int, ecu_mode: int) -> tuple[int, bytes]:
+        self.sent[self.ack.frame_id] += 1
+        return self.ack.frame_id, self.ack.encode({"tick": tick, "ecu_mode": ecu_mode})
+
+
+def finite_or_nan(x: float) -> float:
+    return x if isinstance(x, (int, float)) and math.isfinite(x) else math.nan

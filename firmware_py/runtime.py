@@ -1,0 +1,260 @@
+"""The ECU's process shell: the bus, the clock, and the two ways of stepping.
+
+Everything impure lives here; ``EnergyManager.step`` stays a function of its
+inputs and the time it is handed.
+
+* Lock-step (``run_lockstep``): the plant is the master. The ECU collects the
+  frames of a tick and steps exactly once when the tick's ``SIM_Sync``
+  arrives, with ``now = tick x 10 ms``; it answers with its commands and an
+  ``EM_Ack`` of the tick. A repeated sync (the plant's retry after a lost
+  ack) is answered with the ack again, never with a second step. A sync with
+  tick ``HELLO`` starts a new run; one with the stop flag ends it.
+* Real-time (``run_realtime``): a free-running 10 ms loop scheduled against
+  absolute deadlines (next = start + k x period, never sleep(period)): sleep
+  to 1 ms before the deadline, then spin. After a stall the loop skips the
+  missed ticks instead of catching up - an ECU must step on fresh inputs, and
+  running several steps back to back on the same frames would only replay
+  stale data - and counts them as overruns.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field, fields
+from typing import Callable
+
+import numpy as np
+
+from dbc.codec import Codec
+from dbc.timing import realtime_setup, sleep_until
+
+from .can_io import InputAssembler, OutputEncoder, TICK_S
+from .energy_manager import EnergyManager
+from .signals import OUTPUT_FIELDS, Inputs, Outputs
+
+HELLO_TICK = 0xFFFFFFFF
+FLAG_STOP = 1
+FLAG_RETRY = 2
+
+
+@dataclass
+class RunSummary:
+    mode: str
+    steps: int = 0
+    duplicates: int = 0
+    gaps: int = 0
+    overruns: int = 0
+    lateness_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    step_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    rx_frames: int = 0
+    tx_frames: int = 0
+    tx_by_id: dict = field(default_factory=dict)
+    stopped_by: str = ""
+    rt_note: str = ""
+
+    def timing(self) -> dict[str, float]:
+        def pct(a, q):
+            return float(np.percentile(a, q)) if a.size else math.nan
+        return {"lateness_p50_us": pct(self.lateness_us, 50), "lateness_p99_us": pct(self.lateness_us, 99),
+                "lateness_max_us": float(self.lateness_us.max()) if self.lateness_us.size else math.nan,
+                "step_p50_us": pct(self.step_us, 50), "step_p99_us": pct(self.step_us, 99),
+                "step_max_us": float(self.step_us.max()) if self.step_us.size else math.nan}
+
+
+class EcuRuntime:
+    def __init__(self, em: EnergyManager, codec: Codec, bus, state_sink: Callable[[dict], None] | None = None,
+                 log: Callable[[str], None] | None = None) -> None:
+        self.em = em
+        self.codec = codec
+        self.bus = bus
+        self.state_sink = state_sink
+        self.log = log or (lambda s: None)
+        self.stop_event = threading.Event()
+        self._new_run()
+
+    def _new_run(self) -> None:
+        if getattr(self, "encoder", None) is not None:
+            for k, v in self.encoder.sent.items():
+                self._tx_total[k] = self._tx_total.get(k, 0) + v
+        else:
+            self._tx_total: dict[int, int] = {}
+        self.em.reset()
+        self.assembler = InputAssembler(self.codec)
+        self.encoder = OutputEncoder(self.codec)
+        self.last_tick: int | None = None
+        self.last_seen: dict[int, int] = {}
+        self.summary: RunSummary | None = None
+        self._lat_window: list[float] = []
+        self._step_window: list[float] = []
+
+    def tx_counts(self) -> dict[int, int]:
+        """Frames sent per id since this runtime was created (over every run)."""
+        out = dict(self._tx_total)
+        for k, v in self.encoder.sent.items():
+            out[k] = out.get(k, 0) + v
+        return out
+
+    # -- pieces shared by both modes ---------------------------------------------------
+    def _send(self, frames: list[tuple[int, bytes]]) -> None:
+        import can
+
+        for fid, data in frames:
+            self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        if self.summary is not None:
+            self.summary.tx_frames += len(frames)
+
+    def _input_validity(self, tick: int) -> int:
+        """Bit per input message: received within 3 of its periods (full supervision: issue 5)."""
+        bits = 0
+        for i, m in enumerate(self.assembler.messages):
+            last = self.last_seen.get(m.frame_id)
+            period = max(1, int(round(m.cycle_time_ms / 10))) if m.cycle_time_ms else 1
+            if last is not None and tick - last <= 3 * period:
+                bits |= 1 << i
+        return bits
+
+    def _step(self, tick: int, now: float, overruns: int = 0) -> Outputs:
+        s = self.summary
+        inp = self.assembler.inputs()
+        t0 = time.perf_counter()
+        out = self.em.step(inp, now)
+        dt_us = (time.perf_counter() - t0) * 1e6
+        self._step_window.append(dt_us)
+        extra = {"input_validity": self._input_validity(tick), "overruns": overruns}
+        if tick % 100 == 0 and (self._lat_window or self._step_window):
+            lat = np.array(self._lat_window) if self._lat_window else np.zeros(1)
+            extra.update(lateness_p50_us=float(np.percentile(lat, 50)), lateness_p99_us=float(np.percentile(lat, 99)),
+                         lateness_max_us=float(lat.max()),
+                         step_time_p99_us=float(np.percentile(np.array(self._step_window), 99)))
+            self._lat_window, self._step_window = [], []
+        self._send(self.encoder.frames(out, extra, tick))
+        if s is not None:
+            s.steps += 1
+        if self.state_sink is not None:
+            self.state_sink(state_record(tick, now, inp, out, self.em))
+        return out
+
+    def _receive(self, msg, tick_hint: int) -> None:
+        fid = msg.arbitration_id
+        if self.assembler.accepts(fid):
+            self.assembler.update(fid, bytes(msg.data))
+            self.last_seen[fid] = tick_hint
+            if self.summary is not None:
+                self.summary.rx_frames += 1
+
+    # -- lock-step ---------------------------------------------------------------------
+    def run_lockstep(self, exit_on_stop: bool = True, idle_timeout: float | None = None) -> RunSummary:
+        sync = self.codec["SIM_Sync"]
+        sync_id = sync.frame_id
+        self.summary = RunSummary("lockstep")
+        idle_since = time.monotonic()
+        while not self.stop_event.is_set():
+            msg = self.bus.recv(timeout=0.2)
+            if msg is None:
+                if idle_timeout is not None and time.monotonic() - idle_since > idle_timeout:
+                    self.summary.stopped_by = "idle timeout"
+                    break
+                continue
+            idle_since = time.monotonic()
+            if msg.arbitration_id != sync_id:
+                self._receive(msg, self.last_tick + 1 if self.last_tick is not None else 0)
+                continue
+            d = sync.decode(bytes(msg.data))
+            tick, flags = int(d["tick"]), int(d["sync_flags"])
+            if tick == HELLO_TICK:
+                summary = self.summary
+                self._new_run()
+                self.summary = summary
+                self._send([self.encoder.ack_frame(HELLO_TICK, 0)])
+                self.log("ecu: new run")
+                continue
+            if flags & FLAG_STOP:
+                self._send([self.encoder.ack_frame(tick, self.em.last.ecu_mode if self.em.last else 0)])
+                self.summary.stopped_by = "stop from the plant"
+                if exit_on_stop:
+                    break
+                summary = self.summary
+                self._new_run()
+                self.summary = summary
+                continue
+            if self.last_tick is not None and tick <= self.last_tick:
+                self.summary.duplicates += 1  # our ack was lost: acknowledge again, do not step twice
+                self._send([self.encoder.ack_frame(tick, self.em.last.ecu_mode if self.em.last else 0)])
+                continue
+            if self.last_tick is not None and tick > self.last_tick + 1:
+                self.summary.gaps += tick - self.last_tick - 1
+            out = self._step(tick, tick * TICK_S)
+            self._send([self.encoder.ack_frame(tick, out.ecu_mode)])
+            self.last_tick = tick
+        if not self.summary.stopped_by:
+            self.summary.stopped_by = "signal"
+        self.summary.tx_by_id = self.tx_counts()
+        return self.summary
+
+    # -- real time ---------------------------------------------------------------------
+    def run_realtime(self, duration_s: float | None = None, period: float = TICK_S, rt: bool = True) -> RunSummary:
+        sync = self.codec["SIM_Sync"]
+        s = self.summary = RunSummary("realtime", rt_note=realtime_setup(rt))
+        self.log(f"ecu: real-time loop, {s.rt_note}")
+        n_max = int(round(duration_s / period)) if duration_s else None
+        lat = np.zeros(n_max if n_max else 1 << 16)
+        stp = np.zeros_like(lat)
+        t0 = time.monotonic() + 0.05
+        k = 0
+        n = 0
+        bus = self.bus
+        while not self.stop_event.is_set() and (n_max is None or n < n_max):
+            deadline = t0 + k * period
+            wake = sleep_until(deadline)
+            late = (wake - deadline) * 1e6
+            self._lat_window.append(late)
+            stop = False
+            while True:  # everything that arrived since the last step
+                msg = bus.recv(timeout=0.0)
+                if msg is None:
+                    break
+                if msg.arbitration_id == sync.frame_id:
+                    if int(sync.decode(bytes(msg.data))["sync_flags"]) & FLAG_STOP:
+                        stop = True
+                    continue
+                self._receive(msg, k)
+            if stop:
+                s.stopped_by = "stop from the plant"
+                break
+            t_step = time.perf_counter()
+            self._step(k, k * period, s.overruns)
+            if n >= lat.size:
+                lat = np.concatenate([lat, np.zeros_like(lat)])
+                stp = np.concatenate([stp, np.zeros_like(stp)])
+            lat[n] = late
+            stp[n] = (time.perf_counter() - t_step) * 1e6
+            n += 1
+            k += 1
+            behind = time.monotonic() - (t0 + k * period)
+            if behind > 0.0:  # missed the next deadline: skip to the next one ahead
+                skip = int(behind // period) + 1
+                s.overruns += skip
+                k += skip
+        s.lateness_us, s.step_us = lat[:n], stp[:n]
+        if not s.stopped_by:
+            s.stopped_by = "duration" if n_max is not None and n >= n_max else "signal"
+        s.tx_by_id = self.tx_counts()
+        return s
+
+
+_INPUT_KEYS = tuple(f.name for f in fields(Inputs))
+
+
+def state_record(tick: int, now: float, inp: Inputs, out: Outputs, em: EnergyManager) -> dict:
+    """The ECU's internal state after a step, flat, for the recorder's /ecu/state channel."""
+    rec = {"tick": tick, "now_s": now, "strategy": em.strategy}
+    for k in OUTPUT_FIELDS:
+        rec[k] = getattr(out, k)
+    for k in _INPUT_KEYS:
+        rec["in_" + k] = getattr(inp, k)
+    sp = em.split
+    rec["split_two_motor"] = sp.two_motor
+    rec["split_last_switch_s"] = sp.last_switch_t if math.isfinite(sp.last_switch_t) else None
+    return rec

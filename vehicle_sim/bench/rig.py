@@ -1,0 +1,229 @@
+"""`opener run`: the energy manager, the plant and the recorder, on one bus.
+
+On a real bus (vcan0, or whatever was named) the ECU and the plant are two
+separate processes (``python -m firmware_py`` and ``python -m vehicle_sim``)
+and this process records every frame to MCAP, with the ECU's internal state
+arriving as JSON lines on the ECU's stdout. Where no vcan0 exists and no bus
+was named, all three run in this process, as threads on python-can's
+in-process ``virtual`` bus - still through the encoded frames, the protocol
+and the recorder.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import can
+import orjson
+
+from dbc.bus import describe, open_bus
+from dbc.codec import default_codec
+
+from .mcap_log import McapLog
+
+ROOT = Path(__file__).resolve().parents[2]
+LOG_DIR = ROOT / "logs"
+
+
+class RigError(RuntimeError):
+    """The rig could not run; the message is one line."""
+
+
+@dataclass
+class RigConfig:
+    cycle_args: list[str]          # --cycle X / --cycle-file F, --duration S
+    plant_args: list[str]          # --sync/--no-sync, --hold-temperatures, ...
+    cal_args: list[str]            # --ecu-calibration, --motor-map
+    strategy: str
+    mode: str = "lockstep"
+    bus: dict | None = None        # None: embedded virtual bus
+    log_path: Path | None = None
+    ack_timeout: float = 2.0
+    quiet: bool = False
+
+
+def default_log_path(cycle: str, strategy: str, mode: str) -> Path:
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    return LOG_DIR / f"{stamp}_{cycle}_{strategy}_{mode}.mcap"
+
+
+class _Recorder(can.Listener):
+    def __init__(self, log: McapLog) -> None:
+        self.log = log
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.log.on_message(msg)
+
+    def on_error(self, exc: Exception) -> None:  # the bus went away under the notifier
+        self.log.event("bus-error", error=str(exc))
+
+
+def _bus_args(cfg: dict) -> list[str]:
+    out = ["-i", str(cfg["interface"]), "-c", str(cfg["channel"])]
+    if cfg.get("bitrate"):
+        out += ["-b", str(cfg["bitrate"])]
+    return out
+
+
+def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, Any]:
+    """ECU and plant as child processes on cfg.bus; recorder here."""
+    codec = default_codec()
+    rec_bus = open_bus(cfg.bus)
+    mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(cfg.bus), "mode": cfg.mode, "strategy": cfg.strategy,
+                                                  "topology": "two processes", "argv": " ".join(sys.argv)})
+    notifier = can.Notifier(rec_bus, [_Recorder(mlog)], timeout=0.1)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    report_file = Path(tempfile.mkstemp(prefix="opener-plant-", suffix=".json")[1])
+    ecu_cmd = [sys.executable, "-m", "firmware_py", "--mode", cfg.mode, "--exit-on-stop", "--emit-state",
+               "--strategy", cfg.strategy, *cfg.cal_args, *_bus_args(cfg.bus)]
+    if cfg.mode == "realtime":
+        ecu_cmd += ["--idle-timeout", "5"]
+    plant_cmd = [sys.executable, "-m", "vehicle_sim", *cfg.cycle_args, *cfg.plant_args, "--mode", cfg.mode,
+                 "--report", str(report_file), "--quiet", "--ack-timeout", str(cfg.ack_timeout), *_bus_args(cfg.bus)]
+    ecu = subprocess.Popen(ecu_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    ecu_summary: dict = {}
+    ecu_err: list[str] = []
+
+    def pump_state() -> None:
+        for line in ecu.stdout:
+            try:
+                rec = orjson.loads(line)
+            except orjson.JSONDecodeError:
+                continue
+            if "_summary" in rec:
+                ecu_summary.update(rec["_summary"])
+            else:
+                mlog.state(time.time_ns(), rec)
+
+    def pump_err() -> None:
+        for line in ecu.stderr:
+            ecu_err.append(line.decode(errors="replace").rstrip())
+
+    threads = [threading.Thread(target=pump_state, daemon=True), threading.Thread(target=pump_err, daemon=True)]
+    for t in threads:
+        t.start()
+    plant = subprocess.Popen(plant_cmd, stderr=subprocess.PIPE, env=env)
+    mlog.event("run-start", cycle=" ".join(cfg.cycle_args), strategy=cfg.strategy, mode=cfg.mode)
+    stopped_early = False
+    try:
+        while plant.poll() is None:
+            if stop.wait(0.2) and not stopped_early:
+                stopped_early = True
+                plant.send_signal(signal.SIGTERM)
+        plant_err = plant.stderr.read().decode(errors="replace").strip()
+        try:
+            ecu.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            ecu.terminate()
+            ecu.wait(timeout=5)
+    finally:
+        for p in (plant, ecu):
+            if p.poll() is None:
+                p.kill()
+        for t in threads:
+            t.join(timeout=5)
+        mlog.event("run-end", stopped_early=stopped_early)
+        time.sleep(0.2)  # let the last frames reach the notifier
+        notifier.stop()
+        rec_bus.shutdown()
+        mlog.close()
+    if plant.returncode != 0:
+        report_file.unlink(missing_ok=True)
+        msg = plant_err.splitlines()[-1] if plant_err else f"plant exited with {plant.returncode}"
+        raise RigError(msg.removeprefix("sim: error: "))
+    rep = orjson.loads(report_file.read_bytes())
+    report_file.unlink(missing_ok=True)
+    rep["ecu_log"] = ecu_err[-3:]
+    if ecu_summary:
+        rep["ecu_steps"] = ecu_summary.get("steps")
+        rep["ecu_tx_by_id"] = ecu_summary.get("tx_by_id", {})
+        rep["ecu_tx_frames"] = sum(rep["ecu_tx_by_id"].values())
+        if cfg.mode == "realtime":
+            rep.update({f"ecu_{k}": ecu_summary.get(k) for k in ("lateness_p50_us", "lateness_p99_us", "lateness_max_us",
+                                                                 "step_p50_us", "step_p99_us", "overruns", "rt_note")})
+    return _finish(rep, mlog, cfg, "two processes")
+
+
+def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, Any]:
+    """ECU, plant and recorder in this process, on python-can's virtual bus."""
+    from firmware_py.calibration import load_calibration
+    from firmware_py.energy_manager import EnergyManager
+    from firmware_py.runtime import EcuRuntime
+
+    from ..__main__ import build_parser, drive, report_dict
+    from ..cli import resolve_cycle, resolve_plant
+
+    args = build_parser().parse_args(cfg.cycle_args + cfg.plant_args + ["--mode", cfg.mode,
+                                                                      "--ack-timeout", str(cfg.ack_timeout)])
+    cal_ns = _cal_namespace(cfg.cal_args)
+    cal = load_calibration(cal_ns.get("--ecu-calibration"), cal_ns.get("--motor-map"))
+    cycle = resolve_cycle(args)
+    params, opts = resolve_plant(args)
+    codec = default_codec()
+    channel = f"opener-{os.getpid()}-{time.monotonic_ns()}"
+    bus_cfg = {"interface": "virtual", "channel": channel}
+    ecu_bus, plant_bus, rec_bus = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
+    mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(bus_cfg), "mode": cfg.mode, "strategy": cfg.strategy,
+                                                  "topology": "embedded (one process)", "argv": " ".join(sys.argv)})
+    notifier = can.Notifier(rec_bus, [_Recorder(mlog)], timeout=0.1)
+    rt = EcuRuntime(EnergyManager(cal, cfg.strategy), codec, ecu_bus,
+                    state_sink=lambda rec: mlog.state(time.time_ns(), rec))
+    if cfg.mode == "lockstep":
+        th = threading.Thread(target=rt.run_lockstep, kwargs={"exit_on_stop": True}, name="ecu", daemon=True)
+    else:
+        th = threading.Thread(target=rt.run_realtime, kwargs={"rt": False}, name="ecu", daemon=True)
+    th.start()
+    mlog.event("run-start", cycle=cycle.name, strategy=cfg.strategy, mode=cfg.mode)
+    try:
+        res, master = drive(args, cycle, params, opts, codec, plant_bus, stop, lambda s: None)
+    finally:
+        if cfg.mode == "realtime":
+            time.sleep(0.05)
+        th.join(timeout=10)
+        rt.stop_event.set()
+        th.join(timeout=5)
+        mlog.event("run-end", stopped_early=stop.is_set())
+        time.sleep(0.1)
+        notifier.stop()
+        for b in (ecu_bus, plant_bus, rec_bus):
+            b.shutdown()
+        mlog.close()
+    rep = report_dict(res, master, describe(bus_cfg), cfg.mode)
+    if stop.is_set():
+        rep["stopped_early"] = True
+    s = rt.summary
+    if s is not None:
+        rep["ecu_steps"] = s.steps
+        rep["ecu_tx_by_id"] = {hex(k): v for k, v in s.tx_by_id.items()}
+        rep["ecu_tx_frames"] = sum(s.tx_by_id.values())
+        if cfg.mode == "realtime":
+            t = s.timing()
+            rep.update({f"ecu_{k}": v for k, v in t.items()})
+            rep["ecu_overruns"] = s.overruns
+    return _finish(rep, mlog, cfg, "embedded")
+
+
+def _cal_namespace(cal_args: list[str]) -> dict[str, str]:
+    return {cal_args[i]: cal_args[i + 1] for i in range(0, len(cal_args) - 1, 2)}
+
+
+def _finish(rep: dict, mlog: McapLog, cfg: RigConfig, topology: str) -> dict:
+    rep["log"] = str(mlog.path)
+    rep["strategy"] = cfg.strategy
+    rep["topology"] = topology
+    rep["recorded_frames"] = mlog.frames
+    rep["recorded_states"] = mlog.states
+    rep["recorded_by_id"] = {hex(k): v for k, v in mlog.frames_by_id.items()}
+    if mlog.failed:
+        rep["recording_error"] = mlog.failed
+    return rep

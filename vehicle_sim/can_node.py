@@ -1,0 +1,203 @@
+"""The plant on the bus: its ECUs' frames out, the energy manager's commands in.
+
+Two bench controllers for the offline runner (``bench.runner.run_offline``), so
+the CAN rig drives the plant through exactly the same loop as the offline
+simulation:
+
+* ``LockstepMaster`` - per tick: send the tick's frames and ``SIM_Sync(k)``,
+  wait for ``EM_Ack(k)`` (collecting the EM's frames on the way), use its
+  commands. No wall-clock sleep anywhere. A missing ack (lost frame) gets one
+  retry of the sync; a second loss stops the run with an error naming the tick.
+* ``RealtimeMaster`` - the plant runs free at 10 ms absolute deadlines and uses
+  the latest commands that have arrived.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import can
+
+from dbc.timing import sleep_until
+
+from .bench.reference_controller import Commands
+from .can_signals import sensor_signals
+from .plant import DT, Sensors
+
+PLANT_NODES = ("VEHICLE", "INV_F", "INV_R", "BMS", "ESP", "CLUTCH")
+HELLO_TICK = 0xFFFFFFFF
+FLAG_STOP = 1
+FLAG_RETRY = 2
+
+
+class LockstepError(RuntimeError):
+    """The lock-step protocol broke; the message is one line naming the tick."""
+
+
+@dataclass
+class PortStats:
+    tx_by_id: dict = field(default_factory=dict)
+    rx_by_id: dict = field(default_factory=dict)
+    retries: int = 0
+    late_acks: int = 0
+
+    @property
+    def tx(self) -> int:
+        return sum(self.tx_by_id.values())
+
+
+class PlantPort:
+    """Encodes the plant ECUs' frames from the sensors, decodes the EM's frames."""
+
+    def __init__(self, codec, bus) -> None:
+        self.codec = codec
+        self.bus = bus
+        self.messages = tuple(m for m in codec.messages if set(m.senders) & set(PLANT_NODES))
+        self.period = {m.frame_id: max(1, int(round((m.cycle_time_ms or 10) / 10))) for m in self.messages}
+        self.counters = {m.frame_id: 0 for m in self.messages}
+        self.sync = codec["SIM_Sync"]
+        self.ack_id = codec["EM_Ack"].frame_id
+        self.cmd = codec["EM_TorqueCmd"]
+        self.status = codec["EM_Status"]
+        self.stats = PortStats(tx_by_id={m.frame_id: 0 for m in self.messages} | {self.sync.frame_id: 0})
+        self.commands = Commands(0.0, 0.0, True, False, 0.5, 0.0)
+
+    def send_frames(self, sens: Sensors, tick: int) -> None:
+        values = sensor_signals(sens)
+        bus, stats = self.bus, self.stats.tx_by_id
+        for m in self.messages:
+            if tick % self.period[m.frame_id]:
+                continue
+            c = self.counters[m.frame_id]
+            self.counters[m.frame_id] = (c + 1) % 16
+            bus.send(can.Message(arbitration_id=m.frame_id, data=m.encode(values, c), is_extended_id=False))
+            stats[m.frame_id] += 1
+
+    def send_sync(self, tick: int, flags: int = 0) -> None:
+        self.bus.send(can.Message(arbitration_id=self.sync.frame_id,
+                                  data=self.sync.encode({"tick": tick, "sync_flags": flags}), is_extended_id=False))
+        self.stats.tx_by_id[self.sync.frame_id] += 1
+
+    def handle(self, msg) -> int | None:
+        """Take in one received frame; returns the acknowledged tick for an EM_Ack."""
+        fid = msg.arbitration_id
+        self.stats.rx_by_id[fid] = self.stats.rx_by_id.get(fid, 0) + 1
+        if fid == self.ack_id:
+            return int.from_bytes(bytes(msg.data[:4]), "little")
+        if fid == self.cmd.frame_id:
+            d = self.cmd.decode(bytes(msg.data))
+            c = self.commands
+            self.commands = Commands(d["torque_cmd_front_nm"], d["torque_cmd_rear_nm"], d["front_clutch_close"] > 0.5,
+                                     d["sync_request"] > 0.5, c.u_f, c.torque_demand_nm)
+        elif fid == self.status.frame_id:
+            d = self.status.decode(bytes(msg.data))
+            c = self.commands
+            self.commands = Commands(c.torque_front_nm, c.torque_rear_nm, c.front_clutch_close, c.sync_request,
+                                     d["u_f"], d["torque_demand_nm"])
+        return None
+
+
+class LockstepMaster:
+    """Bench controller: each ``step`` is one lock-step tick over the bus."""
+
+    name = "ecu-over-can"
+
+    def __init__(self, codec, bus, ack_timeout_s: float = 2.0, hello_timeout_s: float = 30.0, log=None) -> None:
+        self.port = PlantPort(codec, bus)
+        self.bus = bus
+        self.ack_timeout = ack_timeout_s
+        self.hello_timeout = hello_timeout_s
+        self.log = log or (lambda s: None)
+        self.tick = 0
+        self.started = False
+
+    def hello(self) -> None:
+        """Start a run: repeat SIM_Sync(HELLO) until the EM answers (it resets itself)."""
+        t_end = time.monotonic() + self.hello_timeout
+        while time.monotonic() < t_end:
+            self.port.send_sync(HELLO_TICK)
+            t_try = time.monotonic() + 0.5
+            while time.monotonic() < t_try:
+                msg = self.bus.recv(timeout=max(0.0, t_try - time.monotonic()))
+                if msg is not None and self.port.handle(msg) == HELLO_TICK:
+                    self.started = True
+                    return
+        raise LockstepError(f"no energy manager answered within {self.hello_timeout:g} s "
+                            "(start it with: python -m firmware_py, on the same bus)")
+
+    def _wait_ack(self, tick: int) -> bool:
+        t_end = time.monotonic() + self.ack_timeout
+        port, bus = self.port, self.bus
+        while True:
+            rest = t_end - time.monotonic()
+            if rest <= 0.0:
+                return False
+            msg = bus.recv(timeout=rest)
+            if msg is None:
+                return False
+            acked = port.handle(msg)
+            if acked == tick:
+                return True
+            if acked is not None:
+                port.stats.late_acks += 1
+
+    def step(self, sens: Sensors) -> Commands:
+        if not self.started:
+            self.hello()
+        k = self.tick
+        self.port.send_frames(sens, k)
+        self.port.send_sync(k)
+        if not self._wait_ack(k):
+            self.port.stats.retries += 1
+            self.log(f"sim: no acknowledgement for tick {k} within {self.ack_timeout:g} s; retrying once")
+            self.port.send_sync(k, FLAG_RETRY)
+            if not self._wait_ack(k):
+                raise LockstepError(f"lock-step stopped at tick {k} ({k * DT:.2f} s): no acknowledgement from the "
+                                    f"energy manager after one retry ({self.ack_timeout:g} s each)")
+        self.tick += 1
+        return self.port.commands
+
+    def close(self) -> None:
+        """End the run: the stop flag, and a short wait for its ack."""
+        if not self.started:
+            return
+        self.port.send_sync(self.tick, FLAG_STOP)
+        self._wait_ack(self.tick)
+
+
+class RealtimeMaster:
+    """Bench controller: paces the plant at 10 ms absolute deadlines, latest commands win."""
+
+    name = "ecu-over-can-realtime"
+
+    def __init__(self, codec, bus, period: float = DT, log=None) -> None:
+        self.port = PlantPort(codec, bus)
+        self.bus = bus
+        self.period = period
+        self.tick = 0
+        self.t0: float | None = None
+        self.lateness_us: list[float] = []
+        self.overruns = 0
+        self.log = log or (lambda s: None)
+
+    def step(self, sens: Sensors) -> Commands:
+        if self.t0 is None:
+            self.t0 = time.monotonic() + 0.05
+        deadline = self.t0 + self.tick * self.period
+        wake = sleep_until(deadline)
+        self.lateness_us.append((wake - deadline) * 1e6)
+        while True:
+            msg = self.bus.recv(timeout=0.0)
+            if msg is None:
+                break
+            self.port.handle(msg)
+        self.port.send_frames(sens, self.tick)
+        self.port.send_sync(self.tick)
+        self.tick += 1
+        if time.monotonic() > self.t0 + self.tick * self.period:
+            self.overruns += 1
+        return self.port.commands
+
+    def close(self) -> None:
+        self.port.send_sync(self.tick, FLAG_STOP)
