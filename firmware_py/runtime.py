@@ -146,11 +146,10 @@ class EcuRuntime:
 
     # -- lock-step ---------------------------------------------------------------------
     def run_lockstep(self, exit_on_stop: bool = True, idle_timeout: float | None = None) -> RunSummary:
-        sync = self.codec["SIM_Sync"]
-        sync_id = sync.frame_id
-        self.summary = RunSummary("lockstep")
+        """Serve lock-step ticks until the plant stops the run (or a signal/idle timeout)."""
+        self._begin_lockstep(exit_on_stop)
         idle_since = time.monotonic()
-        while not self.stop_event.is_set():
+        while not self.stop_event.is_set() and not self._ls_done:
             msg = self.bus.recv(timeout=0.2)
             if msg is None:
                 if idle_timeout is not None and time.monotonic() - idle_since > idle_timeout:
@@ -158,40 +157,66 @@ class EcuRuntime:
                     break
                 continue
             idle_since = time.monotonic()
-            if msg.arbitration_id != sync_id:
-                self._receive(msg, self.last_tick + 1 if self.last_tick is not None else 0)
-                continue
-            d = sync.decode(bytes(msg.data))
-            tick, flags = int(d["tick"]), int(d["sync_flags"])
-            if tick == HELLO_TICK:
-                summary = self.summary
-                self._new_run()
-                self.summary = summary
-                self._send([self.encoder.ack_frame(HELLO_TICK, 0)])
-                self.log("ecu: new run")
-                continue
-            if flags & FLAG_STOP:
-                self._send([self.encoder.ack_frame(tick, self.em.last.ecu_mode if self.em.last else 0)])
-                self.summary.stopped_by = "stop from the plant"
-                if exit_on_stop:
-                    break
-                summary = self.summary
-                self._new_run()
-                self.summary = summary
-                continue
-            if self.last_tick is not None and tick <= self.last_tick:
-                self.summary.duplicates += 1  # our ack was lost: acknowledge again, do not step twice
-                self._send([self.encoder.ack_frame(tick, self.em.last.ecu_mode if self.em.last else 0)])
-                continue
-            if self.last_tick is not None and tick > self.last_tick + 1:
-                self.summary.gaps += tick - self.last_tick - 1
-            out = self._step(tick, tick * TICK_S)
-            self._send([self.encoder.ack_frame(tick, out.ecu_mode)])
-            self.last_tick = tick
+            self.handle_lockstep(msg)
+        return self._end_lockstep()
+
+    def _begin_lockstep(self, exit_on_stop: bool = True) -> None:
+        self._sync = self.codec["SIM_Sync"]
+        self._exit_on_stop = exit_on_stop
+        self._ls_done = False
+        self.summary = RunSummary("lockstep")
+
+    def _end_lockstep(self) -> RunSummary:
         if not self.summary.stopped_by:
             self.summary.stopped_by = "signal"
         self.summary.tx_by_id = self.tx_counts()
         return self.summary
+
+    def pump(self) -> None:
+        """Handle every frame already waiting, without blocking: lets a single-threaded
+        bench run the ECU cooperatively (the embedded rig) through the same bus."""
+        if self.summary is None:
+            self._begin_lockstep(True)
+        while not self._ls_done:
+            msg = self.bus.recv(timeout=0.0)
+            if msg is None:
+                return
+            self.handle_lockstep(msg)
+
+    def handle_lockstep(self, msg) -> None:
+        sync = self._sync
+        if msg.arbitration_id != sync.frame_id:
+            self._receive(msg, self.last_tick + 1 if self.last_tick is not None else 0)
+            return
+        d = sync.decode(bytes(msg.data))
+        tick, flags = int(d["tick"]), int(d["sync_flags"])
+        if tick == HELLO_TICK:
+            summary = self.summary
+            self._new_run()
+            self.summary = summary
+            self._send([self.encoder.ack_frame(HELLO_TICK, 0)])
+            self.log("ecu: new run")
+            return
+        mode = self.em.last.ecu_mode if self.em.last else 0
+        if flags & FLAG_STOP:
+            self._send([self.encoder.ack_frame(tick, mode)])
+            self.summary.stopped_by = "stop from the plant"
+            if self._exit_on_stop:
+                self._ls_done = True
+                return
+            summary = self.summary
+            self._new_run()
+            self.summary = summary
+            return
+        if self.last_tick is not None and tick <= self.last_tick:
+            self.summary.duplicates += 1  # our ack was lost: acknowledge again, do not step twice
+            self._send([self.encoder.ack_frame(tick, mode)])
+            return
+        if self.last_tick is not None and tick > self.last_tick + 1:
+            self.summary.gaps += tick - self.last_tick - 1
+        out = self._step(tick, tick * TICK_S)
+        self._send([self.encoder.ack_frame(tick, out.ecu_mode)])
+        self.last_tick = tick
 
     # -- real time ---------------------------------------------------------------------
     def run_realtime(self, duration_s: float | None = None, period: float = TICK_S, rt: bool = True) -> RunSummary:

@@ -44,8 +44,9 @@ def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser
     return ap
 
 
-def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log):
-    """Run the cycle over the bus; returns (RunResult, master)."""
+def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pump=None):
+    """Run the cycle over the bus; returns (RunResult, master). ``pump``: a cooperative
+    ECU served from this thread (the embedded rig)."""
     from .bench.runner import run_offline
     from .can_node import LockstepMaster, RealtimeMaster
 
@@ -53,7 +54,7 @@ def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log):
 
     def make(plant):
         if args.mode == "lockstep":
-            m = LockstepMaster(codec, bus, args.ack_timeout, args.hello_timeout, log)
+            m = LockstepMaster(codec, bus, args.ack_timeout, args.hello_timeout, log, pump=pump)
         else:
             m = RealtimeMaster(codec, bus, log=log)
         holder["m"] = m

@@ -103,7 +103,9 @@ class LockstepMaster:
 
     name = "ecu-over-can"
 
-    def __init__(self, codec, bus, ack_timeout_s: float = 2.0, hello_timeout_s: float = 30.0, log=None) -> None:
+    def __init__(self, codec, bus, ack_timeout_s: float = 2.0, hello_timeout_s: float = 30.0, log=None,
+                 pump=None) -> None:
+        self.pump = pump  # a cooperative ECU in the same thread (embedded rig), else None
         self.port = PlantPort(codec, bus)
         self.bus = bus
         self.ack_timeout = ack_timeout_s
@@ -117,6 +119,8 @@ class LockstepMaster:
         t_end = time.monotonic() + self.hello_timeout
         while time.monotonic() < t_end:
             self.port.send_sync(HELLO_TICK)
+            if self.pump is not None:
+                self.pump()
             t_try = time.monotonic() + 0.5
             while time.monotonic() < t_try:
                 msg = self.bus.recv(timeout=max(0.0, t_try - time.monotonic()))
@@ -127,6 +131,8 @@ class LockstepMaster:
                             "(start it with: python -m firmware_py, on the same bus)")
 
     def _wait_ack(self, tick: int) -> bool:
+        if self.pump is not None:
+            self.pump()
         t_end = time.monotonic() + self.ack_timeout
         port, bus = self.port, self.bus
         while True:

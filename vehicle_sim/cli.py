@@ -179,11 +179,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     params, opts = resolve_plant(args)
     cal = resolve_calibration(args)
     strategy = strategy_name(cal, args.strategy or cal.ecu.strategy)
-    named = busmod.configured(args)
-    if named is None and not busmod.default_bus_available():
+    named = None if args.embedded else busmod.configured(args)
+    if args.embedded or (named is None and not busmod.default_bus_available()):
         cfg_bus = None
-        note = ("no vcan0 here and no bus named: running the ECU, the plant and the recorder in this process "
-                "on python-can's virtual bus")
+        note = ("no vcan0 here and no bus named: " if not args.embedded else "") + (
+            "running the ECU, the plant and the recorder in this process on python-can's virtual bus")
     else:
         cfg_bus = named or busmod.resolve(args)
         note = f"ECU and plant as two processes on {busmod.describe(cfg_bus)}"
@@ -284,6 +284,45 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 1 if log.failed else 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from dbc import bus as busmod
+
+    from .bench import replay
+    from .bench.mcap_log import LogError
+
+    try:
+        if args.realtime:
+            cfg = busmod.resolve(args)
+            bus = busmod.open_bus(cfg)
+            stop = threading.Event()
+            signal.signal(signal.SIGINT, lambda *a: stop.set())
+            try:
+                cmp, info = replay.replay_realtime(args.log, bus, args.speed, stop)
+            finally:
+                bus.shutdown()
+            mode = f"real time x{args.speed:g} on {busmod.describe(cfg)}"
+        else:
+            cmp, info = replay.replay_lockstep(args.log, args.strategy, args.ecu_calibration, args.motor_map)
+            mode = "lock-step, in-process"
+    except LogError as exc:
+        raise CliError(str(exc), 2) from None
+    if info.get("ticks_in_log", 0) == 0:
+        raise CliError(f"{args.log}: no lock-step ticks in this log (nothing to replay)", 2)
+    print(format_replay(cmp, info, mode))
+    if cmp.truncated:
+        print(f"opener replay: warning: {args.log} is truncated {cmp.truncated}", file=sys.stderr)
+    return 0 if (cmp.ok or args.realtime) else 1
+
+
+def format_replay(cmp, info, mode):
+    from .bench.replay import format_summary
+
+    return format_summary(cmp, info, mode)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="opener", description="Energy-manager HIL rehearsal rig (dual-motor EV, thesis Pfeifer 2013)")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -314,6 +353,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     add_bus_args(p)
     p.add_argument("--log", type=Path, metavar="FILE", help="MCAP file (default logs/<time>_<cycle>_<strategy>_<mode>.mcap)")
+    p.add_argument("--embedded", action="store_true",
+                   help="run all three in this process on python-can's virtual bus even where vcan0 exists")
     p.add_argument("--ack-timeout", type=float, default=2.0, metavar="S", help="lock-step acknowledgement timeout")
     add_plant_args(p)
     add_calibration_args(p)
@@ -327,6 +368,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("rest", nargs=argparse.REMAINDER)
     p.set_defaults(func=cmd_sim)
 
+    p = sub.add_parser("replay", help="replay a recorded log's plant frames into the ECU and compare its outputs")
+    p.add_argument("log", type=Path, metavar="LOG")
+    p.add_argument("--realtime", action="store_true", help="send the frames over a bus at their recorded times")
+    p.add_argument("--speed", type=float, default=1.0, help="real time: speed factor (2 = twice as fast)")
+    p.add_argument("--strategy", metavar="BMx", help="ECU design (default: the one recorded in the log)")
+    add_calibration_args(p)
+    add_bus_args(p)
+    p.set_defaults(func=cmd_replay)
+
     p = sub.add_parser("record", help="record any bus to an MCAP file until Ctrl-C")
     add_bus_args(p)
     p.add_argument("file", type=Path, metavar="FILE")
@@ -336,6 +386,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("ecu", "sim"):
+        # The process commands take their own full option set: hand it over untouched.
+        if argv[0] == "ecu":
+            from firmware_py.__main__ import main as ecu_main
+
+            return ecu_main(argv[1:], prog="opener ecu")
+        from .__main__ import main as sim_main
+
+        return sim_main(argv[1:], prog="opener sim")
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -342,6 +342,10 @@ class Plant:
             # (or the hill hold) take exactly the force that ends it at rest.
             v1 = 0.0
             friction = f_motor - f_aero - f_roll - f_grade + m_eq * v0 / dt
+            if friction < 0.0:
+                # No brake needed to stop: the tyres' static resistance holds the car.
+                f_roll += friction
+                friction = 0.0
         v_avg = 0.5 * (v0 + v1)
         w_avg = v_avg * lon.ratio / lon.r
         w_r1 = v1 * lon.ratio / lon.r

@@ -9,6 +9,7 @@ file was truncated (its writer killed), after yielding everything readable.
 
 from __future__ import annotations
 
+import os
 import sys
 from typing import Any, Iterator
 
@@ -18,9 +19,14 @@ from can.io.generic import MessageReader, MessageWriter
 from .mcap_log import McapLog, ReadReport, iter_frames
 
 
+def _path(file: Any):
+    """A path, or the name of an open file object (python-can passes either)."""
+    return file if isinstance(file, (str, os.PathLike)) else file.name
+
+
 class McapWriter(MessageWriter):
     def __init__(self, file: Any, **kwargs: Any) -> None:
-        path = getattr(file, "name", file)
+        path = _path(file)
         self._log = McapLog(path, metadata={"writer": "python-can McapWriter"})
 
     def on_message_received(self, msg: can.Message) -> None:
@@ -34,7 +40,7 @@ class McapWriter(MessageWriter):
 
 class McapReader(MessageReader):
     def __init__(self, file: Any, **kwargs: Any) -> None:
-        self.path = getattr(file, "name", file)
+        self.path = _path(file)
         self.report = ReadReport()
 
     def __iter__(self) -> Iterator[can.Message]:

@@ -213,6 +213,13 @@ class ReadReport:
     truncated: bool = False
     where: str = ""
     last_log_time_ns: int | None = None
+    first_log_time_ns: int | None = None
+
+    def _where(self, why: str = "") -> str:
+        span = ""
+        if self.last_log_time_ns is not None and self.first_log_time_ns is not None:
+            span = f", {(self.last_log_time_ns - self.first_log_time_ns) / 1e9:.2f} s into the log"
+        return f"after {self.messages} messages{span}" + (f" ({why})" if why else "")
     topics: Counter = field(default_factory=Counter)
 
 
@@ -244,22 +251,20 @@ def iter_messages(path: str | Path, topics: set[str] | None = None, report: Read
                 elif isinstance(rec, Message):
                     topic = channels.get(rec.channel_id, "?")
                     rep.messages += 1
+                    if rep.first_log_time_ns is None:
+                        rep.first_log_time_ns = rec.log_time
                     rep.last_log_time_ns = rec.log_time
                     rep.topics[topic] += 1
                     if topics is None or topic in topics:
                         yield topic, rec.log_time, rec.data
         except (McapError, EOFError, ValueError, OSError, Exception) as exc:  # noqa: B014 - any damage ends the read
             rep.truncated = True
-            t = rep.last_log_time_ns
-            rep.where = (f"after {rep.messages} messages"
-                         + (f", last log time {t / 1e9:.3f} s" if t is not None else "")
-                         + f" ({type(exc).__name__})")
+            rep.where = rep._where(type(exc).__name__)
             return
         # A file that ends without its footer (writer killed) ends the stream early.
         if rep.messages and not _has_footer(path):
             rep.truncated = True
-            t = rep.last_log_time_ns
-            rep.where = f"after {rep.messages} messages" + (f", last log time {t / 1e9:.3f} s" if t is not None else "")
+            rep.where = rep._where("no footer")
 
 
 def _has_footer(path: Path) -> bool:

@@ -178,20 +178,27 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
     notifier = can.Notifier(rec_bus, [_Recorder(mlog)], timeout=0.1)
     rt = EcuRuntime(EnergyManager(cal, cfg.strategy), codec, ecu_bus,
                     state_sink=lambda rec: mlog.state(time.time_ns(), rec))
+    # Lock-step: the ECU is served cooperatively from the plant's thread (no thread
+    # hand-offs per tick, same frames on the same bus). Real time: its own thread.
+    th = None
+    pump = None
     if cfg.mode == "lockstep":
-        th = threading.Thread(target=rt.run_lockstep, kwargs={"exit_on_stop": True}, name="ecu", daemon=True)
+        pump = rt.pump
     else:
         th = threading.Thread(target=rt.run_realtime, kwargs={"rt": False}, name="ecu", daemon=True)
-    th.start()
+        th.start()
     mlog.event("run-start", cycle=cycle.name, strategy=cfg.strategy, mode=cfg.mode)
     try:
-        res, master = drive(args, cycle, params, opts, codec, plant_bus, stop, lambda s: None)
+        res, master = drive(args, cycle, params, opts, codec, plant_bus, stop, lambda s: None, pump=pump)
     finally:
-        if cfg.mode == "realtime":
+        if th is not None:
             time.sleep(0.05)
-        th.join(timeout=10)
-        rt.stop_event.set()
-        th.join(timeout=5)
+            th.join(timeout=10)
+            rt.stop_event.set()
+            th.join(timeout=5)
+        else:
+            rt.pump()
+            rt._end_lockstep()
         mlog.event("run-end", stopped_early=stop.is_set())
         time.sleep(0.1)
         notifier.stop()

@@ -1,0 +1,260 @@
+"""`opener run`, record, replay and the python-can plugins, on buses this machine has."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import can
+import pytest
+
+from conftest import ROOT, assert_one_line_error, run_cli
+from dbc import load_database
+from dbc.codec import default_codec
+from vehicle_sim.bench.mcap_log import ReadReport, iter_frames, iter_messages
+
+GOLDEN = ROOT / "tests" / "golden" / "nedc_30s_bm13_lockstep.mcap"
+SIM_KEYS = {"cycle", "strategy", "duration_s", "distance_km", "dsoc_pct", "energy_kwh", "kwh_per_100km", "switches",
+            "switches_per_s", "min_dt_s", "speed_rms_error_kmh", "wall_s", "log"}
+
+
+@pytest.fixture(scope="module")
+def embedded_run(tmp_path_factory):
+    log = tmp_path_factory.mktemp("run") / "run.mcap"
+    p = run_cli("run", "--cycle", "ftp75", "--duration", "40", "--strategy", "BM2", "--embedded",
+                "--log", str(log), "--json")
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout), log
+
+
+def test_run_reports_like_simulate_plus_log(embedded_run):
+    rep, log = embedded_run
+    assert SIM_KEYS <= set(rep)
+    assert rep["log"] == str(log) and log.exists()
+    assert rep["topology"] == "embedded" and rep["bus"].startswith("virtual:")
+
+
+def test_log_holds_every_frame_both_nodes_sent_and_decodes(embedded_run):
+    rep, log = embedded_run
+    sent = rep["plant_tx_frames"] + rep["ecu_tx_frames"]
+    assert rep["recorded_frames"] == sent
+    db = load_database()
+    codec = default_codec()
+    by_id = {}
+    rr = ReadReport()
+    for t, fid, data, _ in iter_frames(log, rr):
+        by_id[fid] = by_id.get(fid, 0) + 1
+        db.decode_message(fid, data)            # every frame decodes with the DBC
+        m = codec.by_id[fid]
+        assert m.check(data) is None            # and passes its E2E check
+    assert not rr.truncated
+    assert sum(by_id.values()) == sent
+    tx = {int(k, 16): v for k, v in {**rep["plant_tx_by_id"], **rep["ecu_tx_by_id"]}.items()}
+    assert by_id == {k: v for k, v in tx.items() if v}
+    topics = ReadReport()
+    list(iter_messages(log, None, topics))
+    assert topics.topics["/ecu/state"] == rep["ecu_steps"]
+    assert topics.topics["/can/EM_TorqueCmd"] == by_id[codec["EM_TorqueCmd"].frame_id]
+
+
+def test_lockstep_over_the_bus_equals_the_offline_result(embedded_run, params):
+    from firmware_py.calibration import load_calibration
+    from vehicle_sim.bench.ecu_adapter import ecu_factory
+    from vehicle_sim.bench.runner import run_offline
+    from vehicle_sim.cycles import get_cycle
+    from vehicle_sim.plant import PlantOptions
+
+    rep, _ = embedded_run
+    off = run_offline(get_cycle("ftp75").truncated(40), ecu_factory(load_calibration(), "BM2"), params, PlantOptions())
+    assert rep["energy_kwh"] == pytest.approx(off.metrics["energy_kwh"], rel=0.001)
+    assert rep["dsoc_pct"] == pytest.approx(off.metrics["dsoc_pct"], rel=0.001)
+
+
+def test_replay_of_the_golden_log_is_identical():
+    p = run_cli("replay", str(GOLDEN))
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "differing 0" in p.stdout and "result: identical" in p.stdout
+
+
+def test_replay_detects_a_different_ecu():
+    p = run_cli("replay", str(GOLDEN), "--strategy", "BM5")
+    assert p.returncode == 1 and "first difference: tick" in p.stdout and "MISMATCH" in p.stdout
+
+
+def test_replay_of_a_truncated_log(tmp_path):
+    cut = tmp_path / "cut.mcap"
+    data = GOLDEN.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    p = run_cli("replay", str(cut))
+    assert p.returncode == 0, p.stdout
+    assert "truncated" in p.stdout and "identical" in p.stdout
+    assert "Traceback" not in p.stderr
+
+
+def test_replay_of_bad_files_is_one_line(tmp_path):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap at all")
+    assert_one_line_error(run_cli("replay", str(junk)), "not an MCAP file")
+    assert_one_line_error(run_cli("replay", str(tmp_path / "none.mcap")), "cannot read log")
+
+
+def test_python_can_logger_and_player_use_the_mcap_plugin(tmp_path):
+    f = tmp_path / "plugin.mcap"
+    with can.Logger(f) as w:  # the writer registered for .mcap
+        for i in range(50):
+            w.on_message_received(can.Message(timestamp=1000.0 + i * 0.01, arbitration_id=0x120 + i % 2,
+                                              data=bytes([i]) * 8, is_extended_id=False))
+    msgs = list(can.LogReader(f))
+    assert len(msgs) == 50 and msgs[7].data == bytes([7]) * 8 and msgs[7].arbitration_id == 0x121
+    p = subprocess.run([sys.executable, "-m", "can.player", "-i", "virtual", "-c", "t", str(f)],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    proc = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "virtual", "-c", "t", "-f", str(tmp_path / "l.mcap")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    time.sleep(3)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=30)
+    assert (tmp_path / "l.mcap").read_bytes()[:8] == b"\x89MCAP0\r\n"
+    rr = ReadReport()
+    list(iter_frames(tmp_path / "l.mcap", rr))
+    assert not rr.truncated
+
+
+def test_opener_record_stops_cleanly(tmp_path):
+    f = tmp_path / "rec.mcap"
+    p = run_cli("record", "-i", "virtual", "-c", "x", str(f), "--duration", "1")
+    assert p.returncode == 0, p.stderr
+    assert f.read_bytes()[-8:] == b"\x89MCAP0\r\n"  # finished: footer written
+
+
+def test_missing_bus_says_how_to_create_it():
+    if os.path.exists("/sys/class/net/vcan9"):
+        pytest.skip("vcan9 exists here")
+    assert_one_line_error(run_cli("ecu", "-i", "socketcan", "-c", "vcan9"), "vcan9")
+    p = run_cli("run", "--cycle", "nedc", "-i", "socketcan", "-c", "vcan9")
+    assert_one_line_error(p, "vcan9")
+    assert "setup_vcan.sh" in p.stderr or "SocketCAN" in p.stderr
+
+
+def test_sigterm_ends_the_run_cleanly_with_a_report(tmp_path):
+    log = tmp_path / "term.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.cli", "run", "--cycle", "nedc", "--embedded",
+                             "--log", str(log), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
+    time.sleep(8)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    rep = json.loads(out)
+    assert rep["stopped_early"] and 0 < rep["duration_s"] < 1180
+    rr = ReadReport()
+    n = sum(1 for _ in iter_frames(log, rr))
+    assert not rr.truncated and n == rep["recorded_frames"] == rep["plant_tx_frames"] + rep["ecu_tx_frames"]
+
+
+class DroppingBus(can.BusABC):
+    """A real virtual bus whose sends drop chosen frames (for the retry protocol)."""
+
+    def __init__(self, channel, drop):
+        self._bus = can.Bus(interface="virtual", channel=channel)
+        self.drop = drop
+        super().__init__(channel=channel)
+
+    def send(self, msg, timeout=None):
+        if not self.drop(msg):
+            self._bus.send(msg, timeout)
+
+    def _recv_internal(self, timeout):
+        return self._bus.recv(timeout), False
+
+    def shutdown(self):
+        self._bus.shutdown()
+        super().shutdown()
+
+
+def _lockstep_with_drops(drop, n_ticks=300):
+    from firmware_py.calibration import load_calibration
+    from firmware_py.energy_manager import EnergyManager
+    from firmware_py.runtime import EcuRuntime
+    from vehicle_sim.bench.runner import run_offline
+    from vehicle_sim.can_node import LockstepMaster
+    from vehicle_sim.cycles import get_cycle
+    from vehicle_sim.parameters import load_params
+    from vehicle_sim.plant import PlantOptions
+
+    ch = f"drop-{time.monotonic_ns()}"
+    codec = default_codec()
+    ecu_bus = DroppingBus(ch, drop)
+    plant_bus = can.Bus(interface="virtual", channel=ch)
+    rt = EcuRuntime(EnergyManager(load_calibration(), "BM13"), codec, ecu_bus)
+    th = threading.Thread(target=rt.run_lockstep, kwargs={"exit_on_stop": True}, daemon=True)
+    th.start()
+    holder = {}
+
+    def make(plant):
+        holder["m"] = LockstepMaster(codec, plant_bus, ack_timeout_s=0.3)
+        return holder["m"]
+
+    try:
+        res = run_offline(get_cycle("nedc").truncated(n_ticks / 100), make, load_params(), PlantOptions())
+    finally:
+        rt.stop_event.set()
+        th.join(timeout=5)
+        ecu_bus.shutdown()
+        plant_bus.shutdown()
+    return res, holder["m"], rt
+
+
+def test_a_lost_ack_is_retried_once():
+    dropped = []
+
+    def drop(msg):
+        if msg.arbitration_id == 0x11 and int.from_bytes(msg.data[:4], "little") == 120 and not dropped:
+            dropped.append(1)
+            return True
+        return False
+
+    res, master, rt = _lockstep_with_drops(drop)
+    assert master.port.stats.retries == 1 and rt.summary.duplicates == 1
+    assert rt.summary.steps == res.series["t"].size  # no tick stepped twice
+
+
+def test_a_second_loss_stops_the_run_naming_the_tick():
+    from vehicle_sim.can_node import LockstepError
+
+    def drop(msg):
+        return msg.arbitration_id == 0x11 and int.from_bytes(msg.data[:4], "little") == 77
+
+    with pytest.raises(LockstepError, match="tick 77"):
+        _lockstep_with_drops(drop)
+
+
+def _netns_ok():
+    return (shutil.which("unshare") and os.geteuid() == 0
+            and subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode == 0)
+
+
+@pytest.mark.skipif(not _netns_ok(), reason="needs root to make a private network namespace")
+def test_two_processes_over_udp_multicast_in_a_private_netns(tmp_path, params):
+    pytest.importorskip("msgpack")
+    log = tmp_path / "udp.mcap"
+    script = ("ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && "
+              f"{sys.executable} -m vehicle_sim.cli run --cycle nedc --duration 20 --strategy BM13 "
+              f"-i udp_multicast -c 239.74.163.2 --log {log} --json")
+    p = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(p.stdout)
+    assert rep["topology"] == "two processes"
+    from firmware_py.calibration import load_calibration
+    from vehicle_sim.bench.ecu_adapter import ecu_factory
+    from vehicle_sim.bench.runner import run_offline
+    from vehicle_sim.cycles import get_cycle
+    from vehicle_sim.plant import PlantOptions
+
+    off = run_offline(get_cycle("nedc").truncated(20), ecu_factory(load_calibration(), "BM13"), params, PlantOptions())
+    assert rep["energy_kwh"] == pytest.approx(off.metrics["energy_kwh"], rel=0.001)
+    # udp_multicast may drop frames in bursts (DESIGN §3); the lock-step retry covers lost acks
+    assert rep["recorded_frames"] >= 0.98 * (rep["plant_tx_frames"] + rep["ecu_tx_frames"])
