@@ -125,13 +125,13 @@ SHARE_OUT=()
 LOG="$WORK/console.log"
 set +e
 timeout --foreground "$TIMEOUT" qemu-system-x86_64 \
-  -accel tcg,thread=multi -m "$MEM" -smp "$CPUS" -nographic -no-reboot \
+  -accel tcg,thread=multi -cpu max -m "$MEM" -smp "$CPUS" -nographic -no-reboot \
   -fw_cfg name=etc/sercon-port,string=0 \
   -kernel "$KDIR/boot/vmlinuz-$ABI" -initrd "$WORK/initrd.gz" \
   -append "console=ttyS0 quiet loglevel=3 panic=-1 rdinit=/init" \
   -virtfs "local,path=/,mount_tag=host,security_model=none,readonly=on,multidevs=remap" \
-  "${SHARE_OUT[@]}" -nic none \
-  | tee "$LOG" | grep --line-buffered -v '^VCANVM_RC='
+  "${SHARE_OUT[@]}" -nic none 2> >(grep -v "externally provided fw_cfg" >&2) \
+  | tee "$LOG" | grep --line-buffered -a -v '^VCANVM_RC='
 qrc=${PIPESTATUS[0]}
 set -e
 rc=$(grep -a -o 'VCANVM_RC=[0-9]*' "$LOG" | tail -1 | cut -d= -f2)
