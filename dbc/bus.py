@@ -106,6 +106,8 @@ def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: in
             reason = f"no such device '{channel}': {SETUP_HINT}"
         raise BusError(f"cannot open {interface}:{channel}: {reason}") from None
     sock = getattr(bus, "socket", None)
+    if sock is None:  # udp_multicast keeps its socket one level down
+        sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
     if sock is not None and rcvbuf:
         # A bigger receive buffer rides out bursts (the recorder, a slow guest).
         for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):

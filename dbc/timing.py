@@ -47,3 +47,30 @@ def sleep_until(deadline: float) -> float:
             time.sleep(rest - SPIN_S)
 
 
+class quiet_interpreter:
+    """What a 10 ms Python loop needs from the interpreter: a short GIL switch
+    interval (a helper thread holding the GIL for the default 5 ms would delay
+    the control thread by that much), and no cyclic garbage collection during the
+    loop (the step allocates no cycles; refcounting frees everything)."""
+
+    def __enter__(self):
+        import gc
+        import sys
+
+        self._interval = sys.getswitchinterval()
+        self._gc = gc.isenabled()
+        sys.setswitchinterval(0.0002)
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        return self
+
+    def __exit__(self, *exc):
+        import gc
+        import sys
+
+        sys.setswitchinterval(self._interval)
+        gc.unfreeze()
+        if self._gc:
+            gc.enable()
+        return False

@@ -22,7 +22,7 @@ from dbc.codec import Codec
 
 from .calibration import CalibrationError, load_calibration
 from .energy_manager import EnergyManager
-from .runtime import EcuRuntime
+from .runtime import EcuRuntime, state_record
 
 
 def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser:
@@ -54,8 +54,8 @@ class StateWriter:
         self.t = threading.Thread(target=self._run, daemon=True)
         self.t.start()
 
-    def __call__(self, rec: dict) -> None:
-        self.q.put(rec)
+    def __call__(self, item) -> None:
+        self.q.put(item)
 
     def _run(self) -> None:
         out = self.stream.buffer if hasattr(self.stream, "buffer") else self.stream
@@ -63,6 +63,8 @@ class StateWriter:
             rec = self.q.get()
             if rec is None:
                 break
+            if isinstance(rec, tuple):
+                rec = state_record(rec)
             try:
                 out.write(self._dumps(rec) + b"\n")  # orjson writes NaN as null
             except BrokenPipeError:

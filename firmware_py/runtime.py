@@ -28,7 +28,7 @@ from typing import Callable
 import numpy as np
 
 from dbc.codec import Codec
-from dbc.timing import realtime_setup, sleep_until
+from dbc.timing import quiet_interpreter, realtime_setup, sleep_until
 
 from .can_io import InputAssembler, OutputEncoder, TICK_S
 from .energy_manager import EnergyManager
@@ -72,6 +72,7 @@ class EcuRuntime:
         self.state_sink = state_sink
         self.log = log or (lambda s: None)
         self.stop_event = threading.Event()
+        self._msgs: dict = {}
         self._new_run()
 
     def _new_run(self) -> None:
@@ -100,8 +101,14 @@ class EcuRuntime:
     def _send(self, frames: list[tuple[int, bytes]]) -> None:
         import can
 
+        msgs = self._msgs
         for fid, data in frames:
-            self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+            msg = msgs.get(fid)
+            if msg is None:
+                msg = msgs[fid] = can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+            else:  # reusing the Message object: cheaper than building one per frame
+                msg.data = bytearray(data)
+            self.bus.send(msg)
         if self.summary is not None:
             self.summary.tx_frames += len(frames)
 
@@ -124,16 +131,19 @@ class EcuRuntime:
         self._step_window.append(dt_us)
         extra = {"input_validity": self._input_validity(tick), "overruns": overruns}
         if tick % 100 == 0 and (self._lat_window or self._step_window):
-            lat = np.array(self._lat_window) if self._lat_window else np.zeros(1)
-            extra.update(lateness_p50_us=float(np.percentile(lat, 50)), lateness_p99_us=float(np.percentile(lat, 99)),
-                         lateness_max_us=float(lat.max()),
-                         step_time_p99_us=float(np.percentile(np.array(self._step_window), 99)))
+            # The last second's figures for EM_Timing; plain sorting of 100 samples, no numpy in the loop.
+            lat = sorted(self._lat_window) or [0.0]
+            stp = sorted(self._step_window) or [0.0]
+            extra.update(lateness_p50_us=lat[len(lat) // 2], lateness_p99_us=lat[min(len(lat) - 1, int(len(lat) * 0.99))],
+                         lateness_max_us=lat[-1], step_time_p99_us=stp[min(len(stp) - 1, int(len(stp) * 0.99))])
             self._lat_window, self._step_window = [], []
         self._send(self.encoder.frames(out, extra, tick))
         if s is not None:
             s.steps += 1
         if self.state_sink is not None:
-            self.state_sink(state_record(tick, now, inp, out, self.em))
+            # Snapshot only; the sink turns it into a record off the control thread.
+            sp = self.em.split
+            self.state_sink((tick, now, inp, out, self.em.strategy, sp.two_motor, sp.last_switch_t))
         return out
 
     def _receive(self, msg, tick_hint: int) -> None:
@@ -220,6 +230,10 @@ class EcuRuntime:
 
     # -- real time ---------------------------------------------------------------------
     def run_realtime(self, duration_s: float | None = None, period: float = TICK_S, rt: bool = True) -> RunSummary:
+        with quiet_interpreter():
+            return self._run_realtime(duration_s, period, rt)
+
+    def _run_realtime(self, duration_s: float | None, period: float, rt: bool) -> RunSummary:
         sync = self.codec["SIM_Sync"]
         s = self.summary = RunSummary("realtime", rt_note=realtime_setup(rt))
         self.log(f"ecu: real-time loop, {s.rt_note}")
@@ -272,14 +286,17 @@ class EcuRuntime:
 _INPUT_KEYS = tuple(f.name for f in fields(Inputs))
 
 
-def state_record(tick: int, now: float, inp: Inputs, out: Outputs, em: EnergyManager) -> dict:
-    """The ECU's internal state after a step, flat, for the recorder's /ecu/state channel."""
-    rec = {"tick": tick, "now_s": now, "strategy": em.strategy}
+def state_record(snapshot: tuple) -> dict:
+    """The ECU's internal state after a step, flat, for the recorder's /ecu/state channel.
+
+    ``snapshot`` is what the runtime hands its state sink: (tick, now, inputs,
+    outputs, strategy, split two-motor flag, time of the last switch)."""
+    tick, now, inp, out, strategy, two_motor, last_switch = snapshot
+    rec = {"tick": tick, "now_s": now, "strategy": strategy}
     for k in OUTPUT_FIELDS:
         rec[k] = getattr(out, k)
     for k in _INPUT_KEYS:
         rec["in_" + k] = getattr(inp, k)
-    sp = em.split
-    rec["split_two_motor"] = sp.two_motor
-    rec["split_last_switch_s"] = sp.last_switch_t if math.isfinite(sp.last_switch_t) else None
+    rec["split_two_motor"] = two_motor
+    rec["split_last_switch_s"] = last_switch if math.isfinite(last_switch) else None
     return rec

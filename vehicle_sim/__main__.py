@@ -60,7 +60,16 @@ def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pum
         holder["m"] = m
         return m
 
-    res = run_offline(cycle, make, params, opts, stop=stop)
+    if args.mode == "realtime":
+        from dbc.timing import quiet_interpreter, realtime_setup
+
+        note = realtime_setup(not getattr(args, "no_rt_priority", False))
+        log(f"sim: real-time loop, {note}")
+        with quiet_interpreter():
+            res = run_offline(cycle, make, params, opts, stop=stop)
+        res.extra["rt_note"] = note
+    else:
+        res = run_offline(cycle, make, params, opts, stop=stop)
     return res, holder["m"]
 
 

@@ -62,26 +62,37 @@ class PlantPort:
         self.status = codec["EM_Status"]
         self.stats = PortStats(tx_by_id={m.frame_id: 0 for m in self.messages} | {self.sync.frame_id: 0})
         self.commands = Commands(0.0, 0.0, True, False, 0.5, 0.0)
+        # One reusable python-can Message per id: constructing one per frame costs more than encoding it.
+        self._msg = {m.frame_id: can.Message(arbitration_id=m.frame_id, data=bytes(m.length), is_extended_id=False)
+                     for m in self.messages}
+        self._sync_msg = can.Message(arbitration_id=self.sync.frame_id, data=bytes(self.sync.length), is_extended_id=False)
+        self._wanted = {self.ack_id, self.cmd.frame_id, self.status.frame_id}
 
     def send_frames(self, sens: Sensors, tick: int) -> None:
         values = sensor_signals(sens)
-        bus, stats = self.bus, self.stats.tx_by_id
+        bus, stats, msgs, counters, period = self.bus, self.stats.tx_by_id, self._msg, self.counters, self.period
         for m in self.messages:
-            if tick % self.period[m.frame_id]:
+            fid = m.frame_id
+            if tick % period[fid]:
                 continue
-            c = self.counters[m.frame_id]
-            self.counters[m.frame_id] = (c + 1) % 16
-            bus.send(can.Message(arbitration_id=m.frame_id, data=m.encode(values, c), is_extended_id=False))
-            stats[m.frame_id] += 1
+            c = counters[fid]
+            counters[fid] = (c + 1) % 16
+            msg = msgs[fid]
+            msg.data = bytearray(m.encode(values, c))
+            bus.send(msg)
+            stats[fid] += 1
 
     def send_sync(self, tick: int, flags: int = 0) -> None:
-        self.bus.send(can.Message(arbitration_id=self.sync.frame_id,
-                                  data=self.sync.encode({"tick": tick, "sync_flags": flags}), is_extended_id=False))
+        msg = self._sync_msg
+        msg.data = bytearray(self.sync.encode({"tick": tick, "sync_flags": flags}))
+        self.bus.send(msg)
         self.stats.tx_by_id[self.sync.frame_id] += 1
 
     def handle(self, msg) -> int | None:
         """Take in one received frame; returns the acknowledged tick for an EM_Ack."""
         fid = msg.arbitration_id
+        if fid not in self._wanted:
+            return None  # our own frames (echoed by some transports) and foreign traffic
         self.stats.rx_by_id[fid] = self.stats.rx_by_id.get(fid, 0) + 1
         if fid == self.ack_id:
             return int.from_bytes(bytes(msg.data[:4]), "little")

@@ -253,21 +253,17 @@ def cmd_record(args: argparse.Namespace) -> int:
     import threading
     import time
 
-    import can
-
     from dbc import bus as busmod
 
     from .bench.mcap_log import McapLog, RecordingError
-    from .bench.rig import _Recorder
 
     cfg = busmod.resolve(args)
     bus = busmod.open_bus(cfg)
     try:
-        log = McapLog(args.file, metadata={"bus": busmod.describe(cfg), "recorder": "opener record"})
+        log = McapLog(args.file, metadata={"bus": busmod.describe(cfg), "recorder": "opener record"}, bus=bus)
     except RecordingError as exc:
         bus.shutdown()
         raise CliError(str(exc), 1) from None
-    notifier = can.Notifier(bus, [_Recorder(log)], timeout=0.1)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *a: stop.set())
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
@@ -276,9 +272,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     while not stop.wait(0.2):
         if args.duration is not None and time.monotonic() - t0 >= args.duration:
             break
-    notifier.stop()
-    bus.shutdown()
     log.close()
+    bus.shutdown()
     print(f"opener record: {log.frames} frames to {args.file}" + (f"; {log.failed}" if log.failed else ""),
           file=sys.stderr)
     return 1 if log.failed else 0

@@ -64,7 +64,9 @@ class McapLog:
     """An MCAP file being written by a background thread. Thread-safe producers."""
 
     def __init__(self, path: str | Path, codec=None, metadata: dict[str, str] | None = None,
-                 flush_interval_s: float = 1.0, bus_name: str = "can0") -> None:
+                 flush_interval_s: float = 1.0, bus_name: str = "can0", bus=None) -> None:
+        """With ``bus``, the writer thread itself receives from it (one thread, no
+        hand-off per frame); producers may still add states and events."""
         from mcap.writer import CompressionType, Writer
 
         if codec is None:
@@ -104,7 +106,10 @@ class McapLog:
         self.dropped = 0
         self.failed: str | None = None
         self._seq = 0
-        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._bus = bus
+        self._stop_bus = threading.Event()
+        self._thread = threading.Thread(target=self._run_bus if bus is not None else self._run, name="mcap-writer",
+                                        daemon=True)
         self._closed = False
         self._thread.start()
 
@@ -129,6 +134,7 @@ class McapLog:
         if self._closed:
             return
         self._closed = True
+        self._stop_bus.set()
         self._q.put(None)
         self._thread.join()
         if self.failed is None:
@@ -165,11 +171,53 @@ class McapLog:
                 w.add_message(self._chan[fid], log_time=t, publish_time=t, sequence=self._seq, data=orjson.dumps(dec))
         elif kind == 1:
             _, t, rec = item
+            if isinstance(rec, tuple):  # an ECU snapshot (embedded rig): made into a record here, off its thread
+                from firmware_py.runtime import state_record
+
+                rec = state_record(rec)
             w.add_message(self._state, log_time=t, publish_time=t, sequence=self.states, data=orjson.dumps(rec))
             self.states += 1
         else:
             _, t, rec = item
             w.add_message(self._events, log_time=t, publish_time=t, sequence=0, data=orjson.dumps(rec))
+
+    def _run_bus(self) -> None:
+        """Receive from the bus and write, in this one thread; drain queued states between frames."""
+        bus, q = self._bus, self._q
+        last_flush = time.monotonic()
+        ended = False
+        while True:
+            msg = bus.recv(timeout=0.02)
+            try:
+                if msg is not None:
+                    if self.failed is None:
+                        self._write((0, int(msg.timestamp * 1e9), msg.arbitration_id, bytes(msg.data),
+                                     msg.is_extended_id, msg.is_error_frame, msg.is_fd, msg.is_remote_frame))
+                    else:
+                        self.dropped += 1
+                while True:
+                    try:
+                        item = q.get_nowait()
+                    except queue.Empty:
+                        break
+                    if item is None:
+                        ended = True
+                        continue
+                    if self.failed is None:
+                        self._write(item)
+                now = time.monotonic()
+                if self.failed is None and now - last_flush >= self.flush_interval_s:
+                    self._w.flush()
+                    last_flush = now
+            except OSError as exc:
+                self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
+            if ended and msg is None:
+                break  # closed, and the bus has gone quiet
+        if self.failed is None:
+            try:
+                self._w.flush()
+            except OSError as exc:
+                self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
 
     def _run(self) -> None:
         last_flush = time.monotonic()

@@ -75,13 +75,39 @@ def _bus_args(cfg: dict) -> list[str]:
     return out
 
 
+def _pinning(mode: str):
+    """CPU placement on machines with two or more CPUs.
+
+    Lock-step: ECU and plant take turns, so they share one CPU and the recorder
+    gets the others - recording never preempts the tick's critical path.
+    Real time: the ECU gets a CPU of its own (with SCHED_FIFO where allowed),
+    the plant and the recorder share the rest.
+    Returns (ecu preexec, plant preexec, description, cpus of this process), or Nones."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None, None, None, None
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        return None, None, None, None
+    first, rest = {cpus[0]}, set(cpus[1:])
+
+    def pin(cpuset):
+        return lambda: os.sched_setaffinity(0, cpuset)
+
+    if mode == "lockstep":
+        return pin(first), pin(first), f"ECU and plant on CPU {sorted(first)}, recorder on CPU {sorted(rest)}", rest
+    return pin(first), pin(rest), f"ECU on CPU {sorted(first)}, plant and recorder on CPU {sorted(rest)}", rest
+
+
 def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, Any]:
     """ECU and plant as child processes on cfg.bus; recorder here."""
     codec = default_codec()
+    ecu_pre, plant_pre, placement, mine = _pinning(cfg.mode)
+    previous = os.sched_getaffinity(0) if mine else None
+    if mine:
+        os.sched_setaffinity(0, mine)
     rec_bus = open_bus(cfg.bus)
     mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(cfg.bus), "mode": cfg.mode, "strategy": cfg.strategy,
-                                                  "topology": "two processes", "argv": " ".join(sys.argv)})
-    notifier = can.Notifier(rec_bus, [_Recorder(mlog)], timeout=0.1)
+                                                  "topology": "two processes", "argv": " ".join(sys.argv)}, bus=rec_bus)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     report_file = Path(tempfile.mkstemp(prefix="opener-plant-", suffix=".json")[1])
     ecu_cmd = [sys.executable, "-m", "firmware_py", "--mode", cfg.mode, "--exit-on-stop", "--emit-state",
@@ -90,7 +116,7 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
         ecu_cmd += ["--idle-timeout", "5"]
     plant_cmd = [sys.executable, "-m", "vehicle_sim", *cfg.cycle_args, *cfg.plant_args, "--mode", cfg.mode,
                  "--report", str(report_file), "--quiet", "--ack-timeout", str(cfg.ack_timeout), *_bus_args(cfg.bus)]
-    ecu = subprocess.Popen(ecu_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    ecu = subprocess.Popen(ecu_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, preexec_fn=ecu_pre)
     ecu_summary: dict = {}
     ecu_err: list[str] = []
 
@@ -112,7 +138,7 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
     threads = [threading.Thread(target=pump_state, daemon=True), threading.Thread(target=pump_err, daemon=True)]
     for t in threads:
         t.start()
-    plant = subprocess.Popen(plant_cmd, stderr=subprocess.PIPE, env=env)
+    plant = subprocess.Popen(plant_cmd, stderr=subprocess.PIPE, env=env, preexec_fn=plant_pre)
     mlog.event("run-start", cycle=" ".join(cfg.cycle_args), strategy=cfg.strategy, mode=cfg.mode)
     stopped_early = False
     try:
@@ -133,10 +159,10 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
         for t in threads:
             t.join(timeout=5)
         mlog.event("run-end", stopped_early=stopped_early)
-        time.sleep(0.2)  # let the last frames reach the notifier
-        notifier.stop()
+        mlog.close()  # drains the bus until it goes quiet, then finishes the file
         rec_bus.shutdown()
-        mlog.close()
+        if previous:
+            os.sched_setaffinity(0, previous)
     if plant.returncode != 0:
         report_file.unlink(missing_ok=True)
         msg = plant_err.splitlines()[-1] if plant_err else f"plant exited with {plant.returncode}"
@@ -151,6 +177,8 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
         if cfg.mode == "realtime":
             rep.update({f"ecu_{k}": ecu_summary.get(k) for k in ("lateness_p50_us", "lateness_p99_us", "lateness_max_us",
                                                                  "step_p50_us", "step_p99_us", "overruns", "rt_note")})
+    if mine:
+        rep["cpu_pinning"] = placement
     return _finish(rep, mlog, cfg, "two processes")
 
 
@@ -174,10 +202,10 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
     bus_cfg = {"interface": "virtual", "channel": channel}
     ecu_bus, plant_bus, rec_bus = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
     mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(bus_cfg), "mode": cfg.mode, "strategy": cfg.strategy,
-                                                  "topology": "embedded (one process)", "argv": " ".join(sys.argv)})
-    notifier = can.Notifier(rec_bus, [_Recorder(mlog)], timeout=0.1)
+                                                  "topology": "embedded (one process)", "argv": " ".join(sys.argv)},
+                   bus=rec_bus)
     rt = EcuRuntime(EnergyManager(cal, cfg.strategy), codec, ecu_bus,
-                    state_sink=lambda rec: mlog.state(time.time_ns(), rec))
+                    state_sink=lambda snap: mlog.state(time.time_ns(), snap))
     # Lock-step: the ECU is served cooperatively from the plant's thread (no thread
     # hand-offs per tick, same frames on the same bus). Real time: its own thread.
     th = None
@@ -200,11 +228,9 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
             rt.pump()
             rt._end_lockstep()
         mlog.event("run-end", stopped_early=stop.is_set())
-        time.sleep(0.1)
-        notifier.stop()
+        mlog.close()
         for b in (ecu_bus, plant_bus, rec_bus):
             b.shutdown()
-        mlog.close()
     rep = report_dict(res, master, describe(bus_cfg), cfg.mode)
     if stop.is_set():
         rep["stopped_early"] = True

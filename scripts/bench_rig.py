@@ -1,0 +1,164 @@
+#!/usr/bin/env python3
+"""Speed of the CAN rig, measured in one run.
+
+    python scripts/bench_rig.py [--segment 60] [--no-ftp] [--rt-seconds 60]
+
+1. lock-step ticks/s, all three nodes in one process on python-can's virtual bus;
+2. lock-step ticks/s, ECU and plant as two processes with the recorder, over the
+   fastest cross-process bus available: vcan0 where it exists, else
+   udp_multicast inside a private network namespace (this script re-executes
+   itself under ``unshare -n``; needs root), else none;
+3. that transport's raw rate for the same frame pattern (the same frames per
+   tick each way, pre-encoded, no decoding, control or recording) as the
+   reference, and the ratio of 2 to it (target >= 30 %);
+4. a full FTP-75 in two-process lock-step with recording (target <= 4 min);
+5. real-time wake-up lateness of both processes over --rt-seconds (target p99
+   <= 1 ms, zero overruns, on an otherwise idle machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+UDP_GROUP = "239.74.163.2"
+
+
+def opener(*args: str, timeout: float = 3600) -> dict:
+    p = subprocess.run([sys.executable, "-m", "vehicle_sim.cli", *args, "--json"], capture_output=True, text=True,
+                       timeout=timeout, cwd=ROOT)
+    if p.returncode != 0:
+        raise SystemExit(f"bench: opener {' '.join(args)} failed: {p.stderr.strip().splitlines()[-1:]}")
+    return json.loads(p.stdout)
+
+
+def frame_pattern(ticks: int = 100) -> tuple[list[list[tuple[int, bytes]]], list[list[tuple[int, bytes]]]]:
+    """Per tick, the frames each side sends in a real run (plant incl. sync, ECU incl. ack), pre-encoded."""
+    from dbc.codec import default_codec
+
+    codec = default_codec()
+    plant = [m for m in codec.messages if set(m.senders) & {"VEHICLE", "INV_F", "INV_R", "BMS", "ESP", "CLUTCH"}]
+    ecu = [m for m in codec.messages if "EM" in m.senders and m.name != "EM_Ack"]
+    sync, ack = codec["SIM_Sync"], codec["EM_Ack"]
+    a, b = [], []
+    for k in range(ticks):
+        due = lambda m: k % max(1, m.cycle_time_ms // 10) == 0  # noqa: E731
+        a.append([(m.frame_id, m.encode({}, k)) for m in plant if due(m)] + [(sync.frame_id, sync.encode({"tick": k}))])
+        b.append([(m.frame_id, m.encode({}, k)) for m in ecu if due(m)] + [(ack.frame_id, ack.encode({"tick": k}))])
+    return a, b
+
+
+def raw_peer(interface: str, channel: str, ticks: int) -> None:
+    """The ECU side of the raw reference: answer each sync with the ECU's frames + ack."""
+    import can
+
+    from dbc.bus import open_bus
+
+    bus = open_bus({"interface": interface, "channel": channel})
+    _, b = frame_pattern()
+    msgs = [[can.Message(arbitration_id=i, data=d, is_extended_id=False) for i, d in tick] for tick in b]
+    print("ready", flush=True)
+    k = 0
+    while k < ticks:
+        m = bus.recv(timeout=10)
+        if m is None:
+            break
+        if m.arbitration_id == 0x10:
+            for x in msgs[k % len(msgs)]:
+                bus.send(x)
+            k += 1
+    bus.shutdown()
+
+
+def raw_rate(interface: str, channel: str, ticks: int = 6000) -> float:
+    import can
+
+    from dbc.bus import open_bus
+
+    peer = subprocess.Popen([sys.executable, __file__, "--raw-peer", interface, channel, str(ticks)],
+                            stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    assert peer.stdout.readline().strip() == "ready"
+    bus = open_bus({"interface": interface, "channel": channel})
+    a, _ = frame_pattern()
+    msgs = [[can.Message(arbitration_id=i, data=d, is_extended_id=False) for i, d in tick] for tick in a]
+    t0 = time.perf_counter()
+    for k in range(ticks):
+        for x in msgs[k % len(msgs)]:
+            bus.send(x)
+        while True:
+            m = bus.recv(timeout=5)
+            if m is None:
+                raise SystemExit("bench: raw reference lost a frame")
+            if m.arbitration_id == 0x11:
+                break
+    dt = time.perf_counter() - t0
+    bus.shutdown()
+    peer.wait(timeout=30)
+    return ticks / dt
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--segment", type=float, default=60.0, help="seconds of cycle for the tick-rate runs")
+    ap.add_argument("--no-ftp", action="store_true", help="skip the full FTP-75 run")
+    ap.add_argument("--rt-seconds", type=float, default=60.0)
+    ap.add_argument("--raw-peer", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.raw_peer:
+        raw_peer(a.raw_peer[0], a.raw_peer[1], int(a.raw_peer[2]))
+        return 0
+    from dbc.bus import default_bus_available
+
+    if default_bus_available():
+        bus = ["-i", "socketcan", "-c", "vcan0"]
+    elif a.in_netns:
+        bus = ["-i", "udp_multicast", "-c", UDP_GROUP]
+    elif os.geteuid() == 0 and shutil.which("unshare"):
+        setup = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
+        argv = " ".join([sys.executable, __file__, "--in-netns", *sys.argv[1:]])
+        return subprocess.call(["unshare", "-n", "sh", "-c", f"{setup} && {argv}"])
+    else:
+        bus = None
+    tmp = Path(tempfile.mkdtemp(prefix="opener-bench-"))
+    seg = ["--cycle", "ftp75", "--duration", str(a.segment), "--strategy", "BM13"]
+    ticks = int(a.segment * 100) + 1
+    print(f"rig speed, {a.segment:g} s of FTP-75 ({ticks} ticks), BM13, recording on; python {sys.version.split()[0]}")
+    r = opener("run", *seg, "--embedded", "--log", str(tmp / "e.mcap"))
+    emb = ticks / r["wall_s"]
+    print(f"  1. one process, virtual bus:        {emb:7.0f} ticks/s ({emb / 100:.1f}x real time)")
+    if bus is None:
+        print("  2-5. no cross-process bus here (no vcan0, no root for a private network namespace)")
+        return 0
+    transport = f"{bus[1]}:{bus[3]}"
+    r = opener("run", *seg, *bus, "--log", str(tmp / "t.mcap"))
+    two = ticks / r["wall_s"]
+    print(f"  2. two processes, {transport}: {two:7.0f} ticks/s ({two / 100:.1f}x real time), "
+          f"recorded {r['recorded_frames']} of {r['plant_tx_frames'] + r['ecu_tx_frames']} frames")
+    raw = raw_rate(bus[1], bus[3], ticks)
+    print(f"  3. raw reference on the same transport: {raw:7.0f} ticks/s; lock-step = {two / raw * 100:.0f} % of it (target >= 30 %)")
+    if not a.no_ftp:
+        r = opener("run", "--cycle", "ftp75", "--strategy", "BM13", *bus, "--log", str(tmp / "ftp.mcap"))
+        print(f"  4. full FTP-75 (2474 s), two processes with recording: {r['wall_s']:.0f} s wall "
+              f"({2474 / r['wall_s']:.1f}x real time; target <= 240 s), {r['recorded_frames']} frames")
+    r = opener("run", "--cycle", "hwfet", "--duration", str(a.rt_seconds), "--mode", "realtime", *bus,
+               "--log", str(tmp / "rt.mcap"))
+    print(f"  5. real time, {a.rt_seconds:g} s: ECU lateness p50 {r.get('ecu_lateness_p50_us', 0):.0f} us, "
+          f"p99 {r.get('ecu_lateness_p99_us', 0):.0f} us, max {r.get('ecu_lateness_max_us', 0):.0f} us, "
+          f"overruns {r.get('ecu_overruns')}; plant p99 {r.get('plant_lateness_p99_us', 0):.0f} us, "
+          f"overruns {r.get('plant_overruns')} ({r.get('ecu_rt_note')})")
+    shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
