@@ -258,3 +258,29 @@ def test_two_processes_over_udp_multicast_in_a_private_netns(tmp_path, params):
     assert rep["energy_kwh"] == pytest.approx(off.metrics["energy_kwh"], rel=0.001)
     # udp_multicast may drop frames in bursts (DESIGN §3); the lock-step retry covers lost acks
     assert rep["recorded_frames"] >= 0.98 * (rep["plant_tx_frames"] + rep["ecu_tx_frames"])
+
+
+def test_realtime_replay_onto_a_bus_with_a_lockstep_ecu_listening():
+    """--realtime: the plant's frames paced by their recorded times (10x faster), an ECU on the bus answers."""
+    from firmware_py.calibration import load_calibration
+    from firmware_py.energy_manager import EnergyManager
+    from firmware_py.runtime import EcuRuntime
+    from vehicle_sim.bench.replay import replay_realtime
+
+    ch = f"rt-replay-{time.monotonic_ns()}"
+    ecu_bus, rep_bus = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    rt = EcuRuntime(EnergyManager(load_calibration(), "BM13"), default_codec(), ecu_bus)
+    th = threading.Thread(target=rt.run_lockstep, kwargs={"exit_on_stop": True}, daemon=True)
+    th.start()
+    t0 = time.monotonic()
+    try:
+        cmp, info = replay_realtime(GOLDEN, rep_bus, speed=10.0, collect_s=0.5)
+    finally:
+        rt.stop_event.set()
+        th.join(timeout=5)
+        ecu_bus.shutdown()
+        rep_bus.shutdown()
+    wall = time.monotonic() - t0
+    assert info["ticks_in_log"] == 3001
+    assert cmp.compared > 3000 and cmp.differing == 0 and cmp.missing == 0
+    assert 2.5 < wall < 15  # 30 s of log at 10x: paced, not as fast as possible

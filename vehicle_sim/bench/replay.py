@@ -9,8 +9,10 @@ retried syncs are skipped, as the live ECU does.
 
 Real time (``--realtime``, over a bus): the plant's frames, syncs included, are
 sent at their recorded times (absolute schedule t0 + Δt_recorded / speed, so no
-drift accumulates) to whatever ECU listens; an ECU in lock-step mode answers
-tick by tick and its frames are compared the same way.
+drift accumulates) to whatever ECU listens - a lock-step log at its tick times
+(k x 10 ms), since its receive times only say how fast the recording ran - and
+an ECU in lock-step mode answers tick by tick; its frames are compared the same
+way (the frames before its EM_Ack(k) answer tick k).
 """
 
 from __future__ import annotations
@@ -189,22 +191,34 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
     ecu_ids = {m.frame_id for m in codec.messages if "EM" in m.senders}
     ack_id = codec["EM_Ack"].frame_id
     received: dict[int, list] = {}
-    current = {"tick": None}
     done = threading.Event()
 
     def listen() -> None:
+        # The ECU's frames before its EM_Ack(k) are its answer to tick k: no timing guesswork.
+        pending: list = []
         while not done.is_set():
             msg = bus.recv(timeout=0.1)
             if msg is None:
                 continue
             fid = msg.arbitration_id
             if fid == ack_id:
-                continue
-            if fid in ecu_ids and current["tick"] is not None:
-                received.setdefault(current["tick"], []).append((fid, bytes(msg.data)))
+                tick = int.from_bytes(bytes(msg.data[:4]), "little")
+                if tick != HELLO:
+                    received[tick] = pending
+                pending = []
+            elif fid in ecu_ids:
+                pending.append((fid, bytes(msg.data)))
 
     th = threading.Thread(target=listen, daemon=True)
     th.start()
+    # A lock-step log's receive times say how fast the recording machine was, not
+    # vehicle time: pace it by its ticks (k x 10 ms). A real-time log by its times.
+    lockstep_log = read_metadata(path).get("mode", "lockstep") == "lockstep"
+    if lockstep_log:
+        for tf in ticks:
+            base = tf.tick * 10_000_000
+            tf.input_times = [base - 1000 * (len(tf.inputs) - i) for i in range(len(tf.inputs))]
+            tf.t_ns = base
     t_rec0 = ticks[0].input_times[0] if ticks and ticks[0].input_times else (ticks[0].t_ns if ticks else 0)
     t0 = time.monotonic() + 0.2
     bus.send(can.Message(arbitration_id=sync.frame_id, data=sync.encode({"tick": HELLO, "sync_flags": 0}),
@@ -216,7 +230,6 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
             sleep_until(t0 + (t - t_rec0) / 1e9 / speed)
             bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
         sleep_until(t0 + (tf.t_ns - t_rec0) / 1e9 / speed)
-        current["tick"] = tf.tick
         bus.send(can.Message(arbitration_id=sync.frame_id, data=sync.encode({"tick": tf.tick, "sync_flags": 0}),
                              is_extended_id=False))
     time.sleep(collect_s)
