@@ -283,20 +283,18 @@ class EcuRuntime:
         return s
 
 
-_INPUT_KEYS = tuple(f.name for f in fields(Inputs))
-
-
 def state_record(snapshot: tuple) -> dict:
     """The ECU's internal state after a step, flat, for the recorder's /ecu/state channel.
 
     ``snapshot`` is what the runtime hands its state sink: (tick, now, inputs,
-    outputs, strategy, split two-motor flag, time of the last switch)."""
+    outputs, strategy, split two-motor flag, time of the last switch). The
+    inputs themselves are on the bus already (the decoded /can/ channels); the
+    record holds what only the ECU knows: every output, the split state, the
+    observer, and the inputs it derived from (torque demand, speeds used)."""
     tick, now, inp, out, strategy, two_motor, last_switch = snapshot
     rec = {"tick": tick, "now_s": now, "strategy": strategy}
     for k in OUTPUT_FIELDS:
         rec[k] = getattr(out, k)
-    for k in _INPUT_KEYS:
-        rec["in_" + k] = getattr(inp, k)
     rec["split_two_motor"] = two_motor
     rec["split_last_switch_s"] = last_switch if math.isfinite(last_switch) else None
     return rec

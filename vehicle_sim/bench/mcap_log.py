@@ -67,7 +67,7 @@ class McapLog:
                  flush_interval_s: float = 1.0, bus_name: str = "can0", bus=None) -> None:
         """With ``bus``, the writer thread itself receives from it (one thread, no
         hand-off per frame); producers may still add states and events."""
-        from mcap.writer import CompressionType, Writer
+        from mcap.writer import CompressionType, IndexType, Writer
 
         if codec is None:
             from dbc.codec import default_codec
@@ -82,7 +82,10 @@ class McapLog:
             self._fh = open(self.path, "wb")
         except OSError as exc:
             raise RecordingError(f"cannot write log {self.path}: {exc.strerror or exc}") from None
-        self._w = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=512 * 1024)
+        # Chunk indexes only: per-message indexes would be a third of the file (16 uncompressed
+        # bytes a message) and no reader here needs them; seeking by chunk still works.
+        self._w = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024,
+                         index_types=IndexType.CHUNK | IndexType.METADATA)
         self._w.start(profile="", library="opener")
         raw_schema = self._w.register_schema("can_msgs/Frame", "jsonschema", orjson.dumps(FRAME_SCHEMA))
         self._raw = self._w.register_channel(RAW_TOPIC, "json", raw_schema, {"bus": bus_name})
@@ -332,14 +335,15 @@ def iter_frames(path: str | Path, report: ReadReport | None = None) -> Iterator[
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:
-    from mcap.reader import make_reader
+    """The rig's metadata record ("opener"), also from a truncated file (streamed)."""
+    from mcap.records import Metadata
+    from mcap.stream_reader import StreamReader
 
     try:
         with open(path, "rb") as fh:
-            reader = make_reader(fh)
-            for md in reader.iter_metadata():
-                if md.name == "opener":
-                    return dict(md.metadata)
+            for rec in StreamReader(fh, skip_magic=False, emit_chunks=False).records:
+                if isinstance(rec, Metadata) and rec.name == "opener":
+                    return dict(rec.metadata)
     except Exception:
         return {}
     return {}

@@ -38,6 +38,7 @@ class TickFrames:
     t_ns: int = 0                                  # log time of the sync
     new_run: bool = False                          # a HELLO came before this tick
     input_times: list = field(default_factory=list)
+    acked: bool = False                            # the log holds the ECU's ack (the tick is complete)
 
 
 @dataclass
@@ -80,7 +81,9 @@ def split_ticks(path: str | Path, report: ReadReport | None = None) -> list[Tick
             ticks.append(current)
             pending, pending_t, new_run = [], [], False
         elif fid == ack_id:
-            current = None if current is not None and int.from_bytes(data[:4], "little") == current.tick else current
+            if current is not None and int.from_bytes(data[:4], "little") == current.tick:
+                current.acked = True
+                current = None
         elif fid in ecu_ids:
             if current is not None:
                 current.ecu.append((fid, data))
@@ -155,7 +158,8 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
         # take the recorded values so only what the ECU computes is compared.
         rec_extra = _recorded_extra(codec, tf.ecu)
         produced = enc.frames(out, rec_extra, tf.tick)
-        compare_tick(codec, cmp, tf.tick, produced, tf.ecu)
+        if tf.acked:  # a tick cut off by a truncated file has no complete answer to compare with
+            compare_tick(codec, cmp, tf.tick, produced, tf.ecu)
     if rep.truncated:
         cmp.truncated = rep.where
     return cmp, {**meta, "strategy": design.name, "ticks_in_log": len(ticks)}
