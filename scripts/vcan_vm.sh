@@ -80,11 +80,19 @@ for m in $MODS; do
   esac
 done
 
+# /tmp in the guest: a fresh tmpfs, unless this checkout itself lives under /tmp
+# (a CI clone), which a tmpfs would hide; then /tmp stays (read-only) and
+# TMPDIR points at a tmpfs under /mnt.
+case "$PWD/" in
+  /tmp/*) TMP_TMPFS=0; GUEST_TMP=/mnt/tmp ;;
+  *) TMP_TMPFS=1; GUEST_TMP=/tmp ;;
+esac
+
 # The command and its environment, run inside the chroot.
 {
   echo "#!/bin/bash"
   echo "cd $(printf '%q' "$PWD") || exit 97"
-  echo "export PATH=$(printf '%q' "$PATH") HOME=/tmp PYTHONDONTWRITEBYTECODE=1 OPENER_IN_VCAN_VM=1"
+  echo "export PATH=$(printf '%q' "$PATH") HOME=$GUEST_TMP TMPDIR=$GUEST_TMP PYTHONDONTWRITEBYTECODE=1 OPENER_IN_VCAN_VM=1"
   [ -n "${VIRTUAL_ENV:-}" ] && echo "export VIRTUAL_ENV=$(printf '%q' "$VIRTUAL_ENV")"
   [ -n "$OUT" ] && echo "export OPENER_VM_OUT=/mnt/out"
   printf 'exec'
@@ -102,16 +110,16 @@ mount -t devtmpfs dev /dev
 for m in $MODS; do [ -f /mods/\$m.ko ] && insmod /mods/\$m.ko; done
 mount -t 9p -o trans=virtio,version=9p2000.L,ro,msize=262144,cache=loose host /host || { echo "VCANVM: 9p mount failed"; poweroff -f; }
 for d in proc sys dev; do mount --bind /\$d /host/\$d; done
-mount -t tmpfs -o size=1536m tmpfs /host/tmp
-mount -t tmpfs tmpfs /host/mnt
-mkdir -p /host/mnt/out
+[ $TMP_TMPFS = 1 ] && mount -t tmpfs -o size=1536m tmpfs /host/tmp
+mount -t tmpfs -o size=1536m tmpfs /host/mnt
+mkdir -p /host/mnt/out /host/mnt/tmp
 [ -e /sys/bus/virtio/drivers/9pnet_virtio ] && mount -t 9p -o trans=virtio,version=9p2000.L,msize=262144 out /host/mnt/out 2>/dev/null
 mount -t tmpfs tmpfs /host/run 2>/dev/null
 mount -t devpts devpts /host/dev/pts 2>/dev/null
 mount -t tmpfs tmpfs /host/dev/shm 2>/dev/null
-cp /cmd.sh /host/tmp/.vcanvm_cmd.sh
+cp /cmd.sh /host/mnt/.vcanvm_cmd.sh
 chroot /host /bin/sh -c 'ip link set lo up; ip link add dev vcan0 type vcan && ip link set vcan0 txqueuelen 10000 && ip link set vcan0 up' || echo "VCANVM: vcan0 setup failed"
-chroot /host /bin/bash /tmp/.vcanvm_cmd.sh
+chroot /host /bin/bash /mnt/.vcanvm_cmd.sh
 rc=\$?
 echo "VCANVM_RC=\$rc"
 sync
