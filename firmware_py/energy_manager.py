@@ -85,8 +85,7 @@ class EnergyManager:
 
         # 1. Limits. The front runs at axle speed once coupled: use the rear speed for it
         # (a decoupled front motor's own speed says nothing about what it will meet).
-        env_f = envelope_torque(env, n_r, v_dc)
-        env_r = envelope_torque(env, n_r, v_dc)
+        env_f = env_r = envelope_torque(env, n_r, v_dc)
         tf = _worst(inp.front_stator_c, ob.t_front, op.plausible_min_c, op.plausible_max_c)
         tr = _worst(inp.rear_stator_c, ob.t_rear, op.plausible_min_c, op.plausible_max_c)
         der_f = derate_factor(self.cal.ecu.derating, tf)

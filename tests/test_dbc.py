@@ -125,3 +125,14 @@ def test_malformed_dbc_is_one_line(tmp_path):
     p = subprocess.run([sys.executable, "-m", "firmware_py", "--dbc", str(bad), "-i", "virtual", "-c", "x"],
                        capture_output=True, text=True, timeout=60)
     assert_one_line_error(p, "malformed DBC")
+
+
+def test_state_enums_agree_with_the_dbc_value_tables():
+    """The clutch and ECU-mode codes are defined once, in the DBC; both nodes' enums must match it."""
+    from firmware_py.signals import ClutchState, EcuMode
+    from vehicle_sim.plant import Clutch
+
+    clutch = {int(k): str(v) for k, v in DB.get_message_by_name("CLU_Status").get_signal_by_name("clutch_state").choices.items()}
+    assert clutch == {c.value: c.name.lower() for c in Clutch} == {c.value: c.name.lower() for c in ClutchState}
+    modes = {int(k): str(v) for k, v in DB.get_message_by_name("EM_Status").get_signal_by_name("ecu_mode").choices.items()}
+    assert modes == {m.value: m.name.lower() for m in EcuMode}
