@@ -113,11 +113,21 @@ def test_python_can_logger_and_player_use_the_mcap_plugin(tmp_path):
     p = subprocess.run([sys.executable, "-m", "can.player", "-i", "virtual", "-c", "t", str(f)],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
+    # SIG_DFL in the child: a shell's background job would otherwise hand it SIGINT ignored.
     proc = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "virtual", "-c", "t", "-f", str(tmp_path / "l.mcap")],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    time.sleep(3)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # Interrupt only once the logger is running (a cold interpreter may take seconds to import).
+    t_end = time.monotonic() + 120
+    seen = ""
+    while "Can Logger" not in seen and time.monotonic() < t_end and proc.poll() is None:
+        seen += proc.stdout.readline()
+    assert "Can Logger" in seen, seen + proc.stderr.read()
+    while not (tmp_path / "l.mcap").exists() and time.monotonic() < t_end:  # the writer is open
+        time.sleep(0.1)
+    time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
-    proc.wait(timeout=30)
+    proc.wait(timeout=60)
     assert (tmp_path / "l.mcap").read_bytes()[:8] == b"\x89MCAP0\r\n"
     rr = ReadReport()
     list(iter_frames(tmp_path / "l.mcap", rr))
