@@ -121,6 +121,43 @@ def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: in
     return bus
 
 
+class SendStats:
+    """What a node's send path went through: retries after a full transmit queue, frames given up."""
+
+    __slots__ = ("retries", "dropped", "errors")
+
+    def __init__(self) -> None:
+        self.retries = 0
+        self.dropped = 0
+        self.errors: dict[str, int] = {}
+
+
+BACKOFF_S = (0.0002, 0.0005, 0.001, 0.002)  # up to ~3.7 ms: a queue that drains does so by then
+
+
+def send_with_retry(bus, msg, stats: SendStats) -> bool:
+    """Send one frame; on a full transmit queue (python-can raises CanOperationError,
+    ENOBUFS on SocketCAN) or a bus that is down, back off and retry a few times,
+    then give the frame up and count it. Never raises for a send that failed."""
+    import time
+
+    import can
+
+    for attempt in range(len(BACKOFF_S) + 1):
+        try:
+            bus.send(msg)
+            return True
+        except (can.CanError, OSError) as exc:
+            key = type(exc).__name__ + (f"({exc.error_code})" if getattr(exc, "error_code", None) else "")
+            stats.errors[key] = stats.errors.get(key, 0) + 1
+            if attempt == len(BACKOFF_S):
+                break
+            stats.retries += 1
+            time.sleep(BACKOFF_S[attempt])
+    stats.dropped += 1
+    return False
+
+
 def default_bus_available() -> bool:
     """Whether the default socketcan vcan0 can be used on this machine."""
     return socketcan_available() and interface_exists(DEFAULT["channel"])

@@ -40,3 +40,45 @@ def frame_crc(data_id: int, payload_without_crc: bytes) -> int:
 def counter_step(previous: int, current: int) -> int:
     """How far the alive counter advanced (1 = the next frame, 0 = repeated)."""
     return (current - previous) % COUNTER_MODULO
+
+
+# Receiver side ----------------------------------------------------------------------
+MAX_DELTA_COUNTER = 2  # one lost frame in between is fine; more is a jump
+
+
+class E2EReceiver:
+    """Checks one message's frames: length, CRC, alive counter (AUTOSAR E2E P1 style).
+
+    ``check(data)`` returns None for a frame to accept, else the reason it is
+    rejected as a whole: 'length', 'crc', 'counter_repeat' (the same counter
+    again: a stuck sender or a duplicate) or 'counter_jump' (more than
+    MAX_DELTA_COUNTER - 1 frames lost, or a sender that restarted). After a
+    jump the receiver re-synchronises on that counter, so the next frame in
+    sequence is accepted again."""
+
+    __slots__ = ("codec", "last", "rejected")
+
+    def __init__(self, codec) -> None:
+        self.codec = codec
+        self.last: int | None = None
+        self.rejected: dict[str, int] = {}
+
+    def reset(self) -> None:
+        self.last = None
+
+    def check(self, data: bytes) -> str | None:
+        why = self.codec.check(data)
+        if why is None and self.codec.protected:
+            c = self.codec.counter(data)
+            if self.last is not None:
+                step = counter_step(self.last, c)
+                if step == 0:
+                    why = "counter_repeat"
+                elif step > MAX_DELTA_COUNTER:
+                    why = "counter_jump"
+                    self.last = c
+            if why is None:
+                self.last = c
+        if why is not None:
+            self.rejected[why] = self.rejected.get(why, 0) + 1
+        return why

@@ -19,6 +19,7 @@ from pathlib import Path
 from dbc import DbcError, load_database
 from dbc.bus import BusError, add_bus_args, describe, open_bus, resolve
 from dbc.codec import Codec
+from dbc.faults import FaultError, FaultyBus, faults_from_args
 
 from .calibration import CalibrationError, load_calibration
 from .energy_manager import EnergyManager
@@ -38,6 +39,9 @@ def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser
     ap.add_argument("--idle-timeout", type=float, metavar="S", help="lock-step: exit after S seconds without frames")
     ap.add_argument("--no-rt-priority", action="store_true", help="real time: do not ask for SCHED_FIFO / mlockall")
     ap.add_argument("--emit-state", action="store_true", help="write the internal state per step as JSON lines to stdout")
+    ap.add_argument("--fault", action="append", metavar="SPEC",
+                    help="inject a fault into what this node sends (see dbc/faults.py; repeatable)")
+    ap.add_argument("--scenario", type=Path, metavar="FILE", help="TOML file of [[fault]] entries")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -86,13 +90,23 @@ def main(argv: list[str] | None = None, prog: str = "python -m firmware_py") -> 
         cal = load_calibration(args.ecu_calibration, args.motor_map)
         design = cal.design(args.strategy)
         codec = Codec(load_database(args.dbc))
+        faults = faults_from_args(args.fault, args.scenario, codec)
         cfg = resolve(args)
         bus = open_bus(cfg)
-    except (CalibrationError, DbcError, BusError) as exc:
+    except (CalibrationError, DbcError, BusError, FaultError) as exc:
         print(f"ecu: error: {exc}", file=sys.stderr)
         return 2
     writer = StateWriter(sys.stdout) if args.emit_state else None
-    rt = EcuRuntime(EnergyManager(cal, design.name), codec, bus, state_sink=writer, log=log)
+    clock = {"rt": None}
+    if faults:
+        bus = FaultyBus(bus, faults, "ecu", codec, lambda: clock["rt"].now_s if clock["rt"] else 0.0, log=log)
+        log("ecu: injecting " + ", ".join(f.describe() for f in bus.faults))
+    try:
+        rt = EcuRuntime(EnergyManager(cal, design.name), codec, bus, state_sink=writer, log=log)
+    except CalibrationError as exc:
+        print(f"ecu: error: {exc}", file=sys.stderr)
+        return 2
+    clock["rt"] = rt
 
     def _stop(signum, frame):
         rt.stop_event.set()
@@ -110,7 +124,11 @@ def main(argv: list[str] | None = None, prog: str = "python -m firmware_py") -> 
         bus.shutdown()
     t = summary.timing()
     if writer is not None:
+        sup = rt.assembler.supervisor
         writer({"_summary": {"steps": summary.steps, "mode": summary.mode, "stopped_by": summary.stopped_by,
+                             "rejected": sup.counts() if sup else {}, "foreign": summary.foreign,
+                             "send_retries": rt.send_stats.retries, "send_dropped": rt.send_stats.dropped,
+                             "faults": bus.stats.as_dict() if isinstance(bus, FaultyBus) else {},
                              "tx_by_id": {hex(k): v for k, v in summary.tx_by_id.items()},
                              "rx_frames": summary.rx_frames, "duplicates": summary.duplicates, "gaps": summary.gaps,
                              "overruns": summary.overruns, "rt_note": summary.rt_note, **t}})
@@ -122,6 +140,9 @@ def main(argv: list[str] | None = None, prog: str = "python -m firmware_py") -> 
                 f"max {t['lateness_max_us']:.0f} us; overruns {summary.overruns}")
     else:
         msg += f"; repeated ticks {summary.duplicates}, missed ticks {summary.gaps}"
+    sup = rt.assembler.supervisor
+    if sup is not None and sup.counts():
+        msg += "; rejected " + ", ".join(f"{m} {c}" for m, c in sup.counts().items())
     log(msg)
     return 0
 

@@ -95,6 +95,19 @@ class BatteryCal:
 
 
 @dataclass(frozen=True)
+class SupervisionCal:
+    miss_periods: float
+    fail_periods: float
+    recover_periods: float
+    safe_stop_ramp_s: float
+    recover_ramp_s: float
+    safe_stop: tuple[str, ...]
+    substitute: tuple[str, ...]
+    substitutes: dict[str, float]
+    plausible: dict[str, tuple[float, float]]
+
+
+@dataclass(frozen=True)
 class EcuCalibration:
     name: str
     version: str
@@ -105,6 +118,7 @@ class EcuCalibration:
     observer: ObserverParams
     battery: BatteryCal
     both_motors_recuperate: bool
+    supervision: SupervisionCal
     source: str = ""
 
 
@@ -261,7 +275,46 @@ def parse_ecu(data: dict, src: str) -> EcuCalibration:
     return EcuCalibration(
         name=str(meta.get("name", "")), version=str(meta.get("version", "")), strategy=name,
         designs=designs, pedal=PedalMap(px, py), derating=Derating(d0, d1), observer=o, battery=b,
-        both_motors_recuperate=both, source=src,
+        both_motors_recuperate=both, supervision=_parse_supervision(src, data), source=src,
+    )
+
+
+def _names(src: str, where: str, table: dict, key: str) -> tuple[str, ...]:
+    v = table.get(key)
+    if not isinstance(v, list) or not all(isinstance(x, str) and x for x in v):
+        raise CalibrationError(f"{src}: {where}.{key}: expected a list of message names")
+    return tuple(v)
+
+
+def _parse_supervision(src: str, data: dict) -> SupervisionCal:
+    sup = _table(src, data, "supervision")
+    miss = _num(src, "supervision", sup, "miss_periods", 1.0)
+    fail = _num(src, "supervision", sup, "fail_periods", 1.0)
+    if fail <= miss:
+        raise CalibrationError(f"{src}: supervision.fail_periods: must be above supervision.miss_periods")
+    safe, subst = _names(src, "supervision", sup, "safe_stop"), _names(src, "supervision", sup, "substitute")
+    both = set(safe) & set(subst)
+    if both:
+        raise CalibrationError(f"{src}: supervision: '{sorted(both)[0]}' is both safe_stop and substitute")
+    subs_t = sup.get("substitutes", {})
+    if not isinstance(subs_t, dict):
+        raise CalibrationError(f"{src}: [supervision.substitutes] is not a table")
+    subs = {k: _num(src, "supervision.substitutes", subs_t, k) for k in subs_t}
+    pl_t = sup.get("plausible", {})
+    if not isinstance(pl_t, dict):
+        raise CalibrationError(f"{src}: [supervision.plausible] is not a table")
+    plausible = {}
+    for k in pl_t:
+        lo, hi = _list(src, "supervision.plausible", pl_t, k)[:2]
+        if hi <= lo:
+            raise CalibrationError(f"{src}: supervision.plausible.{k}: expected [min, max] with min < max")
+        plausible[k] = (lo, hi)
+    return SupervisionCal(
+        miss_periods=miss, fail_periods=fail,
+        recover_periods=_num(src, "supervision", sup, "recover_periods", 1.0),
+        safe_stop_ramp_s=_num(src, "supervision", sup, "safe_stop_ramp_s", 0.0, lo_open=True),
+        recover_ramp_s=_num(src, "supervision", sup, "recover_ramp_s", 0.0, lo_open=True),
+        safe_stop=safe, substitute=subst, substitutes=subs, plausible=plausible,
     )
 
 

@@ -14,6 +14,7 @@ from dataclasses import fields
 from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, Codec, MessageCodec
 
 from .signals import INPUT_FIELDS, Inputs, Outputs
+from .supervision import InputSupervisor, SupervisionState
 
 NODE = "EM"
 TICK_S = 0.01
@@ -38,35 +39,46 @@ def output_messages(codec: Codec) -> tuple[MessageCodec, ...]:
 
 
 class InputAssembler:
-    """Keeps the latest value of every input signal; ``inputs()`` is one snapshot.
+    """Keeps the latest valid value of every input signal; ``inputs(now)`` is one snapshot.
 
-    A frame updates its signals as a whole or not at all (decoding is all or
-    nothing here; supervision of timeouts and E2E sits on top of this)."""
+    With a supervision calibration every frame goes through the supervisor
+    first (E2E, plausibility; rejected as a whole or not at all), and the
+    snapshot carries the supervision's verdict and substitutes."""
 
-    def __init__(self, codec: Codec) -> None:
+    def __init__(self, codec: Codec, supervision=None) -> None:
         self.codec = codec
         self.messages = input_messages(codec)
         self.by_id = {m.frame_id: m for m in self.messages}
         self.values: dict[str, float] = {f.name: getattr(Inputs(), f.name) for f in fields(Inputs)}
         self._fields = {m.frame_id: tuple(n for n in m.signal_names if n in self.values) for m in self.messages}
         self.received = {m.frame_id: 0 for m in self.messages}
+        self.supervisor = InputSupervisor(self.messages, supervision, set(INPUT_FIELDS)) if supervision else None
+        self.state: SupervisionState | None = None
 
     def accepts(self, frame_id: int) -> bool:
         return frame_id in self.by_id
 
-    def update(self, frame_id: int, data: bytes) -> dict[str, float] | None:
+    def update(self, frame_id: int, data: bytes, now: float = 0.0) -> bool:
+        """Take in a frame; returns whether it was accepted."""
         m = self.by_id.get(frame_id)
         if m is None:
-            return None
+            return False
+        self.received[frame_id] += 1
+        if self.supervisor is not None:
+            return self.supervisor.on_frame(frame_id, data, now, self.values)
         decoded = m.decode(data)
         vals = self.values
         for name in self._fields[frame_id]:
             vals[name] = decoded[name]
-        self.received[frame_id] += 1
-        return decoded
+        return True
 
-    def inputs(self) -> Inputs:
+    def inputs(self, now: float = 0.0) -> Inputs:
         v = dict(self.values)
+        if self.supervisor is not None:
+            st = self.state = self.supervisor.evaluate(now)
+            v.update(st.substitutes)
+            v["supervision_mode"] = st.mode
+            v["front_stator_valid"], v["rear_stator_valid"] = st.stator_valid
         for k in _BOOL_FIELDS:
             x = v[k]
             v[k] = bool(x) if x == x else False
@@ -74,6 +86,9 @@ class InputAssembler:
             x = v[k]
             v[k] = int(x) if x == x else -1
         return Inputs(**v)
+
+    def validity(self) -> int:
+        return self.state.validity if self.state is not None else (1 << len(self.messages)) - 1
 
 
 class OutputEncoder:

@@ -19,7 +19,11 @@ One step:
     closed iff u_f > 0 and synchronisation is requested while it is not;
  4. allocation: front + rear = demand within every limit; while the front
     clutch is not closed the rear carries the demand within its limits;
- 5. the thermal observer (eq. 4.6) advances on the measured torques and speeds.
+ 5. the thermal observer (eq. 4.6) advances on the measured torques and speeds;
+ 6. supervision: in SAFE_STOP (an input it cannot drive without has failed,
+    see supervision.py) every torque command ramps to zero within
+    ``safe_stop_ramp_s``; once the inputs are back it ramps in again over
+    ``recover_ramp_s``, so a recovered pedal cannot jump the car.
 """
 
 from __future__ import annotations
@@ -61,6 +65,7 @@ class EnergyManager:
         self.margin = e.battery.power_margin
         self.eta_guess = e.battery.efficiency_guess
         self.obs_p = e.observer
+        self.sup = e.supervision
         self.reset()
 
     @property
@@ -71,6 +76,7 @@ class EnergyManager:
         self.split = SplitState()
         self.observer: obs.ObserverState | None = None
         self.last: Outputs | None = None
+        self.torque_scale = 1.0  # 1: torque allowed; ramps to 0 in a safe stop
 
     def step(self, inp: Inputs, now: float) -> Outputs:
         env, op = self.env, self.obs_p
@@ -127,17 +133,30 @@ class EnergyManager:
         if (m_f + m_r) != demand:
             flags |= LIMIT_ENVELOPE
 
-        # 5. Thermal observer on the measured torques and speeds.
+        # 6. Safe stop: ramp every torque to zero (and back in after recovery).
+        mode = inp.supervision_mode
+        if mode == EcuMode.SAFE_STOP:
+            self.torque_scale = max(0.0, self.torque_scale - self.dt / self.sup.safe_stop_ramp_s)
+        elif self.torque_scale < 1.0:
+            self.torque_scale = min(1.0, self.torque_scale + self.dt / self.sup.recover_ramp_s)
+        if self.torque_scale < 1.0:
+            m_f *= self.torque_scale
+            m_r *= self.torque_scale
+
+        # 5. Thermal observer on the measured torques and speeds (a stator sensor
+        # whose temperature frame is not valid does not correct it).
         self.observer = ob = obs.step(op, ob, self.dt, now, n_f, inp.front_torque_nm, n_r, inp.rear_torque_nm,
-                                      inp.ambient_c, inp.front_stator_c, inp.rear_stator_c)
+                                      inp.ambient_c, inp.front_stator_c, inp.rear_stator_c,
+                                      inp.front_stator_valid, inp.rear_stator_valid)
 
         out = Outputs(
             torque_cmd_front_nm=m_f, torque_cmd_rear_nm=m_r, front_clutch_close=close,
             sync_request=close and not closed, u_f=u_f,
             split_mode=(2 if u_f >= 1.0 else (1 if u_f > 0.0 else 0)),
-            ecu_mode=int(EcuMode.NORMAL), switch_count=self.split.switches, torque_demand_nm=demand,
+            ecu_mode=int(mode), switch_count=self.split.switches, torque_demand_nm=demand,
             t_stat_front_est_c=ob.t_front, t_stat_rear_est_c=ob.t_rear, t_cool_est_c=ob.t_cool,
             observer_closed_loop=ob.front.plausible or ob.rear.plausible,
+            front_stator_plausible=ob.front.plausible, rear_stator_plausible=ob.rear.plausible,
             derate_front=der_f, derate_rear=der_r, limit_flags=flags,
         )
         self.last = out

@@ -27,6 +27,7 @@ from typing import Callable
 
 import numpy as np
 
+from dbc.bus import SendStats, send_with_retry
 from dbc.codec import Codec
 from dbc.timing import quiet_interpreter, realtime_setup, sleep_until
 
@@ -49,6 +50,7 @@ class RunSummary:
     lateness_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
     step_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
     rx_frames: int = 0
+    foreign: int = 0               # frames with ids (or kinds) the ECU does not read
     tx_frames: int = 0
     tx_by_id: dict = field(default_factory=dict)
     stopped_by: str = ""
@@ -73,6 +75,8 @@ class EcuRuntime:
         self.log = log or (lambda s: None)
         self.stop_event = threading.Event()
         self._msgs: dict = {}
+        self.send_stats = SendStats()
+        self.now_s = 0.0  # the ECU's own time (tick x 10 ms): the clock of injected faults
         self._new_run()
 
     def _new_run(self) -> None:
@@ -82,10 +86,9 @@ class EcuRuntime:
         else:
             self._tx_total: dict[int, int] = {}
         self.em.reset()
-        self.assembler = InputAssembler(self.codec)
+        self.assembler = InputAssembler(self.codec, self.em.cal.ecu.supervision)
         self.encoder = OutputEncoder(self.codec)
         self.last_tick: int | None = None
-        self.last_seen: dict[int, int] = {}
         self.summary: RunSummary | None = None
         self._lat_window: list[float] = []
         self._step_window: list[float] = []
@@ -101,35 +104,26 @@ class EcuRuntime:
     def _send(self, frames: list[tuple[int, bytes]]) -> None:
         import can
 
-        msgs = self._msgs
+        msgs, stats = self._msgs, self.send_stats
         for fid, data in frames:
             msg = msgs.get(fid)
             if msg is None:
                 msg = msgs[fid] = can.Message(arbitration_id=fid, data=data, is_extended_id=False)
             else:  # reusing the Message object: cheaper than building one per frame
                 msg.data = bytearray(data)
-            self.bus.send(msg)
+            send_with_retry(self.bus, msg, stats)
         if self.summary is not None:
             self.summary.tx_frames += len(frames)
 
-    def _input_validity(self, tick: int) -> int:
-        """Bit per input message: received within 3 of its periods (full supervision: issue 5)."""
-        bits = 0
-        for i, m in enumerate(self.assembler.messages):
-            last = self.last_seen.get(m.frame_id)
-            period = max(1, int(round(m.cycle_time_ms / 10))) if m.cycle_time_ms else 1
-            if last is not None and tick - last <= 3 * period:
-                bits |= 1 << i
-        return bits
-
     def _step(self, tick: int, now: float, overruns: int = 0) -> Outputs:
         s = self.summary
-        inp = self.assembler.inputs()
+        inp = self.assembler.inputs(now)
         t0 = time.perf_counter()
         out = self.em.step(inp, now)
         dt_us = (time.perf_counter() - t0) * 1e6
         self._step_window.append(dt_us)
-        extra = {"input_validity": self._input_validity(tick), "overruns": overruns}
+        extra = supervision_signals(self.assembler, tick)
+        extra["overruns"] = overruns
         if tick % 100 == 0 and (self._lat_window or self._step_window):
             # The last second's figures for EM_Timing; plain sorting of 100 samples, no numpy in the loop.
             lat = sorted(self._lat_window) or [0.0]
@@ -148,11 +142,16 @@ class EcuRuntime:
 
     def _receive(self, msg, tick_hint: int) -> None:
         fid = msg.arbitration_id
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            if self.summary is not None:
+                self.summary.foreign += 1
+            return
         if self.assembler.accepts(fid):
-            self.assembler.update(fid, bytes(msg.data))
-            self.last_seen[fid] = tick_hint
+            self.assembler.update(fid, bytes(msg.data), tick_hint * TICK_S)
             if self.summary is not None:
                 self.summary.rx_frames += 1
+        elif self.summary is not None:
+            self.summary.foreign += 1
 
     # -- lock-step ---------------------------------------------------------------------
     def run_lockstep(self, exit_on_stop: bool = True, idle_timeout: float | None = None) -> RunSummary:
@@ -224,6 +223,7 @@ class EcuRuntime:
             return
         if self.last_tick is not None and tick > self.last_tick + 1:
             self.summary.gaps += tick - self.last_tick - 1
+        self.now_s = tick * TICK_S
         out = self._step(tick, tick * TICK_S)
         self._send([self.encoder.ack_frame(tick, out.ecu_mode)])
         self.last_tick = tick
@@ -262,6 +262,7 @@ class EcuRuntime:
             if stop:
                 s.stopped_by = "stop from the plant"
                 break
+            self.now_s = k * period
             t_step = time.perf_counter()
             self._step(k, k * period, s.overruns)
             if n >= lat.size:
@@ -281,6 +282,20 @@ class EcuRuntime:
             s.stopped_by = "duration" if n_max is not None and n >= n_max else "signal"
         s.tx_by_id = self.tx_counts()
         return s
+
+
+def supervision_signals(assembler: InputAssembler, tick: int) -> dict:
+    """The status signals the supervision computes (input validity; EM_Diag's counts once a second).
+
+    A function of the frames received, so a replay computes them as the live ECU did."""
+    extra: dict = {"input_validity": assembler.validity()}
+    sup = assembler.supervisor
+    if tick % 100 == 0 and sup is not None:
+        t = sup.totals()
+        extra.update(rejected_crc=t.get("crc", 0), rejected_counter=t.get("counter_repeat", 0) + t.get("counter_jump", 0),
+                     rejected_length=t.get("length", 0), implausible=t.get("implausible", 0),
+                     timeouts=t.get("timeout", 0))
+    return extra
 
 
 def state_record(snapshot: tuple) -> dict:

@@ -58,6 +58,10 @@ class Inputs:
     brake_decel_request_ms2: float = 0.0
     regen_request_nm: float = 0.0
     friction_brake_active: bool = False
+    # From the supervision of the inputs (not from a frame): what the ECU may rely on.
+    supervision_mode: int = int(EcuMode.NORMAL)
+    front_stator_valid: bool = True
+    rear_stator_valid: bool = True
 
 
 @dataclass(slots=True)
@@ -76,7 +80,9 @@ class Outputs:
     t_stat_front_est_c: float = 25.0
     t_stat_rear_est_c: float = 25.0
     t_cool_est_c: float = 25.0
-    observer_closed_loop: bool = False
+    observer_closed_loop: bool = False     # at least one stator measurement corrects the observer
+    front_stator_plausible: bool = False   # the front stator reading passes the observer's checks
+    rear_stator_plausible: bool = False
     derate_front: float = 1.0
     derate_rear: float = 1.0
     limit_flags: int = 0           # bit 0 envelope, 1 derating, 2 battery discharge, 3 battery charge

@@ -20,6 +20,7 @@ from pathlib import Path
 from dbc import DbcError, load_database
 from dbc.bus import BusError, add_bus_args, describe, open_bus, resolve
 from dbc.codec import Codec
+from dbc.faults import FaultError, faults_from_args
 
 from .cycles import CycleError
 from .parameters import ParameterError
@@ -39,18 +40,29 @@ def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser
     ap.add_argument("--hello-timeout", type=float, default=30.0, metavar="S",
                     help="lock-step: wait this long for an energy manager to answer (default 30)")
     ap.add_argument("--report", type=Path, metavar="FILE", help="also write the report as JSON to FILE")
+    ap.add_argument("--fault", action="append", metavar="SPEC",
+                    help="inject a fault into what this node sends (see dbc/faults.py; repeatable)")
+    ap.add_argument("--scenario", type=Path, metavar="FILE", help="TOML file of [[fault]] entries")
     ap.add_argument("--json", action="store_true", help="print the report as one JSON object")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
 
-def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pump=None):
+def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pump=None, faults=None,
+          embedded: bool = False):
     """Run the cycle over the bus; returns (RunResult, master). ``pump``: a cooperative
-    ECU served from this thread (the embedded rig)."""
+    ECU served from this thread (the embedded rig). ``faults``: injected into what the plant sends."""
+    from dbc.faults import FaultyBus
+
     from .bench.runner import run_offline
     from .can_node import LockstepMaster, RealtimeMaster
 
     holder = {}
+    if faults:
+        bus = FaultyBus(bus, faults, "plant", codec, lambda: holder["m"].tick * 0.01 if "m" in holder else 0.0,
+                        embedded=embedded, log=log)
+        holder["faulty"] = bus
+        log("sim: injecting " + ", ".join(f.describe() for f in bus.faults))
 
     def make(plant):
         if args.mode == "lockstep":
@@ -70,6 +82,8 @@ def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pum
         res.extra["rt_note"] = note
     else:
         res = run_offline(cycle, make, params, opts, stop=stop)
+    if "faulty" in holder:
+        res.extra["plant_faults"] = holder["faulty"].stats.as_dict()
     return res, holder["m"]
 
 
@@ -85,6 +99,13 @@ def report_dict(res, master, bus_desc: str, mode: str) -> dict:
     m["plant_tx_by_id"] = {hex(k): v for k, v in st.tx_by_id.items()}
     m["plant_rx_by_id"] = {hex(k): v for k, v in st.rx_by_id.items()}
     m["lockstep_retries"] = st.retries
+    port = master.port
+    m["command_rejects"] = dict(port.cmd_e2e.rejected)
+    m["command_timeout_ticks"] = port.timeout_ticks
+    m["command_timeouts"] = port.timeout_episodes
+    m["send_retries"], m["send_dropped"] = port.send_stats.retries, port.send_stats.dropped
+    if "plant_faults" in res.extra:
+        m["plant_faults"] = res.extra["plant_faults"]
     m["ticks"] = getattr(master, "tick", None)
     if mode == "realtime":
         lat = np.array(master.lateness_us) if master.lateness_us else np.zeros(1)
@@ -105,9 +126,10 @@ def main(argv: list[str] | None = None, prog: str = "python -m vehicle_sim") -> 
         cycle = resolve_cycle(args)
         params, opts = resolve_plant(args)
         codec = Codec(load_database(args.dbc))
+        faults = faults_from_args(args.fault, args.scenario, codec)
         cfg = resolve(args)
         bus = open_bus(cfg)
-    except (CycleError, ParameterError, DbcError, BusError) as exc:
+    except (CycleError, ParameterError, DbcError, BusError, FaultError) as exc:
         print(f"sim: error: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
@@ -119,7 +141,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m vehicle_sim") -> 
     signal.signal(signal.SIGINT, _stop)
     log(f"sim: {cycle.name} ({cycle.duration_s:.0f} s) on {describe(cfg)}, {args.mode}")
     try:
-        res, master = drive(args, cycle, params, opts, codec, bus, stop, log)
+        res, master = drive(args, cycle, params, opts, codec, bus, stop, log, faults=faults)
     except LockstepError as exc:
         print(f"sim: error: {exc}", file=sys.stderr)
         return 1
@@ -140,8 +162,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m vehicle_sim") -> 
         rep.setdefault("strategy", "ECU on the bus")
         rep["plant"] = f"{params.meta.name} {params.meta.version}"
         rep["sync"], rep["hold_temperatures_c"] = opts.sync, opts.hold_temperatures_c
-        rep["real_time_factor"] = res.cycle.duration_s / res.wall_s if res.wall_s else None
-        print(format_report(rep, res.cycle, "strategy"))
+        rep["real_time_factor"] = cycle.duration_s / res.wall_s if res.wall_s else None
+        print(format_report(rep, cycle, "strategy"))
     return 0
 
 

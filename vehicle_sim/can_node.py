@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 
 import can
 
+from dbc.bus import SendStats, send_with_retry
+from dbc.e2e import E2EReceiver
 from dbc.timing import sleep_until
 
 from .bench.reference_controller import Commands
@@ -26,6 +28,7 @@ from .can_signals import sensor_signals
 from .plant import DT, Sensors
 
 PLANT_NODES = ("VEHICLE", "INV_F", "INV_R", "BMS", "ESP", "CLUTCH")
+COMMAND_TIMEOUT_TICKS = 3   # as the EM's own inputs: three periods of its 10 ms command frame
 HELLO_TICK = 0xFFFFFFFF
 FLAG_STOP = 1
 FLAG_RETRY = 2
@@ -67,6 +70,15 @@ class PlantPort:
                      for m in self.messages}
         self._sync_msg = can.Message(arbitration_id=self.sync.frame_id, data=bytes(self.sync.length), is_extended_id=False)
         self._wanted = {self.ack_id, self.cmd.frame_id, self.status.frame_id}
+        self.send_stats = SendStats()
+        # The plant checks what it receives too: E2E on the commands, and their timeout.
+        self.cmd_e2e = E2EReceiver(self.cmd)
+        self.last_cmd_tick: int | None = None
+        self.tick = 0
+        self.timeout_ticks = 0          # ticks driven with the traction off for want of commands
+        self.timeout_episodes = 0
+        self._timed_out = False
+        self.log = lambda s: None
 
     def send_frames(self, sens: Sensors, tick: int) -> None:
         values = sensor_signals(sens)
@@ -79,13 +91,13 @@ class PlantPort:
             counters[fid] = (c + 1) % 16
             msg = msgs[fid]
             msg.data = bytearray(m.encode(values, c))
-            bus.send(msg)
+            send_with_retry(bus, msg, self.send_stats)
             stats[fid] += 1
 
     def send_sync(self, tick: int, flags: int = 0) -> None:
         msg = self._sync_msg
         msg.data = bytearray(self.sync.encode({"tick": tick, "sync_flags": flags}))
-        self.bus.send(msg)
+        send_with_retry(self.bus, msg, self.send_stats)
         self.stats.tx_by_id[self.sync.frame_id] += 1
 
     def handle(self, msg) -> int | None:
@@ -97,7 +109,11 @@ class PlantPort:
         if fid == self.ack_id:
             return int.from_bytes(bytes(msg.data[:4]), "little")
         if fid == self.cmd.frame_id:
-            d = self.cmd.decode(bytes(msg.data))
+            data = bytes(msg.data)
+            if self.cmd_e2e.check(data) is not None:
+                return None  # rejected as a whole, counted in cmd_e2e.rejected
+            d = self.cmd.decode(data)
+            self.last_cmd_tick = self.tick
             c = self.commands
             self.commands = Commands(d["torque_cmd_front_nm"], d["torque_cmd_rear_nm"], d["front_clutch_close"] > 0.5,
                                      d["sync_request"] > 0.5, c.u_f, c.torque_demand_nm)
@@ -107,6 +123,28 @@ class PlantPort:
             self.commands = Commands(c.torque_front_nm, c.torque_rear_nm, c.front_clutch_close, c.sync_request,
                                      d["u_f"], d["torque_demand_nm"])
         return None
+
+
+    def commands_for(self, tick: int) -> Commands:
+        """The EM's commands for this tick - or, when none valid has come for
+        COMMAND_TIMEOUT_TICKS, no traction at all: the car coasts and the ESP
+        brakes by friction alone (the driver's brake pedal still works)."""
+        last = self.last_cmd_tick
+        if last is not None and tick - last <= COMMAND_TIMEOUT_TICKS:
+            if self._timed_out:
+                self._timed_out = False
+                self.log(f"sim: energy-manager commands back at tick {tick}")
+            return self.commands
+        if last is None and tick <= COMMAND_TIMEOUT_TICKS:
+            return self.commands
+        if not self._timed_out:
+            self._timed_out = True
+            self.timeout_episodes += 1
+            self.log(f"sim: no valid energy-manager command since tick {last}; at tick {tick} "
+                     "traction off, friction brakes only")
+        self.timeout_ticks += 1
+        c = self.commands
+        return Commands(0.0, 0.0, c.front_clutch_close, False, c.u_f, 0.0)
 
 
 class LockstepMaster:
@@ -122,6 +160,7 @@ class LockstepMaster:
         self.ack_timeout = ack_timeout_s
         self.hello_timeout = hello_timeout_s
         self.log = log or (lambda s: None)
+        self.port.log = self.log
         self.tick = 0
         self.started = False
 
@@ -163,6 +202,7 @@ class LockstepMaster:
         if not self.started:
             self.hello()
         k = self.tick
+        self.port.tick = k
         self.port.send_frames(sens, k)
         self.port.send_sync(k)
         if not self._wait_ack(k):
@@ -173,7 +213,7 @@ class LockstepMaster:
                 raise LockstepError(f"lock-step stopped at tick {k} ({k * DT:.2f} s): no acknowledgement from the "
                                     f"energy manager after one retry ({self.ack_timeout:g} s each)")
         self.tick += 1
-        return self.port.commands
+        return self.port.commands_for(k)
 
     def close(self) -> None:
         """End the run: the stop flag, and a short wait for its ack."""
@@ -197,6 +237,7 @@ class RealtimeMaster:
         self.lateness_us: list[float] = []
         self.overruns = 0
         self.log = log or (lambda s: None)
+        self.port.log = self.log
 
     def step(self, sens: Sensors) -> Commands:
         if self.t0 is None:
@@ -204,17 +245,18 @@ class RealtimeMaster:
         deadline = self.t0 + self.tick * self.period
         wake = sleep_until(deadline)
         self.lateness_us.append((wake - deadline) * 1e6)
+        k = self.port.tick = self.tick
         while True:
             msg = self.bus.recv(timeout=0.0)
             if msg is None:
                 break
             self.port.handle(msg)
-        self.port.send_frames(sens, self.tick)
-        self.port.send_sync(self.tick)
+        self.port.send_frames(sens, k)
+        self.port.send_sync(k)
         self.tick += 1
         if time.monotonic() > self.t0 + self.tick * self.period:
             self.overruns += 1
-        return self.port.commands
+        return self.port.commands_for(k)
 
     def close(self) -> None:
         self.port.send_sync(self.tick, FLAG_STOP)

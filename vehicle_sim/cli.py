@@ -15,6 +15,7 @@ from typing import Any, Callable
 
 from dbc import DbcError
 from dbc.bus import BusError
+from dbc.faults import FaultError
 from firmware_py.calibration import CalibrationError
 
 from .bench.mcap_log import RecordingError
@@ -193,8 +194,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         cal_args += ["--ecu-calibration", str(args.ecu_calibration)]
     if args.motor_map:
         cal_args += ["--motor-map", str(args.motor_map)]
+    from dbc.codec import default_codec
+    from dbc.faults import faults_from_args
+
+    faults_from_args(args.fault, args.scenario, default_codec())  # a bad spec: one line now, not in a child
+    fault_args = [a for spec in (args.fault or []) for a in ("--fault", spec)]
+    if args.scenario:
+        fault_args += ["--scenario", str(args.scenario)]
     cfg = rig.RigConfig(_passthrough_cycle(args), _passthrough_plant(args), cal_args, strategy, args.mode, cfg_bus,
-                        log_path, args.ack_timeout)
+                        log_path, args.ack_timeout, fault_args=fault_args)
     if not args.json:
         print(f"opener run: {note}", flush=True)
     stop = threading.Event()
@@ -351,6 +359,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--embedded", action="store_true",
                    help="run all three in this process on python-can's virtual bus even where vcan0 exists")
     p.add_argument("--ack-timeout", type=float, default=2.0, metavar="S", help="lock-step acknowledgement timeout")
+    p.add_argument("--fault", action="append", metavar="SPEC",
+                   help="inject a fault, e.g. drop:VEH_Pedals@10-11, freeze:front_stator_c@5, kill:ecu@20 (repeatable; docs/robustness.md)")
+    p.add_argument("--scenario", type=Path, metavar="FILE", help="TOML scenario file of [[fault]] entries")
     add_plant_args(p)
     add_calibration_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON object (the keys of simulate --json, plus log)")
@@ -395,7 +406,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CliError, CycleError, ParameterError, CalibrationError, BusError, DbcError, RecordingError) as exc:
+    except (CliError, CycleError, ParameterError, CalibrationError, BusError, DbcError, RecordingError, FaultError) as exc:
         print(f"opener {args.command}: error: {exc}", file=sys.stderr)
         return getattr(exc, "code", EXIT_USAGE)
     except KeyboardInterrupt:

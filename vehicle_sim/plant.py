@@ -124,6 +124,7 @@ class PlantState:
     n_charge_violation: int = 0
     n_battery_saturated: int = 0
     n_syncs: int = 0
+    n_torque_clamped: int = 0     # steps with a torque command beyond the envelope (the inverter clamps it)
 
 
 @dataclass(slots=True)
@@ -302,11 +303,13 @@ class Plant:
         cmd_r = u.torque_cmd_rear_nm
         if cmd_r != cmd_r:  # NaN: the inverter ignores an unusable command
             cmd_r = 0.0
+        clamped = cmd_r > m_max_r + 0.5 or cmd_r < -m_max_r - 0.5
         cmd_r = m_max_r if cmd_r > m_max_r else (-m_max_r if cmd_r < -m_max_r else cmd_r)
         m_r = s.m_rear + (cmd_r - s.m_rear) * alpha
         cmd_f = u.torque_cmd_front_nm if front_torque_ok else 0.0
         if cmd_f != cmd_f:
             cmd_f = 0.0
+        clamped = clamped or cmd_f > m_max_f + 0.5 or cmd_f < -m_max_f - 0.5
         cmd_f = m_max_f if cmd_f > m_max_f else (-m_max_f if cmd_f < -m_max_f else cmd_f)
         m_f = s.m_front + (cmd_f - s.m_front) * alpha
         if sync_model:
@@ -454,6 +457,7 @@ class Plant:
             e_wheel_regen=s.e_wheel_regen + regen,
             n_discharge_violation=n_dis, n_charge_violation=n_chg,
             n_battery_saturated=n_sat, n_syncs=n_syncs,
+            n_torque_clamped=s.n_torque_clamped + (1 if clamped else 0),
         )
         w_f_meas = w_f1
         sensors = Sensors(

@@ -68,6 +68,7 @@ def run_metrics(series, s0, s1, balance, cycle, plant) -> dict[str, Any]:
         "energy_balance_soc_residual_pct": balance["residual_soc"] / balance["e_batt_from_soc"] * 100.0 if balance["e_batt_from_soc"] else 0.0,
         "final_stator_c": [s1.t_stat_f, s1.t_stat_r],
         "battery_limit_violations": s1.n_discharge_violation + s1.n_charge_violation,
+        "torque_commands_clamped": s1.n_torque_clamped - s0.n_torque_clamped,
     }
     m.update(switch_metrics(t, series["u_f"], dur))
     return m

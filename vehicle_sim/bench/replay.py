@@ -135,6 +135,7 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
     from firmware_py.calibration import load_calibration
     from firmware_py.can_io import InputAssembler, OutputEncoder
     from firmware_py.energy_manager import EnergyManager
+    from firmware_py.runtime import supervision_signals
 
     meta = read_metadata(path)
     strategy = strategy or meta.get("strategy")
@@ -144,20 +145,23 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
     rep = ReadReport()
     ticks = split_ticks(path, rep)
     cmp = Comparison()
+    sup = cal.ecu.supervision
     em = EnergyManager(cal, design.name)
-    asm, enc = InputAssembler(codec), OutputEncoder(codec)
+    asm, enc = InputAssembler(codec, sup), OutputEncoder(codec)
     for tf in ticks:
         if tf.new_run:
             em = EnergyManager(cal, design.name)
-            asm, enc = InputAssembler(codec), OutputEncoder(codec)
+            asm, enc = InputAssembler(codec, sup), OutputEncoder(codec)
+        now = tf.tick * 0.01  # frames of tick k reach the live ECU before its step at k x 10 ms
         for fid, data in tf.inputs:
             if asm.accepts(fid):
-                asm.update(fid, data)
-        out = em.step(asm.inputs(), tf.tick * 0.01)
+                asm.update(fid, data, now)
+        out = em.step(asm.inputs(now), now)
         # Runtime statistics (validity, overruns, timing) come from the live process, not the step:
         # take the recorded values so only what the ECU computes is compared.
-        rec_extra = _recorded_extra(codec, tf.ecu)
-        produced = enc.frames(out, rec_extra, tf.tick)
+        extra = supervision_signals(asm, tf.tick)
+        extra.update(_recorded_extra(codec, tf.ecu))
+        produced = enc.frames(out, extra, tf.tick)
         if tf.acked:  # a tick cut off by a truncated file has no complete answer to compare with
             compare_tick(codec, cmp, tf.tick, produced, tf.ecu)
     if rep.truncated:
@@ -165,8 +169,8 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
     return cmp, {**meta, "strategy": design.name, "ticks_in_log": len(ticks)}
 
 
-_RUNTIME_SIGNALS = ("input_validity", "overruns", "lateness_p50_us", "lateness_p99_us", "lateness_max_us",
-                    "step_time_p99_us")
+_RUNTIME_SIGNALS = ("overruns", "lateness_p50_us", "lateness_p99_us", "lateness_max_us",
+                    "step_time_p99_us")  # process statistics, not computed from the frames
 
 
 def _recorded_extra(codec, frames) -> dict:

@@ -18,7 +18,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -50,6 +50,7 @@ class RigConfig:
     log_path: Path | None = None
     ack_timeout: float = 2.0
     quiet: bool = False
+    fault_args: list[str] = field(default_factory=list)   # --fault SPEC ... / --scenario FILE, for both nodes
 
 
 def default_log_path(cycle: str, strategy: str, mode: str) -> Path:
@@ -111,11 +112,12 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     report_file = Path(tempfile.mkstemp(prefix="opener-plant-", suffix=".json")[1])
     ecu_cmd = [sys.executable, "-m", "firmware_py", "--mode", cfg.mode, "--exit-on-stop", "--emit-state",
-               "--strategy", cfg.strategy, *cfg.cal_args, *_bus_args(cfg.bus)]
+               "--strategy", cfg.strategy, *cfg.cal_args, *_bus_args(cfg.bus), *cfg.fault_args]
     if cfg.mode == "realtime":
         ecu_cmd += ["--idle-timeout", "5"]
     plant_cmd = [sys.executable, "-m", "vehicle_sim", *cfg.cycle_args, *cfg.plant_args, "--mode", cfg.mode,
-                 "--report", str(report_file), "--quiet", "--ack-timeout", str(cfg.ack_timeout), *_bus_args(cfg.bus)]
+                 "--report", str(report_file), "--ack-timeout", str(cfg.ack_timeout), *_bus_args(cfg.bus),
+                 *cfg.fault_args]
     ecu = subprocess.Popen(ecu_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, preexec_fn=ecu_pre)
     ecu_summary: dict = {}
     ecu_err: list[str] = []
@@ -133,12 +135,24 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
 
     def pump_err() -> None:
         for line in ecu.stderr:
-            ecu_err.append(line.decode(errors="replace").rstrip())
+            text = line.decode(errors="replace").rstrip()
+            ecu_err.append(text)
+            mlog.event("ecu", line=text)
+
+    plant_err: list[str] = []
+
+    def pump_plant_err() -> None:
+        for line in plant.stderr:
+            text = line.decode(errors="replace").rstrip()
+            plant_err.append(text)
+            mlog.event("plant", line=text)  # the plant's own log (e.g. command timeouts) goes into the log
 
     threads = [threading.Thread(target=pump_state, daemon=True), threading.Thread(target=pump_err, daemon=True)]
     for t in threads:
         t.start()
-    plant = subprocess.Popen(plant_cmd, stderr=subprocess.PIPE, env=env, preexec_fn=plant_pre)
+    plant = subprocess.Popen(plant_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, preexec_fn=plant_pre)
+    threads.append(threading.Thread(target=pump_plant_err, daemon=True))
+    threads[-1].start()
     mlog.event("run-start", cycle=" ".join(cfg.cycle_args), strategy=cfg.strategy, mode=cfg.mode)
     stopped_early = False
     try:
@@ -146,7 +160,6 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
             if stop.wait(0.2) and not stopped_early:
                 stopped_early = True
                 plant.send_signal(signal.SIGTERM)
-        plant_err = plant.stderr.read().decode(errors="replace").strip()
         try:
             ecu.wait(timeout=15)
         except subprocess.TimeoutExpired:
@@ -165,7 +178,10 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
             os.sched_setaffinity(0, previous)
     if plant.returncode != 0:
         report_file.unlink(missing_ok=True)
-        msg = plant_err.splitlines()[-1] if plant_err else f"plant exited with {plant.returncode}"
+        errs = [e for e in plant_err if e.startswith("sim: error:")]
+        msg = errs[-1] if errs else (plant_err[-1] if plant_err else f"plant exited with {plant.returncode}")
+        if plant.returncode < 0:
+            msg = f"the plant process died (signal {-plant.returncode})"
         raise RigError(msg.removeprefix("sim: error: "))
     rep = orjson.loads(report_file.read_bytes())
     report_file.unlink(missing_ok=True)
@@ -174,9 +190,15 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
         rep["ecu_steps"] = ecu_summary.get("steps")
         rep["ecu_tx_by_id"] = ecu_summary.get("tx_by_id", {})
         rep["ecu_tx_frames"] = sum(rep["ecu_tx_by_id"].values())
+        rep["ecu_rejected"] = ecu_summary.get("rejected", {})
+        rep["ecu_foreign_frames"] = ecu_summary.get("foreign", 0)
+        rep["ecu_send_retries"] = ecu_summary.get("send_retries", 0)
+        rep["ecu_faults"] = ecu_summary.get("faults", {})
         if cfg.mode == "realtime":
             rep.update({f"ecu_{k}": ecu_summary.get(k) for k in ("lateness_p50_us", "lateness_p99_us", "lateness_max_us",
                                                                  "step_p50_us", "step_p99_us", "overruns", "rt_note")})
+    elif ecu.returncode and ecu.returncode < 0:
+        rep["ecu_died"] = f"signal {-ecu.returncode}"
     if mine:
         rep["cpu_pinning"] = placement
     return _finish(rep, mlog, cfg, "two processes")
@@ -191,8 +213,8 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
     from ..__main__ import build_parser, drive, report_dict
     from ..cli import resolve_cycle, resolve_plant
 
-    args = build_parser().parse_args(cfg.cycle_args + cfg.plant_args + ["--mode", cfg.mode,
-                                                                      "--ack-timeout", str(cfg.ack_timeout)])
+    args = build_parser().parse_args(cfg.cycle_args + cfg.plant_args + cfg.fault_args
+                                     + ["--mode", cfg.mode, "--ack-timeout", str(cfg.ack_timeout)])
     cal_ns = _cal_namespace(cfg.cal_args)
     cal = load_calibration(cal_ns.get("--ecu-calibration"), cal_ns.get("--motor-map"))
     cycle = resolve_cycle(args)
@@ -204,8 +226,16 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
     mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(bus_cfg), "mode": cfg.mode, "strategy": cfg.strategy,
                                                   "topology": "embedded (one process)", "argv": " ".join(sys.argv)},
                    bus=rec_bus)
+    from dbc.faults import FaultyBus, faults_from_args
+
+    faults = faults_from_args(args.fault, args.scenario, codec)
+    holder: dict = {}
+    if faults:
+        ecu_bus = FaultyBus(ecu_bus, faults, "ecu", codec, lambda: holder["rt"].now_s if "rt" in holder else 0.0,
+                            embedded=True)
     rt = EcuRuntime(EnergyManager(cal, cfg.strategy), codec, ecu_bus,
                     state_sink=lambda snap: mlog.state(time.time_ns(), snap))
+    holder["rt"] = rt
     # Lock-step: the ECU is served cooperatively from the plant's thread (no thread
     # hand-offs per tick, same frames on the same bus). Real time: its own thread.
     th = None
@@ -217,7 +247,8 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
         th.start()
     mlog.event("run-start", cycle=cycle.name, strategy=cfg.strategy, mode=cfg.mode)
     try:
-        res, master = drive(args, cycle, params, opts, codec, plant_bus, stop, lambda s: None, pump=pump)
+        res, master = drive(args, cycle, params, opts, codec, plant_bus, stop,
+                            lambda line: mlog.event("plant", line=line), pump=pump, faults=faults, embedded=True)
     finally:
         if th is not None:
             time.sleep(0.05)
@@ -239,6 +270,12 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
         rep["ecu_steps"] = s.steps
         rep["ecu_tx_by_id"] = {hex(k): v for k, v in s.tx_by_id.items()}
         rep["ecu_tx_frames"] = sum(s.tx_by_id.values())
+        sup = rt.assembler.supervisor
+        rep["ecu_rejected"] = sup.counts() if sup else {}
+        rep["ecu_foreign_frames"] = s.foreign
+        rep["ecu_send_retries"] = rt.send_stats.retries
+        if isinstance(ecu_bus, FaultyBus):
+            rep["ecu_faults"] = ecu_bus.stats.as_dict()
         if cfg.mode == "realtime":
             t = s.timing()
             rep.update({f"ecu_{k}": v for k, v in t.items()})

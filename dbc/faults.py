@@ -1,0 +1,351 @@
+"""Fault injection on the bus: a python-can bus wrapper that misbehaves on schedule.
+
+A fault is ``KIND[:TARGET][@START[-END]][,key=value...]`` (times in seconds of
+the node's own clock: ticks x 10 ms in lock-step, steps x 10 ms in real time),
+or an entry ``[[fault]]`` of a TOML scenario file with the same keys
+(``kind``, ``target``, ``start_s``, ``end_s`` and the parameters). Each node
+applies the faults that concern what *it* sends (a message it sends, a signal
+in such a message, itself), so the same list can be handed to both:
+
+| kind | target | what happens to the frames |
+|---|---|---|
+| drop | message | not sent |
+| delay | message | sent ``ms`` later (default 50) |
+| duplicate | message | sent twice |
+| corrupt | message | one data bit flipped after the CRC was computed |
+| badcrc | message | CRC byte inverted |
+| stale | message | alive counter stuck at its last value |
+| freeze | signal | the signal keeps the value it had when the fault began (or ``value``), valid E2E: a stuck sensor |
+| jump | signal | ``delta`` added to the signal, valid E2E: a jumping sensor |
+| nan | signal | the signal 'not available' (its SNA raw value), valid E2E |
+| kill | ecu / plant | the node dies (SIGKILL of its process; in one process: it falls silent) |
+| silence | ecu / plant | everything the node sends is lost |
+| busdown | - | the bus is down: sends fail (ENETDOWN), nothing is received |
+| txfull | ecu / plant | the transmit queue is full: each send fails ``fail`` times (default 2) before it goes |
+| noise | - | ``rate`` random frames a second (default 2000), random ids, lengths and data, sent by the plant |
+"""
+
+from __future__ import annotations
+
+import errno
+import math
+import os
+import random
+import signal
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import can
+
+KINDS = ("drop", "delay", "duplicate", "corrupt", "badcrc", "stale", "freeze", "jump", "nan", "kill", "silence",
+         "busdown", "txfull", "noise")
+MESSAGE_KINDS = {"drop", "delay", "duplicate", "corrupt", "badcrc", "stale"}
+SIGNAL_KINDS = {"freeze", "jump", "nan"}
+NODE_KINDS = {"kill", "silence", "txfull"}
+BUS_KINDS = {"busdown", "noise"}
+NODES = ("ecu", "plant")
+
+
+class FaultError(ValueError):
+    """A fault specification or scenario file that cannot be used; one line."""
+
+
+@dataclass(frozen=True)
+class Fault:
+    kind: str
+    target: str = ""
+    start_s: float = 0.0
+    end_s: float = math.inf
+    params: dict = field(default_factory=dict)
+
+    def active(self, t: float) -> bool:
+        return self.start_s <= t < self.end_s
+
+    def describe(self) -> str:
+        when = f"@{self.start_s:g}" + ("" if math.isinf(self.end_s) else f"-{self.end_s:g}")
+        extra = "".join(f",{k}={v}" for k, v in sorted(self.params.items()))
+        return f"{self.kind}{':' + self.target if self.target else ''}{when}{extra}"
+
+
+def _num(spec: str, key: str, raw) -> float:
+    try:
+        return float(raw)
+    except (TypeError, ValueError):
+        raise FaultError(f"fault '{spec}': {key} must be a number, got {raw!r}") from None
+
+
+def parse_fault(spec: str, codec=None) -> Fault:
+    s = spec.strip()
+    parts = s.split(",")
+    head, opts = parts[0], parts[1:]
+    when = ""
+    if "@" in head:
+        head, when = head.split("@", 1)
+    kind, _, target = head.partition(":")
+    kind = kind.strip().lower()
+    if kind not in KINDS:
+        raise FaultError(f"fault '{spec}': unknown kind '{kind}' (kinds: {', '.join(KINDS)})")
+    start, end = 0.0, math.inf
+    if when:
+        a, sep, b = when.partition("-")
+        start = _num(spec, "start", a)
+        end = _num(spec, "end", b) if sep and b else (math.inf if not sep else math.inf)
+        if end <= start:
+            raise FaultError(f"fault '{spec}': the end {end:g} s is not after the start {start:g} s")
+    params = {}
+    for o in opts:
+        k, sep, v = o.partition("=")
+        if not sep:
+            raise FaultError(f"fault '{spec}': expected key=value, got '{o}'")
+        params[k.strip()] = _num(spec, k.strip(), v)
+    f = Fault(kind, target.strip(), start, end, params)
+    _validate(f, spec, codec)
+    return f
+
+
+def _validate(f: Fault, spec: str, codec) -> None:
+    if f.kind in NODE_KINDS and f.target not in NODES:
+        raise FaultError(f"fault '{spec}': {f.kind} needs a node, ecu or plant")
+    if f.kind in BUS_KINDS and f.target:
+        raise FaultError(f"fault '{spec}': {f.kind} takes no target")
+    if codec is None:
+        return
+    if f.kind in MESSAGE_KINDS and f.target not in codec.by_name:
+        raise FaultError(f"fault '{spec}': no message '{f.target}' in the DBC")
+    if f.kind in SIGNAL_KINDS and not any(f.target in m.signal_names for m in codec.messages):
+        raise FaultError(f"fault '{spec}': no signal '{f.target}' in the DBC")
+
+
+def load_scenario(path: str | Path, codec=None) -> list[Fault]:
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise FaultError(f"{path}: cannot read scenario file ({exc.strerror or exc})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise FaultError(f"{path}: not valid TOML ({exc})") from None
+    entries = data.get("fault")
+    if not isinstance(entries, list) or not entries:
+        raise FaultError(f"{path}: expected one or more [[fault]] tables")
+    out = []
+    for i, e in enumerate(entries):
+        if not isinstance(e, dict) or "kind" not in e:
+            raise FaultError(f"{path}: fault {i + 1}: needs a kind")
+        spec = f"{path}: fault {i + 1}"
+        kind = str(e["kind"]).lower()
+        if kind not in KINDS:
+            raise FaultError(f"{spec}: unknown kind '{kind}'")
+        params = {k: _num(spec, k, v) for k, v in e.items() if k not in ("kind", "target", "start_s", "end_s")}
+        f = Fault(kind, str(e.get("target", "")), _num(spec, "start_s", e.get("start_s", 0.0)),
+                  _num(spec, "end_s", e.get("end_s", math.inf)), params)
+        if f.end_s <= f.start_s:
+            raise FaultError(f"{spec}: end_s is not after start_s")
+        _validate(f, spec, codec)
+        out.append(f)
+    return out
+
+
+@dataclass
+class FaultStats:
+    dropped: int = 0
+    delayed: int = 0
+    duplicated: int = 0
+    corrupted: int = 0
+    altered: int = 0          # signal faults (freeze / jump / nan)
+    send_failures: int = 0    # busdown / txfull raised to the sender
+    noise: int = 0
+    blocked_rx: int = 0
+
+    def as_dict(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if v}
+
+
+class FaultyBus(can.BusABC):
+    """Wraps ``bus`` for ``node``; ``clock()`` is the node's own time in seconds."""
+
+    def __init__(self, bus, faults: list[Fault], node: str, codec, clock: Callable[[], float],
+                 embedded: bool = False, log=None) -> None:
+        self._bus = bus
+        self.node = node
+        self.codec = codec
+        self.clock = clock
+        self.embedded = embedded
+        self.log = log or (lambda s: None)
+        self.stats = FaultStats()
+        sends = {m.frame_id for m in codec.messages if _sent_by(m, node)}
+        self.faults = [f for f in faults if _applies(f, node, codec, sends)]
+        self._delayed: list[tuple[float, can.Message]] = []
+        self._last_counter: dict[int, int] = {}
+        self._frozen: dict[tuple[int, str], float] = {}
+        self._tx_attempts: dict[int, int] = {}
+        self._noise_t: float | None = None
+        self._rng = random.Random(int(next((f.params.get("seed", 0) for f in self.faults if f.kind == "noise"), 0)))
+        self._killed = False
+        super().__init__(channel=getattr(bus, "channel_info", "faulty"))
+        self.channel_info = f"{getattr(bus, 'channel_info', bus)} + faults({node})"
+
+    # -- receive ---------------------------------------------------------------------
+    def _recv_internal(self, timeout):
+        msg = self._bus.recv(timeout)
+        if msg is not None and self._active("busdown"):
+            self.stats.blocked_rx += 1
+            return None, False
+        return msg, False
+
+    def fileno(self):
+        return self._bus.fileno()
+
+    # -- send ------------------------------------------------------------------------
+    def _active(self, kind: str, target: str | None = None) -> list[Fault]:
+        t = self.clock()
+        return [f for f in self.faults if f.kind == kind and f.active(t) and (target is None or f.target == target)]
+
+    def send(self, msg, timeout=None):
+        t = self.clock()
+        self._release(t)
+        if self._killed:
+            return
+        if self._active("kill", self.node):
+            self._die(t)
+            return
+        if self._active("silence", self.node):
+            self.stats.dropped += 1
+            return
+        if self._active("busdown"):
+            self.stats.send_failures += 1
+            raise can.CanOperationError("bus down (injected)", error_code=errno.ENETDOWN)
+        full = self._active("txfull", self.node)
+        if full:
+            n = self._tx_attempts.get(msg.arbitration_id, 0)
+            if n < int(full[0].params.get("fail", 2)):
+                self._tx_attempts[msg.arbitration_id] = n + 1
+                self.stats.send_failures += 1
+                raise can.CanOperationError("Transmit buffer full (injected)", error_code=errno.ENOBUFS)
+            self._tx_attempts[msg.arbitration_id] = 0
+        self._noise(t)
+        m = self.codec.by_id.get(msg.arbitration_id)
+        if m is None:
+            self._bus.send(msg, timeout)
+            return
+        data = bytearray(msg.data)
+        if self._active("drop", m.name):
+            self.stats.dropped += 1
+            return
+        data = self._signal_faults(m, data, t)
+        if self._active("badcrc", m.name) and m.protected:
+            data[0] ^= 0xFF
+            self.stats.corrupted += 1
+        if self._active("corrupt", m.name) and len(data) > 1:
+            data[1 + self._rng.randrange(len(data) - 1)] ^= 1 << self._rng.randrange(8)
+            self.stats.corrupted += 1
+        if m.protected:
+            c = m.counter(bytes(data))
+            if self._active("stale", m.name) and msg.arbitration_id in self._last_counter:
+                data = self._with_counter(m, data, self._last_counter[msg.arbitration_id])
+                self.stats.corrupted += 1
+            else:
+                self._last_counter[msg.arbitration_id] = c
+        out = can.Message(arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=msg.is_extended_id)
+        delay = self._active("delay", m.name)
+        if delay:
+            self._delayed.append((t + delay[0].params.get("ms", 50.0) / 1000.0, out))
+            self.stats.delayed += 1
+            return
+        self._bus.send(out, timeout)
+        if self._active("duplicate", m.name):
+            self._bus.send(out, timeout)
+            self.stats.duplicated += 1
+
+    def _with_counter(self, m, data: bytearray, counter: int) -> bytearray:
+        """The same frame with another alive counter and a CRC that matches it."""
+        values = m.decode(bytes(data))
+        return bytearray(m.encode(values, counter))
+
+    def _signal_faults(self, m, data: bytearray, t: float) -> bytearray:
+        changes = {}
+        for f in self.faults:
+            if f.kind in SIGNAL_KINDS and f.active(t) and f.target in m.signal_names:
+                changes[f.target] = f
+        if not changes:
+            return data
+        values = m.decode(bytes(data))
+        counter = m.counter(bytes(data)) if m.protected else 0
+        for name, f in changes.items():
+            if f.kind == "nan":
+                values[name] = math.nan
+            elif f.kind == "jump":
+                values[name] = values[name] + f.params.get("delta", 40.0)
+            else:  # freeze
+                key = (m.frame_id, name)
+                if key not in self._frozen:
+                    self._frozen[key] = f.params.get("value", values[name])
+                values[name] = self._frozen[key]
+        self.stats.altered += 1
+        return bytearray(m.encode(values, counter))
+
+    def _release(self, t: float) -> None:
+        if not self._delayed:
+            return
+        due = [x for x in self._delayed if x[0] <= t]
+        if due:
+            self._delayed = [x for x in self._delayed if x[0] > t]
+            for _, msg in due:
+                self._bus.send(msg)
+
+    def _noise(self, t: float) -> None:
+        faults = [f for f in self.faults if f.kind == "noise" and f.active(t)]
+        if not faults or self.node != "plant":
+            self._noise_t = t
+            return
+        rate = faults[0].params.get("rate", 2000.0)
+        if self._noise_t is None or t < self._noise_t:
+            self._noise_t = t
+            return
+        n = int((t - self._noise_t) * rate)
+        if n <= 0:
+            return
+        self._noise_t += n / rate
+        rng = self._rng
+        for _ in range(n):
+            length = rng.randrange(9)
+            self._bus.send(can.Message(arbitration_id=rng.randrange(0x800),
+                                       data=bytes(rng.randrange(256) for _ in range(length)), is_extended_id=False))
+        self.stats.noise += n
+
+    def _die(self, t: float) -> None:
+        self.log(f"{self.node}: killed by an injected fault at {t:.2f} s")
+        self._killed = True
+        if not self.embedded:
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    def shutdown(self) -> None:
+        self._bus.shutdown()
+        super().shutdown()
+
+
+def _sent_by(m, node: str) -> bool:
+    return ("EM" in m.senders) == (node == "ecu")
+
+
+def _applies(f: Fault, node: str, codec, sends: set[int]) -> bool:
+    if f.kind in NODE_KINDS:
+        return f.target == node
+    if f.kind in BUS_KINDS:
+        return True
+    if f.kind in MESSAGE_KINDS:
+        m = codec.by_name.get(f.target)
+        return m is not None and m.frame_id in sends
+    return any(f.target in m.signal_names for m in codec.messages if m.frame_id in sends)
+
+
+def faults_from_args(specs: list[str] | None, scenario: str | Path | None, codec) -> list[Fault]:
+    faults = [parse_fault(s, codec) for s in (specs or [])]
+    if scenario:
+        faults += load_scenario(scenario, codec)
+    return faults

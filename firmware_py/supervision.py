@@ -1,0 +1,189 @@
+"""Supervision of the ECU's inputs: E2E, plausibility, timeouts, and what losing an input means.
+
+Every input message has its expected period from the DBC. Per message:
+
+* each frame is checked as a whole - length, CRC, alive counter (dbc.e2e) -
+  and rejected as a whole if any check fails; a frame whose signals are 'not
+  available' (SNA) or outside their plausible range does not refresh the
+  message, and those signals keep their last valid value;
+* ``miss_periods`` (3) periods without a valid frame: the message is
+  *missing*, its values are held and the ECU is DEGRADED. Three periods (30 ms
+  for 10 ms frames) ride out one or two late or lost frames on a loaded bus
+  without reacting, and still react before the next torque request matters;
+* ``fail_periods`` (10) periods: the message has *failed* - 100 ms for a 10 ms
+  frame is a lost node, not jitter. A message the ECU cannot drive without
+  (pedals, motor status, battery status) sends it to SAFE_STOP, where traction
+  torque ramps to zero within ``safe_stop_ramp_s`` (100 ms); any other message
+  is replaced by a conservative substitute (e.g. no recuperation, reduced
+  battery limits) and the ECU stays DEGRADED;
+* after ``recover_periods`` (20) periods of valid frames in a row the message
+  is valid again: 200 ms, so an intermittent connector does not toggle modes.
+
+Everything is a function of the frames and the time handed in (``now``, s);
+nothing reads a clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, MessageCodec
+from dbc.e2e import E2EReceiver
+
+from .calibration import CalibrationError, SupervisionCal
+from .signals import EcuMode
+
+NEVER, OK, MISSING, FAILED = "never", "ok", "missing", "failed"
+
+
+@dataclass
+class MessageSupervisor:
+    codec: MessageCodec
+    period_s: float
+    action: str                      # "safe_stop" | "substitute"
+    e2e: E2EReceiver
+    signals: tuple[str, ...]         # the input signals this message carries
+    last_valid_t: float | None = None
+    valid_since: float | None = None  # start of the current run of valid frames
+    status: str = NEVER
+    timeouts: int = 0
+    implausible: int = 0
+    accepted: int = 0
+    status_changes: int = 0
+
+
+@dataclass
+class SupervisionState:
+    mode: int
+    validity: int                    # bit i: input message i valid
+    substitutes: dict = field(default_factory=dict)
+    stator_valid: tuple[bool, bool] = (True, True)
+    cause: str = ""                  # the first message that is not ok
+
+
+class InputSupervisor:
+    def __init__(self, messages: tuple[MessageCodec, ...], cal: SupervisionCal, input_fields: set[str]) -> None:
+        self.cal = cal
+        self.by_id: dict[int, MessageSupervisor] = {}
+        self.order: list[MessageSupervisor] = []
+        names = {m.name for m in messages}
+        for n in (*cal.safe_stop, *cal.substitute):
+            if n not in names:
+                raise CalibrationError(f"supervision: '{n}' is not an input message of the DBC "
+                                       f"(inputs: {', '.join(sorted(names))})")
+        for m in messages:
+            period = (m.cycle_time_ms or 10) / 1000.0
+            action = "safe_stop" if m.name in cal.safe_stop else "substitute"
+            sigs = tuple(s for s in m.signal_names if s in input_fields and s not in (CRC_SIGNAL, COUNTER_SIGNAL))
+            ms = MessageSupervisor(m, period, action, E2EReceiver(m), sigs)
+            self.by_id[m.frame_id] = ms
+            self.order.append(ms)
+        self.plausible = cal.plausible
+
+    def reset(self) -> None:
+        for ms in self.order:
+            ms.e2e.reset()
+            ms.last_valid_t = ms.valid_since = None
+            ms.status = NEVER
+
+    # -- frames --------------------------------------------------------------------------
+    def on_frame(self, fid: int, data: bytes, now: float, values: dict) -> bool:
+        """Check a frame; if it is accepted, write its valid signals into ``values``.
+        Returns whether the frame refreshed the message."""
+        ms = self.by_id.get(fid)
+        if ms is None:
+            return False
+        if ms.e2e.check(data) is not None:
+            return False  # rejected as a whole, counted by reason in ms.e2e.rejected
+        decoded = ms.codec.decode(data)
+        ok = True
+        plaus = self.plausible
+        for name in ms.signals:
+            v = decoded[name]
+            rng = plaus.get(name)
+            if v != v or (rng is not None and not (rng[0] <= v <= rng[1])):
+                ok = False  # not available or implausible: keep the last valid value
+                continue
+            values[name] = v
+        if not ok:
+            ms.implausible += 1
+            return False
+        ms.accepted += 1
+        if ms.last_valid_t is None or now - ms.last_valid_t > ms.period_s * self.cal.miss_periods:
+            ms.valid_since = now  # a new run of valid frames starts
+        ms.last_valid_t = now
+        return True
+
+    # -- time ----------------------------------------------------------------------------
+    def evaluate(self, now: float) -> SupervisionState:
+        cal = self.cal
+        bits = 0
+        mode = EcuMode.NORMAL
+        subs: dict = {}
+        cause = ""
+        for i, ms in enumerate(self.order):
+            p = ms.period_s
+            if ms.last_valid_t is None:
+                status = NEVER
+            else:
+                silent = now - ms.last_valid_t
+                if silent > p * cal.fail_periods + 1e-9:
+                    status = FAILED
+                elif silent > p * cal.miss_periods + 1e-9:
+                    status = MISSING
+                elif ms.status in (MISSING, FAILED):
+                    # valid again: only after a run of recover_periods periods
+                    status = OK if now - (ms.valid_since or now) >= p * cal.recover_periods - 1e-9 else ms.status
+                else:
+                    status = OK
+            if status != ms.status:
+                if status in (MISSING, FAILED) and ms.status == OK:
+                    ms.timeouts += 1
+                ms.status_changes += 1
+                ms.status = status
+            if status == OK:
+                bits |= 1 << i
+                continue
+            if not cause:
+                cause = f"{ms.codec.name} {status}"
+            if status in (FAILED, NEVER) and ms.action == "safe_stop":
+                mode = EcuMode.SAFE_STOP
+            elif mode != EcuMode.SAFE_STOP:
+                mode = EcuMode.DEGRADED
+            if status == FAILED and ms.action == "substitute":
+                for name in ms.signals:
+                    if name in cal.substitutes:
+                        subs[name] = cal.substitutes[name]
+        front = self._named("INV_F_Temps")
+        rear = self._named("INV_R_Temps")
+        return SupervisionState(int(mode), bits, subs,
+                                (front is None or front.status == OK, rear is None or rear.status == OK), cause)
+
+    def _named(self, name: str) -> MessageSupervisor | None:
+        return next((m for m in self.order if m.codec.name == name), None)
+
+    # -- reporting -----------------------------------------------------------------------
+    def counts(self) -> dict[str, dict[str, int]]:
+        """Per message: rejected frames by reason, implausible frames, timeouts."""
+        out = {}
+        for ms in self.order:
+            c = dict(ms.e2e.rejected)
+            if ms.implausible:
+                c["implausible"] = ms.implausible
+            if ms.timeouts:
+                c["timeout"] = ms.timeouts
+            if c:
+                out[ms.codec.name] = c
+        return out
+
+    def totals(self) -> dict[str, int]:
+        t: dict[str, int] = {}
+        for c in self.counts().values():
+            for k, v in c.items():
+                t[k] = t.get(k, 0) + v
+        return t
+
+
+def finite(x: float, default: float) -> float:
+    return x if isinstance(x, (int, float)) and math.isfinite(x) else default
