@@ -170,8 +170,9 @@ class FaultyBus(can.BusABC):
     """Wraps ``bus`` for ``node``; ``clock()`` is the node's own time in seconds."""
 
     def __init__(self, bus, faults: list[Fault], node: str, codec, clock: Callable[[], float],
-                 embedded: bool = False, log=None) -> None:
+                 embedded: bool = False, log=None, owns_bus: bool = True) -> None:
         self._bus = bus
+        self._owns_bus = owns_bus  # False: the caller shuts the wrapped bus down itself
         self.node = node
         self.codec = codec
         self.clock = clock
@@ -325,7 +326,8 @@ class FaultyBus(can.BusABC):
             os.kill(os.getpid(), signal.SIGKILL)
 
     def shutdown(self) -> None:
-        self._bus.shutdown()
+        if self._owns_bus:
+            self._bus.shutdown()
         super().shutdown()
 
 

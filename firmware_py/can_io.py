@@ -12,6 +12,7 @@ import math
 from dataclasses import fields
 
 from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, Codec, MessageCodec
+from dbc.lockstep import ack_data
 
 from .signals import INPUT_FIELDS, Inputs, Outputs
 from .supervision import InputSupervisor, SupervisionState
@@ -121,7 +122,7 @@ class OutputEncoder:
 
     def ack_frame(self, tick: int, ecu_mode: int) -> tuple[int, bytes]:
         self.sent[self.ack.frame_id] += 1
-        return self.ack.frame_id, self.ack.encode({"tick": tick, "ecu_mode": ecu_mode})
+        return self.ack.frame_id, ack_data(self.codec, tick, ecu_mode)
 
 
 def finite_or_nan(x: float) -> float:

@@ -35,9 +35,7 @@ from .can_io import InputAssembler, OutputEncoder, TICK_S
 from .energy_manager import EnergyManager
 from .signals import OUTPUT_FIELDS, Inputs, Outputs
 
-HELLO_TICK = 0xFFFFFFFF
-FLAG_STOP = 1
-FLAG_RETRY = 2
+from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_sync  # noqa: F401
 
 
 @dataclass
@@ -51,6 +49,7 @@ class RunSummary:
     step_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
     rx_frames: int = 0
     foreign: int = 0               # frames with ids (or kinds) the ECU does not read
+    rejected_sync: int = 0         # frames on SIM_Sync's id that fail its CRC: not ticks
     tx_frames: int = 0
     tx_by_id: dict = field(default_factory=dict)
     stopped_by: str = ""
@@ -197,8 +196,11 @@ class EcuRuntime:
         if msg.arbitration_id != sync.frame_id:
             self._receive(msg, self.last_tick + 1 if self.last_tick is not None else 0)
             return
-        d = sync.decode(bytes(msg.data))
-        tick, flags = int(d["tick"]), int(d["sync_flags"])
+        got = read_sync(self.codec, bytes(msg.data))
+        if got is None:
+            self.summary.rejected_sync += 1  # a foreign or damaged frame on the sync id: not a tick
+            return
+        tick, flags = got
         if tick == HELLO_TICK:
             summary = self.summary
             self._new_run()
@@ -243,6 +245,7 @@ class EcuRuntime:
         t0 = time.monotonic() + 0.05
         k = 0
         n = 0
+        last_sync: int | None = None
         bus = self.bus
         while not self.stop_event.is_set() and (n_max is None or n < n_max):
             deadline = t0 + k * period
@@ -255,8 +258,13 @@ class EcuRuntime:
                 if msg is None:
                     break
                 if msg.arbitration_id == sync.frame_id:
-                    if int(sync.decode(bytes(msg.data))["sync_flags"]) & FLAG_STOP:
-                        stop = True
+                    got = read_sync(self.codec, bytes(msg.data))
+                    if got is None:
+                        s.rejected_sync += 1
+                    elif got[1] & FLAG_STOP and (last_sync is None or 0 <= got[0] - last_sync <= 100):
+                        stop = True  # only the plant's own tick stream may end the run
+                    elif got[0] != HELLO_TICK:
+                        last_sync = got[0]
                     continue
                 self._receive(msg, k)
             if stop:

@@ -44,6 +44,7 @@ def opener(*args: str, timeout: float = 3600) -> dict:
 def frame_pattern(ticks: int = 100) -> tuple[list[list[tuple[int, bytes]]], list[list[tuple[int, bytes]]]]:
     """Per tick, the frames each side sends in a real run (plant incl. sync, ECU incl. ack), pre-encoded."""
     from dbc.codec import default_codec
+    from dbc.lockstep import ack_data, sync_data
 
     codec = default_codec()
     plant = [m for m in codec.messages if set(m.senders) & {"VEHICLE", "INV_F", "INV_R", "BMS", "ESP", "CLUTCH"}]
@@ -52,8 +53,8 @@ def frame_pattern(ticks: int = 100) -> tuple[list[list[tuple[int, bytes]]], list
     a, b = [], []
     for k in range(ticks):
         due = lambda m: k % max(1, m.cycle_time_ms // 10) == 0  # noqa: E731
-        a.append([(m.frame_id, m.encode({}, k)) for m in plant if due(m)] + [(sync.frame_id, sync.encode({"tick": k}))])
-        b.append([(m.frame_id, m.encode({}, k)) for m in ecu if due(m)] + [(ack.frame_id, ack.encode({"tick": k}))])
+        a.append([(m.frame_id, m.encode({}, k)) for m in plant if due(m)] + [(sync.frame_id, sync_data(codec, k))])
+        b.append([(m.frame_id, m.encode({}, k)) for m in ecu if due(m)] + [(ack.frame_id, ack_data(codec, k, 1))])
     return a, b
 
 

@@ -218,11 +218,19 @@ def _lockstep_with_drops(drop, n_ticks=300):
     return res, holder["m"], rt
 
 
+def _ack_tick(msg) -> int | None:
+    from dbc.codec import default_codec
+    from dbc.lockstep import read_ack
+
+    ack = read_ack(default_codec(), bytes(msg.data))
+    return ack[0] if ack else None
+
+
 def test_a_lost_ack_is_retried_once():
     dropped = []
 
     def drop(msg):
-        if msg.arbitration_id == 0x11 and int.from_bytes(msg.data[:4], "little") == 120 and not dropped:
+        if msg.arbitration_id == 0x11 and _ack_tick(msg) == 120 and not dropped:
             dropped.append(1)
             return True
         return False
@@ -236,7 +244,7 @@ def test_a_second_loss_stops_the_run_naming_the_tick():
     from vehicle_sim.can_node import LockstepError
 
     def drop(msg):
-        return msg.arbitration_id == 0x11 and int.from_bytes(msg.data[:4], "little") == 77
+        return msg.arbitration_id == 0x11 and _ack_tick(msg) == 77
 
     with pytest.raises(LockstepError, match="tick 77"):
         _lockstep_with_drops(drop)

@@ -60,7 +60,7 @@ def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pum
     holder = {}
     if faults:
         bus = FaultyBus(bus, faults, "plant", codec, lambda: holder["m"].tick * 0.01 if "m" in holder else 0.0,
-                        embedded=embedded, log=log)
+                        embedded=embedded, log=log, owns_bus=False)
         holder["faulty"] = bus
         log("sim: injecting " + ", ".join(f.describe() for f in bus.faults))
 
@@ -72,16 +72,20 @@ def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pum
         holder["m"] = m
         return m
 
-    if args.mode == "realtime":
-        from dbc.timing import quiet_interpreter, realtime_setup
+    try:
+        if args.mode == "realtime":
+            from dbc.timing import quiet_interpreter, realtime_setup
 
-        note = realtime_setup(not getattr(args, "no_rt_priority", False))
-        log(f"sim: real-time loop, {note}")
-        with quiet_interpreter():
+            note = realtime_setup(not getattr(args, "no_rt_priority", False))
+            log(f"sim: real-time loop, {note}")
+            with quiet_interpreter():
+                res = run_offline(cycle, make, params, opts, stop=stop)
+            res.extra["rt_note"] = note
+        else:
             res = run_offline(cycle, make, params, opts, stop=stop)
-        res.extra["rt_note"] = note
-    else:
-        res = run_offline(cycle, make, params, opts, stop=stop)
+    finally:
+        if "faulty" in holder:
+            holder["faulty"].shutdown()  # the wrapper only: the caller shuts its bus down
     if "faulty" in holder:
         res.extra["plant_faults"] = holder["faulty"].stats.as_dict()
     return res, holder["m"]

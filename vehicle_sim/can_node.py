@@ -21,6 +21,7 @@ import can
 
 from dbc.bus import SendStats, send_with_retry
 from dbc.e2e import E2EReceiver
+from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, sync_data  # noqa: F401 - re-exported
 from dbc.timing import sleep_until
 
 from .bench.reference_controller import Commands
@@ -29,9 +30,6 @@ from .plant import DT, Sensors
 
 PLANT_NODES = ("VEHICLE", "INV_F", "INV_R", "BMS", "ESP", "CLUTCH")
 COMMAND_TIMEOUT_TICKS = 3   # as the EM's own inputs: three periods of its 10 ms command frame
-HELLO_TICK = 0xFFFFFFFF
-FLAG_STOP = 1
-FLAG_RETRY = 2
 
 
 class LockstepError(RuntimeError):
@@ -44,6 +42,7 @@ class PortStats:
     rx_by_id: dict = field(default_factory=dict)
     retries: int = 0
     late_acks: int = 0
+    rx_rejected: int = 0      # frames on EM_Ack's id that fail its CRC
 
     @property
     def tx(self) -> int:
@@ -96,7 +95,7 @@ class PlantPort:
 
     def send_sync(self, tick: int, flags: int = 0) -> None:
         msg = self._sync_msg
-        msg.data = bytearray(self.sync.encode({"tick": tick, "sync_flags": flags}))
+        msg.data = bytearray(sync_data(self.codec, tick, flags))
         send_with_retry(self.bus, msg, self.send_stats)
         self.stats.tx_by_id[self.sync.frame_id] += 1
 
@@ -107,7 +106,11 @@ class PlantPort:
             return None  # our own frames (echoed by some transports) and foreign traffic
         self.stats.rx_by_id[fid] = self.stats.rx_by_id.get(fid, 0) + 1
         if fid == self.ack_id:
-            return int.from_bytes(bytes(msg.data[:4]), "little")
+            ack = read_ack(self.codec, bytes(msg.data))
+            if ack is None:
+                self.stats.rx_rejected += 1  # not a frame the EM sent: ignore it
+                return None
+            return ack[0]
         if fid == self.cmd.frame_id:
             data = bytes(msg.data)
             if self.cmd_e2e.check(data) is not None:

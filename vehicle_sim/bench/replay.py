@@ -23,11 +23,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dbc.codec import default_codec
+from dbc.lockstep import FLAG_RETRY, FLAG_STOP, read_ack, read_sync, sync_data
+from dbc.lockstep import HELLO_TICK as HELLO
 
 from .mcap_log import ReadReport, iter_frames, read_metadata
 
-HELLO = 0xFFFFFFFF
-FLAG_STOP, FLAG_RETRY = 1, 2
 
 
 @dataclass
@@ -68,8 +68,10 @@ def split_ticks(path: str | Path, report: ReadReport | None = None) -> list[Tick
     new_run = False
     for t, fid, data, _ in iter_frames(path, report):
         if fid == sync_id:
-            tick = int.from_bytes(data[:4], "little")
-            flags = data[4] if len(data) > 4 else 0
+            got = read_sync(codec, data)
+            if got is None:
+                continue  # damaged or foreign: not a tick of the run
+            tick, flags = got
             if tick == HELLO:
                 new_run = True
                 pending, pending_t = [], []
@@ -81,7 +83,8 @@ def split_ticks(path: str | Path, report: ReadReport | None = None) -> list[Tick
             ticks.append(current)
             pending, pending_t, new_run = [], [], False
         elif fid == ack_id:
-            if current is not None and int.from_bytes(data[:4], "little") == current.tick:
+            ack = read_ack(codec, data)
+            if current is not None and ack is not None and ack[0] == current.tick:
                 current.acked = True
                 current = None
         elif fid in ecu_ids:
@@ -210,9 +213,9 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
                 continue
             fid = msg.arbitration_id
             if fid == ack_id:
-                tick = int.from_bytes(bytes(msg.data[:4]), "little")
-                if tick != HELLO:
-                    received[tick] = pending
+                ack = read_ack(codec, bytes(msg.data))
+                if ack is not None and ack[0] != HELLO:
+                    received[ack[0]] = pending
                 pending = []
             elif fid in ecu_ids:
                 pending.append((fid, bytes(msg.data)))
@@ -229,7 +232,7 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
             tf.t_ns = base
     t_rec0 = ticks[0].input_times[0] if ticks and ticks[0].input_times else (ticks[0].t_ns if ticks else 0)
     t0 = time.monotonic() + 0.2
-    bus.send(can.Message(arbitration_id=sync.frame_id, data=sync.encode({"tick": HELLO, "sync_flags": 0}),
+    bus.send(can.Message(arbitration_id=sync.frame_id, data=sync_data(codec, HELLO),
                          is_extended_id=False))
     for tf in ticks:
         if stop is not None and stop.is_set():
@@ -238,7 +241,7 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
             sleep_until(t0 + (t - t_rec0) / 1e9 / speed)
             bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
         sleep_until(t0 + (tf.t_ns - t_rec0) / 1e9 / speed)
-        bus.send(can.Message(arbitration_id=sync.frame_id, data=sync.encode({"tick": tf.tick, "sync_flags": 0}),
+        bus.send(can.Message(arbitration_id=sync.frame_id, data=sync_data(codec, tf.tick),
                              is_extended_id=False))
     time.sleep(collect_s)
     done.set()

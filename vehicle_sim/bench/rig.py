@@ -160,6 +160,8 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
             if stop.wait(0.2) and not stopped_early:
                 stopped_early = True
                 plant.send_signal(signal.SIGTERM)
+        if plant.returncode != 0 and ecu.poll() is None:
+            ecu.terminate()  # the plant is gone: no stop frame will come, end the ECU now
         try:
             ecu.wait(timeout=15)
         except subprocess.TimeoutExpired:
