@@ -124,38 +124,68 @@ def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: in
 class SendStats:
     """What a node's send path went through: retries after a full transmit queue, frames given up."""
 
-    __slots__ = ("retries", "dropped", "errors")
+    __slots__ = ("retries", "dropped", "errors", "congested_until")
 
     def __init__(self) -> None:
         self.retries = 0
         self.dropped = 0
         self.errors: dict[str, int] = {}
+        self.congested_until = 0.0
 
 
 BACKOFF_S = (0.0002, 0.0005, 0.001, 0.002)  # up to ~3.7 ms: a queue that drains does so by then
+CONGESTED_S = 0.01   # after a frame was given up: one try per frame, no waiting, for one step
+LINK_DOWN = {errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.ENETUNREACH}
 
 
 def send_with_retry(bus, msg, stats: SendStats) -> bool:
-    """Send one frame; on a full transmit queue (python-can raises CanOperationError,
-    ENOBUFS on SocketCAN) or a bus that is down, back off and retry a few times,
-    then give the frame up and count it. Never raises for a send that failed."""
+    """Send one frame. On a full transmit queue (python-can raises CanOperationError,
+    ENOBUFS on SocketCAN) back off and retry a few times, then give the frame up and
+    count it; a queue still full after that makes the next step's frames go with one
+    try each, so a node never blocks its 10 ms step on a bus that does not drain. A
+    link that is down (ENETDOWN, ENODEV) is not retried at all. Never raises."""
     import time
 
     import can
 
-    for attempt in range(len(BACKOFF_S) + 1):
+    tries = 1 if time.monotonic() < stats.congested_until else len(BACKOFF_S) + 1
+    for attempt in range(tries):
         try:
             bus.send(msg)
             return True
         except (can.CanError, OSError) as exc:
-            key = type(exc).__name__ + (f"({exc.error_code})" if getattr(exc, "error_code", None) else "")
+            code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+            key = type(exc).__name__ + (f"({code})" if code else "")
             stats.errors[key] = stats.errors.get(key, 0) + 1
-            if attempt == len(BACKOFF_S):
+            if code in LINK_DOWN or attempt == tries - 1:
                 break
             stats.retries += 1
             time.sleep(BACKOFF_S[attempt])
+    if tries > 1:
+        stats.congested_until = time.monotonic() + CONGESTED_S
     stats.dropped += 1
     return False
+
+
+def recv_or_none(bus, timeout: float | None, errors: dict[str, int] | None = None):
+    """``bus.recv(timeout)``, but a receive error (the link went down: SocketCAN reports
+    ENETDOWN once on every socket) is counted in ``errors`` and reads as nothing
+    received, after waiting out ``timeout`` - the caller's loop goes on, and frames
+    flow again when the link is back."""
+    import time
+
+    import can
+
+    try:
+        return bus.recv(timeout)
+    except (can.CanError, OSError) as exc:
+        if errors is not None:
+            code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+            key = type(exc).__name__ + (f"({code})" if code else "")
+            errors[key] = errors.get(key, 0) + 1
+        if timeout:
+            time.sleep(min(timeout, 0.05))
+        return None
 
 
 def default_bus_available() -> bool:

@@ -43,7 +43,7 @@ def counter_step(previous: int, current: int) -> int:
 
 
 # Receiver side ----------------------------------------------------------------------
-MAX_DELTA_COUNTER = 2  # one lost frame in between is fine; more is a jump
+MAX_DELTA_COUNTER = 3  # up to two lost frames in between: the loss the timeout rides out (3 periods)
 
 
 class E2EReceiver:

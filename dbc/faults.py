@@ -20,7 +20,7 @@ in such a message, itself), so the same list can be handed to both:
 | nan | signal | the signal 'not available' (its SNA raw value), valid E2E |
 | kill | ecu / plant | the node dies (SIGKILL of its process; in one process: it falls silent) |
 | silence | ecu / plant | everything the node sends is lost |
-| busdown | - | the bus is down: sends fail (ENETDOWN), nothing is received |
+| busdown | - | the bus is down: sends fail (ENETDOWN), a receive reports it once, then nothing is received |
 | txfull | ecu / plant | the transmit queue is full: each send fails ``fail`` times (default 2) before it goes |
 | noise | - | ``rate`` random frames a second (default 2000), random ids, lengths and data, sent by the plant |
 """
@@ -161,21 +161,28 @@ class FaultStats:
     send_failures: int = 0    # busdown / txfull raised to the sender
     noise: int = 0
     blocked_rx: int = 0
+    onset_s: dict = field(default_factory=dict)   # fault -> the node's time when it first acted
 
     def as_dict(self) -> dict:
         return {k: v for k, v in self.__dict__.items() if v}
 
 
 class FaultyBus(can.BusABC):
-    """Wraps ``bus`` for ``node``; ``clock()`` is the node's own time in seconds."""
+    """Wraps ``bus`` for ``node``; ``clock()`` is the node's own time in seconds.
+
+    ``bus_clock()`` is the time of the bus-wide faults (busdown, noise): the plant's
+    tick time as far as this node knows it, so that a bus outage is one event for
+    both nodes even in real time, where each node's own clock started when it did."""
 
     def __init__(self, bus, faults: list[Fault], node: str, codec, clock: Callable[[], float],
-                 embedded: bool = False, log=None, owns_bus: bool = True) -> None:
+                 embedded: bool = False, log=None, owns_bus: bool = True,
+                 bus_clock: Callable[[], float] | None = None) -> None:
         self._bus = bus
         self._owns_bus = owns_bus  # False: the caller shuts the wrapped bus down itself
         self.node = node
         self.codec = codec
         self.clock = clock
+        self.bus_clock = bus_clock or clock
         self.embedded = embedded
         self.log = log or (lambda s: None)
         self.stats = FaultStats()
@@ -188,15 +195,22 @@ class FaultyBus(can.BusABC):
         self._noise_t: float | None = None
         self._rng = random.Random(int(next((f.params.get("seed", 0) for f in self.faults if f.kind == "noise"), 0)))
         self._killed = False
+        self._down_reported = False
         super().__init__(channel=getattr(bus, "channel_info", "faulty"))
         self.channel_info = f"{getattr(bus, 'channel_info', bus)} + faults({node})"
 
     # -- receive ---------------------------------------------------------------------
     def _recv_internal(self, timeout):
+        if self._active("busdown") and not self._down_reported:
+            # As SocketCAN does: a link going down is reported once to every socket's receive.
+            self._down_reported = True
+            raise can.CanOperationError("Failed to receive: Network is down (injected)", error_code=errno.ENETDOWN)
         msg = self._bus.recv(timeout)
         if msg is not None and self._active("busdown"):
             self.stats.blocked_rx += 1
             return None, False
+        if not self._active("busdown"):
+            self._down_reported = False
         return msg, False
 
     def fileno(self):
@@ -204,8 +218,13 @@ class FaultyBus(can.BusABC):
 
     # -- send ------------------------------------------------------------------------
     def _active(self, kind: str, target: str | None = None) -> list[Fault]:
-        t = self.clock()
-        return [f for f in self.faults if f.kind == kind and f.active(t) and (target is None or f.target == target)]
+        t = self.bus_clock() if kind in BUS_KINDS else self.clock()
+        found = [f for f in self.faults if f.kind == kind and f.active(t) and (target is None or f.target == target)]
+        for f in found:
+            key = f.describe()
+            if key not in self.stats.onset_s:
+                self.stats.onset_s[key] = round(self.clock(), 4)  # in the node's own time, for the analysis
+        return found
 
     def send(self, msg, timeout=None):
         t = self.clock()
@@ -273,6 +292,7 @@ class FaultyBus(can.BusABC):
         for f in self.faults:
             if f.kind in SIGNAL_KINDS and f.active(t) and f.target in m.signal_names:
                 changes[f.target] = f
+                self.stats.onset_s.setdefault(f.describe(), round(t, 4))
         if not changes:
             return data
         values = m.decode(bytes(data))
@@ -300,7 +320,8 @@ class FaultyBus(can.BusABC):
                 self._bus.send(msg)
 
     def _noise(self, t: float) -> None:
-        faults = [f for f in self.faults if f.kind == "noise" and f.active(t)]
+        faults = self._active("noise")
+        t = self.bus_clock()
         if not faults or self.node != "plant":
             self._noise_t = t
             return

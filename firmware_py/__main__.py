@@ -99,7 +99,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m firmware_py") -> 
     writer = StateWriter(sys.stdout) if args.emit_state else None
     clock = {"rt": None}
     if faults:
-        bus = FaultyBus(bus, faults, "ecu", codec, lambda: clock["rt"].now_s if clock["rt"] else 0.0, log=log)
+        bus = FaultyBus(bus, faults, "ecu", codec, lambda: clock["rt"].now_s if clock["rt"] else 0.0, log=log,
+                        bus_clock=lambda: clock["rt"].bus_time() if clock["rt"] else 0.0)
         log("ecu: injecting " + ", ".join(f.describe() for f in bus.faults))
     try:
         rt = EcuRuntime(EnergyManager(cal, design.name), codec, bus, state_sink=writer, log=log)
@@ -128,6 +129,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m firmware_py") -> 
         writer({"_summary": {"steps": summary.steps, "mode": summary.mode, "stopped_by": summary.stopped_by,
                              "rejected": sup.counts() if sup else {}, "foreign": summary.foreign,
                              "send_retries": rt.send_stats.retries, "send_dropped": rt.send_stats.dropped,
+                             "send_errors": dict(rt.send_stats.errors), "rx_errors": dict(rt.rx_errors),
+                             "rejected_sync": summary.rejected_sync,
                              "faults": bus.stats.as_dict() if isinstance(bus, FaultyBus) else {},
                              "tx_by_id": {hex(k): v for k, v in summary.tx_by_id.items()},
                              "rx_frames": summary.rx_frames, "duplicates": summary.duplicates, "gaps": summary.gaps,

@@ -24,6 +24,7 @@ import numpy as np
 from .calibration import ObserverParams
 
 RPM = math.pi / 30.0
+READING_LSB_K = 0.1     # resolution of the stator temperature signals (dbc/opener.dbc)
 STUCK_MIN_MOVE_K = 5.0
 
 
@@ -87,7 +88,10 @@ def _check(p: ObserverParams, c: SensorCheck, meas: float, valid: bool, model_de
     if abs(meas - est) > p.max_deviation_k:
         return SensorCheck(meas, now, 0.0, False)
     if c.last == c.last:
-        if abs(meas - c.last) > p.max_rate_c_per_s * dt + 1e-9:
+        # The rate over the time since the reading last changed: the temperatures come
+        # every 100 ms and in 0.1 K steps, so one step of 10 ms would see 10 K/s.
+        since = max(dt, now - c.last_change_t)
+        if abs(meas - c.last) > p.max_rate_c_per_s * since + READING_LSB_K + 1e-9:
             return SensorCheck(meas, now, 0.0, False)  # jumped: reject this reading
         if meas == c.last:
             drift = c.model_drift + model_delta

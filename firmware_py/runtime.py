@@ -27,7 +27,7 @@ from typing import Callable
 
 import numpy as np
 
-from dbc.bus import SendStats, send_with_retry
+from dbc.bus import SendStats, recv_or_none, send_with_retry
 from dbc.codec import Codec
 from dbc.timing import quiet_interpreter, realtime_setup, sleep_until
 
@@ -76,6 +76,8 @@ class EcuRuntime:
         self._msgs: dict = {}
         self.send_stats = SendStats()
         self.now_s = 0.0  # the ECU's own time (tick x 10 ms): the clock of injected faults
+        self.rx_errors: dict[str, int] = {}   # receive errors (a link that went down), by kind
+        self._sync_seen: tuple[int, float] | None = None  # (plant tick, monotonic time it came)
         self._new_run()
 
     def _new_run(self) -> None:
@@ -98,6 +100,14 @@ class EcuRuntime:
         for k, v in self.encoder.sent.items():
             out[k] = out.get(k, 0) + v
         return out
+
+    def bus_time(self) -> float:
+        """The plant's time as this ECU knows it (s): lock-step, the tick it serves; real
+        time, the last SIM_Sync's tick plus the time since it came (the bus-wide faults' clock)."""
+        if self._sync_seen is None or self.summary is None or self.summary.mode != "realtime":
+            return self.now_s
+        tick, t = self._sync_seen
+        return tick * TICK_S + (time.monotonic() - t)
 
     # -- pieces shared by both modes ---------------------------------------------------
     def _send(self, frames: list[tuple[int, bytes]]) -> None:
@@ -158,7 +168,7 @@ class EcuRuntime:
         self._begin_lockstep(exit_on_stop)
         idle_since = time.monotonic()
         while not self.stop_event.is_set() and not self._ls_done:
-            msg = self.bus.recv(timeout=0.2)
+            msg = recv_or_none(self.bus, 0.2, self.rx_errors)
             if msg is None:
                 if idle_timeout is not None and time.monotonic() - idle_since > idle_timeout:
                     self.summary.stopped_by = "idle timeout"
@@ -186,7 +196,7 @@ class EcuRuntime:
         if self.summary is None:
             self._begin_lockstep(True)
         while not self._ls_done:
-            msg = self.bus.recv(timeout=0.0)
+            msg = recv_or_none(self.bus, 0.0, self.rx_errors)
             if msg is None:
                 return
             self.handle_lockstep(msg)
@@ -254,7 +264,7 @@ class EcuRuntime:
             self._lat_window.append(late)
             stop = False
             while True:  # everything that arrived since the last step
-                msg = bus.recv(timeout=0.0)
+                msg = recv_or_none(bus, 0.0, self.rx_errors)
                 if msg is None:
                     break
                 if msg.arbitration_id == sync.frame_id:
@@ -265,6 +275,7 @@ class EcuRuntime:
                         stop = True  # only the plant's own tick stream may end the run
                     elif got[0] != HELLO_TICK:
                         last_sync = got[0]
+                        self._sync_seen = (last_sync, time.monotonic())
                     continue
                 self._receive(msg, k)
             if stop:

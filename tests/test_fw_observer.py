@@ -84,6 +84,19 @@ def test_jumping_measurement_is_rejected(p):
     assert not s.front.plausible
 
 
+def test_a_reading_that_rises_in_its_own_steps_stays_plausible(p):
+    """The stator temperature comes every 100 ms in 0.1 K steps: a reading rising at
+    1 K/s moves 0.1 K at once every 10th step, which is no jump (a regression: the rate
+    was taken over one 10 ms step, 10 K/s)."""
+    seen = []
+    s = obs.initial_state(p, 30.0, 30.0, 25.0)
+    for k in range(3000):
+        mf = 30.0 + round(int(k / 10) * 0.1, 1)  # +0.1 K every 100 ms
+        s = obs.step(p, s, 0.01, k * 0.01, 0.0, 0.0, 0.0, 0.0, 25.0, min(mf, 50.0), 30.0)
+        seen.append(s.front.plausible)
+    assert all(seen)
+
+
 def test_invalid_flag_means_open_loop(p):
     s = _corrected(p, 60.0, 60.0, valid=False)
     assert not s.front.plausible

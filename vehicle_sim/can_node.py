@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from dbc.bus import SendStats, send_with_retry
+from dbc.bus import SendStats, recv_or_none, send_with_retry
 from dbc.e2e import E2EReceiver
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, sync_data  # noqa: F401 - re-exported
 from dbc.timing import sleep_until
@@ -43,6 +43,7 @@ class PortStats:
     retries: int = 0
     late_acks: int = 0
     rx_rejected: int = 0      # frames on EM_Ack's id that fail its CRC
+    rx_errors: dict = field(default_factory=dict)   # receive errors (a link that went down), by kind
 
     @property
     def tx(self) -> int:
@@ -176,7 +177,7 @@ class LockstepMaster:
                 self.pump()
             t_try = time.monotonic() + 0.5
             while time.monotonic() < t_try:
-                msg = self.bus.recv(timeout=max(0.0, t_try - time.monotonic()))
+                msg = recv_or_none(self.bus, max(0.0, t_try - time.monotonic()), self.port.stats.rx_errors)
                 if msg is not None and self.port.handle(msg) == HELLO_TICK:
                     self.started = True
                     return
@@ -192,9 +193,9 @@ class LockstepMaster:
             rest = t_end - time.monotonic()
             if rest <= 0.0:
                 return False
-            msg = bus.recv(timeout=rest)
+            msg = recv_or_none(bus, rest, port.stats.rx_errors)
             if msg is None:
-                return False
+                continue  # the time is up (checked above), or a receive error: wait on
             acked = port.handle(msg)
             if acked == tick:
                 return True
@@ -250,7 +251,7 @@ class RealtimeMaster:
         self.lateness_us.append((wake - deadline) * 1e6)
         k = self.port.tick = self.tick
         while True:
-            msg = self.bus.recv(timeout=0.0)
+            msg = recv_or_none(self.bus, 0.0, self.port.stats.rx_errors)
             if msg is None:
                 break
             self.port.handle(msg)

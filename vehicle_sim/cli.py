@@ -236,12 +236,44 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"  ECU timing                 lateness p50 {rep.get('ecu_lateness_p50_us', float('nan')):.0f} us, "
                   f"p99 {rep.get('ecu_lateness_p99_us', float('nan')):.0f} us, max {rep.get('ecu_lateness_max_us', float('nan')):.0f} us, "
                   f"overruns {rep.get('ecu_overruns')}")
+        for line in supervision_lines(rep, args.fault, args.scenario):
+            print(line)
         if rep.get("stopped_early"):
             print("  stopped early (signal): the report covers the part driven")
         if rep.get("recording_error"):
             print(f"  RECORDING: {rep['recording_error']}")
         print(f"log: {rep['log']}")
     return 0
+
+
+def supervision_lines(rep: dict, faults, scenario) -> list[str]:
+    """What the supervision on both sides saw, for the human report (nothing when all was well)."""
+    def counts(d: dict) -> str:
+        return ", ".join(f"{k} {v}" for k, v in sorted(d.items()))
+
+    lines = []
+    if faults or scenario:
+        spec = ", ".join(faults or []) + (f" + scenario {scenario}" if scenario else "")
+        done = {**{f"plant {k}": v for k, v in (rep.get("plant_faults") or {}).items() if k != "onset_s"},
+                **{f"ECU {k}": v for k, v in (rep.get("ecu_faults") or {}).items() if k != "onset_s"}}
+        lines.append(f"  faults injected            {spec}" + (f" ({counts(done)})" if done else ""))
+    rej = rep.get("ecu_rejected") or {}
+    if rej:
+        lines.append("  ECU supervision            " + "; ".join(f"{m}: {counts(c)}" for m, c in sorted(rej.items())))
+    plant = []
+    if rep.get("command_timeouts"):
+        plant.append(f"commands timed out {rep['command_timeouts']}x, traction off for {rep['command_timeout_ticks']} ticks")
+    if rep.get("command_rejects"):
+        plant.append("EM_TorqueCmd rejected: " + counts(rep["command_rejects"]))
+    if rep.get("torque_commands_clamped"):
+        plant.append(f"{rep['torque_commands_clamped']} commands beyond the envelope clamped")
+    if plant:
+        lines.append("  plant supervision          " + "; ".join(plant))
+    sends = rep.get("send_retries", 0) + (rep.get("ecu_send_retries") or 0)
+    dropped = rep.get("send_dropped", 0)
+    if sends or dropped:
+        lines.append(f"  bus                        {sends} sends retried, {dropped} plant frames given up")
+    return lines
 
 
 def cmd_ecu(args: argparse.Namespace) -> int:

@@ -28,6 +28,8 @@ from typing import Any, Iterator
 
 import orjson
 
+from dbc.bus import recv_or_none
+
 RAW_TOPIC = "/can/raw"
 STATE_TOPIC = "/ecu/state"
 EVENT_TOPIC = "/rig/events"
@@ -107,6 +109,7 @@ class McapLog:
         self.frames = 0
         self.states = 0
         self.dropped = 0
+        self.rx_errors: dict[str, int] = {}  # receive errors (the link went down and up), by kind
         self.failed: str | None = None
         self._seq = 0
         self._bus = bus
@@ -190,7 +193,7 @@ class McapLog:
         last_flush = time.monotonic()
         ended = False
         while True:
-            msg = bus.recv(timeout=0.02)
+            msg = recv_or_none(bus, 0.02, self.rx_errors)
             try:
                 if msg is not None:
                     if self.failed is None:

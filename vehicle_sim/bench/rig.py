@@ -196,6 +196,8 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
         rep["ecu_foreign_frames"] = ecu_summary.get("foreign", 0)
         rep["ecu_send_retries"] = ecu_summary.get("send_retries", 0)
         rep["ecu_faults"] = ecu_summary.get("faults", {})
+        rep["ecu_rx_errors"] = ecu_summary.get("rx_errors", {})
+        rep["ecu_send_errors"] = ecu_summary.get("send_errors", {})
         if cfg.mode == "realtime":
             rep.update({f"ecu_{k}": ecu_summary.get(k) for k in ("lateness_p50_us", "lateness_p99_us", "lateness_max_us",
                                                                  "step_p50_us", "step_p99_us", "overruns", "rt_note")})
@@ -234,7 +236,7 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
     holder: dict = {}
     if faults:
         ecu_bus = FaultyBus(ecu_bus, faults, "ecu", codec, lambda: holder["rt"].now_s if "rt" in holder else 0.0,
-                            embedded=True)
+                            embedded=True, bus_clock=lambda: holder["rt"].bus_time() if "rt" in holder else 0.0)
     rt = EcuRuntime(EnergyManager(cal, cfg.strategy), codec, ecu_bus,
                     state_sink=lambda snap: mlog.state(time.time_ns(), snap))
     holder["rt"] = rt
@@ -248,9 +250,14 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
         th = threading.Thread(target=rt.run_realtime, kwargs={"rt": False}, name="ecu", daemon=True)
         th.start()
     mlog.event("run-start", cycle=cycle.name, strategy=cfg.strategy, mode=cfg.mode)
+    from ..can_node import LockstepError
+
     try:
         res, master = drive(args, cycle, params, opts, codec, plant_bus, stop,
                             lambda line: mlog.event("plant", line=line), pump=pump, faults=faults, embedded=True)
+    except LockstepError as exc:
+        mlog.event("run-stopped", error=str(exc))
+        raise RigError(str(exc)) from None
     finally:
         if th is not None:
             time.sleep(0.05)
@@ -276,6 +283,8 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
         rep["ecu_rejected"] = sup.counts() if sup else {}
         rep["ecu_foreign_frames"] = s.foreign
         rep["ecu_send_retries"] = rt.send_stats.retries
+        rep["ecu_send_errors"] = dict(rt.send_stats.errors)
+        rep["ecu_rx_errors"] = dict(rt.rx_errors)
         if isinstance(ecu_bus, FaultyBus):
             rep["ecu_faults"] = ecu_bus.stats.as_dict()
         if cfg.mode == "realtime":
@@ -294,6 +303,8 @@ def _finish(rep: dict, mlog: McapLog, cfg: RigConfig, topology: str) -> dict:
     rep["strategy"] = cfg.strategy
     rep["topology"] = topology
     rep["recorded_frames"] = mlog.frames
+    if mlog.rx_errors:
+        rep["recorder_rx_errors"] = dict(mlog.rx_errors)
     rep["recorded_states"] = mlog.states
     rep["recorded_by_id"] = {hex(k): v for k, v in mlog.frames_by_id.items()}
     if mlog.failed:
