@@ -329,7 +329,7 @@ class FaultyBus(can.BusABC):
         if self._noise_t is None or t < self._noise_t:
             self._noise_t = t
             return
-        n = int((t - self._noise_t) * rate)
+        n = int((t - self._noise_t) * rate + 1e-6)
         if n <= 0:
             return
         self._noise_t += n / rate

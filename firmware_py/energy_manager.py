@@ -23,7 +23,9 @@ One step:
  6. supervision: in SAFE_STOP (an input it cannot drive without has failed,
     see supervision.py) every torque command ramps to zero within
     ``safe_stop_ramp_s``; once the inputs are back it ramps in again over
-    ``recover_ramp_s``, so a recovered pedal cannot jump the car.
+    ``recover_ramp_s``, so a recovered pedal cannot jump the car. In INIT (an
+    input it cannot drive without not yet received since power-up) every
+    torque command is zero, and ramps in the same way once they have come.
 """
 
 from __future__ import annotations
@@ -135,7 +137,9 @@ class EnergyManager:
 
         # 6. Safe stop: ramp every torque to zero (and back in after recovery).
         mode = inp.supervision_mode
-        if mode == EcuMode.SAFE_STOP:
+        if mode == EcuMode.INIT:
+            self.torque_scale = 0.0  # inputs not all heard yet: hold zero, ramp in once they are
+        elif mode == EcuMode.SAFE_STOP:
             self.torque_scale = max(0.0, self.torque_scale - self.dt / self.sup.safe_stop_ramp_s)
         elif self.torque_scale < 1.0:
             self.torque_scale = min(1.0, self.torque_scale + self.dt / self.sup.recover_ramp_s)

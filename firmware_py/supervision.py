@@ -3,9 +3,10 @@
 Every input message has its expected period from the DBC. Per message:
 
 * each frame is checked as a whole - length, CRC, alive counter (dbc.e2e) -
-  and rejected as a whole if any check fails; a frame whose signals are 'not
-  available' (SNA) or outside their plausible range does not refresh the
-  message, and those signals keep their last valid value;
+  and rejected as a whole if any check fails; so is a frame with a signal
+  'not available' (SNA) or outside its plausible range: the message is not
+  refreshed, all its signals keep their last valid values (never a partial
+  update);
 * ``miss_periods`` (3) periods without a valid frame: the message is
   *missing*, its values are held and the ECU is DEGRADED. Three periods (30 ms
   for 10 ms frames) ride out one or two late or lost frames on a loaded bus
@@ -16,6 +17,10 @@ Every input message has its expected period from the DBC. Per message:
   torque ramps to zero within ``safe_stop_ramp_s`` (100 ms); any other message
   is replaced by a conservative substitute (e.g. no recuperation, reduced
   battery limits) and the ECU stays DEGRADED;
+* a message the ECU cannot drive without that has not been received since
+  power-up keeps the ECU in INIT: no torque, and no fault either - the other
+  node may simply be booting (AUTOSAR E2E's 'no data yet' state). The
+  timeouts start at the first valid frame;
 * after ``recover_periods`` (20) periods of valid frames in a row the message
   is valid again: 200 ms, so an intermittent connector does not toggle modes.
 
@@ -97,18 +102,15 @@ class InputSupervisor:
         if ms.e2e.check(data) is not None:
             return False  # rejected as a whole, counted by reason in ms.e2e.rejected
         decoded = ms.codec.decode(data)
-        ok = True
         plaus = self.plausible
         for name in ms.signals:
             v = decoded[name]
             rng = plaus.get(name)
             if v != v or (rng is not None and not (rng[0] <= v <= rng[1])):
-                ok = False  # not available or implausible: keep the last valid value
-                continue
-            values[name] = v
-        if not ok:
-            ms.implausible += 1
-            return False
+                ms.implausible += 1  # not available or implausible: the frame does not count,
+                return False         # every signal of the message keeps its last valid value
+        for name in ms.signals:
+            values[name] = decoded[name]
         ms.accepted += 1
         if ms.last_valid_t is None or now - ms.last_valid_t > ms.period_s * self.cal.miss_periods:
             ms.valid_since = now  # a new run of valid frames starts
@@ -147,9 +149,12 @@ class InputSupervisor:
                 continue
             if not cause:
                 cause = f"{ms.codec.name} {status}"
-            if status in (FAILED, NEVER) and ms.action == "safe_stop":
+            if status == FAILED and ms.action == "safe_stop":
                 mode = EcuMode.SAFE_STOP
-            elif mode != EcuMode.SAFE_STOP:
+            elif status == NEVER and ms.action == "safe_stop":
+                if mode != EcuMode.SAFE_STOP:
+                    mode = EcuMode.INIT  # not yet heard from since power-up: no torque, no fault
+            elif mode == EcuMode.NORMAL:
                 mode = EcuMode.DEGRADED
             if status == FAILED and ms.action == "substitute":
                 for name in ms.signals:

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from dbc import DbcError, load_database
 from dbc.bus import BusError, add_bus_args, describe, open_bus, resolve
+from dbc.cli_args import OneLineParser
 from dbc.codec import Codec
 from dbc.faults import FaultError, faults_from_args
 
@@ -29,7 +30,7 @@ from .parameters import ParameterError
 def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser:
     from .cli import add_cycle_args, add_plant_args
 
-    ap = argparse.ArgumentParser(prog=prog, description="Vehicle simulator process (plant + driver) on a CAN bus")
+    ap = OneLineParser(prog=prog, description="Vehicle simulator process (plant + driver) on a CAN bus")
     add_cycle_args(ap)
     add_plant_args(ap)
     add_bus_args(ap)
@@ -105,6 +106,7 @@ def report_dict(res, master, bus_desc: str, mode: str) -> dict:
     m["lockstep_retries"] = st.retries
     port = master.port
     m["command_rejects"] = dict(port.cmd_e2e.rejected)
+    m["status_rejects"] = dict(port.status_e2e.rejected)
     m["command_timeout_ticks"] = port.timeout_ticks
     m["command_timeouts"] = port.timeout_episodes
     m["send_retries"], m["send_dropped"] = port.send_stats.retries, port.send_stats.dropped

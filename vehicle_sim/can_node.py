@@ -73,6 +73,7 @@ class PlantPort:
         self.send_stats = SendStats()
         # The plant checks what it receives too: E2E on the commands, and their timeout.
         self.cmd_e2e = E2EReceiver(self.cmd)
+        self.status_e2e = E2EReceiver(self.status)
         self.last_cmd_tick: int | None = None
         self.tick = 0
         self.timeout_ticks = 0          # ticks driven with the traction off for want of commands
@@ -122,7 +123,10 @@ class PlantPort:
             self.commands = Commands(d["torque_cmd_front_nm"], d["torque_cmd_rear_nm"], d["front_clutch_close"] > 0.5,
                                      d["sync_request"] > 0.5, c.u_f, c.torque_demand_nm)
         elif fid == self.status.frame_id:
-            d = self.status.decode(bytes(msg.data))
+            data = bytes(msg.data)
+            if self.status_e2e.check(data) is not None:
+                return None  # rejected as a whole, counted in status_e2e.rejected
+            d = self.status.decode(data)
             c = self.commands
             self.commands = Commands(c.torque_front_nm, c.torque_rear_nm, c.front_clutch_close, c.sync_request,
                                      d["u_f"], d["torque_demand_nm"])
