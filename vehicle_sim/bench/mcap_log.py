@@ -18,13 +18,14 @@ is killed loses at most the last second; a clean stop writes the summary.
 from __future__ import annotations
 
 import base64
+import io
 import queue
 import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import orjson
 
@@ -66,9 +67,15 @@ class McapLog:
     """An MCAP file being written by a background thread. Thread-safe producers."""
 
     def __init__(self, path: str | Path, codec=None, metadata: dict[str, str] | None = None,
-                 flush_interval_s: float = 1.0, bus_name: str = "can0", bus=None) -> None:
+                 flush_interval_s: float = 1.0, bus_name: str = "can0", bus=None, strict: bool = True,
+                 on_fail: Callable[[str], None] | None = None) -> None:
         """With ``bus``, the writer thread itself receives from it (one thread, no
-        hand-off per frame); producers may still add states and events."""
+        hand-off per frame); producers may still add states and events.
+
+        A file that cannot be opened raises RecordingError; with ``strict=False``
+        (a rig, whose run matters more than its log) the log is *failed* from the
+        start instead: everything is counted and dropped, and ``on_fail`` hears
+        why - as it does, once, when writing fails later (disk full)."""
         from mcap.writer import CompressionType, IndexType, Writer
 
         if codec is None:
@@ -79,11 +86,18 @@ class McapLog:
         self.codec = codec
         self.bus_name = bus_name
         self.flush_interval_s = flush_interval_s
+        self._on_fail = on_fail
+        self._failed: str | None = None
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._fh = open(self.path, "wb")
         except OSError as exc:
-            raise RecordingError(f"cannot write log {self.path}: {exc.strerror or exc}") from None
+            bad = next((p for p in self.path.parents if p.exists() and not p.is_dir()), None)
+            why = f"cannot write log {self.path}: " + (f"{bad} is not a directory" if bad else (exc.strerror or str(exc)))
+            if strict:
+                raise RecordingError(why) from None
+            self._fh = io.BytesIO()  # the writer's records go nowhere; nothing is recorded
+            self.failed = f"recording stopped: {why}"
         # Chunk indexes only: per-message indexes would be a third of the file (16 uncompressed
         # bytes a message) and no reader here needs them; seeking by chunk still works.
         self._w = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024,
@@ -110,7 +124,6 @@ class McapLog:
         self.states = 0
         self.dropped = 0
         self.rx_errors: dict[str, int] = {}  # receive errors (the link went down and up), by kind
-        self.failed: str | None = None
         self._seq = 0
         self._bus = bus
         self._stop_bus = threading.Event()
@@ -118,6 +131,18 @@ class McapLog:
                                         daemon=True)
         self._closed = False
         self._thread.start()
+
+    @property
+    def failed(self) -> str | None:
+        """Why recording stopped (one line), or None while it records."""
+        return self._failed
+
+    @failed.setter
+    def failed(self, why: str | None) -> None:
+        first = self._failed is None and why is not None
+        self._failed = why
+        if first and self._on_fail is not None:
+            self._on_fail(why)
 
     # -- producers (any thread) ---------------------------------------------------------
     def frame(self, t_ns: int, arbitration_id: int, data: bytes, is_extended: bool = False,
@@ -295,6 +320,8 @@ def iter_messages(path: str | Path, topics: set[str] | None = None, report: Read
     with fh:
         head = fh.read(8)
         if head != b"\x89MCAP0\r\n":
+            if len(head) < 8 and b"\x89MCAP0\r\n".startswith(head):
+                raise LogError(f"{path}: empty, or cut off before its MCAP header")
             raise LogError(f"{path}: not an MCAP file")
         fh.seek(0)
         channels: dict[int, str] = {}
@@ -313,7 +340,8 @@ def iter_messages(path: str | Path, topics: set[str] | None = None, report: Read
                         yield topic, rec.log_time, rec.data
         except (McapError, EOFError, ValueError, OSError, Exception) as exc:  # noqa: B014 - any damage ends the read
             rep.truncated = True
-            rep.where = rep._where(type(exc).__name__)
+            ended = isinstance(exc, EOFError) or type(exc).__name__ in ("EndOfFile", "EOFError")
+            rep.where = rep._where("the file ends there" if ended else f"damaged data there: {type(exc).__name__}")
             return
         # A file that ends without its footer (writer killed) ends the stream early.
         if rep.messages and not _has_footer(path):

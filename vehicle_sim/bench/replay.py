@@ -243,7 +243,10 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
         sleep_until(t0 + (tf.t_ns - t_rec0) / 1e9 / speed)
         bus.send(can.Message(arbitration_id=sync.frame_id, data=sync_data(codec, tf.tick),
                              is_extended_id=False))
-    time.sleep(collect_s)
+    # The ECU's answer to the last tick, or collect_s at most (an ECU that fell behind catches up).
+    t_end = time.monotonic() + collect_s
+    while ticks and ticks[-1].tick not in received and time.monotonic() < t_end:
+        time.sleep(0.01)
     done.set()
     th.join(timeout=2)
     cmp = Comparison()

@@ -51,6 +51,19 @@ class RigConfig:
     ack_timeout: float = 2.0
     quiet: bool = False
     fault_args: list[str] = field(default_factory=list)   # --fault SPEC ... / --scenario FILE, for both nodes
+    dbc: Path | None = None        # None: the shipped dbc/opener.dbc
+
+    def codec(self):
+        if self.dbc is None:
+            return default_codec()
+        from dbc import load_database
+        from dbc.codec import Codec
+
+        return Codec(load_database(self.dbc))
+
+    @property
+    def dbc_args(self) -> list[str]:
+        return ["--dbc", str(self.dbc)] if self.dbc is not None else []
 
 
 def default_log_path(cycle: str, strategy: str, mode: str) -> Path:
@@ -76,6 +89,27 @@ def _bus_args(cfg: dict) -> list[str]:
     return out
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: end with the rig (PR_SET_PDEATHSIG). A rig killed with
+    SIGKILL cannot stop its children; without this an ECU and a plant would drive on,
+    unrecorded, holding the bus."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG = 1: a clean stop, as Ctrl-C
+    except (OSError, AttributeError):
+        pass  # not Linux: the children end by their own timeouts (ack, idle)
+
+
+def _child_setup(pin):
+    def setup() -> None:
+        _die_with_parent()
+        if pin is not None:
+            pin()
+    return setup
+
+
 def _pinning(mode: str):
     """CPU placement on machines with two or more CPUs.
 
@@ -99,26 +133,32 @@ def _pinning(mode: str):
     return pin(first), pin(rest), f"ECU on CPU {sorted(first)}, plant and recorder on CPU {sorted(rest)}", rest
 
 
+def _say_recording_stopped(why: str) -> None:
+    # At once, on stderr: a long run should not find out at its end that it went unrecorded.
+    print(f"opener run: {why}; the ECU and the plant keep running", file=sys.stderr, flush=True)
+
+
 def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, Any]:
     """ECU and plant as child processes on cfg.bus; recorder here."""
-    codec = default_codec()
+    codec = cfg.codec()
     ecu_pre, plant_pre, placement, mine = _pinning(cfg.mode)
     previous = os.sched_getaffinity(0) if mine else None
     if mine:
         os.sched_setaffinity(0, mine)
     rec_bus = open_bus(cfg.bus)
     mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(cfg.bus), "mode": cfg.mode, "strategy": cfg.strategy,
-                                                  "topology": "two processes", "argv": " ".join(sys.argv)}, bus=rec_bus)
+                                                  "topology": "two processes", "argv": " ".join(sys.argv)}, bus=rec_bus,
+                   strict=False, on_fail=_say_recording_stopped)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     report_file = Path(tempfile.mkstemp(prefix="opener-plant-", suffix=".json")[1])
     ecu_cmd = [sys.executable, "-m", "firmware_py", "--mode", cfg.mode, "--exit-on-stop", "--emit-state",
-               "--strategy", cfg.strategy, *cfg.cal_args, *_bus_args(cfg.bus), *cfg.fault_args]
+               "--strategy", cfg.strategy, *cfg.cal_args, *_bus_args(cfg.bus), *cfg.dbc_args, *cfg.fault_args]
     if cfg.mode == "realtime":
         ecu_cmd += ["--idle-timeout", "5"]
     plant_cmd = [sys.executable, "-m", "vehicle_sim", *cfg.cycle_args, *cfg.plant_args, "--mode", cfg.mode,
                  "--report", str(report_file), "--ack-timeout", str(cfg.ack_timeout), *_bus_args(cfg.bus),
-                 *cfg.fault_args]
-    ecu = subprocess.Popen(ecu_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, preexec_fn=ecu_pre)
+                 *cfg.dbc_args, *cfg.fault_args]
+    ecu = subprocess.Popen(ecu_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, preexec_fn=_child_setup(ecu_pre))
     ecu_summary: dict = {}
     ecu_err: list[str] = []
 
@@ -150,7 +190,7 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
     threads = [threading.Thread(target=pump_state, daemon=True), threading.Thread(target=pump_err, daemon=True)]
     for t in threads:
         t.start()
-    plant = subprocess.Popen(plant_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, preexec_fn=plant_pre)
+    plant = subprocess.Popen(plant_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, preexec_fn=_child_setup(plant_pre))
     threads.append(threading.Thread(target=pump_plant_err, daemon=True))
     threads[-1].start()
     mlog.event("run-start", cycle=" ".join(cfg.cycle_args), strategy=cfg.strategy, mode=cfg.mode)
@@ -223,13 +263,13 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
     cal = load_calibration(cal_ns.get("--ecu-calibration"), cal_ns.get("--motor-map"))
     cycle = resolve_cycle(args)
     params, opts = resolve_plant(args)
-    codec = default_codec()
+    codec = cfg.codec()
     channel = f"opener-{os.getpid()}-{time.monotonic_ns()}"
     bus_cfg = {"interface": "virtual", "channel": channel}
     ecu_bus, plant_bus, rec_bus = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
     mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(bus_cfg), "mode": cfg.mode, "strategy": cfg.strategy,
                                                   "topology": "embedded (one process)", "argv": " ".join(sys.argv)},
-                   bus=rec_bus)
+                   bus=rec_bus, strict=False, on_fail=_say_recording_stopped)
     from dbc.faults import FaultyBus, faults_from_args
 
     faults = faults_from_args(args.fault, args.scenario, codec)
