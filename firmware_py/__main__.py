@@ -18,6 +18,7 @@ from pathlib import Path
 
 from dbc import DbcError, load_database
 from dbc.bus import BusError, add_bus_args, describe, open_bus, resolve
+from dbc.cli_args import OneLineParser
 from dbc.codec import Codec
 from dbc.faults import FaultError, FaultyBus, faults_from_args
 
@@ -27,7 +28,7 @@ from .runtime import EcuRuntime, state_record
 
 
 def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=prog, description="Energy-manager ECU process (10 ms step) on a CAN bus")
+    ap = OneLineParser(prog=prog, description="Energy-manager ECU process (10 ms step) on a CAN bus")
     add_bus_args(ap)
     ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     ap.add_argument("--strategy", metavar="BMx", help="design to run (default: the calibration's strategy.active)")

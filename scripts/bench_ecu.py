@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+from dbc.cli_args import OneLineParser
 from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
 from vehicle_sim.bench.ecu_adapter import EcuController
@@ -40,7 +41,7 @@ class TimedEnergyManager(EnergyManager):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--strategies", nargs="+", default=["BM2", "BM13", "BM1"])
     ap.add_argument("--cycle", default="ftp75")
     ap.add_argument("--repeats", type=int, default=3)

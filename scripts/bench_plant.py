@@ -16,6 +16,7 @@ import platform
 import statistics
 import time
 
+from dbc.cli_args import OneLineParser
 from vehicle_sim.bench.runner import run_offline
 from vehicle_sim.bench.simulate import policy_factory
 from vehicle_sim.cycles import get_cycle
@@ -24,7 +25,7 @@ from vehicle_sim.plant import PlantOptions
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cycle", default="ftp75")
     ap.add_argument("--no-sync", action="store_true")

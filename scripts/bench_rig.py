@@ -26,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dbc.cli_args import OneLineParser
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -108,7 +109,7 @@ def raw_rate(interface: str, channel: str, ticks: int = 6000) -> float:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--segment", type=float, default=60.0, help="seconds of cycle for the tick-rate runs")
     ap.add_argument("--no-ftp", action="store_true", help="skip the full FTP-75 run")
     ap.add_argument("--rt-seconds", type=float, default=60.0)

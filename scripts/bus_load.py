@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dbc.cli_args import OneLineParser
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -27,7 +28,7 @@ def frame_bits(n: int, extended: bool = False) -> int:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dbc", type=Path, default=None)
     ap.add_argument("--bitrate", type=int, default=500_000)
     ap.add_argument("--limit", type=float, default=35.0, help="percent")

@@ -19,6 +19,7 @@ import argparse
 import json
 import sys
 import tempfile
+from dbc.cli_args import OneLineParser
 from pathlib import Path
 
 from dbc.bus import BusError, add_bus_args, configured, describe, open_bus
@@ -26,7 +27,7 @@ from vehicle_sim.bench.fault_matrix import SCENARIOS, format_matrix, outcome_dic
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_bus_args(ap)
     ap.add_argument("--only", action="append", metavar="TEXT", help="scenarios whose name contains TEXT")
     ap.add_argument("--all-two-process", action="store_true",
@@ -70,9 +71,17 @@ def main() -> int:
                   + "; ".join(skipped))
         print(f"\nlogs: {work}")
     if a.out:
-        a.out.write_text("# Fault matrix\n\n`python scripts/fault_matrix.py "
-                         + " ".join(sys.argv[1:]).replace(f"--out {a.out}", "").strip()
-                         + "`\n\n" + table + "\n", encoding="utf-8")
+        cmd = " ".join(sys.argv[1:]).replace(f"--out {a.out}", "").strip()
+        a.out.write_text(
+            "# Fault matrix\n\n"
+            f"Written by `python scripts/fault_matrix.py {cmd}`"
+            + (" in a private network namespace" if bus and bus.get("interface") == "udp_multicast" else "")
+            + ". Each row is a closed-loop run with the fault injected; times are in 10 ms ticks after the "
+            "fault's start (*reaction*: the ECU's mode changes; *normal +n after*: ticks after the fault's end), "
+            "*safe state*: ECU torque commands at zero / the plant's traction off after its last valid command; "
+            "*rejected*: frames rejected by reason (ECU, and the plant's prefixed); *check*: the scenario's "
+            "expected reaction (vehicle_sim/bench/fault_matrix.py) held. See [robustness.md](robustness.md).\n\n"
+            + table + "\n", encoding="utf-8")
     return 0 if all(o.passed for o in outcomes) else 1
 
 

@@ -21,6 +21,7 @@ import argparse
 import os
 import sys
 import time
+from dbc.cli_args import OneLineParser
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -153,7 +154,7 @@ def plot(mm, path: Path) -> None:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--params", type=Path, default=DEFAULT_PARAMS)
     ap.add_argument("--out", type=Path, default=DEFAULT_MAP)
     ap.add_argument("--uf-max", type=float, default=0.5, help="largest u_f considered (thesis §3.1: 0.5)")

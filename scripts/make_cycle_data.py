@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+from dbc.cli_args import OneLineParser
 from pathlib import Path
 
 import numpy as np
@@ -85,7 +86,7 @@ def altitude_grade(t, v_kmh, wavelengths, phases, peak_grade_pct):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--fastsim", type=Path, required=True, help="checkout of NREL/fastsim")
     ap.add_argument("--carculator", type=Path, required=True, help="checkout of carculator_utils")
     a = ap.parse_args()

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dbc.cli_args import OneLineParser
 from pathlib import Path
 
 from firmware_py.calibration import load_calibration
@@ -28,7 +29,7 @@ DESIGNS = [f"BM{i}" for i in range(1, 21)] + ["BM13T"]
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--physical", action="store_true")
     ap.add_argument("--jobs", type=int, default=None)
     ap.add_argument("--out", type=Path, default=None, help="also write the report as Markdown")

@@ -15,6 +15,7 @@ from typing import Any, Callable
 
 from dbc import DbcError
 from dbc.bus import BusError
+from dbc.cli_args import OneLineParser
 from dbc.faults import FaultError
 from firmware_py.calibration import CalibrationError
 
@@ -25,6 +26,7 @@ from .parameters import ParameterError, load_params
 from .plant import PlantOptions
 
 EXIT_USAGE = 2
+EXIT_RECORDING = 4  # the run went on, but its MCAP log is missing or incomplete (recording_error)
 
 
 class CliError(Exception):
@@ -194,15 +196,17 @@ def cmd_run(args: argparse.Namespace) -> int:
         cal_args += ["--ecu-calibration", str(args.ecu_calibration)]
     if args.motor_map:
         cal_args += ["--motor-map", str(args.motor_map)]
-    from dbc.codec import default_codec
+    from dbc import load_database
+    from dbc.codec import Codec
     from dbc.faults import faults_from_args
 
-    faults_from_args(args.fault, args.scenario, default_codec())  # a bad spec: one line now, not in a child
+    codec = Codec(load_database(args.dbc))  # a malformed DBC: one line now, not in a child
+    faults_from_args(args.fault, args.scenario, codec)  # so is a bad fault spec
     fault_args = [a for spec in (args.fault or []) for a in ("--fault", spec)]
     if args.scenario:
         fault_args += ["--scenario", str(args.scenario)]
     cfg = rig.RigConfig(_passthrough_cycle(args), _passthrough_plant(args), cal_args, strategy, args.mode, cfg_bus,
-                        log_path, args.ack_timeout, fault_args=fault_args)
+                        log_path, args.ack_timeout, fault_args=fault_args, dbc=args.dbc)
     if not args.json:
         print(f"opener run: {note}", flush=True)
     stop = threading.Event()
@@ -242,8 +246,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             print("  stopped early (signal): the report covers the part driven")
         if rep.get("recording_error"):
             print(f"  RECORDING: {rep['recording_error']}")
-        print(f"log: {rep['log']}")
-    return 0
+        print(f"log: {rep['log']}" + (" (incomplete)" if rep.get("recording_error") else ""))
+    # The run itself is reported; a log that is missing or cut short is still a failure of the job.
+    return EXIT_RECORDING if rep.get("recording_error") else 0
 
 
 def supervision_lines(rep: dict, faults, scenario) -> list[str]:
@@ -265,6 +270,8 @@ def supervision_lines(rep: dict, faults, scenario) -> list[str]:
         plant.append(f"commands timed out {rep['command_timeouts']}x, traction off for {rep['command_timeout_ticks']} ticks")
     if rep.get("command_rejects"):
         plant.append("EM_TorqueCmd rejected: " + counts(rep["command_rejects"]))
+    if rep.get("status_rejects"):
+        plant.append("EM_Status rejected: " + counts(rep["status_rejects"]))
     if rep.get("torque_commands_clamped"):
         plant.append(f"{rep['torque_commands_clamped']} commands beyond the envelope clamped")
     if plant:
@@ -359,7 +366,7 @@ def format_replay(cmp, info, mode):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="opener", description="Energy-manager HIL rehearsal rig (dual-motor EV, thesis Pfeifer 2013)")
+    ap = OneLineParser(prog="opener", description="Energy-manager HIL rehearsal rig (dual-motor EV, thesis Pfeifer 2013)")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
@@ -394,6 +401,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fault", action="append", metavar="SPEC",
                    help="inject a fault, e.g. drop:VEH_Pedals@10-11, freeze:front_stator_c@5, kill:ecu@20 (repeatable; docs/robustness.md)")
     p.add_argument("--scenario", type=Path, metavar="FILE", help="TOML scenario file of [[fault]] entries")
+    p.add_argument("--dbc", type=Path, metavar="FILE",
+                   help="communication matrix for both nodes and the recorder (default dbc/opener.dbc)")
     add_plant_args(p)
     add_calibration_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON object (the keys of simulate --json, plus log)")
