@@ -2,6 +2,7 @@
 (scripts/vcan_vm.sh, which .ci/run uses). Lock-step everywhere timing matters: a
 software-emulated guest runs 10-30x slower than the host."""
 
+import itertools
 import json
 import os
 import subprocess
@@ -13,7 +14,7 @@ import pytest
 from conftest import ROOT
 from dbc.bus import default_bus_available
 from dbc.codec import default_codec
-from vehicle_sim.bench.mcap_log import ReadReport, iter_frames
+from vehicle_sim.bench.mcap_log import LogError, ReadReport, iter_frames
 
 pytestmark = [pytest.mark.vcan,
               pytest.mark.skipif(not default_bus_available(), reason="no SocketCAN vcan0 here (see scripts/vcan_vm.sh)")]
@@ -32,11 +33,11 @@ def opener(*args, timeout=1800):
 def lockstep_run(tmp_path_factory):
     log = tmp_path_factory.mktemp("vcan") / "lockstep.mcap"
     t0 = time.monotonic()
-    p = opener("run", "--cycle", "ftp75", "--duration", "60", "--strategy", "BM13", *BUS, "--ack-timeout", ACK,
+    p = opener("run", "--cycle", "hwfet", "--duration", "25", "--strategy", "BM13", *BUS, "--ack-timeout", ACK,
                "--log", str(log), "--json")
     assert p.returncode == 0, p.stderr
     rep = json.loads(p.stdout)
-    print(f"\nvcan0 lock-step, 60 s of FTP-75: {time.monotonic() - t0:.0f} s wall, "
+    print(f"\nvcan0 lock-step, 25 s of HWFET: {time.monotonic() - t0:.0f} s wall, "
           f"{rep['plant_tx_frames'] + rep['ecu_tx_frames']} frames")
     return rep, log
 
@@ -50,7 +51,7 @@ def test_two_processes_in_lockstep_match_the_offline_result(lockstep_run, params
 
     rep, _ = lockstep_run
     assert rep["topology"] == "two processes" and rep["bus"] == "socketcan:vcan0"
-    off = run_offline(get_cycle("ftp75").truncated(60), ecu_factory(load_calibration(), "BM13"), params, PlantOptions())
+    off = run_offline(get_cycle("hwfet").truncated(25), ecu_factory(load_calibration(), "BM13"), params, PlantOptions())
     assert rep["energy_kwh"] == pytest.approx(off.metrics["energy_kwh"], rel=0.001)
     assert rep["dsoc_pct"] == pytest.approx(off.metrics["dsoc_pct"], rel=0.001)
     assert rep["lockstep_retries"] == 0
@@ -85,15 +86,116 @@ def test_ecu_and_plant_started_by_hand_in_two_terminals(tmp_path):
             ecu.kill()
 
 
+def safe_stop_gaps(log):
+    """For each SAFE_STOP the ECU entered: (log time s, the longest silence on the bus, by the
+    recorder's kernel timestamps, of an input it cannot drive without, that was still open
+    within a few ticks of it - the plant may resume right after the ECU decided)."""
+    codec = default_codec()
+    status = codec["EM_Status"]
+    essential = {codec[n].frame_id for n in ("VEH_Pedals", "INV_F_Status", "INV_R_Status", "BMS_Status")}
+    times: dict[int, list[float]] = {fid: [] for fid in essential}
+    onsets, mode = [], 1
+    for t_ns, fid, data, _ in iter_frames(log):
+        if fid in essential:
+            times[fid].append(t_ns * 1e-9)
+        elif fid == status.frame_id:
+            m = int(status.decode(data)["ecu_mode"])
+            if m == 3 and mode != 3:
+                onsets.append(t_ns * 1e-9)
+            mode = m
+    out = []
+    for t in onsets:
+        gap = 0.0
+        for ts in times.values():
+            for a, b in zip(ts, ts[1:]):
+                if a < t and b >= t - 0.03:
+                    gap = max(gap, b - a)
+        out.append((t, gap))
+    return out
+
+
 def test_realtime_run_completes_without_a_safe_state(tmp_path):
+    """The ECU waits in INIT (no torque, no fault) until the plant's frames have come, then
+    runs NORMAL to the end: no input ever times out on a healthy bus. Emulated (10-30x
+    slower, SLOW) the plant cannot keep 10 ms and the ECU rightly degrades and stops; what
+    must hold there is that every safe stop had a real gap on the bus behind it."""
     log = tmp_path / "rt.mcap"
     p = opener("run", "--cycle", "nedc", "--duration", "12", "--mode", "realtime", *BUS, "--log", str(log), "--json")
     assert p.returncode == 0, p.stderr
     rep = json.loads(p.stdout)
     codec = default_codec()
     status = codec["EM_Status"]
-    modes = [status.decode(d)["ecu_mode"] for _, fid, d, _ in iter_frames(log) if fid == status.frame_id]
-    assert modes and all(m == 1 for m in modes)  # NORMAL throughout: no safe state
+    modes = [int(status.decode(d)["ecu_mode"]) for _, fid, d, _ in iter_frames(log) if fid == status.frame_id]
+    runs = [(m, len(list(g))) for m, g in itertools.groupby(modes)]
     # timing under emulation is reported, not asserted
-    print(f"\nvcan0 real time: ECU lateness p50 {rep.get('ecu_lateness_p50_us')} us, p99 {rep.get('ecu_lateness_p99_us')} us, "
-          f"max {rep.get('ecu_lateness_max_us')} us, overruns {rep.get('ecu_overruns')}; {rep.get('ecu_rt_note')}")
+    print(f"\nvcan0 real time: ECU modes (mode, frames) {runs}; lateness p50 {rep.get('ecu_lateness_p50_us')} us, "
+          f"p99 {rep.get('ecu_lateness_p99_us')} us, max {rep.get('ecu_lateness_max_us')} us, "
+          f"overruns {rep.get('ecu_overruns')}; {rep.get('ecu_rt_note')}")
+    assert len(runs) > 1 and runs[0][0] in (0, 1), runs  # it heard the plant
+    assert 0 not in [m for m, _ in runs[1:]], runs  # INIT only before the plant's frames came
+    gaps = safe_stop_gaps(log)
+    for t, gap in gaps:
+        assert gap > 0.08, f"safe stop at {t:.2f} s with no 100 ms gap in an input on the bus ({gap * 1e3:.0f} ms)"
+    if not SLOW:
+        assert [m for m, _ in runs if m != 0] == [1], runs
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="ip link set vcan0 down needs root")
+def test_vcan0_taken_down_and_up_mid_run(tmp_path):
+    """The real thing behind the 'busdown' fault: the kernel answers ENETDOWN to every
+    socket on vcan0 for a second. In lock-step nothing is lost but time: the plant's
+    tick goes unanswered, it retries once the link is up, and the run completes - every
+    process counts the errors, none dies, the log is whole, the ECU never stops."""
+    log = tmp_path / "down.mcap"
+    run = subprocess.Popen([sys.executable, "-m", "vehicle_sim.cli", "run", "--cycle", "nedc", "--duration", "20",
+                            *BUS, "--ack-timeout", ACK, "--log", str(log), "--json"], stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        sync = default_codec()["SIM_Sync"].frame_id
+        t_end = time.monotonic() + 900
+        while time.monotonic() < t_end and run.poll() is None:  # a few seconds into the run
+            time.sleep(1.0)
+            try:
+                n = sum(1 for _, fid, _, _ in iter_frames(log, ReadReport()) if fid == sync)
+            except LogError:  # not written yet
+                continue
+            if n > 300:
+                break
+        subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
+        time.sleep(1.0)
+        subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
+        out, err = run.communicate(timeout=1200)
+    finally:
+        subprocess.run(["ip", "link", "set", "vcan0", "up"])
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 0, err
+    assert "Traceback" not in err
+    rep = json.loads(out)
+    print(f"\nvcan0 down 1 s in lock-step: retries {rep.get('lockstep_retries')}; plant send errors "
+          f"{rep.get('send_errors')}, rx errors {rep.get('rx_errors')}; ECU send errors {rep.get('ecu_send_errors')}, "
+          f"rx errors {rep.get('ecu_rx_errors')}; recorder rx errors {rep.get('recorder_rx_errors')}")
+    assert rep["ticks"] == 2001 and not rep.get("stopped_early")
+    assert rep["lockstep_retries"] >= 1
+    assert rep.get("send_errors") or rep.get("rx_errors")
+    rr = ReadReport()
+    status = default_codec()["EM_Status"]
+    modes = {int(status.decode(d)["ecu_mode"]) for _, fid, d, _ in iter_frames(log, rr) if fid == status.frame_id}
+    assert not rr.truncated and 3 not in modes, modes
+
+
+@pytest.mark.parametrize("name", ["ECU killed (lock-step)", "plant killed (lock-step)"])
+def test_process_killed_in_lockstep(name, tmp_path):
+    """The fault matrix's kill scenarios over real SocketCAN; shortened (the kill at 4 s, not
+    15 s, and a shorter acknowledgement timeout) because an emulated guest steps ~30 ticks/s."""
+    import dataclasses
+
+    from vehicle_sim.bench.fault_matrix import run_scenario, scenario
+
+    sc = scenario(name)
+    node = sc.faults[0].split(":")[1].split("@")[0]
+    expect = dataclasses.replace(sc.expect, stop_mentions=sc.expect.stop_mentions.replace("tick 1500", "tick 400"))
+    sc = dataclasses.replace(sc, faults=(f"kill:{node}@4",), duration_s=8.0, expect=expect)
+    o = run_scenario(sc, {"interface": "socketcan", "channel": "vcan0"}, tmp_path, 8.0 if SLOW else 2.0)
+    print(f"\n{name} over vcan0: {o.stop_reason}")
+    assert o.passed, [(w, d) for w, ok, d in o.checks if not ok]

@@ -73,7 +73,7 @@ class Scenario:
     duration_s: float = 30.0
     strategy: str = "BM13"
     mode: str = "lockstep"
-    processes: bool = False                    # needs two real processes (a kill)
+    processes: bool = False                    # needs two real processes (a kill; real-time step keeping)
 
     @property
     def fault_tick(self) -> int:
@@ -143,7 +143,7 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario("2000 random frames/s for 10 s (real time)", ("noise@5-15,rate=2000",),
              "foreign frames counted, DBC ids rejected, 10 ms step kept, no reaction",
              Expect(EcuMode.NORMAL, foreign=True, rejected=("crc",), step_kept=True),
-             mode="realtime", duration_s=18.0),
+             mode="realtime", duration_s=18.0, processes=True),  # one process: the GIL, not the ECU, is judged
     Scenario("ECU killed (real time)", ("kill:ecu@10",),
              "plant: traction off after 3 ticks, friction brakes only, drives on",
              Expect(EcuMode.NORMAL, plant_safe_within=5, recovers=False),
@@ -386,7 +386,7 @@ def judge(out: Outcome) -> None:
     if e.send_retries:
         n = out.report.get("ecu_send_retries", 0) + out.report.get("send_retries", 0)
         check("sends retried", n > 0, str(n))
-    if e.step_kept and out.two_process:
+    if e.step_kept:
         check("10 ms step kept (no overrun during the fault)", out.overruns_in_fault == 0, str(out.overruns_in_fault))
     if e.foreign:
         check("foreign frames counted", out.report.get("ecu_foreign_frames", 0) > 0,
@@ -445,7 +445,6 @@ def format_matrix(outcomes: list[Outcome]) -> str:
         rows.append((o.scenario.name, reaction_text(o), safe_text(o), rej, run_text(o),
                      "ok" if not failed else "FAIL: " + "; ".join(failed)))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    widths[4] = min(widths[4], 60)
     lines = []
     for j, r in enumerate(rows):
         cells = [r[i][:widths[i]].ljust(widths[i]) for i in range(len(r))]

@@ -1,0 +1,72 @@
+"""The fault matrix as tests: every scenario's expected reaction, measured from its MCAP log.
+
+The one-process scenarios run on python-can's virtual bus. Those that kill a
+process need two processes on a shared bus: here, python-can's udp_multicast
+bus inside a network namespace of the test's own (root and iproute2 needed),
+so no datagram leaves loopback; over real SocketCAN they run in test_vcan.py.
+"""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT
+from vehicle_sim.bench.fault_matrix import SCENARIOS, run_scenario
+
+EMBEDDED = [s for s in SCENARIOS if not s.processes]
+PROCESSES = [s for s in SCENARIOS if s.processes]
+
+
+def _failed(o) -> str:
+    return "; ".join(f"{what}: {detail}" for what, ok, detail in o.checks if not ok)
+
+
+@pytest.mark.parametrize("sc", EMBEDDED, ids=[s.name for s in EMBEDDED])
+def test_scenario_reacts_as_expected(sc, tmp_path):
+    o = run_scenario(sc, None, tmp_path)
+    assert o.passed, _failed(o)
+    assert o.checks, "a scenario without checks cannot fail"
+
+
+def test_the_matrix_notices_a_wrong_expectation(tmp_path):
+    """The judge is not a rubber stamp: a 1 s pedal loss judged as 'no reaction' fails."""
+    import dataclasses
+
+    from firmware_py.signals import EcuMode
+
+    sc = next(s for s in SCENARIOS if s.name == "pedals lost 1 s")
+    wrong = dataclasses.replace(sc, expect=dataclasses.replace(sc.expect, worst_mode=EcuMode.NORMAL))
+    o = run_scenario(wrong, None, tmp_path)
+    assert not o.passed and "worst mode normal" in _failed(o)
+
+
+def _netns_ok() -> bool:
+    if os.geteuid() != 0 or not shutil.which("unshare") or not shutil.which("ip"):
+        return False
+    return subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode == 0
+
+
+NETNS = ("ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && exec \"$@\"")
+
+
+@pytest.mark.skipif(not _netns_ok(), reason="needs root, unshare and ip for a private network namespace")
+@pytest.mark.parametrize("sc", PROCESSES, ids=[s.name for s in PROCESSES])
+def test_process_kill_scenario_in_a_private_network_namespace(sc, tmp_path):
+    cmd = ["unshare", "-n", "sh", "-c", NETNS, "sh", sys.executable, str(ROOT / "scripts" / "fault_matrix.py"),
+           "-i", "udp_multicast", "-c", "239.74.163.2", "--only", sc.name, "--workdir", str(tmp_path), "--json"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert "Traceback" not in p.stderr, p.stderr
+    [o] = [x for x in json.loads(p.stdout) if x["scenario"] == sc.name]
+    # Keeping the 10 ms step is a timing target: the script measures and prints it
+    # (docs/fault_matrix.md); a test on a shared 2-core machine only reports it.
+    timing = [c for c in o["checks"] if c["what"].startswith("10 ms step kept")]
+    for c in timing:
+        print(f"\n{sc.name}: {c['what']}: {'yes' if c['ok'] else 'no'} (ECU overruns during it: {c['detail']}, "
+              f"lateness p99 {o['ecu_lateness_p99_us']} us)")
+    bad = [c for c in o["checks"] if not c["ok"] and c not in timing]
+    assert not bad, bad or p.stderr
+    assert o["two_process"] and o["checks"]
