@@ -47,19 +47,23 @@ def test_the_matrix_notices_a_wrong_expectation(tmp_path):
 def _netns_ok() -> bool:
     if os.geteuid() != 0 or not shutil.which("unshare") or not shutil.which("ip"):
         return False
+    try:
+        import msgpack  # noqa: F401 - python-can's udp_multicast needs it (a test dependency)
+    except ImportError:
+        return False
     return subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode == 0
 
 
 NETNS = ("ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && exec \"$@\"")
 
 
-@pytest.mark.skipif(not _netns_ok(), reason="needs root, unshare and ip for a private network namespace")
+@pytest.mark.skipif(not _netns_ok(), reason="needs root, unshare, ip and msgpack for udp_multicast in a private network namespace")
 @pytest.mark.parametrize("sc", PROCESSES, ids=[s.name for s in PROCESSES])
 def test_process_kill_scenario_in_a_private_network_namespace(sc, tmp_path):
     cmd = ["unshare", "-n", "sh", "-c", NETNS, "sh", sys.executable, str(ROOT / "scripts" / "fault_matrix.py"),
            "-i", "udp_multicast", "-c", "239.74.163.2", "--only", sc.name, "--workdir", str(tmp_path), "--json"]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
-    assert "Traceback" not in p.stderr, p.stderr
+    assert "Traceback" not in p.stderr and p.stdout.strip(), p.stderr
     [o] = [x for x in json.loads(p.stdout) if x["scenario"] == sc.name]
     # Keeping the 10 ms step is a timing target: the script measures and prints it
     # (docs/fault_matrix.md); a test on a shared 2-core machine only reports it.

@@ -208,6 +208,7 @@ def test_a_full_disk_mid_run_stops_the_recording_not_the_run():
     assert p.returncode == 4, p.stderr
     assert "No space left on device" in p.stderr and "keep running" in p.stderr and "Traceback" not in p.stderr
     assert "ΔSOC" in p.stdout and "RECORDING: recording to /dev/full stopped" in p.stdout
+    assert "recorded 0 (" in p.stdout  # nothing reached the 'disk': the report does not claim otherwise
 
 
 class DroppingBus(can.BusABC):

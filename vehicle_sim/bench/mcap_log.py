@@ -121,6 +121,8 @@ class McapLog:
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self.frames_by_id: Counter = Counter()
         self.frames = 0
+        self.flushed_frames = 0  # frames written out by the last successful flush
+        self.flushed_states = 0
         self.states = 0
         self.dropped = 0
         self.rx_errors: dict[str, int] = {}  # receive errors (the link went down and up), by kind
@@ -143,6 +145,10 @@ class McapLog:
         self._failed = why
         if first and self._on_fail is not None:
             self._on_fail(why)
+
+    def _flush(self) -> None:
+        self._w.flush()
+        self.flushed_frames, self.flushed_states = self.frames, self.states  # on the file now (the kernel's at least)
 
     # -- producers (any thread) ---------------------------------------------------------
     def frame(self, t_ns: int, arbitration_id: int, data: bytes, is_extended: bool = False,
@@ -171,12 +177,15 @@ class McapLog:
         if self.failed is None:
             try:
                 self._w.finish()
+                self._fh.flush()
+                self.flushed_frames, self.flushed_states = self.frames, self.states
             except OSError as exc:
                 self.failed = f"finishing {self.path}: {exc.strerror or exc}"
         try:
             self._fh.close()
-        except OSError:
-            pass
+        except OSError as exc:
+            if self.failed is None:
+                self.failed = f"finishing {self.path}: {exc.strerror or exc}"
 
     # -- the writer thread -------------------------------------------------------------
     def _write(self, item) -> None:
@@ -238,7 +247,7 @@ class McapLog:
                         self._write(item)
                 now = time.monotonic()
                 if self.failed is None and now - last_flush >= self.flush_interval_s:
-                    self._w.flush()
+                    self._flush()
                     last_flush = now
             except OSError as exc:
                 self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
@@ -246,7 +255,7 @@ class McapLog:
                 break  # closed, and the bus has gone quiet
         if self.failed is None:
             try:
-                self._w.flush()
+                self._flush()
             except OSError as exc:
                 self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
 
@@ -268,7 +277,7 @@ class McapLog:
                     self._write(item)
                 now = time.monotonic()
                 if now - last_flush >= self.flush_interval_s:
-                    self._w.flush()
+                    self._flush()
                     last_flush = now
             except OSError as exc:
                 # Disk full or gone: stop recording, keep the rig running, say so.
@@ -276,7 +285,7 @@ class McapLog:
                 self.dropped += 1
         if self.failed is None:
             try:
-                self._w.flush()
+                self._flush()
             except OSError as exc:
                 self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
 

@@ -342,10 +342,11 @@ def _finish(rep: dict, mlog: McapLog, cfg: RigConfig, topology: str) -> dict:
     rep["log"] = str(mlog.path)
     rep["strategy"] = cfg.strategy
     rep["topology"] = topology
-    rep["recorded_frames"] = mlog.frames
+    # After a write error only what was flushed before it is in the file.
+    rep["recorded_frames"] = mlog.flushed_frames if mlog.failed else mlog.frames
     if mlog.rx_errors:
         rep["recorder_rx_errors"] = dict(mlog.rx_errors)
-    rep["recorded_states"] = mlog.states
+    rep["recorded_states"] = mlog.flushed_states if mlog.failed else mlog.states
     rep["recorded_by_id"] = {hex(k): v for k, v in mlog.frames_by_id.items()}
     if mlog.failed:
         rep["recording_error"] = mlog.failed
