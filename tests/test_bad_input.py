@@ -68,6 +68,12 @@ CASES = [
     ("replay unknown strategy", ["replay", str(GOLDEN), "--strategy", "BM99"], ["unknown strategy 'BM99'"]),
     ("replay malformed calibration", ["replay", str(GOLDEN), "--ecu-calibration", "{cal}"], ["{cal}"]),
     ("record unwritable", ["record", *VIRTUAL, "{afile}/x.mcap", "--duration", "1"], ["is not a directory"]),
+    # study
+    ("study unknown cycle", ["study", "--cycles", "nope"], ["unknown cycle 'nope'"]),
+    ("study unknown strategy", ["study", "--strategies", "BM99"], ["unknown strategy 'BM99'"]),
+    ("study malformed calibration", ["study", "--ecu-calibration", "{cal}"], ["{cal}"]),
+    ("study malformed parameters", ["study", "--params", "{params}"], ["{params}"]),
+    ("study unwritable out", ["study", "--out", "{afile}/x"], ["cannot write to"]),
     # simulate
     ("simulate unknown cycle", ["simulate", "--cycle", "nope"], ["unknown cycle 'nope'"]),
     ("simulate unknown policy", ["simulate", "--cycle", "nedc", "--policy", "nope"], ["nope"]),

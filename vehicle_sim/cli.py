@@ -283,6 +283,59 @@ def supervision_lines(rep: dict, faults, scenario) -> list[str]:
     return lines
 
 
+def expand_strategies(names: list[str]) -> list[str]:
+    """BM1 BM13-BM20 -> BM1 BM13 BM14 ... BM20 (ranges of benchmark numbers)."""
+    out: list[str] = []
+    for n in names:
+        a, sep, b = n.upper().partition("-")
+        if sep and a.startswith("BM") and b.startswith("BM") and a[2:].isdigit() and b[2:].isdigit():
+            lo, hi = int(a[2:]), int(b[2:])
+            if lo > hi:
+                raise CliError(f"--strategies: empty range {n}")
+            out += [f"BM{i}" for i in range(lo, hi + 1)]
+        else:
+            out.append(n.upper())
+    return list(dict.fromkeys(out))
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    from datetime import datetime
+
+    from .bench import study
+    from .cycles import canonical_name
+
+    cal = resolve_calibration(args)
+    strategies = [strategy_name(cal, s) for s in expand_strategies(args.strategies)]
+    for c in args.cycles:
+        get_cycle(canonical_name(c))  # unknown: one line now
+    if args.jobs is not None and args.jobs < 1:
+        raise CliError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.duration is not None and args.duration <= 0:
+        raise CliError(f"--duration must be > 0, got {args.duration:g}")
+    load_params(args.params)  # a malformed parameter file: one line now
+    out = args.out or Path("out") / f"study_{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"cannot write to {out}: {exc.strerror or exc}", 1) from None
+    opts = PlantOptions(sync=args.sync, hold_temperatures_c=None if args.thermal else args.hold_temperatures,
+                        ambient_c=args.ambient)
+    cfg = study.StudyConfig(cycles=list(args.cycles), strategies=strategies, options=opts, jobs=args.jobs, out=out,
+                            params_path=str(args.params) if args.params else None,
+                            ecu_path=str(args.ecu_calibration) if args.ecu_calibration else None,
+                            map_path=str(args.motor_map) if args.motor_map else None,
+                            duration_s=args.duration, seed=args.seed, figures=not args.no_figures)
+    res = study.run(cfg, progress=not args.no_progress and not args.json)
+    study.write(res)
+    if args.json:
+        print_json({"wall_s": res.wall_s, "out": str(out), "recommended": res.recommended,
+                    "setup": study.setup_text(res.config), "files": [str(p) for p in res.files],
+                    "runs": [{"cycle": c, "design": d, **m} for (c, d), m in sorted(res.results.items())]})
+    else:
+        print(study.summary_text(res))
+    return 0
+
+
 def cmd_ecu(args: argparse.Namespace) -> int:
     from firmware_py.__main__ import main as ecu_main
 
@@ -407,6 +460,30 @@ def build_parser() -> argparse.ArgumentParser:
     add_calibration_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON object (the keys of simulate --json, plus log)")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("study", help="the calibration study of chapter 3: designs x cycles -> appendix-B tables, "
+                                     "fig. 3.6-3.10, a report against the thesis")
+    p.add_argument("--cycles", nargs="+", metavar="NAME", default=["nedc", "ftp75", "artemis-urban", "artemis-rural",
+                                                                   "artemis-motorway130"],
+                   help="default: NEDC, FTP-75 and the three stand-ins for the AVL cycles")
+    p.add_argument("--strategies", nargs="+", metavar="BMx", default=["BM1-BM20"],
+                   help="designs, ranges allowed (default BM1-BM20; BM5 is always run, ΔSOC_imp needs it)")
+    p.add_argument("--sync", dest="sync", action=argparse.BooleanOptionalAction, default=False,
+                   help="the front clutch's speed synchronisation (default off: the ideal clutch of §3.2)")
+    p.add_argument("--hold-temperatures", metavar="C", type=float, default=60.0,
+                   help="motor temperatures held at C °C (default 60, as the thesis)")
+    p.add_argument("--thermal", action="store_true", help="run the thermal plant instead of holding temperatures")
+    p.add_argument("--ambient", metavar="C", type=float, default=None)
+    p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")
+    add_calibration_args(p)
+    p.add_argument("--jobs", type=int, metavar="N", help="parallel runs (default: one per CPU)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default out/study_<time>)")
+    p.add_argument("--duration", type=float, metavar="S", help="drive only the first S seconds of each cycle")
+    p.add_argument("--seed", type=int, default=0, help="the driver's pedal-jitter seed (same seed, same numbers)")
+    p.add_argument("--no-figures", action="store_true", help="tables and report only")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("ecu", help="the energy-manager process (same as python -m firmware_py)", add_help=False)
     p.add_argument("rest", nargs=argparse.REMAINDER)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any, Iterable
 
@@ -24,6 +24,8 @@ class Job:
     params_path: str | None = None
     ecu_path: str | None = None
     map_path: str | None = None
+    duration_s: float | None = None   # drive only the first S seconds
+    seed: int = 0                     # the driver's pedal-jitter seed: the same seed, the same numbers
 
 
 def run_job(job: Job) -> tuple[Job, dict[str, Any]]:
@@ -36,7 +38,12 @@ def run_job(job: Job) -> tuple[Job, dict[str, Any]]:
         factory = policy_factory("oracle")
     else:
         factory = ecu_factory(load_calibration(job.ecu_path, job.map_path), job.design)
-    r = run_offline(get_cycle(job.cycle), factory, params, job.options)
+    from ..driver import DriverParams
+
+    cycle = get_cycle(job.cycle)
+    if job.duration_s is not None:
+        cycle = cycle.truncated(job.duration_s)
+    r = run_offline(cycle, factory, params, job.options, driver=DriverParams(noise_seed=job.seed))
     m = dict(r.metrics)
     m["wall_s"] = r.wall_s
     m["design"] = job.design
@@ -54,8 +61,11 @@ def run_jobs(jobs: list[Job], workers: int | None = None, progress=None) -> dict
             if progress:
                 progress(job, m)
         return out
-    with ProcessPoolExecutor(workers) as ex:
-        for job, m in ex.map(run_job, jobs):
+    with ProcessPoolExecutor(min(workers, len(jobs))) as ex:
+        # Longest first (whole FTP-75s before NEDCs): the last worker is not left with a long run.
+        order = sorted(jobs, key=lambda j: -(j.duration_s or get_cycle(j.cycle).duration_s))
+        for fut in as_completed([ex.submit(run_job, j) for j in order]):
+            job, m = fut.result()
             out[(job.cycle, job.design)] = m
             if progress:
                 progress(job, m)

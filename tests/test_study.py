@@ -1,0 +1,102 @@
+"""opener study: the chapter-3 calibration study as one command."""
+
+import csv
+import json
+
+import pytest
+
+from conftest import assert_one_line_error, run_cli
+from vehicle_sim.bench import study
+from vehicle_sim.cli import expand_strategies
+from vehicle_sim.plant import PlantOptions
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    cfg = study.StudyConfig(cycles=["nedc", "ftp75"], strategies=["BM2", "BM13", "BM9"], jobs=2, out=out,
+                            duration_s=150.0)
+    s = study.run(cfg, progress=False, log=lambda _: None)
+    study.write(s)
+    return s
+
+
+def test_the_study_writes_tables_figures_and_a_report(small):
+    names = {p.name for p in small.config.out.iterdir()}
+    assert {"results.csv", "tables.md", "report.md", "appendix_b_nedc.csv", "appendix_b_ftp75.csv",
+            "fig3_6_operating_points.png", "fig3_9_threshold_dsoc_imp.png", "fig3_10_threshold_switches.png",
+            "fig3_7_time_dsoc_imp.png", "fig3_8_time_switches.png"} <= names
+    rows = list(csv.DictReader(open(small.config.out / "results.csv")))
+    assert len(rows) == 2 * 4  # three designs and the BM5 reference on two cycles
+    tables = (small.config.out / "tables.md").read_text()
+    assert "Table 3.4: BM13" in tables and "drop of switches vs BM2" in tables
+    report = (small.config.out / "report.md").read_text()
+    assert "## Recommendation" in report and "BM13 against BM2" in report
+
+
+@pytest.mark.parametrize("design", ["BM2", "BM13"])
+def test_table_values_equal_opener_simulate(small, design):
+    p = run_cli("simulate", "--cycle", "ftp75", "--duration", "150", "--strategy", design, "--no-sync",
+                "--hold-temperatures", "60", "--no-reference", "--json")
+    assert p.returncode == 0, p.stderr
+    sim = json.loads(p.stdout)
+    m = small.results[("ftp75", design)]
+    assert m["dsoc_pct"] == pytest.approx(sim["dsoc_pct"], rel=1e-12)
+    assert m["switches"] == sim["switches"] and m["min_dt_s"] == sim["min_dt_s"]
+
+
+def test_the_same_seed_gives_the_same_numbers_another_seed_other_ones(tmp_path, small):
+    def once(seed, out):
+        cfg = study.StudyConfig(cycles=["ftp75"], strategies=["BM13"], jobs=1, out=out, duration_s=150.0, seed=seed)
+        return study.run(cfg, progress=False, log=lambda _: None).results
+
+    again = once(0, tmp_path / "a")
+    for k in again:
+        a, b = again[k], small.results[k]
+        assert (a["dsoc_pct"], a["switches"], a["min_dt_s"]) == (b["dsoc_pct"], b["switches"], b["min_dt_s"])
+    other = once(7, tmp_path / "b")
+    assert other[("ftp75", "BM13")]["dsoc_pct"] != again[("ftp75", "BM13")]["dsoc_pct"]
+
+
+def test_the_thesis_reference_reproduces_tables_3_2_to_3_4():
+    th = study.load_thesis()
+    assert len(th) == 100
+    assert [th[(c, "BM1")]["switches"] for c in ("nedc", "ftp75", "artemis-urban", "artemis-rural",
+                                                  "artemis-motorway130")] == [39, 273, 419, 458, 182]
+    assert [th[(c, "BM13")]["switches"] for c in ("nedc", "ftp75", "artemis-urban", "artemis-rural",
+                                                   "artemis-motorway130")] == [18, 64, 37, 49, 15]
+    assert th[("nedc", "BM13")]["dsoc_imp_pct"] == pytest.approx(6.43, abs=0.005)
+
+
+def _fake(results):
+    cfg = study.StudyConfig(cycles=["a", "b"], strategies=sorted({d for _, d in results}),
+                            options=PlantOptions(sync=False, hold_temperatures_c=60.0))
+    return study.Study(cfg, results, {}, 0.0)
+
+
+def test_the_recommendation_is_the_fewest_switches_within_the_energy_tolerance():
+    def m(imp, sps, dt=2.0):
+        return {"dsoc_imp_pct": imp, "switches_per_s": sps, "min_dt_s": dt}
+
+    r = {}
+    for c in ("a", "b"):
+        r[(c, "BM2")] = m(5.0, 0.10, 0.025)
+        r[(c, "BM13")] = m(4.7, 0.02)   # 0.3 pp worse, fewest switches
+        r[(c, "BM14")] = m(4.9, 0.03)
+        r[(c, "BM6")] = m(3.0, 0.01)    # fewer still, but costs 2 pp
+    best, why = study.recommend(_fake(r))
+    assert best == "BM13" and "BM13" in why
+    for c in ("a", "b"):
+        r[(c, "BM13")] = m(4.4, 0.02)  # now 0.6 pp worse: out
+    assert study.recommend(_fake(r))[0] == "BM14"
+
+
+def test_strategy_ranges():
+    assert expand_strategies(["BM1", "BM13-BM15", "bm2"]) == ["BM1", "BM13", "BM14", "BM15", "BM2"]
+    assert expand_strategies(["BM1-BM20"]) == [f"BM{i}" for i in range(1, 21)]
+
+
+def test_bad_study_input_is_one_line(tmp_path):
+    assert_one_line_error(run_cli("study", "--cycles", "nope", "--out", str(tmp_path)), "unknown cycle 'nope'")
+    assert_one_line_error(run_cli("study", "--strategies", "BM99", "--out", str(tmp_path)), "unknown strategy 'BM99'")
+    assert_one_line_error(run_cli("study", "--jobs", "0", "--out", str(tmp_path)), "--jobs")
