@@ -100,3 +100,28 @@ def test_bad_study_input_is_one_line(tmp_path):
     assert_one_line_error(run_cli("study", "--cycles", "nope", "--out", str(tmp_path)), "unknown cycle 'nope'")
     assert_one_line_error(run_cli("study", "--strategies", "BM99", "--out", str(tmp_path)), "unknown strategy 'BM99'")
     assert_one_line_error(run_cli("study", "--jobs", "0", "--out", str(tmp_path)), "--jobs")
+
+
+def test_an_alpha_beta_sweep_runs_each_grid_point_and_maps_it(tmp_path):
+    from vehicle_sim.bench.designs import sweep_name
+
+    cfg = study.StudyConfig(cycles=["ftp75"], strategies=["BM2", "BM13"], jobs=2, out=tmp_path, duration_s=150.0,
+                            alphas=(0.0, 40.0), betas=(10.0,))
+    s = study.run(cfg, progress=False, log=lambda _: None)
+    study.write(s)
+    assert (tmp_path / "sweep_alpha_beta.png").stat().st_size > 10_000
+    # the grid point (40, 10) is BM13's design: the same numbers
+    a, b = s.results[("ftp75", sweep_name(40, 10))], s.results[("ftp75", "BM13")]
+    assert (a["dsoc_pct"], a["switches"]) == (b["dsoc_pct"], b["switches"])
+    grid = study.sweep_table(s, "switches_per_s")
+    assert grid.shape == (2, 1) and grid[1, 0] <= grid[0, 0]  # a wider band switches less
+
+
+def test_sweep_grid_arguments():
+    from vehicle_sim.cli import CliError, grid_arg
+
+    assert grid_arg("--alpha", "0:40:10") == (0.0, 10.0, 20.0, 30.0, 40.0)
+    assert grid_arg("--beta", "2,10") == (2.0, 10.0)
+    for bad in ("0:40:0", "40:0:5", "a:b:c", "-5,3"):
+        with pytest.raises(CliError):
+            grid_arg("--alpha", bad)

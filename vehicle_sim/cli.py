@@ -298,6 +298,26 @@ def expand_strategies(names: list[str]) -> list[str]:
     return list(dict.fromkeys(out))
 
 
+def grid_arg(flag: str, text: str | None) -> tuple[float, ...]:
+    """START:STOP:STEP (STOP included) or a comma list, in Nm."""
+    if not text:
+        return ()
+    try:
+        if ":" in text:
+            a, b, st = (float(x) for x in text.split(":"))
+            if st <= 0 or b < a:
+                raise ValueError
+            n = int(round((b - a) / st))
+            vals = [a + i * st for i in range(n + 1) if a + i * st <= b + 1e-9]
+        else:
+            vals = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise CliError(f"{flag} {text}: expected START:STOP:STEP with STEP > 0 or a comma list, in Nm") from None
+    if any(v < 0 for v in vals):
+        raise CliError(f"{flag} {text}: hysteresis half-widths are >= 0 Nm")
+    return tuple(round(v, 6) for v in vals)
+
+
 def cmd_study(args: argparse.Namespace) -> int:
     from datetime import datetime
 
@@ -313,6 +333,9 @@ def cmd_study(args: argparse.Namespace) -> int:
     if args.duration is not None and args.duration <= 0:
         raise CliError(f"--duration must be > 0, got {args.duration:g}")
     load_params(args.params)  # a malformed parameter file: one line now
+    alphas, betas = grid_arg("--alpha", args.alpha), grid_arg("--beta", args.beta)
+    if bool(alphas) != bool(betas):
+        raise CliError("an α/β sweep needs both --alpha and --beta")
     out = args.out or Path("out") / f"study_{datetime.now().strftime('%Y%m%d-%H%M%S')}"
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -324,7 +347,8 @@ def cmd_study(args: argparse.Namespace) -> int:
                             params_path=str(args.params) if args.params else None,
                             ecu_path=str(args.ecu_calibration) if args.ecu_calibration else None,
                             map_path=str(args.motor_map) if args.motor_map else None,
-                            duration_s=args.duration, seed=args.seed, figures=not args.no_figures)
+                            duration_s=args.duration, seed=args.seed, figures=not args.no_figures,
+                            alphas=alphas, betas=betas)
     res = study.run(cfg, progress=not args.no_progress and not args.json)
     study.write(res)
     if args.json:
@@ -480,6 +504,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default out/study_<time>)")
     p.add_argument("--duration", type=float, metavar="S", help="drive only the first S seconds of each cycle")
     p.add_argument("--seed", type=int, default=0, help="the driver's pedal-jitter seed (same seed, same numbers)")
+    p.add_argument("--alpha", metavar="A:B:STEP", help="sweep threshold hysteresis α over a grid (Nm), with --beta: "
+                                                       "a heat map of ΔSOC_imp and switches/s")
+    p.add_argument("--beta", metavar="A:B:STEP", help="β grid (Nm), e.g. 0:40:5")
     p.add_argument("--no-figures", action="store_true", help="tables and report only")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")

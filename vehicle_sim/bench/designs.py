@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import re
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any, Iterable
@@ -28,6 +30,25 @@ class Job:
     seed: int = 0                     # the driver's pedal-jitter seed: the same seed, the same numbers
 
 
+SWEEP_RE = re.compile(r"TH(\d+(?:\.\d+)?)/(\d+(?:\.\d+)?)")  # a threshold design off the grid: TH<α>/<β> (Nm)
+
+
+def sweep_name(alpha: float, beta: float) -> str:
+    return f"TH{alpha:g}/{beta:g}"
+
+
+def with_design(cal, name: str):
+    """The calibration, with the swept threshold-hysteresis design ``TH<α>/<β>`` added (eq. 3.6/3.7)."""
+    m = SWEEP_RE.fullmatch(name)
+    if m is None:
+        return cal
+    from firmware_py.calibration import Design
+
+    a, b = float(m.group(1)), float(m.group(2))
+    d = Design(name, "threshold", f"threshold hysteresis α={a:g} Nm, β={b:g} Nm (sweep)", alpha_nm=a, beta_nm=b)
+    return dataclasses.replace(cal, ecu=dataclasses.replace(cal.ecu, designs={**cal.ecu.designs, name: d}))
+
+
 def run_job(job: Job) -> tuple[Job, dict[str, Any]]:
     from .ecu_adapter import ecu_factory
     from .simulate import policy_factory
@@ -37,7 +58,7 @@ def run_job(job: Job) -> tuple[Job, dict[str, Any]]:
     if job.design == ORACLE:
         factory = policy_factory("oracle")
     else:
-        factory = ecu_factory(load_calibration(job.ecu_path, job.map_path), job.design)
+        factory = ecu_factory(with_design(load_calibration(job.ecu_path, job.map_path), job.design), job.design)
     from ..driver import DriverParams
 
     cycle = get_cycle(job.cycle)

@@ -33,7 +33,7 @@ from typing import Any
 
 from ..cycles import THESIS_SET, get_cycle
 from ..plant import PlantOptions
-from .designs import Job, add_improvements, appendix_b_table, run_jobs
+from .designs import Job, add_improvements, appendix_b_table, run_jobs, sweep_name
 
 BASIC = [f"BM{i}" for i in range(1, 6)]
 TIME = [f"BM{i}" for i in range(6, 13)]        # ΔT = 30, 20, 10, 5, 2, 1, 0 s
@@ -61,6 +61,12 @@ class StudyConfig:
     duration_s: float | None = None
     seed: int = 0
     figures: bool = True
+    alphas: tuple[float, ...] = ()  # an α/β sweep of threshold designs TH<α>/<β>, on top of the strategies
+    betas: tuple[float, ...] = ()
+
+    @property
+    def sweep(self) -> list[str]:
+        return [sweep_name(a, b) for a in self.alphas for b in self.betas]
 
 
 @dataclass
@@ -92,7 +98,7 @@ def run(cfg: StudyConfig, progress: bool = True, log=lambda s: print(s, file=sys
     cycles = [canonical_name(c) for c in cfg.cycles]
     for c in cycles:
         get_cycle(c)  # an unknown cycle: CycleError now, not in a worker
-    designs = list(dict.fromkeys(cfg.strategies + ["BM5"]))  # ΔSOC_imp needs the reference
+    designs = list(dict.fromkeys(cfg.strategies + cfg.sweep + ["BM5"]))  # ΔSOC_imp needs the reference
     jobs = [Job(c, d, cfg.options, cfg.params_path, cfg.ecu_path, cfg.map_path, cfg.duration_s, cfg.seed)
             for c in cycles for d in designs]
     workers = cfg.jobs or os.cpu_count() or 1
@@ -111,7 +117,8 @@ def run(cfg: StudyConfig, progress: bool = True, log=lambda s: print(s, file=sys
     finally:
         bar.close()
     add_improvements(results)
-    cfg = StudyConfig(**{**cfg.__dict__, "cycles": cycles, "strategies": designs})
+    cfg = StudyConfig(**{**cfg.__dict__, "cycles": cycles,
+                         "strategies": [d for d in designs if d not in set(cfg.sweep)]})
     return Study(cfg, results, load_thesis(), time.perf_counter() - t0)
 
 
@@ -258,7 +265,52 @@ def _write_figures(study: Study, out: Path) -> list[Path]:
             plt.close(fig)
             files.append(path)
     files.append(operating_points_figure(study, out / "fig3_6_operating_points.png"))
+    if study.config.sweep:
+        files.append(sweep_heatmap(study, out / "sweep_alpha_beta.png"))
     return files
+
+
+def sweep_table(study: Study, key: str):
+    """Mean over the cycles of ``key`` per (α, β): an array [len α, len β]."""
+    import numpy as np
+
+    cfg = study.config
+    a = np.full((len(cfg.alphas), len(cfg.betas)), np.nan)
+    for i, al in enumerate(cfg.alphas):
+        for j, be in enumerate(cfg.betas):
+            v = [study.results[(c, sweep_name(al, be))].get(key) for c in cfg.cycles]
+            a[i, j] = sum(x or 0.0 for x in v) / len(v)
+    return a
+
+
+def sweep_heatmap(study: Study, path: Path) -> Path:
+    """ΔSOC_imp and switches/s over the α/β grid, averaged over the study's cycles."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cfg = study.config
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for ax, key, title, cmap in ((axes[0], "dsoc_imp_pct", "ΔSOC_imp [% cmp. BM5]", "viridis"),
+                                 (axes[1], "switches_per_s", "u_f switches per second", "magma_r")):
+        a = sweep_table(study, key)
+        im = ax.imshow(a, origin="lower", aspect="auto", cmap=cmap)
+        ax.set_xticks(range(len(cfg.betas)), [f"{b:g}" for b in cfg.betas])
+        ax.set_yticks(range(len(cfg.alphas)), [f"{x:g}" for x in cfg.alphas])
+        ax.set_xlabel("β [Nm] (half-width at n_max)")
+        ax.set_ylabel("α [Nm] (half-width at n = 0)")
+        ax.set_title(f"{title}, mean over {len(cfg.cycles)} cycles", fontsize=10)
+        for i in range(a.shape[0]):
+            for j in range(a.shape[1]):
+                ax.text(j, i, f"{a[i, j]:.2f}" if key == "dsoc_imp_pct" else f"{a[i, j]:.3f}", ha="center",
+                        va="center", fontsize=7, color="k",
+                        bbox={"boxstyle": "round,pad=0.15", "fc": "w", "alpha": 0.6, "lw": 0})
+        fig.colorbar(im, ax=ax)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def operating_points_figure(study: Study, path: Path, design: str = "BM2") -> Path:
@@ -311,7 +363,8 @@ def recommend(study: Study) -> tuple[str | None, str]:
     ENERGY_TOLERANCE_PP of the suboptimal design's, the fewest switches per second over
     all cycles; a min ΔT of at least MIN_DT_WANTED_S on every cycle breaks near-ties."""
     r, cyc = study.results, study.config.cycles
-    cand = [d for d in TIME + THRESHOLD if all((c, d) in r for c in cyc) and d not in ("BM12", "BM20")]
+    cand = [d for d in TIME + THRESHOLD + study.config.sweep
+            if all((c, d) in r for c in cyc) and d not in ("BM12", "BM20", "TH0/0")]
     if not cand or not all((c, "BM2") in r for c in cyc):
         return None, "not enough designs in this study to recommend one (needs BM2 and hysteresis designs on every cycle)"
 
