@@ -109,8 +109,8 @@ def appendix_b_table(results, cycle: str, designs: list[str], descriptions: dict
     """Markdown table in the shape of appendix B: designs as columns, metrics as rows."""
     descriptions = descriptions or {}
     cols = [d for d in designs if (cycle, d) in results]
-    c = get_cycle(cycle)
-    head = f"{cycle} ({c.duration_s:.0f} s)"
+    dur = next((results[(cycle, d)].get("duration_s") for d in cols if results[(cycle, d)].get("duration_s")), None)
+    head = f"{cycle} ({(dur or get_cycle(cycle).duration_s):.0f} s)"
     lines = [f"| {head} | " + " | ".join(f"{d}" + (f" ({descriptions[d]})" if d in descriptions else "") for d in cols) + " |",
              "|---|" + "---|" * len(cols)]
     rows = [("ΔSOC [%]", "dsoc_pct", ".4f"), ("ΔSOC_imp [% cmp. BM5]", "dsoc_imp_pct", ".2f"),

@@ -421,7 +421,7 @@ def _write_report(study: Study, path: Path) -> Path:
             a, b = r[(c, "BM2")], r[(c, "BM13")]
             tdrop = _drop(th[(c, "BM13")]["switches"], th[(c, "BM2")]["switches"]) if (c, "BM2") in th and full else None
             lines.append(f"| {c} | {a['dsoc_imp_pct']:.2f} | {b['dsoc_imp_pct']:.2f} | {a['switches']} | {b['switches']} | "
-                         f"{_fmt(_drop(b['switches'], a['switches']), '.0f')} % | {_fmt(tdrop, '.0f')} % |")
+                         f"{_pct(_drop(b['switches'], a['switches']))} | {_pct(tdrop)} |")
         lines.append("")
     best, why = recommend(study)
     lines += ["## Recommendation", "", f"Criterion (the thesis's, §3.2.3): energy within {ENERGY_TOLERANCE_PP} pp of "
@@ -434,6 +434,10 @@ def _write_report(study: Study, path: Path) -> Path:
     lines += ["", "Files: " + ", ".join(p.name for p in sorted(study.config.out.iterdir()) if p.is_file())]
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{x:.0f} %"
 
 
 def _median(xs: list[float]) -> float:
