@@ -348,3 +348,29 @@ def test_realtime_replay_onto_a_bus_with_a_lockstep_ecu_listening():
     assert info["ticks_in_log"] == 3001
     assert cmp.compared > 3000 and cmp.differing == 0 and cmp.missing == 0
     assert wall > 2.5  # 30 s of log at 10x: paced, not as fast as possible
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_the_rigs_children_end_with_a_rig_killed_by_sigkill():
+    code = ("import subprocess, sys, time\n"
+            "from vehicle_sim.bench.rig import _child_setup\n"
+            "p = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'], preexec_fn=_child_setup(None))\n"
+            "print(p.pid, flush=True)\n"
+            "time.sleep(60)\n")
+    rig = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    child = int(rig.stdout.readline())
+    rig.kill()
+    rig.wait()
+    t_end = time.monotonic() + 10
+    state = "S"
+    while time.monotonic() < t_end:
+        try:
+            state = next(ln for ln in open(f"/proc/{child}/status") if ln.startswith("State:")).split()[1]
+        except FileNotFoundError:
+            state = "gone"
+        if state in ("Z", "X", "gone"):
+            break
+        time.sleep(0.1)
+    if state not in ("Z", "X", "gone"):
+        os.kill(child, signal.SIGKILL)
+    assert state in ("Z", "X", "gone"), state  # ended (a zombie until init reaps it)

@@ -93,13 +93,11 @@ def _die_with_parent() -> None:
     """In the child, before exec: end with the rig (PR_SET_PDEATHSIG). A rig killed with
     SIGKILL cannot stop its children; without this an ECU and a plant would drive on,
     unrecorded, holding the bus."""
-    try:
-        import ctypes
+    if not sys.platform.startswith("linux"):
+        return  # elsewhere the children end by their own timeouts (ack, idle)
+    import ctypes
 
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG = 1: a clean stop, as Ctrl-C
-    except (OSError, AttributeError):
-        pass  # not Linux: the children end by their own timeouts (ack, idle)
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG: a clean stop, as Ctrl-C
 
 
 def _child_setup(pin):
