@@ -34,6 +34,7 @@ def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser
     ap.add_argument("--strategy", metavar="BMx", help="design to run (default: the calibration's strategy.active)")
     ap.add_argument("--ecu-calibration", type=Path, metavar="FILE")
     ap.add_argument("--motor-map", type=Path, metavar="FILE")
+    ap.add_argument("--predictor", type=Path, metavar="FILE", help="switch-predictor weights (predictive designs)")
     ap.add_argument("--dbc", type=Path, metavar="FILE", help="communication matrix (default dbc/opener.dbc)")
     ap.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")
     ap.add_argument("--exit-on-stop", action="store_true", help="lock-step: exit when the plant ends its run")
@@ -88,7 +89,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m firmware_py") -> 
     args = build_parser(prog).parse_args(argv)
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     try:
-        cal = load_calibration(args.ecu_calibration, args.motor_map)
+        cal = load_calibration(args.ecu_calibration, args.motor_map, args.predictor)
         design = cal.design(args.strategy)
         codec = Codec(load_database(args.dbc))
         faults = faults_from_args(args.fault, args.scenario, codec)

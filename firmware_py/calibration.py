@@ -49,15 +49,16 @@ class Design:
     """One torque-split design (a benchmark of thesis §3.2 / appendix B)."""
 
     name: str
-    kind: str                 # optimal | suboptimal | constant | time | threshold | threshold_time
+    kind: str                 # optimal | suboptimal | constant | time | threshold | threshold_time | predictive
     description: str = ""
     u_f: float = 0.5          # constant designs
     dt_s: float = 0.0         # minimum time between switches (time hysteresis)
     alpha_nm: float = 0.0     # threshold hysteresis half-width at n = 0 (eq. 3.6/3.7)
     beta_nm: float = 0.0      # ... at n = n_max
+    horizon_s: float = 0.0    # predictive: the prediction interval N (§3.3)
 
 
-KINDS = ("optimal", "suboptimal", "constant", "time", "threshold", "threshold_time")
+KINDS = ("optimal", "suboptimal", "constant", "time", "threshold", "threshold_time", "predictive")
 
 
 @dataclass(frozen=True)
@@ -161,6 +162,7 @@ class MotorMap:
 class Calibration:
     ecu: EcuCalibration
     motor_map: MotorMap
+    predictors: Any = None     # predictor.PredictorSet, where the file exists (predictive designs need it)
 
     def design(self, name: str | None = None) -> Design:
         key = (name or self.ecu.strategy)
@@ -234,6 +236,8 @@ def parse_ecu(data: dict, src: str) -> EcuCalibration:
         if kind in ("threshold", "threshold_time"):
             kw["alpha_nm"] = _num(src, where, d, "alpha_nm", 0.0)
             kw["beta_nm"] = _num(src, where, d, "beta_nm", 0.0)
+        if kind == "predictive":
+            kw["horizon_s"] = _num(src, where, d, "horizon_s", 0.0, lo_open=True)
         designs[dname] = Design(**kw)
     if name not in designs:
         raise CalibrationError(f"{src}: strategy.active: '{name}' is not among the designs")
@@ -421,6 +425,15 @@ def save_motor_map(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[s
     np.savez_compressed(path, meta=np.array(json.dumps(meta, sort_keys=True)), **arrays)
 
 
-def load_calibration(ecu_path: str | Path | None = None, map_path: str | Path | None = None) -> Calibration:
-    """Both files, validated; raises CalibrationError with a one-line message."""
-    return Calibration(load_ecu(ecu_path), load_motor_map(map_path))
+def load_calibration(ecu_path: str | Path | None = None, map_path: str | Path | None = None,
+                     predictor_path: str | Path | None = None) -> Calibration:
+    """The files, validated; raises CalibrationError with a one-line message.
+
+    The switch predictor's weights (``predictor.npz``) are optional: without
+    them every design but the predictive ones runs; a path given must load."""
+    from . import predictor
+
+    ecu, mm = load_ecu(ecu_path), load_motor_map(map_path)
+    if predictor_path is None and not predictor.DEFAULT_PATH.exists():
+        return Calibration(ecu, mm)
+    return Calibration(ecu, mm, predictor.load_predictors(predictor_path))

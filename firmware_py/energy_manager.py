@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 
 from . import observer as obs
-from .calibration import Calibration, Design
+from .calibration import Calibration, CalibrationError, Design
 from .limits import allocate, battery_torque_limits, derate_factor, envelope_torque
 from .signals import (LIMIT_CHARGE, LIMIT_DERATING, LIMIT_DISCHARGE, LIMIT_ENVELOPE, ClutchState, EcuMode,
                       Inputs, Outputs)
@@ -55,9 +55,19 @@ def pedal_fraction(pedal_x: tuple[float, ...], pedal_y: tuple[float, ...], pct: 
 
 
 class EnergyManager:
-    def __init__(self, calibration: Calibration, strategy: str | None = None, dt: float = DT) -> None:
+    def __init__(self, calibration: Calibration, strategy: str | None = None, dt: float = DT,
+                 predict=None) -> None:
+        """``predict(features, now, to_two) -> δ_p`` replaces the calibrated network of a
+        predictive design (the bench's perfect-prediction oracle)."""
         self.cal = calibration
         self.design: Design = calibration.design(strategy)
+        self.predict = predict
+        if self.design.kind == "predictive" and predict is None:
+            if calibration.predictors is None:
+                raise CalibrationError(f"design {self.design.name} needs the switch predictor's weights "
+                                       "(predictor.npz; opener train-predictor makes them)")
+            net = calibration.predictors.network(self.design.horizon_s)
+            self.predict = lambda x, now, to_two, _f=net.delta_p: _f(x)
         self.dt = dt
         self.env = calibration.motor_map.envelope
         self.mm = calibration.motor_map
@@ -121,7 +131,8 @@ class EnergyManager:
 
         # 3. Split (the design's decision; the front clutch follows u_f).
         u_f, self.split = decide(self.design, self.mm, self.split, demand, n_r, v_dc,
-                                 ob.t_front, ob.t_rear, now, self.both_regen, min(lim_f, lim_r))
+                                 ob.t_front, ob.t_rear, now, self.both_regen, min(lim_f, lim_r),
+                                 inp.accel_pedal_pct, inp.road_grade_pct, self.predict)
         close = u_f > 0.0
         closed = clutch == ClutchState.CLOSED
 

@@ -14,6 +14,10 @@ clock. Modes: one motor (u_f = 0: rear only, front decoupled), two motors
   f(n) = -(α-β)/n_max n + M_thr(n) + α, down below
   g(n) = (α-β)/n_max n + M_thr(n) - α, never inside the band;
 * threshold + time (BM13T, thesis §3.4): both;
+* predictive (PRED2/4/6, §3.3): the suboptimal decision, but a requested
+  change is first put to the switch predictor; δ_p < 0.5 (the driver will be
+  back within N) keeps the mode. Either way the decision stands for N, the
+  interval the prediction was about (the thesis's min ΔT = N);
 * constant (BM3-BM5).
 
 Feasibility comes before comfort: when one motor cannot deliver the demand
@@ -29,6 +33,7 @@ import math
 from dataclasses import dataclass
 
 from .calibration import Design, MotorMap, SplitTable
+from .predictor import features
 
 THESIS_TABLE_TEMPERATURE_C = 60.0
 
@@ -39,6 +44,13 @@ class SplitState:
     last_switch_t: float = -math.inf
     u_f: float = math.nan     # nothing decided yet: the first decision is not a switch
     switches: int = 0
+    # predictive design only: the operating point one step back (i), and the last prediction
+    prev_pedal: float = 0.0
+    prev_torque: float = 0.0
+    prev_speed: float = 0.0
+    hold_until: float = -math.inf
+    predictions: int = 0
+    suppressed: int = 0
 
 
 def _nearest(axis: list[float], x: float) -> int:
@@ -78,10 +90,15 @@ def hysteresis_bounds(m_thr: float, speed_rpm: float, alpha: float, beta: float,
 
 def decide(design: Design, mm: MotorMap, st: SplitState, torque: float, speed_rpm: float, v_dc: float,
            t_f: float, t_r: float, now: float, both_regen: bool = False,
-           single_limit: float = math.inf) -> tuple[float, SplitState]:
+           single_limit: float = math.inf, pedal: float = 0.0, grade: float = 0.0,
+           predict=None) -> tuple[float, SplitState]:
     """u_f for this step and the next state. ``torque`` is the total demand M_2EM;
-    ``single_limit`` the most one motor can take now (Nm)."""
+    ``single_limit`` the most one motor can take now (Nm). The predictive design
+    also needs the accelerator ``pedal`` (%), the road ``grade`` (%) and
+    ``predict(features, now, to_two) -> δ_p``."""
     kind = design.kind
+    if kind == "predictive":
+        return _decide_predictive(design, mm, st, torque, speed_rpm, now, single_limit, pedal, grade, predict)
     if kind == "constant":
         u = design.u_f
         two = u > 0.0
@@ -115,6 +132,33 @@ def decide(design: Design, mm: MotorMap, st: SplitState, torque: float, speed_rp
     if torque > single_limit:
         want = True  # one motor cannot deliver it
     return _emit(st, 0.5 if want else 0.0, want, now)
+
+
+def _decide_predictive(design: Design, mm: MotorMap, st: SplitState, torque: float, speed_rpm: float,
+                       now: float, single_limit: float, pedal: float, grade: float, predict):
+    two = st.two_motor
+    want = torque >= threshold_torque(mm, speed_rpm)
+    hold, n_pred, n_supp = st.hold_until, st.predictions, st.suppressed
+    if want != two and st.u_f == st.u_f:  # a change requested (the first step decides, it does not switch)
+        if now < hold - 1e-9:
+            want = two  # the last decision was about this interval: it stands
+        else:
+            d = 1.0 if predict is None else predict(
+                features(pedal, torque, speed_rpm, grade, st.prev_pedal, st.prev_torque, st.prev_speed), now, want)
+            n_pred += 1
+            if d < 0.5:
+                want, n_supp = two, n_supp + 1
+            hold = now + design.horizon_s
+    if torque > single_limit:
+        want = True  # one motor cannot deliver it
+    u = 0.5 if want else 0.0
+    if st.u_f != st.u_f:
+        last, n_sw = -math.inf, 0
+    elif u != st.u_f:
+        last, n_sw = now, st.switches + 1
+    else:
+        last, n_sw = st.last_switch_t, st.switches
+    return u, SplitState(want, last, u, n_sw, pedal, torque, speed_rpm, hold, n_pred, n_supp)
 
 
 def feasible_split(grid: tuple[float, ...], m: float, single_limit: float) -> float:
