@@ -1,0 +1,99 @@
+"""Where a sweep's independent runs execute: one interface, local processes or a Dask cluster.
+
+    ex = make_executor("local", workers=2)          # default: this machine's cores
+    ex = make_executor("dask", address="tcp://scheduler:8786")  # an existing Dask cluster
+    for result in ex.map_unordered(run_job, jobs): ...
+
+``map_unordered`` yields each result as soon as it is done (for the progress
+bar), in no particular order; callers key results by their job. A function
+given to an executor must be importable by its workers (a module-level
+function) and its arguments picklable. With ``dask`` and no address a
+LocalCluster of ``workers`` single-threaded processes is started for the run
+and closed after it: the same code path as a remote cluster, on one machine.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from typing import Any, Callable, Iterable, Iterator
+
+KINDS = ("local", "dask")
+
+
+class ExecutorError(RuntimeError):
+    """The executor cannot run (missing package, unreachable scheduler); one line."""
+
+
+class LocalExecutor:
+    def __init__(self, workers: int | None = None) -> None:
+        self.workers = workers or os.cpu_count() or 1
+
+    def map_unordered(self, fn: Callable, items: Iterable[Any]) -> Iterator[Any]:
+        items = list(items)
+        if self.workers <= 1 or len(items) <= 1:
+            yield from map(fn, items)
+            return
+        with ProcessPoolExecutor(min(self.workers, len(items))) as ex:
+            for fut in as_completed([ex.submit(fn, it) for it in items]):
+                yield fut.result()
+
+    def describe(self) -> str:
+        return f"{self.workers} local worker process{'es' if self.workers != 1 else ''}"
+
+
+class DaskExecutor:
+    def __init__(self, workers: int | None = None, address: str | None = None) -> None:
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            raise ExecutorError("the dask executor needs dask.distributed: pip install 'opener-hil[dask]'") from None
+        self.workers = workers or os.cpu_count() or 1
+        self.address = address
+
+    def check(self) -> None:
+        """Reach the scheduler now (before any work is planned): ExecutorError if it cannot be."""
+        if not self.address:
+            return
+        from distributed import Client
+
+        try:
+            Client(self.address, timeout="5s").close()
+        except OSError as exc:
+            raise ExecutorError(f"cannot reach the Dask scheduler {self.address}: {exc}") from None
+
+    def map_unordered(self, fn: Callable, items: Iterable[Any]) -> Iterator[Any]:
+        from distributed import Client, LocalCluster, as_completed as dask_completed
+
+        items = list(items)
+        cluster = None
+        try:
+            if self.address:
+                client = Client(self.address, timeout="5s")
+            else:
+                cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
+                                       dashboard_address=None, host="127.0.0.1")
+                client = Client(cluster)
+        except OSError as exc:
+            raise ExecutorError(f"cannot reach the Dask scheduler {self.address or '(local)'}: {exc}") from None
+        try:
+            futures = client.map(fn, items, pure=False)
+            for fut in dask_completed(futures):
+                yield fut.result()
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+
+    def describe(self) -> str:
+        return f"Dask cluster at {self.address}" if self.address else f"Dask LocalCluster of {self.workers} workers"
+
+
+def make_executor(kind: str = "local", workers: int | None = None, address: str | None = None):
+    if kind == "local":
+        return LocalExecutor(workers)
+    if kind == "dask":
+        ex = DaskExecutor(workers, address)
+        ex.check()
+        return ex
+    raise ExecutorError(f"unknown executor '{kind}' (choose from {', '.join(KINDS)})")
