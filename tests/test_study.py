@@ -125,3 +125,53 @@ def test_sweep_grid_arguments():
     for bad in ("0:40:0", "40:0:5", "a:b:c", "-5,3"):
         with pytest.raises(CliError):
             grid_arg("--alpha", bad)
+
+
+@pytest.fixture(scope="module")
+def predictive(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study33")
+    cfg = study.StudyConfig(cycles=["ftp75", "artemis-urban"], strategies=["BM2", "BM13", "PRED4", "PERFECT4"],
+                            options=PlantOptions(sync=True, hold_temperatures_c=60.0), jobs=2, out=out,
+                            duration_s=200.0, held_out_predictor=False)
+    s = study.run(cfg, progress=False, log=lambda _: None)
+    study.write(s)
+    return s
+
+
+def test_the_chapter_3_3_outputs(predictive):
+    out = predictive.config.out
+    names = {p.name for p in out.iterdir()}
+    assert {"prediction_tables.md", "fig3_19_prediction_interval.png", "fig3_18_sync_closeup.png"} <= names
+    text = (out / "prediction_tables.md").read_text()
+    assert "Table 3.7" in text and "Table 3.8" in text and "Predictive design (PRED4)" in text
+    assert "Synchronisation effects and the switch predictor" in (out / "report.md").read_text()
+    r = predictive.results
+    for c in ("ftp75", "artemis-urban"):
+        # the oracle avoids switches: fewer than following every request, and never sooner than N
+        # apart unless one motor could not deliver the demand
+        assert r[(c, "PERFECT4")]["switches"] < r[(c, "BM2")]["switches"]
+        assert r[(c, "PRED4")]["switches"] < r[(c, "BM2")]["switches"]
+        assert r[(c, "BM2")]["syncs"] > r[(c, "PERFECT4")]["syncs"] > 0
+
+
+def test_predictive_table_values_equal_opener_simulate(predictive):
+    p = run_cli("simulate", "--cycle", "ftp75", "--duration", "200", "--strategy", "PRED4", "--sync",
+                "--hold-temperatures", "60", "--no-reference", "--json")
+    assert p.returncode == 0, p.stderr
+    sim = json.loads(p.stdout)
+    m = predictive.results[("ftp75", "PRED4")]
+    assert m["dsoc_pct"] == pytest.approx(sim["dsoc_pct"], rel=1e-12) and m["switches"] == sim["switches"]
+
+
+def test_a_held_out_network_is_used_where_the_file_has_one():
+    from firmware_py.calibration import load_calibration
+    from vehicle_sim.bench.designs import Job, _predict_for
+
+    cal = load_calibration()
+    opts = PlantOptions(sync=True, hold_temperatures_c=60.0)
+    x = (30.0, 80.0, 2500.0, 0.0, 1.0, 5.0, 10.0)
+    held = _predict_for(Job("ftp75", "PRED4", opts, held_out_predictor=True), cal)
+    assert held(x, 0.0, True) == cal.predictors.network(4.0, "ftp75").delta_p(x)
+    assert cal.predictors.network(4.0, "ftp75").delta_p(x) != cal.predictors.network(4.0).delta_p(x)
+    assert _predict_for(Job("ftp75", "PRED4", opts, held_out_predictor=False), cal) is None  # the ECU's own
+    assert _predict_for(Job("nedc", "PRED4", opts, held_out_predictor=True), cal) is None    # never held out

@@ -19,6 +19,7 @@ from dbc.cli_args import OneLineParser
 from dbc.faults import FaultError
 from firmware_py.calibration import CalibrationError
 
+from .bench.executors import ExecutorError
 from .bench.mcap_log import RecordingError
 
 from .cycles import BUILTIN, CycleError, get_cycle, list_cycles, load_cycle_file
@@ -112,19 +113,24 @@ def add_calibration_args(p: argparse.ArgumentParser) -> None:
                    help="ECU calibration (default firmware_py/cal/ecu.toml)")
     p.add_argument("--motor-map", metavar="FILE", type=Path, default=None,
                    help="generated split tables (default firmware_py/cal/motor_map.npz)")
+    p.add_argument("--predictor", metavar="FILE", type=Path, default=None,
+                   help="switch-predictor weights for the predictive designs (default firmware_py/cal/predictor.npz; "
+                        "opener train-predictor makes them)")
 
 
 def resolve_calibration(args: argparse.Namespace):
     from firmware_py.calibration import load_calibration
 
-    cal = load_calibration(args.ecu_calibration, args.motor_map)
+    cal = load_calibration(args.ecu_calibration, args.motor_map, getattr(args, "predictor", None))
     if getattr(args, "strategy", None):
         cal.design(args.strategy)  # unknown strategy: one-line error now, not mid-run
     return cal
 
 
 def strategy_name(cal, name: str) -> str:
-    return cal.design(name).name
+    from .bench.designs import with_design
+
+    return with_design(cal, name.upper()).design(name).name
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -196,6 +202,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         cal_args += ["--ecu-calibration", str(args.ecu_calibration)]
     if args.motor_map:
         cal_args += ["--motor-map", str(args.motor_map)]
+    if getattr(args, "predictor", None):
+        cal_args += ["--predictor", str(args.predictor)]
     from dbc import load_database
     from dbc.codec import Codec
     from dbc.faults import faults_from_args
@@ -324,8 +332,17 @@ def cmd_study(args: argparse.Namespace) -> int:
     from .bench import study
     from .cycles import canonical_name
 
+    preset = study.PRESETS.get(args.preset or "chapter3.2")
+    args.cycles = args.cycles or preset["cycles"]
+    args.strategies = args.strategies or preset["strategies"]
+    args.sync = preset["sync"] if args.sync is None else args.sync
     cal = resolve_calibration(args)
     strategies = [strategy_name(cal, s) for s in expand_strategies(args.strategies)]
+    for s_ in strategies:
+        d = cal.design(s_) if s_ in cal.ecu.designs else None
+        if d is not None and d.kind == "predictive" and cal.predictors is None:
+            raise CliError(f"{s_} needs the switch predictor's weights: run opener train-predictor or give --predictor")
+    executor = _executor(args)
     for c in args.cycles:
         get_cycle(canonical_name(c))  # unknown: one line now
     if args.jobs is not None and args.jobs < 1:
@@ -347,9 +364,10 @@ def cmd_study(args: argparse.Namespace) -> int:
                             params_path=str(args.params) if args.params else None,
                             ecu_path=str(args.ecu_calibration) if args.ecu_calibration else None,
                             map_path=str(args.motor_map) if args.motor_map else None,
+                            predictor_path=str(args.predictor) if args.predictor else None,
                             duration_s=args.duration, seed=args.seed, figures=not args.no_figures,
-                            alphas=alphas, betas=betas)
-    res = study.run(cfg, progress=not args.no_progress and not args.json)
+                            alphas=alphas, betas=betas, held_out_predictor=not args.no_held_out)
+    res = study.run(cfg, progress=not args.no_progress and not args.json, executor=executor)
     study.write(res)
     if args.json:
         print_json({"wall_s": res.wall_s, "out": str(out), "recommended": res.recommended,
@@ -357,6 +375,75 @@ def cmd_study(args: argparse.Namespace) -> int:
                     "runs": [{"cycle": c, "design": d, **m} for (c, d), m in sorted(res.results.items())]})
     else:
         print(study.summary_text(res))
+    return 0
+
+
+def _executor(args):
+    from .bench.executors import make_executor
+
+    if args.jobs is not None and args.jobs < 1:
+        raise CliError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.scheduler and args.executor != "dask":
+        raise CliError("--scheduler needs --executor dask")
+    return make_executor(args.executor, args.jobs, args.scheduler)
+
+
+def _float_list(flag: str, text: str, positive: bool = True) -> list[float]:
+    try:
+        vals = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise CliError(f"{flag} {text}: expected a comma list of numbers") from None
+    if not vals or (positive and any(v <= 0 for v in vals)):
+        raise CliError(f"{flag} {text}: expected numbers > 0")
+    return vals
+
+
+def cmd_train_predictor(args: argparse.Namespace) -> int:
+    from datetime import datetime
+
+    from .bench import predictor_pipeline as pp
+    from .cycles import canonical_name
+
+    cycles = [canonical_name(c) for c in args.cycles]
+    for c in cycles:
+        get_cycle(c)
+    if len(cycles) < 2:
+        raise CliError("--cycles: leave-one-cycle-out needs at least two cycles")
+    try:
+        seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+    except ValueError:
+        raise CliError(f"--seeds {args.seeds}: expected a comma list of integers") from None
+    if not seeds:
+        raise CliError("--seeds: at least one driver seed")
+    horizons = _float_list("--horizons", args.horizons)
+    if args.hidden < 1 or args.restarts < 1:
+        raise CliError("--hidden and --restarts must be >= 1")
+    if args.duration is not None and args.duration <= 0:
+        raise CliError(f"--duration must be > 0, got {args.duration:g}")
+    load_params(args.params)
+    resolve_calibration(args)
+    executor = _executor(args)
+    out = args.out or Path("out") / f"predictor_{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"cannot write to {out}: {exc.strerror or exc}", 1) from None
+    cfg = pp.TrainConfig(cycles=cycles, seeds=seeds, horizons=horizons, hidden=args.hidden, restarts=args.restarts,
+                         seed=args.seed, options=PlantOptions(sync=args.sync, hold_temperatures_c=60.0),
+                         out=out, weights=args.weights, params_path=str(args.params) if args.params else None,
+                         ecu_path=str(args.ecu_calibration) if args.ecu_calibration else None,
+                         map_path=str(args.motor_map) if args.motor_map else None,
+                         duration_s=args.duration, figures=not args.no_figures)
+    try:
+        tr = pp.run(cfg, executor)
+    except pp.TrainingError as exc:
+        raise CliError(str(exc), 1) from None
+    files = pp.write(tr)
+    print(pp.table_3_5(tr))
+    print(f"\n{sum(tr.samples.values())} samples over {len(horizons)} horizons; {len(tr.networks)} networks "
+          f"in {tr.wall_s:.0f} s")
+    for f in files:
+        print(f"wrote {f}")
     return 0
 
 
@@ -442,6 +529,13 @@ def format_replay(cmp, info, mode):
     return format_summary(cmp, info, mode)
 
 
+def add_executor_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--executor", choices=["local", "dask"], default="local",
+                   help="local worker processes (default) or a Dask cluster")
+    p.add_argument("--scheduler", metavar="ADDR",
+                   help="with --executor dask: an existing scheduler (tcp://host:8786); without, a LocalCluster")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = OneLineParser(prog="opener", description="Energy-manager HIL rehearsal rig (dual-motor EV, thesis Pfeifer 2013)")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -487,12 +581,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("study", help="the calibration study of chapter 3: designs x cycles -> appendix-B tables, "
                                      "fig. 3.6-3.10, a report against the thesis")
-    p.add_argument("--cycles", nargs="+", metavar="NAME", default=["nedc", "ftp75", "artemis-urban", "artemis-rural",
-                                                                   "artemis-motorway130"],
+    p.add_argument("--preset", choices=["chapter3.2", "chapter3.3"],
+                   help="chapter3.2 (default): BM1-BM20 on NEDC, FTP-75 and the AVL stand-ins, ideal clutch; "
+                        "chapter3.3: synchronisation effects and the predictor (BM2, BM13, PRED2/4/6, PERFECT2/4/6 "
+                        "on the four real-life cycles, --sync), tables 3.6-3.8, fig. 3.18/3.19")
+    p.add_argument("--cycles", nargs="+", metavar="NAME",
                    help="default: NEDC, FTP-75 and the three stand-ins for the AVL cycles")
-    p.add_argument("--strategies", nargs="+", metavar="BMx", default=["BM1-BM20"],
-                   help="designs, ranges allowed (default BM1-BM20; BM5 is always run, ΔSOC_imp needs it)")
-    p.add_argument("--sync", dest="sync", action=argparse.BooleanOptionalAction, default=False,
+    p.add_argument("--strategies", nargs="+", metavar="BMx",
+                   help="designs, ranges allowed (default BM1-BM20; BM5 is always run, ΔSOC_imp needs it); "
+                        "PRED<N> the predictive designs, PERFECT<N> the perfect-prediction oracle")
+    p.add_argument("--sync", dest="sync", action=argparse.BooleanOptionalAction, default=None,
                    help="the front clutch's speed synchronisation (default off: the ideal clutch of §3.2)")
     p.add_argument("--hold-temperatures", metavar="C", type=float, default=60.0,
                    help="motor temperatures held at C °C (default 60, as the thesis)")
@@ -507,10 +605,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--alpha", metavar="A:B:STEP", help="sweep threshold hysteresis α over a grid (Nm), with --beta: "
                                                        "a heat map of ΔSOC_imp and switches/s")
     p.add_argument("--beta", metavar="A:B:STEP", help="β grid (Nm), e.g. 0:40:5")
+    p.add_argument("--no-held-out", action="store_true",
+                   help="predictive designs use the ECU's network on every cycle (default: the one trained without it)")
+    add_executor_args(p)
     p.add_argument("--no-figures", action="store_true", help="tables and report only")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
     p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser("train-predictor", help="the switch predictor of §3.3 from scratch: data set, "
+                                               "leave-one-cycle-out table 3.5, weights for the ECU")
+    p.add_argument("--cycles", nargs="+", metavar="NAME", default=["ftp75", "artemis-urban", "artemis-rural",
+                                                                   "artemis-motorway130"],
+                   help="default: FTP-75 and the stand-ins for the AVL Urban, Extraurban and Highway cycles")
+    p.add_argument("--seeds", default="0,1,2,3,4", metavar="S,S,...", help="driver seeds of the data runs")
+    p.add_argument("--horizons", default="2,4,6", metavar="N,N,...", help="prediction intervals N [s]")
+    p.add_argument("--hidden", type=int, default=20, help="hidden sigmoid units (thesis: 20)")
+    p.add_argument("--restarts", type=int, default=5, help="random initialisations per network; the best is kept")
+    p.add_argument("--seed", type=int, default=0, help="training seed (same seed, same weights)")
+    p.add_argument("--sync", dest="sync", action=argparse.BooleanOptionalAction, default=True,
+                   help="data runs with the clutch synchronisation (default on, as §3.3.3)")
+    p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")
+    add_calibration_args(p)
+    p.add_argument("--duration", type=float, metavar="S", help="drive only the first S seconds of each cycle")
+    p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default out/predictor_<time>)")
+    p.add_argument("--weights", type=Path, metavar="FILE",
+                   help="where to write the weights (default <out>/predictor.npz; the ECU's: firmware_py/cal/predictor.npz)")
+    p.add_argument("--jobs", type=int, metavar="N", help="parallel data runs (default: one per CPU)")
+    p.add_argument("--executor", choices=["local", "dask"], default="local")
+    p.add_argument("--scheduler", metavar="ADDR")
+    p.add_argument("--no-figures", action="store_true")
+    p.set_defaults(func=cmd_train_predictor)
 
     p = sub.add_parser("ecu", help="the energy-manager process (same as python -m firmware_py)", add_help=False)
     p.add_argument("rest", nargs=argparse.REMAINDER)
@@ -551,7 +676,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CliError, CycleError, ParameterError, CalibrationError, BusError, DbcError, RecordingError, FaultError) as exc:
+    except (CliError, CycleError, ParameterError, CalibrationError, BusError, DbcError, RecordingError, FaultError,
+            ExecutorError) as exc:
         print(f"opener {args.command}: error: {exc}", file=sys.stderr)
         return getattr(exc, "code", EXIT_USAGE)
     except KeyboardInterrupt:

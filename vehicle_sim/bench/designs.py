@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 import re
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
-from typing import Any, Iterable
+from typing import Any
 
 from ..cycles import get_cycle
 from ..parameters import load_params
@@ -28,9 +26,14 @@ class Job:
     map_path: str | None = None
     duration_s: float | None = None   # drive only the first S seconds
     seed: int = 0                     # the driver's pedal-jitter seed: the same seed, the same numbers
+    predictor_path: str | None = None
+    held_out_predictor: bool = True   # predictive designs use the network trained without this cycle, if any
 
 
 SWEEP_RE = re.compile(r"TH(\d+(?:\.\d+)?)/(\d+(?:\.\d+)?)")  # a threshold design off the grid: TH<α>/<β> (Nm)
+
+
+PERFECT_RE = re.compile(r"PERFECT(\d+(?:\.\d+)?)")  # the perfect-prediction oracle of §3.3.3, horizon N s
 
 
 def sweep_name(alpha: float, beta: float) -> str:
@@ -39,13 +42,17 @@ def sweep_name(alpha: float, beta: float) -> str:
 
 def with_design(cal, name: str):
     """The calibration, with the swept threshold-hysteresis design ``TH<α>/<β>`` added (eq. 3.6/3.7)."""
-    m = SWEEP_RE.fullmatch(name)
-    if m is None:
-        return cal
     from firmware_py.calibration import Design
 
-    a, b = float(m.group(1)), float(m.group(2))
-    d = Design(name, "threshold", f"threshold hysteresis α={a:g} Nm, β={b:g} Nm (sweep)", alpha_nm=a, beta_nm=b)
+    m, p = SWEEP_RE.fullmatch(name), PERFECT_RE.fullmatch(name)
+    if m is not None:
+        a, b = float(m.group(1)), float(m.group(2))
+        d = Design(name, "threshold", f"threshold hysteresis α={a:g} Nm, β={b:g} Nm (sweep)", alpha_nm=a, beta_nm=b)
+    elif p is not None:
+        h = float(p.group(1))
+        d = Design(name, "predictive", f"perfect prediction, N = {h:g} s (oracle)", horizon_s=h)
+    else:
+        return cal
     return dataclasses.replace(cal, ecu=dataclasses.replace(cal.ecu, designs={**cal.ecu.designs, name: d}))
 
 
@@ -58,7 +65,8 @@ def run_job(job: Job) -> tuple[Job, dict[str, Any]]:
     if job.design == ORACLE:
         factory = policy_factory("oracle")
     else:
-        factory = ecu_factory(with_design(load_calibration(job.ecu_path, job.map_path), job.design), job.design)
+        cal = with_design(load_calibration(job.ecu_path, job.map_path, job.predictor_path), job.design)
+        factory = ecu_factory(cal, job.design, _predict_for(job, cal))
     from ..driver import DriverParams
 
     cycle = get_cycle(job.cycle)
@@ -71,25 +79,57 @@ def run_job(job: Job) -> tuple[Job, dict[str, Any]]:
     return job, m
 
 
-def run_jobs(jobs: list[Job], workers: int | None = None, progress=None) -> dict[tuple[str, str], dict[str, Any]]:
-    """Every job, in parallel over the machine's cores; results keyed (cycle, design)."""
-    workers = workers or os.cpu_count() or 1
+def _predict_for(job: Job, cal):
+    """The δ_p source of a predictive job: the oracle for PERFECT<N>; for a calibrated
+    predictive design the network that never saw this cycle, where the file has one
+    (an honest test, as the thesis's leave-one-cycle-out); else the ECU's own."""
+    design = cal.design(job.design)
+    if design.kind != "predictive":
+        return None
+    if PERFECT_RE.fullmatch(job.design):
+        return perfect_predictor(job, design.horizon_s)
+    if job.held_out_predictor and cal.predictors is not None and \
+            (design.horizon_s, job.cycle) in cal.predictors.networks:
+        net = cal.predictors.network(design.horizon_s, job.cycle)
+        return lambda x, now, to_two, _f=net.delta_p: _f(x)
+    return None
+
+
+def perfect_predictor(job: Job, horizon_s: float):
+    """δ_p from the future itself: the suboptimal requests of a reference run of the same cycle,
+    seed and plant (the driver's pedal hardly depends on the split), eq. 3.8-3.10 over N."""
+    from .predictor_data import DT, record_trace
+
+    ref = record_trace(job.cycle, job.seed, job.options, job.params_path, job.ecu_path, job.map_path,
+                       job.duration_s)
+    two = ref.two
+    n = int(round(horizon_s / DT))
+
+    def predict(x, now, to_two):
+        j = int(round(now / DT))
+        window = two[j:j + n]
+        if len(window) == 0:
+            return 1.0
+        alpha = int(window.sum()) if to_two else len(window) - int(window.sum())
+        return 1.0 if alpha > len(window) - alpha else 0.0
+
+    return predict
+
+
+def run_jobs(jobs: list[Job], workers: int | None = None, progress=None,
+             executor=None) -> dict[tuple[str, str], dict[str, Any]]:
+    """Every job through ``executor`` (default: local processes over the machine's cores);
+    results keyed (cycle, design)."""
+    from .executors import LocalExecutor
+
+    ex = executor or LocalExecutor(workers)
+    # Longest first (whole FTP-75s before NEDCs): the last worker is not left with a long run.
+    order = sorted(jobs, key=lambda j: -(j.duration_s or get_cycle(j.cycle).duration_s))
     out: dict[tuple[str, str], dict[str, Any]] = {}
-    if workers <= 1:
-        it: Iterable = map(run_job, jobs)
-        for job, m in it:
-            out[(job.cycle, job.design)] = m
-            if progress:
-                progress(job, m)
-        return out
-    with ProcessPoolExecutor(min(workers, len(jobs))) as ex:
-        # Longest first (whole FTP-75s before NEDCs): the last worker is not left with a long run.
-        order = sorted(jobs, key=lambda j: -(j.duration_s or get_cycle(j.cycle).duration_s))
-        for fut in as_completed([ex.submit(run_job, j) for j in order]):
-            job, m = fut.result()
-            out[(job.cycle, job.design)] = m
-            if progress:
-                progress(job, m)
+    for job, m in ex.map_unordered(run_job, order):
+        out[(job.cycle, job.design)] = m
+        if progress:
+            progress(job, m)
     return out
 
 

@@ -38,6 +38,7 @@ class EcuController:
                         out.sync_request, out.u_f, out.torque_demand_nm)
 
 
-def ecu_factory(calibration, strategy: str):
-    """make_controller for run_offline: a fresh EnergyManager per run."""
-    return lambda plant: EcuController(EnergyManager(calibration, strategy))
+def ecu_factory(calibration, strategy: str, predict=None):
+    """make_controller for run_offline: a fresh EnergyManager per run (``predict``: a δ_p
+    source replacing the calibrated network of a predictive design)."""
+    return lambda plant: EcuController(EnergyManager(calibration, strategy, predict=predict))

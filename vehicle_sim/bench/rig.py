@@ -43,7 +43,7 @@ class RigError(RuntimeError):
 class RigConfig:
     cycle_args: list[str]          # --cycle X / --cycle-file F, --duration S
     plant_args: list[str]          # --sync/--no-sync, --hold-temperatures, ...
-    cal_args: list[str]            # --ecu-calibration, --motor-map
+    cal_args: list[str]            # --ecu-calibration, --motor-map, --predictor
     strategy: str
     mode: str = "lockstep"
     bus: dict | None = None        # None: embedded virtual bus
@@ -258,7 +258,7 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
     args = build_parser().parse_args(cfg.cycle_args + cfg.plant_args + cfg.fault_args
                                      + ["--mode", cfg.mode, "--ack-timeout", str(cfg.ack_timeout)])
     cal_ns = _cal_namespace(cfg.cal_args)
-    cal = load_calibration(cal_ns.get("--ecu-calibration"), cal_ns.get("--motor-map"))
+    cal = load_calibration(cal_ns.get("--ecu-calibration"), cal_ns.get("--motor-map"), cal_ns.get("--predictor"))
     cycle = resolve_cycle(args)
     params, opts = resolve_plant(args)
     codec = cfg.codec()

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -33,12 +32,22 @@ from typing import Any
 
 from ..cycles import THESIS_SET, get_cycle
 from ..plant import PlantOptions
+from . import study_prediction
 from .designs import Job, add_improvements, appendix_b_table, run_jobs, sweep_name
 
 BASIC = [f"BM{i}" for i in range(1, 6)]
 TIME = [f"BM{i}" for i in range(6, 13)]        # ΔT = 30, 20, 10, 5, 2, 1, 0 s
 THRESHOLD = [f"BM{i}" for i in range(13, 21)]  # (α, β) = (40, 10) ... (0, 0) Nm
 ALL = BASIC + TIME + THRESHOLD
+PREDICTIVE = ["PRED2", "PRED4", "PRED6"]
+PERFECT = ["PERFECT2", "PERFECT4", "PERFECT6"]
+REAL_LIFE = ["ftp75", "artemis-urban", "artemis-rural", "artemis-motorway130"]
+PRESETS = {
+    # §3.2: the direct calibration, ideal clutch (the thesis's appendix B tables).
+    "chapter3.2": {"cycles": ["nedc", *REAL_LIFE], "strategies": ["BM1-BM20"], "sync": False},
+    # §3.3.3: synchronisation effects and the predictor, on the cycles the thesis trained it on.
+    "chapter3.3": {"cycles": REAL_LIFE, "strategies": ["BM2", "BM5", "BM13", *PREDICTIVE, *PERFECT], "sync": True},
+}
 THESIS_CSV = Path(__file__).resolve().parents[1] / "data" / "thesis" / "appendix_b.csv"
 THESIS_NAMES = {"nedc": "NEDC", "ftp75": "FTP75", "artemis-urban": "Urban (AVL; here Artemis urban)",
                 "artemis-rural": "Extraurban (AVL; here Artemis rural)",
@@ -58,6 +67,8 @@ class StudyConfig:
     params_path: str | None = None
     ecu_path: str | None = None
     map_path: str | None = None
+    predictor_path: str | None = None
+    held_out_predictor: bool = True   # PRED<N> on a cycle: the network trained without that cycle
     duration_s: float | None = None
     seed: int = 0
     figures: bool = True
@@ -90,7 +101,7 @@ def load_thesis(path: Path = THESIS_CSV) -> dict[tuple[str, str], dict[str, Any]
     return out
 
 
-def run(cfg: StudyConfig, progress: bool = True, log=lambda s: print(s, file=sys.stderr)) -> Study:
+def run(cfg: StudyConfig, progress: bool = True, log=lambda s: print(s, file=sys.stderr), executor=None) -> Study:
     from tqdm import tqdm
 
     from ..cycles import canonical_name
@@ -99,10 +110,13 @@ def run(cfg: StudyConfig, progress: bool = True, log=lambda s: print(s, file=sys
     for c in cycles:
         get_cycle(c)  # an unknown cycle: CycleError now, not in a worker
     designs = list(dict.fromkeys(cfg.strategies + cfg.sweep + ["BM5"]))  # ΔSOC_imp needs the reference
-    jobs = [Job(c, d, cfg.options, cfg.params_path, cfg.ecu_path, cfg.map_path, cfg.duration_s, cfg.seed)
+    jobs = [Job(c, d, cfg.options, cfg.params_path, cfg.ecu_path, cfg.map_path, cfg.duration_s, cfg.seed,
+                cfg.predictor_path, cfg.held_out_predictor)
             for c in cycles for d in designs]
-    workers = cfg.jobs or os.cpu_count() or 1
-    log(f"opener study: {len(designs)} designs x {len(cycles)} cycles = {len(jobs)} runs on {workers} workers")
+    from .executors import LocalExecutor
+
+    executor = executor or LocalExecutor(cfg.jobs)
+    log(f"opener study: {len(designs)} designs x {len(cycles)} cycles = {len(jobs)} runs on {executor.describe()}")
     # On a terminal a live bar; in a log file a line every 30 s, not one per run.
     bar = tqdm(total=len(jobs), unit="run", disable=not progress, file=sys.stderr, dynamic_ncols=True,
                mininterval=0.2 if sys.stderr.isatty() else 30.0)
@@ -113,13 +127,16 @@ def run(cfg: StudyConfig, progress: bool = True, log=lambda s: print(s, file=sys
 
     t0 = time.perf_counter()
     try:
-        results = run_jobs(jobs, workers, tick)
+        results = run_jobs(jobs, progress=tick, executor=executor)
     finally:
         bar.close()
     add_improvements(results)
     cfg = StudyConfig(**{**cfg.__dict__, "cycles": cycles,
                          "strategies": [d for d in designs if d not in set(cfg.sweep)]})
-    return Study(cfg, results, load_thesis(), time.perf_counter() - t0)
+    # The thesis's own figures for the same plant model: appendix B for the ideal clutch,
+    # its §3.3.3 tables (prediction results) once synchronisation is modelled.
+    thesis = study_prediction.load_thesis() if cfg.options.sync else load_thesis()
+    return Study(cfg, results, thesis, time.perf_counter() - t0)
 
 
 # -- writing ---------------------------------------------------------------------------
@@ -131,6 +148,8 @@ def write(study: Study) -> list[Path]:
     files.append(_write_tables(study, out / "tables.md"))
     if study.config.figures:
         files += _write_figures(study, out)
+    if study_prediction.applies(study):
+        files += study_prediction.write(study, out)
     study.recommended = recommend(study)[0]
     files.append(_write_report(study, out / "report.md"))
     study.files = files
@@ -166,14 +185,24 @@ def _write_cycle_csvs(study: Study, out: Path) -> list[Path]:
 
 
 def _num(design: str) -> int:
-    return int(design[2:]) if design[2:].isdigit() else 99
+    if design[2:].isdigit():
+        return int(design[2:])
+    order = PREDICTIVE + PERFECT
+    return 100 + order.index(design) if design in order else 999
 
 
 def _descriptions(study: Study) -> dict[str, str]:
     from firmware_py.calibration import load_calibration
 
+    from .designs import with_design
+
     cal = load_calibration(study.config.ecu_path, study.config.map_path)
-    return {d: cal.design(d).description for d in study.config.strategies if d in cal.ecu.designs}
+    out = {}
+    for d in study.config.strategies:
+        c = with_design(cal, d)
+        if d in c.ecu.designs:
+            out[d] = c.design(d).description
+    return out
 
 
 def _fmt(x, spec: str) -> str:
@@ -400,10 +429,10 @@ def _write_report(study: Study, path: Path) -> Path:
                   "| cycle | design | ΔSOC_imp ours | thesis | #switches ours | thesis | min ΔT ours | thesis |",
                   "|---|---|---|---|---|---|---|---|"]
         for c in cyc:
-            for d in ("BM1", "BM2", "BM3", "BM4", "BM6", "BM9", "BM13", "BM16", "BM19"):
+            for d in ("BM1", "BM2", "BM3", "BM4", "BM6", "BM9", "BM13", "BM16", "BM19", *PREDICTIVE, "PERFECT4"):
                 if (c, d) in r and (c, d) in th:
                     m, t = r[(c, d)], th[(c, d)]
-                    lines.append(f"| {c} | {d} | {_fmt(m.get('dsoc_imp_pct'), '.2f')} | {t['dsoc_imp_pct']:.2f} | "
+                    lines.append(f"| {c} | {d} | {_fmt(m.get('dsoc_imp_pct'), '.2f')} | {_fmt(t['dsoc_imp_pct'], '.2f')} | "
                                  f"{m.get('switches')} | {t['switches']} | {_fmt(m.get('min_dt_s'), '.3g')} | "
                                  f"{_fmt(t['min_dt_s'], '.3g')} |")
         lines += ["", "Where they differ, and why:", "",
@@ -429,6 +458,7 @@ def _write_report(study: Study, path: Path) -> Path:
             lines.append(f"| {c} | {a['dsoc_imp_pct']:.2f} | {b['dsoc_imp_pct']:.2f} | {a['switches']} | {b['switches']} | "
                          f"{_pct(_drop(b['switches'], a['switches']))} | {_pct(tdrop)} |")
         lines.append("")
+    lines += study_prediction.report_lines(study)
     best, why = recommend(study)
     lines += ["## Recommendation", "", f"Criterion (the thesis's, §3.2.3): energy within {ENERGY_TOLERANCE_PP} pp of "
               "the suboptimal design's on average over the cycles, then the fewest switches; min ΔT ≥ 1 s preferred.", "",
