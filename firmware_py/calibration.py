@@ -58,7 +58,7 @@ class Design:
     horizon_s: float = 0.0    # predictive: the prediction interval N (§3.3)
 
 
-KINDS = ("optimal", "suboptimal", "constant", "time", "threshold", "threshold_time", "predictive")
+KINDS = ("optimal", "suboptimal", "constant", "time", "threshold", "threshold_time", "predictive", "thermal")
 
 
 @dataclass(frozen=True)
@@ -408,16 +408,20 @@ def parse_motor_map(arrays: dict, src: str) -> MotorMap:
                     threshold_lists=(ts.tolist(), tt.astype(float).tolist()))
 
 
-def load_motor_map(path: str | Path | None = None) -> MotorMap:
-    path = Path(path) if path is not None else DEFAULT_MAP
+def read_npz(path: Path, what: str, file_kind: str = "calibration file") -> dict[str, np.ndarray]:
+    """Every array of an .npz calibration file (no pickles); CalibrationError in one line."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
+            return {k: z[k] for k in z.files}
     except FileNotFoundError:
-        raise CalibrationError(f"{path}: cannot read calibration file (No such file or directory)") from None
+        raise CalibrationError(f"{path}: cannot read {file_kind} (No such file or directory)") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise CalibrationError(f"{path}: not a readable motor map (.npz): {exc}") from None
-    return parse_motor_map(arrays, str(path))
+        raise CalibrationError(f"{path}: not a readable {what} (.npz): {exc}") from None
+
+
+def load_motor_map(path: str | Path | None = None) -> MotorMap:
+    path = Path(path) if path is not None else DEFAULT_MAP
+    return parse_motor_map(read_npz(path, "motor map"), str(path))
 
 
 def save_motor_map(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:

@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import json
 import math
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .calibration import CalibrationError
+from .calibration import CalibrationError, read_npz
 
 FEATURES = ("accel_pedal_pct", "torque_demand_nm", "speed_rpm", "road_grade_pct",
             "d_accel_pedal_pct", "d_torque_demand_nm", "d_speed_rpm")
@@ -160,11 +159,4 @@ def parse_predictors(arrays: dict[str, np.ndarray], src: str) -> PredictorSet:
 
 def load_predictors(path: str | Path | None = None) -> PredictorSet:
     path = Path(path) if path is not None else DEFAULT_PATH
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise CalibrationError(f"{path}: cannot read predictor file (No such file or directory)") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise CalibrationError(f"{path}: not a readable predictor file (.npz): {exc}") from None
-    return parse_predictors(arrays, str(path))
+    return parse_predictors(read_npz(path, "predictor file", "predictor file"), str(path))

@@ -77,6 +77,19 @@ class Cycle:
         return Cycle(f"{self.name}", t, v, g, self.description, self.source, self.stand_in_for,
                      self.notes + (f"first {duration_s:g} s",))
 
+    def repeated(self, times: int) -> "Cycle":
+        """The cycle driven ``times`` times back to back (a longer warm-up for thermal runs)."""
+        if times < 1:
+            raise CycleError(f"{self.name}: repeat count must be >= 1, got {times}")
+        if times == 1:
+            return self
+        t0, d = self.time_s[0], self.duration_s
+        ts = [self.time_s] + [self.time_s[1:] + i * d for i in range(1, times)]
+        vs = [self.speed_kmh] + [self.speed_kmh[1:]] * (times - 1)
+        gs = [self.grade_pct] + [self.grade_pct[1:]] * (times - 1)
+        return Cycle(self.name, np.concatenate(ts), np.concatenate(vs), np.concatenate(gs),
+                     self.description, self.source, self.stand_in_for, self.notes + (f"x{times}",))
+
     def resample(self, dt: float = 0.01) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t, v in m/s, grade in %) on a fixed grid of step dt, by linear interpolation."""
         n = int(round(self.duration_s / dt)) + 1

@@ -111,6 +111,29 @@ class PMSM:
         p_inv = self._c0 + self._ksw * v_dc * math.sqrt(i2) + self._rinv3 * i2
         return p_cu, p_fe, p_m, p_inv
 
+    def loss_array(self, torque, omega, t_stat, t_rot, v_dc):
+        """``loss`` over numpy arrays (broadcast): the optimiser of ch. 4 evaluates thousands at once.
+        The same formulas as ``losses``; a test holds the two equal."""
+        import numpy as np
+
+        w = np.abs(omega)
+        m = np.abs(torque)
+        phi = 1.0 + self._a_br * (np.asarray(t_rot, dtype=float) - T_REF_C)
+        iq = m / (self._kt * phi)
+        w_fw = self._w0 * (v_dc / self.v_nom) / phi * (1.0 - self._cfw * m)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            id_ = np.where(w > w_fw, self._ich * (1.0 - w_fw / np.where(w > 0.0, w, 1.0)), 0.0)
+        i2 = iq * iq + id_ * id_
+        p_cu = self._r3 * (1.0 + self._a_cu * (t_stat - T_REF_C)) * i2
+        p_fe = (self._kh + self._ke * w) * w * phi * phi
+        p_m = (self._kf + self._kw * w * w) * w
+        p_inv = self._c0 + self._ksw * v_dc * np.sqrt(i2) + self._rinv3 * i2
+        return p_cu + p_fe + p_m + p_inv
+
+    def copper_loss_per_k_array(self, torque, omega, t_rot, v_dc):
+        """∂loss/∂T_stat (W/K): only the winding resistance depends on the stator temperature."""
+        return self.loss_array(torque, omega, T_REF_C + 1.0, t_rot, v_dc) - self.loss_array(torque, omega, T_REF_C, t_rot, v_dc)
+
     def loss(self, torque: float, omega: float, t_stat: float, t_rot: float, v_dc: float) -> float:
         a, b, c, d = self.losses(torque, omega, t_stat, t_rot, v_dc)
         return a + b + c + d
