@@ -18,6 +18,10 @@ clock. Modes: one motor (u_f = 0: rear only, front decoupled), two motors
   change is first put to the switch predictor; δ_p < 0.5 (the driver will be
   back within N) keeps the mode. Either way the decision stands for N, the
   interval the prediction was about (the thesis's min ΔT = N);
+* thermal (THERMAL, the thesis's future work, ch. 4/6): the optimal table
+  read at the observer's stator temperatures instead of 60 °C; where the rear
+  is the hotter motor the table is read mirrored, so in two-motor mode the
+  cooler front takes the larger share;
 * constant (BM3-BM5).
 
 Feasibility comes before comfort: when one motor cannot deliver the demand
@@ -69,6 +73,23 @@ def lookup(table: SplitTable, torque: float, speed_rpm: float, v_dc: float, t_f:
                            _nearest(a[3], t_f), _nearest(a[4], t_r)])
 
 
+def thermal_lookup(mm: MotorMap, torque: float, speed_rpm: float, v_dc: float, t_f: float, t_r: float,
+                   both_regen: bool) -> float:
+    """u_f,opt at these stator temperatures. The table holds u_f <= 0.5 (the front's share never the
+    larger: at equal temperatures the motors are alike); with the rear hotter it is read with the
+    temperatures swapped and the shares exchanged (1 - u) in two-motor mode."""
+    if torque >= 0.0:
+        table = mm.traction
+    elif both_regen:
+        table = mm.recuperation
+    else:
+        return 0.0
+    if t_r > t_f:
+        u = lookup(table, torque, speed_rpm, v_dc, t_r, t_f)
+        return 1.0 - u if u > 0.0 else 0.0
+    return lookup(table, torque, speed_rpm, v_dc, t_f, t_r)
+
+
 def threshold_torque(mm: MotorMap, speed_rpm: float) -> float:
     """M_threshold(n) of the suboptimal design, linear between its points."""
     # Plain-Python interpolation on lists: cheaper than np.interp for one scalar.
@@ -110,6 +131,13 @@ def decide(design: Design, mm: MotorMap, st: SplitState, torque: float, speed_rp
             u = lookup(mm.recuperation, torque, speed_rpm, v_dc, THESIS_TABLE_TEMPERATURE_C, THESIS_TABLE_TEMPERATURE_C)
         else:
             u = 0.0  # only the rear recuperates: keep the front decoupled
+        m = abs(torque)
+        if (u == 0.0 and m > single_limit) or (u > 0.0 and max(u, 1.0 - u) * m > single_limit):
+            u = feasible_split(mm.uf_grid, m, single_limit)
+        return _emit(st, u, u > 0.0, now)
+
+    if kind == "thermal":
+        u = thermal_lookup(mm, torque, speed_rpm, v_dc, t_f, t_r, both_regen)
         m = abs(torque)
         if (u == 0.0 and m > single_limit) or (u > 0.0 and max(u, 1.0 - u) * m > single_limit):
             u = feasible_split(mm.uf_grid, m, single_limit)
