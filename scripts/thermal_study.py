@@ -1,0 +1,308 @@
+#!/usr/bin/env python3
+"""Chapter 4 on this plant: sensitivity, observer validation, SQP check, the four scenarios, DP, thermal-aware split.
+
+    python scripts/thermal_study.py [--out docs/thermal] [--jobs 2] [--quick]
+
+Writes to --out: report.md (every figure below with the thesis's beside it),
+fig4_3_sensitivity.png, fig4_6_observer.png, fig4_7_efficiency_error.png,
+fig4_8_sqp_vs_table.png and, per scenario and formulation, the
+`opener optimize` folder (u_opt.csv and the fig. 4.9-4.12 style plot).
+
+Formulations of problem 4.3: "thesis" keeps both clutches closed (§4.5.2);
+"vehicle" lets u_f = 0 decouple the front motor, as our vehicle and the ECU do.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dbc.cli_args import OneLineParser  # noqa: E402
+from firmware_py.calibration import load_calibration  # noqa: E402
+from vehicle_sim.bench import observer_validation as ov  # noqa: E402
+from vehicle_sim.bench import optimize as opt  # noqa: E402
+from vehicle_sim.bench import thermal_opt as to  # noqa: E402
+from vehicle_sim.bench.executors import LocalExecutor  # noqa: E402
+from vehicle_sim.parameters import load_params  # noqa: E402
+from vehicle_sim.pmsm import PMSM  # noqa: E402
+
+
+def plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as p
+
+    return p
+
+
+# -- fig. 4.3 ---------------------------------------------------------------------------------
+def sensitivity(out: Path) -> dict:
+    mot = PMSM(load_params().pmsm)
+    temps = np.linspace(30, 150, 25)
+    rows = {}
+    p = plt()
+    fig, axes = p.subplots(1, 2, figsize=(11, 4))
+    for rpm in (6000, 8000, 10000):
+        w = rpm * math.pi / 30
+        m = 30000.0 / w
+        e_s = np.array([mot.efficiency(m, w, t, 60.0, 360.0) for t in temps]) * 100
+        e_r = np.array([mot.efficiency(m, w, 60.0, t, 360.0) for t in temps]) * 100
+        d1, d2 = e_s[0] - e_s[-1], e_r[0] - e_r[-1]
+        rows[rpm] = {"torque_nm": m, "d_eta1_pp": d1, "d_eta2_pp": d2, "ratio": (d1 - d2) / d1}
+        axes[0].plot(temps, e_s, label=f"{rpm} rpm, {m:.0f} Nm")
+        axes[1].plot(temps, e_r, label=f"{rpm} rpm, {m:.0f} Nm")
+    axes[0].set_title("η over T_stat (T_rot = 60 °C): Δη₁", fontsize=10)
+    axes[1].set_title("η over T_rot (T_stat = 60 °C): Δη₂", fontsize=10)
+    for a in axes:
+        a.set_xlabel("temperature [°C]")
+        a.set_ylabel("motor + inverter efficiency [%]")
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.suptitle("fig. 4.3: sensitivity of the PMSM's efficiency to its temperatures at 30 kW, high speed, 360 V", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out / "fig4_3_sensitivity.png", dpi=110)
+    p.close(fig)
+    return rows
+
+
+# -- fig. 4.6 / 4.7 ---------------------------------------------------------------------------------
+def _record(run):
+    return ov.record(run)
+
+
+def observer(out: Path, jobs: int, quick: bool) -> dict:
+    runs = ov.RUNS[:2] if quick else ov.RUNS
+    traces = sorted(LocalExecutor(jobs).map_unordered(_record, list(runs)), key=lambda t: runs.index(t.run))
+    thesis_p = load_calibration().ecu.observer
+    fitted, info = ov.fit(traces[1::2] or traces, thesis_p)   # fit on every other run, judge on all
+    res = {"thesis": [ov.evaluate(t, thesis_p, "thesis") for t in traces],
+           "fitted": [ov.evaluate(t, fitted, "fitted") for t in traces]}
+    p = plt()
+    fig, axes = p.subplots(1, 2, figsize=(12, 4.2))
+    for ax, tr, r, rf in zip(axes, traces[:2], res["thesis"][:2], res["fitted"][:2]):
+        tt = tr.t / 60
+        ax.plot(tt, tr.t_stat_f, color="tab:blue", label="front stator, plant ('measured')")
+        ax.plot(tt, r.est_f, color="tab:blue", ls="--", label="front, observer, thesis parameters")
+        ax.plot(tt, rf.est_f, color="tab:blue", ls=":", label="front, observer, fitted parameters")
+        ax.plot(tt, tr.t_stat_r, color="tab:red", label="rear stator, plant")
+        ax.plot(tt, r.est_r, color="tab:red", ls="--", label="rear, observer, thesis parameters")
+        ax.plot(tt, rf.est_r, color="tab:red", ls=":", label="rear, observer, fitted parameters")
+        ax.set_title(f"{tr.run.name}: T_amb {tr.run.ambient_c:g} °C, T_cool(0) {tr.run.init[2]:g} °C", fontsize=10)
+        ax.set_xlabel("time [min]")
+        ax.set_ylabel("stator temperature [°C]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle("fig. 4.6: the ECU's observer (eq. 4.6, open loop) against the plant's thermal model", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out / "fig4_6_observer.png", dpi=110)
+    p.close(fig)
+    fig, axes = p.subplots(1, 2, figsize=(12, 4))
+    for ax, r in zip(axes, res["thesis"][:2]):
+        ax.hist(r.eta_f, bins=60, alpha=0.6, label="front")
+        ax.hist(r.eta_r, bins=60, alpha=0.6, label="rear")
+        ax.axvline(ov.ETA_TARGET_PCT, color="k", ls="--", label="0.8 % (thesis's maximum)")
+        ax.set_yscale("log")
+        ax.set_xlabel("|η(observer) - η(plant)| [percentage points]")
+        ax.set_title(f"{r.run.name}: max {r.eta_err_max_pct:.2f} pp", fontsize=10)
+        ax.legend(fontsize=8)
+    fig.suptitle("fig. 4.7: efficiency error from the observer's temperatures (rotor held at the run's mean)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out / "fig4_7_efficiency_error.png", dpi=110)
+    p.close(fig)
+    return {"results": res, "fitted": fitted, "fit_info": info, "thesis_params": thesis_p}
+
+
+# -- §4.5.2 and §4.6 ---------------------------------------------------------------------------------
+def _scenario(args):
+    key, formulation, mm = args
+    s = to.SCENARIOS[key]
+    prob = to.build_problem(s.cycle, s.t_from, s.t_to, s.init, declutch=formulation == "vehicle")
+    return key, formulation, opt.optimize(prob, mm, 0.5, dp=True, multistart=True, scenario=s)
+
+
+def _closed_loop(args):
+    """One whole cycle in the car: the ECU's design against the thermal plant, from the scenario's temperatures."""
+    from vehicle_sim.bench.ecu_adapter import ecu_factory
+    from vehicle_sim.bench.runner import run_offline
+    from vehicle_sim.cycles import get_cycle
+    from vehicle_sim.plant import PlantOptions
+
+    key, design = args
+    s = to.SCENARIOS[key]
+    opts = PlantOptions(sync=True, ambient_c=25.0, initial_temperatures_c=s.init)
+    r = run_offline(get_cycle(s.cycle), ecu_factory(load_calibration(), design), load_params(), opts)
+    return key, design, r.metrics
+
+
+def closed_loop(keys, jobs: int) -> dict:
+    tasks = [(k, d) for k in keys for d in ("BM1", "THERMAL", "BM13")]
+    return {(k, d): m for k, d, m in LocalExecutor(jobs).map_unordered(_closed_loop, tasks)}
+
+
+def main() -> int:
+    ap = OneLineParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("docs/thermal"))
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--quick", action="store_true", help="two observer runs, two scenarios (a smoke run)")
+    a = ap.parse_args()
+    a.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    mm = load_calibration().motor_map
+    sens = sensitivity(a.out)
+    print("fig. 4.3 sensitivity:", {k: {kk: round(vv, 3) for kk, vv in v.items()} for k, v in sens.items()})
+    obsr = observer(a.out, a.jobs, a.quick)
+    for lab in ("thesis", "fitted"):
+        for r in obsr["results"][lab]:
+            print(f"observer ({lab}) {r.run.name}: T error max {r.t_err_max_k:.1f} K (rms {r.t_err_rms_k:.1f}), "
+                  f"η error max {r.eta_err_max_pct:.2f} pp (stator share {r.eta_err_stator_max_pct:.2f}, "
+                  f"rotor at 60 °C {r.eta_err_rotor60_max_pct:.2f})")
+    nedc = to.build_problem("nedc", 0, 200, (60,) * 5, hold=True, u_max=0.5, both_regen=False)
+    nres = opt.optimize(nedc, mm, 0.25, dp=True)
+    opt.write(nres, a.out / "nedc_0-200_held")
+    (a.out / "nedc_0-200_held" / "fig4_8_sqp_vs_table.png").replace(a.out / "fig4_8_sqp_vs_table.png")
+    print(opt.text(nres))
+    keys = list(to.SCENARIOS)[:2] if a.quick else list(to.SCENARIOS)
+    tasks = [(k, f, mm) for k in keys for f in ("thesis", "vehicle")]
+    scen = {}
+    for key, form, res in LocalExecutor(a.jobs).map_unordered(_scenario, tasks):
+        scen[(key, form)] = res
+        opt.write(res, a.out / f"scenario_{key}_{form}")
+        print(f"[{form}]", opt.text(res).replace("\n", "\n   "))
+    loop = closed_loop(keys, a.jobs)
+    for (k, d), m in sorted(loop.items()):
+        print(f"closed loop {k} {d}: ΔSOC {m['dsoc_pct']:.4f} %, {m['energy_kwh']:.4f} kWh, {m['switches']} switches")
+    report(a.out, sens, obsr, nres, scen, keys, time.perf_counter() - t0, loop)
+    print(f"wrote {a.out / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+def report(out, sens, obsr, nres, scen, keys, wall, loop=None) -> None:
+    L = ["# Temperature optimisation of chapter 4 on this plant", "",
+         f"`python scripts/thermal_study.py` ({wall:.0f} s on two cores).", "",
+         "## Sensitivity (fig. 4.3, eq. 4.10/4.11)", "",
+         "30 kW at high speed, 360 V; Δη₁: T_stat 30 → 150 °C at T_rot = 60 °C; Δη₂: T_rot 30 → 150 °C at T_stat = 60 °C.", "",
+         "| speed | torque | Δη₁ [pp] | Δη₂ [pp] | (Δη₁-Δη₂)/Δη₁ |", "|---|---|---|---|---|"]
+    for rpm, r in sens.items():
+        L.append(f"| {rpm} rpm | {r['torque_nm']:.0f} Nm | {r['d_eta1_pp']:.2f} | {r['d_eta2_pp']:.2f} | {100 * r['ratio']:.0f} % |")
+    L += ["", "The thesis: the rotor about 20 % less sensitive than the stator, both lowering η, and deviations "
+          "\"of more than 5 %\" over the range. Our PMSM model disagrees on both counts: a hotter stator costs "
+          "0.8-0.9 pp (the copper resistance rises 0.39 %/K, but at 30 kW and high speed copper is not the "
+          "dominant loss), and a hotter rotor *raises* η (Δη₂ < 0): the magnet's flux falls with temperature "
+          "(-0.1 %/K), which needs a little more q-current but cuts the iron losses (∝ φ²) and the field-"
+          "weakening current that dominate at high speed (docs/plant.md). The thesis's black-box Simulink map "
+          "does not say which losses it contains; ours follows from the physics it names.", "",
+          "![fig 4.3](fig4_3_sensitivity.png)", "",
+          "## Observer validation (§4.5.1, fig. 4.6/4.7)", "",
+          "The ECU's observer (eq. 4.6, open loop, rotors held) on each run's torques and speeds against the "
+          "plant's thermal model. η error: rotor held at the run's mean rotor temperature (the thesis picks "
+          "such constants per run); 'stator share': the plant's rotor temperature on both sides, so only the "
+          "stator model's error counts; 'rotor 60 °C': the ECU calibration's constant rotor instead. "
+          f"Targets: ±{ov.TEMP_TARGET_K:g} K and {ov.ETA_TARGET_PCT:g} %.", "",
+          "| run | parameters | T error max [K] | rms [K] | η error max [pp] | p99 | stator share | rotor 60 °C |",
+          "|---|---|---|---|---|---|---|---|"]
+    for lab in ("thesis", "fitted"):
+        for r in obsr["results"][lab]:
+            L.append(f"| {r.run.name} | {lab} | {r.t_err_max_k:.1f} | {r.t_err_rms_k:.1f} | {r.eta_err_max_pct:.2f} | "
+                     f"{r.eta_err_p99_pct:.2f} | {r.eta_err_stator_max_pct:.2f} | {r.eta_err_rotor60_max_pct:.2f} |")
+    tp, fp, info = obsr["thesis_params"], obsr["fitted"], obsr["fit_info"]
+    L += ["", "| | α [1/s] | β [°C/(W s)] | γ [1/s] | δ [1/s] | eigenvalues [1/s] | Euler limit (eq. 4.15) |",
+          "|---|---|---|---|---|---|---|"]
+    from firmware_py import observer as fo
+
+    for lab, q in (("thesis (§4.2.1)", tp), ("fitted to our plant", fp)):
+        ev = fo.eigenvalues(q)
+        L.append(f"| {lab} | {q.alpha_per_s:.4g} | {q.beta_c_per_ws:.4g} | {q.gamma_per_s:.4g} | {q.delta_per_s:.4g} | "
+                 f"{', '.join(f'{x:.4f}' for x in ev)} | ΔT < {fo.max_stable_step(q):.0f} s |")
+    def verdict(lab):
+        rs = obsr["results"][lab]
+        t_ok = sum(r.t_err_max_k <= ov.TEMP_TARGET_K for r in rs)
+        e_ok = sum(r.eta_err_stator_max_pct <= ov.ETA_TARGET_PCT for r in rs)
+        return f"{t_ok} of {len(rs)} runs within ±{ov.TEMP_TARGET_K:g} K, {e_ok} of {len(rs)} within {ov.ETA_TARGET_PCT:g} pp (stator share)"
+
+    L += ["", f"Fitted by `scipy.optimize.least_squares` on every other run at ΔT = 1 s (rms {info['rms_k']:.2f} K, "
+          f"{info['nfev']} evaluations). Thesis values: {verdict('thesis')}; fitted: {verdict('fitted')}. "
+          "The fitted model cools the coolant much more slowly (γ, δ an order of magnitude lower): our plant's "
+          "coolant loop has a radiator and a thermostatic fan, eq. 4.6 a single ambient coupling. The η error "
+          "that remains comes from holding the rotor constant: in a cold start our rotors warm by 10-20 K, and "
+          "our PMSM's efficiency is sensitive to the rotor (fig. 4.3). The shipped ECU calibration keeps the "
+          "thesis's values (its estimates feed derating and the THERMAL design); the fitted ones are above, to "
+          "put into `[observer]` of ecu.toml for this plant.", "",
+          "![fig 4.6](fig4_6_observer.png)", "", "![fig 4.7](fig4_7_efficiency_error.png)", "",
+          "## SQP against the chapter-3 optimum (§4.5.2, fig. 4.8)", ""]
+    d = nres.summary()
+    L += [f"NEDC 0-200 s, temperatures held at 60 °C, u_f ≤ 0.5, rear-only recuperation, u_f,0 = 0.25: "
+          f"SQP {d['j_kwh']:.5f} kWh, chapter-3 table {d['lut_kwh']:.5f} kWh: SQP "
+          f"{100 * (d['j_kwh'] / d['lut_kwh'] - 1):+.2f} % against the table (target: within 0.5 %; thesis "
+          "0.11455 against 0.11416 kWh, +0.3 %). Both clutches stay closed in this problem (§4.5.2), so the "
+          "table's one-motor steps still pay the front's drag, and SQP's answer, 0.5 wherever torque flows, is "
+          "a little better than the table's.", "", "![fig 4.8](fig4_8_sqp_vs_table.png)", "",
+          "## The four scenarios (§4.6, fig. 4.9-4.12) and the global optimum", "",
+          "ΔT = 1 s, u_f,0 = 0.5, T_amb = 25 °C, both motors recuperate. *thesis*: both clutches closed, the "
+          "thesis's problem. *vehicle*: u_f = 0 decouples the front motor (no front losses), as our vehicle "
+          "and the ECU do; the objective then jumps at u_f = 0, which SQP cannot see.", "",
+          "| scenario | formulation | J* SQP [kWh] | thesis J* | DP [kWh] | SQP's gap to DP | multi-start SQP | "
+          "temperature-blind table | thermal-aware table | 50:50 |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for k in keys:
+        for form in ("thesis", "vehicle"):
+            r = scen.get((k, form))
+            if r is None:
+                continue
+            s = r.summary()
+            L.append(f"| {k} {s['from_s']:g}-{s['to_s']:g} s {tuple(int(x) for x in s['init_c'])} | {form} | "
+                     f"{s['j_kwh']:.4f} | {s['thesis_j_kwh']:.3f} | {s['dp_kwh']:.4f} | {s['sqp_gap_to_dp_pct']:+.2f} % | "
+                     f"{s['multistart_kwh']:.4f} | {s.get('blind_kwh', s['lut_kwh']):.4f} | {s['thermal_kwh']:.4f} | "
+                     f"{s['fifty_kwh']:.4f} |")
+    L += ["", "DP grid: u_f in steps of 0.02, (T_f,stat, T_r,stat, T_cool) on 9 x 9 x 5 points over the range the "
+          "extreme policies reach (+1 K), value function linear between them; the DP's policy is re-simulated "
+          "exactly and then polished by SLSQP. Its error is reported per run in each scenario's u_opt folder "
+          "(`opener optimize --json`: `dp_grid.interpolation_gap_wh`, the DP's own estimate against the "
+          "re-simulated energy, and `quantisation_bound_wh`, a bound on what the u_f grid can cost):", ""]
+    for k in keys:
+        for form in ("thesis", "vehicle"):
+            r = scen.get((k, form))
+            if r is not None and r.dp is not None:
+                g = r.dp.extra
+                L.append(f"- {k} ({form}): interpolation gap {g['interpolation_gap_wh']:.4f} Wh, "
+                         f"u_f quantisation bound {g['quantisation_bound_wh']:.4f} Wh, {r.dp.method}, {r.dp.wall_s:.1f} s")
+    L += ["", "What this says:", "",
+          "- In the thesis's formulation the problem is benign on our plant: every SQP start, the DP and 50:50 "
+          "land within a few Wh, and the optimum shares torque almost equally with a slight shift towards the "
+          "cooler motor (the temperatures do approach each other, as in fig. 4.9-4.11). The thesis's 0.5-5 % gains "
+          "from thermal awareness need a PMSM whose efficiency moves by > 5 % over its temperature range; ours "
+          "moves by < 1 pp (fig. 4.3 above).",
+          "- With the clutch in the problem SQP is stuck: the cheapest decision, declutching the front, sits behind "
+          "a jump SQP's gradient cannot see, from any start; the DP finds it and lies 2-6 % below. This is the "
+          "thesis's own warning (fig. 4.12: SQP finds local minima), sharpened.",
+          "- The thermal-aware table (the ECU's THERMAL design: the chapter-3 table read at the observer's "
+          "temperatures) is within a fraction of a per cent of the temperature-blind one on these segments: the "
+          "table's temperature axes (20/60/100/140 °C, nearest point) and our plant's small sensitivity leave "
+          "little to gain. It is available online (`--strategy THERMAL`).", ""]
+    if loop:
+        L += ["## The thermal-aware split in the car", "",
+              "Whole cycles, closed loop: the ECU (THERMAL: the table read at the observer's stator temperatures; "
+              "BM1: the same table at 60 °C; BM13 for scale) against the plant with its thermal model running, "
+              "clutch synchronisation on, from each scenario's initial temperatures at 25 °C ambient.", "",
+              "| cycle | BM1 ΔSOC [%] | THERMAL ΔSOC [%] | THERMAL vs BM1 | BM13 ΔSOC [%] | switches BM1 / THERMAL |",
+              "|---|---|---|---|---|---|"]
+        for k in keys:
+            b, t, h = loop.get((k, "BM1")), loop.get((k, "THERMAL")), loop.get((k, "BM13"))
+            if b and t and h:
+                L.append(f"| {k} | {b['dsoc_pct']:.4f} | {t['dsoc_pct']:.4f} | {100 * (t['dsoc_pct'] / b['dsoc_pct'] - 1):+.2f} % | "
+                         f"{h['dsoc_pct']:.4f} | {b['switches']} / {t['switches']} |")
+        L.append("")
+    (out / "report.md").write_text("\n".join(L) + "\n", encoding="utf-8")
+    (out / "summary.json").write_text(json.dumps(
+        {f"{k}/{f}": r.summary() for (k, f), r in scen.items()} | {"nedc_0-200_held": nres.summary()},
+        indent=1, default=float) + "\n", encoding="utf-8")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
