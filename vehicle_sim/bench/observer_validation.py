@@ -144,8 +144,16 @@ def _simulate_1s(theta, tr: Trace, stride: int):
     return out
 
 
-def fit(traces: list[Trace], start: ObserverParams, stride: int = 100) -> tuple[ObserverParams, dict[str, Any]]:
-    """α, β, γ, δ by least squares on the stator temperatures of ``traces`` (ΔT = stride x 10 ms)."""
+MAX_RATE_PER_S = 0.2   # bound on α, γ, δ: keeps the fastest eigenvalue near -0.4 1/s, eq. 4.15 then allows ΔT ~ 5 s
+
+
+def fit(traces: list[Trace], start: ObserverParams, stride: int = 100,
+        max_rate_per_s: float = MAX_RATE_PER_S) -> tuple[ObserverParams, dict[str, Any]]:
+    """α, β, γ, δ by least squares on the stator temperatures of ``traces`` (ΔT = stride x 10 ms).
+
+    The rates are bounded by ``max_rate_per_s``: unbounded, the coolant of our plant (radiator,
+    fan) fits best as an instantaneous average, with γ and δ so large that the Euler step at the
+    optimiser's ΔT = 1 s sits on the stability limit of eq. 4.15."""
     from scipy.optimize import least_squares
 
     x0 = np.array([start.alpha_per_s, start.beta_c_per_ws, start.gamma_per_s, start.delta_per_s])
@@ -157,7 +165,12 @@ def fit(traces: list[Trace], start: ObserverParams, stride: int = 100) -> tuple[
              for tr in traces]
         return np.concatenate(r)
 
-    res = least_squares(resid, np.ones(4), bounds=(np.full(4, 1e-3), np.full(4, 1e3)), x_scale="jac")
+    # Trial points far out make the Euler model unstable (overflow); least_squares rejects those steps.
+    with np.errstate(over="ignore", invalid="ignore"):
+        hi = np.array([max_rate_per_s, np.inf, max_rate_per_s, max_rate_per_s]) / scale
+    lo = np.full(4, 1e-3)
+    x_start = np.clip(np.ones(4), lo, hi * 0.999)
+    res = least_squares(resid, x_start, bounds=(lo, hi), x_scale="jac")
     a, b, g, d = res.x * scale
     fitted = dataclasses.replace(start, alpha_per_s=float(a), beta_c_per_ws=float(b), gamma_per_s=float(g),
                                  delta_per_s=float(d))
