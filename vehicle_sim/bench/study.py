@@ -443,12 +443,14 @@ def _write_report(study: Study, path: Path) -> Path:
                   "- Switch counts depend on how often the demand crosses the threshold line: our driver is a PI "
                   "controller with a small pedal jitter (docs/plant.md), the thesis's a CRUISE driver; the "
                   "ordering of the designs is what carries over.",
-                  "- BM3 (front motor only) costs more here than in the thesis: the rear motor has no clutch and "
-                  "spins along, with its iron and friction losses, while the front drives (and recuperation stays "
-                  "on the rear, §3.2); in BM4 the front motor is declutched and costs nothing.",
-                  "- A time-hysteresis design can switch sooner than its ΔT where one motor alone cannot deliver the "
-                  "demand: the ECU then closes the front clutch regardless (docs/firmware.md), often on a motorway "
-                  "cycle, so its min ΔT falls below ΔT.", ""]
+                  *(["- BM3 (front motor only) costs more here than in the thesis: the rear motor has no clutch and "
+                     "spins along, with its iron and friction losses, while the front drives (and recuperation stays "
+                     "on the rear, §3.2); in BM4 the front motor is declutched and costs nothing."]
+                    if any(d == "BM3" for _, d in r) else []),
+                  *(["- A time-hysteresis or predictive design can switch sooner than its ΔT (or N) where one motor "
+                     "alone cannot deliver the demand: the ECU then closes the front clutch regardless "
+                     "(docs/firmware.md), often on a motorway cycle, so its min ΔT falls below ΔT."]
+                    if any(d in TIME or d in PREDICTIVE for _, d in r) else []), ""]
     if all((c, d) in r for c in cyc for d in ("BM2", "BM13")):
         lines += ["## BM13 against BM2 (tables 3.3 and 3.4)", "",
                   "| cycle | ΔSOC_imp BM2 | BM13 | #switches BM2 | BM13 | drop | thesis drop |", "|---|---|---|---|---|---|---|"]
