@@ -163,6 +163,8 @@ def main() -> int:
         if a.redo_observer:
             d[1] = _strip(observer(a.out, a.jobs, a.quick))
             (a.out / "results.pickle").write_bytes(pickle.dumps(tuple(d)))
+        for (key, form), res in d[3].items():   # the scenario folders, from the same results
+            opt.write(res, a.out / f"scenario_{key}_{form}")
         report(a.out, *d)
         print(f"wrote {a.out / 'report.md'}")
         return 0

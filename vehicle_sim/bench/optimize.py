@@ -162,8 +162,9 @@ def _figure(res: OptimizeResult, path: Path) -> Path:
         a2.legend(fontsize=8)
         a2.grid(alpha=0.3)
         fig.suptitle(f"{p.cycle} {p.t_from:g}-{p.t_from + p.n:g} s, initial [T_f,stat, T_r,stat, T_cool, T_f,rot, T_r,rot] = "
-                     f"{list(p.init)} °C: J* = {res.sqp.j_kwh:.4f} kWh (temperature-blind table "
-                     f"{res.table_wh['blind'] / 1000:.4f})", fontsize=10)
+                     f"{list(p.init)} °C{', front declutched at u_f = 0' if p.declutch else ''}\nJ* (SQP) "
+                     f"{res.sqp.j_kwh:.4f} kWh" + (f", DP {res.dp.j_kwh:.4f}" if res.dp is not None else "")
+                     + f", temperature-blind table {res.table_wh['blind'] / 1000:.4f}", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
