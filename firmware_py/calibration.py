@@ -371,12 +371,7 @@ def parse_motor_map(arrays: dict, src: str) -> MotorMap:
     missing = [k for k in _REQUIRED if k not in arrays]
     if missing:
         raise CalibrationError(f"{src}: missing array '{missing[0]}'")
-    try:
-        meta = json.loads(str(arrays["meta"]))
-    except (ValueError, TypeError) as exc:
-        raise CalibrationError(f"{src}: meta: not valid JSON ({exc})") from None
-    if not isinstance(meta, dict) or meta.get("format") != MAP_FORMAT:
-        raise CalibrationError(f"{src}: meta.format: expected '{MAP_FORMAT}'")
+    meta = read_meta(arrays, src, MAP_FORMAT)
     for key in ("plant", "plant_version", "plant_params_sha256", "uf_grid", "envelope", "units"):
         if key not in meta:
             raise CalibrationError(f"{src}: meta: missing key '{key}'")
@@ -406,6 +401,19 @@ def parse_motor_map(arrays: dict, src: str) -> MotorMap:
         raise CalibrationError(f"{src}: threshold_torque_nm: values must be finite and >= 0")
     return MotorMap(trac, rec, ts, tt.astype(float), envelope, tuple(float(x) for x in grid), meta, src,
                     threshold_lists=(ts.tolist(), tt.astype(float).tolist()))
+
+
+def read_meta(arrays: dict[str, np.ndarray], src: str, fmt: str) -> dict[str, Any]:
+    """The JSON metadata array of an .npz calibration file, checked to be of format ``fmt``."""
+    if "meta" not in arrays:
+        raise CalibrationError(f"{src}: missing array 'meta'")
+    try:
+        meta = json.loads(str(arrays["meta"]))
+    except (ValueError, TypeError) as exc:
+        raise CalibrationError(f"{src}: meta: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != fmt:
+        raise CalibrationError(f"{src}: meta.format: expected '{fmt}'")
+    return meta
 
 
 def read_npz(path: Path, what: str, file_kind: str = "calibration file") -> dict[str, np.ndarray]:

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from .calibration import CalibrationError, read_npz
+from .calibration import CalibrationError, read_meta, read_npz
 
 FEATURES = ("accel_pedal_pct", "torque_demand_nm", "speed_rpm", "road_grade_pct",
             "d_accel_pedal_pct", "d_torque_demand_nm", "d_speed_rpm")
@@ -116,14 +116,7 @@ def save_predictors(path: str | Path, networks: list[Network], meta: dict[str, A
 
 
 def parse_predictors(arrays: dict[str, np.ndarray], src: str) -> PredictorSet:
-    if "meta" not in arrays:
-        raise CalibrationError(f"{src}: missing array 'meta'")
-    try:
-        meta = json.loads(str(arrays["meta"]))
-    except (ValueError, TypeError) as exc:
-        raise CalibrationError(f"{src}: meta: not valid JSON ({exc})") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise CalibrationError(f"{src}: meta.format: expected '{FORMAT}'")
+    meta = read_meta(arrays, src, FORMAT)
     if meta.get("features") != list(FEATURES):
         raise CalibrationError(f"{src}: meta.features: expected {', '.join(FEATURES)}")
     index = meta.get("networks")
