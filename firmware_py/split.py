@@ -83,7 +83,7 @@ def thermal_lookup(mm: MotorMap, torque: float, speed_rpm: float, v_dc: float, t
     elif both_regen:
         table = mm.recuperation
     else:
-        return 0.0
+        return 0.0  # only the rear recuperates: keep the front decoupled
     if t_r > t_f:
         u = lookup(table, torque, speed_rpm, v_dc, t_r, t_f)
         return 1.0 - u if u > 0.0 else 0.0
@@ -124,19 +124,10 @@ def decide(design: Design, mm: MotorMap, st: SplitState, torque: float, speed_rp
         u = design.u_f
         two = u > 0.0
         return _emit(st, u, two, now)
-    if kind == "optimal":
-        if torque >= 0.0:
-            u = lookup(mm.traction, torque, speed_rpm, v_dc, THESIS_TABLE_TEMPERATURE_C, THESIS_TABLE_TEMPERATURE_C)
-        elif both_regen:
-            u = lookup(mm.recuperation, torque, speed_rpm, v_dc, THESIS_TABLE_TEMPERATURE_C, THESIS_TABLE_TEMPERATURE_C)
-        else:
-            u = 0.0  # only the rear recuperates: keep the front decoupled
-        m = abs(torque)
-        if (u == 0.0 and m > single_limit) or (u > 0.0 and max(u, 1.0 - u) * m > single_limit):
-            u = feasible_split(mm.uf_grid, m, single_limit)
-        return _emit(st, u, u > 0.0, now)
-
-    if kind == "thermal":
+    if kind in ("optimal", "thermal"):
+        # BM1 reads the table where the thesis does (60 °C); THERMAL where the observer says the stators are.
+        if kind == "optimal":
+            t_f = t_r = THESIS_TABLE_TEMPERATURE_C
         u = thermal_lookup(mm, torque, speed_rpm, v_dc, t_f, t_r, both_regen)
         m = abs(torque)
         if (u == 0.0 and m > single_limit) or (u > 0.0 and max(u, 1.0 - u) * m > single_limit):
