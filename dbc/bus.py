@@ -13,6 +13,7 @@ import argparse
 import errno
 import os
 import socket
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -109,16 +110,33 @@ def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: in
     if sock is None:  # udp_multicast keeps its socket one level down
         sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
     if sock is not None and rcvbuf:
-        # A bigger receive buffer rides out bursts (the recorder, a slow guest).
-        for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
-            if opt is None:
-                continue
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, opt, rcvbuf)
-                break
-            except OSError:
-                continue
+        bus.rcvbuf_bytes = _enlarge_rcvbuf(sock, rcvbuf)
     return bus
+
+
+# Python's socket module has no SO_RCVBUFFORCE; Linux's value (asm-generic/socket.h).
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+
+
+def _enlarge_rcvbuf(sock, size: int) -> int:
+    """A bigger receive buffer rides out bursts (the recorder, a slow guest).
+
+    SO_RCVBUF alone is capped at net.core.rmem_max (208 KiB by default, ~400
+    frames: a recorder stalled by a chunk's compression in an emulated guest
+    lost 214 of 28571 frames that way); SO_RCVBUFFORCE passes the cap where the
+    process may (CAP_NET_ADMIN). Returns what the kernel granted (bytes)."""
+    for opt in (SO_RCVBUFFORCE if sys.platform.startswith("linux") else None, socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, size)
+            break
+        except OSError:
+            continue
+    try:
+        return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    except OSError:
+        return 0
 
 
 class SendStats:

@@ -14,7 +14,7 @@ import pytest
 from conftest import ROOT
 from dbc.bus import default_bus_available
 from dbc.codec import default_codec
-from vehicle_sim.bench.mcap_log import LogError, ReadReport, iter_frames
+from vehicle_sim.bench.mcap_log import LogError, ReadReport, iter_frames, read_metadata
 
 pytestmark = [pytest.mark.vcan,
               pytest.mark.skipif(not default_bus_available(), reason="no SocketCAN vcan0 here (see scripts/vcan_vm.sh)")]
@@ -66,6 +66,10 @@ def test_the_log_holds_every_frame_both_processes_sent(lockstep_run):
         assert codec.by_id[fid].check(data) is None
         n += 1
     assert not rr.truncated
+    # The recorder asked for 4 MiB (the kernel books twice that); 208 KiB, the default cap
+    # without SO_RCVBUFFORCE, lost frames when a slow guest stalled it.
+    assert int(read_metadata(log)["recorder_rcvbuf_bytes"]) >= 4 << 20
+    assert "recorder_missed_frames" not in rep
     assert n == rep["recorded_frames"] == rep["plant_tx_frames"] + rep["ecu_tx_frames"]
 
 

@@ -254,6 +254,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             print("  stopped early (signal): the report covers the part driven")
         if rep.get("recording_error"):
             print(f"  RECORDING: {rep['recording_error']}")
+        if rep.get("recorder_missed_frames"):
+            print(f"  RECORDING: the recorder missed {rep['recorder_missed_frames']} frames (its receive queue overflowed)")
         print(f"log: {rep['log']}" + (" (incomplete)" if rep.get("recording_error") else ""))
     # The run itself is reported; a log that is missing or cut short is still a failure of the job.
     return EXIT_RECORDING if rep.get("recording_error") else 0

@@ -52,6 +52,7 @@ class RigConfig:
     quiet: bool = False
     fault_args: list[str] = field(default_factory=list)   # --fault SPEC ... / --scenario FILE, for both nodes
     dbc: Path | None = None        # None: the shipped dbc/opener.dbc
+    metadata: dict = field(default_factory=dict)  # more for the log's "opener" record (e.g. course, run, seed)
 
     def codec(self):
         if self.dbc is None:
@@ -145,7 +146,9 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
         os.sched_setaffinity(0, mine)
     rec_bus = open_bus(cfg.bus)
     mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(cfg.bus), "mode": cfg.mode, "strategy": cfg.strategy,
-                                                  "topology": "two processes", "argv": " ".join(sys.argv)}, bus=rec_bus,
+                                                  "topology": "two processes", "argv": " ".join(sys.argv),
+                                                  "recorder_rcvbuf_bytes": getattr(rec_bus, "rcvbuf_bytes", 0),
+                                                  **cfg.metadata}, bus=rec_bus,
                    strict=False, on_fail=_say_recording_stopped)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     report_file = Path(tempfile.mkstemp(prefix="opener-plant-", suffix=".json")[1])
@@ -266,7 +269,8 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
     bus_cfg = {"interface": "virtual", "channel": channel}
     ecu_bus, plant_bus, rec_bus = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
     mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(bus_cfg), "mode": cfg.mode, "strategy": cfg.strategy,
-                                                  "topology": "embedded (one process)", "argv": " ".join(sys.argv)},
+                                                  "topology": "embedded (one process)", "argv": " ".join(sys.argv),
+                                                  **cfg.metadata},
                    bus=rec_bus, strict=False, on_fail=_say_recording_stopped)
     from dbc.faults import FaultyBus, faults_from_args
 
@@ -346,6 +350,10 @@ def _finish(rep: dict, mlog: McapLog, cfg: RigConfig, topology: str) -> dict:
         rep["recorder_rx_errors"] = dict(mlog.rx_errors)
     rep["recorded_states"] = mlog.flushed_states if mlog.failed else mlog.states
     rep["recorded_by_id"] = {hex(k): v for k, v in mlog.frames_by_id.items()}
+    sent = rep.get("plant_tx_frames", 0) + rep.get("ecu_tx_frames", 0)
+    if not mlog.failed and not cfg.fault_args and "ecu_tx_frames" in rep and rep["recorded_frames"] < sent:
+        # Frames on the bus the recorder never saw (its receive queue overflowed): the log is incomplete.
+        rep["recorder_missed_frames"] = sent - rep["recorded_frames"]
     if mlog.failed:
         rep["recording_error"] = mlog.failed
     return rep
