@@ -207,3 +207,23 @@ def test_process_killed_in_lockstep(name, tmp_path):
     o = run_scenario(sc, {"interface": "socketcan", "channel": "vcan0"}, tmp_path, 8.0 if SLOW else 2.0)
     print(f"\n{name} over vcan0: {o.stop_reason}")
     assert o.passed, [(w, d) for w, ok, d in o.checks if not ok]
+
+
+def test_track_runs_over_vcan0_and_analyze_reads_their_logs(tmp_path):
+    """Chapter 5 over real SocketCAN: `opener track` on a short course of one's own (the
+    shipped ones take an emulated guest too long), two drivers, then `opener analyze`."""
+    course = tmp_path / "short.toml"
+    course.write_text('name = "short"\nstraight_limit_kmh = 40\nlateral_accel_ms2 = 4\naccel_ms2 = 2\n'
+                      'decel_ms2 = 2\n[[segment]]\nlength_m = 40\n[[segment]]\nradius_m = 25\nangle_deg = 60\n'
+                      'grade_pct = 2\n[[segment]]\nlength_m = 30\n')
+    p = opener("track", "--course-file", str(course), "--strategy", "BM13", "--runs", "2", *BUS,
+               "--ack-timeout", ACK, "--log-dir", str(tmp_path), "--json")
+    assert p.returncode == 0, p.stderr
+    reps = json.loads(p.stdout)
+    assert [r["topology"] for r in reps] == ["two processes"] * 2 and all(r["course_completed"] for r in reps)
+    assert not any(r.get("recorder_missed_frames") for r in reps)
+    a = opener("analyze", *[r["log"] for r in reps], "--out", str(tmp_path / "an"), "--json", "--no-plots")
+    assert a.returncode == 0, a.stderr
+    rows = json.loads(a.stdout)[0]["runs"]
+    for rep, row in zip(reps, rows):
+        assert row["energy_kwh"] == pytest.approx(rep["energy_kwh"], rel=1e-3)

@@ -23,6 +23,7 @@ from dbc.cli_args import OneLineParser
 from dbc.codec import Codec
 from dbc.faults import FaultError, faults_from_args
 
+from .courses import CourseError
 from .cycles import CycleError
 from .parameters import ParameterError
 
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m vehicle_sim") -> 
         faults = faults_from_args(args.fault, args.scenario, codec)
         cfg = resolve(args)
         bus = open_bus(cfg)
-    except (CycleError, ParameterError, DbcError, BusError, FaultError) as exc:
+    except (CycleError, CourseError, ParameterError, DbcError, BusError, FaultError) as exc:
         print(f"sim: error: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
@@ -169,7 +170,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m vehicle_sim") -> 
         rep.setdefault("strategy", "ECU on the bus")
         rep["plant"] = f"{params.meta.name} {params.meta.version}"
         rep["sync"], rep["hold_temperatures_c"] = opts.sync, opts.hold_temperatures_c
-        rep["real_time_factor"] = cycle.duration_s / res.wall_s if res.wall_s else None
+        rep["real_time_factor"] = rep["duration_s"] / res.wall_s if res.wall_s else None
         print(format_report(rep, cycle, "strategy"))
     return 0
 

@@ -22,6 +22,7 @@ from firmware_py.calibration import CalibrationError
 from .bench.executors import ExecutorError
 from .bench.mcap_log import RecordingError
 
+from .courses import CourseError
 from .cycles import BUILTIN, CycleError, get_cycle, list_cycles, load_cycle_file
 from .parameters import ParameterError, load_params
 from .plant import PlantOptions
@@ -64,11 +65,25 @@ def add_cycle_args(p: argparse.ArgumentParser, required: bool = True) -> None:
     g = p.add_mutually_exclusive_group(required=required)
     g.add_argument("--cycle", metavar="NAME", help=f"shipped cycle: {', '.join(BUILTIN)} (aliases urban, extraurban, highway)")
     g.add_argument("--cycle-file", metavar="FILE", type=Path, help="CSV with time_s,speed_kmh[,grade_pct]")
+    g.add_argument("--course", metavar="N", help="a test-track course (1 fast, 2 tight with a mountain pass; ch. 5) "
+                                                 "driven by position by a course driver")
+    g.add_argument("--course-file", metavar="FILE", type=Path, help="a course of your own (TOML segments, as "
+                                                                    "vehicle_sim/data/courses/)")
+    p.add_argument("--driver-seed", metavar="N", type=int, default=0,
+                   help="courses: the seed of this run's driver (late start, braking, slower sections)")
+    p.add_argument("--no-variation", action="store_true", help="courses: the nominal driver, no variation")
     p.add_argument("--duration", metavar="S", type=float, help="drive only the first S seconds")
 
 
 def resolve_cycle(args: argparse.Namespace):
-    cyc = load_cycle_file(args.cycle_file) if args.cycle_file else get_cycle(args.cycle)
+    if getattr(args, "course", None) or getattr(args, "course_file", None):
+        from .courses import CourseRun, TrackVariation, get_course, load_course_file
+
+        course = load_course_file(args.course_file) if args.course_file else get_course(args.course)
+        var = TrackVariation.none() if args.no_variation else TrackVariation(seed=args.driver_seed)
+        cyc = CourseRun(course, var)
+    else:
+        cyc = load_cycle_file(args.cycle_file) if args.cycle_file else get_cycle(args.cycle)
     if getattr(args, "duration", None) is not None:
         cyc = cyc.truncated(args.duration)
     return cyc
@@ -159,8 +174,26 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def choose_bus(args) -> tuple[dict | None, str]:
+    """The rig's bus: the one named (-i/-c or python-can's config), else vcan0 where it
+    exists, else None - the ECU, the plant and the recorder in one process on python-can's
+    virtual bus (the same lock-step protocol). Also a line saying which."""
+    from dbc import bus as busmod
+
+    named = None if args.embedded else busmod.configured(args)
+    if args.embedded or (named is None and not busmod.default_bus_available()):
+        return None, ("no vcan0 here and no bus named: " if not args.embedded else "") + (
+            "running the ECU, the plant and the recorder in this process on python-can's virtual bus")
+    cfg = named or busmod.resolve(args)
+    return cfg, f"ECU and plant as two processes on {busmod.describe(cfg)}"
+
+
 def _passthrough_cycle(args) -> list[str]:
-    out = ["--cycle", args.cycle] if args.cycle else ["--cycle-file", str(args.cycle_file)]
+    if args.course or args.course_file:
+        out = ["--course", args.course] if args.course else ["--course-file", str(args.course_file)]
+        out += ["--no-variation"] if args.no_variation else ["--driver-seed", str(args.driver_seed)]
+    else:
+        out = ["--cycle", args.cycle] if args.cycle else ["--cycle-file", str(args.cycle_file)]
     if args.duration is not None:
         out += ["--duration", str(args.duration)]
     return out
@@ -188,14 +221,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     params, opts = resolve_plant(args)
     cal = resolve_calibration(args)
     strategy = strategy_name(cal, args.strategy or cal.ecu.strategy)
-    named = None if args.embedded else busmod.configured(args)
-    if args.embedded or (named is None and not busmod.default_bus_available()):
-        cfg_bus = None
-        note = ("no vcan0 here and no bus named: " if not args.embedded else "") + (
-            "running the ECU, the plant and the recorder in this process on python-can's virtual bus")
-    else:
-        cfg_bus = named or busmod.resolve(args)
-        note = f"ECU and plant as two processes on {busmod.describe(cfg_bus)}"
+    cfg_bus, note = choose_bus(args)
     log_path = args.log or rig.default_log_path(cyc.name, strategy, args.mode)
     cal_args = []
     if args.ecu_calibration:
@@ -600,6 +626,98 @@ def add_executor_args(p: argparse.ArgumentParser) -> None:
                    help="with --executor dask: an existing scheduler (tcp://host:8786); without, a LocalCluster")
 
 
+def cmd_track(args: argparse.Namespace) -> int:
+    """Chapter 5's test-track runs: --runs seeded drivers on a course, one MCAP log each."""
+    import signal
+    import threading
+
+    from dbc import bus as busmod
+
+    from .bench import rig
+    from .bench.track import TRACK_LOG_DIR, TrackRequest, run_track
+    from .courses import get_course, load_course_file
+
+    course = load_course_file(args.course_file) if args.course_file else get_course(args.course)
+    if args.runs < 1:
+        raise CliError(f"--runs must be >= 1, got {args.runs}")
+    cal = resolve_calibration(args)
+    strategy = strategy_name(cal, args.strategy)
+    args.sync, args.hold_temperatures, args.ambient, args.soc = True, None, args.ambient, args.soc
+    resolve_plant(args)
+    bus_cfg, note = choose_bus(args)
+    if bus_cfg is not None:
+        busmod.open_bus(bus_cfg).shutdown()  # one-line error now if it cannot be opened
+    cal_args = []
+    for flag, val in (("--ecu-calibration", args.ecu_calibration), ("--motor-map", args.motor_map),
+                      ("--predictor", getattr(args, "predictor", None))):
+        if val:
+            cal_args += [flag, str(val)]
+    req = TrackRequest(["--course-file", str(args.course_file)] if args.course_file else ["--course", args.course],
+                       course.name, strategy, args.runs, args.seed, bus_cfg, args.log_dir or TRACK_LOG_DIR, cal_args,
+                       _passthrough_plant(args), args.ack_timeout)
+    say = (lambda line: None) if args.json else (lambda line: print(line, flush=True))
+    say(f"opener track: {course.name} ({course.length_m:.0f} m), {strategy}, {args.runs} runs, driver seeds "
+        f"{args.seed}-{args.seed + args.runs - 1}, lock-step, clutch synchronisation on; {note}")
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    try:
+        reps = run_track(req, stop, say)
+    except rig.RigError as exc:
+        raise CliError(str(exc), 1) from None
+    if args.json:
+        print_json([{k: r.get(k) for k in ("run", "driver_seed", "strategy", "duration_s", "distance_km",
+                                           "energy_kwh", "switches", "min_dt_s", "course_completed", "log",
+                                           "recording_error", "recorder_missed_frames", "topology", "bus")}
+                    for r in reps])
+    else:
+        logs = " ".join(r["log"] for r in reps)
+        say(f"analyse with: opener analyze {logs}")
+    bad = any(r.get("recording_error") for r in reps)
+    return EXIT_RECORDING if bad else (130 if stop.is_set() else 0)
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    """Chapter 5's distance-based analysis of MCAP logs: corridor, exclusion, tables 5.1/5.2, fig. 5.2-5.5."""
+    from dbc import load_database
+    from dbc.codec import Codec
+
+    from .bench import track_analysis as ta
+    from .bench.track_report import format_summary, write_outputs
+
+    codec = Codec(load_database(args.dbc))
+    signals = dict(ta.SIGNALS)
+    for spec in args.signal or []:
+        role, ref = ta.parse_signal(spec)
+        signals[role] = ref
+    if args.label and len(args.label) != len(args.logs):
+        raise CliError(f"--label: give one per log ({len(args.logs)}), got {len(args.label)}")
+    warn = (lambda m: None) if args.quiet else ta.stderr_warn
+    try:
+        runs = [ta.read_run(p, codec, signals, args.time, args.label[i] if args.label else None, warn=warn)
+                for i, p in enumerate(args.logs)]
+        groups = ta.group_by_course(runs)
+        results = [ta.analyse(g, args.step, sigma_floor_ms=args.sigma_floor / 3.6, warn=warn) for g in groups.values()]
+    except (ta.AnalysisError, ta.LogError) as exc:
+        raise CliError(str(exc), 1) from None
+    out = args.out or (Path("logs") / "analysis")
+    written = []
+    try:
+        for a in results:
+            written += write_outputs(a, out, args.reference, plots=not args.no_plots)
+    except OSError as exc:
+        raise CliError(f"cannot write to {out}: {exc.strerror or exc}", 1) from None
+    if args.json:
+        print_json([{"course": a.course, "step_m": a.step_m, "length_m": float(a.s[-1]), "table": a.table(args.reference),
+                     "runs": [r.__dict__ for r in a.rows], "notes": a.notes} for a in results])
+    else:
+        for a in results:
+            print(format_summary(a, args.reference))
+            print()
+        print(f"written: {', '.join(str(p) for p in written)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = OneLineParser(prog="opener", description="Energy-manager HIL rehearsal rig (dual-motor EV, thesis Pfeifer 2013)")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -727,6 +845,49 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-figures", action="store_true")
     p.set_defaults(func=cmd_train_predictor)
 
+    p = sub.add_parser("track", help="test-track runs of chapter 5: seeded drivers on course 1 or 2, lock-step, "
+                                     "clutch synchronisation on, one MCAP log per run")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--course", metavar="N", help="1 (fast, radii 54-100 m) or 2 (tight, mountain pass)")
+    g.add_argument("--course-file", metavar="FILE", type=Path, help="a course of your own (TOML segments)")
+    p.add_argument("--strategy", metavar="BMx", required=True, help="ECU design (the thesis: BM5, BM2, BM13)")
+    p.add_argument("--runs", type=int, default=3, metavar="N", help="runs (default 3, as the thesis)")
+    p.add_argument("--seed", type=int, default=1, metavar="S",
+                   help="driver seed of the first run; run i gets S+i-1 (same seed, same drivers for every strategy)")
+    add_bus_args(p)
+    p.add_argument("--embedded", action="store_true", help="all in this process on python-can's virtual bus")
+    p.add_argument("--log-dir", type=Path, metavar="DIR", help="where the logs go (default logs/track)")
+    p.add_argument("--ack-timeout", type=float, default=2.0, metavar="S", help="lock-step acknowledgement timeout")
+    p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")
+    p.add_argument("--ambient", metavar="C", type=float, default=None, help="ambient temperature")
+    p.add_argument("--soc", metavar="X", type=float, default=None, help="initial state of charge, 0-1")
+    add_calibration_args(p)
+    p.add_argument("--json", action="store_true", help="print one JSON list (a record per run)")
+    p.set_defaults(func=cmd_track)
+
+    p = sub.add_parser("analyze", help="distance-based analysis of MCAP logs (ch. 5): ±2σ corridor, exclusion, "
+                                       "tables 5.1/5.2, fig. 5.2-5.5")
+    p.add_argument("logs", nargs="+", type=Path, metavar="LOG", help="MCAP logs (any recorder's, with the signals)")
+    p.add_argument("--step", type=float, default=0.5, metavar="M", help="distance step D_d (default 0.5 m, §5.1)")
+    p.add_argument("--dbc", type=Path, metavar="FILE", help="DBC to decode the frames (default dbc/opener.dbc)")
+    p.add_argument("--signal", action="append", metavar="ROLE=MSG.SIG",
+                   help="where a signal is (roles speed, voltage, current, u_f; default "
+                        "VEH_Dynamics.vehicle_speed_kmh, BMS_Status.battery_voltage_v, BMS_Status.battery_current_a, "
+                        "EM_Status.u_f)")
+    p.add_argument("--label", action="append", metavar="NAME",
+                   help="strategy of each log, in order (default: the log's metadata, else its file name)")
+    p.add_argument("--reference", default="BM5", metavar="NAME", help="the strategy improvements are against (BM5)")
+    p.add_argument("--time", choices=("auto", "sim", "log"), default="auto",
+                   help="time base: sim = lock-step ticks x 10 ms, log = the recorder's time; auto: sim where the "
+                        "log has ticks")
+    p.add_argument("--sigma-floor", type=float, default=0.0, metavar="KMH",
+                   help="lower bound on σ (km/h) where runs are nearly identical (default 0, the thesis)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="tables, CSV, JSON and plots (default logs/analysis)")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no warnings on stderr")
+    p.add_argument("--json", action="store_true", help="print one JSON list (a record per course)")
+    p.set_defaults(func=cmd_analyze)
+
     p = sub.add_parser("ecu", help="the energy-manager process (same as python -m firmware_py)", add_help=False)
     p.add_argument("rest", nargs=argparse.REMAINDER)
     p.set_defaults(func=cmd_ecu)
@@ -766,7 +927,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CliError, CycleError, ParameterError, CalibrationError, BusError, DbcError, RecordingError, FaultError,
+    except (CliError, CycleError, CourseError, ParameterError, CalibrationError, BusError, DbcError, RecordingError, FaultError,
             ExecutorError) as exc:
         print(f"opener {args.command}: error: {exc}", file=sys.stderr)
         return getattr(exc, "code", EXIT_USAGE)

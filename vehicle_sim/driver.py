@@ -48,6 +48,18 @@ class DriverParams:
     noise_seed: int = 0
 
 
+def ornstein_uhlenbeck(rng: np.random.Generator, n: int, sigma: float, a: float) -> np.ndarray:
+    """n steps of a stationary Ornstein-Uhlenbeck process (std sigma, step correlation a),
+    exact discretisation, started from its stationary distribution."""
+    noise = rng.standard_normal(n) * sigma * math.sqrt(1 - a * a)
+    x = float(rng.standard_normal()) * sigma
+    out = np.empty(n)
+    for k in range(n):
+        x = a * x + noise[k]
+        out[k] = x
+    return out
+
+
 @dataclass(frozen=True)
 class DriverVariation:
     """Seeded human variation between runs (0 everywhere = the nominal driver)."""
@@ -64,19 +76,15 @@ class DriverVariation:
         delay = float(rng.uniform(0.0, self.start_delay_s)) if self.start_delay_s > 0 else 0.0
         offset = np.zeros(n)
         if self.speed_offset_sigma > 0:
-            # Ornstein-Uhlenbeck process, exact discretisation.
-            a = math.exp(-dt / self.speed_offset_tau_s)
-            noise = rng.standard_normal(n) * self.speed_offset_sigma * math.sqrt(1 - a * a)
-            x = float(rng.standard_normal()) * self.speed_offset_sigma
-            for k in range(n):
-                x = a * x + noise[k]
-                offset[k] = x
+            offset = ornstein_uhlenbeck(rng, n, self.speed_offset_sigma, math.exp(-dt / self.speed_offset_tau_s))
         gain = float(np.exp(rng.normal(0.0, self.brake_gain_sigma))) if self.brake_gain_sigma > 0 else 1.0
         return delay, offset, gain
 
 
 class Driver:
     """Drives a resampled cycle: call ``step(k, v)`` once per plant step."""
+
+    done = False  # a cycle ends with its trace (a course driver ends itself)
 
     def __init__(
         self,
@@ -109,13 +117,17 @@ class Driver:
         self._a = self.a_ff.tolist()
         self._ahead = ahead.tolist()
         self._g = self.grade.tolist()
+        self._car(params)
+        self._noise = self._pedal_noise(n).tolist()
+
+    def _car(self, params: PlantParams) -> None:
+        """The driver's model of the car, and a PI that starts at rest."""
         self.lon = Longitudinal(params.vehicle, params.driveline, params.pmsm)
         self.motor = PMSM(params.pmsm)
         self.v_nom = params.pmsm.nominal_dc_voltage_v
         self.m_eq = self.lon.equivalent_mass(True)
         self.brake_force_full = params.vehicle.mass_kg * params.esp_hev.max_brake_decel_ms2
         self.integral = 0.0
-        self._noise = self._pedal_noise(n).tolist()
 
     def _pedal_noise(self, n: int) -> np.ndarray:
         dp = self.dp
@@ -127,16 +139,22 @@ class Driver:
         w = np.random.default_rng(dp.noise_seed).standard_normal(n) * dp.pedal_noise_pct * math.sqrt(1 - a * a)
         return lfilter([1.0], [1.0, -a], w)  # Ornstein-Uhlenbeck, stationary std = pedal_noise_pct
 
-    def step(self, k: int, v: float) -> tuple[float, float]:
+    def step(self, k: int, v: float, x: float = 0.0) -> tuple[float, float]:
         """(accelerator %, brake %) for step k given the measured speed v (m/s)."""
-        dp, lon = self.dp, self.lon
+        dp = self.dp
         v_ref = self._v[k]
         if v_ref <= 0.0 and self._ahead[k] <= 0.0 and v < dp.stop_speed_ms:
             self.integral = 0.0
             return 0.0, dp.hold_brake_pct
+        return self.pedals(v, v_ref, self._a[k], self._g[k], self._noise[k])
+
+    def pedals(self, v: float, v_ref: float, a_ff: float, grade_pct: float, noise: float) -> tuple[float, float]:
+        """The pedal law: feed-forward force for a_ff plus PI on the speed error, as
+        pedal travel through the driver's learnt pedal maps, with the foot's jitter."""
+        dp, lon = self.dp, self.lon
         err = v_ref - v
-        f_roll, f_grade = lon.grade_forces(self._g[k])
-        force = self.m_eq * (self._a[k] + dp.kp_per_s * err + dp.ki_per_s2 * self.integral)
+        f_roll, f_grade = lon.grade_forces(grade_pct)
+        force = self.m_eq * (a_ff + dp.kp_per_s * err + dp.ki_per_s2 * self.integral)
         force += lon.aero(v_ref) + (f_roll if v_ref > 0.0 else 0.0) + f_grade
         if force >= 0.0:
             w = v * lon.ratio / lon.r
@@ -144,7 +162,7 @@ class Driver:
             pedal = 100.0 * force / full if full > 1.0 else 100.0
             saturated = pedal >= 100.0 and err > 0.0
             brake = 0.0
-            pedal += self._noise[k]
+            pedal += noise
             accel = pedal if pedal < 100.0 else 100.0
             if accel < 0.0:
                 accel = 0.0
@@ -152,10 +170,17 @@ class Driver:
             pedal = -100.0 * force * self.brake_gain / self.brake_force_full
             saturated = pedal >= 100.0 and err < 0.0
             accel = 0.0
-            pedal += self._noise[k]
+            pedal += noise
             brake = pedal if pedal < 100.0 else 100.0
             if brake < 0.0:
                 brake = 0.0
         if not saturated:
             self.integral += err * self.dt
         return accel, brake
+
+    # What the runner records and feeds the plant for step k.
+    def v_ref_at(self, k: int) -> float:
+        return self._v[k]
+
+    def grade_at(self, k: int) -> float:
+        return self._g[k]

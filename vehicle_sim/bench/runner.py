@@ -18,6 +18,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..course_driver import CourseDriver
+from ..courses import CourseRun
 from ..cycles import Cycle
 from ..driver import Driver, DriverParams, DriverVariation
 from ..parameters import PlantParams
@@ -81,9 +83,14 @@ def run_offline(
     driven. ``on_step(k, state)`` is called after every step."""
     plant = Plant(params, options)
     ctrl = make_controller(plant)
-    t_grid, v_ref, grade = cycle.resample(dt)
-    drv = Driver(params, v_ref, grade, dt, driver, variation)
-    n = len(t_grid)
+    course = isinstance(cycle, CourseRun)
+    if course:
+        drv = CourseDriver(params, cycle, dt, driver)
+        n = drv.max_steps
+    else:
+        t_grid, v_ref, grade = cycle.resample(dt)
+        drv = Driver(params, v_ref, grade, dt, driver, variation)
+        n = len(t_grid)
     state0 = plant.initial_state()
     state = state0
     sens = _initial_sensors(plant, state)
@@ -93,8 +100,8 @@ def run_offline(
     esp_request = plant.esp_request
     ctrl_step = ctrl.step
     drv_step = drv.step
-    v_target = drv._v
-    g_list = grade.tolist()
+    v_ref_at = drv.v_ref_at
+    grade_at = drv.grade_at
     t0 = time.perf_counter()
     done = n
     try:
@@ -102,18 +109,18 @@ def run_offline(
             if stop is not None and stop.is_set():
                 done = k
                 break
-            accel, brake = drv_step(k, state.v)
+            accel, brake = drv_step(k, state.v, state.x)
             sens.accel_pedal_pct = accel
             sens.brake_pedal_pct = brake
             sens.a_brake_req, sens.regen_request_nm = esp_request(state, brake)
             cmd = ctrl_step(sens)
-            g = g_list[k]
+            g = grade_at(k)
             inputs = PlantInputs(accel, brake, cmd.torque_front_nm, cmd.torque_rear_nm,
                                  cmd.front_clutch_close, cmd.sync_request, g, 0.0)
             state, sens = step(state, inputs, dt)
             if record:
                 append((
-                    state.t, v_target[k], state.v, accel, brake, g, cmd.u_f, cmd.torque_demand_nm,
+                    state.t, v_ref_at(k), state.v, accel, brake, g, cmd.u_f, cmd.torque_demand_nm,
                     cmd.torque_front_nm, cmd.torque_rear_nm, state.m_front, state.m_rear, state.w_front,
                     sens.w_rear, state.clutch, state.soc, state.v_dc, state.i_batt, sens.p_el_front,
                     sens.p_el_rear, state.t_stat_f, state.t_rot_f, state.t_stat_r, state.t_rot_r,
@@ -121,18 +128,37 @@ def run_offline(
                 ))
             if on_step is not None:
                 on_step(k, state)
+            if drv.done:  # a course driven to its end
+                done = k + 1
+                break
     finally:
         closer = getattr(ctrl, "close", None)
         if closer is not None:
             closer()
     wall = time.perf_counter() - t0
-    if done < n:
-        cycle = cycle.truncated(max(done, 1) * dt)
     series: dict[str, np.ndarray] = {}
     if record:
         arr = np.array(rows, dtype=float)
         series = {name: arr[:, i] for i, name in enumerate(COLUMNS)}
+    extra: dict[str, Any] = {}
+    if course:
+        extra["course_completed"] = drv.done
+        extra["start_delay_s"] = drv.plan.start_delay_s
+        cycle = driven_cycle(cycle, series) if record and done else cycle.truncated(max(done, 1) * dt)
+    elif done < n:
+        cycle = cycle.truncated(max(done, 1) * dt)
     balance = plant.energy_balance(state0, state)
     m = metrics_mod.run_metrics(series, state0, state, balance, cycle, plant) if record else {}
+    m.update(extra)
     return RunResult(cycle.name, getattr(ctrl, "name", type(ctrl).__name__), plant.options, series, m,
-                     balance, state, wall)
+                     balance, state, wall, extra)
+
+
+def driven_cycle(run: CourseRun, series: dict[str, np.ndarray]) -> Cycle:
+    """A course as it was driven: the driver's wanted speed over time (for the
+    time-based metrics and reports)."""
+    t = np.concatenate([[0.0], series["t"]])
+    v = np.concatenate([[0.0], series["v_ref"]]) * 3.6
+    g = np.concatenate([series["grade_pct"][:1], series["grade_pct"]])
+    return Cycle(run.name, t, v, g, run.description, run.course.source,
+                 notes=(f"driven by a course driver, seed {run.variation.seed}",))

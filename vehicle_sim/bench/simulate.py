@@ -50,7 +50,7 @@ def simulate(cycle: Cycle, params: PlantParams, options: PlantOptions, make_cont
             m["reference_dsoc_pct"] = ref.metrics["dsoc_pct"]
     m[label_key] = label
     m["wall_s"] = res.wall_s
-    m["real_time_factor"] = cycle.duration_s / res.wall_s if res.wall_s > 0 else None
+    m["real_time_factor"] = m["duration_s"] / res.wall_s if res.wall_s > 0 else None
     m["plant"] = f"{params.meta.name} {params.meta.version}"
     m["sync"] = options.sync
     m["hold_temperatures_c"] = options.hold_temperatures_c
@@ -64,8 +64,11 @@ def _fmt(x, spec: str, none: str = "-") -> str:
 def format_report(m: dict[str, Any], cycle: Cycle, label_key: str = "policy") -> str:
     thermal = (f"temperatures held at {m['hold_temperatures_c']:g} °C" if m.get("hold_temperatures_c") is not None
                else "thermal plant running")
+    # A course's duration is the run's own (the driver ends it); a cycle's is its trace's.
+    dur = m.get("duration_s") or cycle.duration_s
+    kind = "course" if m.get("course_completed") is not None else "cycle"
     lines = [
-        f"cycle {cycle.name} ({cycle.duration_s:.0f} s, {cycle.distance_km:.2f} km)"
+        f"{kind} {cycle.name} ({dur:.0f} s, {cycle.distance_km:.2f} km)"
         + (f", stand-in for {cycle.stand_in_for}" if cycle.stand_in_for else "")
         + f"; {label_key} {m[label_key]}",
         f"plant {m['plant']}; clutch synchronisation {'on' if m['sync'] else 'off (ideal clutch)'}; {thermal}",
