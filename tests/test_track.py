@@ -111,7 +111,7 @@ def test_course_errors_are_one_line(tmp_path):
 
 
 # -- hand-made logs ----------------------------------------------------------------------
-def write_log(path, t, v_kmh, volts, amps, u_f, drop=(), metadata=None, ticks=False, skip=()):
+def write_log(path, t, v_kmh, volts, amps, u_f, drop=(), metadata=None, ticks=False, skip=(), corrupt=()):
     """A log as a recorder would write it: the frames, encoded with the DBC, at times t."""
     codec = default_codec()
     log = McapLog(path, codec, metadata=metadata or {})
@@ -124,8 +124,10 @@ def write_log(path, t, v_kmh, volts, amps, u_f, drop=(), metadata=None, ticks=Fa
             log.frame(ns, sync.frame_id, sync.encode({"tick": k, "sync_flags": 0}, k & 0xF))
         log.frame(ns, dyn.frame_id, dyn.encode({"vehicle_speed_kmh": v_kmh[k], "road_grade_pct": 0, "ambient_c": 20}, k & 0xF))
         if "BMS_Status" not in drop:
-            log.frame(ns, bms.frame_id, bms.encode({"battery_voltage_v": volts[k], "battery_current_a": amps[k],
-                                                    "battery_soc_pct": 80}, k & 0xF))
+            data = bms.encode({"battery_voltage_v": volts[k], "battery_current_a": amps[k], "battery_soc_pct": 80}, k & 0xF)
+            if k in corrupt:   # a bit flipped on the wire: its CRC no longer checks
+                data = bytes([data[0], data[1], data[2], data[3] ^ 0x40]) + data[4:]
+            log.frame(ns, bms.frame_id, data)
         log.frame(ns, em.frame_id, em.encode({"u_f": u_f[k], "ecu_mode": 1}, k & 0xF))
     log.close()
     return path
@@ -170,6 +172,18 @@ def test_lockstep_ticks_are_the_time_base_when_the_log_has_them(tmp_path):
     run = ta.read_run(gappy, default_codec(), warn=said.append)
     assert run.missing_ticks == 48 and "48 lock-step ticks missing" in said[0] and "0.48 s at 2.48 s" in said[0]
     assert run.energy_kwh == pytest.approx(3000.0 * n * 0.01 / 3.6e6, rel=1e-3)   # n steps of 10 ms
+
+
+def test_corrupted_frames_are_skipped_and_counted(tmp_path):
+    n = 400
+    t = np.arange(n) * 0.01
+    amps = np.full(n, 20.0)
+    amps[100:110] = 900.0     # what the corrupted frames would claim, were they believed
+    log = write_log(tmp_path / "bad.mcap", t, np.full(n, 36.0), np.full(n, 300.0), amps, np.zeros(n),
+                    corrupt=set(range(100, 110)))
+    run = ta.read_run(log, default_codec())
+    assert run.rejected_frames == 10
+    assert run.energy_kwh == pytest.approx(300.0 * 20.0 * n * 0.01 / 3.6e6, rel=1e-3)
 
 
 def synthetic_runs(n=9, outlier=4, section=(400.0, 600.0), seed=0):
