@@ -86,8 +86,13 @@ def socketcan_available() -> bool:
     return True
 
 
-def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: int = 4 << 20):
-    """python-can bus for ``cfg``; BusError with a one-line reason when it cannot be opened."""
+def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: int = 4 << 20, recorder: bool = False):
+    """python-can bus for ``cfg``; BusError with a one-line reason when it cannot be opened.
+
+    ``recorder``: a listener that must lose nothing gets its receive buffer past
+    net.core.rmem_max where it may. The nodes do not: under a flood a deep queue
+    only hands a real-time ECU stale frames late (a 2000 frames/s flood then
+    degraded it), where a shallow one drops the excess."""
     import can
 
     cfg = dict(cfg)
@@ -110,7 +115,7 @@ def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: in
     if sock is None:  # udp_multicast keeps its socket one level down
         sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
     if sock is not None and rcvbuf:
-        bus.rcvbuf_bytes = _enlarge_rcvbuf(sock, rcvbuf)
+        bus.rcvbuf_bytes = _enlarge_rcvbuf(sock, rcvbuf, force=recorder)
     return bus
 
 
@@ -118,14 +123,14 @@ def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: in
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 
 
-def _enlarge_rcvbuf(sock, size: int) -> int:
+def _enlarge_rcvbuf(sock, size: int, force: bool) -> int:
     """A bigger receive buffer rides out bursts (the recorder, a slow guest).
 
     SO_RCVBUF alone is capped at net.core.rmem_max (208 KiB by default, ~400
     frames: a recorder stalled by a chunk's compression in an emulated guest
     lost 214 of 28571 frames that way); SO_RCVBUFFORCE passes the cap where the
     process may (CAP_NET_ADMIN). Returns what the kernel granted (bytes)."""
-    for opt in (SO_RCVBUFFORCE if sys.platform.startswith("linux") else None, socket.SO_RCVBUF):
+    for opt in (SO_RCVBUFFORCE if force and sys.platform.startswith("linux") else None, socket.SO_RCVBUF):
         if opt is None:
             continue
         try:

@@ -559,7 +559,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     from .bench.mcap_log import McapLog, RecordingError
 
     cfg = busmod.resolve(args)
-    bus = busmod.open_bus(cfg)
+    bus = busmod.open_bus(cfg, recorder=True)
     try:
         log = McapLog(args.file, metadata={"bus": busmod.describe(cfg), "recorder": "opener record"}, bus=bus)
     except RecordingError as exc:

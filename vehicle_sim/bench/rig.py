@@ -144,7 +144,7 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
     previous = os.sched_getaffinity(0) if mine else None
     if mine:
         os.sched_setaffinity(0, mine)
-    rec_bus = open_bus(cfg.bus)
+    rec_bus = open_bus(cfg.bus, recorder=True)
     mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(cfg.bus), "mode": cfg.mode, "strategy": cfg.strategy,
                                                   "topology": "two processes", "argv": " ".join(sys.argv),
                                                   "recorder_rcvbuf_bytes": getattr(rec_bus, "rcvbuf_bytes", 0),
