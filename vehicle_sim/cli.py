@@ -656,8 +656,9 @@ def cmd_track(args: argparse.Namespace) -> int:
                        course.name, strategy, args.runs, args.seed, bus_cfg, args.log_dir or TRACK_LOG_DIR, cal_args,
                        _passthrough_plant(args), args.ack_timeout)
     say = (lambda line: None) if args.json else (lambda line: print(line, flush=True))
-    say(f"opener track: {course.name} ({course.length_m:.0f} m), {strategy}, {args.runs} runs, driver seeds "
-        f"{args.seed}-{args.seed + args.runs - 1}, lock-step, clutch synchronisation on; {note}")
+    seeds = f"driver seeds {args.seed}-{args.seed + args.runs - 1}" if args.runs > 1 else f"driver seed {args.seed}"
+    say(f"opener track: {course.name} ({course.length_m:.0f} m), {strategy}, {args.runs} run{'s' * (args.runs > 1)}, "
+        f"{seeds}, lock-step, clutch synchronisation on; {note}")
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *a: stop.set())
     signal.signal(signal.SIGTERM, lambda *a: stop.set())

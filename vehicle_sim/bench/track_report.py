@@ -153,7 +153,8 @@ def _save(fig, path: Path) -> Path:
 
 
 def format_summary(a: CourseAnalysis, reference: str = "BM5") -> str:
-    lines = [f"{a.course}: {len(a.runs)} runs, {a.s[-1]:.0f} m at D_d = {a.step_m:g} m"]
+    n = len(a.runs)
+    lines = [f"{a.course}: {n} run{'s' * (n > 1)}, {a.s[-1]:.0f} m at D_d = {a.step_m:g} m"]
     for r in a.rows:
         lines.append(f"  {Path(r.path).name}: {r.label}, {r.energy_kwh:.4f} kWh (as driven {r.energy_raw_kwh:.4f}), "
                      f"{r.duration_s:.1f} s, {r.switches} switches, excluded {r.excluded_m:.0f} m"
