@@ -64,7 +64,7 @@ def _initial_sensors(plant: Plant, s: PlantState) -> Sensors:
 
 
 def run_offline(
-    cycle: Cycle,
+    cycle: Cycle | CourseRun,
     make_controller: Callable[[Plant], Any],
     params: PlantParams,
     options: PlantOptions | None = None,
@@ -75,7 +75,8 @@ def run_offline(
     stop=None,
     on_step=None,
 ) -> RunResult:
-    """Drive ``cycle`` with the controller built by ``make_controller(plant)``.
+    """Drive ``cycle`` with the controller built by ``make_controller(plant)``: a time-based
+    cycle, or a course (``CourseRun``) that its driver follows by position to its end.
 
     The controller has ``step(sensors) -> Commands``, a ``name`` and optionally
     ``close()`` (called at the end, also after an error). ``stop`` (a
