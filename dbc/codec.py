@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass
 from typing import Iterable, Mapping
 
-from . import e2e
+from dbc import e2e
 
 CRC_SIGNAL = "e2e_crc"
 COUNTER_SIGNAL = "e2e_counter"
@@ -156,7 +156,7 @@ def default_codec() -> Codec:
     """The codec of the shipped opener.dbc (loaded once)."""
     global _DEFAULT
     if _DEFAULT is None:
-        from . import load_database
+        from dbc import load_database
 
         _DEFAULT = Codec(load_database())
     return _DEFAULT

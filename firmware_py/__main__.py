@@ -18,13 +18,13 @@ from pathlib import Path
 
 from dbc import DbcError, load_database
 from dbc.bus import BusError, add_bus_args, describe, open_bus, resolve
-from dbc.cli_args import OneLineParser
+from firmware_py.shell import OneLineParser
 from dbc.codec import Codec
 from dbc.faults import FaultError, FaultyBus, faults_from_args
 
-from .calibration import CalibrationError, load_calibration
-from .energy_manager import EnergyManager
-from .runtime import EcuRuntime, state_record
+from firmware_py.calibration import CalibrationError, load_calibration
+from firmware_py.energy_manager import EnergyManager
+from firmware_py.runtime import EcuRuntime, state_record
 
 
 def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser:

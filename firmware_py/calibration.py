@@ -443,7 +443,7 @@ def load_calibration(ecu_path: str | Path | None = None, map_path: str | Path | 
 
     The switch predictor's weights (``predictor.npz``) are optional: without
     them every design but the predictive ones runs; a path given must load."""
-    from . import predictor
+    from firmware_py import predictor
 
     ecu, mm = load_ecu(ecu_path), load_motor_map(map_path)
     if predictor_path is None and not predictor.DEFAULT_PATH.exists():

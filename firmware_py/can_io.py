@@ -14,8 +14,8 @@ from dataclasses import fields
 from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, Codec, MessageCodec
 from dbc.lockstep import ack_data
 
-from .signals import INPUT_FIELDS, Inputs, Outputs
-from .supervision import InputSupervisor, SupervisionState
+from firmware_py.signals import INPUT_FIELDS, Inputs, Outputs
+from firmware_py.supervision import InputSupervisor, SupervisionState
 
 NODE = "EM"
 TICK_S = 0.01

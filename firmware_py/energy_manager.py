@@ -32,12 +32,12 @@ from __future__ import annotations
 
 import math
 
-from . import observer as obs
-from .calibration import Calibration, CalibrationError, Design
-from .limits import allocate, battery_torque_limits, derate_factor, envelope_torque
-from .signals import (LIMIT_CHARGE, LIMIT_DERATING, LIMIT_DISCHARGE, LIMIT_ENVELOPE, ClutchState, EcuMode,
+from firmware_py import observer as obs
+from firmware_py.calibration import Calibration, CalibrationError, Design
+from firmware_py.limits import allocate, battery_torque_limits, derate_factor, envelope_torque
+from firmware_py.signals import (LIMIT_CHARGE, LIMIT_DERATING, LIMIT_DISCHARGE, LIMIT_ENVELOPE, ClutchState, EcuMode,
                       Inputs, Outputs)
-from .split import SplitState, decide
+from firmware_py.split import SplitState, decide
 
 DT = 0.01
 

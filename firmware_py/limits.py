@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 
-from .calibration import Derating, Envelope
+from firmware_py.calibration import Derating, Envelope
 
 RPM = math.pi / 30.0
 

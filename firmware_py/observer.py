@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .calibration import ObserverParams
+from firmware_py.calibration import ObserverParams
 
 RPM = math.pi / 30.0
 READING_LSB_K = 0.1     # resolution of the stator temperature signals (dbc/opener.dbc)

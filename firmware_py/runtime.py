@@ -29,11 +29,11 @@ import numpy as np
 
 from dbc.bus import SendStats, recv_or_none, send_with_retry
 from dbc.codec import Codec
-from dbc.timing import quiet_interpreter, realtime_setup, sleep_until
+from firmware_py.realtime import quiet_interpreter, realtime_setup, sleep_until
 
-from .can_io import InputAssembler, OutputEncoder, TICK_S
-from .energy_manager import EnergyManager
-from .signals import OUTPUT_FIELDS, Inputs, Outputs
+from firmware_py.can_io import InputAssembler, OutputEncoder, TICK_S
+from firmware_py.energy_manager import EnergyManager
+from firmware_py.signals import OUTPUT_FIELDS, Inputs, Outputs
 
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_sync  # noqa: F401
 

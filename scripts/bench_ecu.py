@@ -18,14 +18,14 @@ import time
 
 import numpy as np
 
-from dbc.cli_args import OneLineParser
+from firmware_py.shell import OneLineParser
 from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
-from vehicle_sim.bench.ecu_adapter import EcuController
-from vehicle_sim.bench.runner import run_offline
-from vehicle_sim.cycles import get_cycle
-from vehicle_sim.parameters import load_params
-from vehicle_sim.plant import PlantOptions
+from vehicle_sim.bench.offline.ecu_adapter import EcuController
+from vehicle_sim.loop.runner import run_offline
+from vehicle_sim.driving.cycles import get_cycle
+from vehicle_sim.plant.parameters import load_params
+from vehicle_sim.plant.model import PlantOptions
 
 
 class TimedEnergyManager(EnergyManager):

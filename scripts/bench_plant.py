@@ -16,12 +16,12 @@ import platform
 import statistics
 import time
 
-from dbc.cli_args import OneLineParser
-from vehicle_sim.bench.runner import run_offline
-from vehicle_sim.bench.simulate import policy_factory
-from vehicle_sim.cycles import get_cycle
-from vehicle_sim.parameters import load_params
-from vehicle_sim.plant import PlantOptions
+from firmware_py.shell import OneLineParser
+from vehicle_sim.loop.runner import run_offline
+from vehicle_sim.bench.offline.simulate import policy_factory
+from vehicle_sim.driving.cycles import get_cycle
+from vehicle_sim.plant.parameters import load_params
+from vehicle_sim.plant.model import PlantOptions
 
 
 def main() -> None:

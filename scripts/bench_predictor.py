@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from dbc.cli_args import OneLineParser
+from firmware_py.shell import OneLineParser
 from firmware_py.calibration import CalibrationError, load_calibration
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.signals import Inputs

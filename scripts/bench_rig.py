@@ -26,7 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dbc.cli_args import OneLineParser
+from firmware_py.shell import OneLineParser
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,7 +35,7 @@ UDP_GROUP = "239.74.163.2"
 
 
 def opener(*args: str, timeout: float = 3600) -> dict:
-    p = subprocess.run([sys.executable, "-m", "vehicle_sim.cli", *args, "--json"], capture_output=True, text=True,
+    p = subprocess.run([sys.executable, "-m", "vehicle_sim.commands.cli", *args, "--json"], capture_output=True, text=True,
                        timeout=timeout, cwd=ROOT)
     if p.returncode != 0:
         raise SystemExit(f"bench: opener {' '.join(args)} failed: {p.stderr.strip().splitlines()[-1:]}")

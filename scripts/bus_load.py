@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dbc.cli_args import OneLineParser
+from firmware_py.shell import OneLineParser
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))

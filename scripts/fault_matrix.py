@@ -9,7 +9,7 @@ Columns: scenario, the reaction seen (mode changes at +ticks after the fault's
 start), time to the safe state in 10 ms ticks (ECU: its torque commands at
 zero; plant: traction off after its last valid command), frames rejected by
 reason, whether the run completed or stopped cleanly, and the checks against
-the scenario's expected reaction (vehicle_sim/bench/fault_matrix.py). Exits 1
+the scenario's expected reaction (vehicle_sim/bench/rig/fault_matrix.py). Exits 1
 if a check fails.
 """
 
@@ -19,11 +19,11 @@ import argparse
 import json
 import sys
 import tempfile
-from dbc.cli_args import OneLineParser
+from firmware_py.shell import OneLineParser
 from pathlib import Path
 
 from dbc.bus import BusError, add_bus_args, configured, describe, open_bus
-from vehicle_sim.bench.fault_matrix import SCENARIOS, format_matrix, outcome_dict, run_scenario
+from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, format_matrix, outcome_dict, run_scenario
 
 
 def main() -> int:
@@ -80,7 +80,7 @@ def main() -> int:
             "fault's start (*reaction*: the ECU's mode changes; *normal +n after*: ticks after the fault's end), "
             "*safe state*: ECU torque commands at zero / the plant's traction off after its last valid command; "
             "*rejected*: frames rejected by reason (ECU, and the plant's prefixed); *check*: the scenario's "
-            "expected reaction (vehicle_sim/bench/fault_matrix.py) held. See [robustness.md](robustness.md).\n\n"
+            "expected reaction (vehicle_sim/bench/rig/fault_matrix.py) held. See [robustness.md](robustness.md).\n\n"
             + table + "\n", encoding="utf-8")
     return 0 if all(o.passed for o in outcomes) else 1
 

@@ -21,7 +21,7 @@ import argparse
 import os
 import sys
 import time
-from dbc.cli_args import OneLineParser
+from firmware_py.shell import OneLineParser
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -31,8 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from firmware_py.calibration import DEFAULT_MAP, load_motor_map, save_motor_map  # noqa: E402
-from vehicle_sim.parameters import DEFAULT_PARAMS, load_params  # noqa: E402
-from vehicle_sim.pmsm import PMSM, RPM  # noqa: E402
+from vehicle_sim.plant.parameters import DEFAULT_PARAMS, load_params  # noqa: E402
+from vehicle_sim.plant.pmsm import PMSM, RPM  # noqa: E402
 
 ROTOR_C = 60.0
 TRACTION_TORQUE = np.arange(0.0, 420.0 + 1e-9, 5.0)

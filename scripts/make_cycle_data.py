@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
-from dbc.cli_args import OneLineParser
+from firmware_py.shell import OneLineParser
 from pathlib import Path
 
 import numpy as np

@@ -17,13 +17,13 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dbc.cli_args import OneLineParser
+from firmware_py.shell import OneLineParser
 from pathlib import Path
 
 from firmware_py.calibration import load_calibration
-from vehicle_sim.bench.designs import ORACLE, Job, add_improvements, appendix_b_table, run_jobs
-from vehicle_sim.cycles import THESIS_SET
-from vehicle_sim.plant import PlantOptions
+from vehicle_sim.bench.offline.designs import ORACLE, Job, add_improvements, appendix_b_table, run_jobs
+from vehicle_sim.driving.cycles import THESIS_SET
+from vehicle_sim.plant.model import PlantOptions
 
 DESIGNS = [f"BM{i}" for i in range(1, 21)] + ["BM13T"]
 

@@ -24,14 +24,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dbc.cli_args import OneLineParser  # noqa: E402
+from firmware_py.shell import OneLineParser  # noqa: E402
 from firmware_py.calibration import load_calibration  # noqa: E402
-from vehicle_sim.bench import observer_validation as ov  # noqa: E402
-from vehicle_sim.bench import optimize as opt  # noqa: E402
-from vehicle_sim.bench import thermal_opt as to  # noqa: E402
-from vehicle_sim.bench.executors import LocalExecutor  # noqa: E402
-from vehicle_sim.parameters import load_params  # noqa: E402
-from vehicle_sim.pmsm import PMSM  # noqa: E402
+from vehicle_sim.bench.studies import observer_validation as ov  # noqa: E402
+from vehicle_sim.bench.studies import optimize as opt  # noqa: E402
+from vehicle_sim.bench.studies import thermal_opt as to  # noqa: E402
+from vehicle_sim.bench.offline.executors import LocalExecutor  # noqa: E402
+from vehicle_sim.plant.parameters import load_params  # noqa: E402
+from vehicle_sim.plant.pmsm import PMSM  # noqa: E402
 
 
 def plt():
@@ -131,10 +131,10 @@ def _scenario(args):
 
 def _closed_loop(args):
     """One whole cycle in the car: the ECU's design against the thermal plant, from the scenario's temperatures."""
-    from vehicle_sim.bench.ecu_adapter import ecu_factory
-    from vehicle_sim.bench.runner import run_offline
-    from vehicle_sim.cycles import get_cycle
-    from vehicle_sim.plant import PlantOptions
+    from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
+    from vehicle_sim.loop.runner import run_offline
+    from vehicle_sim.driving.cycles import get_cycle
+    from vehicle_sim.plant.model import PlantOptions
 
     key, design = args
     s = to.SCENARIOS[key]

@@ -36,7 +36,7 @@ def plot_courses(out: Path) -> Path:
     import numpy as np
 
     sys.path.insert(0, str(ROOT))
-    from vehicle_sim.courses import get_course, speed_plan
+    from vehicle_sim.driving.courses import get_course, speed_plan
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), gridspec_kw={"height_ratios": [3, 1.2]})
     for col, name in enumerate(("1", "2")):
@@ -81,7 +81,7 @@ def main() -> int:
     a.logs = a.logs or ROOT / "logs" / "track" / "study" / a.design
     bus = (["-i", a.interface] if a.interface else []) + (["-c", a.channel] if a.channel else [])
     bus += ["--embedded"] if a.embedded else []
-    opener = [sys.executable, "-m", "vehicle_sim.cli"]
+    opener = [sys.executable, "-m", "vehicle_sim.commands.cli"]
     t0 = time.monotonic()
     for course in a.courses:
         cdir = a.logs / f"course{course}"

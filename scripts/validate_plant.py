@@ -12,13 +12,13 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dbc.cli_args import OneLineParser
+from firmware_py.shell import OneLineParser
 from pathlib import Path
 
 from vehicle_sim.bench import performance, plots
-from vehicle_sim.bench.validation import check, format_tables, validate_cycles
-from vehicle_sim.plant import PlantOptions
-from vehicle_sim.parameters import load_params
+from vehicle_sim.bench.offline.validation import check, format_tables, validate_cycles
+from vehicle_sim.plant.model import PlantOptions
+from vehicle_sim.plant.parameters import load_params
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -9,14 +9,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="session")
 def params():
-    from vehicle_sim.parameters import load_params
+    from vehicle_sim.plant.parameters import load_params
 
     return load_params()
 
 
 def run_cli(*args: str, timeout: float = 300, **kw) -> subprocess.CompletedProcess:
     """Run ``opener`` as a user would (a fresh interpreter), capturing output."""
-    return subprocess.run([sys.executable, "-m", "vehicle_sim.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "vehicle_sim.commands.cli", *args], capture_output=True,
                           text=True, timeout=timeout, cwd=ROOT, **kw)
 
 

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from vehicle_sim.battery import Battery, interp
+from vehicle_sim.plant.battery import Battery, interp
 
 
 @pytest.fixture(scope="module")

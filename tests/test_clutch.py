@@ -2,7 +2,7 @@
 
 import pytest
 
-from vehicle_sim.plant import Clutch, Plant, PlantInputs, PlantOptions
+from vehicle_sim.plant.model import Clutch, Plant, PlantInputs, PlantOptions
 
 DT = 0.01
 V = 50 / 3.6

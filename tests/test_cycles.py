@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from vehicle_sim.cycles import BUILTIN, CycleError, ftp75, get_cycle, load_cycle_file, nedc
+from vehicle_sim.driving.cycles import BUILTIN, CycleError, ftp75, get_cycle, load_cycle_file, nedc
 
 
 def test_nedc_from_the_regulation():

@@ -2,8 +2,8 @@
 
 import pytest
 
-from vehicle_sim.esp_hev import EspHev
-from vehicle_sim.plant import Plant, PlantInputs, PlantOptions
+from vehicle_sim.plant.esp_hev import EspHev
+from vehicle_sim.plant.model import Plant, PlantInputs, PlantOptions
 
 
 @pytest.fixture(scope="module")

@@ -3,9 +3,9 @@
 import pytest
 
 from conftest import assert_one_line_error, run_cli
-from vehicle_sim.bench.designs import Job, run_jobs
-from vehicle_sim.bench.executors import DaskExecutor, ExecutorError, LocalExecutor, make_executor
-from vehicle_sim.plant import PlantOptions
+from vehicle_sim.bench.offline.designs import Job, run_jobs
+from vehicle_sim.bench.offline.executors import DaskExecutor, ExecutorError, LocalExecutor, make_executor
+from vehicle_sim.plant.model import PlantOptions
 
 OPTS = PlantOptions(sync=True, hold_temperatures_c=60.0)
 

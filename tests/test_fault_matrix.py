@@ -15,7 +15,7 @@ import sys
 import pytest
 
 from conftest import ROOT
-from vehicle_sim.bench.fault_matrix import SCENARIOS, run_scenario
+from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, run_scenario
 
 EMBEDDED = [s for s in SCENARIOS if not s.processes]
 PROCESSES = [s for s in SCENARIOS if s.processes]

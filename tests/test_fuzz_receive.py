@@ -101,7 +101,7 @@ def test_lockstep_frames_with_arbitrary_bytes_are_read_or_refused(data):
 @given(frames=st.lists(st.tuples(frame_ids, payloads), min_size=1, max_size=30))
 @FUZZ
 def test_the_plant_takes_any_traffic(frames):
-    from vehicle_sim.can_node import PlantPort
+    from vehicle_sim.node.can_node import PlantPort
 
     bus = can.Bus(interface="virtual", channel="fuzz-plant")
     try:
@@ -126,7 +126,7 @@ def test_the_plant_takes_any_traffic(frames):
 @given(frames=st.lists(st.tuples(frame_ids, payloads, st.booleans()), min_size=1, max_size=20))
 @settings(max_examples=60, deadline=None)
 def test_the_recorder_writes_any_traffic(tmp_path_factory, frames):
-    from vehicle_sim.bench.mcap_log import McapLog, ReadReport, iter_frames
+    from vehicle_sim.bench.logs.mcap_log import McapLog, ReadReport, iter_frames
 
     path = tmp_path_factory.mktemp("fuzz") / "f.mcap"
     log = McapLog(path, CODEC)

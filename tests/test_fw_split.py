@@ -105,8 +105,8 @@ def test_first_decision_is_not_a_switch(cal):
 
 def test_lookup_against_brute_force_on_random_points(cal, params):
     """The table's choice costs at most a hair more than the true optimum at any point."""
-    from vehicle_sim.bench.policies import U_GRID, best_split
-    from vehicle_sim.pmsm import PMSM, RPM
+    from vehicle_sim.bench.offline.policies import U_GRID, best_split
+    from vehicle_sim.plant.pmsm import PMSM, RPM
 
     motor = PMSM(params.pmsm)
     mm = cal.motor_map

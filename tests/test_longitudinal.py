@@ -4,8 +4,8 @@ import math
 
 import pytest
 
-from vehicle_sim.longitudinal import Longitudinal
-from vehicle_sim.parameters import DrivelineParams, PMSMParams, VehicleParams, load_params
+from vehicle_sim.plant.longitudinal import Longitudinal
+from vehicle_sim.plant.parameters import DrivelineParams, PMSMParams, VehicleParams, load_params
 
 
 @pytest.fixture

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from vehicle_sim.parameters import DEFAULT_PARAMS, ParameterError, load_params
+from vehicle_sim.plant.parameters import DEFAULT_PARAMS, ParameterError, load_params
 
 TEXT = DEFAULT_PARAMS.read_text()
 

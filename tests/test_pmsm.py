@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from vehicle_sim.pmsm import PMSM, RPM
+from vehicle_sim.plant.pmsm import PMSM, RPM
 
 
 @pytest.fixture(scope="module")

@@ -13,8 +13,8 @@ from conftest import assert_one_line_error, run_cli
 from firmware_py.calibration import CalibrationError, Design, load_calibration
 from firmware_py.predictor import FEATURES, Network, load_predictors, normalise, save_predictors
 from firmware_py.split import SplitState, decide
-from vehicle_sim.bench.predictor_data import Trace, balance, change_steps, delta_p_targets, minmax, samples
-from vehicle_sim.bench.predictor_training import (classification_rate, fit_network, forward, init_theta,
+from vehicle_sim.bench.studies.predictor_data import Trace, balance, change_steps, delta_p_targets, minmax, samples
+from vehicle_sim.bench.studies.predictor_training import (classification_rate, fit_network, forward, init_theta,
                                                    mse_and_grad)
 
 T, F = True, False

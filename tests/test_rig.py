@@ -15,7 +15,7 @@ import pytest
 from conftest import ROOT, assert_one_line_error, run_cli
 from dbc import load_database
 from dbc.codec import default_codec
-from vehicle_sim.bench.mcap_log import ReadReport, iter_frames, iter_messages
+from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames, iter_messages
 
 GOLDEN = ROOT / "tests" / "golden" / "nedc_30s_bm13_lockstep.mcap"
 SIM_KEYS = {"cycle", "strategy", "duration_s", "distance_km", "dsoc_pct", "energy_kwh", "kwh_per_100km", "switches",
@@ -63,10 +63,10 @@ def test_log_holds_every_frame_both_nodes_sent_and_decodes(embedded_run):
 
 def test_lockstep_over_the_bus_equals_the_offline_result(embedded_run, params):
     from firmware_py.calibration import load_calibration
-    from vehicle_sim.bench.ecu_adapter import ecu_factory
-    from vehicle_sim.bench.runner import run_offline
-    from vehicle_sim.cycles import get_cycle
-    from vehicle_sim.plant import PlantOptions
+    from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
+    from vehicle_sim.loop.runner import run_offline
+    from vehicle_sim.driving.cycles import get_cycle
+    from vehicle_sim.plant.model import PlantOptions
 
     rep, _ = embedded_run
     off = run_offline(get_cycle("ftp75").truncated(40), ecu_factory(load_calibration(), "BM2"), params, PlantOptions())
@@ -152,7 +152,7 @@ def test_missing_bus_says_how_to_create_it():
 
 def test_sigterm_ends_the_run_cleanly_with_a_report(tmp_path):
     log = tmp_path / "term.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.cli", "run", "--cycle", "nedc", "--embedded",
+    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands.cli", "run", "--cycle", "nedc", "--embedded",
                              "--log", str(log), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
     time.sleep(8)
     proc.send_signal(signal.SIGTERM)
@@ -168,7 +168,7 @@ def test_sigterm_ends_the_run_cleanly_with_a_report(tmp_path):
 def test_kill_9_loses_at_most_the_last_second_and_every_reader_goes_on(tmp_path):
     """The recorder flushes a complete MCAP chunk once a second: SIGKILL costs at most that."""
     log = tmp_path / "killed.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.cli", "run", "--cycle", "ftp75", "--embedded",
+    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands.cli", "run", "--cycle", "ftp75", "--embedded",
                              "--log", str(log), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
     t_end = time.monotonic() + 120
     while not (log.exists() and log.stat().st_size > 200_000) and time.monotonic() < t_end:
@@ -235,11 +235,11 @@ def _lockstep_with_drops(drop, n_ticks=300):
     from firmware_py.calibration import load_calibration
     from firmware_py.energy_manager import EnergyManager
     from firmware_py.runtime import EcuRuntime
-    from vehicle_sim.bench.runner import run_offline
-    from vehicle_sim.can_node import LockstepMaster
-    from vehicle_sim.cycles import get_cycle
-    from vehicle_sim.parameters import load_params
-    from vehicle_sim.plant import PlantOptions
+    from vehicle_sim.loop.runner import run_offline
+    from vehicle_sim.node.can_node import LockstepMaster
+    from vehicle_sim.driving.cycles import get_cycle
+    from vehicle_sim.plant.parameters import load_params
+    from vehicle_sim.plant.model import PlantOptions
 
     ch = f"drop-{time.monotonic_ns()}"
     codec = default_codec()
@@ -287,7 +287,7 @@ def test_a_lost_ack_is_retried_once():
 
 
 def test_a_second_loss_stops_the_run_naming_the_tick():
-    from vehicle_sim.can_node import LockstepError
+    from vehicle_sim.node.can_node import LockstepError
 
     def drop(msg):
         return msg.arbitration_id == 0x11 and _ack_tick(msg) == 77
@@ -306,17 +306,17 @@ def test_two_processes_over_udp_multicast_in_a_private_netns(tmp_path, params):
     pytest.importorskip("msgpack")
     log = tmp_path / "udp.mcap"
     script = ("ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && "
-              f"{sys.executable} -m vehicle_sim.cli run --cycle nedc --duration 20 --strategy BM13 "
+              f"{sys.executable} -m vehicle_sim.commands.cli run --cycle nedc --duration 20 --strategy BM13 "
               f"-i udp_multicast -c 239.74.163.2 --log {log} --json")
     p = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert p.returncode == 0, p.stderr
     rep = json.loads(p.stdout)
     assert rep["topology"] == "two processes"
     from firmware_py.calibration import load_calibration
-    from vehicle_sim.bench.ecu_adapter import ecu_factory
-    from vehicle_sim.bench.runner import run_offline
-    from vehicle_sim.cycles import get_cycle
-    from vehicle_sim.plant import PlantOptions
+    from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
+    from vehicle_sim.loop.runner import run_offline
+    from vehicle_sim.driving.cycles import get_cycle
+    from vehicle_sim.plant.model import PlantOptions
 
     off = run_offline(get_cycle("nedc").truncated(20), ecu_factory(load_calibration(), "BM13"), params, PlantOptions())
     assert rep["energy_kwh"] == pytest.approx(off.metrics["energy_kwh"], rel=0.001)
@@ -329,7 +329,7 @@ def test_realtime_replay_onto_a_bus_with_a_lockstep_ecu_listening():
     from firmware_py.calibration import load_calibration
     from firmware_py.energy_manager import EnergyManager
     from firmware_py.runtime import EcuRuntime
-    from vehicle_sim.bench.replay import replay_realtime
+    from vehicle_sim.bench.logs.replay import replay_realtime
 
     ch = f"rt-replay-{time.monotonic_ns()}"
     ecu_bus, rep_bus = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
@@ -353,7 +353,7 @@ def test_realtime_replay_onto_a_bus_with_a_lockstep_ecu_listening():
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 def test_the_rigs_children_end_with_a_rig_killed_by_sigkill():
     code = ("import subprocess, sys, time\n"
-            "from vehicle_sim.bench.rig import _child_setup\n"
+            "from vehicle_sim.bench.rig.session import _child_setup\n"
             "p = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'], preexec_fn=_child_setup(None))\n"
             "print(p.pid, flush=True)\n"
             "time.sleep(60)\n")

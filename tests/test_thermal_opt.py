@@ -12,10 +12,10 @@ from conftest import assert_one_line_error, run_cli
 from firmware_py import observer as fo
 from firmware_py.calibration import load_calibration
 from firmware_py.split import thermal_lookup
-from vehicle_sim.bench import observer_validation as ov
-from vehicle_sim.bench import thermal_opt as to
-from vehicle_sim.parameters import load_params
-from vehicle_sim.pmsm import PMSM
+from vehicle_sim.bench.studies import observer_validation as ov
+from vehicle_sim.bench.studies import thermal_opt as to
+from vehicle_sim.plant.parameters import load_params
+from vehicle_sim.plant.pmsm import PMSM
 
 
 @pytest.fixture(scope="module")

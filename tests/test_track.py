@@ -8,9 +8,9 @@ import pytest
 
 from conftest import ROOT, assert_one_line_error, run_cli
 from dbc.codec import default_codec
-from vehicle_sim.bench import track_analysis as ta
-from vehicle_sim.bench.mcap_log import McapLog
-from vehicle_sim.courses import CourseError, CourseRun, TrackVariation, get_course, load_course_file, speed_plan
+from vehicle_sim.bench.studies import track_analysis as ta
+from vehicle_sim.bench.logs.mcap_log import McapLog
+from vehicle_sim.driving.courses import CourseError, CourseRun, TrackVariation, get_course, load_course_file, speed_plan
 
 SHORT_COURSE = """
 name = "short"
@@ -81,9 +81,9 @@ def test_driver_variation_is_seeded():
 
 def test_a_course_is_driven_to_its_end_and_the_car_stops_there(params, short_course):
     from firmware_py.calibration import load_calibration
-    from vehicle_sim.bench.ecu_adapter import ecu_factory
-    from vehicle_sim.bench.runner import run_offline
-    from vehicle_sim.plant import PlantOptions
+    from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
+    from vehicle_sim.loop.runner import run_offline
+    from vehicle_sim.plant.model import PlantOptions
 
     run = CourseRun(load_course_file(short_course), TrackVariation(seed=2))
     res = run_offline(run, ecu_factory(load_calibration(), "BM13"), params, PlantOptions(sync=True))
@@ -257,7 +257,7 @@ def track_logs(tmp_path_factory):
 
 
 def test_track_records_one_log_per_run_with_its_driver(track_logs):
-    from vehicle_sim.bench.mcap_log import read_metadata
+    from vehicle_sim.bench.logs.mcap_log import read_metadata
 
     reps, _ = track_logs
     assert [r["run"] for r in reps] == [1, 2] and [r["driver_seed"] for r in reps] == [3, 4]

@@ -2,9 +2,9 @@
 
 import pytest
 
-from vehicle_sim.bench import performance
-from vehicle_sim.bench.validation import THESIS_DSOC, check, validate_cycles
-from vehicle_sim.cycles import BUILTIN
+from vehicle_sim.bench.offline import performance
+from vehicle_sim.bench.offline.validation import THESIS_DSOC, check, validate_cycles
+from vehicle_sim.driving.cycles import BUILTIN
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ import pytest
 from conftest import ROOT
 from dbc.bus import default_bus_available
 from dbc.codec import default_codec
-from vehicle_sim.bench.mcap_log import LogError, ReadReport, iter_frames, read_metadata
+from vehicle_sim.bench.logs.mcap_log import LogError, ReadReport, iter_frames, read_metadata
 
 pytestmark = [pytest.mark.vcan,
               pytest.mark.skipif(not default_bus_available(), reason="no SocketCAN vcan0 here (see scripts/vcan_vm.sh)")]
@@ -25,7 +25,7 @@ ACK = "20" if SLOW else "2"
 
 
 def opener(*args, timeout=1800):
-    return subprocess.run([sys.executable, "-m", "vehicle_sim.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "vehicle_sim.commands.cli", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT)
 
 
@@ -44,10 +44,10 @@ def lockstep_run(tmp_path_factory):
 
 def test_two_processes_in_lockstep_match_the_offline_result(lockstep_run, params):
     from firmware_py.calibration import load_calibration
-    from vehicle_sim.bench.ecu_adapter import ecu_factory
-    from vehicle_sim.bench.runner import run_offline
-    from vehicle_sim.cycles import get_cycle
-    from vehicle_sim.plant import PlantOptions
+    from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
+    from vehicle_sim.loop.runner import run_offline
+    from vehicle_sim.driving.cycles import get_cycle
+    from vehicle_sim.plant.model import PlantOptions
 
     rep, _ = lockstep_run
     assert rep["topology"] == "two processes" and rep["bus"] == "socketcan:vcan0"
@@ -155,7 +155,7 @@ def test_vcan0_taken_down_and_up_mid_run(tmp_path):
     tick goes unanswered, it retries once the link is up, and the run completes - every
     process counts the errors, none dies, the log is whole, the ECU never stops."""
     log = tmp_path / "down.mcap"
-    run = subprocess.Popen([sys.executable, "-m", "vehicle_sim.cli", "run", "--cycle", "nedc", "--duration", "20",
+    run = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands.cli", "run", "--cycle", "nedc", "--duration", "20",
                             *BUS, "--ack-timeout", ACK, "--log", str(log), "--json"], stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
     try:
@@ -198,7 +198,7 @@ def test_process_killed_in_lockstep(name, tmp_path):
     15 s, and a shorter acknowledgement timeout) because an emulated guest steps ~30 ticks/s."""
     import dataclasses
 
-    from vehicle_sim.bench.fault_matrix import run_scenario, scenario
+    from vehicle_sim.bench.rig.fault_matrix import run_scenario, scenario
 
     sc = scenario(name)
     node = sc.faults[0].split(":")[1].split("@")[0]

@@ -1,0 +1,272 @@
+"""`opener replay`: feed a recorded log's plant frames into the energy manager.
+
+Lock-step (default, in-process): the log's ``SIM_Sync`` frames mark the ticks.
+Every plant frame before sync k goes into a fresh ECU, the ECU steps once on
+sync k, and its frames are compared with the ECU frames recorded for tick k
+(those between sync k and ack k): byte for byte first; where bytes differ, the
+decoded signals name the first difference. ``HELLO`` syncs start a new run,
+retried syncs are skipped, as the live ECU does.
+
+Real time (``--realtime``, over a bus): the plant's frames, syncs included, are
+sent at their recorded times (absolute schedule t0 + Δt_recorded / speed, so no
+drift accumulates) to whatever ECU listens - a lock-step log at its tick times
+(k x 10 ms), since its receive times only say how fast the recording ran - and
+an ECU in lock-step mode answers tick by tick; its frames are compared the same
+way (the frames before its EM_Ack(k) answer tick k).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dbc.codec import default_codec
+from dbc.lockstep import FLAG_RETRY, FLAG_STOP, read_ack, read_sync, sync_data
+from dbc.lockstep import HELLO_TICK as HELLO
+
+from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames, read_metadata
+
+
+
+@dataclass
+class TickFrames:
+    tick: int
+    inputs: list = field(default_factory=list)     # (id, data) before this sync
+    ecu: list = field(default_factory=list)        # (id, data) the ECU sent for this tick (acks excluded)
+    t_ns: int = 0                                  # log time of the sync
+    new_run: bool = False                          # a HELLO came before this tick
+    input_times: list = field(default_factory=list)
+    acked: bool = False                            # the log holds the ECU's ack (the tick is complete)
+
+
+@dataclass
+class Comparison:
+    ticks: int = 0
+    compared: int = 0
+    identical: int = 0
+    differing: int = 0
+    missing: int = 0          # recorded ECU frames the replay did not produce (or the reverse)
+    first: str | None = None
+    truncated: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.differing == 0 and self.missing == 0 and self.compared > 0
+
+
+def split_ticks(path: str | Path, report: ReadReport | None = None) -> list[TickFrames]:
+    """The log as a list of ticks (lock-step logs only)."""
+    codec = default_codec()
+    sync_id, ack_id = codec["SIM_Sync"].frame_id, codec["EM_Ack"].frame_id
+    ecu_ids = {m.frame_id for m in codec.messages if "EM" in m.senders}
+    ticks: list[TickFrames] = []
+    pending: list = []
+    pending_t: list = []
+    current: TickFrames | None = None
+    new_run = False
+    for t, fid, data, _ in iter_frames(path, report):
+        if fid == sync_id:
+            got = read_sync(codec, data)
+            if got is None:
+                continue  # damaged or foreign: not a tick of the run
+            tick, flags = got
+            if tick == HELLO:
+                new_run = True
+                pending, pending_t = [], []
+                current = None
+                continue
+            if flags & (FLAG_STOP | FLAG_RETRY):
+                continue
+            current = TickFrames(tick, pending, [], t, new_run, pending_t)
+            ticks.append(current)
+            pending, pending_t, new_run = [], [], False
+        elif fid == ack_id:
+            ack = read_ack(codec, data)
+            if current is not None and ack is not None and ack[0] == current.tick:
+                current.acked = True
+                current = None
+        elif fid in ecu_ids:
+            if current is not None:
+                current.ecu.append((fid, data))
+        else:
+            pending.append((fid, data))
+            pending_t.append(t)
+    return ticks
+
+
+def _first_difference(codec, tick: int, fid: int, got: bytes, want: bytes) -> str:
+    m = codec.by_id.get(fid)
+    if m is None:
+        return f"tick {tick}: frame 0x{fid:x} differs ({got.hex()} vs recorded {want.hex()})"
+    a, b = m.decode(got), m.decode(want)
+    diffs = [k for k in a if not (a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]))]
+    sig = ", ".join(f"{k} {a[k]:g} (recorded {b[k]:g})" for k in diffs[:3]) or "bytes only"
+    return f"tick {tick} ({tick * 0.01:.2f} s): {m.name} differs: {sig}"
+
+
+def compare_tick(codec, cmp: Comparison, tick: int, produced: list, recorded: list) -> None:
+    cmp.ticks += 1
+    by_id: dict[int, list] = {}
+    for fid, data in recorded:
+        by_id.setdefault(fid, []).append(data)
+    for fid, data in produced:
+        lst = by_id.get(fid)
+        if not lst:
+            cmp.missing += 1
+            if cmp.first is None:
+                cmp.first = f"tick {tick}: the replay sent 0x{fid:x}, the recording has none"
+            continue
+        want = lst.pop(0)
+        cmp.compared += 1
+        if bytes(data) == bytes(want):
+            cmp.identical += 1
+        else:
+            cmp.differing += 1
+            if cmp.first is None:
+                cmp.first = _first_difference(codec, tick, fid, bytes(data), bytes(want))
+    for fid, rest in by_id.items():
+        if rest:
+            cmp.missing += len(rest)
+            if cmp.first is None:
+                cmp.first = f"tick {tick}: the recording has 0x{fid:x}, the replay sent none"
+
+
+def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None, map_path=None) -> tuple[Comparison, dict]:
+    """In-process lock-step replay into a fresh EnergyManager."""
+    from firmware_py.calibration import load_calibration
+    from firmware_py.can_io import InputAssembler, OutputEncoder
+    from firmware_py.energy_manager import EnergyManager
+    from firmware_py.runtime import supervision_signals
+
+    meta = read_metadata(path)
+    strategy = strategy or meta.get("strategy")
+    cal = load_calibration(ecu_path, map_path)
+    design = cal.design(strategy)
+    codec = default_codec()
+    rep = ReadReport()
+    ticks = split_ticks(path, rep)
+    cmp = Comparison()
+    sup = cal.ecu.supervision
+    em = EnergyManager(cal, design.name)
+    asm, enc = InputAssembler(codec, sup), OutputEncoder(codec)
+    for tf in ticks:
+        if tf.new_run:
+            em = EnergyManager(cal, design.name)
+            asm, enc = InputAssembler(codec, sup), OutputEncoder(codec)
+        now = tf.tick * 0.01  # frames of tick k reach the live ECU before its step at k x 10 ms
+        for fid, data in tf.inputs:
+            if asm.accepts(fid):
+                asm.update(fid, data, now)
+        out = em.step(asm.inputs(now), now)
+        # Runtime statistics (validity, overruns, timing) come from the live process, not the step:
+        # take the recorded values so only what the ECU computes is compared.
+        extra = supervision_signals(asm, tf.tick)
+        extra.update(_recorded_extra(codec, tf.ecu))
+        produced = enc.frames(out, extra, tf.tick)
+        if tf.acked:  # a tick cut off by a truncated file has no complete answer to compare with
+            compare_tick(codec, cmp, tf.tick, produced, tf.ecu)
+    if rep.truncated:
+        cmp.truncated = rep.where
+    return cmp, {**meta, "strategy": design.name, "ticks_in_log": len(ticks)}
+
+
+_RUNTIME_SIGNALS = ("overruns", "lateness_p50_us", "lateness_p99_us", "lateness_max_us",
+                    "step_time_p99_us")  # process statistics, not computed from the frames
+
+
+def _recorded_extra(codec, frames) -> dict:
+    extra = {}
+    for fid, data in frames:
+        m = codec.by_id.get(fid)
+        if m is None:
+            continue
+        if any(s in m.signal_names for s in _RUNTIME_SIGNALS):
+            d = m.decode(data)
+            extra.update({k: d[k] for k in _RUNTIME_SIGNALS if k in d})
+    return extra
+
+
+def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.Event | None = None,
+                    collect_s: float = 1.0) -> tuple[Comparison, dict]:
+    """Send the plant's frames paced by their recorded times; compare the ECU's answers per tick."""
+    import can
+
+    from firmware_py.realtime import sleep_until
+
+    codec = default_codec()
+    rep = ReadReport()
+    ticks = split_ticks(path, rep)
+    sync = codec["SIM_Sync"]
+    ecu_ids = {m.frame_id for m in codec.messages if "EM" in m.senders}
+    ack_id = codec["EM_Ack"].frame_id
+    received: dict[int, list] = {}
+    done = threading.Event()
+
+    def listen() -> None:
+        # The ECU's frames before its EM_Ack(k) are its answer to tick k: no timing guesswork.
+        pending: list = []
+        while not done.is_set():
+            msg = bus.recv(timeout=0.1)
+            if msg is None:
+                continue
+            fid = msg.arbitration_id
+            if fid == ack_id:
+                ack = read_ack(codec, bytes(msg.data))
+                if ack is not None and ack[0] != HELLO:
+                    received[ack[0]] = pending
+                pending = []
+            elif fid in ecu_ids:
+                pending.append((fid, bytes(msg.data)))
+
+    th = threading.Thread(target=listen, daemon=True)
+    th.start()
+    # A lock-step log's receive times say how fast the recording machine was, not
+    # vehicle time: pace it by its ticks (k x 10 ms). A real-time log by its times.
+    lockstep_log = read_metadata(path).get("mode", "lockstep") == "lockstep"
+    if lockstep_log:
+        for tf in ticks:
+            base = tf.tick * 10_000_000
+            tf.input_times = [base - 1000 * (len(tf.inputs) - i) for i in range(len(tf.inputs))]
+            tf.t_ns = base
+    t_rec0 = ticks[0].input_times[0] if ticks and ticks[0].input_times else (ticks[0].t_ns if ticks else 0)
+    t0 = time.monotonic() + 0.2
+    bus.send(can.Message(arbitration_id=sync.frame_id, data=sync_data(codec, HELLO),
+                         is_extended_id=False))
+    for tf in ticks:
+        if stop is not None and stop.is_set():
+            break
+        for (fid, data), t in zip(tf.inputs, tf.input_times):
+            sleep_until(t0 + (t - t_rec0) / 1e9 / speed)
+            bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        sleep_until(t0 + (tf.t_ns - t_rec0) / 1e9 / speed)
+        bus.send(can.Message(arbitration_id=sync.frame_id, data=sync_data(codec, tf.tick),
+                             is_extended_id=False))
+    # The ECU's answer to the last tick, or collect_s at most (an ECU that fell behind catches up).
+    t_end = time.monotonic() + collect_s
+    while ticks and ticks[-1].tick not in received and time.monotonic() < t_end:
+        time.sleep(0.01)
+    done.set()
+    th.join(timeout=2)
+    cmp = Comparison()
+    for tf in ticks:
+        got = received.get(tf.tick, [])
+        rec_extra_ids = {m.frame_id for m in codec.messages if any(s in m.signal_names for s in _RUNTIME_SIGNALS)}
+        compare_tick(codec, cmp, tf.tick, [f for f in got if f[0] not in rec_extra_ids],
+                     [f for f in tf.ecu if f[0] not in rec_extra_ids])
+    if rep.truncated:
+        cmp.truncated = rep.where
+    return cmp, {"ticks_in_log": len(ticks)}
+
+
+def format_summary(cmp: Comparison, info: dict, mode: str) -> str:
+    lines = [f"replay ({mode}) of {info.get('ticks_in_log', 0)} ticks, strategy {info.get('strategy', '?')}:",
+             f"  frames compared {cmp.compared}, identical {cmp.identical}, differing {cmp.differing}, "
+             f"unmatched {cmp.missing}"]
+    if cmp.first:
+        lines.append(f"  first difference: {cmp.first}")
+    if cmp.truncated:
+        lines.append(f"  WARNING: the log is truncated {cmp.truncated}; replayed what was readable")
+    lines.append("  result: " + ("identical" if cmp.ok else "MISMATCH"))
+    return "\n".join(lines)

@@ -1,0 +1,44 @@
+"""Software in the loop: the real ECU code driven in-process by the plant's sensors.
+
+The adapter only converts units between the plant's physics (m/s, rad/s, W,
+SOC 0-1) and the ECU's signals (the DBC's km/h, rpm, kW, %), and hands the ECU
+the tick time; the ECU itself is unchanged from the process that runs on CAN.
+"""
+
+from __future__ import annotations
+
+from firmware_py.energy_manager import EnergyManager
+from firmware_py.signals import INPUT_FIELDS, Inputs
+
+from vehicle_sim.node.signals import sensor_signals
+from vehicle_sim.plant.model import DT, Sensors
+from vehicle_sim.loop.reference_controller import Commands
+
+def sensors_to_inputs(s: Sensors) -> Inputs:
+    """The ECU's inputs as the bus would carry them (without the bus's quantisation)."""
+    sig = sensor_signals(s)
+    return Inputs(**{k: sig[k] for k in INPUT_FIELDS if k in sig})
+
+
+class EcuController:
+    """Bench controller wrapping an EnergyManager; ``step(sensors) -> Commands``."""
+
+    def __init__(self, em: EnergyManager, dt: float = DT) -> None:
+        self.em = em
+        self.dt = dt
+        self.k = 0
+        self.name = em.strategy
+        self.last = None
+
+    def step(self, s: Sensors) -> Commands:
+        out = self.em.step(sensors_to_inputs(s), self.k * self.dt)
+        self.k += 1
+        self.last = out
+        return Commands(out.torque_cmd_front_nm, out.torque_cmd_rear_nm, out.front_clutch_close,
+                        out.sync_request, out.u_f, out.torque_demand_nm)
+
+
+def ecu_factory(calibration, strategy: str, predict=None):
+    """make_controller for run_offline: a fresh EnergyManager per run (``predict``: a δ_p
+    source replacing the calibrated network of a predictive design)."""
+    return lambda plant: EcuController(EnergyManager(calibration, strategy, predict=predict))

@@ -1,0 +1,467 @@
+"""The fault matrix: each scenario a run of the rig with faults injected, and its expected reaction.
+
+A scenario is a closed-loop run (``opener run``) with ``--fault`` specs; the
+reaction is read back from the run's MCAP log - the ECU's state per step
+(/ecu/state), the plant's frames per tick, the plant's report - so it is
+measured the same way for one process or two. Times are in lock-step ticks
+(10 ms) from the fault's start.
+
+What is checked for every scenario:
+
+* the worst ECU mode reached, and when (``degraded``/``safe stop`` at +n ticks);
+* the time to the safe state: ECU torque commands at zero (SAFE_STOP ramp),
+  or the plant's own reaction (traction off after the command timeout);
+* torque never above the limits: every ECU command and every torque the
+  motors applied within the motor's maximum at its speed and V_DC;
+* frames rejected, by reason, on both sides;
+* the run completed, or stopped cleanly with a one-line reason (no traceback).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tempfile
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import orjson
+
+from dbc.codec import default_codec
+from dbc.faults import parse_fault
+from firmware_py.signals import EcuMode
+
+from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, STATE_TOPIC, ReadReport, iter_messages
+from vehicle_sim.bench.logs.replay import split_ticks
+
+TICK_S = 0.01
+TRACTION_OFF = re.compile(r"since tick (\d+|None); at tick (\d+) traction off")  # the plant's log (PlantPort)
+COMMANDS_BACK = re.compile(r"commands back at tick (\d+)")
+PLANT_LAG_TICKS = 20   # 9 time constants of the 20 ms torque lag: 210 Nm below the 0.05 Nm resolution
+MODE_NAMES = {m.value: m.name.lower() for m in EcuMode}
+
+
+@dataclass(frozen=True)
+class Expect:
+    worst_mode: EcuMode = EcuMode.NORMAL       # the worst mode the ECU must reach (and not exceed)
+    safe_within: int | None = None             # ECU torque at zero within this many ticks of the fault
+    plant_safe_within: int | None = None       # the plant's traction off within this many ticks
+    ramp_within: int | None = 10               # SAFE_STOP entry -> torque zero (100 ms)
+    completed: bool = True                     # else: a clean stop (an error naming what happened)
+    stop_mentions: str = ""                    # ... whose message contains this
+    recovers: bool = True                      # NORMAL again before the end
+    rejected: tuple[str, ...] = ()             # reasons that must have been counted (ECU or plant)
+    stator_flagged: str = ""                   # "front" / "rear": that stator reading must be flagged
+    stator_within_s: float | None = None
+    clamped: bool = False                      # the plant must have clamped commands beyond its envelope
+    send_retries: bool = False                 # sends must have been retried
+    foreign: bool = False                      # foreign frames must have been counted
+    step_kept: bool = False                    # two processes, real time: no ECU overrun while the fault acts
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    faults: tuple[str, ...]
+    reaction: str                              # the expected reaction, in words
+    expect: Expect
+    cycle: str = "nedc"
+    duration_s: float = 30.0
+    strategy: str = "BM13"
+    mode: str = "lockstep"
+    processes: bool = False                    # needs two real processes (a kill; real-time step keeping)
+
+    @property
+    def fault_tick(self) -> int:
+        return min(int(round(parse_fault(f).start_s / TICK_S)) for f in self.faults)
+
+    @property
+    def end_tick(self) -> int:
+        ends = [parse_fault(f).end_s for f in self.faults]
+        return int(round(max(ends) / TICK_S)) if all(math.isfinite(e) for e in ends) else 10 ** 9
+
+
+# NEDC at 15 s: the car cruises at 15 km/h on a positive torque - a loss of it shows.
+SCENARIOS: tuple[Scenario, ...] = (
+    Scenario("pedals lost 1 s", ("drop:VEH_Pedals@15-16",),
+             "degraded after 3 periods, safe stop after 10, torque 0 within 100 ms; recovers",
+             Expect(EcuMode.SAFE_STOP, safe_within=21, rejected=("timeout",))),
+    Scenario("pedals: 2 frames lost", ("drop:VEH_Pedals@15-15.02",),
+             "none: two lost frames are ridden out",
+             Expect(EcuMode.NORMAL)),
+    Scenario("pedals: 5 frames lost", ("drop:VEH_Pedals@15-15.05",),
+             "degraded (values held), no safe stop; recovers",
+             Expect(EcuMode.DEGRADED, rejected=("timeout",))),
+    Scenario("rear inverter: bad CRC 0.2 s", ("badcrc:INV_R_Status@15-15.2",),
+             "every frame rejected (crc); safe stop; recovers",
+             Expect(EcuMode.SAFE_STOP, safe_within=21, rejected=("crc",))),
+    Scenario("BMS: stale counter 0.5 s", ("stale:BMS_Status@15-15.5",),
+             "rejected (counter_repeat); safe stop; recovers",
+             Expect(EcuMode.SAFE_STOP, safe_within=21, rejected=("counter_repeat",))),
+    Scenario("ESP: corrupted 2 s", ("corrupt:ESP_Brake@15-17",),
+             "rejected (crc); substitute (no recuperation), degraded, torque kept; recovers",
+             Expect(EcuMode.DEGRADED, rejected=("crc",))),
+    Scenario("pedals duplicated 5 s", ("duplicate:VEH_Pedals@15-20",),
+             "duplicates rejected (counter_repeat), no reaction",
+             Expect(EcuMode.NORMAL, rejected=("counter_repeat",))),
+    Scenario("front inverter delayed 50 ms", ("delay:INV_F_Status@15-16,ms=50",),
+             "a 50 ms gap: degraded, no safe stop; late frames rejected; recovers",
+             Expect(EcuMode.DEGRADED, rejected=("timeout",))),
+    Scenario("front stator frozen (US06, BM5)", ("freeze:front_stator_c@10",),
+             "flagged stuck after 60 s while the model moves; observer front open loop",
+             Expect(EcuMode.NORMAL, stator_flagged="front", stator_within_s=75.0),
+             cycle="us06", duration_s=100.0, strategy="BM5"),
+    Scenario("rear stator jumps +40 K", ("jump:rear_stator_c@15,delta=40",),
+             "flagged at once (rate and deviation); observer rear open loop",
+             Expect(EcuMode.NORMAL, stator_flagged="rear", stator_within_s=0.3)),
+    Scenario("V_DC not available 1 s", ("nan:battery_voltage_v@15-16",),
+             "frames implausible: held, then safe stop; recovers",
+             Expect(EcuMode.SAFE_STOP, safe_within=21, rejected=("implausible",))),
+    Scenario("rear torque command +300 Nm", ("jump:torque_cmd_rear_nm@15-16,delta=300",),
+             "the inverter clamps the command to its envelope",
+             Expect(EcuMode.NORMAL, clamped=True)),
+    Scenario("torque commands lost 0.5 s", ("drop:EM_TorqueCmd@15-15.5",),
+             "plant: traction off, friction brakes only, after 3 ticks; logged; recovers",
+             Expect(EcuMode.NORMAL, plant_safe_within=5)),
+    Scenario("ECU transmit queue full 1 s", ("txfull:ecu@15-16,fail=2",),
+             "each send retried with back-off, counted; no reaction",
+             Expect(EcuMode.NORMAL, send_retries=True)),
+    Scenario("plant transmit queue full 1 s", ("txfull:plant@15-16,fail=2",),
+             "each send retried with back-off, counted; no reaction",
+             Expect(EcuMode.NORMAL, send_retries=True)),
+    Scenario("ECU silent (lock-step)", ("silence:ecu@15",),
+             "the plant stops the run cleanly, naming the tick",
+             Expect(EcuMode.NORMAL, completed=False, stop_mentions="tick 1500", recovers=False)),
+    Scenario("bus down 0.5 s (real time)", ("busdown@15-15.5",),
+             "ECU: safe stop; plant: traction off; both recover",
+             Expect(EcuMode.SAFE_STOP, safe_within=21, plant_safe_within=5, rejected=("timeout",)),
+             mode="realtime", duration_s=20.0),
+    Scenario("2000 random frames/s for 10 s (real time)", ("noise@5-15,rate=2000",),
+             "foreign frames counted, DBC ids rejected, 10 ms step kept, no reaction",
+             Expect(EcuMode.NORMAL, foreign=True, rejected=("crc",), step_kept=True),
+             mode="realtime", duration_s=18.0, processes=True),  # one process: the GIL, not the ECU, is judged
+    Scenario("ECU killed (real time)", ("kill:ecu@10",),
+             "plant: traction off after 3 ticks, friction brakes only, drives on",
+             Expect(EcuMode.NORMAL, plant_safe_within=5, recovers=False),
+             mode="realtime", duration_s=15.0, processes=True),
+    Scenario("ECU killed (lock-step)", ("kill:ecu@15",),
+             "the plant stops the run cleanly, naming the tick",
+             Expect(EcuMode.NORMAL, completed=False, stop_mentions="tick 1500", recovers=False),
+             processes=True),
+    Scenario("plant killed (lock-step)", ("kill:plant@15",),
+             "the rig reports the dead plant; the log is complete",
+             Expect(EcuMode.NORMAL, completed=False, stop_mentions="plant process died", recovers=False),
+             processes=True),
+)
+
+
+def scenario(name: str) -> Scenario:
+    for s in SCENARIOS:
+        if s.name == name:
+            return s
+    raise KeyError(name)
+
+
+# -- running ---------------------------------------------------------------------------
+@dataclass
+class Outcome:
+    scenario: Scenario
+    completed: bool = False
+    stop_reason: str = ""
+    worst_mode: int = int(EcuMode.NORMAL)
+    degraded_at: int | None = None      # ticks after the fault's start
+    safe_mode_at: int | None = None
+    torque_zero_at: int | None = None
+    plant_safe_at: int | None = None
+    overruns_in_fault: int | None = None  # real time: ECU steps skipped while the fault acted
+    two_process: bool = False
+    plant_timeouts: int = 0             # episodes of traction off (the plant's log)
+    plant_traction_while_off: int = 0   # ticks the motors pushed while the plant had the traction off
+    recovered_at: int | None = None     # ticks after the fault's end
+    stator_flagged_at_s: dict = field(default_factory=dict)
+    rejected: dict = field(default_factory=dict)      # reason -> count, ECU and plant together
+    torque_excess_nm: float = 0.0       # the most any command or applied torque exceeded the motor's maximum
+    report: dict = field(default_factory=dict)
+    log: str = ""
+    log_truncated: bool = False
+    checks: list = field(default_factory=list)        # (what, ok, detail)
+    wall_s: float = 0.0
+
+    @property
+    def passed(self) -> bool:
+        return all(ok for _, ok, _ in self.checks)
+
+
+def run_scenario(sc: Scenario, bus: dict | None = None, workdir: str | Path | None = None,
+                 ack_timeout: float = 2.0) -> Outcome:
+    """Run one scenario (embedded unless ``bus`` names one shared by two processes)."""
+    from vehicle_sim.bench.rig import session as rig
+    if sc.processes and bus is None:
+        raise ValueError(f"{sc.name}: needs two processes on a shared bus")
+    workdir = Path(workdir or tempfile.mkdtemp(prefix="opener-faults-"))
+    slug = "".join(c if c.isalnum() else "_" for c in sc.name).strip("_")
+    log = workdir / f"{slug}.mcap"
+    fault_args = [a for f in sc.faults for a in ("--fault", f)]
+    cfg = rig.RigConfig(["--cycle", sc.cycle, "--duration", str(sc.duration_s)], [], [], sc.strategy, sc.mode,
+                        bus, log, ack_timeout, quiet=True, fault_args=fault_args)
+    out = Outcome(sc, log=str(log), two_process=bus is not None)
+    t0 = time.monotonic()
+    try:
+        rep = (rig.run_two_process if bus is not None else rig.run_embedded)(cfg, threading.Event(), log=lambda s: None)
+        out.completed = not rep.get("stopped_early")
+        out.report = rep
+    except rig.RigError as exc:
+        out.stop_reason = str(exc)
+    except Exception as exc:  # noqa: BLE001 - an unhandled exception is what the matrix looks for
+        out.stop_reason = f"UNHANDLED {type(exc).__name__}: {exc}"
+        out.report["traceback"] = traceback.format_exc()
+    out.wall_s = time.monotonic() - t0
+    if log.exists():
+        analyse(out, log)
+    judge(out)
+    return out
+
+
+def _max_torque_fn():
+    from vehicle_sim.plant.parameters import load_params
+    from vehicle_sim.plant.pmsm import PMSM
+
+    motor = PMSM(load_params().pmsm)
+    return lambda rpm, v_dc: motor.max_torque(abs(rpm) * math.pi / 30.0, v_dc)
+
+
+def analyse(out: Outcome, log: Path) -> None:
+    sc = out.scenario
+    f0, f1 = sc.fault_tick, sc.end_tick
+    codec = default_codec()
+    t_max = _max_torque_fn()
+    rr = ReadReport()
+    # The plant's frames per tick: speeds, V_DC and the torques the motors applied.
+    speed = {}
+    applied = {}
+    inv_f, inv_r, bms = codec["INV_F_Status"], codec["INV_R_Status"], codec["BMS_Status"]
+    rpm_f = rpm_r = 0.0
+    vdc = 300.0
+    excess = 0.0
+    for tf in split_ticks(log, rr):
+        tq = []
+        for fid, data in tf.inputs:
+            if fid == inv_f.frame_id or fid == inv_r.frame_id:
+                m = inv_f if fid == inv_f.frame_id else inv_r
+                if m.check(data) is not None:
+                    continue  # an injected bad frame: not what the motor did
+                d = m.decode(data)
+                side = "front" if m is inv_f else "rear"
+                rpm = d[f"{side}_speed_rpm"]
+                if side == "front":
+                    rpm_f = rpm
+                else:
+                    rpm_r = rpm
+                tq.append(d[f"{side}_torque_nm"])
+                excess = max(excess, abs(d[f"{side}_torque_nm"]) - t_max(rpm, vdc))
+            elif fid == bms.frame_id and bms.check(data) is None:
+                v = bms.decode(data)["battery_voltage_v"]
+                if v == v:
+                    vdc = v
+        speed[tf.tick] = (rpm_f, rpm_r, vdc)
+        applied[tf.tick] = tq
+    # The plant's own log: when it took the traction off for want of commands, and when they came back.
+    off, back = [], []
+    for _, _, data in iter_messages(log, {EVENT_TOPIC}, rr):
+        line = orjson.loads(data).get("line", "")
+        if (m := TRACTION_OFF.search(line)) is not None:
+            last_valid = int(m.group(1)) if m.group(1) != "None" else int(m.group(2))
+            off.append((int(m.group(2)), last_valid))
+        elif (m := COMMANDS_BACK.search(line)) is not None:
+            back.append(int(m.group(1)))
+    # The plant's reaction time: from its last valid command to the traction off. (In real
+    # time each node keeps its own clock, so this, not the fault's nominal start, is the reference.)
+    out.plant_timeouts = len(off)
+    if off:
+        out.plant_safe_at = off[0][0] - off[0][1]
+    off = [a for a, _ in off]
+    # While the traction is off the motors apply none (their torque decays within the inverter's lag).
+    for a in off:
+        b = next((x for x in back if x > a), max(applied, default=a))
+        pushing = [k for k in range(a + PLANT_LAG_TICKS, b) if any(abs(x) > 0.05 for x in applied.get(k, ()))]
+        out.plant_traction_while_off = max(out.plant_traction_while_off, len(pushing))
+    # The ECU's state per step. In real time the ECU's ticks count from its own start:
+    # measure from the tick at which the fault first acted there (FaultyBus reports it).
+    onsets = (out.report.get("ecu_faults") or {}).get("onset_s") or {}
+    if sc.mode == "realtime" and onsets:
+        shift = int(round(min(onsets.values()) / TICK_S)) - f0
+        f0, f1 = f0 + shift, f1 + shift
+    worst = int(EcuMode.NORMAL)
+    last_mode = None
+    ecu_ticks = []
+    for _, _, data in iter_messages(log, {STATE_TOPIC}, rr):
+        rec = orjson.loads(data)
+        k = rec.get("tick")
+        if k is None:
+            continue
+        mode = int(rec.get("ecu_mode", 0))
+        ecu_ticks.append(k)
+        tf_, tr_ = rec.get("torque_cmd_front_nm", 0.0), rec.get("torque_cmd_rear_nm", 0.0)
+        if k in speed:
+            rf, rr_, v = speed[k]
+            excess = max(excess, abs(tf_) - t_max(rf, v), abs(tr_) - t_max(rr_, v))
+        if k < f0:
+            continue
+        if mode != int(EcuMode.INIT):
+            worst = max(worst, mode)
+        if mode >= EcuMode.DEGRADED and out.degraded_at is None:
+            out.degraded_at = k - f0
+        if mode == EcuMode.SAFE_STOP and out.safe_mode_at is None:
+            out.safe_mode_at = k - f0
+        if (mode == EcuMode.SAFE_STOP and out.torque_zero_at is None and abs(tf_) < 1e-6 and abs(tr_) < 1e-6):
+            out.torque_zero_at = k - f0
+        if k >= f1 and mode == EcuMode.NORMAL and worst > EcuMode.NORMAL and out.recovered_at is None:
+            out.recovered_at = k - f1
+        for side in ("front", "rear"):
+            if (not rec.get(f"{side}_stator_plausible", True) and side not in out.stator_flagged_at_s
+                    and k >= f0):
+                out.stator_flagged_at_s[side] = (k - f0) * TICK_S
+        last_mode = mode
+    out.worst_mode = worst
+    if sc.mode == "realtime" and ecu_ticks:
+        # A real-time ECU that overruns skips ticks: count the ones missing while the fault acted.
+        seen = {k for k in ecu_ticks if f0 <= k < min(f1, ecu_ticks[-1])}
+        out.overruns_in_fault = max(0, min(f1, ecu_ticks[-1]) - f0 - len(seen))
+    if worst == EcuMode.NORMAL and last_mode is not None:
+        out.recovered_at = None
+    out.torque_excess_nm = max(0.0, excess)
+    out.log_truncated = rr.truncated
+    rej: dict[str, int] = {}
+    for per in (out.report.get("ecu_rejected") or {}).values():
+        for why, n in per.items():
+            rej[why] = rej.get(why, 0) + n
+    for why, n in (out.report.get("command_rejects") or {}).items():
+        rej[f"plant {why}"] = rej.get(f"plant {why}", 0) + n
+    out.rejected = rej
+
+
+def judge(out: Outcome) -> None:
+    e, sc = out.scenario.expect, out.scenario
+    c = out.checks
+
+    def check(what: str, ok: bool, detail: str = "") -> None:
+        c.append((what, bool(ok), detail))
+
+    check("no unhandled exception", not out.stop_reason.startswith("UNHANDLED"), out.stop_reason)
+    if e.completed:
+        check("run completed", out.completed, out.stop_reason)
+    else:
+        check("stopped cleanly", not out.completed and e.stop_mentions in out.stop_reason, out.stop_reason)
+    if out.log:
+        check("log readable", Path(out.log).exists() and not out.log_truncated, out.log)
+    check(f"worst mode {MODE_NAMES[int(e.worst_mode)]}", out.worst_mode == int(e.worst_mode),
+          MODE_NAMES.get(out.worst_mode, "?"))
+    check("torque within the motor limits", out.torque_excess_nm <= 0.5, f"{out.torque_excess_nm:.1f} Nm over")
+    if e.safe_within is not None:
+        check(f"ECU torque 0 within {e.safe_within} ticks", out.torque_zero_at is not None
+              and out.torque_zero_at <= e.safe_within, str(out.torque_zero_at))
+    if e.ramp_within is not None and out.safe_mode_at is not None and out.torque_zero_at is not None:
+        check(f"ramp to 0 within {e.ramp_within} ticks", out.torque_zero_at - out.safe_mode_at <= e.ramp_within,
+              str(out.torque_zero_at - out.safe_mode_at))
+    if e.plant_safe_within is not None:
+        check(f"plant traction off within {e.plant_safe_within} ticks of the last command", out.plant_safe_at is not None
+              and out.plant_safe_at <= e.plant_safe_within, str(out.plant_safe_at))
+        check("no traction while off", out.plant_traction_while_off == 0, f"{out.plant_traction_while_off} ticks")
+    if e.recovers and e.worst_mode > EcuMode.NORMAL:
+        check("recovered", out.recovered_at is not None, "")
+    for why in e.rejected:
+        check(f"rejected: {why}", out.rejected.get(why, 0) > 0, str(out.rejected))
+    if e.stator_flagged:
+        at = out.stator_flagged_at_s.get(e.stator_flagged)
+        check(f"{e.stator_flagged} stator flagged", at is not None
+              and (e.stator_within_s is None or at <= e.stator_within_s), str(at))
+    if e.clamped:
+        check("plant clamped the command", out.report.get("torque_commands_clamped", 0) > 0,
+              str(out.report.get("torque_commands_clamped")))
+    if e.send_retries:
+        n = out.report.get("ecu_send_retries", 0) + out.report.get("send_retries", 0)
+        check("sends retried", n > 0, str(n))
+    if e.step_kept:
+        check("10 ms step kept (no overrun during the fault)", out.overruns_in_fault == 0, str(out.overruns_in_fault))
+    if e.foreign:
+        check("foreign frames counted", out.report.get("ecu_foreign_frames", 0) > 0,
+              str(out.report.get("ecu_foreign_frames")))
+
+
+# -- the table ---------------------------------------------------------------------------
+def _ticks(n: int | None) -> str:
+    return "-" if n is None else f"+{n}"
+
+
+def reaction_text(o: Outcome) -> str:
+    parts = []
+    if o.degraded_at is not None and o.worst_mode >= EcuMode.DEGRADED:
+        parts.append(f"degraded {_ticks(o.degraded_at)}")
+    if o.safe_mode_at is not None:
+        parts.append(f"safe stop {_ticks(o.safe_mode_at)}")
+    if o.recovered_at is not None:
+        parts.append(f"normal {_ticks(o.recovered_at)} after")
+    for side, t in sorted(o.stator_flagged_at_s.items()):
+        parts.append(f"{side} stator flagged +{t:.2f} s")
+    if o.plant_timeouts:
+        parts.append(f"plant traction off x{o.plant_timeouts}")
+    if o.report.get("torque_commands_clamped"):
+        parts.append(f"plant clamped {o.report['torque_commands_clamped']} ticks")
+    n = o.report.get("ecu_send_retries", 0) + o.report.get("send_retries", 0)
+    if n:
+        parts.append(f"{n} send retries")
+    if o.report.get("ecu_foreign_frames"):
+        parts.append(f"{o.report['ecu_foreign_frames']} foreign")
+    if o.overruns_in_fault is not None and o.report.get("ecu_lateness_p99_us") is not None:
+        parts.append(f"ECU overruns {o.overruns_in_fault} during it, lateness p99 {o.report['ecu_lateness_p99_us']:.0f} us")
+    return ", ".join(parts) or "none"
+
+
+def safe_text(o: Outcome) -> str:
+    out = []
+    if o.torque_zero_at is not None:
+        out.append(f"ECU {o.torque_zero_at}")
+    if o.plant_safe_at is not None:
+        out.append(f"plant {o.plant_safe_at}")
+    return ", ".join(out) or "-"
+
+
+def run_text(o: Outcome) -> str:
+    if o.completed:
+        return "completed"
+    return f"stopped: {o.stop_reason}" if o.stop_reason else "stopped"
+
+
+def format_matrix(outcomes: list[Outcome]) -> str:
+    rows = [("scenario", "reaction", "safe state (ticks)", "rejected", "run", "check")]
+    for o in outcomes:
+        rej = ", ".join(f"{k} {v}" for k, v in sorted(o.rejected.items())) or "0"
+        failed = [w for w, ok, _ in o.checks if not ok]
+        rows.append((o.scenario.name, reaction_text(o), safe_text(o), rej, run_text(o),
+                     "ok" if not failed else "FAIL: " + "; ".join(failed)))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = []
+    for j, r in enumerate(rows):
+        cells = [r[i][:widths[i]].ljust(widths[i]) for i in range(len(r))]
+        lines.append("| " + " | ".join(cells) + " |")
+        if j == 0:
+            lines.append("|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    return "\n".join(lines)
+
+
+def outcome_dict(o: Outcome) -> dict[str, Any]:
+    return {"scenario": o.scenario.name, "faults": list(o.scenario.faults), "mode": o.scenario.mode,
+            "expected": o.scenario.reaction, "reaction": reaction_text(o), "worst_mode": MODE_NAMES.get(o.worst_mode),
+            "degraded_at_ticks": o.degraded_at, "safe_stop_at_ticks": o.safe_mode_at,
+            "torque_zero_at_ticks": o.torque_zero_at, "plant_safe_at_ticks": o.plant_safe_at,
+            "recovered_after_ticks": o.recovered_at, "overruns_in_fault": o.overruns_in_fault,
+            "two_process": o.two_process, "stator_flagged_at_s": o.stator_flagged_at_s,
+            "rejected": o.rejected, "torque_excess_nm": o.torque_excess_nm, "completed": o.completed,
+            "stop_reason": o.stop_reason, "passed": o.passed,
+            "checks": [{"what": w, "ok": ok, "detail": d} for w, ok, d in o.checks], "wall_s": o.wall_s,
+            "ecu_lateness_p99_us": o.report.get("ecu_lateness_p99_us"), "ecu_overruns": o.report.get("ecu_overruns"),
+            "log": o.log}

@@ -1,0 +1,165 @@
+"""Tables 5.1/5.2 and fig. 5.2-5.5 of a distance-based analysis (``track_analysis``)."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from vehicle_sim.bench.studies.track_analysis import CourseAnalysis
+
+THESIS = {  # tables 5.1 and 5.2: (energy kWh, imp vs BM5 %, switches, duration s, switches/s, min ΔT s)
+    "course1": {"BM2": (0.4182, 3.6, 31, 85.3, 0.36, 0.01), "BM5": (0.4339, None, 0, 81.9, 0.0, None),
+                "BM13": (0.4131, 4.8, 9, 89.7, 0.1, 3.5)},
+    "course2": {"BM2": (0.6705, 2.9, 87, 204.1, 0.43, 0.01), "BM5": (0.6906, None, 0, 205.2, 0.0, None),
+                "BM13": (0.6400, 7.32, 26, 217.9, 0.12, 2.13)},
+}
+ROWS = (("Energy (kWh)", "energy_kwh", "{:.4f}"), ("Energy imp,BM5 (%)", "imp_vs_ref_pct", "{:.1f}"),
+        ("# switches", "switches", "{:.0f}"), ("Duration (s)", "duration_s", "{:.1f}"),
+        ("# switches/s", "switches_per_s", "{:.2f}"), ("min ΔT (s)", "min_dt_s", "{:.2f}"))
+COLOURS = {"BM5": "tab:gray", "BM2": "tab:blue", "BM13": "tab:red"}
+
+
+def _fmt(v, spec: str) -> str:
+    return "-" if v is None else spec.format(v)
+
+
+def table_markdown(a: CourseAnalysis, reference: str = "BM5") -> str:
+    rows = a.table(reference)
+    head = "| | " + " | ".join(r["strategy"] for r in rows) + " |\n|---|" + "---:|" * len(rows) + "\n"
+    body = "".join("| " + name + " | " + " | ".join(_fmt(r[key], spec) for r in rows) + " |\n"
+                   for name, key, spec in ROWS)
+    return head + body
+
+
+def thesis_markdown(course: str) -> str | None:
+    t = THESIS.get(course)
+    if t is None:
+        return None
+    labs = list(t)
+    head = "| thesis | " + " | ".join(labs) + " |\n|---|" + "---:|" * len(labs) + "\n"
+    body = "".join("| " + name + " | " + " | ".join(_fmt(t[lab][i], spec) for lab in labs) + " |\n"
+                   for i, (name, _, spec) in enumerate(ROWS))
+    return head + body
+
+
+def write_outputs(a: CourseAnalysis, out: Path, reference: str = "BM5", plots: bool = True) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    tab = a.table(reference)
+    p = out / f"{a.course}_table.md"
+    text = f"## {a.course}: mean over runs, after the ±2σ exclusion (D_d = {a.step_m:g} m)\n\n" + table_markdown(a, reference)
+    th = thesis_markdown(a.course)
+    if th:
+        text += f"\nThe thesis (table {'5.1' if a.course == 'course1' else '5.2'}):\n\n" + th
+    if a.notes:
+        text += "\n" + "".join(f"- {n}\n" for n in a.notes)
+    p.write_text(text, encoding="utf-8")
+    files.append(p)
+    p = out / f"{a.course}_runs.csv"
+    with p.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        fields = list(a.rows[0].__dataclass_fields__)
+        w.writerow(fields)
+        for r in a.rows:
+            w.writerow([getattr(r, f) for f in fields])
+    files.append(p)
+    p = out / f"{a.course}_summary.json"
+    p.write_text(json.dumps({"course": a.course, "step_m": a.step_m, "length_m": float(a.s[-1]),
+                             "table": tab, "runs": [{k: (float(v) if isinstance(v, np.floating) else v)
+                                                     for k, v in r.__dict__.items()} for r in a.rows],
+                             "notes": a.notes}, indent=1), encoding="utf-8")
+    files.append(p)
+    if plots:
+        files += plot_all(a, out)
+    return files
+
+
+def _colour(label: str, i: int) -> str:
+    return COLOURS.get(label, f"C{i % 10}")
+
+
+def plot_all(a: CourseAnalysis, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = a.labels()
+    files = []
+    # fig. 5.2: speed over distance, corridor, excluded points
+    fig, ax = plt.subplots(figsize=(11, 4.2))
+    kmh = 3.6
+    ax.fill_between(a.s, (a.mean - 2 * a.sigma) * kmh, (a.mean + 2 * a.sigma) * kmh, color="0.85", label="mean ± 2σ")
+    seen: set[str] = set()
+    for i, d in enumerate(a.runs):
+        lab = d.run.label
+        ax.plot(a.s, d.v_at * kmh, lw=0.7, color=_colour(lab, labels.index(lab)), alpha=0.8,
+                label=None if lab in seen else lab)
+        seen.add(lab)
+        o = a.outside[i]
+        if o.any():
+            ax.plot(a.s[o][::4], d.v_at[o][::4] * kmh, "x", ms=4, color="k")
+    ax.plot(a.s, a.mean * kmh, color="k", lw=1.2, label="mean")
+    ax.plot([], [], "x", color="k", label="excluded")
+    ax.set(xlabel="distance (m)", ylabel="speed (km/h)", title=f"{a.course}: speed over distance, {len(a.runs)} runs "
+           f"(fig. 5.2)")
+    ax.legend(ncol=6, fontsize=8, loc="lower center")
+    ax.grid(alpha=0.3)
+    files.append(_save(fig, out / f"{a.course}_fig5_2_speed_corridor.png"))
+    # fig. 5.3: the run with most exclusions, in time
+    i = int(np.argmax(a.outside.sum(axis=1)))
+    d = a.runs[i]
+    fig, ax = plt.subplots(figsize=(11, 3.6))
+    ax.plot(d.run.t, d.run.v * kmh, color=_colour(d.run.label, 0), lw=0.9, label=f"{d.run.label}, {d.run.path.name}")
+    o = a.outside[i]
+    if o.any():
+        ax.plot(d.t_at[o], d.v_at[o] * kmh, ".", ms=2, color="k", label="excluded")
+    ax.set(xlabel="time (s)", ylabel="speed (km/h)", title=f"{a.course}: the run with the most excluded distance, "
+           f"{a.rows[i].excluded_m:.0f} m (fig. 5.3)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    files.append(_save(fig, out / f"{a.course}_fig5_3_excluded_run.png"))
+    # fig. 5.4 and 5.5: per strategy, mean over runs (after substitution)
+    fig4, ax4 = plt.subplots(figsize=(7, 4.2))
+    fig5, ax5 = plt.subplots(figsize=(11, 4.2))
+    for j, lab in enumerate(labels):
+        idx = [k for k, r in enumerate(a.runs) if r.run.label == lab]
+        t_cum = np.concatenate([[0.0], np.cumsum(a.dt[idx].mean(axis=0))])
+        e_cum = np.concatenate([[0.0], np.cumsum(a.de[idx].mean(axis=0))]) / 3.6e6
+        e_cum += np.mean([a.runs[k].pre_j for k in idx]) / 3.6e6
+        ax4.plot(t_cum, a.s, color=_colour(lab, j), label=lab)
+        ax5.plot(a.s, e_cum, color=_colour(lab, j), label=lab)
+    ax4.set(xlabel="time (s)", ylabel="distance (m)", title=f"{a.course}: distance over time, mean per strategy (fig. 5.4)")
+    ax5.set(xlabel="distance (m)", ylabel="energy from battery (kWh)",
+            title=f"{a.course}: energy over distance, mean per strategy (fig. 5.5)")
+    for ax in (ax4, ax5):
+        ax.legend()
+        ax.grid(alpha=0.3)
+    files.append(_save(fig4, out / f"{a.course}_fig5_4_distance_time.png"))
+    files.append(_save(fig5, out / f"{a.course}_fig5_5_energy_distance.png"))
+    return files
+
+
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def format_summary(a: CourseAnalysis, reference: str = "BM5") -> str:
+    n = len(a.runs)
+    lines = [f"{a.course}: {n} run{'s' * (n > 1)}, {a.s[-1]:.0f} m at D_d = {a.step_m:g} m"]
+    for r in a.rows:
+        lines.append(f"  {Path(r.path).name}: {r.label}, {r.energy_kwh:.4f} kWh (as driven {r.energy_raw_kwh:.4f}), "
+                     f"{r.duration_s:.1f} s, {r.switches} switches, excluded {r.excluded_m:.0f} m"
+                     + (f", TRUNCATED ({r.truncated})" if r.truncated else ""))
+    lines.append("")
+    lines.append(table_markdown(a, reference).rstrip())
+    lines += [f"  note: {n}" for n in a.notes]
+    return "\n".join(lines)

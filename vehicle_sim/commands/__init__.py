@@ -1,0 +1,1 @@
+"""The ``opener`` command: one module per subcommand, shared options in ``options``."""

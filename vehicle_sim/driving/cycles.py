@@ -1,0 +1,278 @@
+"""Driving cycles: the shipped ones, user CSV files, and resampling to the step.
+
+A cycle is a speed trace over time with an optional road-grade trace. Files
+are CSV with a header row ``time_s,speed_kmh[,grade_pct]``; lines starting with
+``#`` are comments (the shipped files carry their source and licence there).
+
+Shipped cycles (see vehicle_sim/data/cycles/SOURCES.md):
+
+* ``nedc``  - generated here from the regulation's breakpoints (UNECE R83
+  annex 4a: 4 x ECE-15 of 195 s + EUDC of 400 s = 1180 s).
+* ``ftp75`` - UDDS (1369 s) + 600 s hot soak + the first 505 s of UDDS again
+  (2474 s). The soak is simulated as 600 s at standstill: the car is parked,
+  draws nothing (no auxiliaries, as in the thesis) and its motors cool down.
+  Time-based metrics (switches/s) use the full 2474 s, as the thesis's 2477 s do.
+* ``udds``, ``hwfet``, ``us06``, ``wltc3b`` - EPA / UNECE traces at 1 Hz.
+* ``artemis-urban``, ``artemis-rural``, ``artemis-motorway130`` - public
+  stand-ins for the thesis's proprietary AVL Urban, Extraurban and Highway
+  cycles, with synthetic grade profiles (the AVL cycles had altitude).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "cycles"
+
+# Sanity bounds for user cycles: beyond these a trace is a typo, not a drive.
+MAX_SPEED_KMH = 250.0
+MAX_ACCEL_MS2 = 6.0      # no road car sustains more in a 1 s step
+MAX_DECEL_MS2 = 9.5      # ~ full braking on dry asphalt
+MAX_GRADE_PCT = 30.0
+
+
+class CycleError(ValueError):
+    """A cycle that cannot be used; the message is one line."""
+
+
+@dataclass(frozen=True)
+class Cycle:
+    name: str
+    time_s: np.ndarray
+    speed_kmh: np.ndarray
+    grade_pct: np.ndarray
+    description: str = ""
+    source: str = ""
+    stand_in_for: str = ""
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.time_s[-1] - self.time_s[0])
+
+    @property
+    def distance_km(self) -> float:
+        return float(np.trapezoid(self.speed_kmh / 3.6, self.time_s) / 1000.0)
+
+    @property
+    def max_speed_kmh(self) -> float:
+        return float(self.speed_kmh.max())
+
+    def truncated(self, duration_s: float) -> "Cycle":
+        """The first ``duration_s`` seconds of the cycle (interpolated at the cut)."""
+        if duration_s <= 0:
+            raise CycleError(f"{self.name}: duration must be > 0 s, got {duration_s:g}")
+        t_end = self.time_s[0] + duration_s
+        if t_end >= self.time_s[-1]:
+            return self
+        keep = self.time_s < t_end
+        t = np.append(self.time_s[keep], t_end)
+        v = np.append(self.speed_kmh[keep], np.interp(t_end, self.time_s, self.speed_kmh))
+        g = np.append(self.grade_pct[keep], np.interp(t_end, self.time_s, self.grade_pct))
+        return Cycle(f"{self.name}", t, v, g, self.description, self.source, self.stand_in_for,
+                     self.notes + (f"first {duration_s:g} s",))
+
+    def repeated(self, times: int) -> "Cycle":
+        """The cycle driven ``times`` times back to back (a longer warm-up for thermal runs)."""
+        if times < 1:
+            raise CycleError(f"{self.name}: repeat count must be >= 1, got {times}")
+        if times == 1:
+            return self
+        t0, d = self.time_s[0], self.duration_s
+        ts = [self.time_s] + [self.time_s[1:] + i * d for i in range(1, times)]
+        vs = [self.speed_kmh] + [self.speed_kmh[1:]] * (times - 1)
+        gs = [self.grade_pct] + [self.grade_pct[1:]] * (times - 1)
+        return Cycle(self.name, np.concatenate(ts), np.concatenate(vs), np.concatenate(gs),
+                     self.description, self.source, self.stand_in_for, self.notes + (f"x{times}",))
+
+    def resample(self, dt: float = 0.01) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t, v in m/s, grade in %) on a fixed grid of step dt, by linear interpolation."""
+        n = int(round(self.duration_s / dt)) + 1
+        t = self.time_s[0] + np.arange(n) * dt
+        v = np.interp(t, self.time_s, self.speed_kmh) / 3.6
+        g = np.interp(t, self.time_s, self.grade_pct)
+        return t, v, g
+
+
+# -- NEDC from the regulation ---------------------------------------------------
+# (time s, speed km/h) breakpoints of one ECE-15 elementary urban cycle, UNECE R83
+# annex 4a table 1: its 25 operations with their durations (idling 60 s, clutch-
+# disengaged decelerations 9 s, gear changes 8 s held at constant speed,
+# accelerations 36 s, steady 57 s, decelerations 25 s). Joining the table's speeds
+# linearly gives 1018 m per ECE-15 (NEDC 11.03 km); the regulation quotes a
+# "theoretical distance" of 1013 m (NEDC 11.007 km), a 0.2 % difference.
+ECE15_BREAKPOINTS = (
+    (0, 0), (11, 0), (15, 15), (23, 15), (25, 10), (28, 0), (49, 0), (54, 15), (56, 15),
+    (61, 32), (85, 32), (93, 10), (96, 0), (117, 0), (122, 15), (124, 15), (133, 35),
+    (135, 35), (143, 50), (155, 50), (163, 35), (176, 35), (178, 35), (185, 10), (188, 0),
+    (195, 0),
+)
+# Extra-urban driving cycle, UNECE R83 annex 4a table 2 (400 s).
+EUDC_BREAKPOINTS = (
+    (0, 0), (20, 0), (25, 15), (27, 15), (36, 35), (38, 35), (46, 50), (48, 50), (61, 70),
+    (111, 70), (119, 50), (188, 50), (201, 70), (251, 70), (286, 100), (316, 100),
+    (336, 120), (346, 120), (362, 80), (370, 50), (380, 0), (400, 0),
+)
+
+
+def nedc() -> Cycle:
+    pts: list[tuple[float, float]] = []
+    offset = 0.0
+    for _ in range(4):
+        for t, v in ECE15_BREAKPOINTS:
+            if pts and t == 0:
+                continue  # shared end/start point of consecutive parts
+            pts.append((offset + t, v))
+        offset += 195.0
+    for t, v in EUDC_BREAKPOINTS:
+        if t == 0:
+            continue
+        pts.append((offset + t, v))
+    bt = np.array([p[0] for p in pts], dtype=float)
+    bv = np.array([p[1] for p in pts], dtype=float)
+    t = np.arange(0.0, 1180.0 + 0.5, 1.0)
+    v = np.interp(t, bt, bv)
+    return Cycle("nedc", t, v, np.zeros_like(t),
+                 description="New European Driving Cycle: 4 x ECE-15 + EUDC",
+                 source="generated from UNECE Regulation 83 annex 4a, tables 1 and 2")
+
+
+def ftp75() -> Cycle:
+    udds = load_cycle_file(DATA_DIR / "udds.csv", name="udds")
+    t_u, v_u = udds.time_s, udds.speed_kmh
+    end = float(t_u[-1])  # 1369 s
+    soak = 600.0
+    hot = t_u <= 505.0
+    t = np.concatenate([t_u, end + soak + t_u[hot]])
+    # Standstill through the soak: the last UDDS point and the first hot-start point are both 0.
+    v = np.concatenate([v_u, v_u[hot]])
+    return Cycle("ftp75", t, v, np.zeros_like(t),
+                 description="FTP-75: UDDS + 600 s soak at standstill + first 505 s of UDDS",
+                 source=udds.source,
+                 notes=("soak simulated as 600 s parked at standstill: no energy drawn, motors cool",))
+
+
+_FILES = {
+    "udds": "udds.csv",
+    "hwfet": "hwfet.csv",
+    "us06": "us06.csv",
+    "wltc3b": "wltc3b.csv",
+    "artemis-urban": "artemis_urban.csv",
+    "artemis-rural": "artemis_rural.csv",
+    "artemis-motorway130": "artemis_motorway130.csv",
+}
+_STAND_INS = {
+    "artemis-urban": "AVL Urban",
+    "artemis-rural": "AVL Extraurban",
+    "artemis-motorway130": "AVL Highway",
+}
+ALIASES = {"urban": "artemis-urban", "extraurban": "artemis-rural", "highway": "artemis-motorway130",
+           "ftp": "ftp75", "ftp-75": "ftp75", "wltc": "wltc3b"}
+BUILTIN = ("nedc", "ftp75", "udds", "hwfet", "us06", "wltc3b",
+           "artemis-urban", "artemis-rural", "artemis-motorway130")
+THESIS_SET = ("nedc", "ftp75", "artemis-urban", "artemis-rural", "artemis-motorway130")
+
+
+def canonical_name(name: str) -> str:
+    key = name.strip().lower().replace("_", "-")
+    return ALIASES.get(key, key)
+
+
+def get_cycle(name: str) -> Cycle:
+    """A shipped cycle by name (case-insensitive; aliases urban/extraurban/highway)."""
+    key = canonical_name(name)
+    if key == "nedc":
+        return nedc()
+    if key == "ftp75":
+        return ftp75()
+    if key in _FILES:
+        c = load_cycle_file(DATA_DIR / _FILES[key], name=key)
+        if key in _STAND_INS:
+            c = Cycle(c.name, c.time_s, c.speed_kmh, c.grade_pct, c.description, c.source,
+                      _STAND_INS[key], c.notes)
+        return c
+    raise CycleError(f"unknown cycle '{name}' (known: {', '.join(BUILTIN)}; or give --cycle-file FILE)")
+
+
+def list_cycles() -> list[Cycle]:
+    return [get_cycle(n) for n in BUILTIN]
+
+
+def load_cycle_file(path: str | Path, name: str | None = None) -> Cycle:
+    """Load and validate a CSV cycle; a bad file raises CycleError naming file, line and problem."""
+    path = Path(path)
+    label = str(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise CycleError(f"{label}: no such cycle file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CycleError(f"{label}: cannot read cycle file ({exc})") from None
+    comments: list[str] = []
+    rows: list[tuple[int, list[str]]] = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if not stripped:
+            continue
+        if stripped.startswith("#"):
+            comments.append(stripped.lstrip("#").strip())
+            continue
+        rows.append((lineno, next(csv.reader([line]))))
+    if not rows:
+        raise CycleError(f"{label}: empty cycle file (expected a header time_s,speed_kmh[,grade_pct])")
+    header_line, header = rows[0]
+    cols = [h.strip().lower() for h in header]
+    if "time_s" not in cols or "speed_kmh" not in cols:
+        raise CycleError(f"{label}: line {header_line}: header must name time_s and speed_kmh, got {','.join(header)}")
+    unknown = [c for c in cols if c not in ("time_s", "speed_kmh", "grade_pct")]
+    if unknown:
+        raise CycleError(f"{label}: line {header_line}: unknown column '{unknown[0]}' (allowed: time_s, speed_kmh, grade_pct)")
+    it, iv = cols.index("time_s"), cols.index("speed_kmh")
+    ig = cols.index("grade_pct") if "grade_pct" in cols else None
+    data = rows[1:]
+    if len(data) < 2:
+        raise CycleError(f"{label}: needs at least two data rows, has {len(data)}")
+    t = np.empty(len(data))
+    v = np.empty(len(data))
+    g = np.zeros(len(data))
+    for k, (lineno, fields_) in enumerate(data):
+        if len(fields_) != len(cols):
+            raise CycleError(f"{label}: line {lineno}: expected {len(cols)} values, got {len(fields_)}")
+        for idx, arr, what in ((it, t, "time_s"), (iv, v, "speed_kmh"), (ig, g, "grade_pct")):
+            if idx is None:
+                continue
+            raw = fields_[idx].strip()
+            if raw == "":
+                raise CycleError(f"{label}: line {lineno}: missing {what}")
+            try:
+                val = float(raw)
+            except ValueError:
+                raise CycleError(f"{label}: line {lineno}: {what} is not a number: '{raw}'") from None
+            if not math.isfinite(val):
+                raise CycleError(f"{label}: line {lineno}: {what} is not finite: '{raw}'")
+            arr[k] = val
+        if k == 0 and t[0] < 0:
+            raise CycleError(f"{label}: line {lineno}: time_s must start at >= 0, got {t[0]:g}")
+        if v[k] < 0:
+            raise CycleError(f"{label}: line {lineno}: negative speed {v[k]:g} km/h")
+        if v[k] > MAX_SPEED_KMH:
+            raise CycleError(f"{label}: line {lineno}: speed {v[k]:g} km/h above {MAX_SPEED_KMH:g} km/h")
+        if abs(g[k]) > MAX_GRADE_PCT:
+            raise CycleError(f"{label}: line {lineno}: grade {g[k]:g} % beyond ±{MAX_GRADE_PCT:g} %")
+        if k > 0:
+            dt = t[k] - t[k - 1]
+            if dt <= 0:
+                raise CycleError(f"{label}: line {lineno}: time not increasing ({t[k - 1]:g} s then {t[k]:g} s)")
+            a = (v[k] - v[k - 1]) / 3.6 / dt
+            if a > MAX_ACCEL_MS2:
+                raise CycleError(f"{label}: line {lineno}: acceleration {a:.2f} m/s² above {MAX_ACCEL_MS2:g} m/s²")
+            if -a > MAX_DECEL_MS2:
+                raise CycleError(f"{label}: line {lineno}: deceleration {-a:.2f} m/s² above {MAX_DECEL_MS2:g} m/s²")
+    src = next((c.split(":", 1)[1].strip() for c in comments if c.lower().startswith("source:")), "")
+    desc = next((c.split(":", 1)[1].strip() for c in comments if c.lower().startswith("cycle:")), "")
+    return Cycle(name or path.stem, t, v, g, description=desc, source=src or f"file {label}")

@@ -1,0 +1,270 @@
+"""The plant on the bus: its ECUs' frames out, the energy manager's commands in.
+
+Two bench controllers for the offline runner (``bench.runner.run_offline``), so
+the CAN rig drives the plant through exactly the same loop as the offline
+simulation:
+
+* ``LockstepMaster`` - per tick: send the tick's frames and ``SIM_Sync(k)``,
+  wait for ``EM_Ack(k)`` (collecting the EM's frames on the way), use its
+  commands. No wall-clock sleep anywhere. A missing ack (lost frame) gets one
+  retry of the sync; a second loss stops the run with an error naming the tick.
+* ``RealtimeMaster`` - the plant runs free at 10 ms absolute deadlines and uses
+  the latest commands that have arrived.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import can
+
+from dbc.bus import SendStats, recv_or_none, send_with_retry
+from dbc.e2e import E2EReceiver
+from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, sync_data  # noqa: F401 - re-exported
+from firmware_py.realtime import sleep_until
+
+from vehicle_sim.loop.reference_controller import Commands
+from vehicle_sim.node.signals import sensor_signals
+from vehicle_sim.plant.model import DT, Sensors
+
+PLANT_NODES = ("VEHICLE", "INV_F", "INV_R", "BMS", "ESP", "CLUTCH")
+COMMAND_TIMEOUT_TICKS = 3   # as the EM's own inputs: three periods of its 10 ms command frame
+
+
+class LockstepError(RuntimeError):
+    """The lock-step protocol broke; the message is one line naming the tick."""
+
+
+@dataclass
+class PortStats:
+    tx_by_id: dict = field(default_factory=dict)
+    rx_by_id: dict = field(default_factory=dict)
+    retries: int = 0
+    late_acks: int = 0
+    rx_rejected: int = 0      # frames on EM_Ack's id that fail its CRC
+    rx_errors: dict = field(default_factory=dict)   # receive errors (a link that went down), by kind
+
+    @property
+    def tx(self) -> int:
+        return sum(self.tx_by_id.values())
+
+
+class PlantPort:
+    """Encodes the plant ECUs' frames from the sensors, decodes the EM's frames."""
+
+    def __init__(self, codec, bus) -> None:
+        self.codec = codec
+        self.bus = bus
+        self.messages = tuple(m for m in codec.messages if set(m.senders) & set(PLANT_NODES))
+        self.period = {m.frame_id: max(1, int(round((m.cycle_time_ms or 10) / 10))) for m in self.messages}
+        self.counters = {m.frame_id: 0 for m in self.messages}
+        self.sync = codec["SIM_Sync"]
+        self.ack_id = codec["EM_Ack"].frame_id
+        self.cmd = codec["EM_TorqueCmd"]
+        self.status = codec["EM_Status"]
+        self.stats = PortStats(tx_by_id={m.frame_id: 0 for m in self.messages} | {self.sync.frame_id: 0})
+        self.commands = Commands(0.0, 0.0, True, False, 0.5, 0.0)
+        # One reusable python-can Message per id: constructing one per frame costs more than encoding it.
+        self._msg = {m.frame_id: can.Message(arbitration_id=m.frame_id, data=bytes(m.length), is_extended_id=False)
+                     for m in self.messages}
+        self._sync_msg = can.Message(arbitration_id=self.sync.frame_id, data=bytes(self.sync.length), is_extended_id=False)
+        self._wanted = {self.ack_id, self.cmd.frame_id, self.status.frame_id}
+        self.send_stats = SendStats()
+        # The plant checks what it receives too: E2E on the commands, and their timeout.
+        self.cmd_e2e = E2EReceiver(self.cmd)
+        self.status_e2e = E2EReceiver(self.status)
+        self.last_cmd_tick: int | None = None
+        self.tick = 0
+        self.timeout_ticks = 0          # ticks driven with the traction off for want of commands
+        self.timeout_episodes = 0
+        self._timed_out = False
+        self.log = lambda s: None
+
+    def send_frames(self, sens: Sensors, tick: int) -> None:
+        values = sensor_signals(sens)
+        bus, stats, msgs, counters, period = self.bus, self.stats.tx_by_id, self._msg, self.counters, self.period
+        for m in self.messages:
+            fid = m.frame_id
+            if tick % period[fid]:
+                continue
+            c = counters[fid]
+            counters[fid] = (c + 1) % 16
+            msg = msgs[fid]
+            msg.data = bytearray(m.encode(values, c))
+            send_with_retry(bus, msg, self.send_stats)
+            stats[fid] += 1
+
+    def send_sync(self, tick: int, flags: int = 0) -> None:
+        msg = self._sync_msg
+        msg.data = bytearray(sync_data(self.codec, tick, flags))
+        send_with_retry(self.bus, msg, self.send_stats)
+        self.stats.tx_by_id[self.sync.frame_id] += 1
+
+    def handle(self, msg) -> int | None:
+        """Take in one received frame; returns the acknowledged tick for an EM_Ack."""
+        fid = msg.arbitration_id
+        if fid not in self._wanted:
+            return None  # our own frames (echoed by some transports) and foreign traffic
+        self.stats.rx_by_id[fid] = self.stats.rx_by_id.get(fid, 0) + 1
+        if fid == self.ack_id:
+            ack = read_ack(self.codec, bytes(msg.data))
+            if ack is None:
+                self.stats.rx_rejected += 1  # not a frame the EM sent: ignore it
+                return None
+            return ack[0]
+        if fid == self.cmd.frame_id:
+            data = bytes(msg.data)
+            if self.cmd_e2e.check(data) is not None:
+                return None  # rejected as a whole, counted in cmd_e2e.rejected
+            d = self.cmd.decode(data)
+            self.last_cmd_tick = self.tick
+            c = self.commands
+            self.commands = Commands(d["torque_cmd_front_nm"], d["torque_cmd_rear_nm"], d["front_clutch_close"] > 0.5,
+                                     d["sync_request"] > 0.5, c.u_f, c.torque_demand_nm)
+        elif fid == self.status.frame_id:
+            data = bytes(msg.data)
+            if self.status_e2e.check(data) is not None:
+                return None  # rejected as a whole, counted in status_e2e.rejected
+            d = self.status.decode(data)
+            c = self.commands
+            self.commands = Commands(c.torque_front_nm, c.torque_rear_nm, c.front_clutch_close, c.sync_request,
+                                     d["u_f"], d["torque_demand_nm"])
+        return None
+
+
+    def commands_for(self, tick: int) -> Commands:
+        """The EM's commands for this tick - or, when none valid has come for
+        COMMAND_TIMEOUT_TICKS, no traction at all: the car coasts and the ESP
+        brakes by friction alone (the driver's brake pedal still works)."""
+        last = self.last_cmd_tick
+        if last is not None and tick - last <= COMMAND_TIMEOUT_TICKS:
+            if self._timed_out:
+                self._timed_out = False
+                self.log(f"sim: energy-manager commands back at tick {tick}")
+            return self.commands
+        if last is None and tick <= COMMAND_TIMEOUT_TICKS:
+            return self.commands
+        if not self._timed_out:
+            self._timed_out = True
+            self.timeout_episodes += 1
+            self.log(f"sim: no valid energy-manager command since tick {last}; at tick {tick} "
+                     "traction off, friction brakes only")
+        self.timeout_ticks += 1
+        c = self.commands
+        return Commands(0.0, 0.0, c.front_clutch_close, False, c.u_f, 0.0)
+
+
+class LockstepMaster:
+    """Bench controller: each ``step`` is one lock-step tick over the bus."""
+
+    name = "ecu-over-can"
+
+    def __init__(self, codec, bus, ack_timeout_s: float = 2.0, hello_timeout_s: float = 30.0, log=None,
+                 pump=None) -> None:
+        self.pump = pump  # a cooperative ECU in the same thread (embedded rig), else None
+        self.port = PlantPort(codec, bus)
+        self.bus = bus
+        self.ack_timeout = ack_timeout_s
+        self.hello_timeout = hello_timeout_s
+        self.log = log or (lambda s: None)
+        self.port.log = self.log
+        self.tick = 0
+        self.started = False
+
+    def hello(self) -> None:
+        """Start a run: repeat SIM_Sync(HELLO) until the EM answers (it resets itself)."""
+        t_end = time.monotonic() + self.hello_timeout
+        while time.monotonic() < t_end:
+            self.port.send_sync(HELLO_TICK)
+            if self.pump is not None:
+                self.pump()
+            t_try = time.monotonic() + 0.5
+            while time.monotonic() < t_try:
+                msg = recv_or_none(self.bus, max(0.0, t_try - time.monotonic()), self.port.stats.rx_errors)
+                if msg is not None and self.port.handle(msg) == HELLO_TICK:
+                    self.started = True
+                    return
+        raise LockstepError(f"no energy manager answered within {self.hello_timeout:g} s "
+                            "(start it with: python -m firmware_py, on the same bus)")
+
+    def _wait_ack(self, tick: int) -> bool:
+        if self.pump is not None:
+            self.pump()
+        t_end = time.monotonic() + self.ack_timeout
+        port, bus = self.port, self.bus
+        while True:
+            rest = t_end - time.monotonic()
+            if rest <= 0.0:
+                return False
+            msg = recv_or_none(bus, rest, port.stats.rx_errors)
+            if msg is None:
+                continue  # the time is up (checked above), or a receive error: wait on
+            acked = port.handle(msg)
+            if acked == tick:
+                return True
+            if acked is not None:
+                port.stats.late_acks += 1
+
+    def step(self, sens: Sensors) -> Commands:
+        if not self.started:
+            self.hello()
+        k = self.tick
+        self.port.tick = k
+        self.port.send_frames(sens, k)
+        self.port.send_sync(k)
+        if not self._wait_ack(k):
+            self.port.stats.retries += 1
+            self.log(f"sim: no acknowledgement for tick {k} within {self.ack_timeout:g} s; retrying once")
+            self.port.send_sync(k, FLAG_RETRY)
+            if not self._wait_ack(k):
+                raise LockstepError(f"lock-step stopped at tick {k} ({k * DT:.2f} s): no acknowledgement from the "
+                                    f"energy manager after one retry ({self.ack_timeout:g} s each)")
+        self.tick += 1
+        return self.port.commands_for(k)
+
+    def close(self) -> None:
+        """End the run: the stop flag, and a short wait for its ack."""
+        if not self.started:
+            return
+        self.port.send_sync(self.tick, FLAG_STOP)
+        self._wait_ack(self.tick)
+
+
+class RealtimeMaster:
+    """Bench controller: paces the plant at 10 ms absolute deadlines, latest commands win."""
+
+    name = "ecu-over-can-realtime"
+
+    def __init__(self, codec, bus, period: float = DT, log=None) -> None:
+        self.port = PlantPort(codec, bus)
+        self.bus = bus
+        self.period = period
+        self.tick = 0
+        self.t0: float | None = None
+        self.lateness_us: list[float] = []
+        self.overruns = 0
+        self.log = log or (lambda s: None)
+        self.port.log = self.log
+
+    def step(self, sens: Sensors) -> Commands:
+        if self.t0 is None:
+            self.t0 = time.monotonic() + 0.05
+        deadline = self.t0 + self.tick * self.period
+        wake = sleep_until(deadline)
+        self.lateness_us.append((wake - deadline) * 1e6)
+        k = self.port.tick = self.tick
+        while True:
+            msg = recv_or_none(self.bus, 0.0, self.port.stats.rx_errors)
+            if msg is None:
+                break
+            self.port.handle(msg)
+        self.port.send_frames(sens, k)
+        self.port.send_sync(k)
+        self.tick += 1
+        if time.monotonic() > self.t0 + self.tick * self.period:
+            self.overruns += 1
+        return self.port.commands_for(k)
+
+    def close(self) -> None:
+        self.port.send_sync(self.tick, FLAG_STOP)

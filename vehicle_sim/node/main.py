@@ -1,0 +1,179 @@
+"""``python -m vehicle_sim``: the plant as a process on a CAN bus, driving a cycle.
+
+    python -m vehicle_sim --cycle nedc [-i socketcan -c vcan0] [--mode lockstep|realtime]
+
+Lock-step: the plant is the master; it waits (up to --hello-timeout) for an
+energy manager on the bus (``python -m firmware_py``), then drives the cycle
+tick by tick. Real time: it drives the cycle at 10 ms steps of wall-clock
+time against whatever the energy manager sends. Ctrl-C or SIGTERM ends the run
+cleanly and reports the part driven.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from dbc import DbcError, load_database
+from dbc.bus import BusError, add_bus_args, describe, open_bus, resolve
+from firmware_py.shell import OneLineParser
+from dbc.codec import Codec
+from dbc.faults import FaultError, faults_from_args
+
+from vehicle_sim.driving.courses import CourseError
+from vehicle_sim.driving.cycles import CycleError
+from vehicle_sim.plant.parameters import ParameterError
+
+
+def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser:
+    from vehicle_sim.commands.cli import add_cycle_args, add_plant_args
+
+    ap = OneLineParser(prog=prog, description="Vehicle simulator process (plant + driver) on a CAN bus")
+    add_cycle_args(ap)
+    add_plant_args(ap)
+    add_bus_args(ap)
+    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    ap.add_argument("--dbc", type=Path, metavar="FILE", help="communication matrix (default dbc/opener.dbc)")
+    ap.add_argument("--ack-timeout", type=float, default=2.0, metavar="S",
+                    help="lock-step: wait this long for the EM's acknowledgement of a tick (default 2)")
+    ap.add_argument("--hello-timeout", type=float, default=30.0, metavar="S",
+                    help="lock-step: wait this long for an energy manager to answer (default 30)")
+    ap.add_argument("--report", type=Path, metavar="FILE", help="also write the report as JSON to FILE")
+    ap.add_argument("--fault", action="append", metavar="SPEC",
+                    help="inject a fault into what this node sends (see dbc/faults.py; repeatable)")
+    ap.add_argument("--scenario", type=Path, metavar="FILE", help="TOML file of [[fault]] entries")
+    ap.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    ap.add_argument("--quiet", action="store_true")
+    return ap
+
+
+def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pump=None, faults=None,
+          embedded: bool = False):
+    """Run the cycle over the bus; returns (RunResult, master). ``pump``: a cooperative
+    ECU served from this thread (the embedded rig). ``faults``: injected into what the plant sends."""
+    from dbc.faults import FaultyBus
+
+    from vehicle_sim.loop.runner import run_offline
+    from vehicle_sim.node.can_node import LockstepMaster, RealtimeMaster
+
+    holder = {}
+    if faults:
+        bus = FaultyBus(bus, faults, "plant", codec, lambda: holder["m"].tick * 0.01 if "m" in holder else 0.0,
+                        embedded=embedded, log=log, owns_bus=False)
+        holder["faulty"] = bus
+        log("sim: injecting " + ", ".join(f.describe() for f in bus.faults))
+
+    def make(plant):
+        if args.mode == "lockstep":
+            m = LockstepMaster(codec, bus, args.ack_timeout, args.hello_timeout, log, pump=pump)
+        else:
+            m = RealtimeMaster(codec, bus, log=log)
+        holder["m"] = m
+        return m
+
+    try:
+        if args.mode == "realtime":
+            from firmware_py.realtime import quiet_interpreter, realtime_setup
+
+            note = realtime_setup(not getattr(args, "no_rt_priority", False))
+            log(f"sim: real-time loop, {note}")
+            with quiet_interpreter():
+                res = run_offline(cycle, make, params, opts, stop=stop)
+            res.extra["rt_note"] = note
+        else:
+            res = run_offline(cycle, make, params, opts, stop=stop)
+    finally:
+        if "faulty" in holder:
+            holder["faulty"].shutdown()  # the wrapper only: the caller shuts its bus down
+    if "faulty" in holder:
+        res.extra["plant_faults"] = holder["faulty"].stats.as_dict()
+    return res, holder["m"]
+
+
+def report_dict(res, master, bus_desc: str, mode: str) -> dict:
+    import numpy as np
+
+    m = dict(res.metrics)
+    m["wall_s"] = res.wall_s
+    m["mode"] = mode
+    m["bus"] = bus_desc
+    st = master.port.stats
+    m["plant_tx_frames"] = st.tx
+    m["plant_tx_by_id"] = {hex(k): v for k, v in st.tx_by_id.items()}
+    m["plant_rx_by_id"] = {hex(k): v for k, v in st.rx_by_id.items()}
+    m["lockstep_retries"] = st.retries
+    port = master.port
+    m["command_rejects"] = dict(port.cmd_e2e.rejected)
+    m["status_rejects"] = dict(port.status_e2e.rejected)
+    m["command_timeout_ticks"] = port.timeout_ticks
+    m["command_timeouts"] = port.timeout_episodes
+    m["send_retries"], m["send_dropped"] = port.send_stats.retries, port.send_stats.dropped
+    m["send_errors"], m["rx_errors"] = dict(port.send_stats.errors), dict(port.stats.rx_errors)
+    if "plant_faults" in res.extra:
+        m["plant_faults"] = res.extra["plant_faults"]
+    m["ticks"] = getattr(master, "tick", None)
+    if mode == "realtime":
+        lat = np.array(master.lateness_us) if master.lateness_us else np.zeros(1)
+        m["plant_lateness_p50_us"] = float(np.percentile(lat, 50))
+        m["plant_lateness_p99_us"] = float(np.percentile(lat, 99))
+        m["plant_lateness_max_us"] = float(lat.max())
+        m["plant_overruns"] = master.overruns
+    return m
+
+
+def main(argv: list[str] | None = None, prog: str = "python -m vehicle_sim") -> int:
+    from vehicle_sim.node.can_node import LockstepError
+    from vehicle_sim.commands.cli import print_json, resolve_cycle, resolve_plant
+
+    args = build_parser(prog).parse_args(argv)
+    log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    try:
+        cycle = resolve_cycle(args)
+        params, opts = resolve_plant(args)
+        codec = Codec(load_database(args.dbc))
+        faults = faults_from_args(args.fault, args.scenario, codec)
+        cfg = resolve(args)
+        bus = open_bus(cfg)
+    except (CycleError, CourseError, ParameterError, DbcError, BusError, FaultError) as exc:
+        print(f"sim: error: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def _stop(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    log(f"sim: {cycle.name} ({cycle.duration_s:.0f} s) on {describe(cfg)}, {args.mode}")
+    try:
+        res, master = drive(args, cycle, params, opts, codec, bus, stop, log, faults=faults)
+    except LockstepError as exc:
+        print(f"sim: error: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        bus.shutdown()
+    rep = report_dict(res, master, describe(cfg), args.mode)
+    if stop.is_set():
+        rep["stopped_early"] = True
+    if args.report:
+        import orjson
+
+        args.report.write_bytes(orjson.dumps(rep, option=orjson.OPT_SERIALIZE_NUMPY))
+    if args.json:
+        print_json(rep)
+    elif not args.quiet:
+        from vehicle_sim.bench.offline.simulate import format_report
+
+        rep.setdefault("strategy", "ECU on the bus")
+        rep["plant"] = f"{params.meta.name} {params.meta.version}"
+        rep["sync"], rep["hold_temperatures_c"] = opts.sync, opts.hold_temperatures_c
+        rep["real_time_factor"] = rep["duration_s"] / res.wall_s if res.wall_s else None
+        print(format_report(rep, cycle, "strategy"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

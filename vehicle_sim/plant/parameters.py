@@ -1,0 +1,315 @@
+"""Plant parameter file: loading and validation.
+
+The parameter file is TOML with one table per subsystem. Every key is
+required; unknown keys are rejected too, because a misspelt key that silently
+falls back to a default is how a plant drifts away from its review.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import sys
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, get_type_hints
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on 3.10 only
+    import tomli as tomllib
+
+DEFAULT_PARAMS = Path(__file__).resolve().parents[1] / "params" / "e4wd_prototype.toml"
+
+
+class ParameterError(ValueError):
+    """A parameter file that cannot be used; the message is one line."""
+
+
+@dataclass(frozen=True)
+class Meta:
+    name: str
+    version: str
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    mass_kg: float
+    drag_coefficient: float
+    frontal_area_m2: float
+    rolling_resistance: float
+    wheel_radius_m: float
+    wheel_inertia_kgm2: float
+    air_density_kgm3: float
+    gravity_ms2: float
+
+
+@dataclass(frozen=True)
+class DrivelineParams:
+    i_tr: float
+    i_df: float
+    eta_tr: float
+    eta_df: float
+    gear_inertia_kgm2: float
+    torque_time_constant_s: float
+
+    @property
+    def ratio(self) -> float:
+        return self.i_tr * self.i_df
+
+    @property
+    def eta_pt(self) -> float:
+        return self.eta_tr * self.eta_df
+
+
+@dataclass(frozen=True)
+class PMSMParams:
+    peak_torque_nm: float
+    rated_power_w: float
+    max_speed_rpm: float
+    taper_start_rpm: float
+    nominal_dc_voltage_v: float
+    rotor_inertia_kgm2: float
+    torque_constant_nm_per_a: float
+    remanence_coeff_per_k: float
+    phase_resistance_ohm: float
+    copper_coeff_per_k: float
+    no_load_fw_speed_rad_s: float
+    fw_torque_factor: float
+    fw_characteristic_current_a: float
+    hysteresis_loss_w_per_rad_s: float
+    eddy_loss_w_per_rad2_s2: float
+    friction_loss_w_per_rad_s: float
+    windage_loss_w_per_rad3_s3: float
+    iron_loss_rotor_share: float
+    inverter_standby_w: float
+    inverter_switching_w_per_a: float
+    inverter_resistance_ohm: float
+
+
+@dataclass(frozen=True)
+class BatteryParams:
+    capacity_ah: float
+    cells_in_series: int
+    internal_resistance_ohm: float
+    initial_soc: float
+    ocv_soc: tuple[float, ...]
+    ocv_cell_v: tuple[float, ...]
+    limit_soc: tuple[float, ...]
+    discharge_limit_w: tuple[float, ...]
+    charge_limit_w: tuple[float, ...]
+    auxiliary_power_w: float
+
+
+@dataclass(frozen=True)
+class ClutchParams:
+    sync_torque_nm: float
+    sync_speed_gain_per_s: float
+    sync_tolerance_rad_s: float
+    sync_settle_time_s: float
+    engage_time_s: float
+    disengage_time_s: float
+
+
+@dataclass(frozen=True)
+class EspHevParams:
+    max_brake_decel_ms2: float
+    blend_decel_ms2: tuple[float, ...]
+    blend_regen_ms2: tuple[float, ...]
+    fade_out_speed_kmh: tuple[float, ...]
+    both_motors_recuperate: bool
+
+
+@dataclass(frozen=True)
+class ThermalParams:
+    stator_heat_capacity_j_per_k: float
+    rotor_heat_capacity_j_per_k: float
+    coolant_heat_capacity_j_per_k: float
+    stator_to_coolant_w_per_k: float
+    rotor_to_stator_w_per_k: float
+    rotor_to_coolant_w_per_k: float
+    radiator_w_per_k: float
+    fan_w_per_k: float
+    fan_on_c: float
+    fan_full_c: float
+    ambient_c: float
+    initial_stator_c: float
+    initial_rotor_c: float
+    initial_coolant_c: float
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    meta: Meta
+    vehicle: VehicleParams
+    driveline: DrivelineParams
+    pmsm: PMSMParams
+    battery: BatteryParams
+    clutch: ClutchParams
+    esp_hev: EspHevParams
+    thermal: ThermalParams
+    source: str = "<built-in>"
+    digest: str = ""
+
+    def replace(self, **sections: Any) -> "PlantParams":
+        """Copy with whole sections or ``section__key=value`` overrides."""
+        changes: dict[str, Any] = {}
+        for key, value in sections.items():
+            if "__" in key:
+                sec, _, name = key.partition("__")
+                base = changes.get(sec, getattr(self, sec))
+                changes[sec] = dataclasses.replace(base, **{name: value})
+            else:
+                changes[key] = value
+        return dataclasses.replace(self, **changes)
+
+
+_SECTIONS = {f.name: f.type for f in fields(PlantParams) if f.name not in ("source", "digest")}
+
+# Everything physical with a size must be > 0; these may be zero (a loss term a
+# user switches off), and these may have any sign (temperatures, coefficients).
+_MAY_BE_ZERO = {
+    "auxiliary_power_w", "iron_loss_rotor_share", "friction_loss_w_per_rad_s",
+    "windage_loss_w_per_rad3_s3", "eddy_loss_w_per_rad2_s2", "hysteresis_loss_w_per_rad_s",
+    "inverter_resistance_ohm", "inverter_standby_w", "inverter_switching_w_per_a",
+    "gear_inertia_kgm2", "fw_torque_factor", "rotor_to_coolant_w_per_k", "fan_w_per_k",
+}
+_ANY_SIGN = {
+    "remanence_coeff_per_k", "ambient_c", "initial_stator_c", "initial_rotor_c",
+    "initial_coolant_c", "fan_on_c", "fan_full_c",
+}
+_FRACTIONS = {"eta_tr", "eta_df", "initial_soc", "iron_loss_rotor_share", "fw_torque_factor"}
+
+
+def _convert(where: str, key: str, value: Any, typ: Any) -> Any:
+    if typ is str:
+        if not isinstance(value, str):
+            raise ParameterError(f"{where}.{key}: expected a string, got {value!r}")
+        return value
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ParameterError(f"{where}.{key}: expected true or false, got {value!r}")
+        return value
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            raise ParameterError(f"{where}.{key}: expected a positive integer, got {value!r}")
+        return value
+    if getattr(typ, "__origin__", None) is tuple:
+        if not isinstance(value, list) or not value:
+            raise ParameterError(f"{where}.{key}: expected a non-empty list of numbers")
+        return tuple(_convert(where, f"{key}[{i}]", v, float) for i, v in enumerate(value))
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ParameterError(f"{where}.{key}: expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ParameterError(f"{where}.{key}: must be finite, got {value!r}")
+        return value
+    raise TypeError(typ)  # a programming error in this module, not user input
+
+
+def _check_section(where: str, obj: Any) -> None:
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        if not isinstance(v, float) or f.name in _ANY_SIGN:
+            continue
+        if f.name in _MAY_BE_ZERO:
+            if v < 0:
+                raise ParameterError(f"{where}.{f.name}: must be >= 0, got {v}")
+        elif v <= 0:
+            raise ParameterError(f"{where}.{f.name}: must be > 0, got {v}")
+        if f.name in _FRACTIONS and v > 1.0:
+            raise ParameterError(f"{where}.{f.name}: must lie in [0, 1], got {v}")
+
+
+def _strictly_increasing(where: str, key: str, xs: tuple[float, ...]) -> None:
+    if any(b <= a for a, b in zip(xs, xs[1:])):
+        raise ParameterError(f"{where}.{key}: must be strictly increasing")
+
+
+def _check_consistency(p: PlantParams) -> None:
+    b = p.battery
+    for axis, table in (("ocv_soc", ("ocv_cell_v",)), ("limit_soc", ("discharge_limit_w", "charge_limit_w"))):
+        xs = getattr(b, axis)
+        _strictly_increasing("battery", axis, xs)
+        if xs[0] > 0.0 or xs[-1] < 1.0:
+            raise ParameterError(f"battery.{axis}: must cover SOC 0 to 1")
+        for t in table:
+            if len(getattr(b, t)) != len(xs):
+                raise ParameterError(f"battery.{t}: has {len(getattr(b, t))} values, battery.{axis} has {len(xs)}")
+    _strictly_increasing("battery", "ocv_cell_v", b.ocv_cell_v)
+    e = p.esp_hev
+    _strictly_increasing("esp_hev", "blend_decel_ms2", e.blend_decel_ms2)
+    if len(e.blend_regen_ms2) != len(e.blend_decel_ms2):
+        raise ParameterError("esp_hev.blend_regen_ms2: must have as many values as esp_hev.blend_decel_ms2")
+    if any(r < 0 or r > d + 1e-12 for r, d in zip(e.blend_regen_ms2, e.blend_decel_ms2)):
+        raise ParameterError("esp_hev.blend_regen_ms2: recuperation must lie between 0 and the requested deceleration")
+    if len(e.fade_out_speed_kmh) != 2 or e.fade_out_speed_kmh[0] >= e.fade_out_speed_kmh[1]:
+        raise ParameterError("esp_hev.fade_out_speed_kmh: expected [low, high] with low < high")
+    m = p.pmsm
+    if m.taper_start_rpm >= m.max_speed_rpm:
+        raise ParameterError("pmsm.taper_start_rpm: must be below pmsm.max_speed_rpm")
+    if m.fw_torque_factor >= 1.0:
+        raise ParameterError("pmsm.fw_torque_factor: must be below 1")
+    t = p.thermal
+    if t.fan_full_c <= t.fan_on_c:
+        raise ParameterError("thermal.fan_full_c: must be above thermal.fan_on_c")
+
+
+def params_from_dict(data: dict[str, Any], source: str = "<dict>", digest: str = "") -> PlantParams:
+    if not isinstance(data, dict):
+        raise ParameterError(f"{source}: not a table of sections")
+    unknown = sorted(set(data) - set(_SECTIONS))
+    if unknown:
+        raise ParameterError(f"{source}: unknown section [{unknown[0]}]")
+    built: dict[str, Any] = {}
+    section_types = get_type_hints(PlantParams)
+    for name in _SECTIONS:
+        cls = section_types[name]
+        if name not in data:
+            raise ParameterError(f"{source}: missing section [{name}]")
+        table = data[name]
+        if not isinstance(table, dict):
+            raise ParameterError(f"{source}: [{name}] is not a table")
+        hints = get_type_hints(cls)
+        names = [f.name for f in fields(cls)]
+        extra = sorted(set(table) - set(names))
+        if extra:
+            raise ParameterError(f"{source}: unknown key {name}.{extra[0]}")
+        kwargs = {}
+        for key in names:
+            if key not in table:
+                raise ParameterError(f"{source}: missing key {name}.{key}")
+            try:
+                kwargs[key] = _convert(name, key, table[key], hints[key])
+            except ParameterError as exc:
+                raise ParameterError(f"{source}: {exc}") from None
+        obj = cls(**kwargs)
+        if name != "meta":
+            try:
+                _check_section(name, obj)
+            except ParameterError as exc:
+                raise ParameterError(f"{source}: {exc}") from None
+        built[name] = obj
+    params = PlantParams(**built, source=source, digest=digest)
+    try:
+        _check_consistency(params)
+    except ParameterError as exc:
+        raise ParameterError(f"{source}: {exc}") from None
+    return params
+
+
+def load_params(path: str | Path | None = None) -> PlantParams:
+    """Load and validate a plant parameter file (the shipped prototype by default)."""
+    path = Path(path) if path is not None else DEFAULT_PARAMS
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ParameterError(f"{path}: cannot read parameter file ({exc.strerror or exc})") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ParameterError(f"{path}: not valid TOML ({exc})") from None
+    digest = hashlib.sha256(raw).hexdigest()[:16]
+    return params_from_dict(data, source=str(path), digest=digest)

@@ -1,0 +1,165 @@
+"""Permanent-magnet synchronous machine with inverter: envelope and losses.
+
+The thesis treats the machine as a black box eta = f(M, omega, T_rot, T_stat, V_DC)
+(eq. 2.8). Here that box is a control-oriented physical loss model, so that each
+input acts for a reason:
+
+* magnet temperature T_rot weakens the flux (remanence ~ -0.1 %/K): the same
+  torque needs more q-current, and the back-EMF is lower, so field weakening
+  starts later;
+* stator temperature T_stat raises the copper resistance (+0.393 %/K);
+* V_DC sets where field weakening starts and how much power the inverter can
+  deliver, and scales the inverter's switching losses;
+* speed drives iron (hysteresis + eddy) and mechanical (friction + windage)
+  losses, which a coupled motor pays even at zero torque. A decoupled motor
+  with its inverter off pays only iron + mechanical losses, out of its own
+  kinetic energy, and spins down.
+
+    I_q   = |M| / (k_t * phi),            phi = 1 + a_Br (T_rot - 20 °C)
+    w_fw  = w_0 * (V_DC / V_nom) / phi * (1 - c_fw |M| / M_peak)
+    I_d   = I_ch * (1 - w_fw / w)         above w_fw, else 0
+    P_cu  = 3 R_20 (1 + a_Cu (T_stat - 20 °C)) (I_q² + I_d²)
+    P_fe  = (k_h w + k_e w²) phi²
+    P_m   = k_f w + k_w w³
+    P_inv = C_0 + k_sw (V_DC / V_nom) I + 3 R_inv I²,   I = sqrt(I_q² + I_d²)
+
+Electrical power follows the efficiency-map convention P_el = M w + P_loss,
+so eq. 3.2/3.3 give eta in motor and generator mode.
+
+All functions are scalar and use ``math`` only: they run at every 10 ms step,
+several times per step for the oracle, where numpy's per-call overhead would
+cost more than the arithmetic.
+"""
+
+from __future__ import annotations
+
+import math
+
+from vehicle_sim.plant.parameters import PMSMParams
+
+T_REF_C = 20.0
+RPM = math.pi / 30.0  # rad/s per rpm
+
+
+class PMSM:
+    """One PMSM + inverter. Stateless: temperatures and voltage are inputs."""
+
+    __slots__ = (
+        "p", "m_peak", "p_rated", "v_nom", "w_max", "w_taper", "inertia",
+        "_kt", "_a_br", "_r3", "_a_cu", "_w0", "_cfw", "_ich", "_kh", "_ke",
+        "_kf", "_kw", "_c0", "_ksw", "_rinv3", "rotor_share",
+    )
+
+    def __init__(self, p: PMSMParams) -> None:
+        self.p = p
+        self.m_peak = p.peak_torque_nm
+        self.p_rated = p.rated_power_w
+        self.v_nom = p.nominal_dc_voltage_v
+        self.w_max = p.max_speed_rpm * RPM
+        self.w_taper = p.taper_start_rpm * RPM
+        self.inertia = p.rotor_inertia_kgm2
+        self._kt = p.torque_constant_nm_per_a
+        self._a_br = p.remanence_coeff_per_k
+        self._r3 = 3.0 * p.phase_resistance_ohm
+        self._a_cu = p.copper_coeff_per_k
+        self._w0 = p.no_load_fw_speed_rad_s
+        self._cfw = p.fw_torque_factor / p.peak_torque_nm
+        self._ich = p.fw_characteristic_current_a
+        self._kh = p.hysteresis_loss_w_per_rad_s
+        self._ke = p.eddy_loss_w_per_rad2_s2
+        self._kf = p.friction_loss_w_per_rad_s
+        self._kw = p.windage_loss_w_per_rad3_s3
+        self._c0 = p.inverter_standby_w
+        self._ksw = p.inverter_switching_w_per_a / p.nominal_dc_voltage_v
+        self._rinv3 = 3.0 * p.inverter_resistance_ohm
+        self.rotor_share = p.iron_loss_rotor_share
+
+    # -- envelope (fig. 2.5) ------------------------------------------------
+    def max_power(self, v_dc: float) -> float:
+        """Power limit: the inverter's voltage limit caps power below V_nom."""
+        if v_dc >= self.v_nom:
+            return self.p_rated
+        return self.p_rated * max(v_dc, 0.0) / self.v_nom
+
+    def corner_speed(self, v_dc: float) -> float:
+        return self.max_power(v_dc) / self.m_peak
+
+    def max_torque(self, omega: float, v_dc: float) -> float:
+        """Torque limit magnitude, the same in motor and generator mode."""
+        w = omega if omega >= 0.0 else -omega
+        if w >= self.w_max:
+            return 0.0
+        p_max = self.p_rated if v_dc >= self.v_nom else self.p_rated * max(v_dc, 0.0) / self.v_nom
+        m = self.m_peak if w * self.m_peak <= p_max else p_max / w
+        if w > self.w_taper:
+            m *= (self.w_max - w) / (self.w_max - self.w_taper)
+        return m
+
+    # -- losses ---------------------------------------------------------------
+    def losses(self, torque: float, omega: float, t_stat: float, t_rot: float, v_dc: float) -> tuple[float, float, float, float]:
+        """(copper, iron, mechanical, inverter) losses in W of an energised motor."""
+        w = omega if omega >= 0.0 else -omega
+        m = torque if torque >= 0.0 else -torque
+        phi = 1.0 + self._a_br * (t_rot - T_REF_C)
+        iq = m / (self._kt * phi)
+        w_fw = self._w0 * (v_dc / self.v_nom) / phi * (1.0 - self._cfw * m)
+        id_ = self._ich * (1.0 - w_fw / w) if w > w_fw else 0.0
+        i2 = iq * iq + id_ * id_
+        p_cu = self._r3 * (1.0 + self._a_cu * (t_stat - T_REF_C)) * i2
+        p_fe = (self._kh + self._ke * w) * w * phi * phi
+        p_m = (self._kf + self._kw * w * w) * w
+        p_inv = self._c0 + self._ksw * v_dc * math.sqrt(i2) + self._rinv3 * i2
+        return p_cu, p_fe, p_m, p_inv
+
+    def loss_array(self, torque, omega, t_stat, t_rot, v_dc):
+        """``loss`` over numpy arrays (broadcast): the optimiser of ch. 4 evaluates thousands at once.
+        The same formulas as ``losses``; a test holds the two equal."""
+        import numpy as np
+
+        w = np.abs(omega)
+        m = np.abs(torque)
+        phi = 1.0 + self._a_br * (np.asarray(t_rot, dtype=float) - T_REF_C)
+        iq = m / (self._kt * phi)
+        w_fw = self._w0 * (v_dc / self.v_nom) / phi * (1.0 - self._cfw * m)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            id_ = np.where(w > w_fw, self._ich * (1.0 - w_fw / np.where(w > 0.0, w, 1.0)), 0.0)
+        i2 = iq * iq + id_ * id_
+        p_cu = self._r3 * (1.0 + self._a_cu * (t_stat - T_REF_C)) * i2
+        p_fe = (self._kh + self._ke * w) * w * phi * phi
+        p_m = (self._kf + self._kw * w * w) * w
+        p_inv = self._c0 + self._ksw * v_dc * np.sqrt(i2) + self._rinv3 * i2
+        return p_cu + p_fe + p_m + p_inv
+
+    def copper_loss_per_k_array(self, torque, omega, t_rot, v_dc):
+        """∂loss/∂T_stat (W/K): only the winding resistance depends on the stator temperature."""
+        return self.loss_array(torque, omega, T_REF_C + 1.0, t_rot, v_dc) - self.loss_array(torque, omega, T_REF_C, t_rot, v_dc)
+
+    def loss(self, torque: float, omega: float, t_stat: float, t_rot: float, v_dc: float) -> float:
+        a, b, c, d = self.losses(torque, omega, t_stat, t_rot, v_dc)
+        return a + b + c + d
+
+    def electric_power(self, torque: float, omega: float, t_stat: float, t_rot: float, v_dc: float) -> float:
+        """DC power drawn by the inverter (negative when recuperating)."""
+        return torque * omega + self.loss(torque, omega, t_stat, t_rot, v_dc)
+
+    def efficiency(self, torque: float, omega: float, t_stat: float, t_rot: float, v_dc: float) -> float:
+        """eta per eq. 3.2 (motor) / 3.3 (generator); 0 where no power flows usefully."""
+        p_mech = torque * omega
+        p_el = p_mech + self.loss(torque, omega, t_stat, t_rot, v_dc)
+        if p_mech > 0.0:
+            return p_mech / p_el
+        if p_mech < 0.0 and p_el < 0.0:
+            return p_el / p_mech
+        return 0.0
+
+    def drag_torque(self, omega: float, t_rot: float) -> float:
+        """Braking torque on a spinning, de-energised rotor (iron + mechanical)."""
+        w = omega if omega >= 0.0 else -omega
+        phi = 1.0 + self._a_br * (t_rot - T_REF_C)
+        return (self._kh + self._ke * w) * phi * phi + self._kf + self._kw * w * w
+
+    def drag_losses(self, omega: float, t_rot: float) -> tuple[float, float]:
+        """(iron, mechanical) losses in W of a de-energised spinning rotor."""
+        w = omega if omega >= 0.0 else -omega
+        phi = 1.0 + self._a_br * (t_rot - T_REF_C)
+        return (self._kh + self._ke * w) * w * phi * phi, (self._kf + self._kw * w * w) * w
