@@ -9,12 +9,14 @@ errors, a fast codec compiled from it (``codec``), the E2E protection
 
 from __future__ import annotations
 
+from dbc.errors import OpenerError
+
 from pathlib import Path
 
 DBC_PATH = Path(__file__).with_name("opener.dbc")
 
 
-class DbcError(ValueError):
+class DbcError(OpenerError, ValueError):
     """A DBC file that cannot be used; the message is one line."""
 
 

@@ -9,6 +9,8 @@ saying how to make it, never a traceback.
 
 from __future__ import annotations
 
+from dbc.errors import OpenerError
+
 import argparse
 import errno
 import os
@@ -21,7 +23,7 @@ DEFAULT = {"interface": "socketcan", "channel": "vcan0"}
 SETUP_HINT = "create it with: sudo scripts/setup_vcan.sh (or name another bus with -i/-c)"
 
 
-class BusError(RuntimeError):
+class BusError(OpenerError, RuntimeError):
     """A bus that cannot be opened; the message is one line."""
 
 

@@ -27,6 +27,8 @@ in such a message, itself), so the same list can be handed to both:
 
 from __future__ import annotations
 
+from dbc.errors import OpenerError
+
 import errno
 import math
 import os
@@ -48,7 +50,7 @@ BUS_KINDS = {"busdown", "noise"}
 NODES = ("ecu", "plant")
 
 
-class FaultError(ValueError):
+class FaultError(OpenerError, ValueError):
     """A fault specification or scenario file that cannot be used; one line."""
 
 

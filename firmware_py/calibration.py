@@ -18,6 +18,8 @@ file and what is wrong.
 
 from __future__ import annotations
 
+from dbc.errors import OpenerError
+
 import json
 import math
 import sys
@@ -39,7 +41,7 @@ DEFAULT_MAP = CAL_DIR / "motor_map.npz"
 MAP_FORMAT = "opener-motor-map/1"
 
 
-class CalibrationError(ValueError):
+class CalibrationError(OpenerError, ValueError):
     """An unusable calibration; the message is one line."""
 
 

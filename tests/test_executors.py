@@ -3,7 +3,7 @@
 import pytest
 
 from conftest import assert_one_line_error, run_cli
-from vehicle_sim.bench.offline.designs import Job, run_jobs
+from vehicle_sim.bench.studies.designs import Job, run_jobs
 from vehicle_sim.bench.offline.executors import DaskExecutor, ExecutorError, LocalExecutor, make_executor
 from vehicle_sim.plant.model import PlantOptions
 

@@ -103,7 +103,7 @@ def test_bad_study_input_is_one_line(tmp_path):
 
 
 def test_an_alpha_beta_sweep_runs_each_grid_point_and_maps_it(tmp_path):
-    from vehicle_sim.bench.offline.designs import sweep_name
+    from vehicle_sim.bench.studies.designs import sweep_name
 
     cfg = study.StudyConfig(cycles=["ftp75"], strategies=["BM2", "BM13"], jobs=2, out=tmp_path, duration_s=150.0,
                             alphas=(0.0, 40.0), betas=(10.0,))
@@ -165,7 +165,7 @@ def test_predictive_table_values_equal_opener_simulate(predictive):
 
 def test_a_held_out_network_is_used_where_the_file_has_one():
     from firmware_py.calibration import load_calibration
-    from vehicle_sim.bench.offline.designs import Job, _predict_for
+    from vehicle_sim.bench.studies.designs import Job, _predict_for
 
     cal = load_calibration()
     opts = PlantOptions(sync=True, hold_temperatures_c=60.0)

@@ -14,6 +14,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 from dbc import DbcError
+from dbc.errors import UsageError
+from vehicle_sim.loop.report import print_json
+from vehicle_sim.options import add_cycle_args, add_plant_args, resolve_cycle, resolve_plant
 from dbc.bus import BusError
 from firmware_py.shell import OneLineParser
 from dbc.faults import FaultError
@@ -31,81 +34,9 @@ EXIT_USAGE = 2
 EXIT_RECORDING = 4  # the run went on, but its MCAP log is missing or incomplete (recording_error)
 
 
-class CliError(Exception):
-    """An expected failure: printed as one line, exit code attached."""
-
-    def __init__(self, message: str, code: int = EXIT_USAGE) -> None:
-        super().__init__(message)
-        self.code = code
+CliError = UsageError  # the commands' bad-value error (exit 2)
 
 
-def _json_default(o: Any) -> Any:
-    if hasattr(o, "item"):
-        return o.item()
-    raise TypeError(type(o))
-
-
-def _clean(obj: Any) -> Any:
-    """JSON has no NaN/inf: turn them into null rather than emit invalid JSON."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    return obj
-
-
-def print_json(obj: Any) -> None:
-    print(json.dumps(_clean(obj), default=_json_default, ensure_ascii=False))
-
-
-# -- shared options ------------------------------------------------------------------
-def add_cycle_args(p: argparse.ArgumentParser, required: bool = True) -> None:
-    g = p.add_mutually_exclusive_group(required=required)
-    g.add_argument("--cycle", metavar="NAME", help=f"shipped cycle: {', '.join(BUILTIN)} (aliases urban, extraurban, highway)")
-    g.add_argument("--cycle-file", metavar="FILE", type=Path, help="CSV with time_s,speed_kmh[,grade_pct]")
-    g.add_argument("--course", metavar="N", help="a test-track course (1 fast, 2 tight with a mountain pass; ch. 5) "
-                                                 "driven by position by a course driver")
-    g.add_argument("--course-file", metavar="FILE", type=Path, help="a course of your own (TOML segments, as "
-                                                                    "vehicle_sim/data/courses/)")
-    p.add_argument("--driver-seed", metavar="N", type=int, default=0,
-                   help="courses: the seed of this run's driver (late start, braking, slower sections)")
-    p.add_argument("--no-variation", action="store_true", help="courses: the nominal driver, no variation")
-    p.add_argument("--duration", metavar="S", type=float, help="drive only the first S seconds")
-
-
-def resolve_cycle(args: argparse.Namespace):
-    if getattr(args, "course", None) or getattr(args, "course_file", None):
-        from vehicle_sim.driving.courses import CourseRun, TrackVariation, get_course, load_course_file
-
-        course = load_course_file(args.course_file) if args.course_file else get_course(args.course)
-        var = TrackVariation.none() if args.no_variation else TrackVariation(seed=args.driver_seed)
-        cyc = CourseRun(course, var)
-    else:
-        cyc = load_cycle_file(args.cycle_file) if args.cycle_file else get_cycle(args.cycle)
-    if getattr(args, "duration", None) is not None:
-        cyc = cyc.truncated(args.duration)
-    return cyc
-
-
-def add_plant_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file (default: the shipped prototype)")
-    p.add_argument("--sync", dest="sync", action=argparse.BooleanOptionalAction, default=True,
-                   help="model the front clutch's speed synchronisation (default on; --no-sync: ideal clutch of thesis §3.2)")
-    p.add_argument("--hold-temperatures", metavar="C", type=float, default=None,
-                   help="hold all motor temperatures at C °C (thesis ch. 3 uses 60) instead of running the thermal plant")
-    p.add_argument("--ambient", metavar="C", type=float, default=None, help="ambient temperature (default from the parameter file)")
-    p.add_argument("--soc", metavar="X", type=float, default=None, help="initial state of charge, 0-1")
-
-
-def resolve_plant(args: argparse.Namespace):
-    params = load_params(args.params)
-    if args.soc is not None and not (0.0 < args.soc <= 1.0):
-        raise CliError(f"--soc must lie in (0, 1], got {args.soc:g}")
-    opts = PlantOptions(sync=args.sync, hold_temperatures_c=args.hold_temperatures,
-                        ambient_c=args.ambient, initial_soc=args.soc)
-    return params, opts
 
 
 # -- commands ----------------------------------------------------------------------
@@ -143,7 +74,7 @@ def resolve_calibration(args: argparse.Namespace):
 
 
 def strategy_name(cal, name: str) -> str:
-    from vehicle_sim.bench.offline.designs import with_design
+    from vehicle_sim.bench.studies.designs import with_design
 
     return with_design(cal, name.upper()).design(name).name
 

@@ -19,6 +19,8 @@ from standstill at the start to standstill at the end.
 
 from __future__ import annotations
 
+from dbc.errors import OpenerError
+
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -40,7 +42,7 @@ MIN_RADIUS_M = 5.0
 MAX_GRADE_PCT = 30.0
 
 
-class CourseError(ValueError):
+class CourseError(OpenerError, ValueError):
     """A course that cannot be used; the message is one line."""
 
 

@@ -20,6 +20,8 @@ Shipped cycles (see vehicle_sim/data/cycles/SOURCES.md):
 
 from __future__ import annotations
 
+from dbc.errors import OpenerError
+
 import csv
 import math
 from dataclasses import dataclass, field
@@ -36,7 +38,7 @@ MAX_DECEL_MS2 = 9.5      # ~ full braking on dry asphalt
 MAX_GRADE_PCT = 30.0
 
 
-class CycleError(ValueError):
+class CycleError(OpenerError, ValueError):
     """A cycle that cannot be used; the message is one line."""
 
 

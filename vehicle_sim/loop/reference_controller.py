@@ -11,19 +11,8 @@ and protection on top.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
+from vehicle_sim.loop.controller import Commands
 from vehicle_sim.plant.model import Clutch, Plant, Sensors
-
-
-@dataclass(slots=True)
-class Commands:
-    torque_front_nm: float
-    torque_rear_nm: float
-    front_clutch_close: bool
-    sync_request: bool
-    u_f: float
-    torque_demand_nm: float
 
 
 class ReferenceController:

@@ -14,6 +14,8 @@ simulation:
 
 from __future__ import annotations
 
+from dbc.errors import OpenerError
+
 import time
 from dataclasses import dataclass, field
 
@@ -24,7 +26,7 @@ from dbc.e2e import E2EReceiver
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, sync_data  # noqa: F401 - re-exported
 from firmware_py.realtime import sleep_until
 
-from vehicle_sim.loop.reference_controller import Commands
+from vehicle_sim.loop.controller import Commands
 from vehicle_sim.node.signals import sensor_signals
 from vehicle_sim.plant.model import DT, Sensors
 
@@ -32,7 +34,7 @@ PLANT_NODES = ("VEHICLE", "INV_F", "INV_R", "BMS", "ESP", "CLUTCH")
 COMMAND_TIMEOUT_TICKS = 3   # as the EM's own inputs: three periods of its 10 ms command frame
 
 
-class LockstepError(RuntimeError):
+class LockstepError(OpenerError, RuntimeError):
     """The lock-step protocol broke; the message is one line naming the tick."""
 
 

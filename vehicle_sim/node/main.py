@@ -25,12 +25,12 @@ from dbc.faults import FaultError, faults_from_args
 
 from vehicle_sim.driving.courses import CourseError
 from vehicle_sim.driving.cycles import CycleError
+from vehicle_sim.loop.report import format_report, print_json
+from vehicle_sim.options import add_cycle_args, add_plant_args, resolve_cycle, resolve_plant
 from vehicle_sim.plant.parameters import ParameterError
 
 
 def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser:
-    from vehicle_sim.commands.cli import add_cycle_args, add_plant_args
-
     ap = OneLineParser(prog=prog, description="Vehicle simulator process (plant + driver) on a CAN bus")
     add_cycle_args(ap)
     add_plant_args(ap)
@@ -126,7 +126,6 @@ def report_dict(res, master, bus_desc: str, mode: str) -> dict:
 
 def main(argv: list[str] | None = None, prog: str = "python -m vehicle_sim") -> int:
     from vehicle_sim.node.can_node import LockstepError
-    from vehicle_sim.commands.cli import print_json, resolve_cycle, resolve_plant
 
     args = build_parser(prog).parse_args(argv)
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
@@ -165,8 +164,6 @@ def main(argv: list[str] | None = None, prog: str = "python -m vehicle_sim") -> 
     if args.json:
         print_json(rep)
     elif not args.quiet:
-        from vehicle_sim.bench.offline.simulate import format_report
-
         rep.setdefault("strategy", "ECU on the bus")
         rep["plant"] = f"{params.meta.name} {params.meta.version}"
         rep["sync"], rep["hold_temperatures_c"] = opts.sync, opts.hold_temperatures_c

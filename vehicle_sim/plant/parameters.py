@@ -7,6 +7,8 @@ falls back to a default is how a plant drifts away from its review.
 
 from __future__ import annotations
 
+from dbc.errors import OpenerError
+
 import dataclasses
 import hashlib
 import math
@@ -23,7 +25,7 @@ else:  # pragma: no cover - exercised on 3.10 only
 DEFAULT_PARAMS = Path(__file__).resolve().parents[1] / "params" / "e4wd_prototype.toml"
 
 
-class ParameterError(ValueError):
+class ParameterError(OpenerError, ValueError):
     """A parameter file that cannot be used; the message is one line."""
 
 

@@ -17,6 +17,8 @@ is killed loses at most the last second; a clean stop writes the summary.
 
 from __future__ import annotations
 
+from dbc.errors import OpenerError
+
 import base64
 import io
 import queue
@@ -52,7 +54,7 @@ FRAME_SCHEMA = {
 }
 
 
-class RecordingError(RuntimeError):
+class RecordingError(OpenerError, RuntimeError):
     """The log cannot be written; the message is one line."""
 
 
@@ -291,7 +293,7 @@ class McapLog:
 
 
 # -- reading ---------------------------------------------------------------------------
-class LogError(ValueError):
+class LogError(OpenerError, ValueError):
     """A file that is not a readable MCAP log; the message is one line."""
 
 

@@ -12,7 +12,7 @@ from firmware_py.signals import INPUT_FIELDS, Inputs
 
 from vehicle_sim.node.signals import sensor_signals
 from vehicle_sim.plant.model import DT, Sensors
-from vehicle_sim.loop.reference_controller import Commands
+from vehicle_sim.loop.controller import Commands
 
 def sensors_to_inputs(s: Sensors) -> Inputs:
     """The ECU's inputs as the bus would carry them (without the bus's quantisation)."""

@@ -14,6 +14,8 @@ and closed after it: the same code path as a remote cluster, on one machine.
 
 from __future__ import annotations
 
+from dbc.errors import OpenerError
+
 import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Callable, Iterable, Iterator
@@ -21,7 +23,7 @@ from typing import Any, Callable, Iterable, Iterator
 KINDS = ("local", "dask")
 
 
-class ExecutorError(RuntimeError):
+class ExecutorError(OpenerError, RuntimeError):
     """The executor cannot run (missing package, unreachable scheduler); one line."""
 
 

@@ -11,6 +11,8 @@ and the recorder.
 
 from __future__ import annotations
 
+from dbc.errors import OpenerError
+
 import os
 import signal
 import subprocess
@@ -30,12 +32,13 @@ from dbc.bus import describe, open_bus
 from dbc.codec import default_codec
 
 from vehicle_sim.bench.logs.mcap_log import McapLog
+from vehicle_sim.options import resolve_cycle, resolve_plant
 
 ROOT = Path(__file__).resolve().parents[3]
 LOG_DIR = ROOT / "logs"
 
 
-class RigError(RuntimeError):
+class RigError(OpenerError, RuntimeError):
     """The rig could not run; the message is one line."""
 
 
@@ -256,7 +259,6 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
     from firmware_py.runtime import EcuRuntime
 
     from vehicle_sim.node.main import build_parser, drive, report_dict
-    from vehicle_sim.commands.cli import resolve_cycle, resolve_plant
 
     args = build_parser().parse_args(cfg.cycle_args + cfg.plant_args + cfg.fault_args
                                      + ["--mode", cfg.mode, "--ack-timeout", str(cfg.ack_timeout)])

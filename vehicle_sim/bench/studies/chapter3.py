@@ -33,7 +33,7 @@ from typing import Any
 from vehicle_sim.driving.cycles import THESIS_SET, get_cycle
 from vehicle_sim.plant.model import PlantOptions
 from vehicle_sim.bench.studies import chapter3_3 as study_prediction
-from vehicle_sim.bench.offline.designs import Job, add_improvements, appendix_b_table, run_jobs, sweep_name
+from vehicle_sim.bench.studies.designs import Job, add_improvements, appendix_b_table, run_jobs, sweep_name
 
 BASIC = [f"BM{i}" for i in range(1, 6)]
 TIME = [f"BM{i}" for i in range(6, 13)]        # ΔT = 30, 20, 10, 5, 2, 1, 0 s
@@ -194,7 +194,7 @@ def _num(design: str) -> int:
 def _descriptions(study: Study) -> dict[str, str]:
     from firmware_py.calibration import load_calibration
 
-    from vehicle_sim.bench.offline.designs import with_design
+    from vehicle_sim.bench.studies.designs import with_design
 
     cal = load_calibration(study.config.ecu_path, study.config.map_path)
     out = {}

@@ -20,7 +20,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from vehicle_sim.bench.offline.designs import PERFECT_RE, appendix_b_table
+from vehicle_sim.bench.studies.designs import PERFECT_RE, appendix_b_table
 
 THESIS_CSV = Path(__file__).resolve().parents[2] / "data" / "thesis" / "appendix_b_predictive.csv"
 HORIZONS = (2, 4, 6)
@@ -214,7 +214,7 @@ def closeup_figure(study, path: Path) -> Path | None:
     from vehicle_sim.driving.cycles import get_cycle
     from vehicle_sim.driving.driver import DriverParams
     from vehicle_sim.plant.parameters import load_params
-    from vehicle_sim.bench.offline.designs import Job, perfect_predictor, with_design
+    from vehicle_sim.bench.studies.designs import Job, perfect_predictor, with_design
     from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
     from vehicle_sim.loop.runner import run_offline
 

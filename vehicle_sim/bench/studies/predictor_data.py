@@ -91,7 +91,7 @@ def _trace_controller(cal, design: str, rows: list):
     from firmware_py.energy_manager import EnergyManager
 
     from vehicle_sim.bench.offline.ecu_adapter import EcuController, sensors_to_inputs
-    from vehicle_sim.loop.reference_controller import Commands
+    from vehicle_sim.loop.controller import Commands
 
     class Recording(EcuController):
         """The ECU unchanged; what it saw and requested is written down each step."""

@@ -20,6 +20,8 @@ seed gives the same weights.
 
 from __future__ import annotations
 
+from dbc.errors import OpenerError
+
 import csv
 import json
 import sys
@@ -72,7 +74,7 @@ class Training:
     files: list[Path] = field(default_factory=list)
 
 
-class TrainingError(ValueError):
+class TrainingError(OpenerError, ValueError):
     """Too little data to train on; one line."""
 
 

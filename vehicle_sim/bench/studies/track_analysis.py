@@ -29,6 +29,8 @@ more to exclude anything (the thesis's nine per course: 3 strategies x 3).
 
 from __future__ import annotations
 
+from dbc.errors import OpenerError
+
 import sys
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -52,7 +54,7 @@ TD = 0.01          # s: the time grid (the ECU's step)
 DD = 0.5           # m: the distance grid of §5.1
 
 
-class AnalysisError(ValueError):
+class AnalysisError(OpenerError, ValueError):
     """Logs that cannot be analysed; the message is one line."""
 
 

@@ -1,0 +1,60 @@
+"""The plant's command-line options and their resolvers: what is driven (a cycle or a
+course) and the plant's set-up. Shared by the plant process (``python -m vehicle_sim``),
+the rig (which parses the same options for the embedded plant) and the ``opener``
+commands, so every program spells them the same way."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from dbc.errors import UsageError
+from vehicle_sim.driving.courses import CourseRun, TrackVariation, get_course, load_course_file
+from vehicle_sim.driving.cycles import BUILTIN, get_cycle, load_cycle_file
+from vehicle_sim.plant.model import PlantOptions
+from vehicle_sim.plant.parameters import load_params
+
+
+def add_cycle_args(p: argparse.ArgumentParser, required: bool = True) -> None:
+    g = p.add_mutually_exclusive_group(required=required)
+    g.add_argument("--cycle", metavar="NAME", help=f"shipped cycle: {', '.join(BUILTIN)} (aliases urban, extraurban, highway)")
+    g.add_argument("--cycle-file", metavar="FILE", type=Path, help="CSV with time_s,speed_kmh[,grade_pct]")
+    g.add_argument("--course", metavar="N", help="a test-track course (1 fast, 2 tight with a mountain pass; ch. 5) "
+                                                 "driven by position by a course driver")
+    g.add_argument("--course-file", metavar="FILE", type=Path, help="a course of your own (TOML segments, as "
+                                                                    "vehicle_sim/data/courses/)")
+    p.add_argument("--driver-seed", metavar="N", type=int, default=0,
+                   help="courses: the seed of this run's driver (late start, braking, slower sections)")
+    p.add_argument("--no-variation", action="store_true", help="courses: the nominal driver, no variation")
+    p.add_argument("--duration", metavar="S", type=float, help="drive only the first S seconds")
+
+
+def resolve_cycle(args: argparse.Namespace):
+    if getattr(args, "course", None) or getattr(args, "course_file", None):
+        course = load_course_file(args.course_file) if args.course_file else get_course(args.course)
+        var = TrackVariation.none() if args.no_variation else TrackVariation(seed=args.driver_seed)
+        cyc = CourseRun(course, var)
+    else:
+        cyc = load_cycle_file(args.cycle_file) if args.cycle_file else get_cycle(args.cycle)
+    if getattr(args, "duration", None) is not None:
+        cyc = cyc.truncated(args.duration)
+    return cyc
+
+
+def add_plant_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file (default: the shipped prototype)")
+    p.add_argument("--sync", dest="sync", action=argparse.BooleanOptionalAction, default=True,
+                   help="model the front clutch's speed synchronisation (default on; --no-sync: ideal clutch of thesis §3.2)")
+    p.add_argument("--hold-temperatures", metavar="C", type=float, default=None,
+                   help="hold all motor temperatures at C °C (thesis ch. 3 uses 60) instead of running the thermal plant")
+    p.add_argument("--ambient", metavar="C", type=float, default=None, help="ambient temperature (default from the parameter file)")
+    p.add_argument("--soc", metavar="X", type=float, default=None, help="initial state of charge, 0-1")
+
+
+def resolve_plant(args: argparse.Namespace):
+    params = load_params(args.params)
+    if args.soc is not None and not (0.0 < args.soc <= 1.0):
+        raise UsageError(f"--soc must lie in (0, 1], got {args.soc:g}")
+    opts = PlantOptions(sync=args.sync, hold_temperatures_c=args.hold_temperatures,
+                        ambient_c=args.ambient, initial_soc=args.soc)
+    return params, opts
