@@ -9,9 +9,9 @@ errors, a fast codec compiled from it (``codec``), the E2E protection
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
-
 from pathlib import Path
+
+from dbc.errors import OpenerError
 
 DBC_PATH = Path(__file__).with_name("opener.dbc")
 
@@ -22,7 +22,7 @@ class DbcError(OpenerError, ValueError):
 
 def load_database(path: str | Path | None = None, strict: bool = True):
     """cantools database of the DBC (strict: overlapping or out-of-frame signals are errors)."""
-    import cantools
+    import cantools  # deferred: cantools costs ~0.4 s to import; only loading a DBC file needs it
 
     path = Path(path) if path is not None else DBC_PATH
     try:

@@ -9,15 +9,17 @@ saying how to make it, never a traceback.
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
-
 import argparse
 import errno
-import os
 import socket
 import sys
+import time
 from pathlib import Path
 from typing import Any
+
+import can
+
+from dbc.errors import OpenerError
 
 DEFAULT = {"interface": "socketcan", "channel": "vcan0"}
 SETUP_HINT = "create it with: sudo scripts/setup_vcan.sh (or name another bus with -i/-c)"
@@ -36,8 +38,6 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
 
 def configured(args: argparse.Namespace | None = None) -> dict[str, Any] | None:
     """The bus the user named (arguments, then python-can's config sources), or None."""
-    import can
-
     given: dict[str, Any] = {}
     if args is not None:
         if getattr(args, "interface", None):
@@ -95,8 +95,6 @@ def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: in
     net.core.rmem_max where it may. The nodes do not: under a flood a deep queue
     only hands a real-time ECU stale frames late (a 2000 frames/s flood then
     degraded it), where a shallow one drops the excess."""
-    import can
-
     cfg = dict(cfg)
     interface = cfg.pop("interface")
     channel = cfg.pop("channel")
@@ -169,10 +167,6 @@ def send_with_retry(bus, msg, stats: SendStats) -> bool:
     count it; a queue still full after that makes the next step's frames go with one
     try each, so a node never blocks its 10 ms step on a bus that does not drain. A
     link that is down (ENETDOWN, ENODEV) is not retried at all. Never raises."""
-    import time
-
-    import can
-
     tries = 1 if time.monotonic() < stats.congested_until else len(BACKOFF_S) + 1
     for attempt in range(tries):
         try:
@@ -197,10 +191,6 @@ def recv_or_none(bus, timeout: float | None, errors: dict[str, int] | None = Non
     ENETDOWN once on every socket) is counted in ``errors`` and reads as nothing
     received, after waiting out ``timeout`` - the caller's loop goes on, and frames
     flow again when the link is back."""
-    import time
-
-    import can
-
     try:
         return bus.recv(timeout)
     except (can.CanError, OSError) as exc:
@@ -216,7 +206,3 @@ def recv_or_none(bus, timeout: float | None, errors: dict[str, int] | None = Non
 def default_bus_available() -> bool:
     """Whether the default socketcan vcan0 can be used on this machine."""
     return socketcan_available() and interface_exists(DEFAULT["channel"])
-
-
-def in_vm() -> bool:
-    return os.environ.get("OPENER_IN_VCAN_VM") == "1"

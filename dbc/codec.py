@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Iterable, Mapping
+from typing import Mapping
 
-from dbc import e2e
+from dbc import e2e, load_database
 
 CRC_SIGNAL = "e2e_crc"
 COUNTER_SIGNAL = "e2e_counter"
@@ -87,7 +87,7 @@ class MessageCodec:
 
     def encode(self, values: Mapping[str, float], counter: int = 0) -> bytes:
         word = 0
-        for name, start, mask, signed, scale, offset, lo, hi, sna in self._enc:
+        for name, start, mask, _signed, scale, offset, lo, hi, sna in self._enc:
             v = values.get(name, 0.0)
             if v is None or v != v:
                 bits = sna if sna is not None else 0
@@ -144,11 +144,6 @@ class Codec:
     def __getitem__(self, name: str) -> MessageCodec:
         return self.by_name[name]
 
-    def sent_by(self, nodes: Iterable[str]) -> tuple[MessageCodec, ...]:
-        nodes = set(nodes)
-        return tuple(m for m in self.messages if nodes & set(m.senders))
-
-
 _DEFAULT: Codec | None = None
 
 
@@ -156,7 +151,5 @@ def default_codec() -> Codec:
     """The codec of the shipped opener.dbc (loaded once)."""
     global _DEFAULT
     if _DEFAULT is None:
-        from dbc import load_database
-
         _DEFAULT = Codec(load_database())
     return _DEFAULT

@@ -27,8 +27,6 @@ in such a message, itself), so the same list can be handed to both:
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
-
 import errno
 import math
 import os
@@ -40,6 +38,13 @@ from pathlib import Path
 from typing import Callable
 
 import can
+
+from dbc.errors import OpenerError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 KINDS = ("drop", "delay", "duplicate", "corrupt", "badcrc", "stale", "freeze", "jump", "nan", "kill", "silence",
          "busdown", "txfull", "noise")
@@ -121,10 +126,6 @@ def _validate(f: Fault, spec: str, codec) -> None:
 
 
 def load_scenario(path: str | Path, codec=None) -> list[Fault]:
-    if sys.version_info >= (3, 11):
-        import tomllib
-    else:  # pragma: no cover
-        import tomli as tomllib
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))

@@ -16,15 +16,16 @@ import sys
 import threading
 from pathlib import Path
 
+import orjson
+
 from dbc import DbcError, load_database
 from dbc.bus import BusError, add_bus_args, describe, open_bus, resolve
-from firmware_py.shell import OneLineParser
 from dbc.codec import Codec
 from dbc.faults import FaultError, FaultyBus, faults_from_args
-
 from firmware_py.calibration import CalibrationError, load_calibration
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime, state_record
+from firmware_py.shell import OneLineParser
 
 
 def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser:
@@ -52,8 +53,6 @@ class StateWriter:
     """JSON lines on stdout, written off the control thread."""
 
     def __init__(self, stream) -> None:
-        import orjson
-
         self._dumps = orjson.dumps
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.stream = stream

@@ -18,17 +18,17 @@ file and what is wrong.
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
-
 import json
 import math
 import sys
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from firmware_py import predictor
+from firmware_py.calfile import CalibrationError, read_meta, read_npz
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -39,10 +39,6 @@ CAL_DIR = Path(__file__).with_name("cal")
 DEFAULT_ECU = CAL_DIR / "ecu.toml"
 DEFAULT_MAP = CAL_DIR / "motor_map.npz"
 MAP_FORMAT = "opener-motor-map/1"
-
-
-class CalibrationError(OpenerError, ValueError):
-    """An unusable calibration; the message is one line."""
 
 
 # -- designs ----------------------------------------------------------------------
@@ -405,30 +401,6 @@ def parse_motor_map(arrays: dict, src: str) -> MotorMap:
                     threshold_lists=(ts.tolist(), tt.astype(float).tolist()))
 
 
-def read_meta(arrays: dict[str, np.ndarray], src: str, fmt: str) -> dict[str, Any]:
-    """The JSON metadata array of an .npz calibration file, checked to be of format ``fmt``."""
-    if "meta" not in arrays:
-        raise CalibrationError(f"{src}: missing array 'meta'")
-    try:
-        meta = json.loads(str(arrays["meta"]))
-    except (ValueError, TypeError) as exc:
-        raise CalibrationError(f"{src}: meta: not valid JSON ({exc})") from None
-    if not isinstance(meta, dict) or meta.get("format") != fmt:
-        raise CalibrationError(f"{src}: meta.format: expected '{fmt}'")
-    return meta
-
-
-def read_npz(path: Path, what: str, file_kind: str = "calibration file") -> dict[str, np.ndarray]:
-    """Every array of an .npz calibration file (no pickles); CalibrationError in one line."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise CalibrationError(f"{path}: cannot read {file_kind} (No such file or directory)") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise CalibrationError(f"{path}: not a readable {what} (.npz): {exc}") from None
-
-
 def load_motor_map(path: str | Path | None = None) -> MotorMap:
     path = Path(path) if path is not None else DEFAULT_MAP
     return parse_motor_map(read_npz(path, "motor map"), str(path))
@@ -445,8 +417,6 @@ def load_calibration(ecu_path: str | Path | None = None, map_path: str | Path | 
 
     The switch predictor's weights (``predictor.npz``) are optional: without
     them every design but the predictive ones runs; a path given must load."""
-    from firmware_py import predictor
-
     ecu, mm = load_ecu(ecu_path), load_motor_map(map_path)
     if predictor_path is None and not predictor.DEFAULT_PATH.exists():
         return Calibration(ecu, mm)

@@ -8,17 +8,15 @@ signals' receivers, an output when the EM sends it. Signal names equal the
 
 from __future__ import annotations
 
-import math
 from dataclasses import fields
 
 from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, Codec, MessageCodec
 from dbc.lockstep import ack_data
-
+from dbc.units import TICK_S
 from firmware_py.signals import INPUT_FIELDS, Inputs, Outputs
 from firmware_py.supervision import InputSupervisor, SupervisionState
 
 NODE = "EM"
-TICK_S = 0.01
 _BOOL_FIELDS = {f.name for f in fields(Inputs) if f.type in ("bool", bool)}
 _INT_FIELDS = {f.name for f in fields(Inputs) if f.type in ("int", int)}
 
@@ -123,7 +121,3 @@ class OutputEncoder:
     def ack_frame(self, tick: int, ecu_mode: int) -> tuple[int, bytes]:
         self.sent[self.ack.frame_id] += 1
         return self.ack.frame_id, ack_data(self.codec, tick, ecu_mode)
-
-
-def finite_or_nan(x: float) -> float:
-    return x if isinstance(x, (int, float)) and math.isfinite(x) else math.nan

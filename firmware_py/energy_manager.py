@@ -30,16 +30,21 @@ One step:
 
 from __future__ import annotations
 
-import math
-
+from dbc.units import TICK_S as DT
 from firmware_py import observer as obs
 from firmware_py.calibration import Calibration, CalibrationError, Design
 from firmware_py.limits import allocate, battery_torque_limits, derate_factor, envelope_torque
-from firmware_py.signals import (LIMIT_CHARGE, LIMIT_DERATING, LIMIT_DISCHARGE, LIMIT_ENVELOPE, ClutchState, EcuMode,
-                      Inputs, Outputs)
+from firmware_py.signals import (
+    LIMIT_CHARGE,
+    LIMIT_DERATING,
+    LIMIT_DISCHARGE,
+    LIMIT_ENVELOPE,
+    ClutchState,
+    EcuMode,
+    Inputs,
+    Outputs,
+)
 from firmware_py.split import SplitState, decide
-
-DT = 0.01
 
 
 def pedal_fraction(pedal_x: tuple[float, ...], pedal_y: tuple[float, ...], pct: float) -> float:

@@ -12,9 +12,8 @@ from __future__ import annotations
 
 import math
 
+from dbc.units import RPM
 from firmware_py.calibration import Derating, Envelope
-
-RPM = math.pi / 30.0
 
 
 def envelope_torque(env: Envelope, speed_rpm: float, v_dc: float) -> float:

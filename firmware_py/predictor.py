@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from firmware_py.calibration import CalibrationError, read_meta, read_npz
+from firmware_py.calfile import CalibrationError, read_meta, read_npz
 
 FEATURES = ("accel_pedal_pct", "torque_demand_nm", "speed_rpm", "road_grade_pct",
             "d_accel_pedal_pct", "d_torque_demand_nm", "d_speed_rpm")

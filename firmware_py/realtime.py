@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
 import os
+import sys
 import time
 
 SPIN_S = 0.001
@@ -54,9 +56,6 @@ class quiet_interpreter:
     loop (the step allocates no cycles; refcounting frees everything)."""
 
     def __enter__(self):
-        import gc
-        import sys
-
         self._interval = sys.getswitchinterval()
         self._gc = gc.isenabled()
         sys.setswitchinterval(0.0002)
@@ -66,9 +65,6 @@ class quiet_interpreter:
         return self
 
     def __exit__(self, *exc):
-        import gc
-        import sys
-
         sys.setswitchinterval(self._interval)
         gc.unfreeze()
         if self._gc:

@@ -22,20 +22,19 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Callable
 
+import can
 import numpy as np
 
 from dbc.bus import SendStats, recv_or_none, send_with_retry
 from dbc.codec import Codec
-from firmware_py.realtime import quiet_interpreter, realtime_setup, sleep_until
-
-from firmware_py.can_io import InputAssembler, OutputEncoder, TICK_S
+from dbc.lockstep import FLAG_STOP, HELLO_TICK, read_sync
+from firmware_py.can_io import TICK_S, InputAssembler, OutputEncoder
 from firmware_py.energy_manager import EnergyManager
-from firmware_py.signals import OUTPUT_FIELDS, Inputs, Outputs
-
-from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_sync  # noqa: F401
+from firmware_py.realtime import quiet_interpreter, realtime_setup, sleep_until
+from firmware_py.signals import OUTPUT_FIELDS, Outputs
 
 
 @dataclass
@@ -111,8 +110,6 @@ class EcuRuntime:
 
     # -- pieces shared by both modes ---------------------------------------------------
     def _send(self, frames: list[tuple[int, bytes]]) -> None:
-        import can
-
         msgs, stats = self._msgs, self.send_stats
         for fid, data in frames:
             msg = msgs.get(fid)

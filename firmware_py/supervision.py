@@ -30,12 +30,10 @@ nothing reads a clock.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, MessageCodec
 from dbc.e2e import E2EReceiver
-
 from firmware_py.calibration import CalibrationError, SupervisionCal
 from firmware_py.signals import EcuMode
 
@@ -188,7 +186,3 @@ class InputSupervisor:
             for k, v in c.items():
                 t[k] = t.get(k, 0) + v
         return t
-
-
-def finite(x: float, default: float) -> float:
-    return x if isinstance(x, (int, float)) and math.isfinite(x) else default

@@ -18,14 +18,14 @@ import time
 
 import numpy as np
 
-from firmware_py.shell import OneLineParser
 from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
+from firmware_py.shell import OneLineParser
 from vehicle_sim.bench.offline.ecu_adapter import EcuController
-from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.driving.cycles import get_cycle
-from vehicle_sim.plant.parameters import load_params
+from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.plant.model import PlantOptions
+from vehicle_sim.plant.parameters import load_params
 
 
 class TimedEnergyManager(EnergyManager):

@@ -17,11 +17,11 @@ import statistics
 import time
 
 from firmware_py.shell import OneLineParser
-from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.bench.offline.simulate import policy_factory
 from vehicle_sim.driving.cycles import get_cycle
-from vehicle_sim.plant.parameters import load_params
+from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.plant.model import PlantOptions
+from vehicle_sim.plant.parameters import load_params
 
 
 def main() -> None:

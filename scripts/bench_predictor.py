@@ -18,9 +18,9 @@ import time
 
 import numpy as np
 
-from firmware_py.shell import OneLineParser
 from firmware_py.calibration import CalibrationError, load_calibration
 from firmware_py.energy_manager import EnergyManager
+from firmware_py.shell import OneLineParser
 from firmware_py.signals import Inputs
 
 TARGET_US = 50.0

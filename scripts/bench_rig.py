@@ -26,8 +26,14 @@ import subprocess
 import sys
 import tempfile
 import time
-from firmware_py.shell import OneLineParser
 from pathlib import Path
+
+import can
+
+from dbc.bus import default_bus_available, open_bus
+from dbc.codec import default_codec
+from dbc.lockstep import ack_data, sync_data
+from firmware_py.shell import OneLineParser
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -44,9 +50,6 @@ def opener(*args: str, timeout: float = 3600) -> dict:
 
 def frame_pattern(ticks: int = 100) -> tuple[list[list[tuple[int, bytes]]], list[list[tuple[int, bytes]]]]:
     """Per tick, the frames each side sends in a real run (plant incl. sync, ECU incl. ack), pre-encoded."""
-    from dbc.codec import default_codec
-    from dbc.lockstep import ack_data, sync_data
-
     codec = default_codec()
     plant = [m for m in codec.messages if set(m.senders) & {"VEHICLE", "INV_F", "INV_R", "BMS", "ESP", "CLUTCH"}]
     ecu = [m for m in codec.messages if "EM" in m.senders and m.name != "EM_Ack"]
@@ -61,10 +64,6 @@ def frame_pattern(ticks: int = 100) -> tuple[list[list[tuple[int, bytes]]], list
 
 def raw_peer(interface: str, channel: str, ticks: int) -> None:
     """The ECU side of the raw reference: answer each sync with the ECU's frames + ack."""
-    import can
-
-    from dbc.bus import open_bus
-
     bus = open_bus({"interface": interface, "channel": channel})
     _, b = frame_pattern()
     msgs = [[can.Message(arbitration_id=i, data=d, is_extended_id=False) for i, d in tick] for tick in b]
@@ -82,10 +81,6 @@ def raw_peer(interface: str, channel: str, ticks: int) -> None:
 
 
 def raw_rate(interface: str, channel: str, ticks: int = 6000) -> float:
-    import can
-
-    from dbc.bus import open_bus
-
     peer = subprocess.Popen([sys.executable, __file__, "--raw-peer", interface, channel, str(ticks)],
                             stdout=subprocess.PIPE, text=True, cwd=ROOT)
     assert peer.stdout.readline().strip() == "ready"
@@ -119,7 +114,6 @@ def main() -> int:
     if a.raw_peer:
         raw_peer(a.raw_peer[0], a.raw_peer[1], int(a.raw_peer[2]))
         return 0
-    from dbc.bus import default_bus_available
 
     if default_bus_available():
         bus = ["-i", "socketcan", "-c", "vcan0"]

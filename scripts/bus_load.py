@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-from firmware_py.shell import OneLineParser
 from pathlib import Path
+
+from firmware_py.shell import OneLineParser
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 

@@ -19,10 +19,10 @@ import argparse
 import json
 import sys
 import tempfile
-from firmware_py.shell import OneLineParser
 from pathlib import Path
 
 from dbc.bus import BusError, add_bus_args, configured, describe, open_bus
+from firmware_py.shell import OneLineParser
 from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, format_matrix, outcome_dict, run_scenario
 
 
@@ -67,7 +67,7 @@ def main() -> int:
     else:
         print(table)
         if skipped:
-            print(f"\nnot run (they kill a process: name a bus shared by two processes, e.g. -i socketcan -c vcan0): "
+            print("\nnot run (they kill a process: name a bus shared by two processes, e.g. -i socketcan -c vcan0): "
                   + "; ".join(skipped))
         print(f"\nlogs: {work}")
     if a.out:

@@ -21,18 +21,22 @@ import argparse
 import os
 import sys
 import time
-from firmware_py.shell import OneLineParser
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from firmware_py.shell import OneLineParser
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from dbc.units import RPM  # noqa: E402
 from firmware_py.calibration import DEFAULT_MAP, load_motor_map, save_motor_map  # noqa: E402
+from firmware_py.limits import envelope_torque
+from firmware_py.split import hysteresis_bounds, threshold_torque
 from vehicle_sim.plant.parameters import DEFAULT_PARAMS, load_params  # noqa: E402
-from vehicle_sim.plant.pmsm import PMSM, RPM  # noqa: E402
+from vehicle_sim.plant.pmsm import PMSM  # noqa: E402
 
 ROTOR_C = 60.0
 TRACTION_TORQUE = np.arange(0.0, 420.0 + 1e-9, 5.0)
@@ -120,12 +124,10 @@ def threshold_line(motor: PMSM, v: float = 305.0, t: float = 60.0) -> np.ndarray
 
 
 def plot(mm, path: Path) -> None:
-    import matplotlib
+    import matplotlib  # deferred: matplotlib (with pyplot ~1.6 s to import) only where a figure is drawn
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from firmware_py.limits import envelope_torque
-    from firmware_py.split import hysteresis_bounds, threshold_torque
 
     t = mm.traction
     k = int(np.argmin(np.abs(t.voltage_v - 305.0)))

@@ -23,10 +23,11 @@ from __future__ import annotations
 
 import argparse
 import csv
-from firmware_py.shell import OneLineParser
 from pathlib import Path
 
 import numpy as np
+
+from firmware_py.shell import OneLineParser
 
 OUT = Path(__file__).resolve().parents[1] / "vehicle_sim" / "data" / "cycles"
 

@@ -17,10 +17,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from firmware_py.shell import OneLineParser
 from pathlib import Path
 
 from firmware_py.calibration import load_calibration
+from firmware_py.shell import OneLineParser
 from vehicle_sim.bench.studies.designs import ORACLE, Job, add_improvements, appendix_b_table, run_jobs
 from vehicle_sim.driving.cycles import THESIS_SET
 from vehicle_sim.plant.model import PlantOptions

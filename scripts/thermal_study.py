@@ -24,18 +24,26 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from firmware_py.shell import OneLineParser  # noqa: E402
+import dataclasses
+import pickle
+
+from firmware_py import observer as fo
 from firmware_py.calibration import load_calibration  # noqa: E402
+from firmware_py.shell import OneLineParser  # noqa: E402
+from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
+from vehicle_sim.bench.offline.executors import LocalExecutor  # noqa: E402
 from vehicle_sim.bench.studies import observer_validation as ov  # noqa: E402
 from vehicle_sim.bench.studies import optimize as opt  # noqa: E402
 from vehicle_sim.bench.studies import thermal_opt as to  # noqa: E402
-from vehicle_sim.bench.offline.executors import LocalExecutor  # noqa: E402
+from vehicle_sim.driving.cycles import get_cycle
+from vehicle_sim.loop.runner import run_offline
+from vehicle_sim.plant.model import PlantOptions
 from vehicle_sim.plant.parameters import load_params  # noqa: E402
 from vehicle_sim.plant.pmsm import PMSM  # noqa: E402
 
 
 def plt():
-    import matplotlib
+    import matplotlib  # deferred: matplotlib (with pyplot ~1.6 s to import) only where a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as p
@@ -131,11 +139,6 @@ def _scenario(args):
 
 def _closed_loop(args):
     """One whole cycle in the car: the ECU's design against the thermal plant, from the scenario's temperatures."""
-    from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
-    from vehicle_sim.loop.runner import run_offline
-    from vehicle_sim.driving.cycles import get_cycle
-    from vehicle_sim.plant.model import PlantOptions
-
     key, design = args
     s = to.SCENARIOS[key]
     opts = PlantOptions(sync=True, ambient_c=25.0, initial_temperatures_c=s.init)
@@ -157,8 +160,6 @@ def main() -> int:
     ap.add_argument("--redo-observer", action="store_true", help="rerun the observer validation only, rewrite the report")
     a = ap.parse_args()
     if a.report_only or a.redo_observer:
-        import pickle
-
         d = list(pickle.loads((a.out / "results.pickle").read_bytes()))
         if a.redo_observer:
             d[1] = _strip(observer(a.out, a.jobs, a.quick))
@@ -195,7 +196,6 @@ def main() -> int:
     for (k, d), m in sorted(loop.items()):
         print(f"closed loop {k} {d}: ΔSOC {m['dsoc_pct']:.4f} %, {m['energy_kwh']:.4f} kWh, {m['switches']} switches")
     args = (sens, _strip(obsr), nres, scen, keys, time.perf_counter() - t0, loop)
-    import pickle
 
     (a.out / "results.pickle").write_bytes(pickle.dumps(args))
     report(a.out, *args)
@@ -205,8 +205,6 @@ def main() -> int:
 
 def _strip(obsr: dict) -> dict:
     """The observer results without their per-sample arrays (the pickle stays small)."""
-    import dataclasses
-
     keep = {k: v for k, v in obsr.items() if k != "results"}
     keep["results"] = {lab: [dataclasses.replace(r, est_f=None, est_r=None, eta_f=None, eta_r=None) for r in rs]
                        for lab, rs in obsr["results"].items()}
@@ -244,7 +242,6 @@ def report(out, sens, obsr, nres, scen, keys, wall, loop=None) -> None:
     tp, fp, info = obsr["thesis_params"], obsr["fitted"], obsr["fit_info"]
     L += ["", "| | α [1/s] | β [°C/(W s)] | γ [1/s] | δ [1/s] | eigenvalues [1/s] | Euler limit (eq. 4.15) |",
           "|---|---|---|---|---|---|---|"]
-    from firmware_py import observer as fo
 
     for lab, q in (("thesis (§4.2.1)", tp), ("fitted to our plant", fp)):
         ev = fo.eigenvalues(q)

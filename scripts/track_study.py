@@ -22,6 +22,10 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+from vehicle_sim.driving.courses import get_course, speed_plan
+
 ROOT = Path(__file__).resolve().parents[1]
 STRATEGIES = ("BM5", "BM2", "BM13")
 
@@ -29,14 +33,12 @@ STRATEGIES = ("BM5", "BM2", "BM13")
 def plot_courses(out: Path) -> Path:
     """The two courses from above, coloured by the nominal driver's plan, and their
     elevation (our fig. 5.1)."""
-    import matplotlib
+    import matplotlib  # deferred: matplotlib (with pyplot ~1.6 s to import) only where a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     sys.path.insert(0, str(ROOT))
-    from vehicle_sim.driving.courses import get_course, speed_plan
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), gridspec_kw={"height_ratios": [3, 1.2]})
     for col, name in enumerate(("1", "2")):

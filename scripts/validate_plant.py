@@ -12,9 +12,9 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from firmware_py.shell import OneLineParser
 from pathlib import Path
 
+from firmware_py.shell import OneLineParser
 from vehicle_sim.bench import performance, plots
 from vehicle_sim.bench.offline.validation import check, format_tables, validate_cycles
 from vehicle_sim.plant.model import PlantOptions

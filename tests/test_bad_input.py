@@ -7,8 +7,8 @@ bad in a particular way are made per test from the shipped ones.
 import os
 
 import pytest
-
 from conftest import ROOT, assert_one_line_error, run_cli
+
 from dbc import DBC_PATH
 
 GOLDEN = ROOT / "tests" / "golden" / "nedc_30s_bm13_lockstep.mcap"

@@ -4,12 +4,11 @@ import math
 import subprocess
 import sys
 
-import cantools
 import pytest
+from conftest import ROOT, assert_one_line_error
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from conftest import ROOT, assert_one_line_error, run_cli
 from dbc import DBC_PATH, DbcError, load_database
 from dbc.codec import Codec
 from dbc.e2e import crc8_sae_j1850, frame_crc

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.bench.offline.simulate import policy_factory
 from vehicle_sim.driving.cycles import get_cycle
 from vehicle_sim.driving.driver import DriverVariation
+from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.plant.model import PlantOptions
 
 

@@ -1,10 +1,10 @@
 """One executor interface for sweeps: local processes, or a Dask cluster (here a LocalCluster)."""
 
 import pytest
-
 from conftest import assert_one_line_error, run_cli
-from vehicle_sim.bench.studies.designs import Job, run_jobs
+
 from vehicle_sim.bench.offline.executors import DaskExecutor, ExecutorError, LocalExecutor, make_executor
+from vehicle_sim.bench.studies.designs import Job, run_jobs
 from vehicle_sim.plant.model import PlantOptions
 
 OPTS = PlantOptions(sync=True, hold_temperatures_c=60.0)

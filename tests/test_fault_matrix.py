@@ -13,8 +13,8 @@ import subprocess
 import sys
 
 import pytest
-
 from conftest import ROOT
+
 from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, run_scenario
 
 EMBEDDED = [s for s in SCENARIOS if not s.processes]

@@ -7,8 +7,8 @@ import sys
 
 import can
 import pytest
-
 from conftest import ROOT
+
 from dbc.bus import SendStats, recv_or_none, send_with_retry
 from dbc.codec import default_codec
 from dbc.e2e import E2EReceiver

@@ -1,14 +1,11 @@
 """ECU calibration loading: the shipped files, and every malformed case as a one-line error."""
 
 import json
-import re
-import zipfile
 
 import numpy as np
 import pytest
 
-from firmware_py.calibration import (DEFAULT_ECU, DEFAULT_MAP, CalibrationError, load_calibration, load_ecu,
-                                     load_motor_map)
+from firmware_py.calibration import DEFAULT_ECU, DEFAULT_MAP, CalibrationError, load_calibration, load_ecu, load_motor_map
 
 ECU_TEXT = DEFAULT_ECU.read_text()
 

@@ -6,7 +6,7 @@ import random
 import numpy as np
 import pytest
 
-from firmware_py.calibration import Design, load_calibration
+from firmware_py.calibration import load_calibration
 from firmware_py.limits import envelope_torque
 from firmware_py.split import SplitState, decide, feasible_split, hysteresis_bounds, lookup, threshold_torque
 
@@ -105,8 +105,9 @@ def test_first_decision_is_not_a_switch(cal):
 
 def test_lookup_against_brute_force_on_random_points(cal, params):
     """The table's choice costs at most a hair more than the true optimum at any point."""
+    from dbc.units import RPM
     from vehicle_sim.bench.offline.policies import U_GRID, best_split
-    from vehicle_sim.plant.pmsm import PMSM, RPM
+    from vehicle_sim.plant.pmsm import PMSM
 
     motor = PMSM(params.pmsm)
     mm = cal.motor_map

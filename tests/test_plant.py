@@ -5,10 +5,10 @@ import math
 
 import pytest
 
-from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.bench.offline.simulate import policy_factory
 from vehicle_sim.driving.cycles import get_cycle
-from vehicle_sim.plant.model import STATE_FIELDS, Clutch, Plant, PlantInputs, PlantOptions
+from vehicle_sim.loop.runner import run_offline
+from vehicle_sim.plant.model import STATE_FIELDS, Plant, PlantInputs, PlantOptions
 
 
 def test_step_is_a_pure_function_of_state_and_inputs(params):

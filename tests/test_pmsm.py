@@ -1,10 +1,10 @@
 """PMSM envelope (fig. 2.5) and loss model against hand-computed values."""
 
-import math
 
 import pytest
 
-from vehicle_sim.plant.pmsm import PMSM, RPM
+from dbc.units import RPM
+from vehicle_sim.plant.pmsm import PMSM
 
 
 @pytest.fixture(scope="module")

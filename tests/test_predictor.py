@@ -7,15 +7,14 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import assert_one_line_error, run_cli
 from scipy.optimize import check_grad
 
-from conftest import assert_one_line_error, run_cli
 from firmware_py.calibration import CalibrationError, Design, load_calibration
 from firmware_py.predictor import FEATURES, Network, load_predictors, normalise, save_predictors
 from firmware_py.split import SplitState, decide
 from vehicle_sim.bench.studies.predictor_data import Trace, balance, change_steps, delta_p_targets, minmax, samples
-from vehicle_sim.bench.studies.predictor_training import (classification_rate, fit_network, forward, init_theta,
-                                                   mse_and_grad)
+from vehicle_sim.bench.studies.predictor_training import classification_rate, fit_network, forward, init_theta, mse_and_grad
 
 T, F = True, False
 
@@ -218,8 +217,8 @@ def test_feasibility_overrides_the_prediction(cal):
 
 
 def test_a_predictive_design_without_weights_is_a_one_line_error(tmp_path):
-    from firmware_py.energy_manager import EnergyManager
     from firmware_py.calibration import Calibration
+    from firmware_py.energy_manager import EnergyManager
 
     c = load_calibration()
     with pytest.raises(CalibrationError, match="needs the switch predictor's weights"):

@@ -11,8 +11,8 @@ import time
 
 import can
 import pytest
-
 from conftest import ROOT, assert_one_line_error, run_cli
+
 from dbc import load_database
 from dbc.codec import default_codec
 from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames, iter_messages
@@ -46,7 +46,7 @@ def test_log_holds_every_frame_both_nodes_sent_and_decodes(embedded_run):
     codec = default_codec()
     by_id = {}
     rr = ReadReport()
-    for t, fid, data, _ in iter_frames(log, rr):
+    for _t, fid, data, _ in iter_frames(log, rr):
         by_id[fid] = by_id.get(fid, 0) + 1
         db.decode_message(fid, data)            # every frame decodes with the DBC
         m = codec.by_id[fid]
@@ -64,8 +64,8 @@ def test_log_holds_every_frame_both_nodes_sent_and_decodes(embedded_run):
 def test_lockstep_over_the_bus_equals_the_offline_result(embedded_run, params):
     from firmware_py.calibration import load_calibration
     from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
-    from vehicle_sim.loop.runner import run_offline
     from vehicle_sim.driving.cycles import get_cycle
+    from vehicle_sim.loop.runner import run_offline
     from vehicle_sim.plant.model import PlantOptions
 
     rep, _ = embedded_run
@@ -235,11 +235,11 @@ def _lockstep_with_drops(drop, n_ticks=300):
     from firmware_py.calibration import load_calibration
     from firmware_py.energy_manager import EnergyManager
     from firmware_py.runtime import EcuRuntime
+    from vehicle_sim.driving.cycles import get_cycle
     from vehicle_sim.loop.runner import run_offline
     from vehicle_sim.node.can_node import LockstepMaster
-    from vehicle_sim.driving.cycles import get_cycle
-    from vehicle_sim.plant.parameters import load_params
     from vehicle_sim.plant.model import PlantOptions
+    from vehicle_sim.plant.parameters import load_params
 
     ch = f"drop-{time.monotonic_ns()}"
     codec = default_codec()
@@ -314,8 +314,8 @@ def test_two_processes_over_udp_multicast_in_a_private_netns(tmp_path, params):
     assert rep["topology"] == "two processes"
     from firmware_py.calibration import load_calibration
     from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
-    from vehicle_sim.loop.runner import run_offline
     from vehicle_sim.driving.cycles import get_cycle
+    from vehicle_sim.loop.runner import run_offline
     from vehicle_sim.plant.model import PlantOptions
 
     off = run_offline(get_cycle("nedc").truncated(20), ecu_factory(load_calibration(), "BM13"), params, PlantOptions())

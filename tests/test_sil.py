@@ -3,8 +3,8 @@
 import json
 
 import pytest
-
 from conftest import assert_one_line_error, run_cli
+
 from vehicle_sim.bench.studies.designs import ORACLE, Job, add_improvements, run_jobs
 from vehicle_sim.plant.model import PlantOptions
 

@@ -4,8 +4,8 @@ import csv
 import json
 
 import pytest
-
 from conftest import assert_one_line_error, run_cli
+
 from vehicle_sim.bench.studies import chapter3 as study
 from vehicle_sim.commands.cli import expand_strategies
 from vehicle_sim.plant.model import PlantOptions

@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 import pytest
+from conftest import assert_one_line_error, run_cli
 from scipy.optimize import check_grad
 
-from conftest import assert_one_line_error, run_cli
 from firmware_py import observer as fo
 from firmware_py.calibration import load_calibration
 from firmware_py.split import thermal_lookup

@@ -1,15 +1,14 @@
 """Chapter 5: courses, the course driver, `opener track` and the distance-based analysis."""
 
 import json
-import math
 
 import numpy as np
 import pytest
-
 from conftest import ROOT, assert_one_line_error, run_cli
+
 from dbc.codec import default_codec
-from vehicle_sim.bench.studies import track_analysis as ta
 from vehicle_sim.bench.logs.mcap_log import McapLog
+from vehicle_sim.bench.studies import track_analysis as ta
 from vehicle_sim.driving.courses import CourseError, CourseRun, TrackVariation, get_course, load_course_file, speed_plan
 
 SHORT_COURSE = """

@@ -19,14 +19,13 @@ from standstill at the start to standstill at the end.
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
-
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from dbc.errors import OpenerError
 from vehicle_sim.driving.driver import ornstein_uhlenbeck
 
 try:

@@ -20,14 +20,15 @@ Shipped cycles (see vehicle_sim/data/cycles/SOURCES.md):
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
-
 import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from dbc.errors import OpenerError
+from dbc.units import TICK_S
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "cycles"
 
@@ -85,14 +86,14 @@ class Cycle:
             raise CycleError(f"{self.name}: repeat count must be >= 1, got {times}")
         if times == 1:
             return self
-        t0, d = self.time_s[0], self.duration_s
+        d = self.duration_s
         ts = [self.time_s] + [self.time_s[1:] + i * d for i in range(1, times)]
         vs = [self.speed_kmh] + [self.speed_kmh[1:]] * (times - 1)
         gs = [self.grade_pct] + [self.grade_pct[1:]] * (times - 1)
         return Cycle(self.name, np.concatenate(ts), np.concatenate(vs), np.concatenate(gs),
                      self.description, self.source, self.stand_in_for, self.notes + (f"x{times}",))
 
-    def resample(self, dt: float = 0.01) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def resample(self, dt: float = TICK_S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t, v in m/s, grade in %) on a fixed grid of step dt, by linear interpolation."""
         n = int(round(self.duration_s / dt)) + 1
         t = self.time_s[0] + np.arange(n) * dt

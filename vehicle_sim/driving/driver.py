@@ -133,7 +133,7 @@ class Driver:
         dp = self.dp
         if dp.pedal_noise_pct <= 0.0:
             return np.zeros(n)
-        from scipy.signal import lfilter
+        from scipy.signal import lfilter  # deferred: scipy.signal costs ~2.7 s to import, only a varied driver needs it
 
         a = math.exp(-self.dt / dp.pedal_noise_tau_s)
         w = np.random.default_rng(dp.noise_seed).standard_normal(n) * dp.pedal_noise_pct * math.sqrt(1 - a * a)

@@ -22,9 +22,10 @@ from vehicle_sim.driving.course_driver import CourseDriver
 from vehicle_sim.driving.courses import CourseRun
 from vehicle_sim.driving.cycles import Cycle
 from vehicle_sim.driving.driver import Driver, DriverParams, DriverVariation
-from vehicle_sim.plant.parameters import PlantParams
-from vehicle_sim.plant.model import DT, Plant, PlantInputs, PlantOptions, PlantState, Sensors
 from vehicle_sim.loop import metrics as metrics_mod
+from vehicle_sim.plant.model import DT, Plant, PlantInputs, PlantOptions, PlantState, Sensors
+from vehicle_sim.plant.parameters import PlantParams
+
 COLUMNS = (
     "t", "v_ref", "v", "accel_pct", "brake_pct", "grade_pct", "u_f", "m_demand",
     "m_cmd_f", "m_cmd_r", "m_f", "m_r", "w_f", "w_r", "clutch", "soc", "v_dc", "i_batt",

@@ -14,8 +14,6 @@ simulation:
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
-
 import time
 from dataclasses import dataclass, field
 
@@ -23,9 +21,9 @@ import can
 
 from dbc.bus import SendStats, recv_or_none, send_with_retry
 from dbc.e2e import E2EReceiver
-from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, sync_data  # noqa: F401 - re-exported
+from dbc.errors import OpenerError
+from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, sync_data
 from firmware_py.realtime import sleep_until
-
 from vehicle_sim.loop.controller import Commands
 from vehicle_sim.node.signals import sensor_signals
 from vehicle_sim.plant.model import DT, Sensors

@@ -17,15 +17,21 @@ import sys
 import threading
 from pathlib import Path
 
+import numpy as np
+import orjson
+
 from dbc import DbcError, load_database
 from dbc.bus import BusError, add_bus_args, describe, open_bus, resolve
-from firmware_py.shell import OneLineParser
 from dbc.codec import Codec
-from dbc.faults import FaultError, faults_from_args
-
+from dbc.faults import FaultError, FaultyBus, faults_from_args
+from dbc.units import TICK_S
+from firmware_py.realtime import quiet_interpreter, realtime_setup
+from firmware_py.shell import OneLineParser
 from vehicle_sim.driving.courses import CourseError
 from vehicle_sim.driving.cycles import CycleError
 from vehicle_sim.loop.report import format_report, print_json
+from vehicle_sim.loop.runner import run_offline
+from vehicle_sim.node.can_node import LockstepError, LockstepMaster, RealtimeMaster
 from vehicle_sim.options import add_cycle_args, add_plant_args, resolve_cycle, resolve_plant
 from vehicle_sim.plant.parameters import ParameterError
 
@@ -54,14 +60,9 @@ def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pum
           embedded: bool = False):
     """Run the cycle over the bus; returns (RunResult, master). ``pump``: a cooperative
     ECU served from this thread (the embedded rig). ``faults``: injected into what the plant sends."""
-    from dbc.faults import FaultyBus
-
-    from vehicle_sim.loop.runner import run_offline
-    from vehicle_sim.node.can_node import LockstepMaster, RealtimeMaster
-
     holder = {}
     if faults:
-        bus = FaultyBus(bus, faults, "plant", codec, lambda: holder["m"].tick * 0.01 if "m" in holder else 0.0,
+        bus = FaultyBus(bus, faults, "plant", codec, lambda: holder["m"].tick * TICK_S if "m" in holder else 0.0,
                         embedded=embedded, log=log, owns_bus=False)
         holder["faulty"] = bus
         log("sim: injecting " + ", ".join(f.describe() for f in bus.faults))
@@ -76,8 +77,6 @@ def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pum
 
     try:
         if args.mode == "realtime":
-            from firmware_py.realtime import quiet_interpreter, realtime_setup
-
             note = realtime_setup(not getattr(args, "no_rt_priority", False))
             log(f"sim: real-time loop, {note}")
             with quiet_interpreter():
@@ -94,8 +93,6 @@ def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pum
 
 
 def report_dict(res, master, bus_desc: str, mode: str) -> dict:
-    import numpy as np
-
     m = dict(res.metrics)
     m["wall_s"] = res.wall_s
     m["mode"] = mode
@@ -125,8 +122,6 @@ def report_dict(res, master, bus_desc: str, mode: str) -> dict:
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m vehicle_sim") -> int:
-    from vehicle_sim.node.can_node import LockstepError
-
     args = build_parser(prog).parse_args(argv)
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     try:
@@ -158,8 +153,6 @@ def main(argv: list[str] | None = None, prog: str = "python -m vehicle_sim") -> 
     if stop.is_set():
         rep["stopped_early"] = True
     if args.report:
-        import orjson
-
         args.report.write_bytes(orjson.dumps(rep, option=orjson.OPT_SERIALIZE_NUMPY))
     if args.json:
         print_json(rep)

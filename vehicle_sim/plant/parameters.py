@@ -7,8 +7,6 @@ falls back to a default is how a plant drifts away from its review.
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
-
 import dataclasses
 import hashlib
 import math
@@ -16,6 +14,8 @@ import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, get_type_hints
+
+from dbc.errors import OpenerError
 
 if sys.version_info >= (3, 11):
     import tomllib

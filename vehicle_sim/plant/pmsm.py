@@ -35,10 +35,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
+from dbc.units import RPM
 from vehicle_sim.plant.parameters import PMSMParams
 
 T_REF_C = 20.0
-RPM = math.pi / 30.0  # rad/s per rpm
 
 
 class PMSM:
@@ -114,8 +116,6 @@ class PMSM:
     def loss_array(self, torque, omega, t_stat, t_rot, v_dc):
         """``loss`` over numpy arrays (broadcast): the optimiser of ch. 4 evaluates thousands at once.
         The same formulas as ``losses``; a test holds the two equal."""
-        import numpy as np
-
         w = np.abs(omega)
         m = np.abs(torque)
         phi = 1.0 + self._a_br * (np.asarray(t_rot, dtype=float) - T_REF_C)

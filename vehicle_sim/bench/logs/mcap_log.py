@@ -17,8 +17,6 @@ is killed loses at most the last second; a clean stop writes the summary.
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
-
 import base64
 import io
 import queue
@@ -32,6 +30,14 @@ from typing import Any, Callable, Iterator
 import orjson
 
 from dbc.bus import recv_or_none
+from mcap.exceptions import McapError
+from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Message
+from mcap.records import Metadata
+from mcap.writer import CompressionType, IndexType, Writer
+from dbc.codec import default_codec
+from firmware_py.runtime import state_record
+from dbc.errors import OpenerError
 
 RAW_TOPIC = "/can/raw"
 STATE_TOPIC = "/ecu/state"
@@ -78,11 +84,7 @@ class McapLog:
         (a rig, whose run matters more than its log) the log is *failed* from the
         start instead: everything is counted and dropped, and ``on_fail`` hears
         why - as it does, once, when writing fails later (disk full)."""
-        from mcap.writer import CompressionType, IndexType, Writer
-
         if codec is None:
-            from dbc.codec import default_codec
-
             codec = default_codec()
         self.path = Path(path)
         self.codec = codec
@@ -214,7 +216,6 @@ class McapLog:
         elif kind == 1:
             _, t, rec = item
             if isinstance(rec, tuple):  # an ECU snapshot (embedded rig): made into a record here, off its thread
-                from firmware_py.runtime import state_record
 
                 rec = state_record(rec)
             w.add_message(self._state, log_time=t, publish_time=t, sequence=self.states, data=orjson.dumps(rec))
@@ -318,10 +319,6 @@ def iter_messages(path: str | Path, topics: set[str] | None = None, report: Read
     """(topic, log_time_ns, data) in file order. A file whose writer was killed has
     no summary: everything in its complete chunks is yielded, then ``report``
     says that it was truncated and where."""
-    from mcap.exceptions import McapError
-    from mcap.stream_reader import StreamReader
-    from mcap.records import Channel, Message
-
     path = Path(path)
     rep = report if report is not None else ReadReport()
     try:
@@ -378,9 +375,6 @@ def iter_frames(path: str | Path, report: ReadReport | None = None) -> Iterator[
 
 def read_metadata(path: str | Path) -> dict[str, str]:
     """The rig's metadata record ("opener"), also from a truncated file (streamed)."""
-    from mcap.records import Metadata
-    from mcap.stream_reader import StreamReader
-
     try:
         with open(path, "rb") as fh:
             for rec in StreamReader(fh, skip_magic=False, emit_chunks=False).records:

@@ -27,6 +27,13 @@ from dbc.lockstep import FLAG_RETRY, FLAG_STOP, read_ack, read_sync, sync_data
 from dbc.lockstep import HELLO_TICK as HELLO
 
 from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames, read_metadata
+from firmware_py.calibration import load_calibration
+from firmware_py.can_io import InputAssembler, OutputEncoder
+from firmware_py.energy_manager import EnergyManager
+from firmware_py.runtime import supervision_signals
+import can
+from firmware_py.realtime import sleep_until
+from dbc.units import TICK_S
 
 
 
@@ -103,7 +110,7 @@ def _first_difference(codec, tick: int, fid: int, got: bytes, want: bytes) -> st
     a, b = m.decode(got), m.decode(want)
     diffs = [k for k in a if not (a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]))]
     sig = ", ".join(f"{k} {a[k]:g} (recorded {b[k]:g})" for k in diffs[:3]) or "bytes only"
-    return f"tick {tick} ({tick * 0.01:.2f} s): {m.name} differs: {sig}"
+    return f"tick {tick} ({tick * TICK_S:.2f} s): {m.name} differs: {sig}"
 
 
 def compare_tick(codec, cmp: Comparison, tick: int, produced: list, recorded: list) -> None:
@@ -135,11 +142,6 @@ def compare_tick(codec, cmp: Comparison, tick: int, produced: list, recorded: li
 
 def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None, map_path=None) -> tuple[Comparison, dict]:
     """In-process lock-step replay into a fresh EnergyManager."""
-    from firmware_py.calibration import load_calibration
-    from firmware_py.can_io import InputAssembler, OutputEncoder
-    from firmware_py.energy_manager import EnergyManager
-    from firmware_py.runtime import supervision_signals
-
     meta = read_metadata(path)
     strategy = strategy or meta.get("strategy")
     cal = load_calibration(ecu_path, map_path)
@@ -155,7 +157,7 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
         if tf.new_run:
             em = EnergyManager(cal, design.name)
             asm, enc = InputAssembler(codec, sup), OutputEncoder(codec)
-        now = tf.tick * 0.01  # frames of tick k reach the live ECU before its step at k x 10 ms
+        now = tf.tick * TICK_S  # frames of tick k reach the live ECU before its step at k x 10 ms
         for fid, data in tf.inputs:
             if asm.accepts(fid):
                 asm.update(fid, data, now)
@@ -191,10 +193,6 @@ def _recorded_extra(codec, frames) -> dict:
 def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.Event | None = None,
                     collect_s: float = 1.0) -> tuple[Comparison, dict]:
     """Send the plant's frames paced by their recorded times; compare the ECU's answers per tick."""
-    import can
-
-    from firmware_py.realtime import sleep_until
-
     codec = default_codec()
     rep = ReadReport()
     ticks = split_ticks(path, rep)

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.signals import INPUT_FIELDS, Inputs
-
+from vehicle_sim.loop.controller import Commands
 from vehicle_sim.node.signals import sensor_signals
 from vehicle_sim.plant.model import DT, Sensors
-from vehicle_sim.loop.controller import Commands
+
 
 def sensors_to_inputs(s: Sensors) -> Inputs:
     """The ECU's inputs as the bus would carry them (without the bus's quantisation)."""

@@ -14,11 +14,11 @@ and closed after it: the same code path as a remote cluster, on one machine.
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
-
 import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Callable, Iterable, Iterator
+
+from dbc.errors import OpenerError
 
 KINDS = ("local", "dask")
 
@@ -57,7 +57,7 @@ class DaskExecutor:
         """Reach the scheduler now (before any work is planned): ExecutorError if it cannot be."""
         if not self.address:
             return
-        from distributed import Client
+        from distributed import Client  # deferred: optional extra
 
         try:
             Client(self.address, timeout="5s").close()
@@ -65,7 +65,8 @@ class DaskExecutor:
             raise ExecutorError(f"cannot reach the Dask scheduler {self.address}: {exc}") from None
 
     def map_unordered(self, fn: Callable, items: Iterable[Any]) -> Iterator[Any]:
-        from distributed import Client, LocalCluster, as_completed as dask_completed
+        from distributed import Client, LocalCluster  # deferred: optional extra
+        from distributed import as_completed as dask_completed
 
         items = list(items)
         cluster = None

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from vehicle_sim.plant.parameters import PlantParams
 from vehicle_sim.plant.model import DT, Plant, PlantInputs, PlantOptions
+from vehicle_sim.plant.parameters import PlantParams
 
 
 def full_throttle(params: PlantParams, seconds: float = 120.0, grade_pct: float = 0.0,

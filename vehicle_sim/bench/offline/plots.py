@@ -10,10 +10,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from dbc.units import RPM  # noqa: E402
+from vehicle_sim.bench.offline.policies import U_GRID, best_split  # noqa: E402
 from vehicle_sim.driving.cycles import list_cycles  # noqa: E402
 from vehicle_sim.plant.parameters import PlantParams  # noqa: E402
-from vehicle_sim.plant.pmsm import PMSM, RPM  # noqa: E402
-from vehicle_sim.bench.offline.policies import U_GRID, best_split  # noqa: E402
+from vehicle_sim.plant.pmsm import PMSM  # noqa: E402
 
 
 def efficiency_map(params: PlantParams, path: Path, t_stat: float = 60.0, t_rot: float = 60.0,

@@ -5,14 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from vehicle_sim.driving.cycles import Cycle
-from vehicle_sim.plant.parameters import PlantParams
-from vehicle_sim.plant.model import PlantOptions
-from vehicle_sim.loop.metrics import improvement_pct
 from vehicle_sim.bench.offline.policies import POLICIES
+from vehicle_sim.driving.cycles import Cycle
+from vehicle_sim.loop.metrics import improvement_pct
 from vehicle_sim.loop.reference_controller import ReferenceController
 from vehicle_sim.loop.report import format_report  # noqa: F401  (opener simulate's report)
 from vehicle_sim.loop.runner import RunResult, run_offline
+from vehicle_sim.plant.model import PlantOptions
+from vehicle_sim.plant.parameters import PlantParams
 
 JSON_KEYS = (
     "cycle", "policy", "strategy", "duration_s", "distance_km", "dsoc_pct", "dsoc_imp_pct", "energy_kwh",

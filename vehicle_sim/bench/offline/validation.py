@@ -12,12 +12,12 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
-from vehicle_sim.driving.cycles import BUILTIN, get_cycle
-from vehicle_sim.plant.parameters import PlantParams, load_params
-from vehicle_sim.plant.model import PlantOptions
-from vehicle_sim.loop.metrics import improvement_pct
 from vehicle_sim.bench.offline.simulate import policy_factory
+from vehicle_sim.driving.cycles import BUILTIN, get_cycle
+from vehicle_sim.loop.metrics import improvement_pct
 from vehicle_sim.loop.runner import run_offline
+from vehicle_sim.plant.model import PlantOptions
+from vehicle_sim.plant.parameters import PlantParams, load_params
 
 THESIS_SETUP = PlantOptions(sync=False, hold_temperatures_c=60.0)
 

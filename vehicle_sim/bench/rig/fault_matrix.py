@@ -33,12 +33,14 @@ import orjson
 
 from dbc.codec import default_codec
 from dbc.faults import parse_fault
+from dbc.units import RPM, TICK_S
 from firmware_py.signals import EcuMode
-
 from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, STATE_TOPIC, ReadReport, iter_messages
 from vehicle_sim.bench.logs.replay import split_ticks
+from vehicle_sim.bench.rig import session as rig
+from vehicle_sim.plant.parameters import load_params
+from vehicle_sim.plant.pmsm import PMSM
 
-TICK_S = 0.01
 TRACTION_OFF = re.compile(r"since tick (\d+|None); at tick (\d+) traction off")  # the plant's log (PlantPort)
 COMMANDS_BACK = re.compile(r"commands back at tick (\d+)")
 PLANT_LAG_TICKS = 20   # 9 time constants of the 20 ms torque lag: 210 Nm below the 0.05 Nm resolution
@@ -199,7 +201,6 @@ class Outcome:
 def run_scenario(sc: Scenario, bus: dict | None = None, workdir: str | Path | None = None,
                  ack_timeout: float = 2.0) -> Outcome:
     """Run one scenario (embedded unless ``bus`` names one shared by two processes)."""
-    from vehicle_sim.bench.rig import session as rig
     if sc.processes and bus is None:
         raise ValueError(f"{sc.name}: needs two processes on a shared bus")
     workdir = Path(workdir or tempfile.mkdtemp(prefix="opener-faults-"))
@@ -227,11 +228,8 @@ def run_scenario(sc: Scenario, bus: dict | None = None, workdir: str | Path | No
 
 
 def _max_torque_fn():
-    from vehicle_sim.plant.parameters import load_params
-    from vehicle_sim.plant.pmsm import PMSM
-
     motor = PMSM(load_params().pmsm)
-    return lambda rpm, v_dc: motor.max_torque(abs(rpm) * math.pi / 30.0, v_dc)
+    return lambda rpm, v_dc: motor.max_torque(abs(rpm) * RPM, v_dc)
 
 
 def analyse(out: Outcome, log: Path) -> None:
@@ -345,7 +343,7 @@ def analyse(out: Outcome, log: Path) -> None:
 
 
 def judge(out: Outcome) -> None:
-    e, sc = out.scenario.expect, out.scenario
+    e = out.scenario.expect
     c = out.checks
 
     def check(what: str, ok: bool, detail: str = "") -> None:

@@ -11,8 +11,7 @@ and the recorder.
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
-
+import ctypes
 import os
 import signal
 import subprocess
@@ -28,10 +27,17 @@ from typing import Any
 import can
 import orjson
 
+from dbc import load_database
 from dbc.bus import describe, open_bus
-from dbc.codec import default_codec
-
+from dbc.codec import Codec, default_codec
+from dbc.errors import OpenerError
+from dbc.faults import FaultyBus, faults_from_args
+from firmware_py.calibration import load_calibration
+from firmware_py.energy_manager import EnergyManager
+from firmware_py.runtime import EcuRuntime
 from vehicle_sim.bench.logs.mcap_log import McapLog
+from vehicle_sim.node.can_node import LockstepError
+from vehicle_sim.node.main import build_parser, drive, report_dict
 from vehicle_sim.options import resolve_cycle, resolve_plant
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -60,8 +66,6 @@ class RigConfig:
     def codec(self):
         if self.dbc is None:
             return default_codec()
-        from dbc import load_database
-        from dbc.codec import Codec
 
         return Codec(load_database(self.dbc))
 
@@ -73,17 +77,6 @@ class RigConfig:
 def default_log_path(cycle: str, strategy: str, mode: str) -> Path:
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     return LOG_DIR / f"{stamp}_{cycle}_{strategy}_{mode}.mcap"
-
-
-class _Recorder(can.Listener):
-    def __init__(self, log: McapLog) -> None:
-        self.log = log
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self.log.on_message(msg)
-
-    def on_error(self, exc: Exception) -> None:  # the bus went away under the notifier
-        self.log.event("bus-error", error=str(exc))
 
 
 def _bus_args(cfg: dict) -> list[str]:
@@ -99,7 +92,6 @@ def _die_with_parent() -> None:
     unrecorded, holding the bus."""
     if not sys.platform.startswith("linux"):
         return  # elsewhere the children end by their own timeouts (ack, idle)
-    import ctypes
 
     ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG: a clean stop, as Ctrl-C
 
@@ -254,12 +246,6 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
 
 def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, Any]:
     """ECU, plant and recorder in this process, on python-can's virtual bus."""
-    from firmware_py.calibration import load_calibration
-    from firmware_py.energy_manager import EnergyManager
-    from firmware_py.runtime import EcuRuntime
-
-    from vehicle_sim.node.main import build_parser, drive, report_dict
-
     args = build_parser().parse_args(cfg.cycle_args + cfg.plant_args + cfg.fault_args
                                      + ["--mode", cfg.mode, "--ack-timeout", str(cfg.ack_timeout)])
     cal_ns = _cal_namespace(cfg.cal_args)
@@ -274,7 +260,6 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
                                                   "topology": "embedded (one process)", "argv": " ".join(sys.argv),
                                                   **cfg.metadata},
                    bus=rec_bus, strict=False, on_fail=_say_recording_stopped)
-    from dbc.faults import FaultyBus, faults_from_args
 
     faults = faults_from_args(args.fault, args.scenario, codec)
     holder: dict = {}
@@ -294,7 +279,6 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
         th = threading.Thread(target=rt.run_realtime, kwargs={"rt": False}, name="ecu", daemon=True)
         th.start()
     mlog.event("run-start", cycle=cycle.name, strategy=cfg.strategy, mode=cfg.mode)
-    from vehicle_sim.node.can_node import LockstepError
 
     try:
         res, master = drive(args, cycle, params, opts, codec, plant_bus, stop,

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Callable
 
 from vehicle_sim.bench.rig import session as rig
+
 TRACK_LOG_DIR = rig.LOG_DIR / "track"
 
 

@@ -30,10 +30,28 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from vehicle_sim.driving.cycles import THESIS_SET, get_cycle
-from vehicle_sim.plant.model import PlantOptions
+import numpy as np
+from tqdm import tqdm
+
+from dbc.units import RAD_S_TO_RPM
+from firmware_py.calibration import load_calibration
+from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
+from vehicle_sim.bench.offline.executors import LocalExecutor
 from vehicle_sim.bench.studies import chapter3_3 as study_prediction
-from vehicle_sim.bench.studies.designs import Job, add_improvements, appendix_b_table, run_jobs, sweep_name
+from vehicle_sim.bench.studies.designs import (
+    Job,
+    add_improvements,
+    appendix_b_table,
+    run_jobs,
+    setup_text,
+    sweep_name,
+    with_design,
+)
+from vehicle_sim.driving.cycles import THESIS_SET, canonical_name, get_cycle
+from vehicle_sim.driving.driver import DriverParams
+from vehicle_sim.loop.runner import run_offline
+from vehicle_sim.plant.model import PlantOptions
+from vehicle_sim.plant.parameters import load_params
 
 BASIC = [f"BM{i}" for i in range(1, 6)]
 TIME = [f"BM{i}" for i in range(6, 13)]        # ΔT = 30, 20, 10, 5, 2, 1, 0 s
@@ -49,9 +67,6 @@ PRESETS = {
     "chapter3.3": {"cycles": REAL_LIFE, "strategies": ["BM2", "BM5", "BM13", *PREDICTIVE, *PERFECT], "sync": True},
 }
 THESIS_CSV = Path(__file__).resolve().parents[2] / "data" / "thesis" / "appendix_b.csv"
-THESIS_NAMES = {"nedc": "NEDC", "ftp75": "FTP75", "artemis-urban": "Urban (AVL; here Artemis urban)",
-                "artemis-rural": "Extraurban (AVL; here Artemis rural)",
-                "artemis-motorway130": "Highway (AVL; here Artemis motorway 130)"}
 # The thesis's criterion (§3.2.3): energy as good as the suboptimal design, then the fewest switches.
 ENERGY_TOLERANCE_PP = 0.5   # mean ΔSOC_imp within this of BM2's
 MIN_DT_WANTED_S = 1.0       # "values generally do not fall below 1 s which should be sufficient"
@@ -102,10 +117,6 @@ def load_thesis(path: Path = THESIS_CSV) -> dict[tuple[str, str], dict[str, Any]
 
 
 def run(cfg: StudyConfig, progress: bool = True, log=lambda s: print(s, file=sys.stderr), executor=None) -> Study:
-    from tqdm import tqdm
-
-    from vehicle_sim.driving.cycles import canonical_name
-
     cycles = [canonical_name(c) for c in cfg.cycles]
     for c in cycles:
         get_cycle(c)  # an unknown cycle: CycleError now, not in a worker
@@ -113,7 +124,6 @@ def run(cfg: StudyConfig, progress: bool = True, log=lambda s: print(s, file=sys
     jobs = [Job(c, d, cfg.options, cfg.params_path, cfg.ecu_path, cfg.map_path, cfg.duration_s, cfg.seed,
                 cfg.predictor_path, cfg.held_out_predictor)
             for c in cycles for d in designs]
-    from vehicle_sim.bench.offline.executors import LocalExecutor
 
     executor = executor or LocalExecutor(cfg.jobs)
     log(f"opener study: {len(designs)} designs x {len(cycles)} cycles = {len(jobs)} runs on {executor.describe()}")
@@ -192,10 +202,6 @@ def _num(design: str) -> int:
 
 
 def _descriptions(study: Study) -> dict[str, str]:
-    from firmware_py.calibration import load_calibration
-
-    from vehicle_sim.bench.studies.designs import with_design
-
     cal = load_calibration(study.config.ecu_path, study.config.map_path)
     out = {}
     for d in study.config.strategies:
@@ -247,24 +253,13 @@ def _drop(n: int, ref: int) -> float | None:
     return (n / ref - 1.0) * 100.0 if ref else None
 
 
-def setup_text(cfg: StudyConfig) -> str:
-    o = cfg.options
-    parts = ["clutch synchronisation on" if o.sync else "ideal clutch (no synchronisation)",
-             f"temperatures held at {o.hold_temperatures_c:g} °C" if o.hold_temperatures_c is not None
-             else "thermal plant running"]
-    if cfg.duration_s is not None:
-        parts.append(f"first {cfg.duration_s:g} s of each cycle")
-    parts.append(f"seed {cfg.seed}")
-    return ", ".join(parts)
-
-
 # -- figures ---------------------------------------------------------------------------
 X_TIME = ["30", "20", "10", "5", "2", "1", "0"]                       # ΔT [s] of BM6..BM12
 X_THRESHOLD = ["40/10", "30/30", "20/2", "10/10", "10/2", "5/1", "2/2", "0/0"]  # α/β [Nm] of BM13..BM20
 
 
 def _write_figures(study: Study, out: Path) -> list[Path]:
-    import matplotlib
+    import matplotlib  # deferred: matplotlib (with pyplot ~1.6 s to import) only where a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -301,8 +296,6 @@ def _write_figures(study: Study, out: Path) -> list[Path]:
 
 def sweep_table(study: Study, key: str):
     """Mean over the cycles of ``key`` per (α, β): an array [len α, len β]."""
-    import numpy as np
-
     cfg = study.config
     a = np.full((len(cfg.alphas), len(cfg.betas)), np.nan)
     for i, al in enumerate(cfg.alphas):
@@ -314,7 +307,7 @@ def sweep_table(study: Study, key: str):
 
 def sweep_heatmap(study: Study, path: Path) -> Path:
     """ΔSOC_imp and switches/s over the α/β grid, averaged over the study's cycles."""
-    import matplotlib
+    import matplotlib  # deferred: matplotlib (with pyplot ~1.6 s to import) only where a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -345,18 +338,11 @@ def sweep_heatmap(study: Study, path: Path) -> Path:
 def operating_points_figure(study: Study, path: Path, design: str = "BM2") -> Path:
     """Fig. 3.6: the operating points of one run over rear-motor speed and total torque,
     coloured by mode, with the threshold line of the suboptimal design."""
-    import matplotlib
+    import matplotlib  # deferred: matplotlib (with pyplot ~1.6 s to import) only where a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
-    from firmware_py.calibration import load_calibration
-
-    from vehicle_sim.driving.driver import DriverParams
-    from vehicle_sim.plant.parameters import load_params
-    from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
-    from vehicle_sim.loop.runner import run_offline
 
     cfg = study.config
     cycle_name = "ftp75" if "ftp75" in cfg.cycles else cfg.cycles[0]
@@ -367,7 +353,7 @@ def operating_points_figure(study: Study, path: Path, design: str = "BM2") -> Pa
     r = run_offline(cycle, ecu_factory(cal, design), load_params(cfg.params_path), cfg.options,
                     driver=DriverParams(noise_seed=cfg.seed))
     s = r.series
-    rpm = np.abs(s["w_r"]) * 30.0 / math.pi
+    rpm = np.abs(s["w_r"]) * RAD_S_TO_RPM
     m = s["m_demand"]
     two = s["u_f"] > 1e-6
     fig, ax = plt.subplots(figsize=(8, 5))

@@ -20,7 +20,17 @@ import math
 from pathlib import Path
 from typing import Any
 
-from vehicle_sim.bench.studies.designs import PERFECT_RE, appendix_b_table
+import numpy as np
+
+from dbc.units import RAD_S_TO_RPM, TICK_S
+from firmware_py.calibration import CalibrationError, load_calibration
+from firmware_py.predictor import load_predictors
+from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
+from vehicle_sim.bench.studies.designs import PERFECT_RE, Job, appendix_b_table, perfect_predictor, setup_text, with_design
+from vehicle_sim.driving.cycles import get_cycle
+from vehicle_sim.driving.driver import DriverParams
+from vehicle_sim.loop.runner import run_offline
+from vehicle_sim.plant.parameters import load_params
 
 THESIS_CSV = Path(__file__).resolve().parents[2] / "data" / "thesis" / "appendix_b_predictive.csv"
 HORIZONS = (2, 4, 6)
@@ -55,8 +65,6 @@ def _cell(ours, theirs, spec):
 
 
 def tables_text(study) -> str:
-    from vehicle_sim.bench.studies.chapter3 import setup_text
-
     r, cyc = study.results, study.config.cycles
     th = load_thesis() if study.config.duration_s is None else {}
     lines = [f"# Synchronisation effects and the switch predictor (§3.3.3; {setup_text(study.config)})", "",
@@ -118,7 +126,7 @@ def report_lines(study) -> list[str]:
         above = [c for c in cyc if r[(c, "PRED4")]["dsoc_imp_pct"] > r[(c, "BM2")]["dsoc_imp_pct"]]
         out.append(f"The trained predictor (N = 4 s) beats BM2 on {len(above)} of {len(cyc)} cycles"
                    + (f" ({', '.join(above)})" if above else "")
-                   + (f"; its leave-one-cycle-out classification rates are "
+                   + ("; its leave-one-cycle-out classification rates are "
                       + ", ".join(f"{c} {100 * v:.0f} %" for c, v in rates.items()) if rates else "")
                    + ". A wrong prediction keeps the car in the wrong mode for N seconds, so it costs more "
                    "than a correct one saves: the thesis saw the same where its rates were low (table 3.6, "
@@ -129,9 +137,6 @@ def report_lines(study) -> list[str]:
 
 def _held_out_rates(study, horizon_s: float) -> dict[str, float]:
     """Balanced leave-one-cycle-out rates of the predictor file's networks (its metadata)."""
-    from firmware_py.calibration import CalibrationError
-    from firmware_py.predictor import load_predictors
-
     try:
         meta = load_predictors(study.config.predictor_path).meta
     except CalibrationError:
@@ -144,7 +149,7 @@ def _held_out_rates(study, horizon_s: float) -> dict[str, float]:
 # -- figures -----------------------------------------------------------------------------------
 def interval_figure(study, path: Path) -> Path | None:
     """Fig. 3.19: ΔSOC_imp over the prediction interval N, per cycle."""
-    import matplotlib
+    import matplotlib  # deferred: matplotlib (with pyplot ~1.6 s to import) only where a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -175,12 +180,10 @@ def interval_figure(study, path: Path) -> Path | None:
     return path
 
 
-def find_unnecessary_switch(s: dict, dt: float = 0.01, max_gap_s: float = 1.0, quiet_s: float = 1.5) -> int | None:
+def find_unnecessary_switch(s: dict, dt: float = TICK_S, max_gap_s: float = 1.0, quiet_s: float = 1.5) -> int | None:
     """Index of a change to two motors, after ``quiet_s`` in one-motor mode, undone within
     ``max_gap_s`` while the front clutch was still synchronising: a synchronisation for nothing.
     Of those, the one whose gap is closest to the ~0.5 s a synchronisation takes."""
-    import numpy as np
-
     two = s["u_f"] > 0.0
     ups = np.flatnonzero(two[1:] & ~two[:-1]) + 1
     downs = np.flatnonzero(~two[1:] & two[:-1]) + 1
@@ -203,20 +206,12 @@ CLUTCH_NAMES = ("open", "synchronising", "engaging", "closed", "disengaging")
 
 def closeup_figure(study, path: Path) -> Path | None:
     """Fig. 3.18: one unnecessary switch of BM2 close up, and the same seconds with the perfect prediction."""
-    import matplotlib
+    import matplotlib  # deferred: matplotlib (with pyplot ~1.6 s to import) only where a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
-    from firmware_py.calibration import load_calibration
 
-    from vehicle_sim.driving.cycles import get_cycle
-    from vehicle_sim.driving.driver import DriverParams
-    from vehicle_sim.plant.parameters import load_params
-    from vehicle_sim.bench.studies.designs import Job, perfect_predictor, with_design
-    from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
-    from vehicle_sim.loop.runner import run_offline
 
     cfg = study.config
     if not cfg.options.sync:
@@ -237,7 +232,7 @@ def closeup_figure(study, path: Path) -> Path | None:
                        params, cfg.options, driver=drv).series
     lo, hi = max(0, u - 100), min(len(sub["t"]), u + 300)
     fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True, gridspec_kw={"height_ratios": [3, 2, 3, 2]})
-    rpm = 30.0 / math.pi
+    rpm = RAD_S_TO_RPM
     energy = {}
     for (ax, ax_s), s, title in (((axes[0], axes[1]), sub, "suboptimal design (BM2)"),
                                  ((axes[2], axes[3]), pred, "perfect prediction (PERFECT4)")):
@@ -249,9 +244,9 @@ def closeup_figure(study, path: Path) -> Path | None:
         # The front inverter's electrical power: it shows the spin-up (synchronisation) as well as the drive.
         ax3.plot(t, s["p_el_f"][lo:hi] / 1000.0, color="tab:red", lw=0.9, label="front motor electrical power")
         ax3.set_ylabel("front power [kW]", color="tab:red")
-        e = float(np.sum(s["v_dc"][lo:hi] * s["i_batt"][lo:hi]) * 0.01 / 1000.0)
+        e = float(np.sum(s["v_dc"][lo:hi] * s["i_batt"][lo:hi]) * TICK_S / 1000.0)
         energy[title] = e
-        ax.set_title(f"{title}: battery energy over these {len(t) * 0.01:.0f} s: {e:.1f} kJ", fontsize=10)
+        ax.set_title(f"{title}: battery energy over these {len(t) * TICK_S:.0f} s: {e:.1f} kJ", fontsize=10)
         h1, l1 = ax.get_legend_handles_labels()
         h3, l3 = ax3.get_legend_handles_labels()
         ax.legend(h1 + h3, l1 + l3, fontsize=7, loc="upper left")

@@ -7,11 +7,17 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
+from firmware_py.calibration import Design, load_calibration
+from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
+from vehicle_sim.bench.offline.executors import LocalExecutor
+from vehicle_sim.bench.offline.simulate import policy_factory
+from vehicle_sim.bench.studies.predictor_data import DT, record_trace
 from vehicle_sim.driving.cycles import get_cycle
-from vehicle_sim.plant.parameters import load_params
-from vehicle_sim.plant.model import PlantOptions
+from vehicle_sim.driving.driver import DriverParams
 from vehicle_sim.loop.metrics import improvement_pct
 from vehicle_sim.loop.runner import run_offline
+from vehicle_sim.plant.model import PlantOptions
+from vehicle_sim.plant.parameters import load_params
 
 ORACLE = "oracle"
 
@@ -42,8 +48,6 @@ def sweep_name(alpha: float, beta: float) -> str:
 
 def with_design(cal, name: str):
     """The calibration, with the swept threshold-hysteresis design ``TH<α>/<β>`` added (eq. 3.6/3.7)."""
-    from firmware_py.calibration import Design
-
     m, p = SWEEP_RE.fullmatch(name), PERFECT_RE.fullmatch(name)
     if m is not None:
         a, b = float(m.group(1)), float(m.group(2))
@@ -57,17 +61,12 @@ def with_design(cal, name: str):
 
 
 def run_job(job: Job) -> tuple[Job, dict[str, Any]]:
-    from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
-    from vehicle_sim.bench.offline.simulate import policy_factory
-    from firmware_py.calibration import load_calibration
-
     params = load_params(job.params_path)
     if job.design == ORACLE:
         factory = policy_factory("oracle")
     else:
         cal = with_design(load_calibration(job.ecu_path, job.map_path, job.predictor_path), job.design)
         factory = ecu_factory(cal, job.design, _predict_for(job, cal))
-    from vehicle_sim.driving.driver import DriverParams
 
     cycle = get_cycle(job.cycle)
     if job.duration_s is not None:
@@ -98,8 +97,6 @@ def _predict_for(job: Job, cal):
 def perfect_predictor(job: Job, horizon_s: float):
     """δ_p from the future itself: the suboptimal requests of a reference run of the same cycle,
     seed and plant (the driver's pedal hardly depends on the split), eq. 3.8-3.10 over N."""
-    from vehicle_sim.bench.studies.predictor_data import DT, record_trace
-
     ref = record_trace(job.cycle, job.seed, job.options, job.params_path, job.ecu_path, job.map_path,
                        job.duration_s)
     two = ref.two
@@ -120,8 +117,6 @@ def run_jobs(jobs: list[Job], workers: int | None = None, progress=None,
              executor=None) -> dict[tuple[str, str], dict[str, Any]]:
     """Every job through ``executor`` (default: local processes over the machine's cores);
     results keyed (cycle, design)."""
-    from vehicle_sim.bench.offline.executors import LocalExecutor
-
     ex = executor or LocalExecutor(workers)
     # Longest first (whole FTP-75s before NEDCs): the last worker is not left with a long run.
     order = sorted(jobs, key=lambda j: -(j.duration_s or get_cycle(j.cycle).duration_s))
@@ -135,7 +130,7 @@ def run_jobs(jobs: list[Job], workers: int | None = None, progress=None,
 
 def add_improvements(results: dict[tuple[str, str], dict[str, Any]], reference: str = "BM5") -> None:
     """ΔSOC_imp against the reference design on the same cycle (in place)."""
-    for (cyc, des), m in results.items():
+    for (cyc, _des), m in results.items():
         ref = results.get((cyc, reference))
         if ref is not None:
             m["dsoc_imp_pct"] = improvement_pct(m["dsoc_pct"], ref["dsoc_pct"])
@@ -160,7 +155,13 @@ def appendix_b_table(results, cycle: str, designs: list[str], descriptions: dict
     return "\n".join(lines)
 
 
-def csv_rows(results) -> list[dict[str, Any]]:
-    keys = ("cycle", "design", "dsoc_pct", "dsoc_imp_pct", "switches", "switches_per_s", "min_dt_s", "energy_kwh",
-            "kwh_per_100km", "distance_km", "duration_s", "speed_rms_error_kmh", "sync_kwh", "syncs", "wall_s")
-    return [{k: m.get(k) for k in keys} for (_, _), m in sorted(results.items())]
+def setup_text(cfg) -> str:
+    """The set-up of a study (its ``StudyConfig``) in words, for the titles of its tables and reports."""
+    o = cfg.options
+    parts = ["clutch synchronisation on" if o.sync else "ideal clutch (no synchronisation)",
+             f"temperatures held at {o.hold_temperatures_c:g} °C" if o.hold_temperatures_c is not None
+             else "thermal plant running"]
+    if cfg.duration_s is not None:
+        parts.append(f"first {cfg.duration_s:g} s of each cycle")
+    parts.append(f"seed {cfg.seed}")
+    return ", ".join(parts)

@@ -23,7 +23,14 @@ from typing import Any
 import numpy as np
 
 from firmware_py import observer as obs
-from firmware_py.calibration import ObserverParams
+from firmware_py.calibration import ObserverParams, load_calibration
+from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
+from vehicle_sim.driving.cycles import get_cycle
+from vehicle_sim.driving.driver import DriverParams
+from vehicle_sim.loop.runner import run_offline
+from vehicle_sim.plant.model import PlantOptions
+from vehicle_sim.plant.parameters import load_params
+from vehicle_sim.plant.pmsm import PMSM
 
 RPM = math.pi / 30.0
 TEMP_TARGET_K = 10.0
@@ -67,15 +74,6 @@ class Trace:
 
 def record(run: ValidationRun, params=None, seed: int = 0) -> Trace:
     """Drive the run closed loop with the ECU against the plant's thermal model."""
-    from firmware_py.calibration import load_calibration
-
-    from vehicle_sim.driving.cycles import get_cycle
-    from vehicle_sim.driving.driver import DriverParams
-    from vehicle_sim.plant.parameters import load_params
-    from vehicle_sim.plant.model import PlantOptions
-    from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
-    from vehicle_sim.loop.runner import run_offline
-
     params = params or load_params()
     cyc = get_cycle(run.cycle)
     if run.repeats > 1:
@@ -109,9 +107,6 @@ def efficiency_error(tr: Trace, est_f, est_r, rotor_f, rotor_r, params=None,
     """|η(model temperatures) - η(plant temperatures)| in percentage points, per motor, where the
     motor moves at least ``min_power_w`` of mechanical power (η is not meaningful near zero).
     ``rotor_*``: the model's rotor temperature, a constant or the plant's own trace."""
-    from vehicle_sim.plant.parameters import load_params
-    from vehicle_sim.plant.pmsm import PMSM
-
     mot = PMSM((params or load_params()).pmsm)
     out = []
     for m, w, tm, ts, trot, rc in ((tr.m_f, tr.w_f, est_f, tr.t_stat_f, tr.t_rot_f, rotor_f),
@@ -154,7 +149,7 @@ def fit(traces: list[Trace], start: ObserverParams, stride: int = 100,
     The rates are bounded by ``max_rate_per_s``: unbounded, the coolant of our plant (radiator,
     fan) fits best as an instantaneous average, with γ and δ so large that the Euler step at the
     optimiser's ΔT = 1 s sits on the stability limit of eq. 4.15."""
-    from scipy.optimize import least_squares
+    from scipy.optimize import least_squares  # deferred: scipy.optimize costs ~1.3 s to import
 
     x0 = np.array([start.alpha_per_s, start.beta_c_per_ws, start.gamma_per_s, start.delta_per_s])
     scale = x0.copy()

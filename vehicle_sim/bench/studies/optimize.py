@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 
 from vehicle_sim.bench.studies import thermal_opt as to
+
+
 @dataclass
 class OptimizeResult:
     problem: to.Problem
@@ -114,7 +116,7 @@ def write(res: OptimizeResult, out: Path, figures: bool = True) -> list[Path]:
 
 
 def _figure(res: OptimizeResult, path: Path) -> Path:
-    import matplotlib
+    import matplotlib  # deferred: matplotlib (with pyplot ~1.6 s to import) only where a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

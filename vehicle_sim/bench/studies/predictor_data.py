@@ -23,9 +23,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dbc.units import TICK_S as DT
+from firmware_py.calibration import load_calibration
+from firmware_py.energy_manager import EnergyManager
 from firmware_py.predictor import FEATURES, features, normalise  # noqa: F401  (normalise: one definition, the ECU's)
+from vehicle_sim.bench.offline.ecu_adapter import EcuController, sensors_to_inputs
+from vehicle_sim.driving.cycles import get_cycle
+from vehicle_sim.driving.driver import DriverParams
+from vehicle_sim.loop.controller import Commands
+from vehicle_sim.loop.runner import run_offline
+from vehicle_sim.plant.parameters import load_params
 
-DT = 0.01
 SOURCE_DESIGN = "BM2"
 
 
@@ -88,11 +96,6 @@ def minmax(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 # -- recording ------------------------------------------------------------------------------
 def _trace_controller(cal, design: str, rows: list):
-    from firmware_py.energy_manager import EnergyManager
-
-    from vehicle_sim.bench.offline.ecu_adapter import EcuController, sensors_to_inputs
-    from vehicle_sim.loop.controller import Commands
-
     class Recording(EcuController):
         """The ECU unchanged; what it saw and requested is written down each step."""
 
@@ -111,13 +114,6 @@ def _trace_controller(cal, design: str, rows: list):
 def record_trace(cycle: str, seed: int, options, params_path=None, ecu_path=None, map_path=None,
                  duration_s: float | None = None, design: str = SOURCE_DESIGN) -> Trace:
     """Drive ``cycle`` with the ECU's ``design`` (suboptimal: it requests every change) and keep its view."""
-    from firmware_py.calibration import load_calibration
-
-    from vehicle_sim.driving.cycles import get_cycle
-    from vehicle_sim.driving.driver import DriverParams
-    from vehicle_sim.plant.parameters import load_params
-    from vehicle_sim.loop.runner import run_offline
-
     cal = load_calibration(ecu_path, map_path)
     cyc = get_cycle(cycle)
     if duration_s is not None:

@@ -20,8 +20,6 @@ seed gives the same weights.
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
-
 import csv
 import json
 import sys
@@ -32,11 +30,20 @@ from typing import Any
 
 import numpy as np
 
+from dbc.errors import OpenerError
+from dbc.units import TICK_S
 from firmware_py.predictor import FEATURES, Network, save_predictors
-
-from vehicle_sim.plant.model import PlantOptions
-from vehicle_sim.bench.studies.predictor_data import SOURCE_DESIGN, Trace, balance, record_trace, samples
+from vehicle_sim.bench.studies.predictor_data import (
+    SOURCE_DESIGN,
+    Trace,
+    balance,
+    change_steps,
+    delta_p_targets,
+    record_trace,
+    samples,
+)
 from vehicle_sim.bench.studies.predictor_training import Fit, classification_rate, fit_network
+from vehicle_sim.plant.model import PlantOptions
 
 DEFAULT_CYCLES = ("ftp75", "artemis-urban", "artemis-rural", "artemis-motorway130")  # the thesis's four (no NEDC)
 DEFAULT_SEEDS = (0, 1, 2, 3, 4)
@@ -158,8 +165,6 @@ def write(tr: Training) -> list[Path]:
 
 def _write_dataset(tr: Training, path: Path) -> Path:
     """Every sample with its targets per horizon (blank where the horizon runs past the end)."""
-    from vehicle_sim.bench.studies.predictor_data import change_steps, delta_p_targets
-
     hs = tr.config.horizons
     with open(path, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
@@ -168,7 +173,7 @@ def _write_dataset(tr: Training, path: Path) -> Path:
             steps = change_steps(t.two)
             targets = []
             for h in hs:
-                kept, y = delta_p_targets(t.two, steps, int(round(h / 0.01)))
+                kept, y = delta_p_targets(t.two, steps, int(round(h / TICK_S)))
                 targets.append(dict(zip(kept.tolist(), y.tolist())))
             for j in steps.tolist():
                 f = (t.pedal[j], t.torque[j], t.speed[j], t.grade[j], t.pedal[j] - t.pedal[j - 1],
@@ -210,7 +215,7 @@ def _write_table(tr: Training, path: Path) -> Path:
 
 def _training_figure(tr: Training, path: Path) -> Path:
     """Fig. 3.17: MSE over the iterations of one training (N = 4 s where trained, the rural cycle left out)."""
-    import matplotlib
+    import matplotlib  # deferred: matplotlib (with pyplot ~1.6 s to import) only where a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

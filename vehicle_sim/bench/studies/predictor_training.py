@@ -24,7 +24,6 @@ import numpy as np
 from scipy.optimize import minimize
 
 from firmware_py.predictor import N_FEATURES, Network
-
 from vehicle_sim.bench.studies.predictor_data import balance, minmax, normalise
 
 

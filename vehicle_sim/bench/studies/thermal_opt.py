@@ -25,7 +25,6 @@ Gᵀ ∂P/∂T), and a cheap re-simulation for the DP.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,6 +33,9 @@ import numpy as np
 from scipy.linalg import toeplitz
 from scipy.optimize import minimize
 
+from dbc.units import RAD_S_TO_RPM, TICK_S
+from firmware_py.calibration import load_ecu
+from firmware_py.split import thermal_lookup
 from vehicle_sim.driving.cycles import get_cycle
 from vehicle_sim.plant.longitudinal import Longitudinal
 from vehicle_sim.plant.parameters import PlantParams, load_params
@@ -169,8 +171,6 @@ def build_problem(cycle: str, t_from: float, t_to: float, init, ambient_c: float
     """The segment [t_from, t_to) of ``cycle`` at ΔT = dt, demand by inverse dynamics."""
     params = params or load_params()
     if obs is None:
-        from firmware_py.calibration import load_ecu
-
         o = load_ecu().observer
         obs = (o.alpha_per_s, o.beta_c_per_ws, o.gamma_per_s, o.delta_per_s)
     cyc = get_cycle(cycle)
@@ -179,7 +179,7 @@ def build_problem(cycle: str, t_from: float, t_to: float, init, ambient_c: float
     edges = np.arange(t_from, t_to + 1e-9, dt)
     if len(edges) < 2:
         raise ValueError(f"segment {t_from:g}-{t_to:g} s is shorter than one step of {dt:g} s")
-    t_grid, v_ref, grade = cyc.resample(0.01)
+    t_grid, v_ref, grade = cyc.resample(TICK_S)
     v_e = np.interp(edges, t_grid, v_ref)
     g_mid = np.interp(edges[:-1] + dt / 2, t_grid, grade)
     v = 0.5 * (v_e[1:] + v_e[:-1])
@@ -272,7 +272,7 @@ def solve_dp(prob: Problem, du: float = 0.02, n_temp: tuple[int, int, int] = (9,
     The error of the grid is reported, not assumed: ``extra`` holds the DP's own estimate
     V_0(x_0) against the re-simulated energy of its policy, and the bound on the u_f
     quantisation, Σ_k |P_k(u+du/2) - 2 P_k(u) + P_k(u-du/2)| / 2 at the DP's u."""
-    from scipy.interpolate import RegularGridInterpolator
+    from scipy.interpolate import RegularGridInterpolator  # deferred: scipy.interpolate costs ~1.1 s to import
 
     t0 = time.perf_counter()
     n, dt = prob.n, prob.dt
@@ -376,13 +376,11 @@ def table_split(prob: Problem, mm, thermal: bool) -> np.ndarray:
     """The chapter-3 table u_f,opt per step, causally: read at 60 °C (temperature-blind, BM1) or at
     the model's current stator temperatures (thermal-aware; a hotter rear mirrors the table so
     the cooler front takes the larger share). Clipped to the segment's bounds."""
-    from firmware_py.split import thermal_lookup
-
     n = prob.n
     u = np.empty(n)
     x = np.array(prob.init[:3], dtype=float)
     q = prob.obs[1] * np.abs(prob.w * prob.m)
-    rpm = prob.w * 30.0 / math.pi
+    rpm = prob.w * RAD_S_TO_RPM
     for k in range(n):
         tf, tr = (x[0], x[1]) if thermal else (60.0, 60.0)
         u[k] = thermal_lookup(mm, prob.m[k], rpm[k], prob.v_dc, tf, tr, prob.both_regen)

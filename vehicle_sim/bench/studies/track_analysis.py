@@ -29,15 +29,16 @@ more to exclude anything (the thesis's nine per course: 3 strategies x 3).
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
-
+import base64
 import sys
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import orjson
 
+from dbc.errors import OpenerError
 from vehicle_sim.bench.logs.mcap_log import RAW_TOPIC, LogError, ReadReport, iter_messages, read_metadata
 from vehicle_sim.loop.metrics import J_PER_KWH, switch_times
 
@@ -114,10 +115,6 @@ def _resolve_signals(codec, signals: dict[str, tuple[str, str]]) -> dict[int, li
 
 def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None = None, time_source: str = "auto",
              label: str | None = None, topic: str = RAW_TOPIC, warn=None) -> RunLog:
-    import base64
-
-    import orjson
-
     path = Path(path)
     signals = signals or SIGNALS
     need = _resolve_signals(codec, signals)

@@ -82,7 +82,7 @@ def _colour(label: str, i: int) -> str:
 
 
 def plot_all(a: CourseAnalysis, out: Path) -> list[Path]:
-    import matplotlib
+    import matplotlib  # deferred: matplotlib (with pyplot ~1.6 s to import) only where a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
