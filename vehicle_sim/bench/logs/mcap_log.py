@@ -28,16 +28,15 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import orjson
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Metadata
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, IndexType, Writer
 
 from dbc.bus import recv_or_none
-from mcap.exceptions import McapError
-from mcap.stream_reader import StreamReader
-from mcap.records import Channel, Message
-from mcap.records import Metadata
-from mcap.writer import CompressionType, IndexType, Writer
 from dbc.codec import default_codec
-from firmware_py.runtime import state_record
 from dbc.errors import OpenerError
+from firmware_py.runtime import state_record
 
 RAW_TOPIC = "/can/raw"
 STATE_TOPIC = "/ecu/state"

@@ -19,33 +19,22 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-from dbc.codec import default_codec
-from dbc.lockstep import FLAG_RETRY, FLAG_STOP, read_ack, read_sync, sync_data
-from dbc.lockstep import HELLO_TICK as HELLO
+import can
 
-from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames, read_metadata
+from dbc.codec import default_codec
+from dbc.lockstep import HELLO_TICK as HELLO
+from dbc.lockstep import read_ack, sync_data
+from dbc.units import TICK_S
 from firmware_py.calibration import load_calibration
 from firmware_py.can_io import InputAssembler, OutputEncoder
 from firmware_py.energy_manager import EnergyManager
-from firmware_py.runtime import supervision_signals
-import can
 from firmware_py.realtime import sleep_until
-from dbc.units import TICK_S
-
-
-
-@dataclass
-class TickFrames:
-    tick: int
-    inputs: list = field(default_factory=list)     # (id, data) before this sync
-    ecu: list = field(default_factory=list)        # (id, data) the ECU sent for this tick (acks excluded)
-    t_ns: int = 0                                  # log time of the sync
-    new_run: bool = False                          # a HELLO came before this tick
-    input_times: list = field(default_factory=list)
-    acked: bool = False                            # the log holds the ECU's ack (the tick is complete)
+from firmware_py.runtime import supervision_signals
+from vehicle_sim.bench.logs.mcap_log import ReadReport, read_metadata
+from vehicle_sim.bench.logs.ticks import split_ticks
 
 
 @dataclass
@@ -61,46 +50,6 @@ class Comparison:
     @property
     def ok(self) -> bool:
         return self.differing == 0 and self.missing == 0 and self.compared > 0
-
-
-def split_ticks(path: str | Path, report: ReadReport | None = None) -> list[TickFrames]:
-    """The log as a list of ticks (lock-step logs only)."""
-    codec = default_codec()
-    sync_id, ack_id = codec["SIM_Sync"].frame_id, codec["EM_Ack"].frame_id
-    ecu_ids = {m.frame_id for m in codec.messages if "EM" in m.senders}
-    ticks: list[TickFrames] = []
-    pending: list = []
-    pending_t: list = []
-    current: TickFrames | None = None
-    new_run = False
-    for t, fid, data, _ in iter_frames(path, report):
-        if fid == sync_id:
-            got = read_sync(codec, data)
-            if got is None:
-                continue  # damaged or foreign: not a tick of the run
-            tick, flags = got
-            if tick == HELLO:
-                new_run = True
-                pending, pending_t = [], []
-                current = None
-                continue
-            if flags & (FLAG_STOP | FLAG_RETRY):
-                continue
-            current = TickFrames(tick, pending, [], t, new_run, pending_t)
-            ticks.append(current)
-            pending, pending_t, new_run = [], [], False
-        elif fid == ack_id:
-            ack = read_ack(codec, data)
-            if current is not None and ack is not None and ack[0] == current.tick:
-                current.acked = True
-                current = None
-        elif fid in ecu_ids:
-            if current is not None:
-                current.ecu.append((fid, data))
-        else:
-            pending.append((fid, data))
-            pending_t.append(t)
-    return ticks
 
 
 def _first_difference(codec, tick: int, fid: int, got: bytes, want: bytes) -> str:

@@ -36,7 +36,7 @@ from dbc.faults import parse_fault
 from dbc.units import RPM, TICK_S
 from firmware_py.signals import EcuMode
 from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, STATE_TOPIC, ReadReport, iter_messages
-from vehicle_sim.bench.logs.replay import split_ticks
+from vehicle_sim.bench.logs.ticks import split_ticks
 from vehicle_sim.bench.rig import session as rig
 from vehicle_sim.plant.parameters import load_params
 from vehicle_sim.plant.pmsm import PMSM

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from dbc.units import TICK_S
 from firmware_py import observer as obs
 from firmware_py.calibration import ObserverParams, load_calibration
 from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
@@ -85,7 +86,7 @@ def record(run: ValidationRun, params=None, seed: int = 0) -> Trace:
                  s["t_rot_f"], s["t_rot_r"], s["t_cool"])
 
 
-def open_loop(p: ObserverParams, tr: Trace, dt: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+def open_loop(p: ObserverParams, tr: Trace, dt: float = TICK_S) -> tuple[np.ndarray, np.ndarray]:
     """The ECU's observer step, open loop (no correction), over the trace: estimated stators."""
     p = dataclasses.replace(p, correction_gain_per_s=0.0)
     st = obs.initial_state(p, float(tr.t_stat_f[0]), float(tr.t_stat_r[0]), tr.run.ambient_c)

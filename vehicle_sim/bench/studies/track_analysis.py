@@ -39,7 +39,10 @@ import numpy as np
 import orjson
 
 from dbc.errors import OpenerError
+from dbc.lockstep import read_sync
+from dbc.units import TICK_S
 from vehicle_sim.bench.logs.mcap_log import RAW_TOPIC, LogError, ReadReport, iter_messages, read_metadata
+from vehicle_sim.bench.logs.ticks import STOP, TICK, TickClock
 from vehicle_sim.loop.metrics import J_PER_KWH, switch_times
 
 SIGNALS = {
@@ -51,7 +54,7 @@ SIGNALS = {
 ROLES = {"speed": "vehicle speed (km/h)", "voltage": "battery voltage (V)", "current": "battery current (A)",
          "u_f": "torque split u_f"}
 SPEED_SCALE = {"km/h": 1 / 3.6, "m/s": 1.0, "mph": 0.44704}
-TD = 0.01          # s: the time grid (the ECU's step)
+TD = TICK_S        # s: the time grid (the ECU's step)
 DD = 0.5           # m: the distance grid of §5.1
 
 
@@ -127,10 +130,7 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
     rr = ReadReport()
     samples: dict[str, tuple[list, list]] = {r: ([], []) for r in signals}
     tick_t: float | None = None
-    ticks_seen = 0
-    last_tick: int | None = None
-    missing_ticks = 0
-    worst_gap = (0, 0.0)  # (ticks, at s)
+    clock = TickClock()
     rejected = 0
     frames = 0
     t_first: int | None = None
@@ -147,17 +147,9 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
         if t_first is None:
             t_first = t_ns
         if fid == sync_id and time_source != "log":
-            if sync.check(payload) is None:
-                dec = sync.decode(payload)
-                tick, flags = int(dec["tick"]), int(dec["sync_flags"])
-                if tick != 0xFFFFFFFF and not flags & 2:   # not HELLO, not a repeated tick
-                    if last_tick is not None and tick > last_tick + 1:
-                        gap = tick - last_tick - 1          # ticks the recorder never saw
-                        missing_ticks += gap
-                        worst_gap = max(worst_gap, (gap, tick * TD))
-                    last_tick = tick
-                    tick_t = tick * TD
-                    ticks_seen += 1
+            got = read_sync(codec, payload)
+            if got is not None and clock.on_sync(*got) in (TICK, STOP):
+                tick_t = got[0] * TD
             continue
         wanted = need.get(fid)
         if wanted is None:
@@ -182,14 +174,14 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
     if missing:
         raise AnalysisError(f"{path}: missing signals {', '.join(missing)} "
                             f"(needed: {', '.join(f'{m}.{s}' for m, s in signals.values())})")
-    used = "sim" if ticks_seen and time_source != "log" else "log"
-    if time_source == "sim" and not ticks_seen:
+    used = "sim" if clock.seen and time_source != "log" else "log"
+    if time_source == "sim" and not clock.seen:
         raise AnalysisError(f"{path}: --time sim, but the log has no lock-step ticks (SIM_Sync)")
     if rr.truncated and warn is not None:
         warn(f"{path}: truncated log ({rr.where}); analysing the part before it ends")
-    if used == "sim" and missing_ticks and warn is not None:
-        warn(f"{path}: {missing_ticks} lock-step ticks missing from the log (the longest gap {worst_gap[0] * TD:.2f} s "
-             f"at {worst_gap[1]:.2f} s): signals held across them")
+    if used == "sim" and clock.missing and warn is not None:
+        warn(f"{path}: {clock.missing} lock-step ticks missing from the log (the longest gap {clock.worst_gap[0] * TD:.2f} s "
+             f"at {clock.worst_gap[1] * TD:.2f} s): signals held across them")
     col = 1 if used == "sim" else 0
     series = {r: (np.asarray(ts)[:, col], np.asarray(vs)) for r, (ts, vs) in samples.items()}
     t0 = min(ts[0] for ts, _ in series.values())
@@ -210,7 +202,7 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
     meta = read_metadata(path)
     return RunLog(path, label or meta.get("strategy") or path.stem, meta.get("course", ""), grid - t0, v, p, x,
                   switch_times(ut, uv) - t0, used, rr.where if rr.truncated else None, rejected,
-                  missing_ticks if used == "sim" else 0)
+                  clock.missing if used == "sim" else 0)
 
 
 def _unit(codec, ref: tuple[str, str]) -> float:

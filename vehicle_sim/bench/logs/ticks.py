@@ -1,0 +1,101 @@
+"""Walking a lock-step log tick by tick: one reading of ``SIM_Sync`` for every reader of a log.
+
+In lock-step the plant's ``SIM_Sync(k)`` starts tick k: the plant's frames
+before it are the ECU's inputs for step k, the ECU's frames after it (up to its
+``EM_Ack(k)``) are its answer. A ``HELLO`` sync starts a new run, a retried
+sync repeats a tick, a ``STOP`` sync ends the run. ``TickClock`` classifies
+each sync and keeps the log's tick count and the ticks it never saw (a lossy
+recorder); ``split_ticks`` cuts a whole log into ``TickFrames``. Replay and
+the fault matrix use ``split_ticks``; the distance analysis of chapter 5,
+which walks the frames in order and only needs the current tick, feeds its
+syncs to a ``TickClock``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dbc.codec import default_codec
+from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, read_sync
+from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames
+
+HELLO, TICK, RETRY, STOP = "hello", "tick", "retry", "stop"
+
+
+@dataclass
+class TickClock:
+    """The lock-step tick of a log, fed its ``SIM_Sync`` frames in log order."""
+
+    tick: int | None = None        # the last tick started (HELLO excluded, retries not counted twice)
+    seen: int = 0                  # syncs that started or stopped a tick
+    missing: int = 0               # ticks between two syncs that the log does not hold
+    worst_gap: tuple[int, int] = (0, 0)   # (missing ticks, at tick)
+
+    def on_sync(self, tick: int, flags: int) -> str:
+        """HELLO, TICK, RETRY or STOP for one sync; TICK and STOP move the clock (a STOP names the tick the run ended at)."""
+        if tick == HELLO_TICK:
+            return HELLO
+        if flags & FLAG_RETRY:
+            return RETRY
+        if self.tick is not None and tick > self.tick + 1:
+            gap = tick - self.tick - 1
+            self.missing += gap
+            self.worst_gap = max(self.worst_gap, (gap, tick))
+        self.tick = tick
+        self.seen += 1
+        return STOP if flags & FLAG_STOP else TICK
+
+
+@dataclass
+class TickFrames:
+    tick: int
+    inputs: list = field(default_factory=list)     # (id, data) before this sync
+    ecu: list = field(default_factory=list)        # (id, data) the ECU sent for this tick (acks excluded)
+    t_ns: int = 0                                  # log time of the sync
+    new_run: bool = False                          # a HELLO came before this tick
+    input_times: list = field(default_factory=list)
+    acked: bool = False                            # the log holds the ECU's ack (the tick is complete)
+
+
+
+def split_ticks(path: str | Path, report: ReadReport | None = None, clock: TickClock | None = None) -> list[TickFrames]:
+    """The log as a list of ticks (lock-step logs only); ``clock`` (if given) ends up with the log's tick count and gaps."""
+    clock = clock if clock is not None else TickClock()
+    codec = default_codec()
+    sync_id, ack_id = codec["SIM_Sync"].frame_id, codec["EM_Ack"].frame_id
+    ecu_ids = {m.frame_id for m in codec.messages if "EM" in m.senders}
+    ticks: list[TickFrames] = []
+    pending: list = []
+    pending_t: list = []
+    current: TickFrames | None = None
+    new_run = False
+    for t, fid, data, _ in iter_frames(path, report):
+        if fid == sync_id:
+            got = read_sync(codec, data)
+            if got is None:
+                continue  # damaged or foreign: not a tick of the run
+            kind = clock.on_sync(*got)
+            if kind == HELLO:
+                new_run = True
+                pending, pending_t = [], []
+                current = None
+                continue
+            if kind != TICK:
+                continue
+            tick = got[0]
+            current = TickFrames(tick, pending, [], t, new_run, pending_t)
+            ticks.append(current)
+            pending, pending_t, new_run = [], [], False
+        elif fid == ack_id:
+            ack = read_ack(codec, data)
+            if current is not None and ack is not None and ack[0] == current.tick:
+                current.acked = True
+                current = None
+        elif fid in ecu_ids:
+            if current is not None:
+                current.ecu.append((fid, data))
+        else:
+            pending.append((fid, data))
+            pending_t.append(t)
+    return ticks
