@@ -10,7 +10,7 @@ def test_tick_clock_classifies_syncs_and_counts_what_the_log_lost():
                                            (6, 0), (7, 0), (9, 0), (10, FLAG_STOP)]]
     assert kinds == [HELLO, TICK, TICK, RETRY, TICK, TICK, TICK, TICK, STOP]
     assert c.tick == 10
-    assert c.seen == 8                 # HELLO and the retry start no tick
+    assert c.seen == 7                 # six ticks and the STOP; HELLO and the retry start none
     assert c.missing == 3 + 1          # 3..5 and 8 never reached the log
     assert c.worst_gap == (3, 6)
 
