@@ -1,6 +1,6 @@
 """The plant on the bus: its ECUs' frames out, the energy manager's commands in.
 
-Two bench controllers for the offline runner (``bench.runner.run_offline``), so
+Two controllers for the closed loop (``vehicle_sim.loop.runner.run_offline``), so
 the CAN rig drives the plant through exactly the same loop as the offline
 simulation:
 
