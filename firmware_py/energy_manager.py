@@ -19,13 +19,14 @@ One step:
     closed iff u_f > 0 and synchronisation is requested while it is not;
  4. allocation: front + rear = demand within every limit; while the front
     clutch is not closed the rear carries the demand within its limits;
- 5. the thermal observer (eq. 4.6) advances on the measured torques and speeds;
- 6. supervision: in SAFE_STOP (an input it cannot drive without has failed,
+ 5. supervision: in SAFE_STOP (an input it cannot drive without has failed,
     see supervision.py) every torque command ramps to zero within
     ``safe_stop_ramp_s``; once the inputs are back it ramps in again over
     ``recover_ramp_s``, so a recovered pedal cannot jump the car. In INIT (an
     input it cannot drive without not yet received since power-up) every
-    torque command is zero, and ramps in the same way once they have come.
+    torque command is zero, and ramps in the same way once they have come;
+ 6. the thermal observer (eq. 4.6) advances on the measured torques and speeds
+    (after the commands are set: it feeds the next step's derating).
 """
 
 from __future__ import annotations
@@ -151,7 +152,7 @@ class EnergyManager:
         if (m_f + m_r) != demand:
             flags |= LIMIT_ENVELOPE
 
-        # 6. Safe stop: ramp every torque to zero (and back in after recovery).
+        # 5. Safe stop: ramp every torque to zero (and back in after recovery).
         mode = inp.supervision_mode
         if mode == EcuMode.INIT:
             self.torque_scale = 0.0  # inputs not all heard yet: hold zero, ramp in once they are
@@ -163,7 +164,7 @@ class EnergyManager:
             m_f *= self.torque_scale
             m_r *= self.torque_scale
 
-        # 5. Thermal observer on the measured torques and speeds (a stator sensor
+        # 6. Thermal observer on the measured torques and speeds (a stator sensor
         # whose temperature frame is not valid does not correct it).
         self.observer = ob = obs.step(op, ob, self.dt, now, n_f, inp.front_torque_nm, n_r, inp.rear_torque_nm,
                                       inp.ambient_c, inp.front_stator_c, inp.rear_stator_c,
