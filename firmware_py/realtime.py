@@ -2,7 +2,7 @@
 
 Deadlines are absolute (next = start + k x period): sleep until 1 ms before,
 then spin, which keeps wake-up lateness p99 near 15 µs on an idle machine
-where plain sleep gives ~0.8 ms (DESIGN.md §3).
+where plain sleep gives ~0.8 ms (docs/rig.md, measured facts).
 """
 
 from __future__ import annotations

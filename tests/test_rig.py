@@ -320,7 +320,7 @@ def test_two_processes_over_udp_multicast_in_a_private_netns(tmp_path, params):
 
     off = run_offline(get_cycle("nedc").truncated(20), ecu_factory(load_calibration(), "BM13"), params, PlantOptions())
     assert rep["energy_kwh"] == pytest.approx(off.metrics["energy_kwh"], rel=0.001)
-    # udp_multicast may drop frames in bursts (DESIGN §3); the lock-step retry covers lost acks
+    # udp_multicast may drop frames in bursts (docs/rig.md, measured facts); the lock-step retry covers lost acks
     assert rep["recorded_frames"] >= 0.98 * (rep["plant_tx_frames"] + rep["ecu_tx_frames"])
 
 
