@@ -2,8 +2,9 @@
 
 cantools parses the DBC and stays the reference (the tests check that both
 encode and decode alike); this module turns each little-endian message into a
-few integer shifts and masks, ~10x cheaper per frame than cantools' generic
-path, which matters at 100 frames a second per node in lock-step.
+few integer shifts and masks, two to three times cheaper per frame than
+cantools' generic path (docs/rig.md), which matters at 100 frames a second
+per node in lock-step.
 
 * encode: physical value -> raw = round((v - offset) / scale), saturated to
   the signal's range; NaN -> the signal's GenSigSNA raw value where it has one;
