@@ -6,8 +6,8 @@
 Each ``EnergyManager.step`` call is timed on its own with perf_counter_ns
 around the call (the plant, driver and adapter are outside the measurement).
 Prints median, p99 and max per strategy (the median of the per-repeat figures)
-and the share of the 10 ms period. Target (firmware issue): p99 <= 200 µs and
-median <= 80 µs, i.e. at most 2 % of the period.
+and the share of the 10 ms period. Target (docs/firmware.md, Speed):
+p99 <= 200 µs and median <= 80 µs, i.e. at most 2 % of the period.
 """
 
 from __future__ import annotations

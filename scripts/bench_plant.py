@@ -4,7 +4,7 @@
     python scripts/bench_plant.py [--repeats 3] [--cycle ftp75]
 
 Prints per-policy median and spread over the repeats, steps per second and
-the factor over real time. Target (plant issue): <= 10 s per FTP-75 run
+the factor over real time. Target (docs/plant.md, Speed): <= 10 s per FTP-75 run
 (>= 250x real time) on the 2-core CI machine. Runs alternate between the
 policies so that machine noise hits both alike.
 """

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Software-in-the-loop checks of the firmware issue, with the real ECU code against the plant.
+"""Software-in-the-loop checks of the firmware, with the real ECU code against the plant.
 
     python scripts/sil_checks.py [--physical] [--jobs N] [--out docs/sil_checks.md]
 

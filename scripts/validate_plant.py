@@ -4,7 +4,7 @@ top speed, 0-100 km/h, and the plots of fig. 2.5, C.1 and 3.1.
 
     python scripts/validate_plant.py [--params FILE] [--out docs/figures] [--no-plots]
 
-Exits non-zero when a bound of the plant issue does not hold.
+Exits non-zero when a bound of the plant validation (docs/plant.md) does not hold.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The plant against the thesis (appendix B) on every shipped cycle: the point of the plant issue."""
+"""The plant against the thesis (appendix B) on every shipped cycle: the bounds of docs/plant.md, Validation."""
 
 import pytest
 

@@ -71,7 +71,7 @@ def validate_cycles(params_path: str | None = None, cycles=BUILTIN, options: Pla
 
 
 def check(results: list[CycleValidation]) -> list[str]:
-    """Every bound of the plant issue that does not hold, as a sentence (empty = all hold)."""
+    """Every bound of the plant validation (docs/plant.md) that does not hold, as a sentence (empty = all hold)."""
     bad = []
     by = {r.cycle: r for r in results}
     for (cyc, pol), ref in THESIS_DSOC.items():
