@@ -16,13 +16,13 @@ import sys
 import threading
 from pathlib import Path
 
-from dbc import DbcError, load_database
-from dbc.bus import BusError, add_bus_args, describe, open_bus, resolve
-from firmware_py.shell import OneLineParser
+from dbc import load_database
+from dbc.bus import add_bus_args, describe, open_bus, resolve
+from firmware_py.shell import OneLineParser, add_debug_arg, run_main
 from dbc.codec import Codec
-from dbc.faults import FaultError, FaultyBus, faults_from_args
+from dbc.faults import FaultyBus, faults_from_args
 
-from firmware_py.calibration import CalibrationError, load_calibration
+from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime, state_record
 
@@ -45,6 +45,7 @@ def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser
                     help="inject a fault into what this node sends (see dbc/faults.py; repeatable)")
     ap.add_argument("--scenario", type=Path, metavar="FILE", help="TOML file of [[fault]] entries")
     ap.add_argument("--quiet", action="store_true")
+    add_debug_arg(ap)
     return ap
 
 
@@ -87,28 +88,24 @@ class StateWriter:
 
 def main(argv: list[str] | None = None, prog: str = "python -m firmware_py") -> int:
     args = build_parser(prog).parse_args(argv)
+    return run_main("ecu", _run, args, debug=args.debug)
+
+
+def _run(args: argparse.Namespace) -> int:
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
-    try:
-        cal = load_calibration(args.ecu_calibration, args.motor_map, args.predictor)
-        design = cal.design(args.strategy)
-        codec = Codec(load_database(args.dbc))
-        faults = faults_from_args(args.fault, args.scenario, codec)
-        cfg = resolve(args)
-        bus = open_bus(cfg)
-    except (CalibrationError, DbcError, BusError, FaultError) as exc:
-        print(f"ecu: error: {exc}", file=sys.stderr)
-        return 2
+    cal = load_calibration(args.ecu_calibration, args.motor_map, args.predictor)
+    design = cal.design(args.strategy)
+    codec = Codec(load_database(args.dbc))
+    faults = faults_from_args(args.fault, args.scenario, codec)
+    cfg = resolve(args)
+    bus = open_bus(cfg)
     writer = StateWriter(sys.stdout) if args.emit_state else None
     clock = {"rt": None}
     if faults:
         bus = FaultyBus(bus, faults, "ecu", codec, lambda: clock["rt"].now_s if clock["rt"] else 0.0, log=log,
                         bus_clock=lambda: clock["rt"].bus_time() if clock["rt"] else 0.0)
         log("ecu: injecting " + ", ".join(f.describe() for f in bus.faults))
-    try:
-        rt = EcuRuntime(EnergyManager(cal, design.name), codec, bus, state_sink=writer, log=log)
-    except CalibrationError as exc:
-        print(f"ecu: error: {exc}", file=sys.stderr)
-        return 2
+    rt = EcuRuntime(EnergyManager(cal, design.name), codec, bus, state_sink=writer, log=log)
     clock["rt"] = rt
 
     def _stop(signum, frame):

@@ -14,7 +14,7 @@ simulation:
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
+from dbc.errors import EXIT_FAILED, OpenerError
 
 import time
 from dataclasses import dataclass, field
@@ -36,6 +36,8 @@ COMMAND_TIMEOUT_TICKS = 3   # as the EM's own inputs: three periods of its 10 ms
 
 class LockstepError(OpenerError, RuntimeError):
     """The lock-step protocol broke; the message is one line naming the tick."""
+
+    code = EXIT_FAILED  # the run could not go on
 
 
 @dataclass

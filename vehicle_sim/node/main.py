@@ -17,17 +17,14 @@ import sys
 import threading
 from pathlib import Path
 
-from dbc import DbcError, load_database
-from dbc.bus import BusError, add_bus_args, describe, open_bus, resolve
-from firmware_py.shell import OneLineParser
+from dbc import load_database
+from dbc.bus import add_bus_args, describe, open_bus, resolve
+from firmware_py.shell import OneLineParser, add_debug_arg, run_main
 from dbc.codec import Codec
-from dbc.faults import FaultError, faults_from_args
+from dbc.faults import faults_from_args
 
-from vehicle_sim.driving.courses import CourseError
-from vehicle_sim.driving.cycles import CycleError
 from vehicle_sim.loop.report import format_report, print_json
 from vehicle_sim.options import add_cycle_args, add_plant_args, resolve_cycle, resolve_plant
-from vehicle_sim.plant.parameters import ParameterError
 
 
 def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser:
@@ -47,6 +44,7 @@ def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser
     ap.add_argument("--scenario", type=Path, metavar="FILE", help="TOML file of [[fault]] entries")
     ap.add_argument("--json", action="store_true", help="print the report as one JSON object")
     ap.add_argument("--quiet", action="store_true")
+    add_debug_arg(ap)
     return ap
 
 
@@ -125,20 +123,19 @@ def report_dict(res, master, bus_desc: str, mode: str) -> dict:
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m vehicle_sim") -> int:
-    from vehicle_sim.node.can_node import LockstepError
-
     args = build_parser(prog).parse_args(argv)
+    # "sim: error: ..." is what the rig looks for on the plant's stderr (bench/rig/session.py)
+    return run_main("sim", _run, args, debug=args.debug)
+
+
+def _run(args: argparse.Namespace) -> int:
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
-    try:
-        cycle = resolve_cycle(args)
-        params, opts = resolve_plant(args)
-        codec = Codec(load_database(args.dbc))
-        faults = faults_from_args(args.fault, args.scenario, codec)
-        cfg = resolve(args)
-        bus = open_bus(cfg)
-    except (CycleError, CourseError, ParameterError, DbcError, BusError, FaultError) as exc:
-        print(f"sim: error: {exc}", file=sys.stderr)
-        return 2
+    cycle = resolve_cycle(args)
+    params, opts = resolve_plant(args)
+    codec = Codec(load_database(args.dbc))
+    faults = faults_from_args(args.fault, args.scenario, codec)
+    cfg = resolve(args)
+    bus = open_bus(cfg)
     stop = threading.Event()
 
     def _stop(signum, frame):
@@ -148,10 +145,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m vehicle_sim") -> 
     signal.signal(signal.SIGINT, _stop)
     log(f"sim: {cycle.name} ({cycle.duration_s:.0f} s) on {describe(cfg)}, {args.mode}")
     try:
-        res, master = drive(args, cycle, params, opts, codec, bus, stop, log, faults=faults)
-    except LockstepError as exc:
-        print(f"sim: error: {exc}", file=sys.stderr)
-        return 1
+        res, master = drive(args, cycle, params, opts, codec, bus, stop, log, faults=faults)  # LockstepError: exit 1
     finally:
         bus.shutdown()
     rep = report_dict(res, master, describe(cfg), args.mode)

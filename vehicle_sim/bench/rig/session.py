@@ -11,7 +11,7 @@ and the recorder.
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
+from dbc.errors import EXIT_FAILED, OpenerError
 
 import os
 import signal
@@ -40,6 +40,8 @@ LOG_DIR = ROOT / "logs"
 
 class RigError(OpenerError, RuntimeError):
     """The rig could not run; the message is one line."""
+
+    code = EXIT_FAILED  # the run could not go on
 
 
 @dataclass

@@ -20,7 +20,7 @@ seed gives the same weights.
 
 from __future__ import annotations
 
-from dbc.errors import OpenerError
+from dbc.errors import EXIT_FAILED, OpenerError
 
 import csv
 import json
@@ -76,6 +76,8 @@ class Training:
 
 class TrainingError(OpenerError, ValueError):
     """Too little data to train on; one line."""
+
+    code = EXIT_FAILED  # the run could not go on
 
 
 MIN_PER_CLASS = 10
