@@ -35,7 +35,7 @@ UDP_GROUP = "239.74.163.2"
 
 
 def opener(*args: str, timeout: float = 3600) -> dict:
-    p = subprocess.run([sys.executable, "-m", "vehicle_sim.commands.cli", *args, "--json"], capture_output=True, text=True,
+    p = subprocess.run([sys.executable, "-m", "vehicle_sim.commands", *args, "--json"], capture_output=True, text=True,
                        timeout=timeout, cwd=ROOT)
     if p.returncode != 0:
         raise SystemExit(f"bench: opener {' '.join(args)} failed: {p.stderr.strip().splitlines()[-1:]}")

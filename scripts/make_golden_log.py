@@ -17,7 +17,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from vehicle_sim.commands.cli import main  # noqa: E402
+from vehicle_sim.commands import main  # noqa: E402
 
 GOLDEN = ROOT / "tests" / "golden" / "nedc_30s_bm13_lockstep.mcap"
 

@@ -81,7 +81,7 @@ def main() -> int:
     a.logs = a.logs or ROOT / "logs" / "track" / "study" / a.design
     bus = (["-i", a.interface] if a.interface else []) + (["-c", a.channel] if a.channel else [])
     bus += ["--embedded"] if a.embedded else []
-    opener = [sys.executable, "-m", "vehicle_sim.commands.cli"]
+    opener = [sys.executable, "-m", "vehicle_sim.commands"]
     t0 = time.monotonic()
     for course in a.courses:
         cdir = a.logs / f"course{course}"

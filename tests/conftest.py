@@ -16,7 +16,7 @@ def params():
 
 def run_cli(*args: str, timeout: float = 300, **kw) -> subprocess.CompletedProcess:
     """Run ``opener`` as a user would (a fresh interpreter), capturing output."""
-    return subprocess.run([sys.executable, "-m", "vehicle_sim.commands.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "vehicle_sim.commands", *args], capture_output=True,
                           text=True, timeout=timeout, cwd=ROOT, **kw)
 
 

@@ -253,7 +253,7 @@ def test_kill_takes_the_process_down():
 
 
 def test_opener_run_rejects_a_bad_fault_in_one_line():
-    p = subprocess.run([sys.executable, "-m", "vehicle_sim.commands.cli", "run", "--embedded", "--cycle", "nedc", "--fault", "drop:NOPE"],
+    p = subprocess.run([sys.executable, "-m", "vehicle_sim.commands", "run", "--embedded", "--cycle", "nedc", "--fault", "drop:NOPE"],
                        capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "no message 'NOPE'" in p.stderr
     assert "Traceback" not in p.stderr

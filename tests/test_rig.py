@@ -152,7 +152,7 @@ def test_missing_bus_says_how_to_create_it():
 
 def test_sigterm_ends_the_run_cleanly_with_a_report(tmp_path):
     log = tmp_path / "term.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands.cli", "run", "--cycle", "nedc", "--embedded",
+    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--cycle", "nedc", "--embedded",
                              "--log", str(log), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
     time.sleep(8)
     proc.send_signal(signal.SIGTERM)
@@ -168,7 +168,7 @@ def test_sigterm_ends_the_run_cleanly_with_a_report(tmp_path):
 def test_kill_9_loses_at_most_the_last_second_and_every_reader_goes_on(tmp_path):
     """The recorder flushes a complete MCAP chunk once a second: SIGKILL costs at most that."""
     log = tmp_path / "killed.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands.cli", "run", "--cycle", "ftp75", "--embedded",
+    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--cycle", "ftp75", "--embedded",
                              "--log", str(log), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
     t_end = time.monotonic() + 120
     while not (log.exists() and log.stat().st_size > 200_000) and time.monotonic() < t_end:
@@ -306,7 +306,7 @@ def test_two_processes_over_udp_multicast_in_a_private_netns(tmp_path, params):
     pytest.importorskip("msgpack")
     log = tmp_path / "udp.mcap"
     script = ("ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && "
-              f"{sys.executable} -m vehicle_sim.commands.cli run --cycle nedc --duration 20 --strategy BM13 "
+              f"{sys.executable} -m vehicle_sim.commands run --cycle nedc --duration 20 --strategy BM13 "
               f"-i udp_multicast -c 239.74.163.2 --log {log} --json")
     p = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert p.returncode == 0, p.stderr

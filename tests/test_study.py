@@ -7,7 +7,7 @@ import pytest
 
 from conftest import assert_one_line_error, run_cli
 from vehicle_sim.bench.studies import chapter3 as study
-from vehicle_sim.commands.cli import expand_strategies
+from vehicle_sim.commands.options import expand_strategies
 from vehicle_sim.plant.model import PlantOptions
 
 
@@ -118,12 +118,13 @@ def test_an_alpha_beta_sweep_runs_each_grid_point_and_maps_it(tmp_path):
 
 
 def test_sweep_grid_arguments():
-    from vehicle_sim.commands.cli import CliError, grid_arg
+    from dbc.errors import UsageError
+    from vehicle_sim.commands.options import grid_arg
 
     assert grid_arg("--alpha", "0:40:10") == (0.0, 10.0, 20.0, 30.0, 40.0)
     assert grid_arg("--beta", "2,10") == (2.0, 10.0)
     for bad in ("0:40:0", "40:0:5", "a:b:c", "-5,3"):
-        with pytest.raises(CliError):
+        with pytest.raises(UsageError):
             grid_arg("--alpha", bad)
 
 

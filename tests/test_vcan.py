@@ -25,7 +25,7 @@ ACK = "20" if SLOW else "2"
 
 
 def opener(*args, timeout=1800):
-    return subprocess.run([sys.executable, "-m", "vehicle_sim.commands.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "vehicle_sim.commands", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT)
 
 
@@ -155,7 +155,7 @@ def test_vcan0_taken_down_and_up_mid_run(tmp_path):
     tick goes unanswered, it retries once the link is up, and the run completes - every
     process counts the errors, none dies, the log is whole, the ECU never stops."""
     log = tmp_path / "down.mcap"
-    run = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands.cli", "run", "--cycle", "nedc", "--duration", "20",
+    run = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--cycle", "nedc", "--duration", "20",
                             *BUS, "--ack-timeout", ACK, "--log", str(log), "--json"], stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
     try:

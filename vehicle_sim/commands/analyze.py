@@ -1,0 +1,75 @@
+"""``opener analyze``: the distance-based analysis of MCAP logs of chapter 5 - ±2σ corridor, exclusion,
+tables 5.1/5.2, fig. 5.2-5.5."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from dbc import load_database
+from dbc.codec import Codec
+from dbc.errors import EXIT_FAILED, OpenerError, UsageError
+from vehicle_sim.bench.studies import track_analysis as ta
+from vehicle_sim.bench.studies.track_report import format_summary, write_outputs
+from vehicle_sim.loop.report import print_json
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser("analyze", help="distance-based analysis of MCAP logs (ch. 5): ±2σ corridor, exclusion, "
+                                              "tables 5.1/5.2, fig. 5.2-5.5")
+    p.add_argument("logs", nargs="+", type=Path, metavar="LOG", help="MCAP logs (any recorder's, with the signals)")
+    p.add_argument("--step", type=float, default=0.5, metavar="M", help="distance step D_d (default 0.5 m, §5.1)")
+    p.add_argument("--dbc", type=Path, metavar="FILE", help="DBC to decode the frames (default dbc/opener.dbc)")
+    p.add_argument("--signal", action="append", metavar="ROLE=MSG.SIG",
+                   help="where a signal is (roles speed, voltage, current, u_f; default "
+                        "VEH_Dynamics.vehicle_speed_kmh, BMS_Status.battery_voltage_v, BMS_Status.battery_current_a, "
+                        "EM_Status.u_f)")
+    p.add_argument("--label", action="append", metavar="NAME",
+                   help="strategy of each log, in order (default: the log's metadata, else its file name)")
+    p.add_argument("--reference", default="BM5", metavar="NAME", help="the strategy improvements are against (BM5)")
+    p.add_argument("--time", choices=("auto", "sim", "log"), default="auto",
+                   help="time base: sim = lock-step ticks x 10 ms, log = the recorder's time; auto: sim where the "
+                        "log has ticks")
+    p.add_argument("--sigma-floor", type=float, default=0.0, metavar="KMH",
+                   help="lower bound on σ (km/h) where runs are nearly identical (default 0, the thesis)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="tables, CSV, JSON and plots (default logs/analysis)")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no warnings on stderr")
+    p.add_argument("--json", action="store_true", help="print one JSON list (a record per course)")
+    p.set_defaults(func=_do_analyze)
+
+
+def _do_analyze(args: argparse.Namespace) -> int:
+    """Chapter 5's distance-based analysis of MCAP logs: corridor, exclusion, tables 5.1/5.2, fig. 5.2-5.5."""
+    codec = Codec(load_database(args.dbc))
+    signals = dict(ta.SIGNALS)
+    for spec in args.signal or []:
+        role, ref = ta.parse_signal(spec)
+        signals[role] = ref
+    if args.label and len(args.label) != len(args.logs):
+        raise UsageError(f"--label: give one per log ({len(args.logs)}), got {len(args.label)}")
+    warn = (lambda m: None) if args.quiet else ta.stderr_warn
+    try:
+        runs = [ta.read_run(p, codec, signals, args.time, args.label[i] if args.label else None, warn=warn)
+                for i, p in enumerate(args.logs)]
+        groups = ta.group_by_course(runs)
+        results = [ta.analyse(g, args.step, sigma_floor_ms=args.sigma_floor / 3.6, warn=warn) for g in groups.values()]
+    except (ta.AnalysisError, ta.LogError) as exc:
+        # A log that cannot be read or analysed fails the run (1); replay reports an unreadable log as bad input (2).
+        raise OpenerError(str(exc), EXIT_FAILED) from None
+    out = args.out or (Path("logs") / "analysis")
+    written = []
+    try:
+        for a in results:
+            written += write_outputs(a, out, args.reference, plots=not args.no_plots)
+    except OSError as exc:
+        raise OpenerError(f"cannot write to {out}: {exc.strerror or exc}", EXIT_FAILED) from None
+    if args.json:
+        print_json([{"course": a.course, "step_m": a.step_m, "length_m": float(a.s[-1]), "table": a.table(args.reference),
+                     "runs": [r.__dict__ for r in a.rows], "notes": a.notes} for a in results])
+    else:
+        for a in results:
+            print(format_summary(a, args.reference))
+            print()
+        print(f"written: {', '.join(str(p) for p in written)}")
+    return 0

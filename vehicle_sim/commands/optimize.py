@@ -1,0 +1,101 @@
+"""``opener optimize``: the temperature optimisation of ch. 4 - problem 4.3 on a cycle segment by SQP
+(and DP), beside the chapter-3 splits."""
+
+from __future__ import annotations
+
+import argparse
+from datetime import datetime
+from pathlib import Path
+
+from dbc.errors import EXIT_FAILED, OpenerError, UsageError
+from firmware_py.calibration import load_calibration
+from vehicle_sim.commands.options import add_calibration_args
+from vehicle_sim.driving.cycles import canonical_name, get_cycle
+from vehicle_sim.loop.report import print_json
+from vehicle_sim.plant.parameters import load_params
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser("optimize", help="temperature optimisation of ch. 4: problem 4.3 on a cycle segment by SQP "
+                                               "(and DP), beside the chapter-3 splits")
+    p.add_argument("--cycle", metavar="NAME")
+    p.add_argument("--from", dest="t_from", type=float, metavar="S", help="segment start [s] (default 0)")
+    p.add_argument("--to", dest="t_to", type=float, metavar="S", help="segment end [s]")
+    p.add_argument("--scenario", metavar="NAME", help="one of §4.6's four (fig. 4.9-4.12): ftp75, artemis-urban, "
+                                                     "artemis-rural, artemis-motorway130 - segment and temperatures")
+    p.add_argument("--init", metavar="Tf,Tr,Tc,Tfr,Trr",
+                   help="initial T_f,stat, T_r,stat, T_cool and the held rotor temperatures T_f,rot, T_r,rot [°C]")
+    p.add_argument("--ambient", type=float, default=25.0, metavar="C", help="ambient temperature (default 25, §4.6)")
+    p.add_argument("--hold-temperatures", action="store_true",
+                   help="every temperature stays at its initial value and u_f <= 0.5 (the check of §4.5.2)")
+    p.add_argument("--recuperation", choices=["both", "rear"],
+                   help="which motors recuperate (default: both, §4.6; rear with --hold-temperatures, as ch. 3)")
+    p.add_argument("--u0", type=float, default=0.5, help="SQP's initial u_f (thesis: 0.5; fig. 4.8: 0.25)")
+    p.add_argument("--declutch", action="store_true",
+                   help="u_f = 0 decouples the front motor, as our vehicle does (default: both clutches closed, §4.5.2)")
+    p.add_argument("--dp", action="store_true", help="also the global optimum by dynamic programming")
+    p.add_argument("--multistart", action="store_true", help="also SQP from several initial guesses, the best kept")
+    p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")
+    add_calibration_args(p)
+    p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default out/optimize_<cycle>_<segment>_<time>)")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_do_optimize)
+
+
+def _do_optimize(args: argparse.Namespace) -> int:
+    # Here, not at the top: both import scipy (~1 s), which the other commands do without.
+    from vehicle_sim.bench.studies import optimize as opt
+    from vehicle_sim.bench.studies import thermal_opt as to
+
+    scen = None
+    if args.scenario:
+        key = canonical_name(args.scenario)
+        if key not in to.SCENARIOS:
+            raise UsageError(f"--scenario {args.scenario}: unknown (choose from {', '.join(to.SCENARIOS)})")
+        scen = to.SCENARIOS[key]
+    cycle = canonical_name(args.cycle) if args.cycle else (scen.cycle if scen else None)
+    if cycle is None:
+        raise UsageError("give --cycle NAME (with --from/--to) or --scenario NAME")
+    get_cycle(cycle)
+    t_from = args.t_from if args.t_from is not None else (scen.t_from if scen else 0.0)
+    t_to = args.t_to if args.t_to is not None else (scen.t_to if scen else None)
+    if t_to is None:
+        raise UsageError("--to S: the segment's end (s)")
+    if args.init:
+        try:
+            init = tuple(float(x) for x in args.init.split(","))
+        except ValueError:
+            init = ()
+        if len(init) != 5:
+            raise UsageError(f"--init {args.init}: expected Tf_stat,Tr_stat,T_cool,Tf_rot,Tr_rot in °C")
+    elif scen:
+        init = scen.init
+    else:
+        init = (60.0,) * 5 if args.hold_temperatures else (25.0,) * 5
+    if any(not -40.0 <= x <= 200.0 for x in init):
+        raise UsageError(f"--init: temperatures must lie in -40..200 °C, got {','.join(f'{x:g}' for x in init)}")
+    params = load_params(args.params)
+    cal = load_calibration(args.ecu_calibration, args.motor_map)
+    o = cal.ecu.observer
+    regen = args.recuperation or ("rear" if args.hold_temperatures else "both")
+    try:
+        prob = to.build_problem(cycle, t_from, t_to, init, args.ambient, params,
+                                (o.alpha_per_s, o.beta_c_per_ws, o.gamma_per_s, o.delta_per_s),
+                                hold=args.hold_temperatures, u_max=0.5 if args.hold_temperatures else 1.0,
+                                both_regen=regen == "both", declutch=args.declutch)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    res = opt.optimize(prob, cal.motor_map, args.u0, dp=args.dp, multistart=args.multistart, scenario=scen)
+    out = args.out or Path("out") / f"optimize_{cycle}_{t_from:g}-{t_to:g}_{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    try:
+        files = opt.write(res, out, figures=not args.no_figures)
+    except OSError as exc:
+        raise OpenerError(f"cannot write to {out}: {exc.strerror or exc}", EXIT_FAILED) from None
+    if args.json:
+        print_json({**res.summary(), "files": [str(f) for f in files]})
+    else:
+        print(opt.text(res))
+        for f in files:
+            print(f"wrote {f}")
+    return 0

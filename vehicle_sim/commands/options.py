@@ -1,0 +1,148 @@
+"""The options and resolvers several ``opener`` commands share: the ECU calibration, the
+strategy's name, the executor of the studies, the rig's bus, what the rig passes on to
+its two processes, and the studies' list and grid values.
+
+The plant's own options (what is driven, the plant's set-up) are in
+``vehicle_sim.options``, below the commands: the plant process uses them too.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from dbc import bus as busmod
+from dbc.errors import UsageError
+from firmware_py.calibration import load_calibration
+from vehicle_sim.bench.offline.executors import make_executor
+from vehicle_sim.bench.studies.designs import with_design
+
+
+# -- the ECU calibration and the strategy --------------------------------------------
+def add_calibration_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ecu-calibration", metavar="FILE", type=Path, default=None,
+                   help="ECU calibration (default firmware_py/cal/ecu.toml)")
+    p.add_argument("--motor-map", metavar="FILE", type=Path, default=None,
+                   help="generated split tables (default firmware_py/cal/motor_map.npz)")
+    p.add_argument("--predictor", metavar="FILE", type=Path, default=None,
+                   help="switch-predictor weights for the predictive designs (default firmware_py/cal/predictor.npz; "
+                        "opener train-predictor makes them)")
+
+
+def resolve_calibration(args: argparse.Namespace):
+    cal = load_calibration(args.ecu_calibration, args.motor_map, getattr(args, "predictor", None))
+    if getattr(args, "strategy", None):
+        cal.design(args.strategy)  # unknown strategy: one-line error now, not mid-run
+    return cal
+
+
+def strategy_name(cal, name: str) -> str:
+    return with_design(cal, name.upper()).design(name).name
+
+
+# -- the executor of the studies -----------------------------------------------------
+def add_executor_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--executor", choices=["local", "dask"], default="local",
+                   help="local worker processes (default) or a Dask cluster")
+    p.add_argument("--scheduler", metavar="ADDR",
+                   help="with --executor dask: an existing scheduler (tcp://host:8786); without, a LocalCluster")
+
+
+def executor_from_args(args: argparse.Namespace):
+    """The executor of --executor/--scheduler/--jobs."""
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.scheduler and args.executor != "dask":
+        raise UsageError("--scheduler needs --executor dask")
+    return make_executor(args.executor, args.jobs, args.scheduler)
+
+
+# -- the rig: its bus and what it passes on to the two processes ----------------------
+def choose_bus(args) -> tuple[dict | None, str]:
+    """The rig's bus: the one named (-i/-c or python-can's config), else vcan0 where it
+    exists, else None - the ECU, the plant and the recorder in one process on python-can's
+    virtual bus (the same lock-step protocol). Also a line saying which."""
+    named = None if args.embedded else busmod.configured(args)
+    if args.embedded or (named is None and not busmod.default_bus_available()):
+        return None, ("no vcan0 here and no bus named: " if not args.embedded else "") + (
+            "running the ECU, the plant and the recorder in this process on python-can's virtual bus")
+    cfg = named or busmod.resolve(args)
+    return cfg, f"ECU and plant as two processes on {busmod.describe(cfg)}"
+
+
+def passthrough_cycle(args) -> list[str]:
+    """What is driven (add_cycle_args), as the plant process's arguments."""
+    if args.course or args.course_file:
+        out = ["--course", args.course] if args.course else ["--course-file", str(args.course_file)]
+        out += ["--no-variation"] if args.no_variation else ["--driver-seed", str(args.driver_seed)]
+    else:
+        out = ["--cycle", args.cycle] if args.cycle else ["--cycle-file", str(args.cycle_file)]
+    if args.duration is not None:
+        out += ["--duration", str(args.duration)]
+    return out
+
+
+def passthrough_plant(args) -> list[str]:
+    """The plant's set-up (add_plant_args), as the plant process's arguments."""
+    out = ["--sync" if args.sync else "--no-sync"]
+    for flag, val in (("--params", args.params), ("--hold-temperatures", args.hold_temperatures),
+                      ("--ambient", args.ambient), ("--soc", args.soc)):
+        if val is not None:
+            out += [flag, str(val)]
+    return out
+
+
+def passthrough_calibration(args) -> list[str]:
+    """The calibration files given (add_calibration_args), as the ECU process's arguments."""
+    out = []
+    for flag, val in (("--ecu-calibration", args.ecu_calibration), ("--motor-map", args.motor_map),
+                      ("--predictor", getattr(args, "predictor", None))):
+        if val:
+            out += [flag, str(val)]
+    return out
+
+
+# -- list and grid values ------------------------------------------------------------
+def expand_strategies(names: list[str]) -> list[str]:
+    """BM1 BM13-BM20 -> BM1 BM13 BM14 ... BM20 (ranges of benchmark numbers)."""
+    out: list[str] = []
+    for n in names:
+        a, sep, b = n.upper().partition("-")
+        if sep and a.startswith("BM") and b.startswith("BM") and a[2:].isdigit() and b[2:].isdigit():
+            lo, hi = int(a[2:]), int(b[2:])
+            if lo > hi:
+                raise UsageError(f"--strategies: empty range {n}")
+            out += [f"BM{i}" for i in range(lo, hi + 1)]
+        else:
+            out.append(n.upper())
+    return list(dict.fromkeys(out))
+
+
+def grid_arg(flag: str, text: str | None) -> tuple[float, ...]:
+    """START:STOP:STEP (STOP included) or a comma list, in Nm."""
+    if not text:
+        return ()
+    try:
+        if ":" in text:
+            a, b, st = (float(x) for x in text.split(":"))
+            if st <= 0 or b < a:
+                raise ValueError
+            n = int(round((b - a) / st))
+            vals = [a + i * st for i in range(n + 1) if a + i * st <= b + 1e-9]
+        else:
+            vals = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise UsageError(f"{flag} {text}: expected START:STOP:STEP with STEP > 0 or a comma list, in Nm") from None
+    if any(v < 0 for v in vals):
+        raise UsageError(f"{flag} {text}: hysteresis half-widths are >= 0 Nm")
+    return tuple(round(v, 6) for v in vals)
+
+
+def float_list(flag: str, text: str, positive: bool = True) -> list[float]:
+    try:
+        vals = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"{flag} {text}: expected a comma list of numbers") from None
+    if not vals or (positive and any(v <= 0 for v in vals)):
+        raise UsageError(f"{flag} {text}: expected numbers > 0")
+    return vals

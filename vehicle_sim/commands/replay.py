@@ -1,0 +1,49 @@
+"""``opener replay``: replay a recorded log's plant frames into the ECU and compare its outputs."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from dbc import bus as busmod
+from dbc.bus import add_bus_args
+from dbc.errors import EXIT_FAILED, EXIT_OK, UsageError
+from vehicle_sim.bench.logs import replay
+from vehicle_sim.commands.options import add_calibration_args
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser("replay", help="replay a recorded log's plant frames into the ECU and compare its outputs")
+    p.add_argument("log", type=Path, metavar="LOG")
+    p.add_argument("--realtime", action="store_true", help="send the frames over a bus at their recorded times")
+    p.add_argument("--speed", type=float, default=1.0, help="real time: speed factor (2 = twice as fast)")
+    p.add_argument("--strategy", metavar="BMx", help="ECU design (default: the one recorded in the log)")
+    add_calibration_args(p)
+    add_bus_args(p)
+    p.set_defaults(func=_do_replay)
+
+
+def _do_replay(args: argparse.Namespace) -> int:
+    # A log that cannot be read (LogError) is bad input: exit 2, its code.
+    if args.realtime:
+        cfg = busmod.resolve(args)
+        bus = busmod.open_bus(cfg)
+        stop = threading.Event()
+        signal.signal(signal.SIGINT, lambda *a: stop.set())
+        try:
+            cmp, info = replay.replay_realtime(args.log, bus, args.speed, stop)
+        finally:
+            bus.shutdown()
+        mode = f"real time x{args.speed:g} on {busmod.describe(cfg)}"
+    else:
+        cmp, info = replay.replay_lockstep(args.log, args.strategy, args.ecu_calibration, args.motor_map)
+        mode = "lock-step, in-process"
+    if info.get("ticks_in_log", 0) == 0:
+        raise UsageError(f"{args.log}: no lock-step ticks in this log (nothing to replay)")
+    print(replay.format_summary(cmp, info, mode))
+    if cmp.truncated:
+        print(f"opener replay: warning: {args.log} is truncated {cmp.truncated}", file=sys.stderr)
+    return EXIT_OK if (cmp.ok or args.realtime) else EXIT_FAILED  # the ECU's outputs differ from the log's: 1

@@ -1,0 +1,131 @@
+"""``opener run``: the main job - ECU + plant + recorder over CAN, one driving cycle, report and MCAP log."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+from pathlib import Path
+
+from dbc import bus as busmod
+from dbc import load_database
+from dbc.bus import add_bus_args
+from dbc.codec import Codec
+from dbc.errors import EXIT_LOG_LOST, EXIT_OK
+from dbc.faults import faults_from_args
+from vehicle_sim.bench.offline.simulate import JSON_KEYS
+from vehicle_sim.bench.rig import session as rig
+from vehicle_sim.commands.options import (add_calibration_args, choose_bus, passthrough_calibration,
+                                          passthrough_cycle, passthrough_plant, resolve_calibration, strategy_name)
+from vehicle_sim.loop.report import format_report, print_json
+from vehicle_sim.options import add_cycle_args, add_plant_args, resolve_cycle, resolve_plant
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser("run", help="the main job: ECU + plant + recorder over CAN, one driving cycle, report and MCAP log")
+    add_cycle_args(p)
+    p.add_argument("--strategy", metavar="BMx", help="ECU design (default: the calibration's active one, BM13)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    add_bus_args(p)
+    p.add_argument("--log", type=Path, metavar="FILE", help="MCAP file (default logs/<time>_<cycle>_<strategy>_<mode>.mcap)")
+    p.add_argument("--embedded", action="store_true",
+                   help="run all three in this process on python-can's virtual bus even where vcan0 exists")
+    p.add_argument("--ack-timeout", type=float, default=2.0, metavar="S", help="lock-step acknowledgement timeout")
+    p.add_argument("--fault", action="append", metavar="SPEC",
+                   help="inject a fault, e.g. drop:VEH_Pedals@10-11, freeze:front_stator_c@5, kill:ecu@20 (repeatable; docs/robustness.md)")
+    p.add_argument("--scenario", type=Path, metavar="FILE", help="TOML scenario file of [[fault]] entries")
+    p.add_argument("--dbc", type=Path, metavar="FILE",
+                   help="communication matrix for both nodes and the recorder (default dbc/opener.dbc)")
+    add_plant_args(p)
+    add_calibration_args(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object (the keys of simulate --json, plus log)")
+    p.set_defaults(func=_do_run)
+
+
+def _do_run(args: argparse.Namespace) -> int:
+    cyc = resolve_cycle(args)          # validate everything before starting anything
+    params, opts = resolve_plant(args)
+    cal = resolve_calibration(args)
+    strategy = strategy_name(cal, args.strategy or cal.ecu.strategy)
+    cfg_bus, note = choose_bus(args)
+    log_path = args.log or rig.default_log_path(cyc.name, strategy, args.mode)
+    cal_args = passthrough_calibration(args)
+    codec = Codec(load_database(args.dbc))  # a malformed DBC: one line now, not in a child
+    faults_from_args(args.fault, args.scenario, codec)  # so is a bad fault spec
+    fault_args = [a for spec in (args.fault or []) for a in ("--fault", spec)]
+    if args.scenario:
+        fault_args += ["--scenario", str(args.scenario)]
+    cfg = rig.RigConfig(passthrough_cycle(args), passthrough_plant(args), cal_args, strategy, args.mode, cfg_bus,
+                        log_path, args.ack_timeout, fault_args=fault_args, dbc=args.dbc)
+    if not args.json:
+        print(f"opener run: {note}", flush=True)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    # A RigError (the run could not go on) ends the command with its code, 1.
+    if cfg_bus is None:
+        rep = rig.run_embedded(cfg, stop)
+    else:
+        busmod.open_bus(cfg_bus).shutdown()  # one-line error now if it cannot be opened
+        rep = rig.run_two_process(cfg, stop)
+    rep["plant"] = f"{params.meta.name} {params.meta.version}"
+    rep["sync"], rep["hold_temperatures_c"] = opts.sync, opts.hold_temperatures_c
+    dur = rep.get("duration_s") or cyc.duration_s
+    rep["real_time_factor"] = dur / rep["wall_s"] if rep.get("wall_s") else None
+    if args.json:
+        obj = {k: rep.get(k) for k in JSON_KEYS if k != "policy"}
+        obj.update({k: v for k, v in rep.items() if k not in obj})
+        print_json(obj)
+    else:
+        shown = cyc.truncated(dur) if rep.get("stopped_early") else cyc
+        print(format_report(rep, shown, "strategy"))
+        print(f"  mode                       {args.mode}, {rep['topology']} on {rep['bus']}")
+        print(f"  frames                     plant sent {rep['plant_tx_frames']}, ECU sent {rep.get('ecu_tx_frames', '?')}, "
+              f"recorded {rep['recorded_frames']} (+{rep['recorded_states']} ECU states)")
+        if args.mode == "realtime":
+            print(f"  ECU timing                 lateness p50 {rep.get('ecu_lateness_p50_us', float('nan')):.0f} us, "
+                  f"p99 {rep.get('ecu_lateness_p99_us', float('nan')):.0f} us, max {rep.get('ecu_lateness_max_us', float('nan')):.0f} us, "
+                  f"overruns {rep.get('ecu_overruns')}")
+        for line in supervision_lines(rep, args.fault, args.scenario):
+            print(line)
+        if rep.get("stopped_early"):
+            print("  stopped early (signal): the report covers the part driven")
+        if rep.get("recording_error"):
+            print(f"  RECORDING: {rep['recording_error']}")
+        if rep.get("recorder_missed_frames"):
+            print(f"  RECORDING: the recorder missed {rep['recorder_missed_frames']} frames (its receive queue overflowed)")
+        print(f"log: {rep['log']}" + (" (incomplete)" if rep.get("recording_error") else ""))
+    # The run itself is reported; a log that is missing or cut short is still a failure of the job.
+    return EXIT_LOG_LOST if rep.get("recording_error") else EXIT_OK
+
+
+def supervision_lines(rep: dict, faults, scenario) -> list[str]:
+    """What the supervision on both sides saw, for the human report (nothing when all was well)."""
+    def counts(d: dict) -> str:
+        return ", ".join(f"{k} {v}" for k, v in sorted(d.items()))
+
+    lines = []
+    if faults or scenario:
+        spec = ", ".join(faults or []) + (f" + scenario {scenario}" if scenario else "")
+        done = {**{f"plant {k}": v for k, v in (rep.get("plant_faults") or {}).items() if k != "onset_s"},
+                **{f"ECU {k}": v for k, v in (rep.get("ecu_faults") or {}).items() if k != "onset_s"}}
+        lines.append(f"  faults injected            {spec}" + (f" ({counts(done)})" if done else ""))
+    rej = rep.get("ecu_rejected") or {}
+    if rej:
+        lines.append("  ECU supervision            " + "; ".join(f"{m}: {counts(c)}" for m, c in sorted(rej.items())))
+    plant = []
+    if rep.get("command_timeouts"):
+        plant.append(f"commands timed out {rep['command_timeouts']}x, traction off for {rep['command_timeout_ticks']} ticks")
+    if rep.get("command_rejects"):
+        plant.append("EM_TorqueCmd rejected: " + counts(rep["command_rejects"]))
+    if rep.get("status_rejects"):
+        plant.append("EM_Status rejected: " + counts(rep["status_rejects"]))
+    if rep.get("torque_commands_clamped"):
+        plant.append(f"{rep['torque_commands_clamped']} commands beyond the envelope clamped")
+    if plant:
+        lines.append("  plant supervision          " + "; ".join(plant))
+    sends = rep.get("send_retries", 0) + (rep.get("ecu_send_retries") or 0)
+    dropped = rep.get("send_dropped", 0)
+    if sends or dropped:
+        lines.append(f"  bus                        {sends} sends retried, {dropped} plant frames given up")
+    return lines

@@ -1,0 +1,77 @@
+"""``opener track``: the test-track runs of chapter 5 - seeded drivers on course 1 or 2, lock-step,
+clutch synchronisation on, one MCAP log per run."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+from pathlib import Path
+
+from dbc import bus as busmod
+from dbc.bus import add_bus_args
+from dbc.errors import EXIT_INTERRUPTED, EXIT_LOG_LOST, EXIT_OK, UsageError
+from vehicle_sim.bench.rig.track import TRACK_LOG_DIR, TrackRequest, run_track
+from vehicle_sim.commands.options import (add_calibration_args, choose_bus, passthrough_calibration,
+                                          passthrough_plant, resolve_calibration, strategy_name)
+from vehicle_sim.driving.courses import get_course, load_course_file
+from vehicle_sim.loop.report import print_json
+from vehicle_sim.options import resolve_plant
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser("track", help="test-track runs of chapter 5: seeded drivers on course 1 or 2, lock-step, "
+                                            "clutch synchronisation on, one MCAP log per run")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--course", metavar="N", help="1 (fast, radii 54-100 m) or 2 (tight, mountain pass)")
+    g.add_argument("--course-file", metavar="FILE", type=Path, help="a course of your own (TOML segments)")
+    p.add_argument("--strategy", metavar="BMx", required=True, help="ECU design (the thesis: BM5, BM2, BM13)")
+    p.add_argument("--runs", type=int, default=3, metavar="N", help="runs (default 3, as the thesis)")
+    p.add_argument("--seed", type=int, default=1, metavar="S",
+                   help="driver seed of the first run; run i gets S+i-1 (same seed, same drivers for every strategy)")
+    add_bus_args(p)
+    p.add_argument("--embedded", action="store_true", help="all in this process on python-can's virtual bus")
+    p.add_argument("--log-dir", type=Path, metavar="DIR", help="where the logs go (default logs/track)")
+    p.add_argument("--ack-timeout", type=float, default=2.0, metavar="S", help="lock-step acknowledgement timeout")
+    p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")
+    p.add_argument("--ambient", metavar="C", type=float, default=None, help="ambient temperature")
+    p.add_argument("--soc", metavar="X", type=float, default=None, help="initial state of charge, 0-1")
+    add_calibration_args(p)
+    p.add_argument("--json", action="store_true", help="print one JSON list (a record per run)")
+    p.set_defaults(func=_do_track)
+
+
+def _do_track(args: argparse.Namespace) -> int:
+    """Chapter 5's test-track runs: --runs seeded drivers on a course, one MCAP log each."""
+    course = load_course_file(args.course_file) if args.course_file else get_course(args.course)
+    if args.runs < 1:
+        raise UsageError(f"--runs must be >= 1, got {args.runs}")
+    cal = resolve_calibration(args)
+    strategy = strategy_name(cal, args.strategy)
+    args.sync, args.hold_temperatures, args.ambient, args.soc = True, None, args.ambient, args.soc
+    resolve_plant(args)
+    bus_cfg, note = choose_bus(args)
+    if bus_cfg is not None:
+        busmod.open_bus(bus_cfg).shutdown()  # one-line error now if it cannot be opened
+    cal_args = passthrough_calibration(args)
+    req = TrackRequest(["--course-file", str(args.course_file)] if args.course_file else ["--course", args.course],
+                       course.name, strategy, args.runs, args.seed, bus_cfg, args.log_dir or TRACK_LOG_DIR, cal_args,
+                       passthrough_plant(args), args.ack_timeout)
+    say = (lambda line: None) if args.json else (lambda line: print(line, flush=True))
+    seeds = f"driver seeds {args.seed}-{args.seed + args.runs - 1}" if args.runs > 1 else f"driver seed {args.seed}"
+    say(f"opener track: {course.name} ({course.length_m:.0f} m), {strategy}, {args.runs} run{'s' * (args.runs > 1)}, "
+        f"{seeds}, lock-step, clutch synchronisation on; {note}")
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    reps = run_track(req, stop, say)  # a RigError (the run could not go on) ends the command with its code, 1
+    if args.json:
+        print_json([{k: r.get(k) for k in ("run", "driver_seed", "strategy", "duration_s", "distance_km",
+                                           "energy_kwh", "switches", "min_dt_s", "course_completed", "log",
+                                           "recording_error", "recorder_missed_frames", "topology", "bus")}
+                    for r in reps])
+    else:
+        logs = " ".join(r["log"] for r in reps)
+        say(f"analyse with: opener analyze {logs}")
+    bad = any(r.get("recording_error") for r in reps)
+    return EXIT_LOG_LOST if bad else (EXIT_INTERRUPTED if stop.is_set() else EXIT_OK)
