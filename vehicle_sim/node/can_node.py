@@ -21,7 +21,7 @@ import can
 
 from dbc.bus import SendStats, recv_or_none, send_with_retry
 from dbc.e2e import E2EReceiver
-from dbc.errors import OpenerError
+from dbc.errors import EXIT_FAILED, OpenerError
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, sync_data
 from firmware_py.realtime import sleep_until
 from vehicle_sim.loop.controller import Commands
@@ -34,6 +34,8 @@ COMMAND_TIMEOUT_TICKS = 3   # as the EM's own inputs: three periods of its 10 ms
 
 class LockstepError(OpenerError, RuntimeError):
     """The lock-step protocol broke; the message is one line naming the tick."""
+
+    code = EXIT_FAILED  # the run could not go on
 
 
 @dataclass

@@ -30,7 +30,7 @@ import orjson
 from dbc import load_database
 from dbc.bus import describe, open_bus
 from dbc.codec import Codec, default_codec
-from dbc.errors import OpenerError
+from dbc.errors import EXIT_FAILED, OpenerError
 from dbc.faults import FaultyBus, faults_from_args
 from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
@@ -46,6 +46,8 @@ LOG_DIR = ROOT / "logs"
 
 class RigError(OpenerError, RuntimeError):
     """The rig could not run; the message is one line."""
+
+    code = EXIT_FAILED  # the run could not go on
 
 
 @dataclass

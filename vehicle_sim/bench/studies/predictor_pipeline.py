@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from dbc.errors import OpenerError
+from dbc.errors import EXIT_FAILED, OpenerError
 from dbc.units import TICK_S
 from firmware_py.predictor import FEATURES, Network, save_predictors
 from vehicle_sim.bench.studies.predictor_data import (
@@ -83,6 +83,8 @@ class Training:
 
 class TrainingError(OpenerError, ValueError):
     """Too little data to train on; one line."""
+
+    code = EXIT_FAILED  # the run could not go on
 
 
 MIN_PER_CLASS = 10
