@@ -353,7 +353,7 @@ def test_realtime_replay_onto_a_bus_with_a_lockstep_ecu_listening():
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 def test_the_rigs_children_end_with_a_rig_killed_by_sigkill():
     code = ("import subprocess, sys, time\n"
-            "from vehicle_sim.bench.rig.session import _child_setup\n"
+            "from vehicle_sim.bench.rig.two_process import _child_setup\n"
             "p = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'], preexec_fn=_child_setup(None))\n"
             "print(p.pid, flush=True)\n"
             "time.sleep(60)\n")

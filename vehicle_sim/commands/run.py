@@ -14,7 +14,8 @@ from dbc.codec import Codec
 from dbc.errors import EXIT_LOG_LOST, EXIT_OK
 from dbc.faults import faults_from_args
 from vehicle_sim.bench.offline.simulate import JSON_KEYS
-from vehicle_sim.bench.rig import session as rig
+from vehicle_sim.bench.rig import session
+from vehicle_sim.bench.rig.config import RigConfig, default_log_path
 from vehicle_sim.commands.options import (
     add_calibration_args,
     choose_bus,
@@ -55,14 +56,14 @@ def _do_run(args: argparse.Namespace) -> int:
     cal = resolve_calibration(args)
     strategy = strategy_name(cal, args.strategy or cal.ecu.strategy)
     cfg_bus, note = choose_bus(args)
-    log_path = args.log or rig.default_log_path(cyc.name, strategy, args.mode)
+    log_path = args.log or default_log_path(cyc.name, strategy, args.mode)
     cal_args = passthrough_calibration(args)
     codec = Codec(load_database(args.dbc))  # a malformed DBC: one line now, not in a child
     faults_from_args(args.fault, args.scenario, codec)  # so is a bad fault spec
     fault_args = [a for spec in (args.fault or []) for a in ("--fault", spec)]
     if args.scenario:
         fault_args += ["--scenario", str(args.scenario)]
-    cfg = rig.RigConfig(passthrough_cycle(args), passthrough_plant(args), cal_args, strategy, args.mode, cfg_bus,
+    cfg = RigConfig(passthrough_cycle(args), passthrough_plant(args), cal_args, strategy, args.mode, cfg_bus,
                         log_path, args.ack_timeout, fault_args=fault_args, dbc=args.dbc)
     if not args.json:
         print(f"opener run: {note}", flush=True)
@@ -70,11 +71,9 @@ def _do_run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, lambda *a: stop.set())
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     # A RigError (the run could not go on) ends the command with its code, 1.
-    if cfg_bus is None:
-        rep = rig.run_embedded(cfg, stop)
-    else:
+    if cfg_bus is not None:
         busmod.open_bus(cfg_bus).shutdown()  # one-line error now if it cannot be opened
-        rep = rig.run_two_process(cfg, stop)
+    rep = session.run(cfg, stop)
     rep["plant"] = f"{params.meta.name} {params.meta.version}"
     rep["sync"], rep["hold_temperatures_c"] = opts.sync, opts.hold_temperatures_c
     dur = rep.get("duration_s") or cyc.duration_s

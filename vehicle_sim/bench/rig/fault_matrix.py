@@ -37,7 +37,8 @@ from dbc.units import RPM, TICK_S
 from firmware_py.signals import EcuMode
 from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, STATE_TOPIC, ReadReport, iter_messages
 from vehicle_sim.bench.logs.ticks import split_ticks
-from vehicle_sim.bench.rig import session as rig
+from vehicle_sim.bench.rig import session
+from vehicle_sim.bench.rig.config import RigConfig, RigError
 from vehicle_sim.plant.parameters import load_params
 from vehicle_sim.plant.pmsm import PMSM
 
@@ -207,15 +208,15 @@ def run_scenario(sc: Scenario, bus: dict | None = None, workdir: str | Path | No
     slug = "".join(c if c.isalnum() else "_" for c in sc.name).strip("_")
     log = workdir / f"{slug}.mcap"
     fault_args = [a for f in sc.faults for a in ("--fault", f)]
-    cfg = rig.RigConfig(["--cycle", sc.cycle, "--duration", str(sc.duration_s)], [], [], sc.strategy, sc.mode,
+    cfg = RigConfig(["--cycle", sc.cycle, "--duration", str(sc.duration_s)], [], [], sc.strategy, sc.mode,
                         bus, log, ack_timeout, quiet=True, fault_args=fault_args)
     out = Outcome(sc, log=str(log), two_process=bus is not None)
     t0 = time.monotonic()
     try:
-        rep = (rig.run_two_process if bus is not None else rig.run_embedded)(cfg, threading.Event(), log=lambda s: None)
+        rep = session.run(cfg, threading.Event(), log=lambda s: None)
         out.completed = not rep.get("stopped_early")
         out.report = rep
-    except rig.RigError as exc:
+    except RigError as exc:
         out.stop_reason = str(exc)
     except Exception as exc:  # noqa: BLE001 - an unhandled exception is what the matrix looks for
         out.stop_reason = f"UNHANDLED {type(exc).__name__}: {exc}"

@@ -18,9 +18,10 @@ from datetime import datetime
 from pathlib import Path
 from typing import Callable
 
-from vehicle_sim.bench.rig import session as rig
+from vehicle_sim.bench.rig import session
+from vehicle_sim.bench.rig.config import LOG_DIR, RigConfig
 
-TRACK_LOG_DIR = rig.LOG_DIR / "track"
+TRACK_LOG_DIR = LOG_DIR / "track"
 
 
 @dataclass(frozen=True)
@@ -50,10 +51,10 @@ def run_track(req: TrackRequest, stop: threading.Event, say: Callable[[str], Non
         if stop.is_set():
             break
         seed = req.seed + i - 1
-        cfg = rig.RigConfig(req.course_args + ["--driver-seed", str(seed)], req.plant_args, req.cal_args,
+        cfg = RigConfig(req.course_args + ["--driver-seed", str(seed)], req.plant_args, req.cal_args,
                             req.strategy, "lockstep", req.bus, log_path(req, i, stamp), req.ack_timeout, dbc=req.dbc,
                             metadata={"course": req.course_name, "run": i, "runs": req.runs, "driver_seed": seed})
-        rep = rig.run_embedded(cfg, stop) if req.bus is None else rig.run_two_process(cfg, stop)
+        rep = session.run(cfg, stop)
         rep["run"], rep["driver_seed"] = i, seed
         reports.append(rep)
         say(f"  run {i}/{req.runs} (driver seed {seed}): {rep['duration_s']:.1f} s, {rep['energy_kwh']:.4f} kWh, "

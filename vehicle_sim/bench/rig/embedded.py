@@ -1,0 +1,110 @@
+"""Embedded: the ECU, the plant and the recorder in this process on python-can's in-process
+``virtual`` bus - where no vcan0 exists and no bus was named - still through the encoded frames,
+the lock-step protocol and the recorder. In lock-step the ECU is served from the plant's thread
+(no thread hand-off per tick); in real time it has its own thread."""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+from typing import Any
+
+import can
+
+from dbc.bus import describe
+from dbc.faults import FaultyBus, faults_from_args
+from firmware_py.calibration import load_calibration
+from firmware_py.energy_manager import EnergyManager
+from firmware_py.runtime import EcuRuntime
+from vehicle_sim.bench.logs.mcap_log import McapLog
+from vehicle_sim.bench.rig.config import RigConfig, RigError
+from vehicle_sim.bench.rig.report import finish, say_recording_stopped
+from vehicle_sim.node.can_node import LockstepError
+from vehicle_sim.node.main import build_parser, drive, report_dict
+from vehicle_sim.options import resolve_cycle, resolve_plant
+
+
+def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, Any]:
+    """ECU, plant and recorder in this process, on python-can's virtual bus."""
+    args = build_parser().parse_args(cfg.cycle_args + cfg.plant_args + cfg.fault_args
+                                     + ["--mode", cfg.mode, "--ack-timeout", str(cfg.ack_timeout)])
+    cal_ns = _cal_namespace(cfg.cal_args)
+    cal = load_calibration(cal_ns.get("--ecu-calibration"), cal_ns.get("--motor-map"), cal_ns.get("--predictor"))
+    cycle = resolve_cycle(args)
+    params, opts = resolve_plant(args)
+    codec = cfg.codec()
+    channel = f"opener-{os.getpid()}-{time.monotonic_ns()}"
+    bus_cfg = {"interface": "virtual", "channel": channel}
+    ecu_bus, plant_bus, rec_bus = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
+    mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(bus_cfg), "mode": cfg.mode, "strategy": cfg.strategy,
+                                                  "topology": "embedded (one process)", "argv": " ".join(sys.argv),
+                                                  **cfg.metadata},
+                   bus=rec_bus, strict=False, on_fail=say_recording_stopped)
+
+    faults = faults_from_args(args.fault, args.scenario, codec)
+    holder: dict = {}
+    if faults:
+        ecu_bus = FaultyBus(ecu_bus, faults, "ecu", codec, lambda: holder["rt"].now_s if "rt" in holder else 0.0,
+                            embedded=True, bus_clock=lambda: holder["rt"].bus_time() if "rt" in holder else 0.0)
+    rt = EcuRuntime(EnergyManager(cal, cfg.strategy), codec, ecu_bus,
+                    state_sink=lambda snap: mlog.state(time.time_ns(), snap))
+    holder["rt"] = rt
+    # Lock-step: the ECU is served cooperatively from the plant's thread (no thread
+    # hand-offs per tick, same frames on the same bus). Real time: its own thread.
+    th = None
+    pump = None
+    if cfg.mode == "lockstep":
+        pump = rt.pump
+    else:
+        th = threading.Thread(target=rt.run_realtime, kwargs={"rt": False}, name="ecu", daemon=True)
+        th.start()
+    mlog.event("run-start", cycle=cycle.name, strategy=cfg.strategy, mode=cfg.mode)
+
+    try:
+        res, master = drive(args, cycle, params, opts, codec, plant_bus, stop,
+                            lambda line: mlog.event("plant", line=line), pump=pump, faults=faults, embedded=True)
+    except LockstepError as exc:
+        mlog.event("run-stopped", error=str(exc))
+        raise RigError(str(exc)) from None
+    finally:
+        if th is not None:
+            time.sleep(0.05)
+            th.join(timeout=10)
+            rt.stop_event.set()
+            th.join(timeout=5)
+        else:
+            rt.pump()
+            rt._end_lockstep()
+        mlog.event("run-end", stopped_early=stop.is_set())
+        mlog.close()
+        for b in (ecu_bus, plant_bus, rec_bus):
+            b.shutdown()
+    rep = report_dict(res, master, describe(bus_cfg), cfg.mode)
+    if stop.is_set():
+        rep["stopped_early"] = True
+    s = rt.summary
+    if s is not None:
+        rep["ecu_steps"] = s.steps
+        rep["ecu_tx_by_id"] = {hex(k): v for k, v in s.tx_by_id.items()}
+        rep["ecu_tx_frames"] = sum(s.tx_by_id.values())
+        sup = rt.assembler.supervisor
+        rep["ecu_rejected"] = sup.counts() if sup else {}
+        rep["ecu_foreign_frames"] = s.foreign
+        rep["ecu_send_retries"] = rt.send_stats.retries
+        rep["ecu_send_errors"] = dict(rt.send_stats.errors)
+        rep["ecu_rx_errors"] = dict(rt.rx_errors)
+        if isinstance(ecu_bus, FaultyBus):
+            rep["ecu_faults"] = ecu_bus.stats.as_dict()
+        if cfg.mode == "realtime":
+            t = s.timing()
+            rep.update({f"ecu_{k}": v for k, v in t.items()})
+            rep["ecu_overruns"] = s.overruns
+    return finish(rep, mlog, cfg, "embedded")
+
+
+
+def _cal_namespace(cal_args: list[str]) -> dict[str, str]:
+    return {cal_args[i]: cal_args[i + 1] for i in range(0, len(cal_args) - 1, 2)}
+

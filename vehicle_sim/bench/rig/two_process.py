@@ -1,0 +1,189 @@
+"""Two processes: the ECU (``python -m firmware_py``) and the plant (``python -m vehicle_sim``) as
+children on the named bus (vcan0, or whatever python-can opens), placed on separate CPUs where
+there are two; this process records every frame, with the ECU's state arriving as JSON lines on
+its stdout. The children die with their parent (PR_SET_PDEATHSIG)."""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import orjson
+
+from dbc.bus import describe, open_bus
+from vehicle_sim.bench.logs.mcap_log import McapLog
+from vehicle_sim.bench.rig.config import RigConfig, RigError
+from vehicle_sim.bench.rig.report import finish, say_recording_stopped
+
+
+def _bus_args(cfg: dict) -> list[str]:
+    out = ["-i", str(cfg["interface"]), "-c", str(cfg["channel"])]
+    if cfg.get("bitrate"):
+        out += ["-b", str(cfg["bitrate"])]
+    return out
+
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: end with the rig (PR_SET_PDEATHSIG). A rig killed with
+    SIGKILL cannot stop its children; without this an ECU and a plant would drive on,
+    unrecorded, holding the bus."""
+    if not sys.platform.startswith("linux"):
+        return  # elsewhere the children end by their own timeouts (ack, idle)
+
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG: a clean stop, as Ctrl-C
+
+
+
+def _child_setup(pin):
+    def setup() -> None:
+        _die_with_parent()
+        if pin is not None:
+            pin()
+    return setup
+
+
+
+def _pinning(mode: str):
+    """CPU placement on machines with two or more CPUs.
+
+    Lock-step: ECU and plant take turns, so they share one CPU and the recorder
+    gets the others - recording never preempts the tick's critical path.
+    Real time: the ECU gets a CPU of its own (with SCHED_FIFO where allowed),
+    the plant and the recorder share the rest.
+    Returns (ecu preexec, plant preexec, description, cpus of this process), or Nones."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None, None, None, None
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        return None, None, None, None
+    first, rest = {cpus[0]}, set(cpus[1:])
+
+    def pin(cpuset):
+        return lambda: os.sched_setaffinity(0, cpuset)
+
+    if mode == "lockstep":
+        return pin(first), pin(first), f"ECU and plant on CPU {sorted(first)}, recorder on CPU {sorted(rest)}", rest
+    return pin(first), pin(rest), f"ECU on CPU {sorted(first)}, plant and recorder on CPU {sorted(rest)}", rest
+
+
+
+def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, Any]:
+    """ECU and plant as child processes on cfg.bus; recorder here."""
+    codec = cfg.codec()
+    ecu_pre, plant_pre, placement, mine = _pinning(cfg.mode)
+    previous = os.sched_getaffinity(0) if mine else None
+    if mine:
+        os.sched_setaffinity(0, mine)
+    rec_bus = open_bus(cfg.bus, recorder=True)
+    mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(cfg.bus), "mode": cfg.mode, "strategy": cfg.strategy,
+                                                  "topology": "two processes", "argv": " ".join(sys.argv),
+                                                  "recorder_rcvbuf_bytes": getattr(rec_bus, "rcvbuf_bytes", 0),
+                                                  **cfg.metadata}, bus=rec_bus,
+                   strict=False, on_fail=say_recording_stopped)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    report_file = Path(tempfile.mkstemp(prefix="opener-plant-", suffix=".json")[1])
+    ecu_cmd = [sys.executable, "-m", "firmware_py", "--mode", cfg.mode, "--exit-on-stop", "--emit-state",
+               "--strategy", cfg.strategy, *cfg.cal_args, *_bus_args(cfg.bus), *cfg.dbc_args, *cfg.fault_args]
+    if cfg.mode == "realtime":
+        ecu_cmd += ["--idle-timeout", "5"]
+    plant_cmd = [sys.executable, "-m", "vehicle_sim", *cfg.cycle_args, *cfg.plant_args, "--mode", cfg.mode,
+                 "--report", str(report_file), "--ack-timeout", str(cfg.ack_timeout), *_bus_args(cfg.bus),
+                 *cfg.dbc_args, *cfg.fault_args]
+    ecu = subprocess.Popen(ecu_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, preexec_fn=_child_setup(ecu_pre))
+    ecu_summary: dict = {}
+    ecu_err: list[str] = []
+
+    def pump_state() -> None:
+        for line in ecu.stdout:
+            try:
+                rec = orjson.loads(line)
+            except orjson.JSONDecodeError:
+                continue
+            if "_summary" in rec:
+                ecu_summary.update(rec["_summary"])
+            else:
+                mlog.state(time.time_ns(), rec)
+
+    def pump_err() -> None:
+        for line in ecu.stderr:
+            text = line.decode(errors="replace").rstrip()
+            ecu_err.append(text)
+            mlog.event("ecu", line=text)
+
+    plant_err: list[str] = []
+
+    def pump_plant_err() -> None:
+        for line in plant.stderr:
+            text = line.decode(errors="replace").rstrip()
+            plant_err.append(text)
+            mlog.event("plant", line=text)  # the plant's own log (e.g. command timeouts) goes into the log
+
+    threads = [threading.Thread(target=pump_state, daemon=True), threading.Thread(target=pump_err, daemon=True)]
+    for t in threads:
+        t.start()
+    plant = subprocess.Popen(plant_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, preexec_fn=_child_setup(plant_pre))
+    threads.append(threading.Thread(target=pump_plant_err, daemon=True))
+    threads[-1].start()
+    mlog.event("run-start", cycle=" ".join(cfg.cycle_args), strategy=cfg.strategy, mode=cfg.mode)
+    stopped_early = False
+    try:
+        while plant.poll() is None:
+            if stop.wait(0.2) and not stopped_early:
+                stopped_early = True
+                plant.send_signal(signal.SIGTERM)
+        if plant.returncode != 0 and ecu.poll() is None:
+            ecu.terminate()  # the plant is gone: no stop frame will come, end the ECU now
+        try:
+            ecu.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            ecu.terminate()
+            ecu.wait(timeout=5)
+    finally:
+        for p in (plant, ecu):
+            if p.poll() is None:
+                p.kill()
+        for t in threads:
+            t.join(timeout=5)
+        mlog.event("run-end", stopped_early=stopped_early)
+        mlog.close()  # drains the bus until it goes quiet, then finishes the file
+        rec_bus.shutdown()
+        if previous:
+            os.sched_setaffinity(0, previous)
+    if plant.returncode != 0:
+        report_file.unlink(missing_ok=True)
+        errs = [e for e in plant_err if e.startswith("sim: error:")]
+        msg = errs[-1] if errs else (plant_err[-1] if plant_err else f"plant exited with {plant.returncode}")
+        if plant.returncode < 0:
+            msg = f"the plant process died (signal {-plant.returncode})"
+        raise RigError(msg.removeprefix("sim: error: "))
+    rep = orjson.loads(report_file.read_bytes())
+    report_file.unlink(missing_ok=True)
+    rep["ecu_log"] = ecu_err[-3:]
+    if ecu_summary:
+        rep["ecu_steps"] = ecu_summary.get("steps")
+        rep["ecu_tx_by_id"] = ecu_summary.get("tx_by_id", {})
+        rep["ecu_tx_frames"] = sum(rep["ecu_tx_by_id"].values())
+        rep["ecu_rejected"] = ecu_summary.get("rejected", {})
+        rep["ecu_foreign_frames"] = ecu_summary.get("foreign", 0)
+        rep["ecu_send_retries"] = ecu_summary.get("send_retries", 0)
+        rep["ecu_faults"] = ecu_summary.get("faults", {})
+        rep["ecu_rx_errors"] = ecu_summary.get("rx_errors", {})
+        rep["ecu_send_errors"] = ecu_summary.get("send_errors", {})
+        if cfg.mode == "realtime":
+            rep.update({f"ecu_{k}": ecu_summary.get(k) for k in ("lateness_p50_us", "lateness_p99_us", "lateness_max_us",
+                                                                 "step_p50_us", "step_p99_us", "overruns", "rt_note")})
+    elif ecu.returncode and ecu.returncode < 0:
+        rep["ecu_died"] = f"signal {-ecu.returncode}"
+    if mine:
+        rep["cpu_pinning"] = placement
+    return finish(rep, mlog, cfg, "two processes")
+
