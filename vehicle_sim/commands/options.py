@@ -9,13 +9,55 @@ The plant's own options (what is driven, the plant's set-up) are in
 from __future__ import annotations
 
 import argparse
+import signal
+import threading
 from pathlib import Path
 
 from dbc import bus as busmod
-from dbc.errors import UsageError
+from dbc.errors import EXIT_INTERRUPTED, UsageError
 from firmware_py.calibration import load_calibration
 from vehicle_sim.bench.offline.executors import make_executor
 from vehicle_sim.bench.studies.designs import with_design
+
+
+# -- ending a long command by a signal ---------------------------------------------------
+class SignalStop:
+    """SIGINT and SIGTERM set ``event``: the command ends its run cleanly, writing what it has.
+
+    A context manager; the handlers it replaced are back on exit (the test suite runs
+    commands in-process). Exit status after Ctrl-C is 130 (the job was interrupted: its
+    report covers the part done); after SIGTERM, a supervisor's request to stop, the
+    command's own status (0 when it stopped cleanly), with ``stopped_early`` in its report."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signum: int | None = None
+        self._saved: dict[int, object] = {}
+
+    def _on(self, signum, frame) -> None:
+        if self.signum is None:
+            self.signum = signum
+        self.event.set()
+
+    def __enter__(self) -> SignalStop:
+        for s in (signal.SIGINT, signal.SIGTERM):
+            self._saved[s] = signal.signal(s, self._on)
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        for s, h in self._saved.items():
+            signal.signal(s, h)
+        return False
+
+    def status(self, otherwise: int) -> int:
+        """The exit status: 130 after Ctrl-C, else ``otherwise``."""
+        return EXIT_INTERRUPTED if self.signum == signal.SIGINT else otherwise
+
+
+def refuse_existing_log(path: Path | None, overwrite: bool) -> None:
+    """A log is never overwritten by accident: an existing --log file needs --overwrite."""
+    if path is not None and not overwrite and path.exists():
+        raise UsageError(f"{path} exists: refusing to overwrite a log (choose another file, or add --overwrite)")
 
 
 # -- the ECU calibration and the strategy --------------------------------------------

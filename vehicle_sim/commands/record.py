@@ -3,44 +3,47 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
 from dbc import bus as busmod
 from dbc.bus import add_bus_args
-from dbc.errors import EXIT_FAILED, EXIT_OK
+from dbc.errors import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
+from vehicle_sim.commands.options import SignalStop, refuse_existing_log
 
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("record", help="record any bus to an MCAP file until Ctrl-C")
     add_bus_args(p)
-    p.add_argument("file", type=Path, metavar="FILE")
+    p.add_argument("file", type=Path, metavar="FILE", help="the MCAP file to write (an existing file is refused "
+                                                            "unless --overwrite)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
     p.set_defaults(func=_do_record)
 
 
 def _do_record(args: argparse.Namespace) -> int:
+    refuse_existing_log(args.file, args.overwrite)
     cfg = busmod.resolve(args)
     bus = busmod.open_bus(cfg, recorder=True)
     try:
-        log = McapLog(args.file, metadata={"bus": busmod.describe(cfg), "recorder": "opener record"}, bus=bus)
+        log = McapLog(args.file, metadata={"bus": busmod.describe(cfg), "recorder": "opener record"}, bus=bus,
+                      overwrite=args.overwrite)
     except RecordingError as exc:
         bus.shutdown()
+        if exc.code == EXIT_USAGE:
+            raise  # the file appeared meanwhile: refused, as above
         raise RecordingError(str(exc), EXIT_FAILED) from None  # the recording itself failed: 1, not bad input
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *a: stop.set())
-    signal.signal(signal.SIGTERM, lambda *a: stop.set())
-    print(f"opener record: recording {busmod.describe(cfg)} to {args.file} (Ctrl-C to stop)", file=sys.stderr, flush=True)
-    t0 = time.monotonic()
-    while not stop.wait(0.2):
-        if args.duration is not None and time.monotonic() - t0 >= args.duration:
-            break
-    log.close()
-    bus.shutdown()
+    with SignalStop() as sig:
+        print(f"opener record: recording {busmod.describe(cfg)} to {args.file} (Ctrl-C to stop)", file=sys.stderr,
+              flush=True)
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        # Wake on the signal at once (the Event), else at the duration's end.
+        sig.event.wait(None if deadline is None else max(0.0, deadline - time.monotonic()))
+        log.close()
+        bus.shutdown()
     print(f"opener record: {log.frames} frames to {args.file}" + (f"; {log.failed}" if log.failed else ""),
           file=sys.stderr)
-    return EXIT_FAILED if log.failed else EXIT_OK
+    return EXIT_FAILED if log.failed else sig.status(EXIT_OK)

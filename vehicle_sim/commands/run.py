@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import signal
-import threading
 from pathlib import Path
 
 from dbc import bus as busmod
@@ -17,11 +15,13 @@ from vehicle_sim.bench.offline.simulate import JSON_KEYS
 from vehicle_sim.bench.rig import session
 from vehicle_sim.bench.rig.config import RigConfig, default_log_path
 from vehicle_sim.commands.options import (
+    SignalStop,
     add_calibration_args,
     choose_bus,
     passthrough_calibration,
     passthrough_cycle,
     passthrough_plant,
+    refuse_existing_log,
     resolve_calibration,
     strategy_name,
 )
@@ -35,7 +35,10 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--strategy", metavar="BMx", help="ECU design (default: the calibration's active one, BM13)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     add_bus_args(p)
-    p.add_argument("--log", type=Path, metavar="FILE", help="MCAP file (default logs/<time>_<cycle>_<strategy>_<mode>.mcap)")
+    p.add_argument("--log", type=Path, metavar="FILE",
+                   help="MCAP file (default logs/<time>-<pid>-<token>_<cycle>_<strategy>_<mode>.mcap); an existing file "
+                        "is refused unless --overwrite")
+    p.add_argument("--overwrite", action="store_true", help="replace the --log file if it exists")
     p.add_argument("--embedded", action="store_true",
                    help="run all three in this process on python-can's virtual bus even where vcan0 exists")
     p.add_argument("--ack-timeout", type=float, default=2.0, metavar="S", help="lock-step acknowledgement timeout")
@@ -56,6 +59,7 @@ def _do_run(args: argparse.Namespace) -> int:
     cal = resolve_calibration(args)
     strategy = strategy_name(cal, args.strategy or cal.ecu.strategy)
     cfg_bus, note = choose_bus(args)
+    refuse_existing_log(args.log, args.overwrite)
     log_path = args.log or default_log_path(cyc.name, strategy, args.mode)
     cal_args = passthrough_calibration(args)
     codec = Codec(load_database(args.dbc))  # a malformed DBC: one line now, not in a child
@@ -64,16 +68,14 @@ def _do_run(args: argparse.Namespace) -> int:
     if args.scenario:
         fault_args += ["--scenario", str(args.scenario)]
     cfg = RigConfig(passthrough_cycle(args), passthrough_plant(args), cal_args, strategy, args.mode, cfg_bus,
-                        log_path, args.ack_timeout, fault_args=fault_args, dbc=args.dbc)
+                        log_path, args.ack_timeout, fault_args=fault_args, dbc=args.dbc, overwrite=args.overwrite)
     if not args.json:
         print(f"opener run: {note}", flush=True)
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *a: stop.set())
-    signal.signal(signal.SIGTERM, lambda *a: stop.set())
     # A RigError (the run could not go on) ends the command with its code, 1.
     if cfg_bus is not None:
         busmod.open_bus(cfg_bus).shutdown()  # one-line error now if it cannot be opened
-    rep = session.run(cfg, stop)
+    with SignalStop() as sig:
+        rep = session.run(cfg, sig.event)
     rep["plant"] = f"{params.meta.name} {params.meta.version}"
     rep["sync"], rep["hold_temperatures_c"] = opts.sync, opts.hold_temperatures_c
     dur = rep.get("duration_s") or cyc.duration_s
@@ -102,7 +104,7 @@ def _do_run(args: argparse.Namespace) -> int:
             print(f"  RECORDING: the recorder missed {rep['recorder_missed_frames']} frames (its receive queue overflowed)")
         print(f"log: {rep['log']}" + (" (incomplete)" if rep.get("recording_error") else ""))
     # The run itself is reported; a log that is missing or cut short is still a failure of the job.
-    return EXIT_LOG_LOST if rep.get("recording_error") else EXIT_OK
+    return EXIT_LOG_LOST if rep.get("recording_error") else sig.status(EXIT_OK)
 
 
 def supervision_lines(rep: dict, faults, scenario) -> list[str]:

@@ -4,15 +4,14 @@ clutch synchronisation on, one MCAP log per run."""
 from __future__ import annotations
 
 import argparse
-import signal
-import threading
 from pathlib import Path
 
 from dbc import bus as busmod
 from dbc.bus import add_bus_args
-from dbc.errors import EXIT_INTERRUPTED, EXIT_LOG_LOST, EXIT_OK, UsageError
+from dbc.errors import EXIT_LOG_LOST, EXIT_OK, UsageError
 from vehicle_sim.bench.rig.track import TRACK_LOG_DIR, TrackRequest, run_track
 from vehicle_sim.commands.options import (
+    SignalStop,
     add_calibration_args,
     choose_bus,
     passthrough_calibration,
@@ -67,10 +66,8 @@ def _do_track(args: argparse.Namespace) -> int:
     seeds = f"driver seeds {args.seed}-{args.seed + args.runs - 1}" if args.runs > 1 else f"driver seed {args.seed}"
     say(f"opener track: {course.name} ({course.length_m:.0f} m), {strategy}, {args.runs} run{'s' * (args.runs > 1)}, "
         f"{seeds}, lock-step, clutch synchronisation on; {note}")
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *a: stop.set())
-    signal.signal(signal.SIGTERM, lambda *a: stop.set())
-    reps = run_track(req, stop, say)  # a RigError (the run could not go on) ends the command with its code, 1
+    with SignalStop() as sig:
+        reps = run_track(req, sig.event, say)  # a RigError (the run could not go on) ends the command with its code, 1
     if args.json:
         print_json([{k: r.get(k) for k in ("run", "driver_seed", "strategy", "duration_s", "distance_km",
                                            "energy_kwh", "switches", "min_dt_s", "course_completed", "log",
@@ -80,4 +77,4 @@ def _do_track(args: argparse.Namespace) -> int:
         logs = " ".join(r["log"] for r in reps)
         say(f"analyse with: opener analyze {logs}")
     bad = any(r.get("recording_error") for r in reps)
-    return EXIT_LOG_LOST if bad else (EXIT_INTERRUPTED if stop.is_set() else EXIT_OK)
+    return EXIT_LOG_LOST if bad else sig.status(EXIT_OK)

@@ -35,7 +35,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from dbc.bus import recv_or_none
 from dbc.codec import default_codec
-from dbc.errors import OpenerError
+from dbc.errors import EXIT_USAGE, OpenerError
 from firmware_py.runtime import state_record
 
 RAW_TOPIC = "/can/raw"
@@ -58,6 +58,9 @@ FRAME_SCHEMA = {
     },
 }
 
+# After close(), the bus recorder takes what the socket still holds from before the close, for this long at most.
+DRAIN_MAX_S = 2.0
+
 
 class RecordingError(OpenerError, RuntimeError):
     """The log cannot be written; the message is one line."""
@@ -75,14 +78,17 @@ class McapLog:
 
     def __init__(self, path: str | Path, codec=None, metadata: dict[str, str] | None = None,
                  flush_interval_s: float = 1.0, bus_name: str = "can0", bus=None, strict: bool = True,
-                 on_fail: Callable[[str], None] | None = None) -> None:
+                 on_fail: Callable[[str], None] | None = None, overwrite: bool = False) -> None:
         """With ``bus``, the writer thread itself receives from it (one thread, no
         hand-off per frame); producers may still add states and events.
 
         A file that cannot be opened raises RecordingError; with ``strict=False``
         (a rig, whose run matters more than its log) the log is *failed* from the
         start instead: everything is counted and dropped, and ``on_fail`` hears
-        why - as it does, once, when writing fails later (disk full)."""
+        why - as it does, once, when writing fails later (disk full).
+
+        An existing file is never replaced unless ``overwrite``: the file is created
+        with O_EXCL, so two runs can never write the same log (RecordingError, exit 2)."""
         if codec is None:
             codec = default_codec()
         self.path = Path(path)
@@ -93,7 +99,10 @@ class McapLog:
         self._failed: str | None = None
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh = open(self.path, "wb")
+            self._fh = open(self.path, "wb" if overwrite else "xb")
+        except FileExistsError:
+            raise RecordingError(f"{self.path} exists: refusing to overwrite a log (choose another file, "
+                                 "or add --overwrite)", EXIT_USAGE) from None
         except OSError as exc:
             bad = next((p for p in self.path.parents if p.exists() and not p.is_dir()), None)
             why = f"cannot write log {self.path}: " + (f"{bad} is not a directory" if bad else (exc.strerror or str(exc)))
@@ -174,6 +183,7 @@ class McapLog:
         if self._closed:
             return
         self._closed = True
+        self._close_t = time.time()  # bus timestamps are epoch seconds: frames after this are not recorded
         self._stop_bus.set()
         self._q.put(None)
         self._thread.join()
@@ -224,12 +234,20 @@ class McapLog:
             w.add_message(self._events, log_time=t, publish_time=t, sequence=0, data=orjson.dumps(rec))
 
     def _run_bus(self) -> None:
-        """Receive from the bus and write, in this one thread; drain queued states between frames."""
+        """Receive from the bus and write, in this one thread; drain queued states between frames.
+
+        After ``close`` it still records what was on the bus before the close (frames the
+        socket holds, received earlier than ``close`` was called) until the bus goes quiet
+        or a frame from after the close arrives - on a busy bus (a flood) it would never go
+        quiet - and for DRAIN_MAX_S at most."""
         bus, q = self._bus, self._q
         last_flush = time.monotonic()
         ended = False
+        drain_until = None
         while True:
             msg = recv_or_none(bus, 0.02, self.rx_errors)
+            if ended and (msg is None or msg.timestamp > self._close_t or time.monotonic() >= drain_until):
+                break  # closed, and the bus has gone quiet (or talks on past the close)
             try:
                 if msg is not None:
                     if self.failed is None:
@@ -244,6 +262,7 @@ class McapLog:
                         break
                     if item is None:
                         ended = True
+                        drain_until = time.monotonic() + DRAIN_MAX_S
                         continue
                     if self.failed is None:
                         self._write(item)
@@ -253,8 +272,6 @@ class McapLog:
                     last_flush = now
             except OSError as exc:
                 self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
-            if ended and msg is None:
-                break  # closed, and the bus has gone quiet
         if self.failed is None:
             try:
                 self._flush()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import secrets
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -37,6 +39,7 @@ class RigConfig:
     fault_args: list[str] = field(default_factory=list)   # --fault SPEC ... / --scenario FILE, for both nodes
     dbc: Path | None = None        # None: the shipped dbc/opener.dbc
     metadata: dict = field(default_factory=dict)  # more for the log's "opener" record (e.g. course, run, seed)
+    overwrite: bool = False        # replace an existing log file (else the run refuses it)
 
     def codec(self):
         if self.dbc is None:
@@ -50,7 +53,12 @@ class RigConfig:
 
 
 
+def run_stamp() -> str:
+    """The time, the process id and a short random token: two runs started in the same
+    second (by two processes, or one) never share a default log name."""
+    return f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{os.getpid()}-{secrets.token_hex(2)}"
+
+
 def default_log_path(cycle: str, strategy: str, mode: str) -> Path:
-    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    return LOG_DIR / f"{stamp}_{cycle}_{strategy}_{mode}.mcap"
+    return LOG_DIR / f"{run_stamp()}_{cycle}_{strategy}_{mode}.mcap"
 

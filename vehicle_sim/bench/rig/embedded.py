@@ -41,7 +41,7 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
     mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(bus_cfg), "mode": cfg.mode, "strategy": cfg.strategy,
                                                   "topology": "embedded (one process)", "argv": " ".join(sys.argv),
                                                   **cfg.metadata},
-                   bus=rec_bus, strict=False, on_fail=say_recording_stopped)
+                   bus=rec_bus, strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite)
 
     faults = faults_from_args(args.fault, args.scenario, codec)
     holder: dict = {}

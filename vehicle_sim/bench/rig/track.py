@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
-from datetime import datetime
 from pathlib import Path
 from typing import Callable
 
 from vehicle_sim.bench.rig import session
-from vehicle_sim.bench.rig.config import LOG_DIR, RigConfig
+from vehicle_sim.bench.rig.config import LOG_DIR, RigConfig, run_stamp
 
 TRACK_LOG_DIR = LOG_DIR / "track"
 
@@ -45,7 +44,7 @@ def log_path(req: TrackRequest, run: int, stamp: str) -> Path:
 
 def run_track(req: TrackRequest, stop: threading.Event, say: Callable[[str], None] = print) -> list[dict]:
     """Drive the runs one after the other; a report per run (with its log's path)."""
-    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    stamp = run_stamp()
     reports = []
     for i in range(1, req.runs + 1):
         if stop.is_set():

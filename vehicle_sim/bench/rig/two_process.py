@@ -88,7 +88,7 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
                                                   "topology": "two processes", "argv": " ".join(sys.argv),
                                                   "recorder_rcvbuf_bytes": getattr(rec_bus, "rcvbuf_bytes", 0),
                                                   **cfg.metadata}, bus=rec_bus,
-                   strict=False, on_fail=say_recording_stopped)
+                   strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     report_file = Path(tempfile.mkstemp(prefix="opener-plant-", suffix=".json")[1])
     ecu_cmd = [sys.executable, "-m", "firmware_py", "--mode", cfg.mode, "--exit-on-stop", "--emit-state",
