@@ -55,8 +55,9 @@ class SignalStop:
 
 
 def refuse_existing_log(path: Path | None, overwrite: bool) -> None:
-    """A log is never overwritten by accident: an existing --log file needs --overwrite."""
-    if path is not None and not overwrite and path.exists():
+    """A log is never overwritten by accident: an existing --log file needs --overwrite.
+    (A device or a pipe - /dev/null, a FIFO - is no file to lose: it is written to.)"""
+    if path is not None and not overwrite and path.is_file():
         raise UsageError(f"{path} exists: refusing to overwrite a log (choose another file, or add --overwrite)")
 
 

@@ -99,7 +99,9 @@ class McapLog:
         self._failed: str | None = None
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh = open(self.path, "wb" if overwrite else "xb")
+            # O_EXCL for files; a device or a pipe (/dev/null, a FIFO) exists and is written to.
+            excl = not overwrite and (self.path.is_file() or not self.path.exists())
+            self._fh = open(self.path, "xb" if excl else "wb")
         except FileExistsError:
             raise RecordingError(f"{self.path} exists: refusing to overwrite a log (choose another file, "
                                  "or add --overwrite)", EXIT_USAGE) from None
