@@ -22,7 +22,7 @@ import can
 from dbc.bus import SendStats, recv_or_none, send_with_retry
 from dbc.e2e import E2EReceiver
 from dbc.errors import EXIT_FAILED, OpenerError
-from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, sync_data
+from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, read_sync, sync_data
 from firmware_py.realtime import sleep_until
 from vehicle_sim.loop.controller import Commands
 from vehicle_sim.node.signals import sensor_signals
@@ -46,6 +46,8 @@ class PortStats:
     late_acks: int = 0
     rx_rejected: int = 0      # frames on EM_Ack's id that fail its CRC
     rx_errors: dict = field(default_factory=dict)   # receive errors (a link that went down), by kind
+    foreign: int = 0          # frames not of this matrix: extended ids, error, remote and FD frames
+    foreign_syncs: list = field(default_factory=list)   # SIM_Sync (tick, flags) this plant did not send
 
     @property
     def tx(self) -> int:
@@ -72,6 +74,7 @@ class PlantPort:
                      for m in self.messages}
         self._sync_msg = can.Message(arbitration_id=self.sync.frame_id, data=bytes(self.sync.length), is_extended_id=False)
         self._wanted = {self.ack_id, self.cmd.frame_id, self.status.frame_id}
+        self._sent_syncs: dict[tuple[int, int], None] = {}   # the last syncs sent, to tell our echo from a forgery
         self.send_stats = SendStats()
         # The plant checks what it receives too: E2E on the commands, and their timeout.
         self.cmd_e2e = E2EReceiver(self.cmd)
@@ -100,12 +103,23 @@ class PlantPort:
     def send_sync(self, tick: int, flags: int = 0) -> None:
         msg = self._sync_msg
         msg.data = bytearray(sync_data(self.codec, tick, flags))
+        sent = self._sent_syncs
+        sent[(tick, flags)] = None
+        if len(sent) > 8:
+            del sent[next(iter(sent))]
         send_with_retry(self.bus, msg, self.send_stats)
         self.stats.tx_by_id[self.sync.frame_id] += 1
 
     def handle(self, msg) -> int | None:
         """Take in one received frame; returns the acknowledged tick for an EM_Ack."""
         fid = msg.arbitration_id
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
+            # The matrix is classic 11-bit data frames: anything else is not the EM's (the ECU ignores it too).
+            self.stats.foreign += 1
+            return None
+        if fid == self.sync.frame_id:
+            self._foreign_sync(bytes(msg.data))
+            return None
         if fid not in self._wanted:
             return None  # our own frames (echoed by some transports) and foreign traffic
         self.stats.rx_by_id[fid] = self.stats.rx_by_id.get(fid, 0) + 1
@@ -134,6 +148,18 @@ class PlantPort:
                                      d["u_f"], d["torque_demand_nm"])
         return None
 
+
+    def _foreign_sync(self, data: bytes) -> None:
+        """A SIM_Sync on the bus that this plant did not send (its own echo aside): another node paces
+        the lock-step, or forged a STOP. Counted, said once, and named when the run then stops."""
+        got = read_sync(self.codec, data)
+        if got is None or got in self._sent_syncs:
+            return
+        self.stats.foreign_syncs.append(got)
+        if len(self.stats.foreign_syncs) == 1:
+            what = "STOP" if got[1] & FLAG_STOP else f"tick {got[0]}"
+            self.log(f"sim: a SIM_Sync ({what}) this plant did not send is on the bus at tick {self.tick}: "
+                     "another node is sending the plant's frames")
 
     def commands_for(self, tick: int) -> Commands:
         """The EM's commands for this tick - or, when none valid has come for
@@ -220,8 +246,12 @@ class LockstepMaster:
             self.log(f"sim: no acknowledgement for tick {k} within {self.ack_timeout:g} s; retrying once")
             self.port.send_sync(k, FLAG_RETRY)
             if not self._wait_ack(k):
+                forged = self.port.stats.foreign_syncs
+                why = (f"; {len(forged)} SIM_Sync frames this plant did not send were on the bus (the first "
+                       f"{'a STOP' if forged[0][1] & FLAG_STOP else 'tick ' + str(forged[0][0])}): another node "
+                       "is pacing the energy manager" if forged else "")
                 raise LockstepError(f"lock-step stopped at tick {k} ({k * DT:.2f} s): no acknowledgement from the "
-                                    f"energy manager after one retry ({self.ack_timeout:g} s each)")
+                                    f"energy manager after one retry ({self.ack_timeout:g} s each){why}")
         self.tick += 1
         return self.port.commands_for(k)
 

@@ -107,6 +107,8 @@ def report_dict(res, master, bus_desc: str, mode: str) -> dict:
     m["command_timeouts"] = port.timeout_episodes
     m["send_retries"], m["send_dropped"] = port.send_stats.retries, port.send_stats.dropped
     m["send_errors"], m["rx_errors"] = dict(port.send_stats.errors), dict(port.stats.rx_errors)
+    m["plant_foreign_frames"] = port.stats.foreign
+    m["foreign_syncs"] = len(port.stats.foreign_syncs)
     if "plant_faults" in res.extra:
         m["plant_faults"] = res.extra["plant_faults"]
     m["ticks"] = getattr(master, "tick", None)
