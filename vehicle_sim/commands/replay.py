@@ -14,6 +14,8 @@ from dbc.errors import EXIT_FAILED, EXIT_OK, UsageError
 from vehicle_sim.bench.logs import replay
 from vehicle_sim.commands.options import add_calibration_args
 
+MIN_SPEED, MAX_SPEED = 0.01, 1000.0  # --speed: 100x slower (a 30 s log in 50 min) to 1000x faster
+
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("replay", help="replay a recorded log's plant frames into the ECU and compare its outputs")
@@ -28,6 +30,8 @@ def add_subparser(subparsers) -> None:
 
 def _do_replay(args: argparse.Namespace) -> int:
     # A log that cannot be read (LogError) is bad input: exit 2, its code.
+    if not MIN_SPEED <= args.speed <= MAX_SPEED:  # also NaN; 0 would divide by zero, a tiny one sleep for ever
+        raise UsageError(f"--speed {args.speed:g}: give a factor from {MIN_SPEED:g} to {MAX_SPEED:g}")
     if args.realtime:
         cfg = busmod.resolve(args)
         bus = busmod.open_bus(cfg)
@@ -46,4 +50,6 @@ def _do_replay(args: argparse.Namespace) -> int:
     print(replay.format_summary(cmp, info, mode))
     if cmp.truncated:
         print(f"opener replay: warning: {args.log} is truncated {cmp.truncated}", file=sys.stderr)
-    return EXIT_OK if (cmp.ok or args.realtime) else EXIT_FAILED  # the ECU's outputs differ from the log's: 1
+    for note in cmp.notes:
+        print(f"opener replay: warning: {args.log}: {note}", file=sys.stderr)
+    return EXIT_OK if cmp.ok else EXIT_FAILED  # the ECU's outputs differ from the log's (either mode): 1

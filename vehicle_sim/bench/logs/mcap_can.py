@@ -16,7 +16,7 @@ from typing import Any, Iterator
 import can
 from can.io.generic import MessageReader, MessageWriter
 
-from vehicle_sim.bench.logs.mcap_log import McapLog, ReadReport, iter_frames
+from vehicle_sim.bench.logs.mcap_log import LogError, McapLog, ReadReport, iter_frames
 
 
 def _path(file: Any):
@@ -44,10 +44,21 @@ class McapReader(MessageReader):
         self.report = ReadReport()
 
     def __iter__(self) -> Iterator[can.Message]:
-        for t, fid, data, d in iter_frames(self.path, self.report):
-            yield can.Message(timestamp=t / 1e9, arbitration_id=fid, data=data,
-                              is_extended_id=bool(d.get("is_extended")), is_error_frame=bool(d.get("is_error")),
-                              is_fd=bool(d.get("is_fd")), is_remote_frame=bool(d.get("is_rtr")), dlc=d.get("dlc"))
+        """The raw frames; a file that is not an MCAP log is one line on stderr and exit 2 (python-can's
+        player has no handler of its own), a message that is no frame is skipped and counted."""
+        try:
+            for t, fid, data, d in iter_frames(self.path, self.report):
+                # parse_frame checked id, data and dlc; the flags are truth values (a payload over 8 bytes is FD).
+                yield can.Message(timestamp=t / 1e9, arbitration_id=fid, data=data,
+                                  is_extended_id=bool(d.get("is_extended")),
+                                  is_error_frame=bool(d.get("is_error")),
+                                  is_fd=bool(d.get("is_fd")) or len(data) > 8, is_remote_frame=bool(d.get("is_rtr")),
+                                  dlc=d.get("dlc"))
+        except LogError as exc:
+            print(f"mcap: error: {exc}", file=sys.stderr)
+            raise SystemExit(exc.code) from None
+        if self.report.rejected:
+            print(f"mcap: {self.path}: {self.report.rejected_text()}", file=sys.stderr)
         if self.report.truncated:
             print(f"mcap: {self.path} is truncated {self.report.where}; replayed what was readable", file=sys.stderr)
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
@@ -34,7 +34,7 @@ from firmware_py.energy_manager import EnergyManager
 from firmware_py.realtime import sleep_until
 from firmware_py.runtime import supervision_signals
 from vehicle_sim.bench.logs.mcap_log import ReadReport, read_metadata
-from vehicle_sim.bench.logs.ticks import split_ticks
+from vehicle_sim.bench.logs.ticks import MAX_GAP_S, MAX_RUN_S, split_ticks
 
 
 @dataclass
@@ -46,6 +46,7 @@ class Comparison:
     missing: int = 0          # recorded ECU frames the replay did not produce (or the reverse)
     first: str | None = None
     truncated: str | None = None
+    notes: list = field(default_factory=list)   # warnings: frames skipped, a schedule cut
 
     @property
     def ok(self) -> bool:
@@ -92,7 +93,7 @@ def compare_tick(codec, cmp: Comparison, tick: int, produced: list, recorded: li
 def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None, map_path=None) -> tuple[Comparison, dict]:
     """In-process lock-step replay into a fresh EnergyManager."""
     meta = read_metadata(path)
-    strategy = strategy or meta.get("strategy")
+    strategy = strategy or meta.get("strategy", "")[:64] or None  # a longer name is no strategy (and no 1 MB error line)
     cal = load_calibration(ecu_path, map_path)
     design = cal.design(strategy)
     codec = default_codec()
@@ -120,6 +121,8 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
             compare_tick(codec, cmp, tf.tick, produced, tf.ecu)
     if rep.truncated:
         cmp.truncated = rep.where
+    if rep.rejected:
+        cmp.notes.append(rep.rejected_text())
     return cmp, {**meta, "strategy": design.name, "ticks_in_log": len(ticks)}
 
 
@@ -178,13 +181,19 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
             tf.input_times = [base - 1000 * (len(tf.inputs) - i) for i in range(len(tf.inputs))]
             tf.t_ns = base
     t_rec0 = ticks[0].input_times[0] if ticks and ticks[0].input_times else (ticks[0].t_ns if ticks else 0)
+    cmp = Comparison()
+    ticks = _schedulable(ticks, t_rec0, cmp.notes)
     t0 = time.monotonic() + 0.2
     bus.send(can.Message(arbitration_id=sync.frame_id, data=sync_data(codec, HELLO),
                          is_extended_id=False))
+    unsendable = 0
     for tf in ticks:
         if stop is not None and stop.is_set():
             break
         for (fid, data), t in zip(tf.inputs, tf.input_times):
+            if fid > 0x7FF or len(data) > 8:
+                unsendable += 1  # not a classic 11-bit frame: no plant frame, and a classic bus refuses it
+                continue
             sleep_until(t0 + (t - t_rec0) / 1e9 / speed)
             bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
         sleep_until(t0 + (tf.t_ns - t_rec0) / 1e9 / speed)
@@ -196,7 +205,10 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
         time.sleep(0.01)
     done.set()
     th.join(timeout=2)
-    cmp = Comparison()
+    if unsendable:
+        cmp.notes.append(f"{unsendable} recorded frames not sent (an id over 0x7FF or more than 8 bytes)")
+    if rep.rejected:
+        cmp.notes.append(rep.rejected_text())
     for tf in ticks:
         got = received.get(tf.tick, [])
         rec_extra_ids = {m.frame_id for m in codec.messages if any(s in m.signal_names for s in _RUNTIME_SIGNALS)}
@@ -207,6 +219,23 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
     return cmp, {"ticks_in_log": len(ticks)}
 
 
+def _schedulable(ticks: list, t_rec0: int, notes: list) -> list:
+    """The ticks up to the first whose recorded time jumps more than MAX_GAP_S past everything
+    before it, or lies more than MAX_RUN_S after the start: a real-time replay sleeps until each
+    recorded time, so one corrupted tick or log time must not make it sleep for days."""
+    latest = 0
+    for i, tf in enumerate(ticks):
+        for t in (*tf.input_times, tf.t_ns):
+            rel = t - t_rec0
+            if rel - latest > MAX_GAP_S * 1e9 or rel > MAX_RUN_S * 1e9:
+                notes.append(f"tick {tf.tick}: its recorded time {rel / 1e9:.0f} s jumps past {latest / 1e9:.2f} s "
+                             f"(more than {MAX_GAP_S:.0f} s, or past a {MAX_RUN_S / 3600:.0f} h run): "
+                             f"replayed the {i} ticks before it")
+                return ticks[:i]
+            latest = max(latest, rel)
+    return ticks
+
+
 def format_summary(cmp: Comparison, info: dict, mode: str) -> str:
     lines = [f"replay ({mode}) of {info.get('ticks_in_log', 0)} ticks, strategy {info.get('strategy', '?')}:",
              f"  frames compared {cmp.compared}, identical {cmp.identical}, differing {cmp.differing}, "
@@ -215,5 +244,6 @@ def format_summary(cmp: Comparison, info: dict, mode: str) -> str:
         lines.append(f"  first difference: {cmp.first}")
     if cmp.truncated:
         lines.append(f"  WARNING: the log is truncated {cmp.truncated}; replayed what was readable")
+    lines += [f"  WARNING: {n}" for n in cmp.notes]
     lines.append("  result: " + ("identical" if cmp.ok else "MISMATCH"))
     return "\n".join(lines)

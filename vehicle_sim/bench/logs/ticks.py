@@ -22,6 +22,15 @@ from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames
 
 HELLO, TICK, RETRY, STOP = "hello", "tick", "retry", "stop"
 
+# What a log's times may do before a reader stops believing them (a tick is 32 bits, a log time
+# 64: one corrupted value could otherwise size an array, or a real-time replay's sleep):
+MAX_RUN_S = 6 * 3600.0
+"""s: the longest run a reader follows, on either clock: a course run is 80-220 s and the longest
+shipped cycle 2474 s; 6 h is 8.7x that (2.16 million 10 ms steps, 17 MB a float array)."""
+MAX_GAP_S = 60.0
+"""s: the longest a log's time may jump between two frames it uses: the longest gap a valid run
+shows is the fault matrix's 0.5 s bus-down; a minute of silence is a damaged or spliced log."""
+
 
 @dataclass
 class TickClock:

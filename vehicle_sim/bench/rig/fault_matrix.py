@@ -42,8 +42,9 @@ from vehicle_sim.bench.rig.config import RigConfig, RigError
 from vehicle_sim.plant.parameters import load_params
 from vehicle_sim.plant.pmsm import PMSM
 
-TRACTION_OFF = re.compile(r"since tick (\d+|None); at tick (\d+) traction off")  # the plant's log (PlantPort)
-COMMANDS_BACK = re.compile(r"commands back at tick (\d+)")
+# The plant's log (PlantPort); a tick is 32 bits: at most 10 digits (int() of a longer one from a log is refused).
+TRACTION_OFF = re.compile(r"since tick (\d{1,10}|None); at tick (\d{1,10}) traction off")
+COMMANDS_BACK = re.compile(r"commands back at tick (\d{1,10})\b")
 PLANT_LAG_TICKS = 20   # 9 time constants of the 20 ms torque lag: 210 Nm below the 0.05 Nm resolution
 MODE_NAMES = {m.value: m.name.lower() for m in EcuMode}
 
@@ -271,7 +272,9 @@ def analyse(out: Outcome, log: Path) -> None:
     # The plant's own log: when it took the traction off for want of commands, and when they came back.
     off, back = [], []
     for _, _, data in iter_messages(log, {EVENT_TOPIC}, rr):
-        line = orjson.loads(data).get("line", "")
+        line = _record(data).get("line", "")
+        if not isinstance(line, str):
+            continue
         if (m := TRACTION_OFF.search(line)) is not None:
             last_valid = int(m.group(1)) if m.group(1) != "None" else int(m.group(2))
             off.append((int(m.group(2)), last_valid))
@@ -286,8 +289,9 @@ def analyse(out: Outcome, log: Path) -> None:
     # While the traction is off the motors apply none (their torque decays within the inverter's lag).
     for a in off:
         b = next((x for x in back if x > a), max(applied, default=a))
-        pushing = [k for k in range(a + PLANT_LAG_TICKS, b) if any(abs(x) > 0.05 for x in applied.get(k, ()))]
-        out.plant_traction_while_off = max(out.plant_traction_while_off, len(pushing))
+        # Over the ticks the log holds (not range(a, b): two numbers from a log line must not make a loop).
+        pushing = sum(1 for k, tq in applied.items() if a + PLANT_LAG_TICKS <= k < b and any(abs(x) > 0.05 for x in tq))
+        out.plant_traction_while_off = max(out.plant_traction_while_off, pushing)
     # The ECU's state per step. In real time the ECU's ticks count from its own start:
     # measure from the tick at which the fault first acted there (FaultyBus reports it).
     onsets = (out.report.get("ecu_faults") or {}).get("onset_s") or {}
@@ -298,13 +302,12 @@ def analyse(out: Outcome, log: Path) -> None:
     last_mode = None
     ecu_ticks = []
     for _, _, data in iter_messages(log, {STATE_TOPIC}, rr):
-        rec = orjson.loads(data)
-        k = rec.get("tick")
-        if k is None:
-            continue
-        mode = int(rec.get("ecu_mode", 0))
-        ecu_ticks.append(k)
+        rec = _record(data)
+        k, mode = rec.get("tick"), rec.get("ecu_mode", 0)
         tf_, tr_ = rec.get("torque_cmd_front_nm", 0.0), rec.get("torque_cmd_rear_nm", 0.0)
+        if not (_is_int(k) and _is_int(mode) and _is_num(tf_) and _is_num(tr_)):
+            continue  # no ECU state record (a foreign or damaged message)
+        ecu_ticks.append(k)
         if k in speed:
             rf, rr_, v = speed[k]
             excess = max(excess, abs(tf_) - t_max(rf, v), abs(tr_) - t_max(rr_, v))
@@ -341,6 +344,23 @@ def analyse(out: Outcome, log: Path) -> None:
     for why, n in (out.report.get("command_rejects") or {}).items():
         rej[f"plant {why}"] = rej.get(f"plant {why}", 0) + n
     out.rejected = rej
+
+
+def _record(data: bytes) -> dict:
+    """A JSON object from the log, or {} for anything else."""
+    try:
+        rec = orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return {}
+    return rec if isinstance(rec, dict) else {}
+
+
+def _is_int(v) -> bool:
+    return type(v) is int
+
+
+def _is_num(v) -> bool:
+    return type(v) in (int, float)
 
 
 def judge(out: Outcome) -> None:

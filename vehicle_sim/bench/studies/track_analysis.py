@@ -29,20 +29,20 @@ more to exclude anything (the thesis's nine per course: 3 strategies x 3).
 
 from __future__ import annotations
 
-import base64
+import math
+import re
 import sys
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import orjson
 
 from dbc.errors import OpenerError
 from dbc.lockstep import read_sync
 from dbc.units import TICK_S
-from vehicle_sim.bench.logs.mcap_log import RAW_TOPIC, LogError, ReadReport, iter_messages, read_metadata
-from vehicle_sim.bench.logs.ticks import STOP, TICK, TickClock
+from vehicle_sim.bench.logs.mcap_log import RAW_TOPIC, LogError, ReadReport, iter_frames, read_metadata
+from vehicle_sim.bench.logs.ticks import MAX_GAP_S, MAX_RUN_S, STOP, TICK, TickClock
 from vehicle_sim.loop.metrics import J_PER_KWH, switch_times
 
 SIGNALS = {
@@ -56,6 +56,14 @@ ROLES = {"speed": "vehicle speed (km/h)", "voltage": "battery voltage (V)", "cur
 SPEED_SCALE = {"km/h": 1 / 3.6, "m/s": 1.0, "mph": 0.44704}
 TD = TICK_S        # s: the time grid (the ECU's step)
 DD = 0.5           # m: the distance grid of §5.1
+
+# Limits on what a log can make the analysis allocate (the arrays are sized from them, never
+# from a value read from the log unchecked): a run is at most ticks.MAX_RUN_S (6 h) on the clock
+# used, cut there with a warning, and its log time may not jump more than ticks.MAX_GAP_S (60 s)
+# (lock-step logs use the tick clock, whose gaps are missing ticks: counted and warned as before).
+MAX_DISTANCE_POINTS = 1_000_000
+"""D_d points of one course analysis (8 MB an array per run): 500 km at the default 0.5 m, 10 km at
+the finest --step (0.01 m); a course is 1.5-3 km. More is refused."""
 
 
 class AnalysisError(OpenerError, ValueError):
@@ -134,15 +142,11 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
     rejected = 0
     frames = 0
     t_first: int | None = None
-    for _, t_ns, data in iter_messages(path, {topic}, rr):
-        try:
-            d = orjson.loads(data)
-            fid = int(d["id"])
-            raw = d["data"]
-            payload = base64.b64decode(raw) if isinstance(raw, str) else bytes(raw)
-        except (orjson.JSONDecodeError, KeyError, TypeError, ValueError):
-            rejected += 1
-            continue
+    # Each clock's accepted span, and where it first broke a limit: (why, samples per role
+    # before it). Only the clock that is used (known at the end) is cut there.
+    lo, hi = [math.inf, math.inf], [-math.inf, -math.inf]
+    cut: list[tuple[str, dict[str, int]] | None] = [None, None]
+    for t_ns, fid, payload, _ in iter_frames(path, rr, topic):
         frames += 1
         if t_first is None:
             t_first = t_ns
@@ -165,28 +169,47 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
             continue
         # Both clocks; which one is used is known at the end (are there ticks?).
         t = ((t_ns - t_first) * 1e-9, 0.0 if tick_t is None else tick_t)
+        for c in (0, 1):
+            if cut[c] is None:
+                why = _time_jump(c, t[c], lo[c], hi[c])
+                if why:
+                    cut[c] = (why, {r: len(ts) for r, (ts, _) in samples.items()})
+                else:
+                    lo[c], hi[c] = min(lo[c], t[c]), max(hi[c], t[c])
         for role, sname in wanted:
             samples[role][0].append(t)
             samples[role][1].append(float(dec[sname]))
+    rejected += rr.rejected  # messages on the topic that are no CAN frame at all
     if frames == 0 and not rr.truncated:
-        raise AnalysisError(f"{path}: no CAN frames on {topic}")
+        raise AnalysisError(f"{path}: no CAN frames on {topic}"
+                            + (f" ({rr.rejected_text(topic)})" if rr.rejected else ""))
+    used = "sim" if clock.seen and time_source != "log" else "log"
+    col = 1 if used == "sim" else 0
+    if cut[col] is not None:
+        why, keep = cut[col]
+        for role, (ts, vs) in samples.items():
+            del ts[keep[role]:], vs[keep[role]:]
+        if warn is not None:
+            warn(f"{path}: {why}: analysing the part before it")
     missing = [f"{signals[r][0]}.{signals[r][1]}" for r, (ts, _) in samples.items() if not ts]
     if missing:
         raise AnalysisError(f"{path}: missing signals {', '.join(missing)} "
                             f"(needed: {', '.join(f'{m}.{s}' for m, s in signals.values())})")
-    used = "sim" if clock.seen and time_source != "log" else "log"
     if time_source == "sim" and not clock.seen:
         raise AnalysisError(f"{path}: --time sim, but the log has no lock-step ticks (SIM_Sync)")
     if rr.truncated and warn is not None:
         warn(f"{path}: truncated log ({rr.where}); analysing the part before it ends")
+    if rr.rejected and warn is not None:
+        warn(f"{path}: {rr.rejected_text(topic)}")
     if used == "sim" and clock.missing and warn is not None:
         warn(f"{path}: {clock.missing} lock-step ticks missing from the log (the longest gap {clock.worst_gap[0] * TD:.2f} s "
              f"at {clock.worst_gap[1] * TD:.2f} s): signals held across them")
-    col = 1 if used == "sim" else 0
     series = {r: (np.asarray(ts)[:, col], np.asarray(vs)) for r, (ts, vs) in samples.items()}
     t0 = min(ts[0] for ts, _ in series.values())
     t1 = max(ts[-1] for ts, _ in series.values())
-    n = int(round((t1 - t0) / TD)) + 1
+    n = int(round((t1 - t0) / TD)) + 1   # at most MAX_RUN_S / TD + 1: the span was checked sample by sample
+    if n < 2:
+        raise AnalysisError(f"{path}: the signals span no time ({used} time does not advance)")
     grid = t0 + np.arange(n) * TD
 
     def held(role: str) -> np.ndarray:
@@ -200,9 +223,38 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
     x = np.concatenate([[0.0], np.cumsum(v[:-1] * TD)])
     ut, uv = series["u_f"]
     meta = read_metadata(path)
-    return RunLog(path, label or meta.get("strategy") or path.stem, meta.get("course", ""), grid - t0, v, p, x,
+    return RunLog(path, label or _printable(meta.get("strategy", "")) or path.stem, course_slug(meta.get("course", "")),
+                  grid - t0, v, p, x,
                   switch_times(ut, uv) - t0, used, rr.where if rr.truncated else None, rejected,
                   clock.missing if used == "sim" else 0)
+
+
+def _time_jump(clock: int, t: float, lo: float, hi: float) -> str:
+    """Why a sample at ``t`` cannot join the accepted span [lo, hi] of its clock (0 log, 1 sim), or ''."""
+    if lo > hi:
+        return ""  # the first sample
+    if max(hi, t) - min(lo, t) > MAX_RUN_S:
+        return (f"the {'log' if clock == 0 else 'simulation'} time reaches {t:.0f} s, beyond a run's "
+                f"{MAX_RUN_S:.0f} s from {lo:.0f} s (a jump, or a corrupted value)")
+    if clock == 0 and t - hi > MAX_GAP_S:
+        return f"the log time jumps {t - hi:.0f} s at {hi:.2f} s (more than {MAX_GAP_S:.0f} s without a signal)"
+    return ""
+
+
+MAX_NAME_CHARS = 64  # a course or strategy name from a log's metadata (the shipped ones: 7 characters)
+
+
+def course_slug(name: str) -> str:
+    """A course name from a log's metadata as a safe file-name stem (output files are named after it):
+    letters, digits, '.', '_' and '-' only, no leading dot, at most MAX_NAME_CHARS; '' stays ''.
+    The shipped names ("course1", "short") are unchanged; a name of dots only becomes "course"."""
+    slug = re.sub(r"[^A-Za-z0-9._-]+", "_", name)[:MAX_NAME_CHARS].lstrip(".")
+    return slug or ("course" if name else "")
+
+
+def _printable(text: str) -> str:
+    """A metadata string fit for one line of output: control characters dropped, at most MAX_NAME_CHARS."""
+    return "".join(c for c in text if c.isprintable())[:MAX_NAME_CHARS]
 
 
 def _unit(codec, ref: tuple[str, str]) -> float:
@@ -314,7 +366,13 @@ def analyse(runs: list[RunLog], step_m: float = DD, n_sigma: float = 2.0, sigma_
         raise AnalysisError(f"--step must lie in [0.01, 100] m, got {step_m:g}")
     notes = []
     ends = np.array([r.x[-1] for r in runs])
+    if not np.all(np.isfinite(ends)):
+        bad = runs[int(np.nonzero(~np.isfinite(ends))[0][0])]
+        raise AnalysisError(f"{bad.path}: its distance is not a number (the speed signal is not available in places)")
     length = float(ends.min())
+    if length / step_m + 1 > MAX_DISTANCE_POINTS:
+        raise AnalysisError(f"{runs[int(ends.argmin())].path}: {length:.0f} m at D_d = {step_m:g} m is more than "
+                            f"{MAX_DISTANCE_POINTS} points (a longer --step, or a log whose speed is wrong)")
     if length < step_m:
         raise AnalysisError(f"{runs[int(ends.argmin())].path}: the vehicle moved only {length:.1f} m")
     short = [r for r in runs if r.x[-1] < 0.95 * ends.max()]
@@ -377,4 +435,5 @@ def stderr_warn(msg: str) -> None:
     print(f"opener analyze: warning: {msg}", file=sys.stderr, flush=True)
 
 
-__all__ = ["AnalysisError", "LogError", "SIGNALS", "read_run", "analyse", "time_to_distance", "group_by_course"]
+__all__ = ["AnalysisError", "LogError", "SIGNALS", "read_run", "analyse", "time_to_distance", "group_by_course",
+           "course_slug"]

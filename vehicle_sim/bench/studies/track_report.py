@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vehicle_sim.bench.studies.track_analysis import CourseAnalysis
+from vehicle_sim.bench.studies.track_analysis import AnalysisError, CourseAnalysis, course_slug
 
 THESIS = {  # tables 5.1 and 5.2: (energy kWh, imp vs BM5 %, switches, duration s, switches/s, min ΔT s)
     "course1": {"BM2": (0.4182, 3.6, 31, 85.3, 0.36, 0.01), "BM5": (0.4339, None, 0, 81.9, 0.0, None),
@@ -45,11 +45,20 @@ def thesis_markdown(course: str) -> str | None:
     return head + body
 
 
+def output_path(out: Path, course: str, suffix: str) -> Path:
+    """``out/<course><suffix>``, the course name made a safe slug (it comes from a log's metadata) and the
+    result checked to lie inside ``out``: nothing read from a file chooses where a file is written."""
+    p = out / f"{course_slug(course) or 'course'}{suffix}"
+    if p.resolve().parent != out.resolve():
+        raise AnalysisError(f"{p}: would be written outside {out}")  # unreachable with a slug; kept as a guard
+    return p
+
+
 def write_outputs(a: CourseAnalysis, out: Path, reference: str = "BM5", plots: bool = True) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     files = []
     tab = a.table(reference)
-    p = out / f"{a.course}_table.md"
+    p = output_path(out, a.course, "_table.md")
     text = f"## {a.course}: mean over runs, after the ±2σ exclusion (D_d = {a.step_m:g} m)\n\n" + table_markdown(a, reference)
     th = thesis_markdown(a.course)
     if th:
@@ -58,7 +67,7 @@ def write_outputs(a: CourseAnalysis, out: Path, reference: str = "BM5", plots: b
         text += "\n" + "".join(f"- {n}\n" for n in a.notes)
     p.write_text(text, encoding="utf-8")
     files.append(p)
-    p = out / f"{a.course}_runs.csv"
+    p = output_path(out, a.course, "_runs.csv")
     with p.open("w", newline="") as fh:
         w = csv.writer(fh)
         fields = list(a.rows[0].__dataclass_fields__)
@@ -66,7 +75,7 @@ def write_outputs(a: CourseAnalysis, out: Path, reference: str = "BM5", plots: b
         for r in a.rows:
             w.writerow([getattr(r, f) for f in fields])
     files.append(p)
-    p = out / f"{a.course}_summary.json"
+    p = output_path(out, a.course, "_summary.json")
     p.write_text(json.dumps({"course": a.course, "step_m": a.step_m, "length_m": float(a.s[-1]),
                              "table": tab, "runs": [{k: (float(v) if isinstance(v, np.floating) else v)
                                                      for k, v in r.__dict__.items()} for r in a.rows],
@@ -108,7 +117,7 @@ def plot_all(a: CourseAnalysis, out: Path) -> list[Path]:
            f"(fig. 5.2)")
     ax.legend(ncol=6, fontsize=8, loc="lower center")
     ax.grid(alpha=0.3)
-    files.append(_save(fig, out / f"{a.course}_fig5_2_speed_corridor.png"))
+    files.append(_save(fig, output_path(out, a.course, "_fig5_2_speed_corridor.png")))
     # fig. 5.3: the run with most exclusions, in time
     i = int(np.argmax(a.outside.sum(axis=1)))
     d = a.runs[i]
@@ -121,7 +130,7 @@ def plot_all(a: CourseAnalysis, out: Path) -> list[Path]:
            f"{a.rows[i].excluded_m:.0f} m (fig. 5.3)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    files.append(_save(fig, out / f"{a.course}_fig5_3_excluded_run.png"))
+    files.append(_save(fig, output_path(out, a.course, "_fig5_3_excluded_run.png")))
     # fig. 5.4 and 5.5: per strategy, mean over runs (after substitution)
     fig4, ax4 = plt.subplots(figsize=(7, 4.2))
     fig5, ax5 = plt.subplots(figsize=(11, 4.2))
@@ -138,8 +147,8 @@ def plot_all(a: CourseAnalysis, out: Path) -> list[Path]:
     for ax in (ax4, ax5):
         ax.legend()
         ax.grid(alpha=0.3)
-    files.append(_save(fig4, out / f"{a.course}_fig5_4_distance_time.png"))
-    files.append(_save(fig5, out / f"{a.course}_fig5_5_energy_distance.png"))
+    files.append(_save(fig4, output_path(out, a.course, "_fig5_4_distance_time.png")))
+    files.append(_save(fig5, output_path(out, a.course, "_fig5_5_energy_distance.png")))
     return files
 
 
