@@ -379,9 +379,14 @@ class ReadReport:
 
 def _open_log(path: Path):
     """The open file and its size; LogError for a file that is not an MCAP file at all."""
+    fd = -1
     try:
-        fh = open(path, "rb")
+        # O_NONBLOCK: a FIFO given as the log must not block the open; only a regular file is read.
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+        fh = os.fdopen(fd, "rb")
     except OSError as exc:
+        if fd >= 0:
+            os.close(fd)
         raise LogError(f"{path}: cannot read log ({exc.strerror or exc})") from None
     try:
         st = os.fstat(fh.fileno())
@@ -421,6 +426,8 @@ def _top_records(fh, size: int) -> Iterator[tuple[int, int]]:
         body = pos + _HEAD.size
         if length > size - body:
             raise _Damage("the file ends there", ended=True)
+        if opcode == 0:
+            raise _Damage("a record with opcode 0 (reserved: zeroed or overwritten bytes)")
         yield opcode, length
         pos = body + length
         if opcode == _OP_FOOTER:
@@ -476,9 +483,10 @@ def _inflate(body: bytes, budget: int) -> memoryview | bytes:
         out = _unlz4(data, usize)
     else:
         raise _Damage(f"a chunk compressed with {comp.decode('ascii', 'replace')!r}, which this reader does not know")
-    if len(out) != usize:
-        raise _Damage(f"a chunk that inflates to {'more than' if len(out) > usize else len(out)} bytes, "
-                      f"not the {usize} it declares")
+    if len(out) > usize:
+        raise _Damage(f"a chunk that inflates to more than the {usize} bytes it declares")
+    if len(out) < usize:
+        raise _Damage(f"a chunk that inflates to {len(out)} bytes, not the {usize} it declares")
     if crc and zlib.crc32(out) != crc:
         raise _Damage("a chunk whose CRC does not match its data")
     return out
@@ -536,6 +544,8 @@ def _chunk_messages(buf, channels: dict[int, str], topics: set[str] | None, rep:
         off += _HEAD.size
         if length > end - off:
             raise _Damage("a record runs past the end of its chunk")
+        if opcode == 0:  # reserved: also what a chunk of zeros (the cheapest bomb) is made of
+            raise _Damage("a record with opcode 0 inside a chunk (reserved: zeroed or overwritten bytes)")
         if opcode == _OP_MESSAGE:
             if length < _MSG.size:
                 raise _Damage("a message record cut short")

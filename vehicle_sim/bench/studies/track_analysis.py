@@ -33,7 +33,7 @@ import math
 import re
 import sys
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -139,6 +139,8 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
     samples: dict[str, tuple[list, list]] = {r: ([], []) for r in signals}
     tick_t: float | None = None
     clock = TickClock()
+    tick_before: tuple = (0, (0, 0))
+    frozen: TickClock | None = None   # the clock where the sim time was cut
     rejected = 0
     frames = 0
     t_first: int | None = None
@@ -152,8 +154,11 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
             t_first = t_ns
         if fid == sync_id and time_source != "log":
             got = read_sync(codec, payload)
-            if got is not None and clock.on_sync(*got) in (TICK, STOP):
-                tick_t = got[0] * TD
+            if got is not None:
+                before = (clock.missing, clock.worst_gap)
+                if clock.on_sync(*got) in (TICK, STOP):
+                    tick_t = got[0] * TD
+                    tick_before = before  # the clock's gaps without this tick (if the sim time is cut at it)
             continue
         wanted = need.get(fid)
         if wanted is None:
@@ -174,6 +179,8 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
                 why = _time_jump(c, t[c], lo[c], hi[c])
                 if why:
                     cut[c] = (why, {r: len(ts) for r, (ts, _) in samples.items()})
+                    if c == 1:  # the clock as it was before the tick that jumped: a corrupted tick is no ticks missing
+                        frozen = replace(clock, missing=tick_before[0], worst_gap=tick_before[1])
                 else:
                     lo[c], hi[c] = min(lo[c], t[c]), max(hi[c], t[c])
         for role, sname in wanted:
@@ -187,6 +194,8 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
     col = 1 if used == "sim" else 0
     if cut[col] is not None:
         why, keep = cut[col]
+        if col == 1 and frozen is not None:
+            clock = frozen
         for role, (ts, vs) in samples.items():
             del ts[keep[role]:], vs[keep[role]:]
         if warn is not None:
