@@ -13,6 +13,13 @@ Layout of a log (JSON message encoding, so Foxglove plots any signal):
 log_time is the bus receive time in integer nanoseconds. The writer thread
 flushes (finishes the MCAP chunk) at least once a second, so a recorder that
 is killed loses at most the last second; a clean stop writes the summary.
+
+Reading (``iter_messages``, ``iter_frames``, ``read_metadata``) walks the
+records itself rather than through the ``mcap`` library's StreamReader, which
+decompresses a chunk into whatever size the file declares: here every length
+and size is checked against the file and the caps below first, a chunk is
+inflated into a buffer no larger than it declares, and damage ends the read
+with what came before it and a ``ReadReport`` that says where and why.
 """
 
 from __future__ import annotations
@@ -352,6 +359,8 @@ class _Damage(Exception):
 
 @dataclass
 class ReadReport:
+    """What a read met: every message counted (all topics), and whether and where it stopped early."""
+
     messages: int = 0
     truncated: bool = False
     where: str = ""
