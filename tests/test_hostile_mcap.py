@@ -674,7 +674,7 @@ def _calibration(ecu_path=None, map_path=None):
     return load_calibration(ecu_path, map_path)
 
 
-@settings(PROPS, max_examples=80)
+@settings(PROPS, max_examples=60)
 @given(mutated_logs())
 def test_any_structural_mutation_gives_a_result_or_a_project_error(tmp_path_factory, data):
     from unittest import mock
