@@ -32,7 +32,6 @@ import math
 import os
 import random
 import signal
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -40,11 +39,7 @@ from typing import Callable
 import can
 
 from dbc.errors import OpenerError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from dbc.tomlfile import load_toml
 
 KINDS = ("drop", "delay", "duplicate", "corrupt", "badcrc", "stale", "freeze", "jump", "nan", "kill", "silence",
          "busdown", "txfull", "noise")
@@ -127,12 +122,7 @@ def _validate(f: Fault, spec: str, codec) -> None:
 
 def load_scenario(path: str | Path, codec=None) -> list[Fault]:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise FaultError(f"{path}: cannot read scenario file ({exc.strerror or exc})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise FaultError(f"{path}: not valid TOML ({exc})") from None
+    data = load_toml(path, "scenario file", FaultError)  # size cap, nesting depth, integer range: one line
     entries = data.get("fault")
     if not isinstance(entries, list) or not entries:
         raise FaultError(f"{path}: expected one or more [[fault]] tables")
