@@ -3,6 +3,11 @@
 The parameter file is TOML with one table per subsystem. Every key is
 required; unknown keys are rejected too, because a misspelt key that silently
 falls back to a default is how a plant drifts away from its review.
+
+The file is read through ``dbc.tomlfile`` (size cap, nesting depth, integers
+within the float range), and every number must lie in its physically
+sensible range (``RANGES``): a value that is a valid float but breaks the
+physics - a 1e300 Nm motor, a 1e-200 m wheel - is refused, not simulated.
 """
 
 from __future__ import annotations
@@ -10,17 +15,12 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
-import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, get_type_hints
 
 from dbc.errors import OpenerError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - exercised on 3.10 only
-    import tomli as tomllib
+from dbc.tomlfile import brief, label, parse_toml, read_capped
 
 DEFAULT_PARAMS = Path(__file__).resolve().parents[1] / "params" / "e4wd_prototype.toml"
 
@@ -183,28 +183,130 @@ _ANY_SIGN = {
 }
 _FRACTIONS = {"eta_tr", "eta_df", "initial_soc", "iron_loss_rotor_share", "fw_torque_factor"}
 
+# The physically sensible range [low, high] of every number (of each element of a list),
+# beyond which the file is refused. About 10x the shipped value either way, rounded;
+# tighter where the physics bounds it: efficiencies and shares within [0.1, 1] or [0, 1],
+# SOC within [0, 1], temperatures of a road vehicle, a cell voltage of any battery
+# chemistry, and the clutch's speed-loop gain at most 1/tick (100 /s: the explicit
+# speed loop overshoots beyond). Generous on purpose: a design study may go far from
+# the prototype; the ranges only stop values no vehicle has (a 1e300 Nm motor).
+MAX_TABLE_POINTS = 1000   # points of a characteristic (OCV, limits, blending): the shipped ones have 3-12
+RANGES: dict[str, dict[str, tuple[float, float]]] = {
+    "vehicle": {
+        "mass_kg": (200.0, 25000.0),             # shipped 2100
+        "drag_coefficient": (0.03, 3.0),         # 0.31
+        "frontal_area_m2": (0.25, 25.0),         # 2.53
+        "rolling_resistance": (0.001, 0.1),      # 0.0105
+        "wheel_radius_m": (0.05, 3.0),           # 0.32
+        "wheel_inertia_kgm2": (0.1, 20.0),       # 1.1
+        "air_density_kgm3": (0.1, 3.0),          # 1.20 (sea level 1.2, 5000 m 0.7)
+        "gravity_ms2": (1.0, 100.0),             # 9.81
+    },
+    "driveline": {
+        "i_tr": (0.25, 30.0),                    # 2.84
+        "i_df": (0.3, 30.0),                     # 3.00
+        "eta_tr": (0.1, 1.0),                    # 0.955
+        "eta_df": (0.1, 1.0),                    # 0.98
+        "gear_inertia_kgm2": (0.0, 0.1),         # 0.008
+        "torque_time_constant_s": (0.002, 0.2),  # 0.020
+    },
+    "pmsm": {
+        "peak_torque_nm": (20.0, 2500.0),        # 210
+        "rated_power_w": (5e3, 5e5),             # 50 000
+        "max_speed_rpm": (1000.0, 100000.0),     # 10 000
+        "taper_start_rpm": (500.0, 100000.0),    # 9600
+        "nominal_dc_voltage_v": (30.0, 3000.0),  # 305
+        "rotor_inertia_kgm2": (0.004, 0.5),      # 0.045
+        "torque_constant_nm_per_a": (0.05, 10.0),  # 0.72
+        "remanence_coeff_per_k": (-0.01, 0.01),  # -0.0010 (NdFeB -0.12 %/K, ferrite -0.2 %/K)
+        "phase_resistance_ohm": (0.003, 0.3),    # 0.030
+        "copper_coeff_per_k": (0.0004, 0.04),    # 0.00393
+        "no_load_fw_speed_rad_s": (40.0, 5000.0),  # 430
+        "fw_torque_factor": (0.0, 1.0),          # 0.43 (and below 1)
+        "fw_characteristic_current_a": (15.0, 1500.0),  # 150
+        "hysteresis_loss_w_per_rad_s": (0.0, 6.0),     # 0.60
+        "eddy_loss_w_per_rad2_s2": (0.0, 8e-3),        # 8e-4
+        "friction_loss_w_per_rad_s": (0.0, 0.8),       # 0.08
+        "windage_loss_w_per_rad3_s3": (0.0, 2e-6),     # 2e-7
+        "iron_loss_rotor_share": (0.0, 1.0),     # 0.30
+        "inverter_standby_w": (0.0, 1000.0),     # 100
+        "inverter_switching_w_per_a": (0.0, 20.0),  # 2.0
+        "inverter_resistance_ohm": (0.0, 0.02),  # 0.002
+    },
+    "battery": {
+        "capacity_ah": (10.0, 1500.0),           # 131
+        "cells_in_series": (8, 1000),            # 82
+        "internal_resistance_ohm": (0.01, 1.1),  # 0.110
+        "initial_soc": (0.0, 1.0),               # 0.80
+        "ocv_soc": (0.0, 1.0),                   # 0 .. 1
+        "ocv_cell_v": (0.5, 5.0),                # 3.30 .. 4.15 (NiMH 1.2 V to Li-ion 4.4 V)
+        "limit_soc": (0.0, 1.0),                 # 0 .. 1
+        "discharge_limit_w": (0.0, 1.2e6),       # up to 120 kW
+        "charge_limit_w": (0.0, 6e5),            # up to 60 kW
+        "auxiliary_power_w": (0.0, 20000.0),     # 0 (ch. 3/4 count traction only; HVAC up to ~10 kW)
+    },
+    "clutch": {
+        "sync_torque_nm": (3.5, 350.0),          # 35
+        "sync_speed_gain_per_s": (2.5, 100.0),   # 25; 100 = 1/tick
+        "sync_tolerance_rad_s": (0.8, 80.0),     # 8
+        "sync_settle_time_s": (0.01, 1.0),       # 0.10
+        "engage_time_s": (0.035, 3.5),           # 0.35
+        "disengage_time_s": (0.01, 1.0),         # 0.10
+    },
+    "esp_hev": {
+        "max_brake_decel_ms2": (1.0, 20.0),      # 10 (2 g: beyond any tyre on a road)
+        "blend_decel_ms2": (0.0, 20.0),          # 0, 1, 3
+        "blend_regen_ms2": (0.0, 20.0),          # 0, 1, 0
+        "fade_out_speed_kmh": (0.0, 250.0),      # 8, 20
+    },
+    "thermal": {
+        "stator_heat_capacity_j_per_k": (600.0, 60000.0),     # 6000
+        "rotor_heat_capacity_j_per_k": (300.0, 30000.0),      # 3000
+        "coolant_heat_capacity_j_per_k": (1400.0, 140000.0),  # 14 000
+        "stator_to_coolant_w_per_k": (2.8, 280.0),  # 28
+        "rotor_to_stator_w_per_k": (0.7, 70.0),     # 7
+        "rotor_to_coolant_w_per_k": (0.0, 20.0),    # 2
+        "radiator_w_per_k": (9.0, 900.0),           # 90
+        "fan_w_per_k": (0.0, 3500.0),               # 350
+        "fan_on_c": (-50.0, 200.0),                 # 45
+        "fan_full_c": (-50.0, 200.0),               # 55
+        "ambient_c": (-50.0, 60.0),                 # 25 (the extremes of weather on earth)
+        "initial_stator_c": (-50.0, 200.0),         # 25
+        "initial_rotor_c": (-50.0, 200.0),          # 25
+        "initial_coolant_c": (-50.0, 200.0),        # 25
+    },
+}
+MAX_TEXT_CHARS = 200      # [meta] name and version: the shipped ones have 5-24 characters
+
 
 def _convert(where: str, key: str, value: Any, typ: Any) -> Any:
     if typ is str:
         if not isinstance(value, str):
-            raise ParameterError(f"{where}.{key}: expected a string, got {value!r}")
+            raise ParameterError(f"{where}.{key}: expected a string, got {brief(value)}")
+        if len(value) > MAX_TEXT_CHARS or not value.isprintable():
+            raise ParameterError(f"{where}.{key}: expected one printable line of at most {MAX_TEXT_CHARS} characters")
         return value
     if typ is bool:
         if not isinstance(value, bool):
-            raise ParameterError(f"{where}.{key}: expected true or false, got {value!r}")
+            raise ParameterError(f"{where}.{key}: expected true or false, got {brief(value)}")
         return value
     if typ is int:
         if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-            raise ParameterError(f"{where}.{key}: expected a positive integer, got {value!r}")
+            raise ParameterError(f"{where}.{key}: expected a positive integer, got {brief(value)}")
         return value
     if getattr(typ, "__origin__", None) is tuple:
         if not isinstance(value, list) or not value:
             raise ParameterError(f"{where}.{key}: expected a non-empty list of numbers")
+        if len(value) > MAX_TABLE_POINTS:
+            raise ParameterError(f"{where}.{key}: {len(value)} values, at most {MAX_TABLE_POINTS}")
         return tuple(_convert(where, f"{key}[{i}]", v, float) for i, v in enumerate(value))
     if typ is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ParameterError(f"{where}.{key}: expected a number, got {value!r}")
-        value = float(value)
+            raise ParameterError(f"{where}.{key}: expected a number, got {brief(value)}")
+        try:
+            value = float(value)
+        except OverflowError:  # an integer beyond the float range (a dict not read by load_params)
+            raise ParameterError(f"{where}.{key}: must be finite, got an integer of {len(str(abs(value)))} digits") from None
         if not math.isfinite(value):
             raise ParameterError(f"{where}.{key}: must be finite, got {value!r}")
         return value
@@ -212,17 +314,24 @@ def _convert(where: str, key: str, value: Any, typ: Any) -> Any:
 
 
 def _check_section(where: str, obj: Any) -> None:
+    ranges = RANGES[where]
     for f in fields(obj):
         v = getattr(obj, f.name)
-        if not isinstance(v, float) or f.name in _ANY_SIGN:
+        if isinstance(v, float) and f.name not in _ANY_SIGN:
+            if f.name in _MAY_BE_ZERO:
+                if v < 0:
+                    raise ParameterError(f"{where}.{f.name}: must be >= 0, got {v}")
+            elif v <= 0:
+                raise ParameterError(f"{where}.{f.name}: must be > 0, got {v}")
+            if f.name in _FRACTIONS and v > 1.0:
+                raise ParameterError(f"{where}.{f.name}: must lie in [0, 1], got {v}")
+        if isinstance(v, bool) or f.name not in ranges:
             continue
-        if f.name in _MAY_BE_ZERO:
-            if v < 0:
-                raise ParameterError(f"{where}.{f.name}: must be >= 0, got {v}")
-        elif v <= 0:
-            raise ParameterError(f"{where}.{f.name}: must be > 0, got {v}")
-        if f.name in _FRACTIONS and v > 1.0:
-            raise ParameterError(f"{where}.{f.name}: must lie in [0, 1], got {v}")
+        lo, hi = ranges[f.name]
+        for i, x in enumerate(v if isinstance(v, tuple) else (v,)):
+            if not lo <= x <= hi:
+                name = f"{f.name}[{i}]" if isinstance(v, tuple) else f.name
+                raise ParameterError(f"{where}.{name}: {x:g} is outside the sensible range [{lo:g}, {hi:g}]")
 
 
 def _strictly_increasing(where: str, key: str, xs: tuple[float, ...]) -> None:
@@ -262,9 +371,9 @@ def _check_consistency(p: PlantParams) -> None:
 def params_from_dict(data: dict[str, Any], source: str = "<dict>", digest: str = "") -> PlantParams:
     if not isinstance(data, dict):
         raise ParameterError(f"{source}: not a table of sections")
-    unknown = sorted(set(data) - set(_SECTIONS))
+    unknown = sorted(set(data) - set(_SECTIONS), key=str)
     if unknown:
-        raise ParameterError(f"{source}: unknown section [{unknown[0]}]")
+        raise ParameterError(f"{source}: unknown section [{label(unknown[0])}] (sections: {', '.join(_SECTIONS)})")
     built: dict[str, Any] = {}
     section_types = get_type_hints(PlantParams)
     for name in _SECTIONS:
@@ -276,9 +385,9 @@ def params_from_dict(data: dict[str, Any], source: str = "<dict>", digest: str =
             raise ParameterError(f"{source}: [{name}] is not a table")
         hints = get_type_hints(cls)
         names = [f.name for f in fields(cls)]
-        extra = sorted(set(table) - set(names))
+        extra = sorted(set(table) - set(names), key=str)
         if extra:
-            raise ParameterError(f"{source}: unknown key {name}.{extra[0]}")
+            raise ParameterError(f"{source}: unknown key {name}.{label(extra[0])} (allowed: {', '.join(names)})")
         kwargs = {}
         for key in names:
             if key not in table:
@@ -305,13 +414,7 @@ def params_from_dict(data: dict[str, Any], source: str = "<dict>", digest: str =
 def load_params(path: str | Path | None = None) -> PlantParams:
     """Load and validate a plant parameter file (the shipped prototype by default)."""
     path = Path(path) if path is not None else DEFAULT_PARAMS
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ParameterError(f"{path}: cannot read parameter file ({exc.strerror or exc})") from None
-    try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ParameterError(f"{path}: not valid TOML ({exc})") from None
+    raw = read_capped(path, "parameter file", ParameterError)
+    data = parse_toml(raw, str(path), ParameterError)
     digest = hashlib.sha256(raw).hexdigest()[:16]
     return params_from_dict(data, source=str(path), digest=digest)
