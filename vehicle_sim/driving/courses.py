@@ -26,12 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from dbc.errors import OpenerError
+from dbc.tomlfile import brief, label, load_toml
 from vehicle_sim.driving.driver import ornstein_uhlenbeck
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "courses"
 BUILTIN = {"1": "course1.toml", "2": "course2.toml"}
@@ -39,6 +35,16 @@ DS = 1.0  # m: the course's own resolution
 
 MIN_RADIUS_M = 5.0
 MAX_GRADE_PCT = 30.0
+# A course file's caps (it is read through dbc.tomlfile: size, nesting, integer range).
+# The shipped courses are 1.48 and 2.49 km of 19 and 41 segments; a course is one array
+# element per metre, so its length bounds what loading it allocates (and the driver's
+# plan, a Python loop over the metres).
+MAX_COURSE_M = 100_000.0   # 100 km: 40x course 2, longer than any test track
+MAX_SEGMENTS = 10_000
+MAX_TEXT_CHARS = 200       # name, description
+_COURSE_KEYS = ("name", "description", "straight_limit_kmh", "lateral_accel_ms2", "accel_ms2", "decel_ms2",
+                "transition_m", "grade_blend_m", "segment")
+_SEGMENT_KEYS = ("length_m", "radius_m", "angle_deg", "turn", "grade_pct")
 
 
 class CourseError(OpenerError, ValueError):
@@ -112,25 +118,42 @@ def _num(seg: dict, key: str, where: str, lo: float, hi: float, default=None) ->
     v = seg.get(key, default)
     if v is None:
         raise CourseError(f"{where}: missing {key}")
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise CourseError(f"{where}: {key} must be a number, got {v!r}")
+    try:
+        ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+    except OverflowError:  # an integer beyond the float range
+        ok = False
+    if not ok:
+        raise CourseError(f"{where}: {key} must be a number, got {brief(v)}")
     if not (lo <= v <= hi):
         raise CourseError(f"{where}: {key} = {v:g} is outside [{lo:g}, {hi:g}]")
     return float(v)
 
 
+def _text(doc: dict, key: str, where: str) -> str:
+    v = doc.get(key, "")
+    if not isinstance(v, str) or len(v) > MAX_TEXT_CHARS or not v.isprintable():
+        raise CourseError(f"{where}: {key} must be one line of text (at most {MAX_TEXT_CHARS} characters), "
+                          f"got {brief(v)}")
+    return v
+
+
+def _keys(table: dict, allowed: tuple[str, ...], where: str) -> None:
+    for k in table:
+        if k not in allowed:
+            raise CourseError(f"{where}: unknown key {label(k)} (allowed: {', '.join(allowed)})")
+
+
 def load_course_file(path: str | Path) -> Course:
     path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise CourseError(f"{path}: cannot read course ({exc.strerror or exc})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise CourseError(f"{path}: not a TOML course file ({' '.join(str(exc).split())})") from None
+    doc = load_toml(path, "course", CourseError, invalid="not a TOML course file")
+    where = str(path)
+    _keys(doc, _COURSE_KEYS, where)
     segs = doc.get("segment")
     if not isinstance(segs, list) or not segs:
         raise CourseError(f"{path}: no [[segment]] entries")
-    where = str(path)
+    if len(segs) > MAX_SEGMENTS:
+        raise CourseError(f"{path}: {len(segs)} segments, at most {MAX_SEGMENTS}")
+    name, description = _text(doc, "name", where), _text(doc, "description", where)
     limits = DriverLimits(
         _num(doc, "straight_limit_kmh", where, 5.0, 250.0),
         _num(doc, "lateral_accel_ms2", where, 0.5, 12.0),
@@ -141,10 +164,12 @@ def load_course_file(path: str | Path) -> Course:
     grade_blend = _num(doc, "grade_blend_m", where, 0.0, 500.0, 30.0)
     kappa: list[np.ndarray] = []
     grade: list[np.ndarray] = []
+    total = 0
     for i, seg in enumerate(segs, 1):
         w = f"{path}: segment {i}"
         if not isinstance(seg, dict):
             raise CourseError(f"{w}: not a table")
+        _keys(seg, _SEGMENT_KEYS, w)
         g = _num(seg, "grade_pct", w, -MAX_GRADE_PCT, MAX_GRADE_PCT, 0.0)
         if "length_m" in seg and "radius_m" in seg:
             raise CourseError(f"{w}: give length_m (a straight) or radius_m and angle_deg (a curve), not both")
@@ -153,16 +178,23 @@ def load_course_file(path: str | Path) -> Course:
             a = _num(seg, "angle_deg", w, 1.0, 360.0)
             turn = seg.get("turn", "left")
             if turn not in ("left", "right"):
-                raise CourseError(f"{w}: turn must be left or right, got {turn!r}")
+                raise CourseError(f"{w}: turn must be left or right, got {brief(turn)}")
             n = max(1, int(round(r * math.radians(a) / DS)))
-            kappa.append(np.full(n, (1.0 if turn == "left" else -1.0) / r))
+            curv = (1.0 if turn == "left" else -1.0) / r
         else:
+            for k in ("angle_deg", "turn"):
+                if k in seg:
+                    raise CourseError(f"{w}: {k} belongs to a curve (radius_m); a straight has length_m only")
             n = max(1, int(round(_num(seg, "length_m", w, 1.0, 1e5) / DS)))
-            kappa.append(np.zeros(n))
+            curv = 0.0
+        total += n
+        if total * DS > MAX_COURSE_M:
+            raise CourseError(f"{w}: the course is longer than {MAX_COURSE_M / 1000:g} km")
+        kappa.append(np.full(n, curv) if curv else np.zeros(n))
         grade.append(np.full(n, g))
     k = _blend(np.concatenate(kappa + [np.zeros(1)]), transition)
     gr = _blend(np.concatenate(grade + [grade[-1][-1:]]), grade_blend)
-    return Course(str(doc.get("name") or path.stem), k, gr, limits, str(doc.get("description", "")), str(path))
+    return Course(name or path.stem, k, gr, limits, description, str(path))
 
 
 def get_course(name: str) -> Course:
