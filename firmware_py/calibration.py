@@ -13,27 +13,30 @@ calibration:
   metadata naming the plant parameter file and version they came from.
 
 Every problem is a ``CalibrationError`` whose message is one line naming the
-file and what is wrong.
+file and what is wrong. ``ecu.toml`` is read through ``dbc.tomlfile`` (size
+cap, nesting depth, integers within the float range); every table's keys are
+checked (a misspelt key is refused, never ignored: in ``[supervision]`` it
+would silently drop a safety check) and every number must lie in its sensible
+range (the ``_num`` calls below: about 10x the shipped value either way,
+tighter where the physics bounds it). The .npz tables are read through
+``calfile.read_npz``, which checks every declared size before allocating.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import sys
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from dbc.tomlfile import brief, label, load_toml
 from firmware_py import predictor
-from firmware_py.calfile import CalibrationError, read_meta, read_npz
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from firmware_py.calfile import CalibrationError, numeric, read_meta, read_npz
+from firmware_py.signals import INPUT_FIELDS
 
 CAL_DIR = Path(__file__).with_name("cal")
 DEFAULT_ECU = CAL_DIR / "ecu.toml"
@@ -172,13 +175,50 @@ class Calibration:
 
 
 # -- ecu.toml -----------------------------------------------------------------------
+# What each table of ecu.toml may hold; [designs] is open (its keys are the design names),
+# each design's keys depend on its kind.
+_ECU_TABLES: dict[str, tuple[str, ...] | None] = {
+    "meta": ("name", "version"),
+    "strategy": ("active", "both_motors_recuperate"),
+    "designs": None,
+    "pedal": ("pedal_pct", "torque_fraction"),
+    "derating": ("stator_start_c", "stator_zero_c"),
+    "observer": ("alpha_per_s", "beta_c_per_ws", "gamma_per_s", "delta_per_s", "rotor_front_c", "rotor_rear_c",
+                 "correction_gain_per_s", "plausible_min_c", "plausible_max_c", "max_rate_c_per_s",
+                 "max_deviation_k", "stuck_time_s"),
+    "battery": ("power_margin", "efficiency_guess"),
+    "supervision": ("miss_periods", "fail_periods", "recover_periods", "safe_stop_ramp_s", "recover_ramp_s",
+                    "safe_stop", "substitute", "substitutes", "plausible"),
+}
+_DESIGN_KEYS = {"optimal": (), "suboptimal": (), "constant": ("u_f",), "time": ("dt_s",),
+                "threshold": ("alpha_nm", "beta_nm"), "threshold_time": ("alpha_nm", "beta_nm", "dt_s"),
+                "predictive": ("horizon_s",), "thermal": ()}
+# The input signals a frame carries (the DBC's signal names = the Inputs fields): what
+# [supervision.plausible] and [supervision.substitutes] may name. The last three Inputs
+# fields come from the supervision itself, not from a frame.
+SIGNALS = tuple(n for n in INPUT_FIELDS if n not in ("supervision_mode", "front_stator_valid", "rear_stator_valid"))
+MAX_DESIGNS = 256          # designs in one file: the shipped one has 25
+MAX_LIST_POINTS = 1000     # points of the pedal map: the shipped one has 3
+MAX_MESSAGES = 64          # names in safe_stop / substitute: the DBC has 10 input messages
+MAX_TEXT_CHARS = 200       # a meta field or a design's description: the shipped ones are < 80
+MAX_SIGNAL_ABS = 1e6       # a plausible bound or a substitute: beyond the physical range of every DBC signal
+# A design name is a --strategy value and a column of every report: a letter or digit, then
+# letters, digits, '_' or '-' (BM13T, PRED4, THERMAL).
+_DESIGN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,31}")
+_MESSAGE_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,63}")
+
+
 def _num(src: str, where: str, table: dict, key: str, lo: float | None = None, hi: float | None = None,
          lo_open: bool = False) -> float:
     if key not in table:
         raise CalibrationError(f"{src}: missing key {where}.{key}")
     v = table[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-        raise CalibrationError(f"{src}: {where}.{key}: expected a finite number, got {v!r}")
+    try:
+        ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(float(v))
+    except OverflowError:  # an integer beyond the float range (a dict not read by load_ecu)
+        ok = False
+    if not ok:
+        raise CalibrationError(f"{src}: {where}.{key}: expected a finite number, got {brief(v)}")
     v = float(v)
     if lo is not None and (v < lo or (lo_open and v == lo)):
         raise CalibrationError(f"{src}: {where}.{key}: must be {'>' if lo_open else '>='} {lo:g}, got {v:g}")
@@ -196,19 +236,42 @@ def _table(src: str, data: dict, key: str) -> dict:
     return t
 
 
-def _list(src: str, where: str, table: dict, key: str) -> tuple[float, ...]:
+def _keys(src: str, where: str, table: dict, allowed) -> None:
+    """A key not in ``allowed``: one line naming it and the allowed ones (a typo is never ignored)."""
+    for k in table:
+        if k not in allowed:
+            raise CalibrationError(f"{src}: unknown key {where}.{label(k)} (allowed: {', '.join(allowed) or 'none'})")
+
+
+def _text(src: str, where: str, table: dict, key: str, default: str = "") -> str:
+    v = table.get(key, default)
+    if not isinstance(v, str) or len(v) > MAX_TEXT_CHARS or not v.isprintable():
+        raise CalibrationError(f"{src}: {where}.{key}: expected one line of text (at most {MAX_TEXT_CHARS} "
+                               f"characters), got {brief(v)}")
+    return v
+
+
+def _list(src: str, where: str, table: dict, key: str, lo: float | None = None,
+          hi: float | None = None) -> tuple[float, ...]:
     v = table.get(key)
     if not isinstance(v, list) or len(v) < 2:
         raise CalibrationError(f"{src}: {where}.{key}: expected a list of at least two numbers")
-    out = []
-    for i, x in enumerate(v):
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)):
-            raise CalibrationError(f"{src}: {where}.{key}[{i}]: expected a finite number, got {x!r}")
-        out.append(float(x))
-    return tuple(out)
+    if len(v) > MAX_LIST_POINTS:
+        raise CalibrationError(f"{src}: {where}.{key}: {len(v)} values, at most {MAX_LIST_POINTS}")
+    return tuple(_num(src, where, {f"{key}[{i}]": x}, f"{key}[{i}]", lo, hi) for i, x in enumerate(v))
 
 
 def parse_ecu(data: dict, src: str) -> EcuCalibration:
+    if not isinstance(data, dict):
+        raise CalibrationError(f"{src}: not a table of sections")
+    for k in _ECU_TABLES:
+        _table(src, data, k)
+    for k in data:
+        if k not in _ECU_TABLES:
+            raise CalibrationError(f"{src}: unknown section [{label(k)}] (sections: {', '.join(_ECU_TABLES)})")
+    for k, allowed in _ECU_TABLES.items():
+        if allowed is not None and isinstance(data.get(k), dict):
+            _keys(src, k, data[k], allowed)
     meta = _table(src, data, "meta")
     strat = _table(src, data, "strategy")
     name = strat.get("active")
@@ -218,27 +281,33 @@ def parse_ecu(data: dict, src: str) -> EcuCalibration:
     if not isinstance(both, bool):
         raise CalibrationError(f"{src}: strategy.both_motors_recuperate: expected true or false")
     designs_t = _table(src, data, "designs")
+    if len(designs_t) > MAX_DESIGNS:
+        raise CalibrationError(f"{src}: [designs]: {len(designs_t)} designs, at most {MAX_DESIGNS}")
     designs: dict[str, Design] = {}
     for dname, d in designs_t.items():
+        if not _DESIGN_NAME.fullmatch(dname):
+            raise CalibrationError(f"{src}: designs.{label(dname)}: a design name is a letter or digit, then "
+                                   "letters, digits, '_' or '-' (at most 32)")
         where = f"designs.{dname}"
         if not isinstance(d, dict):
             raise CalibrationError(f"{src}: [{where}] is not a table")
         kind = d.get("kind")
-        if kind not in KINDS:
-            raise CalibrationError(f"{src}: {where}.kind: expected one of {', '.join(KINDS)}, got {kind!r}")
-        kw: dict[str, Any] = {"name": dname, "kind": kind, "description": str(d.get("description", ""))}
+        if not isinstance(kind, str) or kind not in KINDS:
+            raise CalibrationError(f"{src}: {where}.kind: expected one of {', '.join(KINDS)}, got {brief(kind)}")
+        _keys(src, where, d, ("kind", "description", *_DESIGN_KEYS[kind]))
+        kw: dict[str, Any] = {"name": dname, "kind": kind, "description": _text(src, where, d, "description")}
         if kind == "constant":
             kw["u_f"] = _num(src, where, d, "u_f", 0.0, 1.0)
         if kind in ("time", "threshold_time"):
-            kw["dt_s"] = _num(src, where, d, "dt_s", 0.0)
+            kw["dt_s"] = _num(src, where, d, "dt_s", 0.0, 600.0)          # shipped 0-30 s
         if kind in ("threshold", "threshold_time"):
-            kw["alpha_nm"] = _num(src, where, d, "alpha_nm", 0.0)
-            kw["beta_nm"] = _num(src, where, d, "beta_nm", 0.0)
+            kw["alpha_nm"] = _num(src, where, d, "alpha_nm", 0.0, 500.0)  # shipped 0-40 Nm; M_2EM peaks at 420
+            kw["beta_nm"] = _num(src, where, d, "beta_nm", 0.0, 500.0)
         if kind == "predictive":
-            kw["horizon_s"] = _num(src, where, d, "horizon_s", 0.0, lo_open=True)
+            kw["horizon_s"] = _num(src, where, d, "horizon_s", 0.0, 60.0, lo_open=True)  # shipped 2-6 s
         designs[dname] = Design(**kw)
     if name not in designs:
-        raise CalibrationError(f"{src}: strategy.active: '{name}' is not among the designs")
+        raise CalibrationError(f"{src}: strategy.active: {brief(name)} is not among the designs")
     ped = _table(src, data, "pedal")
     px, py = _list(src, "pedal", ped, "pedal_pct"), _list(src, "pedal", ped, "torque_fraction")
     if len(px) != len(py):
@@ -247,35 +316,38 @@ def parse_ecu(data: dict, src: str) -> EcuCalibration:
         raise CalibrationError(f"{src}: pedal.pedal_pct: must be strictly increasing")
     if px[0] > 0.0 or px[-1] < 100.0:
         raise CalibrationError(f"{src}: pedal.pedal_pct: must cover 0 to 100 %")
+    if px[0] < 0.0 or px[-1] > 100.0:
+        raise CalibrationError(f"{src}: pedal.pedal_pct: must lie within 0 to 100 %")
     if any(not 0.0 <= y <= 1.0 for y in py) or any(b < a for a, b in zip(py, py[1:])):
         raise CalibrationError(f"{src}: pedal.torque_fraction: must rise monotonically within [0, 1]")
     der = _table(src, data, "derating")
-    d0 = _num(src, "derating", der, "stator_start_c")
-    d1 = _num(src, "derating", der, "stator_zero_c")
+    # Stator temperatures: the thesis's machines run from -40 °C; class N insulation ends at 200 °C.
+    d0 = _num(src, "derating", der, "stator_start_c", -40.0, 250.0)
+    d1 = _num(src, "derating", der, "stator_zero_c", -40.0, 250.0)
     if d1 <= d0:
         raise CalibrationError(f"{src}: derating.stator_zero_c: must be above derating.stator_start_c")
     obs = _table(src, data, "observer")
     o = ObserverParams(
-        alpha_per_s=_num(src, "observer", obs, "alpha_per_s", 0.0, lo_open=True),
-        beta_c_per_ws=_num(src, "observer", obs, "beta_c_per_ws", 0.0),
-        gamma_per_s=_num(src, "observer", obs, "gamma_per_s", 0.0, lo_open=True),
-        delta_per_s=_num(src, "observer", obs, "delta_per_s", 0.0),
-        rotor_front_c=_num(src, "observer", obs, "rotor_front_c"),
-        rotor_rear_c=_num(src, "observer", obs, "rotor_rear_c"),
-        correction_gain_per_s=_num(src, "observer", obs, "correction_gain_per_s", 0.0),
-        plausible_min_c=_num(src, "observer", obs, "plausible_min_c"),
-        plausible_max_c=_num(src, "observer", obs, "plausible_max_c"),
-        max_rate_c_per_s=_num(src, "observer", obs, "max_rate_c_per_s", 0.0, lo_open=True),
-        max_deviation_k=_num(src, "observer", obs, "max_deviation_k", 0.0, lo_open=True),
-        stuck_time_s=_num(src, "observer", obs, "stuck_time_s", 0.0, lo_open=True),
+        alpha_per_s=_num(src, "observer", obs, "alpha_per_s", 0.0, 0.05, lo_open=True),        # 3.85e-3
+        beta_c_per_ws=_num(src, "observer", obs, "beta_c_per_ws", 0.0, 2e-4),                 # 1.375e-5
+        gamma_per_s=_num(src, "observer", obs, "gamma_per_s", 0.0, 0.5, lo_open=True),        # 0.03
+        delta_per_s=_num(src, "observer", obs, "delta_per_s", 0.0, 1.0),                      # 0.07
+        rotor_front_c=_num(src, "observer", obs, "rotor_front_c", -40.0, 250.0),              # 60
+        rotor_rear_c=_num(src, "observer", obs, "rotor_rear_c", -40.0, 250.0),                # 60
+        correction_gain_per_s=_num(src, "observer", obs, "correction_gain_per_s", 0.0, 1.0),  # 0.02
+        plausible_min_c=_num(src, "observer", obs, "plausible_min_c", -100.0, 400.0),         # -40
+        plausible_max_c=_num(src, "observer", obs, "plausible_max_c", -100.0, 400.0),         # 200
+        max_rate_c_per_s=_num(src, "observer", obs, "max_rate_c_per_s", 0.0, 100.0, lo_open=True),  # 5
+        max_deviation_k=_num(src, "observer", obs, "max_deviation_k", 0.0, 250.0, lo_open=True),    # 25
+        stuck_time_s=_num(src, "observer", obs, "stuck_time_s", 0.0, 3600.0, lo_open=True),        # 60
     )
     if o.plausible_max_c <= o.plausible_min_c:
         raise CalibrationError(f"{src}: observer.plausible_max_c: must be above observer.plausible_min_c")
     bat = _table(src, data, "battery")
-    b = BatteryCal(power_margin=_num(src, "battery", bat, "power_margin", 0.0, 1.0, lo_open=True),
-                   efficiency_guess=_num(src, "battery", bat, "efficiency_guess", 0.0, 1.0, lo_open=True))
+    b = BatteryCal(power_margin=_num(src, "battery", bat, "power_margin", 0.1, 1.0),          # 0.95
+                   efficiency_guess=_num(src, "battery", bat, "efficiency_guess", 0.1, 1.0))  # 0.90
     return EcuCalibration(
-        name=str(meta.get("name", "")), version=str(meta.get("version", "")), strategy=name,
+        name=_text(src, "meta", meta, "name"), version=_text(src, "meta", meta, "version"), strategy=name,
         designs=designs, pedal=PedalMap(px, py), derating=Derating(d0, d1), observer=o, battery=b,
         both_motors_recuperate=both, supervision=_parse_supervision(src, data), source=src,
     )
@@ -285,63 +357,84 @@ def _names(src: str, where: str, table: dict, key: str) -> tuple[str, ...]:
     v = table.get(key)
     if not isinstance(v, list) or not all(isinstance(x, str) and x for x in v):
         raise CalibrationError(f"{src}: {where}.{key}: expected a list of message names")
+    if len(v) > MAX_MESSAGES:
+        raise CalibrationError(f"{src}: {where}.{key}: {len(v)} names, at most {MAX_MESSAGES}")
+    for x in v:
+        if not _MESSAGE_NAME.fullmatch(x):
+            raise CalibrationError(f"{src}: {where}.{key}: {brief(x)} is not a message name")
+    if len(set(v)) != len(v):
+        raise CalibrationError(f"{src}: {where}.{key}: '{next(x for x in v if v.count(x) > 1)}' appears twice")
     return tuple(v)
+
+
+def _signal_table(src: str, sup: dict, key: str) -> dict:
+    t = sup.get(key, {})
+    if not isinstance(t, dict):
+        raise CalibrationError(f"{src}: [supervision.{key}] is not a table")
+    for k in t:
+        if k not in SIGNALS:
+            raise CalibrationError(f"{src}: supervision.{key}: unknown signal {brief(k)} "
+                                   f"(input signals: {', '.join(SIGNALS)})")
+    return t
 
 
 def _parse_supervision(src: str, data: dict) -> SupervisionCal:
     sup = _table(src, data, "supervision")
-    miss = _num(src, "supervision", sup, "miss_periods", 1.0)
-    fail = _num(src, "supervision", sup, "fail_periods", 1.0)
+    # In periods of each message's DBC cycle time: shipped 3 / 10 / 20.
+    miss = _num(src, "supervision", sup, "miss_periods", 1.0, 100.0)
+    fail = _num(src, "supervision", sup, "fail_periods", 1.0, 1000.0)
     if fail <= miss:
         raise CalibrationError(f"{src}: supervision.fail_periods: must be above supervision.miss_periods")
     safe, subst = _names(src, "supervision", sup, "safe_stop"), _names(src, "supervision", sup, "substitute")
     both = set(safe) & set(subst)
     if both:
         raise CalibrationError(f"{src}: supervision: '{sorted(both)[0]}' is both safe_stop and substitute")
-    subs_t = sup.get("substitutes", {})
-    if not isinstance(subs_t, dict):
-        raise CalibrationError(f"{src}: [supervision.substitutes] is not a table")
-    subs = {k: _num(src, "supervision.substitutes", subs_t, k) for k in subs_t}
-    pl_t = sup.get("plausible", {})
-    if not isinstance(pl_t, dict):
-        raise CalibrationError(f"{src}: [supervision.plausible] is not a table")
+    pl_t = _signal_table(src, sup, "plausible")
     plausible = {}
     for k in pl_t:
-        lo, hi = _list(src, "supervision.plausible", pl_t, k)[:2]
-        if hi <= lo:
+        rng = _list(src, "supervision.plausible", pl_t, k, -MAX_SIGNAL_ABS, MAX_SIGNAL_ABS)
+        if len(rng) != 2 or rng[1] <= rng[0]:
             raise CalibrationError(f"{src}: supervision.plausible.{k}: expected [min, max] with min < max")
-        plausible[k] = (lo, hi)
+        plausible[k] = rng
+    subs_t = _signal_table(src, sup, "substitutes")
+    subs = {k: _num(src, "supervision.substitutes", subs_t, k, -MAX_SIGNAL_ABS, MAX_SIGNAL_ABS) for k in subs_t}
+    for k, v in subs.items():
+        if k in plausible and not plausible[k][0] <= v <= plausible[k][1]:
+            raise CalibrationError(f"{src}: supervision.substitutes.{k}: {v:g} is outside its own plausible range "
+                                   f"[{plausible[k][0]:g}, {plausible[k][1]:g}]")
     return SupervisionCal(
         miss_periods=miss, fail_periods=fail,
-        recover_periods=_num(src, "supervision", sup, "recover_periods", 1.0),
-        safe_stop_ramp_s=_num(src, "supervision", sup, "safe_stop_ramp_s", 0.0, lo_open=True),
-        recover_ramp_s=_num(src, "supervision", sup, "recover_ramp_s", 0.0, lo_open=True),
+        recover_periods=_num(src, "supervision", sup, "recover_periods", 1.0, 1000.0),
+        safe_stop_ramp_s=_num(src, "supervision", sup, "safe_stop_ramp_s", 0.0, 10.0, lo_open=True),  # 0.1
+        recover_ramp_s=_num(src, "supervision", sup, "recover_ramp_s", 0.0, 10.0, lo_open=True),      # 0.5
         safe_stop=safe, substitute=subst, substitutes=subs, plausible=plausible,
     )
 
 
 def load_ecu(path: str | Path | None = None) -> EcuCalibration:
     path = Path(path) if path is not None else DEFAULT_ECU
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise CalibrationError(f"{path}: cannot read calibration file ({exc.strerror or exc})") from None
-    try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"{path}: not valid TOML ({exc})") from None
-    return parse_ecu(data, str(path))
+    return parse_ecu(load_toml(path, "calibration file", CalibrationError), str(path))
 
 
 # -- motor_map.npz --------------------------------------------------------------------
 _TABLE_KEYS = ("torque_nm", "speed_rpm", "voltage_v", "t_front_c", "t_rear_c", "u_f")
 _REQUIRED = tuple(f"{p}_{k}" for p in ("traction", "recuperation") for k in _TABLE_KEYS) + (
     "threshold_speed_rpm", "threshold_torque_nm", "meta")
+MAX_AXIS_POINTS = 4096     # points of one table axis: the shipped ones have 4-85
+MAX_UF_GRID = 101          # values u_f may take (a 1 % grid): the shipped grid has 11
+# The motor envelope's sensible ranges: the plant parameters' (vehicle_sim/plant/parameters.py
+# RANGES["pmsm"]), which the map is generated from; the ECU cannot import the plant.
+ENVELOPE_RANGES = {"peak_torque_nm": (20.0, 2500.0), "rated_power_w": (5e3, 5e5),
+                   "max_speed_rpm": (1000.0, 100000.0), "taper_start_rpm": (500.0, 100000.0),
+                   "nominal_dc_voltage_v": (30.0, 3000.0)}
 
 
 def _axis(src: str, name: str, a: np.ndarray) -> np.ndarray:
+    a = numeric(src, name, a)
     if a.ndim != 1 or a.size < 1:
         raise CalibrationError(f"{src}: {name}: expected a 1-D axis")
+    if a.size > MAX_AXIS_POINTS:
+        raise CalibrationError(f"{src}: {name}: {a.size} points, at most {MAX_AXIS_POINTS}")
     if not np.all(np.isfinite(a)):
         raise CalibrationError(f"{src}: {name}: contains non-finite values")
     if a.size > 1 and not np.all(np.diff(a) > 0):
@@ -349,9 +442,18 @@ def _axis(src: str, name: str, a: np.ndarray) -> np.ndarray:
     return a.astype(float)
 
 
+def _off_grid(u: np.ndarray, grid: np.ndarray) -> bool:
+    """Whether any value of ``u`` lies 1e-9 or more from every point of the (increasing) grid;
+    memory in the size of ``u``, whatever the grid's length."""
+    flat = u.reshape(-1)
+    hi = np.clip(np.searchsorted(grid, flat), 0, grid.size - 1)
+    lo = np.clip(hi - 1, 0, grid.size - 1)
+    return not np.all(np.minimum(np.abs(flat - grid[lo]), np.abs(flat - grid[hi])) < 1e-9)
+
+
 def _split_table(src: str, arrays: dict, prefix: str, uf_grid: tuple[float, ...]) -> SplitTable:
     axes = [_axis(src, f"{prefix}_{k}", arrays[f"{prefix}_{k}"]) for k in _TABLE_KEYS[:-1]]
-    u = arrays[f"{prefix}_u_f"]
+    u = numeric(src, f"{prefix}_u_f", arrays[f"{prefix}_u_f"])
     shape = tuple(a.size for a in axes)
     if u.shape != shape:
         raise CalibrationError(f"{src}: {prefix}_u_f: shape {u.shape} does not match its axes {shape}")
@@ -359,8 +461,7 @@ def _split_table(src: str, arrays: dict, prefix: str, uf_grid: tuple[float, ...]
         raise CalibrationError(f"{src}: {prefix}_u_f: contains non-finite values")
     if np.any(u < 0.0) or np.any(u > 1.0):
         raise CalibrationError(f"{src}: {prefix}_u_f: values must lie in [0, 1]")
-    grid = np.asarray(uf_grid)
-    if not np.all(np.min(np.abs(u.reshape(-1, 1) - grid.reshape(1, -1)), axis=1) < 1e-9):
+    if _off_grid(u, np.asarray(uf_grid, dtype=float)):
         raise CalibrationError(f"{src}: {prefix}_u_f: values must lie on the u_f grid {uf_grid[0]:g}..{uf_grid[-1]:g}")
     return SplitTable(*axes, u_f=u.astype(float), axes_lists=tuple(a.tolist() for a in axes))
 
@@ -373,16 +474,19 @@ def parse_motor_map(arrays: dict, src: str) -> MotorMap:
     for key in ("plant", "plant_version", "plant_params_sha256", "uf_grid", "envelope", "units"):
         if key not in meta:
             raise CalibrationError(f"{src}: meta: missing key '{key}'")
+    for key in ("plant", "plant_version", "plant_params_sha256"):
+        if not isinstance(meta[key], str):
+            raise CalibrationError(f"{src}: meta.{key}: expected a string, got {brief(meta[key])}")
     grid = meta["uf_grid"]
-    if (not isinstance(grid, list) or len(grid) < 2 or any(not isinstance(x, (int, float)) for x in grid)
+    if (not isinstance(grid, list) or not 2 <= len(grid) <= MAX_UF_GRID
+            or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in grid)
             or any(b <= a for a, b in zip(grid, grid[1:])) or grid[0] < 0 or grid[-1] > 1):
-        raise CalibrationError(f"{src}: meta.uf_grid: expected increasing values in [0, 1]")
+        raise CalibrationError(f"{src}: meta.uf_grid: expected 2 to {MAX_UF_GRID} increasing values in [0, 1]")
     env = meta["envelope"]
     if not isinstance(env, dict):
         raise CalibrationError(f"{src}: meta.envelope: expected a table")
-    envelope = Envelope(**{k: _num(src, "meta.envelope", env, k, 0.0, lo_open=True)
-                           for k in ("peak_torque_nm", "rated_power_w", "max_speed_rpm", "taper_start_rpm",
-                                     "nominal_dc_voltage_v")})
+    _keys(src, "meta.envelope", env, tuple(ENVELOPE_RANGES))
+    envelope = Envelope(**{k: _num(src, "meta.envelope", env, k, lo, hi) for k, (lo, hi) in ENVELOPE_RANGES.items()})
     if envelope.taper_start_rpm >= envelope.max_speed_rpm:
         raise CalibrationError(f"{src}: meta.envelope.taper_start_rpm: must be below max_speed_rpm")
     trac = _split_table(src, arrays, "traction", tuple(grid))
@@ -392,7 +496,7 @@ def parse_motor_map(arrays: dict, src: str) -> MotorMap:
     if np.any(rec.torque_nm > 0):
         raise CalibrationError(f"{src}: recuperation_torque_nm: recuperation torques must be <= 0")
     ts = _axis(src, "threshold_speed_rpm", arrays["threshold_speed_rpm"])
-    tt = arrays["threshold_torque_nm"]
+    tt = numeric(src, "threshold_torque_nm", arrays["threshold_torque_nm"])
     if tt.shape != ts.shape:
         raise CalibrationError(f"{src}: threshold_torque_nm: shape {tt.shape} does not match threshold_speed_rpm {ts.shape}")
     if not np.all(np.isfinite(tt)) or np.any(tt < 0):

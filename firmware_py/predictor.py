@@ -24,7 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from firmware_py.calfile import CalibrationError, read_meta, read_npz
+from dbc.tomlfile import brief
+from firmware_py.calfile import CalibrationError, numeric, read_meta, read_npz
 
 FEATURES = ("accel_pedal_pct", "torque_demand_nm", "speed_rpm", "road_grade_pct",
             "d_accel_pedal_pct", "d_torque_demand_nm", "d_speed_rpm")
@@ -32,6 +33,12 @@ N_FEATURES = len(FEATURES)
 FORMAT = "opener-predictor/1"
 DEFAULT_PATH = Path(__file__).resolve().parent / "cal" / "predictor.npz"
 ALL_CYCLES = ""   # the held-out cycle of the network trained on every cycle
+# Caps on what a predictor file may declare (read_npz caps the bytes): the shipped file
+# has 15 networks (3 horizons x 5 held-out choices) of 20 hidden units, horizons 2-6 s.
+MAX_NETWORKS = 256
+MAX_HIDDEN = 1024
+MAX_HORIZON_S = 60.0
+MAX_NAME_CHARS = 64      # a network's key and held-out cycle name
 
 
 def features(pedal: float, torque: float, speed: float, grade: float,
@@ -122,19 +129,31 @@ def parse_predictors(arrays: dict[str, np.ndarray], src: str) -> PredictorSet:
     index = meta.get("networks")
     if not isinstance(index, list) or not index:
         raise CalibrationError(f"{src}: meta.networks: expected a non-empty list")
+    if len(index) > MAX_NETWORKS:
+        raise CalibrationError(f"{src}: meta.networks: {len(index)} networks, at most {MAX_NETWORKS}")
     nets: dict[tuple[float, str], Network] = {}
     for entry in index:
-        if not isinstance(entry, dict) or not isinstance(entry.get("key"), str):
-            raise CalibrationError(f"{src}: meta.networks: malformed entry {entry!r}")
+        if (not isinstance(entry, dict) or not isinstance(entry.get("key"), str)
+                or not 0 < len(entry["key"]) <= MAX_NAME_CHARS or not entry["key"].isprintable()):
+            raise CalibrationError(f"{src}: meta.networks: malformed entry {brief(entry)}")
         k, h, held = entry["key"], entry.get("horizon_s"), entry.get("held_out", "")
-        if not isinstance(h, (int, float)) or not h > 0 or not isinstance(held, str):
-            raise CalibrationError(f"{src}: meta.networks[{k}]: horizon_s must be > 0, held_out a string")
+        if (isinstance(h, bool) or not isinstance(h, (int, float)) or not 0 < h <= MAX_HORIZON_S
+                or not isinstance(held, str) or len(held) > MAX_NAME_CHARS or not held.isprintable()):
+            raise CalibrationError(f"{src}: meta.networks[{k}]: horizon_s must lie in (0, {MAX_HORIZON_S:g}] s, "
+                                   f"held_out a cycle name")
+        if (float(h), held) in nets:
+            raise CalibrationError(f"{src}: meta.networks[{k}]: a second network for horizon {h:g} s"
+                                   + (f" without {held}" if held else ""))
         parts = {}
         for name in ("w1", "b1", "w2", "b2", "x_min", "x_max"):
             a = arrays.get(f"{k}.{name}")
             if a is None:
                 raise CalibrationError(f"{src}: missing array '{k}.{name}'")
-            if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
+            try:
+                numeric(src, f"{k}.{name}", a)
+            except CalibrationError:
+                raise CalibrationError(f"{src}: {k}.{name}: expected finite numbers") from None
+            if not np.all(np.isfinite(a)):
                 raise CalibrationError(f"{src}: {k}.{name}: expected finite numbers")
             parts[name] = a.astype(float)
         w1 = parts["w1"]
@@ -143,6 +162,8 @@ def parse_predictors(arrays: dict[str, np.ndarray], src: str) -> PredictorSet:
                 or parts["w2"].shape != (hidden,) or parts["b2"].shape != ()
                 or parts["x_min"].shape != (N_FEATURES,) or parts["x_max"].shape != (N_FEATURES,)):
             raise CalibrationError(f"{src}: {k}: array shapes do not form a {N_FEATURES}-input network")
+        if not 1 <= hidden <= MAX_HIDDEN:
+            raise CalibrationError(f"{src}: {k}: {hidden} hidden units, 1 to {MAX_HIDDEN}")
         if np.any(parts["x_max"] < parts["x_min"]):
             raise CalibrationError(f"{src}: {k}.x_max: below x_min")
         nets[(float(h), held)] = Network(float(h), held, w1, parts["b1"], parts["w2"], float(parts["b2"]),
