@@ -37,6 +37,13 @@ MAX_SPEED_KMH = 250.0
 MAX_ACCEL_MS2 = 6.0      # no road car sustains more in a 1 s step
 MAX_DECEL_MS2 = 9.5      # ~ full braking on dry asphalt
 MAX_GRADE_PCT = 30.0
+# Caps on a cycle file, so that reading it and running it stay bounded whatever it holds.
+# The longest shipped cycle is FTP-75 (2474 s; its file, UDDS, has 1370 rows at 1 Hz,
+# the largest file 19 kB); the runner resamples every cycle at the 10 ms tick.
+MAX_CYCLE_S = 86_400.0          # 24 h: 35x FTP-75; 8.6 M ticks of 10 ms at most
+MAX_CYCLE_ROWS = 1_000_000      # data rows: 24 h at 10 Hz is 864 000
+MAX_CYCLE_BYTES = 32 << 20      # 32 MiB: 1.7 M rows of 'ssss.ss,vvv.vv,g.gg'; read through this cap
+MAX_LINE_CHARS = 1024           # one line (so one CSV field): a row of three numbers needs < 100
 
 
 class CycleError(OpenerError, ValueError):
@@ -68,7 +75,7 @@ class Cycle:
 
     def truncated(self, duration_s: float) -> "Cycle":
         """The first ``duration_s`` seconds of the cycle (interpolated at the cut)."""
-        if duration_s <= 0:
+        if not duration_s > 0:  # also NaN
             raise CycleError(f"{self.name}: duration must be > 0 s, got {duration_s:g}")
         t_end = self.time_s[0] + duration_s
         if t_end >= self.time_s[-1]:
@@ -84,6 +91,8 @@ class Cycle:
         """The cycle driven ``times`` times back to back (a longer warm-up for thermal runs)."""
         if times < 1:
             raise CycleError(f"{self.name}: repeat count must be >= 1, got {times}")
+        if self.duration_s * times > MAX_CYCLE_S:
+            raise CycleError(f"{self.name}: {times} repeats last longer than {MAX_CYCLE_S:g} s")
         if times == 1:
             return self
         d = self.duration_s
@@ -206,47 +215,81 @@ def list_cycles() -> list[Cycle]:
     return [get_cycle(n) for n in BUILTIN]
 
 
-def load_cycle_file(path: str | Path, name: str | None = None) -> Cycle:
-    """Load and validate a CSV cycle; a bad file raises CycleError naming file, line and problem."""
-    path = Path(path)
-    label = str(path)
+def _read_text(path: Path, label: str) -> str:
+    """The file's text, read through MAX_CYCLE_BYTES (never whole, whatever its size)."""
     try:
-        text = path.read_text(encoding="utf-8-sig")
+        with open(path, "rb") as f:
+            raw = f.read(MAX_CYCLE_BYTES + 1)
     except FileNotFoundError:
         raise CycleError(f"{label}: no such cycle file") from None
-    except (OSError, UnicodeDecodeError) as exc:
+    except OSError as exc:
         raise CycleError(f"{label}: cannot read cycle file ({exc})") from None
-    comments: list[str] = []
-    rows: list[tuple[int, list[str]]] = []
+    if len(raw) > MAX_CYCLE_BYTES:
+        raise CycleError(f"{label}: cycle file larger than {MAX_CYCLE_BYTES} bytes (at most {MAX_CYCLE_ROWS} rows, "
+                         f"{MAX_CYCLE_S:g} s)")
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise CycleError(f"{label}: cannot read cycle file ({exc})") from None
+
+
+def _split(label: str, lineno: int, line: str) -> list[str]:
+    if len(line) > MAX_LINE_CHARS:
+        raise CycleError(f"{label}: line {lineno}: longer than {MAX_LINE_CHARS} characters")
+    try:
+        return next(csv.reader([line]))
+    except (csv.Error, StopIteration) as exc:
+        raise CycleError(f"{label}: line {lineno}: not a CSV row ({' '.join(str(exc).split())})") from None
+
+
+def load_cycle_file(path: str | Path, name: str | None = None) -> Cycle:
+    """Load and validate a CSV cycle; a bad file raises CycleError naming file, line and problem.
+
+    Rows are checked as they are read; nothing is allocated beyond the caps above."""
+    path = Path(path)
+    label = str(path)
+    text = _read_text(path, label)
+    src = desc = None
+    header: tuple[int, list[str]] | None = None
+    it = iv = 0
+    ig: int | None = None
+    ncols = 0
+    t: list[float] = []
+    v: list[float] = []
+    g: list[float] = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         stripped = line.strip()
         if not stripped:
             continue
         if stripped.startswith("#"):
-            comments.append(stripped.lstrip("#").strip())
+            c = stripped.lstrip("#").strip()
+            if src is None and c.lower().startswith("source:"):
+                src = c.split(":", 1)[1].strip()
+            if desc is None and c.lower().startswith("cycle:"):
+                desc = c.split(":", 1)[1].strip()
             continue
-        rows.append((lineno, next(csv.reader([line]))))
-    if not rows:
-        raise CycleError(f"{label}: empty cycle file (expected a header time_s,speed_kmh[,grade_pct])")
-    header_line, header = rows[0]
-    cols = [h.strip().lower() for h in header]
-    if "time_s" not in cols or "speed_kmh" not in cols:
-        raise CycleError(f"{label}: line {header_line}: header must name time_s and speed_kmh, got {','.join(header)}")
-    unknown = [c for c in cols if c not in ("time_s", "speed_kmh", "grade_pct")]
-    if unknown:
-        raise CycleError(f"{label}: line {header_line}: unknown column '{unknown[0]}' (allowed: time_s, speed_kmh, grade_pct)")
-    it, iv = cols.index("time_s"), cols.index("speed_kmh")
-    ig = cols.index("grade_pct") if "grade_pct" in cols else None
-    data = rows[1:]
-    if len(data) < 2:
-        raise CycleError(f"{label}: needs at least two data rows, has {len(data)}")
-    t = np.empty(len(data))
-    v = np.empty(len(data))
-    g = np.zeros(len(data))
-    for k, (lineno, fields_) in enumerate(data):
-        if len(fields_) != len(cols):
-            raise CycleError(f"{label}: line {lineno}: expected {len(cols)} values, got {len(fields_)}")
-        for idx, arr, what in ((it, t, "time_s"), (iv, v, "speed_kmh"), (ig, g, "grade_pct")):
+        fields_ = _split(label, lineno, line)
+        if header is None:
+            header = (lineno, fields_)
+            cols = [h.strip().lower() for h in fields_]
+            if "time_s" not in cols or "speed_kmh" not in cols:
+                raise CycleError(f"{label}: line {lineno}: header must name time_s and speed_kmh, "
+                                 f"got {','.join(fields_)[:100]}")
+            unknown = [c for c in cols if c not in ("time_s", "speed_kmh", "grade_pct")]
+            if unknown:
+                raise CycleError(f"{label}: line {lineno}: unknown column '{unknown[0][:40]}' "
+                                 "(allowed: time_s, speed_kmh, grade_pct)")
+            it, iv = cols.index("time_s"), cols.index("speed_kmh")
+            ig = cols.index("grade_pct") if "grade_pct" in cols else None
+            ncols = len(cols)
+            continue
+        k = len(t)
+        if k >= MAX_CYCLE_ROWS:
+            raise CycleError(f"{label}: line {lineno}: more than {MAX_CYCLE_ROWS} data rows")
+        if len(fields_) != ncols:
+            raise CycleError(f"{label}: line {lineno}: expected {ncols} values, got {len(fields_)}")
+        row = [0.0, 0.0, 0.0]
+        for j, (idx, what) in enumerate(((it, "time_s"), (iv, "speed_kmh"), (ig, "grade_pct"))):
             if idx is None:
                 continue
             raw = fields_[idx].strip()
@@ -258,24 +301,33 @@ def load_cycle_file(path: str | Path, name: str | None = None) -> Cycle:
                 raise CycleError(f"{label}: line {lineno}: {what} is not a number: '{raw}'") from None
             if not math.isfinite(val):
                 raise CycleError(f"{label}: line {lineno}: {what} is not finite: '{raw}'")
-            arr[k] = val
-        if k == 0 and t[0] < 0:
-            raise CycleError(f"{label}: line {lineno}: time_s must start at >= 0, got {t[0]:g}")
-        if v[k] < 0:
-            raise CycleError(f"{label}: line {lineno}: negative speed {v[k]:g} km/h")
-        if v[k] > MAX_SPEED_KMH:
-            raise CycleError(f"{label}: line {lineno}: speed {v[k]:g} km/h above {MAX_SPEED_KMH:g} km/h")
-        if abs(g[k]) > MAX_GRADE_PCT:
-            raise CycleError(f"{label}: line {lineno}: grade {g[k]:g} % beyond ±{MAX_GRADE_PCT:g} %")
+            row[j] = val
+        tk, vk, gk = row
+        if k == 0 and tk < 0:
+            raise CycleError(f"{label}: line {lineno}: time_s must start at >= 0, got {tk:g}")
+        if tk > MAX_CYCLE_S:
+            raise CycleError(f"{label}: line {lineno}: time {tk:g} s beyond {MAX_CYCLE_S:g} s (24 h)")
+        if vk < 0:
+            raise CycleError(f"{label}: line {lineno}: negative speed {vk:g} km/h")
+        if vk > MAX_SPEED_KMH:
+            raise CycleError(f"{label}: line {lineno}: speed {vk:g} km/h above {MAX_SPEED_KMH:g} km/h")
+        if abs(gk) > MAX_GRADE_PCT:
+            raise CycleError(f"{label}: line {lineno}: grade {gk:g} % beyond ±{MAX_GRADE_PCT:g} %")
         if k > 0:
-            dt = t[k] - t[k - 1]
+            dt = tk - t[k - 1]
             if dt <= 0:
-                raise CycleError(f"{label}: line {lineno}: time not increasing ({t[k - 1]:g} s then {t[k]:g} s)")
-            a = (v[k] - v[k - 1]) / 3.6 / dt
+                raise CycleError(f"{label}: line {lineno}: time not increasing ({t[k - 1]:g} s then {tk:g} s)")
+            a = (vk - v[k - 1]) / 3.6 / dt
             if a > MAX_ACCEL_MS2:
                 raise CycleError(f"{label}: line {lineno}: acceleration {a:.2f} m/s² above {MAX_ACCEL_MS2:g} m/s²")
             if -a > MAX_DECEL_MS2:
                 raise CycleError(f"{label}: line {lineno}: deceleration {-a:.2f} m/s² above {MAX_DECEL_MS2:g} m/s²")
-    src = next((c.split(":", 1)[1].strip() for c in comments if c.lower().startswith("source:")), "")
-    desc = next((c.split(":", 1)[1].strip() for c in comments if c.lower().startswith("cycle:")), "")
-    return Cycle(name or path.stem, t, v, g, description=desc, source=src or f"file {label}")
+        t.append(tk)
+        v.append(vk)
+        g.append(gk)
+    if header is None:
+        raise CycleError(f"{label}: empty cycle file (expected a header time_s,speed_kmh[,grade_pct])")
+    if len(t) < 2:
+        raise CycleError(f"{label}: needs at least two data rows, has {len(t)}")
+    return Cycle(name or path.stem, np.array(t), np.array(v), np.array(g), description=desc or "",
+                 source=src or f"file {label}")
