@@ -9,6 +9,9 @@ defences before its loader looks at a single value:
 * every way ``tomllib`` can fail is one line: bad syntax, bad UTF-8, an
   integer of more than 4300 digits (ValueError), nesting deep enough to
   exhaust the parser's recursion (RecursionError);
+* a dotted key of more than ``MAX_KEY_PARTS`` parts is refused before
+  parsing: tomllib takes time quadratic in a key's parts (20 000 parts, 40 kB,
+  take 23 s), and no key nested within ``MAX_TOML_DEPTH`` needs that many;
 * the parsed document is walked (iteratively) and refused if it nests deeper
   than ``MAX_TOML_DEPTH`` (deep dotted keys parse without recursion but break
   any later ``repr``) or holds an integer beyond the float range (which every
@@ -21,6 +24,7 @@ the bottom layer, so every package may import this module.
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -30,16 +34,22 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - exercised on 3.10 only
     import tomli as tomllib
 
-# The largest shipped TOML file is firmware_py/cal/ecu.toml, 7.4 kB; 1 MiB is 140x that
-# and still parses in well under a second.
-MAX_TOML_BYTES = 1 << 20
+# The largest shipped TOML file is firmware_py/cal/ecu.toml, 7.4 kB; 256 KiB is 35x that.
+# tomllib is pure Python: the slowest 256 KiB found (one array of 128 000 numbers) parses
+# in ~1 s on a loaded 2-core machine, linear in the size.
+MAX_TOML_BYTES = 256 << 10
 # Tables and arrays nested in each other, the document itself not counted. The shipped
 # files go 3 deep (ecu.toml: [supervision] > [supervision.plausible] > a [min, max] array).
 MAX_TOML_DEPTH = 8
+# Parts of one dotted key (a.b.c has 3): 2x what MAX_TOML_DEPTH lets a key use. Counted
+# in the raw text, so a text value of more than 16 dot-separated words is refused too.
+MAX_KEY_PARTS = 16
 # The longest value shown in an error message (the rest is elided): one line stays readable.
 BRIEF_CHARS = 60
 
 _FLOAT_MAX = sys.float_info.max
+# What may stand between two dots of a dotted key: a bare key or a one-line quoted one.
+_KEY_PART = re.compile(r"""[ \t]*(?:[A-Za-z0-9_-]+|"[^"\\\n]*"|'[^'\n]*')[ \t]*""")
 
 
 def brief(value: Any, limit: int = BRIEF_CHARS) -> str:
@@ -95,15 +105,32 @@ def check_tree(data: Any, src: str, error_cls: type[Exception], max_depth: int =
             raise error_cls(f"{src}: {where}: integer of {len(str(abs(node)))} digits is beyond the range of a number")
 
 
+def longest_dotted_run(text: str) -> int:
+    """The most parts of any dotted run ``x.y.z`` in ``text`` (an upper bound on its keys'
+    parts); linear in the text's length."""
+    longest = run = 0
+    for piece in text.split("."):
+        run = run + 1 if _KEY_PART.fullmatch(piece) else 0
+        longest = max(longest, run)
+    return longest + 1
+
+
 def parse_toml(raw: bytes, src: str, error_cls: type[Exception], invalid: str = "not valid TOML",
                max_depth: int = MAX_TOML_DEPTH) -> dict[str, Any]:
     """Parse TOML bytes; every failure is ``error_cls`` with one line (``src: invalid (why)``)."""
     try:
-        data = tomllib.loads(raw.decode("utf-8"))
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise error_cls(f"{src}: {invalid} ({one_line(exc)})") from None
+    if longest_dotted_run(text) > MAX_KEY_PARTS:
+        raise error_cls(f"{src}: {invalid} (a dotted key or text of more than {MAX_KEY_PARTS} parts)")
+    try:
+        data = tomllib.loads(text)
     except RecursionError:
         raise error_cls(f"{src}: {invalid} (nested too deeply to parse)") from None
-    except ValueError as exc:  # TOMLDecodeError, UnicodeDecodeError, an integer of > 4300 digits
-        raise error_cls(f"{src}: {invalid} ({one_line(exc)})") from None
+    except ValueError as exc:  # TOMLDecodeError, an integer of more than 4300 digits
+        why = "an integer of more than 4300 digits" if "integer string conversion" in str(exc) else one_line(exc)
+        raise error_cls(f"{src}: {invalid} ({why})") from None
     check_tree(data, src, error_cls, max_depth)
     return data
 
