@@ -40,7 +40,7 @@ MAX_GRADE_PCT = 30.0
 # element per metre, so its length bounds what loading it allocates (and the driver's
 # plan, a Python loop over the metres).
 MAX_COURSE_M = 100_000.0   # 100 km: 40x course 2, longer than any test track
-MAX_SEGMENTS = 10_000
+MAX_SEGMENTS = 2_000         # 50x course 2; 2000 segments take ~60 kB of the 256 KiB a TOML file may have
 MAX_TEXT_CHARS = 200       # name, description
 _COURSE_KEYS = ("name", "description", "straight_limit_kmh", "lateral_accel_ms2", "accel_ms2", "decel_ms2",
                 "transition_m", "grade_blend_m", "segment")
@@ -322,6 +322,6 @@ class CourseRun:
         return self.course.description
 
     def truncated(self, duration_s: float) -> "CourseRun":
-        if duration_s <= 0:
+        if not duration_s > 0:  # also NaN
             raise CourseError(f"{self.name}: duration must be > 0 s, got {duration_s:g}")
         return replace(self, time_limit_s=duration_s)
