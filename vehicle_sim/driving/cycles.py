@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,6 +45,7 @@ MAX_CYCLE_S = 86_400.0          # 24 h: 35x FTP-75; 8.6 M ticks of 10 ms at most
 MAX_CYCLE_ROWS = 1_000_000      # data rows: 24 h at 10 Hz is 864 000
 MAX_CYCLE_BYTES = 32 << 20      # 32 MiB: 1.7 M rows of 'ssss.ss,vvv.vv,g.gg'; read through this cap
 MAX_LINE_CHARS = 1024           # one line (so one CSV field): a row of three numbers needs < 100
+_DATA_LINE = re.compile(r"^[ \t]*[^#\s]", re.M)   # a line that is neither blank nor a comment
 
 
 class CycleError(OpenerError, ValueError):
@@ -236,10 +238,25 @@ def _read_text(path: Path, label: str) -> str:
 def _split(label: str, lineno: int, line: str) -> list[str]:
     if len(line) > MAX_LINE_CHARS:
         raise CycleError(f"{label}: line {lineno}: longer than {MAX_LINE_CHARS} characters")
+    if '"' not in line and "\0" not in line:
+        return line.split(",")  # what csv makes of a line without quotes, 5x faster
     try:
         return next(csv.reader([line]))
     except (csv.Error, StopIteration) as exc:
         raise CycleError(f"{label}: line {lineno}: not a CSV row ({' '.join(str(exc).split())})") from None
+
+
+def _number(label: str, lineno: int, field_: str, what: str) -> float:
+    try:
+        val = float(field_)  # float() ignores surrounding whitespace as strip() does
+    except ValueError:
+        raw = field_.strip()
+        if raw == "":
+            raise CycleError(f"{label}: line {lineno}: missing {what}") from None
+        raise CycleError(f"{label}: line {lineno}: {what} is not a number: '{raw[:40]}'") from None
+    if not math.isfinite(val):
+        raise CycleError(f"{label}: line {lineno}: {what} is not finite: '{field_.strip()}'")
+    return val
 
 
 def load_cycle_file(path: str | Path, name: str | None = None) -> Cycle:
@@ -249,19 +266,25 @@ def load_cycle_file(path: str | Path, name: str | None = None) -> Cycle:
     path = Path(path)
     label = str(path)
     text = _read_text(path, label)
+    if text.count("\n") > MAX_CYCLE_ROWS:  # only then count the rows (at C speed), before parsing any
+        n = len(_DATA_LINE.findall(text)) - 1
+        if n > MAX_CYCLE_ROWS:
+            raise CycleError(f"{label}: {n} data rows, at most {MAX_CYCLE_ROWS}")
+    lines = text.splitlines()
     src = desc = None
-    header: tuple[int, list[str]] | None = None
+    header = False
     it = iv = 0
     ig: int | None = None
     ncols = 0
     t: list[float] = []
     v: list[float] = []
     g: list[float] = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
+    t_prev = v_prev = 0.0
+    for lineno, line in enumerate(lines, start=1):
         stripped = line.strip()
         if not stripped:
             continue
-        if stripped.startswith("#"):
+        if stripped[0] == "#":
             c = stripped.lstrip("#").strip()
             if src is None and c.lower().startswith("source:"):
                 src = c.split(":", 1)[1].strip()
@@ -269,8 +292,8 @@ def load_cycle_file(path: str | Path, name: str | None = None) -> Cycle:
                 desc = c.split(":", 1)[1].strip()
             continue
         fields_ = _split(label, lineno, line)
-        if header is None:
-            header = (lineno, fields_)
+        if not header:
+            header = True
             cols = [h.strip().lower() for h in fields_]
             if "time_s" not in cols or "speed_kmh" not in cols:
                 raise CycleError(f"{label}: line {lineno}: header must name time_s and speed_kmh, "
@@ -283,27 +306,14 @@ def load_cycle_file(path: str | Path, name: str | None = None) -> Cycle:
             ig = cols.index("grade_pct") if "grade_pct" in cols else None
             ncols = len(cols)
             continue
-        k = len(t)
-        if k >= MAX_CYCLE_ROWS:
+        if len(t) >= MAX_CYCLE_ROWS:
             raise CycleError(f"{label}: line {lineno}: more than {MAX_CYCLE_ROWS} data rows")
         if len(fields_) != ncols:
             raise CycleError(f"{label}: line {lineno}: expected {ncols} values, got {len(fields_)}")
-        row = [0.0, 0.0, 0.0]
-        for j, (idx, what) in enumerate(((it, "time_s"), (iv, "speed_kmh"), (ig, "grade_pct"))):
-            if idx is None:
-                continue
-            raw = fields_[idx].strip()
-            if raw == "":
-                raise CycleError(f"{label}: line {lineno}: missing {what}")
-            try:
-                val = float(raw)
-            except ValueError:
-                raise CycleError(f"{label}: line {lineno}: {what} is not a number: '{raw}'") from None
-            if not math.isfinite(val):
-                raise CycleError(f"{label}: line {lineno}: {what} is not finite: '{raw}'")
-            row[j] = val
-        tk, vk, gk = row
-        if k == 0 and tk < 0:
+        tk = _number(label, lineno, fields_[it], "time_s")
+        vk = _number(label, lineno, fields_[iv], "speed_kmh")
+        gk = 0.0 if ig is None else _number(label, lineno, fields_[ig], "grade_pct")
+        if not t and tk < 0:
             raise CycleError(f"{label}: line {lineno}: time_s must start at >= 0, got {tk:g}")
         if tk > MAX_CYCLE_S:
             raise CycleError(f"{label}: line {lineno}: time {tk:g} s beyond {MAX_CYCLE_S:g} s (24 h)")
@@ -313,11 +323,11 @@ def load_cycle_file(path: str | Path, name: str | None = None) -> Cycle:
             raise CycleError(f"{label}: line {lineno}: speed {vk:g} km/h above {MAX_SPEED_KMH:g} km/h")
         if abs(gk) > MAX_GRADE_PCT:
             raise CycleError(f"{label}: line {lineno}: grade {gk:g} % beyond ±{MAX_GRADE_PCT:g} %")
-        if k > 0:
-            dt = tk - t[k - 1]
+        if t:
+            dt = tk - t_prev
             if dt <= 0:
-                raise CycleError(f"{label}: line {lineno}: time not increasing ({t[k - 1]:g} s then {tk:g} s)")
-            a = (vk - v[k - 1]) / 3.6 / dt
+                raise CycleError(f"{label}: line {lineno}: time not increasing ({t_prev:g} s then {tk:g} s)")
+            a = (vk - v_prev) / 3.6 / dt
             if a > MAX_ACCEL_MS2:
                 raise CycleError(f"{label}: line {lineno}: acceleration {a:.2f} m/s² above {MAX_ACCEL_MS2:g} m/s²")
             if -a > MAX_DECEL_MS2:
@@ -325,7 +335,8 @@ def load_cycle_file(path: str | Path, name: str | None = None) -> Cycle:
         t.append(tk)
         v.append(vk)
         g.append(gk)
-    if header is None:
+        t_prev, v_prev = tk, vk
+    if not header:
         raise CycleError(f"{label}: empty cycle file (expected a header time_s,speed_kmh[,grade_pct])")
     if len(t) < 2:
         raise CycleError(f"{label}: needs at least two data rows, has {len(t)}")
