@@ -246,6 +246,12 @@ def _split(label: str, lineno: int, line: str) -> list[str]:
         raise CycleError(f"{label}: line {lineno}: not a CSV row ({' '.join(str(exc).split())})") from None
 
 
+def _show(raw: str) -> str:
+    """A field as a message quotes it: at most 40 characters, control characters escaped."""
+    raw = raw[:40] + ("..." if len(raw) > 40 else "")
+    return raw if raw.isprintable() else repr(raw)[1:-1]
+
+
 def _number(label: str, lineno: int, field_: str, what: str) -> float:
     try:
         val = float(field_)  # float() ignores surrounding whitespace as strip() does
@@ -253,9 +259,9 @@ def _number(label: str, lineno: int, field_: str, what: str) -> float:
         raw = field_.strip()
         if raw == "":
             raise CycleError(f"{label}: line {lineno}: missing {what}") from None
-        raise CycleError(f"{label}: line {lineno}: {what} is not a number: '{raw[:40]}'") from None
+        raise CycleError(f"{label}: line {lineno}: {what} is not a number: '{_show(raw)}'") from None
     if not math.isfinite(val):
-        raise CycleError(f"{label}: line {lineno}: {what} is not finite: '{field_.strip()}'")
+        raise CycleError(f"{label}: line {lineno}: {what} is not finite: '{_show(field_.strip())}'")
     return val
 
 
@@ -297,10 +303,10 @@ def load_cycle_file(path: str | Path, name: str | None = None) -> Cycle:
             cols = [h.strip().lower() for h in fields_]
             if "time_s" not in cols or "speed_kmh" not in cols:
                 raise CycleError(f"{label}: line {lineno}: header must name time_s and speed_kmh, "
-                                 f"got {','.join(fields_)[:100]}")
+                                 f"got {_show(','.join(fields_))}")
             unknown = [c for c in cols if c not in ("time_s", "speed_kmh", "grade_pct")]
             if unknown:
-                raise CycleError(f"{label}: line {lineno}: unknown column '{unknown[0][:40]}' "
+                raise CycleError(f"{label}: line {lineno}: unknown column '{_show(unknown[0])}' "
                                  "(allowed: time_s, speed_kmh, grade_pct)")
             it, iv = cols.index("time_s"), cols.index("speed_kmh")
             ig = cols.index("grade_pct") if "grade_pct" in cols else None
