@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from dbc.tomlfile import brief, label, load_toml
+from dbc.tomlfile import brief, check_keys, label, load_toml
 from firmware_py import predictor
 from firmware_py.calfile import CalibrationError, numeric, read_meta, read_npz
 from firmware_py.signals import INPUT_FIELDS
@@ -238,9 +238,7 @@ def _table(src: str, data: dict, key: str) -> dict:
 
 def _keys(src: str, where: str, table: dict, allowed) -> None:
     """A key not in ``allowed``: one line naming it and the allowed ones (a typo is never ignored)."""
-    for k in table:
-        if k not in allowed:
-            raise CalibrationError(f"{src}: unknown key {where}.{label(k)} (allowed: {', '.join(allowed) or 'none'})")
+    check_keys(table, allowed, where, CalibrationError, src)
 
 
 def _text(src: str, where: str, table: dict, key: str, default: str = "") -> str:

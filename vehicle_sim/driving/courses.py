@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from dbc.errors import OpenerError
-from dbc.tomlfile import brief, label, load_toml
+from dbc.tomlfile import brief, check_keys, load_toml
 from vehicle_sim.driving.driver import ornstein_uhlenbeck
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "courses"
@@ -138,9 +138,7 @@ def _text(doc: dict, key: str, where: str) -> str:
 
 
 def _keys(table: dict, allowed: tuple[str, ...], where: str) -> None:
-    for k in table:
-        if k not in allowed:
-            raise CourseError(f"{where}: unknown key {label(k)} (allowed: {', '.join(allowed)})")
+    check_keys(table, allowed, "", CourseError, where)
 
 
 def load_course_file(path: str | Path) -> Course:

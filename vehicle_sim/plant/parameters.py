@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, get_type_hints
 
 from dbc.errors import OpenerError
-from dbc.tomlfile import brief, label, parse_toml, read_capped
+from dbc.tomlfile import brief, check_keys, label, parse_toml, read_capped
 
 DEFAULT_PARAMS = Path(__file__).resolve().parents[1] / "params" / "e4wd_prototype.toml"
 
@@ -385,9 +385,7 @@ def params_from_dict(data: dict[str, Any], source: str = "<dict>", digest: str =
             raise ParameterError(f"{source}: [{name}] is not a table")
         hints = get_type_hints(cls)
         names = [f.name for f in fields(cls)]
-        extra = sorted(set(table) - set(names), key=str)
-        if extra:
-            raise ParameterError(f"{source}: unknown key {name}.{label(extra[0])} (allowed: {', '.join(names)})")
+        check_keys(table, names, name, ParameterError, source)
         kwargs = {}
         for key in names:
             if key not in table:
