@@ -732,6 +732,7 @@ def _cycle(tmp_path, text: str | bytes, name="c.csv") -> Path:
     ("time_s,speed_kmh\n0,0\n1,0\x00\n", "line 3: speed_kmh is not a number: '0\\x00'"),
     ("time_s,speed_kmh\n0,0\n1," + "9" * 500 + "\n", "line 3: speed_kmh is not finite"),
     ("time_s,speed_kmh\n0,0\n1,abc" + "x" * 900 + "\n", "speed_kmh is not a number: 'abcxxx"),
+    ("time_s,speed_kmh,time_s\n0,0,5\n1,0,6\n", "line 1: column 'time_s' appears twice"),
 ])
 def test_hostile_cycle_rows_are_refused_with_file_and_line(tmp_path, text, says):
     refused(load_cycle_file, _cycle(tmp_path, text), CycleError, says)
@@ -752,7 +753,11 @@ def test_the_row_cap_also_holds_where_the_quick_count_does_not_look(tmp_path, mo
     refused(load_cycle_file, _cycle(tmp_path, "time_s,speed_kmh\r" + rows), CycleError, "more than 5 data rows")
 
 
-def test_a_cycle_cannot_be_cut_at_nan_nor_repeated_past_a_day():
+def test_a_cycle_or_course_cannot_be_cut_at_nan_nor_a_cycle_repeated_past_a_day():
+    from vehicle_sim.driving.courses import CourseRun, TrackVariation, get_course
+
+    with pytest.raises(CourseError, match="duration must be > 0"):
+        CourseRun(get_course("1"), TrackVariation()).truncated(float("nan"))
     c = cycles.get_cycle("udds")
     with pytest.raises(CycleError, match="duration must be > 0"):
         c.truncated(float("nan"))

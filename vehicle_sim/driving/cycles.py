@@ -308,6 +308,9 @@ def load_cycle_file(path: str | Path, name: str | None = None) -> Cycle:
             if unknown:
                 raise CycleError(f"{label}: line {lineno}: unknown column '{_show(unknown[0])}' "
                                  "(allowed: time_s, speed_kmh, grade_pct)")
+            twice = next((c for c in cols if cols.count(c) > 1), None)
+            if twice is not None:
+                raise CycleError(f"{label}: line {lineno}: column '{twice}' appears twice")
             it, iv = cols.index("time_s"), cols.index("speed_kmh")
             ig = cols.index("grade_pct") if "grade_pct" in cols else None
             ncols = len(cols)
