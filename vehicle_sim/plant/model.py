@@ -8,19 +8,26 @@
 nothing between calls, so runs are reproducible and any state can be saved,
 copied and resumed.
 
-Order within a step (zero-order hold on every input):
- 1. ESP-hev turns the brake pedal into a requested deceleration and a
-    recuperation request (from the motors' envelope and the battery limit);
+Order within a step (zero-order hold on every input; each phase uses only the
+inputs, the state at the start of the step and what earlier phases produced):
+ 1. the front clutch moves through open -> synchronising -> engaging -> closed
+    (and closed -> disengaging -> open) on the speeds at the start of the step
+    (``clutch.transition``); it decides whether the front motor may take
+    torque and whether its rotor turns with the axle during the step;
  2. each axle's torque follows its command through a first-order lag, inside
     the envelope; the front axle gets torque only with its dog clutch closed;
- 3. the friction brakes make up the requested deceleration from the *actual*
-    motor torque;
- 4. the front clutch moves through open -> synchronising -> engaging -> closed
-    (and closed -> disengaging -> open); a decoupled front motor spins down by
-    its own drag; synchronising costs battery energy (rotor inertia + losses);
- 5. the vehicle speed integrates eq. 2.1 with the rotating inertias;
- 6. the battery delivers the inverters' power: current, V_DC sag, SOC;
- 7. the thermal plant takes every loss as heat.
+ 3. ESP-hev turns the brake pedal into a requested deceleration and a
+    recuperation request (from the motors' envelope and the battery limit);
+    the friction brakes make up the requested deceleration from the *actual*
+    motor torque; the vehicle speed integrates eq. 2.1 with the rotating
+    inertias;
+ 4. each motor's losses and electrical power over the step; a decoupled front
+    motor spins down by its own drag, and synchronising it to the axle costs
+    battery energy (rotor inertia + losses) (``clutch.free_rotor``);
+ 5. the battery delivers the inverters' power: current, V_DC sag, SOC;
+ 6. the thermal plant takes every loss as heat;
+ 7. the energy accumulators are summed into the new state;
+ 8. the sensors read the new state.
 
 Energy bookkeeping: forces are constant over a step, so every work term is
 force x mean speed x dt and the kinetic-energy change equals the net work
@@ -32,24 +39,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from enum import IntEnum
 
+from dbc.units import TICK_S
 from vehicle_sim.plant.battery import Battery
+from vehicle_sim.plant.clutch import Clutch, free_rotor, transition  # Clutch re-exported: callers import it from here
 from vehicle_sim.plant.esp_hev import EspHev
 from vehicle_sim.plant.longitudinal import Longitudinal
 from vehicle_sim.plant.parameters import PlantParams
 from vehicle_sim.plant.pmsm import PMSM
 from vehicle_sim.plant.thermal import ThermalPlant
 
-DT = 0.01  # s, the fixed step of the rig
+DT = TICK_S  # s, the fixed step of the rig (dbc.units)
 
 
-class Clutch(IntEnum):
-    OPEN = 0
-    SYNCHRONISING = 1
-    ENGAGING = 2
-    CLOSED = 3
-    DISENGAGING = 4
+# The state holds the clutch as a plain int; a module global is far cheaper to
+# reach than an enum member, and the step compares it every 10 ms.
+_CLOSED = int(Clutch.CLOSED)
+_NO_HEAT = (0.0, 0.0, 0.0, 0.0)  # (copper, iron, mechanical, inverter) W of a motor that is off
 
 
 @dataclass(frozen=True)
@@ -164,7 +170,6 @@ class Sensors:
 
 
 STATE_FIELDS = tuple(f.name for f in fields(PlantState))
-SENSOR_FIELDS = tuple(f.name for f in fields(Sensors))
 
 
 class Plant:
@@ -176,18 +181,20 @@ class Plant:
         self.esp = EspHev(params.esp_hev)
         self.lon = Longitudinal(params.vehicle, params.driveline, params.pmsm)
         self.thermal = ThermalPlant(params.thermal)
-        c = params.clutch
-        self.sync_torque = c.sync_torque_nm
-        self.sync_gain = c.sync_speed_gain_per_s
-        self.sync_tol = c.sync_tolerance_rad_s
-        self.t_engage = c.engage_time_s
-        self.t_settle = c.sync_settle_time_s
-        self.t_disengage = c.disengage_time_s
+        self.clutch_params = params.clutch
         self.tau = params.driveline.torque_time_constant_s
         self.j_front = self.lon.j_motor_side
         o = self.options
         self.ambient = params.thermal.ambient_c if o.ambient_c is None else o.ambient_c
         self.both_regen = params.esp_hev.both_motors_recuperate if o.both_motors_recuperate is None else o.both_motors_recuperate
+        # Worked out once instead of every 10 ms. Each is the very expression the
+        # step needs, so no figure depends on whether it is cached.
+        self._sync = o.sync
+        self._hold = o.hold_temperatures_c is not None
+        self._rotor_share = params.pmsm.iron_loss_rotor_share
+        self._alpha = self._lag(DT)
+        self._m_eq_coupled = self.lon.equivalent_mass(True)
+        self._m_eq_free = self.lon.equivalent_mass(False)
 
     # -- state ----------------------------------------------------------------
     def initial_state(self) -> PlantState:
@@ -225,218 +232,68 @@ class Plant:
         a_req = self.esp.requested_decel(brake_pedal_pct)
         if a_req <= 0.0:
             return a_req, 0.0
-        lon, mot = self.lon, self.motor
+        lon = self.lon
         w_r = s.v * lon.ratio / lon.r
-        gen_lim = mot.max_torque(w_r, s.v_dc)
-        if self.both_regen and (s.clutch == Clutch.CLOSED or not self.options.sync):
+        return a_req, self._regen_request(s, a_req, w_r, self.motor.max_torque(w_r, s.v_dc))
+
+    def _regen_request(self, s: PlantState, a_req: float, w_r: float, gen_lim: float) -> float:
+        """ESP-hev's recuperation request for a_req > 0; gen_lim is one motor's
+        envelope at the rear axle's speed w_r and the state's V_DC."""
+        if self.both_regen and (s.clutch == _CLOSED or not self._sync):
             gen_lim *= 2.0
+        lon = self.lon
         chg = self.battery.charge_limit(s.soc)
-        return a_req, self.esp.regen_request(a_req, s.v, lon.mass, lon.r, lon.ratio, lon.eta, w_r, gen_lim, chg)
+        return self.esp.regen_request(a_req, s.v, lon.mass, lon.r, lon.ratio, lon.eta, w_r, gen_lim, chg)
+
+    def _lag(self, dt: float) -> float:
+        """Share of the way to its command an axle torque covers in dt."""
+        return 1.0 - math.exp(-dt / self.tau) if self.tau > 0 else 1.0
 
     # -- the step ---------------------------------------------------------------
     def step(self, s: PlantState, u: PlantInputs, dt: float = DT) -> tuple[PlantState, Sensors]:
-        lon, mot, bat, esp = self.lon, self.motor, self.battery, self.esp
-        sync_model = self.options.sync
+        """The plant over dt under inputs u (held over the step): (next state, sensors).
+
+        The phases, in the order they run (see the module docstring for the physics):
+         1. ``clutch.transition``: the front clutch's new state, whether front
+            torque may pass, whether the rotor turns with the axle;
+         2. ``_actuate``: envelope and the axle torques' lag;
+         3. ``_brakes_and_speed``: ESP-hev, friction brakes, road loads, eq. 2.1;
+         4. ``_losses``: losses and electrical power of both motors, the
+            decoupled front rotor by ``clutch.free_rotor``;
+         5. ``_battery``: current, V_DC, SOC, limit violations;
+         6. ``_thermal``: temperatures, or held;
+         7. energy accumulators and the new state, here;
+         8. ``_sensors``: what the ECUs measure.
+        """
+        lon = self.lon
         v0 = s.v
-        v_dc = s.v_dc
         w_r0 = v0 * lon.ratio / lon.r
-        soc0 = s.soc
-        chg_lim = bat.charge_limit(soc0)
-        dis_lim = bat.discharge_limit(soc0)
-
-        # 1. ESP-hev: requested brake deceleration and what recuperation may take.
         clutch = s.clutch
-        m_max_r = mot.max_torque(w_r0, v_dc)
-        w_f0 = s.w_front if sync_model else w_r0
-        m_max_f = mot.max_torque(w_f0, v_dc)
-        a_req, regen_req = self.esp_request(s, u.brake_pedal_pct)
-
-        # 2. Front clutch state machine: it decides what the front axle does this step.
-        timer = s.clutch_timer
-        n_syncs = s.n_syncs
-        want = u.front_clutch_close
-        if not sync_model:
-            new_clutch = int(Clutch.CLOSED if want else Clutch.OPEN)
-            front_torque_ok = want
-        else:
-            new_clutch = clutch
-            if clutch == Clutch.CLOSED:
-                if not want:
-                    new_clutch, timer = int(Clutch.DISENGAGING), self.t_disengage
-            elif clutch == Clutch.DISENGAGING:
-                if want:
-                    new_clutch = int(Clutch.CLOSED)
-                else:
-                    timer -= dt
-                    if timer <= 1e-9:
-                        new_clutch, timer = int(Clutch.OPEN), 0.0
-            elif clutch == Clutch.OPEN:
-                if want or u.sync_request:
-                    new_clutch, timer = int(Clutch.SYNCHRONISING), 0.0
-                    n_syncs += 1
-            elif clutch == Clutch.SYNCHRONISING:
-                if not (want or u.sync_request):
-                    new_clutch, timer = int(Clutch.OPEN), 0.0
-                elif abs(w_r0 - s.w_front) < self.sync_tol:
-                    # The slip must stay inside the tolerance for a settle time before the teeth move.
-                    timer += dt
-                    if want and timer >= self.t_settle - 1e-9:
-                        new_clutch, timer = int(Clutch.ENGAGING), self.t_engage
-                else:
-                    timer = 0.0
-            elif clutch == Clutch.ENGAGING:
-                if not want:
-                    new_clutch = int(Clutch.OPEN)
-                else:
-                    timer -= dt
-                    if timer <= 1e-9:
-                        new_clutch, timer = int(Clutch.CLOSED), 0.0
-            # Torque passes only through a closed clutch that stays closed.
-            front_torque_ok = clutch == Clutch.CLOSED and new_clutch == Clutch.CLOSED
-        # Does the front rotor turn with the axle during this step? With the ideal
-        # clutch it always does (losslessly while open); with synchronisation only
-        # while the dog teeth are in.
-        coupled_during = (not sync_model) or clutch == Clutch.CLOSED or clutch == Clutch.DISENGAGING
-
-        # 3. Torque dynamics per axle, inside the envelope.
-        alpha = 1.0 - math.exp(-dt / self.tau) if self.tau > 0 else 1.0
-        cmd_r = u.torque_cmd_rear_nm
-        if cmd_r != cmd_r:  # NaN: the inverter ignores an unusable command
-            cmd_r = 0.0
-        clamped = cmd_r > m_max_r + 0.5 or cmd_r < -m_max_r - 0.5
-        cmd_r = m_max_r if cmd_r > m_max_r else (-m_max_r if cmd_r < -m_max_r else cmd_r)
-        m_r = s.m_rear + (cmd_r - s.m_rear) * alpha
-        cmd_f = u.torque_cmd_front_nm if front_torque_ok else 0.0
-        if cmd_f != cmd_f:
-            cmd_f = 0.0
-        clamped = clamped or cmd_f > m_max_f + 0.5 or cmd_f < -m_max_f - 0.5
-        cmd_f = m_max_f if cmd_f > m_max_f else (-m_max_f if cmd_f < -m_max_f else cmd_f)
-        m_f = s.m_front + (cmd_f - s.m_front) * alpha
-        if sync_model:
-            # Torque reaches the axle only while the teeth are in.
-            front_energised = coupled_during
-            if not coupled_during:
-                m_f = 0.0
-        else:
-            # Ideal clutch: the front decouples as soon as its torque has decayed
-            # (same lag as any torque change, so no torque hole at a switch).
-            front_energised = new_clutch == Clutch.CLOSED or abs(m_f) > 0.5
-            if not front_energised:
-                m_f = 0.0
-
-        # 4. Forces. Friction brakes make up the requested deceleration from the
-        # motors' actual torque (they cannot push).
-        f_motor = lon.wheel_force(m_r) + lon.wheel_force(m_f)
-        f_brake_req = lon.mass * a_req
-        friction = f_brake_req + f_motor if f_brake_req > 0.0 else 0.0
-        if friction < 0.0:
-            friction = 0.0
-        f_roll, f_grade = lon.grade_forces(u.grade_pct)
-        f_aero = lon.aero(v0, u.wind_ms)
-        if v0 <= 0.0:
-            f_roll = 0.0  # static at standstill: the stop clamp below holds the car
-
-        # 5. Vehicle speed (eq. 2.1).
-        m_eq = lon.equivalent_mass(coupled_during)
-        f_net = f_motor - friction - f_aero - f_roll - f_grade
-        v1 = v0 + f_net / m_eq * dt
-        if v1 < 0.0:
-            # The car stops within the step instead of rolling back: the brakes
-            # (or the hill hold) take exactly the force that ends it at rest.
-            v1 = 0.0
-            friction = f_motor - f_aero - f_roll - f_grade + m_eq * v0 / dt
-            if friction < 0.0:
-                # No brake needed to stop: the tyres' static resistance holds the car.
-                f_roll += friction
-                friction = 0.0
+        new_clutch, timer, torque_ok, coupled, sync_started = transition(
+            clutch, s.clutch_timer, u.front_clutch_close, u.sync_request, w_r0, s.w_front,
+            self.clutch_params, self._sync, dt,
+        )
+        m_f, m_r, m_max_r, clamped, energised = self._actuate(s, u, w_r0, torque_ok, coupled, new_clutch, dt)
+        a_req, regen_req, v1, friction, f_aero, f_roll, f_grade, f_wheel_f, f_wheel_r = self._brakes_and_speed(
+            s, u, m_f, m_r, w_r0, m_max_r, coupled, dt,
+        )
         v_avg = 0.5 * (v0 + v1)
         w_avg = v_avg * lon.ratio / lon.r
         w_r1 = v1 * lon.ratio / lon.r
-
-        # Electrical power of each motor; temperatures from the start of the step.
-        tsf, trf, tsr, trr = s.t_stat_f, s.t_rot_f, s.t_stat_r, s.t_rot_r
-        if w_avg > 0.05 or m_r != 0.0:
-            lr = mot.losses(m_r, w_avg, tsr, trr, v_dc)
-        else:
-            lr = (0.0, 0.0, 0.0, 0.0)  # inverter in standby at standstill
-        loss_r = lr[0] + lr[1] + lr[2] + lr[3]
-        p_el_r = m_r * w_avg + loss_r
-
-        e_spin = s.e_spin
-        e_sync = s.e_sync
-        heat_f_cu = heat_f_iron = heat_f_mech = heat_f_inv = 0.0
-        loss_f = p_el_f = 0.0
-        if coupled_during:
-            w_f1 = w_r1
-            if front_energised and (w_avg > 0.05 or m_f != 0.0):
-                heat_f_cu, heat_f_iron, heat_f_mech, heat_f_inv = mot.losses(m_f, w_avg, tsf, trf, v_dc)
-                loss_f = heat_f_cu + heat_f_iron + heat_f_mech + heat_f_inv
-                p_el_f = m_f * w_avg + loss_f
-        else:
-            wf0 = s.w_front
-            drag = mot.drag_torque(wf0, trf) if wf0 > 0.0 else 0.0
-            if clutch == Clutch.OPEN or new_clutch == Clutch.OPEN:
-                # Decoupled, inverter off: the rotor spins down on its own drag.
-                w_f1 = wf0 - drag / self.j_front * dt
-                if w_f1 < 0.0:
-                    w_f1 = 0.0
-                de = 0.5 * self.j_front * (wf0 * wf0 - w_f1 * w_f1)
-                e_spin += de
-                iron, mech = mot.drag_losses(wf0, trf)
-                tot = iron + mech
-                heat_f_iron = de / dt * iron / tot if tot > 0.0 else 0.0
-                heat_f_mech = de / dt - heat_f_iron
-            else:
-                # Synchronising, then engaging: the inverter speed-controls the free rotor.
-                if clutch == Clutch.ENGAGING:
-                    w_f1 = w_r1  # teeth moving in: the rotor follows the axle
-                    m_em = self.j_front * (w_f1 - wf0) / dt + drag
-                else:
-                    m_em = self.j_front * self.sync_gain * (w_r1 - wf0) + drag
-                    m_em = self.sync_torque if m_em > self.sync_torque else (-self.sync_torque if m_em < -self.sync_torque else m_em)
-                    w_f1 = wf0 + (m_em - drag) / self.j_front * dt
-                    if w_f1 < 0.0:
-                        w_f1 = 0.0
-                wf_avg = 0.5 * (wf0 + w_f1)
-                heat_f_cu, iron, mech, heat_f_inv = mot.losses(m_em, wf_avg, tsf, trf, v_dc)
-                drag_w = drag * wf_avg
-                tot = iron + mech
-                heat_f_iron = drag_w * iron / tot if tot > 0.0 else 0.0
-                heat_f_mech = drag_w - heat_f_iron
-                loss_f = heat_f_cu + heat_f_inv + drag_w
-                # Kinetic energy of the rotor + every loss, exactly: J w dw = ΔKE.
-                p_el_f = 0.5 * self.j_front * (w_f1 * w_f1 - wf0 * wf0) / dt + loss_f
-                e_sync += p_el_f * dt
-
-        # 6. Battery.
-        p_term = p_el_f + p_el_r + bat.aux_w
-        ocv = bat.ocv(soc0)
-        i_b, saturated = bat.current(ocv, p_term)
-        v_dc1 = ocv - bat.r * i_b
-        soc1 = soc0 - i_b * dt / bat.q_as
-        n_sat = s.n_battery_saturated + (1 if saturated else 0)
-        n_dis = s.n_discharge_violation + (1 if p_term > dis_lim * 1.001 + 1.0 else 0)
-        n_chg = s.n_charge_violation + (1 if -p_term > chg_lim * 1.001 + 1.0 else 0)
-
-        # 7. Thermal plant (or held temperatures, thesis ch. 3).
-        if self.options.hold_temperatures_c is None:
-            sh = self.params.pmsm.iron_loss_rotor_share
-            tsf, trf, tsr, trr, tc = self.thermal.step(
-                tsf, trf, tsr, trr, s.t_cool, self.ambient,
-                heat_f_cu + (1.0 - sh) * heat_f_iron, sh * heat_f_iron + heat_f_mech,
-                lr[0] + (1.0 - sh) * lr[1], sh * lr[1] + lr[2],
-                heat_f_inv + lr[3], dt,
-            )
-        else:
-            tc = s.t_cool
+        w_f1, p_el_f, p_el_r, loss_f, loss_r, heat_f, heat_r, e_spin, e_sync = self._losses(
+            s, m_f, m_r, w_avg, w_r1, clutch, new_clutch, coupled, energised, dt,
+        )
+        ocv, i_b, v_dc1, soc1, n_sat, n_dis, n_chg = self._battery(s, p_el_f, p_el_r, dt)
+        tsf, trf, tsr, trr, tc = self._thermal(s, heat_f, heat_r, dt)
 
         # Energy accumulators: each work term is force x mean speed x dt.
         dx = v_avg * dt
-        w_wheel_f = lon.wheel_force(m_f) * dx if coupled_during else 0.0
-        w_wheel_r = lon.wheel_force(m_r) * dx
-        p_mot_f = m_f * w_avg if coupled_during else 0.0
+        w_wheel_f = f_wheel_f * dx if coupled else 0.0
+        w_wheel_r = f_wheel_r * dx
+        p_mot_f = m_f * w_avg if coupled else 0.0
         trac = (w_wheel_f if w_wheel_f > 0 else 0.0) + (w_wheel_r if w_wheel_r > 0 else 0.0)
         regen = (-w_wheel_f if w_wheel_f < 0 else 0.0) + (-w_wheel_r if w_wheel_r < 0 else 0.0)
+        bat = self.battery
         ns = PlantState(
             t=s.t + dt, v=v1, x=s.x + dx, soc=soc1, v_dc=v_dc1, i_batt=i_b,
             m_front=m_f, m_rear=m_r, w_front=w_f1, clutch=new_clutch, clutch_timer=timer,
@@ -456,25 +313,175 @@ class Plant:
             e_wheel_trac=s.e_wheel_trac + trac,
             e_wheel_regen=s.e_wheel_regen + regen,
             n_discharge_violation=n_dis, n_charge_violation=n_chg,
-            n_battery_saturated=n_sat, n_syncs=n_syncs,
+            n_battery_saturated=n_sat, n_syncs=s.n_syncs + 1 if sync_started else s.n_syncs,
             n_torque_clamped=s.n_torque_clamped + (1 if clamped else 0),
         )
-        w_f_meas = w_f1
-        sensors = Sensors(
-            t=ns.t, v=v1, accel_pedal_pct=u.accel_pedal_pct, brake_pedal_pct=u.brake_pedal_pct,
-            grade_pct=u.grade_pct, w_front=w_f_meas, w_rear=w_r1, m_front=m_f, m_rear=m_r,
-            t_stat_f=tsf, t_rot_f=trf, t_stat_r=tsr, t_rot_r=trr, t_cool=tc,
+        return ns, self._sensors(ns, u, w_r1, p_el_f, p_el_r, a_req, regen_req, friction)
+
+    def _actuate(
+        self, s: PlantState, u: PlantInputs, w_r0: float, torque_ok: bool, coupled: bool, new_clutch: int, dt: float,
+    ) -> tuple[float, float, float, bool, bool]:
+        """Axle torques at the end of the step: each follows its command through
+        the inverter's first-order lag, the command clamped to the envelope at the
+        start of the step. -> (m_front, m_rear, rear envelope, clamped, front energised)."""
+        mot = self.motor
+        v_dc = s.v_dc
+        m_max_r = mot.max_torque(w_r0, v_dc)
+        w_f0 = s.w_front if self._sync else w_r0
+        # A rotor at the axle's speed has the rear's envelope: no need to work it out twice.
+        m_max_f = m_max_r if w_f0 == w_r0 else mot.max_torque(w_f0, v_dc)
+        alpha = self._alpha if dt == DT else self._lag(dt)
+        cmd_r = u.torque_cmd_rear_nm
+        if cmd_r != cmd_r:  # NaN: the inverter ignores an unusable command
+            cmd_r = 0.0
+        clamped = cmd_r > m_max_r + 0.5 or cmd_r < -m_max_r - 0.5
+        cmd_r = m_max_r if cmd_r > m_max_r else (-m_max_r if cmd_r < -m_max_r else cmd_r)
+        m_r = s.m_rear + (cmd_r - s.m_rear) * alpha
+        cmd_f = u.torque_cmd_front_nm if torque_ok else 0.0
+        if cmd_f != cmd_f:
+            cmd_f = 0.0
+        clamped = clamped or cmd_f > m_max_f + 0.5 or cmd_f < -m_max_f - 0.5
+        cmd_f = m_max_f if cmd_f > m_max_f else (-m_max_f if cmd_f < -m_max_f else cmd_f)
+        m_f = s.m_front + (cmd_f - s.m_front) * alpha
+        if self._sync:
+            # Torque reaches the axle only while the teeth are in.
+            energised = coupled
+            if not coupled:
+                m_f = 0.0
+        else:
+            # Ideal clutch: the front decouples as soon as its torque has decayed
+            # (same lag as any torque change, so no torque hole at a switch).
+            energised = new_clutch == _CLOSED or abs(m_f) > 0.5
+            if not energised:
+                m_f = 0.0
+        return m_f, m_r, m_max_r, clamped, energised
+
+    def _brakes_and_speed(
+        self, s: PlantState, u: PlantInputs, m_f: float, m_r: float, w_r0: float, m_max_r: float,
+        coupled: bool, dt: float,
+    ) -> tuple[float, float, float, float, float, float, float, float, float]:
+        """ESP-hev, friction brakes, road loads and eq. 2.1 over the step.
+        -> (a_brake_req, regen_request, v at the end, friction, aero, rolling,
+        grade force, front and rear wheel force), forces in N."""
+        lon = self.lon
+        v0 = s.v
+        a_req = self.esp.requested_decel(u.brake_pedal_pct)
+        # ESP-hev's generator limit is the rear envelope the actuation just used.
+        regen_req = 0.0 if a_req <= 0.0 else self._regen_request(s, a_req, w_r0, m_max_r)
+        # Friction brakes make up the requested deceleration from the motors'
+        # actual torque (they cannot push).
+        f_wheel_f = lon.wheel_force(m_f)
+        f_wheel_r = lon.wheel_force(m_r)
+        f_motor = f_wheel_r + f_wheel_f
+        f_brake_req = lon.mass * a_req
+        friction = f_brake_req + f_motor if f_brake_req > 0.0 else 0.0
+        if friction < 0.0:
+            friction = 0.0
+        f_roll, f_grade = lon.grade_forces(u.grade_pct)
+        f_aero = lon.aero(v0, u.wind_ms)
+        if v0 <= 0.0:
+            f_roll = 0.0  # static at standstill: the stop clamp below holds the car
+
+        # Vehicle speed (eq. 2.1).
+        m_eq = self._m_eq_coupled if coupled else self._m_eq_free
+        f_net = f_motor - friction - f_aero - f_roll - f_grade
+        v1 = v0 + f_net / m_eq * dt
+        if v1 < 0.0:
+            # The car stops within the step instead of rolling back: the brakes
+            # (or the hill hold) take exactly the force that ends it at rest.
+            v1 = 0.0
+            friction = f_motor - f_aero - f_roll - f_grade + m_eq * v0 / dt
+            if friction < 0.0:
+                # No brake needed to stop: the tyres' static resistance holds the car.
+                f_roll += friction
+                friction = 0.0
+        return a_req, regen_req, v1, friction, f_aero, f_roll, f_grade, f_wheel_f, f_wheel_r
+
+    def _losses(
+        self, s: PlantState, m_f: float, m_r: float, w_avg: float, w_r1: float,
+        clutch: int, new_clutch: int, coupled: bool, energised: bool, dt: float,
+    ) -> tuple[float, float, float, float, float, tuple, tuple, float, float]:
+        """Losses and electrical power of both motors over the step, at the
+        temperatures and V_DC of its start. -> (front rotor speed at the end,
+        p_el front, p_el rear, loss front, loss rear, heat front, heat rear,
+        e_spin, e_sync); heats as (copper, iron, mechanical, inverter) in W."""
+        mot = self.motor
+        v_dc = s.v_dc
+        if w_avg > 0.05 or m_r != 0.0:
+            heat_r = mot.losses(m_r, w_avg, s.t_stat_r, s.t_rot_r, v_dc)
+        else:
+            heat_r = _NO_HEAT  # inverter in standby at standstill
+        loss_r = heat_r[0] + heat_r[1] + heat_r[2] + heat_r[3]
+        p_el_r = m_r * w_avg + loss_r
+        if not coupled:
+            w_f1, p_el_f, loss_f, heat_f, e_spin, e_sync = free_rotor(
+                clutch, new_clutch, s.w_front, w_r1, s.t_stat_f, s.t_rot_f, v_dc,
+                mot, self.j_front, self.clutch_params, dt, s.e_spin, s.e_sync,
+            )
+            return w_f1, p_el_f, p_el_r, loss_f, loss_r, heat_f, heat_r, e_spin, e_sync
+        if energised and (w_avg > 0.05 or m_f != 0.0):
+            heat_f = mot.losses(m_f, w_avg, s.t_stat_f, s.t_rot_f, v_dc)
+            loss_f = heat_f[0] + heat_f[1] + heat_f[2] + heat_f[3]
+            p_el_f = m_f * w_avg + loss_f
+        else:
+            heat_f, loss_f, p_el_f = _NO_HEAT, 0.0, 0.0
+        return w_r1, p_el_f, p_el_r, loss_f, loss_r, heat_f, heat_r, s.e_spin, s.e_sync
+
+    def _battery(self, s: PlantState, p_el_f: float, p_el_r: float, dt: float) -> tuple[float, float, float, float, int, int, int]:
+        """The battery delivers the inverters' and the auxiliaries' power.
+        -> (OCV, current, V_DC, SOC at the end, counts of saturation, discharge
+        and charge limit violations)."""
+        bat = self.battery
+        soc0 = s.soc
+        p_term = p_el_f + p_el_r + bat.aux_w
+        ocv = bat.ocv(soc0)
+        i_b, saturated = bat.current(ocv, p_term)
+        v_dc1 = ocv - bat.r * i_b
+        soc1 = soc0 - i_b * dt / bat.q_as
+        # A violation is judged against the limits at the start of the step:
+        # those the controller was told.
+        dis_lim = bat.discharge_limit(soc0)
+        chg_lim = bat.charge_limit(soc0)
+        n_sat = s.n_battery_saturated + (1 if saturated else 0)
+        n_dis = s.n_discharge_violation + (1 if p_term > dis_lim * 1.001 + 1.0 else 0)
+        n_chg = s.n_charge_violation + (1 if -p_term > chg_lim * 1.001 + 1.0 else 0)
+        return ocv, i_b, v_dc1, soc1, n_sat, n_dis, n_chg
+
+    def _thermal(self, s: PlantState, heat_f: tuple, heat_r: tuple, dt: float) -> tuple[float, float, float, float, float]:
+        """Every loss as heat into the thermal plant, or the temperatures held
+        (thesis ch. 3). -> (T_stat_f, T_rot_f, T_stat_r, T_rot_r, T_cool)."""
+        if self._hold:
+            return s.t_stat_f, s.t_rot_f, s.t_stat_r, s.t_rot_r, s.t_cool
+        sh = self._rotor_share
+        return self.thermal.step(
+            s.t_stat_f, s.t_rot_f, s.t_stat_r, s.t_rot_r, s.t_cool, self.ambient,
+            heat_f[0] + (1.0 - sh) * heat_f[1], sh * heat_f[1] + heat_f[2],
+            heat_r[0] + (1.0 - sh) * heat_r[1], sh * heat_r[1] + heat_r[2],
+            heat_f[3] + heat_r[3], dt,
+        )
+
+    def _sensors(
+        self, ns: PlantState, u: PlantInputs, w_r1: float, p_el_f: float, p_el_r: float,
+        a_req: float, regen_req: float, friction: float,
+    ) -> Sensors:
+        """What the ECUs measure after the step: the new state, plus what only the step saw."""
+        mot, bat = self.motor, self.battery
+        v_dc1, soc1, w_f1 = ns.v_dc, ns.soc, ns.w_front
+        m_max_r = mot.max_torque(w_r1, v_dc1)
+        return Sensors(
+            t=ns.t, v=ns.v, accel_pedal_pct=u.accel_pedal_pct, brake_pedal_pct=u.brake_pedal_pct,
+            grade_pct=u.grade_pct, w_front=w_f1, w_rear=w_r1, m_front=ns.m_front, m_rear=ns.m_rear,
+            t_stat_f=ns.t_stat_f, t_rot_f=ns.t_rot_f, t_stat_r=ns.t_stat_r, t_rot_r=ns.t_rot_r, t_cool=ns.t_cool,
             i_dc_front=p_el_f / v_dc1 if v_dc1 > 0 else 0.0,
             i_dc_rear=p_el_r / v_dc1 if v_dc1 > 0 else 0.0,
             p_el_front=p_el_f, p_el_rear=p_el_r,
-            v_dc=v_dc1, i_batt=i_b, soc=soc1,
+            v_dc=v_dc1, i_batt=ns.i_batt, soc=soc1,
             discharge_limit_w=bat.discharge_limit(soc1), charge_limit_w=bat.charge_limit(soc1),
-            clutch=new_clutch, a_brake_req=a_req, regen_request_nm=regen_req,
+            clutch=ns.clutch, a_brake_req=a_req, regen_request_nm=regen_req,
             friction_force_n=friction,
-            max_torque_front=mot.max_torque(w_f_meas, v_dc1), max_torque_rear=mot.max_torque(w_r1, v_dc1),
+            max_torque_front=m_max_r if w_f1 == w_r1 else mot.max_torque(w_f1, v_dc1), max_torque_rear=m_max_r,
             ambient_c=self.ambient,
         )
-        return ns, sensors
 
     # -- bookkeeping --------------------------------------------------------------
     def energy_balance(self, s0: PlantState, s1: PlantState) -> dict[str, float]:
