@@ -23,6 +23,15 @@ in such a message, itself), so the same list can be handed to both:
 | busdown | - | the bus is down: sends fail (ENETDOWN), a receive reports it once, then nothing is received |
 | txfull | ecu / plant | the transmit queue is full: each send fails ``fail`` times (default 2) before it goes |
 | noise | - | ``rate`` random frames a second (default 2000), random ids, lengths and data, sent by the plant |
+
+Every value is checked when the fault is read, so a bad one is refused in one
+line before a node starts: times lie in 0..86400 s (a day; the end after the
+start, or left out), and each kind takes only its own parameters, within
+``PARAMS``: ``ms`` in (0, 10000], ``fail`` a whole number in [1, 1000],
+``rate`` in (0, 10000] frames/s (what a 500 kbit/s bus carries), ``seed`` a
+whole number in [0, 2^32-1], ``delta`` and ``value`` in [-1e6, 1e6]; at most
+``MAX_FAULTS`` (100) faults. A signal fault's target is a signal the DBC has,
+other than the E2E ones (use badcrc or stale on those).
 """
 
 from __future__ import annotations
@@ -76,14 +85,50 @@ class Fault:
         return f"{self.kind}{':' + self.target if self.target else ''}{when}{extra}"
 
 
-def _num(spec: str, key: str, raw) -> float:
+# Bounds of every time and parameter (parse_fault and load_scenario refuse anything else at start,
+# in one line, before a node runs; the docs/robustness.md table says why each).
+MAX_FAULT_TIME_S = 86400.0    # a day: the longest shipped cycle is 2474 s, a track run ~10 min
+MAX_FAULTS = 100              # per node; every frame sent checks each (the fault matrix uses 1 or 2)
+MAX_NOISE_RATE = 10000.0      # frames/s: the most a 500 kbit/s bus carries (~47-bit frames: ~10600/s)
+MAX_DELAY_MS = 10000.0        # 10 s of frames held back: ~1000 frames at the rig's 100 frames/s per message
+MAX_TX_FAILS = 1000           # sends refused per frame: far past the sender's 5 tries (dbc.bus.BACKOFF_S)
+MAX_SIGNAL_VALUE = 1e6        # |delta| of jump, |value| of freeze: wider than any signal of opener.dbc
+                              # (the largest, friction_brake_force_n, reaches 20460 N); saturated on encode
+MAX_SEED = 2**32 - 1
+
+# kind -> {parameter: (lowest, highest, integer?, what)}; a kind not here takes none.
+PARAMS: dict[str, dict[str, tuple[float, float, bool, str]]] = {
+    "delay": {"ms": (0.0, MAX_DELAY_MS, False, "ms the frames are held back (> 0)")},
+    "txfull": {"fail": (1, MAX_TX_FAILS, True, "failed sends per frame")},
+    "noise": {"rate": (0.0, MAX_NOISE_RATE, False, "frames a second (> 0)"),
+              "seed": (0, MAX_SEED, True, "the noise's random seed")},
+    "jump": {"delta": (-MAX_SIGNAL_VALUE, MAX_SIGNAL_VALUE, False, "added to the signal")},
+    "freeze": {"value": (-MAX_SIGNAL_VALUE, MAX_SIGNAL_VALUE, False, "the value held")},
+}
+_OPEN_LOW = {("delay", "ms"), ("noise", "rate")}  # these exclude their lowest value
+
+
+def _q(text, n: int = 80) -> str:
+    """User text inside a one-line message: control characters escaped, long text cut."""
+    s = repr(str(text))[1:-1]
+    return s if len(s) <= n else s[:n] + "..."
+
+
+def _fmt(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"
+
+
+def _num(where: str, key: str, raw) -> float:
+    if isinstance(raw, bool):
+        raise FaultError(f"{where}: {_q(key)} must be a number, got {raw!r}")
     try:
         return float(raw)
-    except (TypeError, ValueError):
-        raise FaultError(f"fault '{spec}': {key} must be a number, got {raw!r}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise FaultError(f"{where}: {_q(key)} must be a number, got {_q(repr(raw))}") from None
 
 
 def parse_fault(spec: str, codec=None) -> Fault:
+    where = f"fault '{_q(spec)}'"
     s = spec.strip()
     parts = s.split(",")
     head, opts = parts[0], parts[1:]
@@ -93,36 +138,65 @@ def parse_fault(spec: str, codec=None) -> Fault:
     kind, _, target = head.partition(":")
     kind = kind.strip().lower()
     if kind not in KINDS:
-        raise FaultError(f"fault '{spec}': unknown kind '{kind}' (kinds: {', '.join(KINDS)})")
+        raise FaultError(f"{where}: unknown kind '{_q(kind)}' (kinds: {', '.join(KINDS)})")
     start, end = 0.0, math.inf
     if when:
         a, sep, b = when.partition("-")
-        start = _num(spec, "start", a)
-        end = _num(spec, "end", b) if sep and b else (math.inf if not sep else math.inf)
+        start = _num(where, "start", a)
+        end = _num(where, "end", b) if sep and b else (math.inf if not sep else math.inf)
         if end <= start:
-            raise FaultError(f"fault '{spec}': the end {end:g} s is not after the start {start:g} s")
+            raise FaultError(f"{where}: the end {end:g} s is not after the start {start:g} s")
     params = {}
     for o in opts:
         k, sep, v = o.partition("=")
         if not sep:
-            raise FaultError(f"fault '{spec}': expected key=value, got '{o}'")
-        params[k.strip()] = _num(spec, k.strip(), v)
+            raise FaultError(f"{where}: expected key=value, got '{_q(o)}'")
+        params[k.strip()] = _num(where, k.strip(), v)
     f = Fault(kind, target.strip(), start, end, params)
-    _validate(f, spec, codec)
+    _validate(f, where, codec)
     return f
 
 
-def _validate(f: Fault, spec: str, codec) -> None:
+def _validate(f: Fault, where: str, codec) -> None:
     if f.kind in NODE_KINDS and f.target not in NODES:
-        raise FaultError(f"fault '{spec}': {f.kind} needs a node, ecu or plant")
+        raise FaultError(f"{where}: {f.kind} needs a node, ecu or plant")
     if f.kind in BUS_KINDS and f.target:
-        raise FaultError(f"fault '{spec}': {f.kind} takes no target")
+        raise FaultError(f"{where}: {f.kind} takes no target")
+    _check_times(f, where)
+    _check_params(f, where)
     if codec is None:
         return
     if f.kind in MESSAGE_KINDS and f.target not in codec.by_name:
-        raise FaultError(f"fault '{spec}': no message '{f.target}' in the DBC")
-    if f.kind in SIGNAL_KINDS and not any(f.target in m.signal_names for m in codec.messages):
-        raise FaultError(f"fault '{spec}': no signal '{f.target}' in the DBC")
+        raise FaultError(f"{where}: no message '{_q(f.target)}' in the DBC")
+    if f.kind in SIGNAL_KINDS:
+        if not any(f.target in m.signal_names for m in codec.messages):
+            raise FaultError(f"{where}: no signal '{_q(f.target)}' in the DBC")
+        if f.target in ("e2e_crc", "e2e_counter"):
+            raise FaultError(f"{where}: {f.target} is filled in after the signals (use badcrc or stale on the message)")
+
+
+def _check_times(f: Fault, where: str) -> None:
+    if not (math.isfinite(f.start_s) and 0.0 <= f.start_s <= MAX_FAULT_TIME_S):
+        raise FaultError(f"{where}: the start {f.start_s:g} s must lie in 0..{MAX_FAULT_TIME_S:g} s")
+    if not (f.end_s == math.inf or (math.isfinite(f.end_s) and f.end_s <= MAX_FAULT_TIME_S)):
+        raise FaultError(f"{where}: the end {f.end_s:g} s must lie in 0..{MAX_FAULT_TIME_S:g} s "
+                         "(or be left out: no end)")
+    if f.end_s <= f.start_s:
+        raise FaultError(f"{where}: the end {f.end_s:g} s is not after the start {f.start_s:g} s")
+
+
+def _check_params(f: Fault, where: str) -> None:
+    allowed = PARAMS.get(f.kind, {})
+    for key, v in f.params.items():
+        if key not in allowed:
+            takes = ", ".join(allowed) if allowed else "none"
+            raise FaultError(f"{where}: {f.kind} has no parameter '{_q(key)}' (parameters: {takes})")
+        lo, hi, integer, what = allowed[key]
+        low_ok = v > lo if (f.kind, key) in _OPEN_LOW else v >= lo
+        if not (math.isfinite(v) and low_ok and v <= hi) or (integer and not float(v).is_integer()):
+            rng = f"{'(' if (f.kind, key) in _OPEN_LOW else '['}{_fmt(lo)}, {_fmt(hi)}]"
+            raise FaultError(f"{where}: {key}={v:g} is out of range: {what}, {'a whole number ' if integer else ''}"
+                             f"in {rng}")
 
 
 def load_scenario(path: str | Path, codec=None) -> list[Fault]:
@@ -136,20 +210,25 @@ def load_scenario(path: str | Path, codec=None) -> list[Fault]:
     entries = data.get("fault")
     if not isinstance(entries, list) or not entries:
         raise FaultError(f"{path}: expected one or more [[fault]] tables")
+    if len(entries) > MAX_FAULTS:
+        raise FaultError(f"{path}: {len(entries)} faults, more than {MAX_FAULTS}")
     out = []
     for i, e in enumerate(entries):
         if not isinstance(e, dict) or "kind" not in e:
             raise FaultError(f"{path}: fault {i + 1}: needs a kind")
-        spec = f"{path}: fault {i + 1}"
+        where = f"{path}: fault {i + 1}"
         kind = str(e["kind"]).lower()
         if kind not in KINDS:
-            raise FaultError(f"{spec}: unknown kind '{kind}'")
-        params = {k: _num(spec, k, v) for k, v in e.items() if k not in ("kind", "target", "start_s", "end_s")}
-        f = Fault(kind, str(e.get("target", "")), _num(spec, "start_s", e.get("start_s", 0.0)),
-                  _num(spec, "end_s", e.get("end_s", math.inf)), params)
+            raise FaultError(f"{where}: unknown kind '{_q(kind)}'")
+        target = e.get("target", "")
+        if not isinstance(target, str):
+            raise FaultError(f"{where}: target must be a name, got {_q(repr(target))}")
+        params = {k: _num(where, k, v) for k, v in e.items() if k not in ("kind", "target", "start_s", "end_s")}
+        f = Fault(kind, target, _num(where, "start_s", e.get("start_s", 0.0)),
+                  _num(where, "end_s", e.get("end_s", math.inf)), params)
         if f.end_s <= f.start_s:
-            raise FaultError(f"{spec}: end_s is not after start_s")
-        _validate(f, spec, codec)
+            raise FaultError(f"{where}: end_s is not after start_s")
+        _validate(f, where, codec)
         out.append(f)
     return out
 
@@ -371,7 +450,11 @@ def _applies(f: Fault, node: str, codec, sends: set[int]) -> bool:
 
 
 def faults_from_args(specs: list[str] | None, scenario: str | Path | None, codec) -> list[Fault]:
+    if len(specs or []) > MAX_FAULTS:
+        raise FaultError(f"{len(specs)} --fault options, more than {MAX_FAULTS}")
     faults = [parse_fault(s, codec) for s in (specs or [])]
     if scenario:
         faults += load_scenario(scenario, codec)
+    if len(faults) > MAX_FAULTS:
+        raise FaultError(f"{len(faults)} faults (--fault and --scenario together), more than {MAX_FAULTS}")
     return faults
