@@ -22,6 +22,7 @@ import can
 from dbc.errors import OpenerError
 
 DEFAULT = {"interface": "socketcan", "channel": "vcan0"}
+MAX_BITRATE = 1_000_000  # classic CAN's highest bit rate (ISO 11898): 1 Mbit/s
 SETUP_HINT = "create it with: sudo scripts/setup_vcan.sh (or name another bus with -i/-c)"
 
 
@@ -33,7 +34,19 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("bus (python-can)")
     g.add_argument("-i", "--interface", help="python-can interface (default socketcan, or python-can's config)")
     g.add_argument("-c", "--channel", help="channel (default vcan0)")
-    g.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s (ignored by virtual buses)")
+    g.add_argument("-b", "--bitrate", type=_bitrate, help=f"bitrate in bit/s, 1..{MAX_BITRATE} (ignored by virtual buses)")
+
+
+def _bitrate(text: str) -> int:
+    """The argparse ``type`` of -b: a whole number of bit/s in 1..MAX_BITRATE. (dbc sits below
+    firmware_py.shell, whose helpers every other numeric option uses; this is its only one.)"""
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if not 1 <= v <= MAX_BITRATE:
+        raise argparse.ArgumentTypeError(f"must be a whole number of bit/s in 1..{MAX_BITRATE}, got {text[:40]!r}")
+    return v
 
 
 def configured(args: argparse.Namespace | None = None) -> dict[str, Any] | None:
@@ -61,6 +74,9 @@ def configured(args: argparse.Namespace | None = None) -> dict[str, Any] | None:
     except Exception as exc:
         raise BusError(f"bus configuration: {exc}") from None
     cfg = dict(cfg)
+    rate = cfg.get("bitrate")
+    if rate is not None and (isinstance(rate, bool) or not isinstance(rate, int) or not 1 <= rate <= MAX_BITRATE):
+        raise BusError(f"bus configuration: bitrate {rate!r} is not a whole number of bit/s in 1..{MAX_BITRATE}")
     cfg.setdefault("interface", DEFAULT["interface"])
     if cfg.get("channel") is None:
         cfg["channel"] = DEFAULT["channel"] if cfg["interface"] == "socketcan" else 0

@@ -18,14 +18,13 @@ from pathlib import Path
 
 import orjson
 
-from dbc import load_database
 from dbc.bus import add_bus_args, describe, open_bus, resolve
-from dbc.codec import Codec
+from dbc.codec import load_rig_codec
 from dbc.faults import FaultyBus, faults_from_args
 from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime, state_record
-from firmware_py.shell import OneLineParser, add_debug_arg, run_main
+from firmware_py.shell import MAX_DURATION_S, OneLineParser, add_debug_arg, positive_float, run_main
 
 
 def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser:
@@ -37,9 +36,11 @@ def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser
     ap.add_argument("--motor-map", type=Path, metavar="FILE")
     ap.add_argument("--predictor", type=Path, metavar="FILE", help="switch-predictor weights (predictive designs)")
     ap.add_argument("--dbc", type=Path, metavar="FILE", help="communication matrix (default dbc/opener.dbc)")
-    ap.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")
+    ap.add_argument("--duration", type=positive_float(MAX_DURATION_S, "s"), metavar="S",
+                    help="real time: stop after S seconds (at most a day)")
     ap.add_argument("--exit-on-stop", action="store_true", help="lock-step: exit when the plant ends its run")
-    ap.add_argument("--idle-timeout", type=float, metavar="S", help="lock-step: exit after S seconds without frames")
+    ap.add_argument("--idle-timeout", type=positive_float(MAX_DURATION_S, "s"), metavar="S",
+                    help="lock-step: exit after S seconds without frames")
     ap.add_argument("--no-rt-priority", action="store_true", help="real time: do not ask for SCHED_FIFO / mlockall")
     ap.add_argument("--emit-state", action="store_true", help="write the internal state per step as JSON lines to stdout")
     ap.add_argument("--fault", action="append", metavar="SPEC",
@@ -94,7 +95,9 @@ def _run(args: argparse.Namespace) -> int:
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     cal = load_calibration(args.ecu_calibration, args.motor_map, args.predictor)
     design = cal.design(args.strategy)
-    codec = Codec(load_database(args.dbc))
+    codec, warnings = load_rig_codec(args.dbc)
+    for w in warnings:
+        log(f"ecu: warning: {w}")
     faults = faults_from_args(args.fault, args.scenario, codec)
     cfg = resolve(args)
     bus = open_bus(cfg)

@@ -9,10 +9,25 @@ import argparse
 from pathlib import Path
 
 from dbc.errors import UsageError
+from firmware_py.shell import MAX_DURATION_S, finite_float, positive_float, seed_int
 from vehicle_sim.driving.courses import CourseRun, TrackVariation, get_course, load_course_file
 from vehicle_sim.driving.cycles import BUILTIN, get_cycle, load_cycle_file
 from vehicle_sim.plant.model import PlantOptions
 from vehicle_sim.plant.parameters import load_params
+
+# The plant's set-up from the command line (every program that runs the plant spells these alike).
+AMBIENT_C = (-40.0, 60.0)          # automotive ambient: -40 °C cold start to 60 °C soak (the DBC's
+                                   # ambient_c carries -40..62.3)
+HELD_TEMPERATURE_C = (-40.0, 200.0)  # the motors' range (as optimize --init): insulation class H is 180 °C
+# Lock-step: how long the plant waits for the EM's acknowledgement of a tick. At least one tick
+# (10 ms: less cannot be met); at most a minute, 30 times the default 2 s - past that a lost ECU
+# would stall the run for minutes before it is noticed.
+ACK_TIMEOUT_S = (0.01, 60.0)
+
+
+def ack_timeout():
+    """An argparse ``type`` for --ack-timeout."""
+    return finite_float(*ACK_TIMEOUT_S, unit="s")
 
 
 def add_cycle_args(p: argparse.ArgumentParser, required: bool = True) -> None:
@@ -23,10 +38,11 @@ def add_cycle_args(p: argparse.ArgumentParser, required: bool = True) -> None:
                                                  "driven by position by a course driver")
     g.add_argument("--course-file", metavar="FILE", type=Path, help="a course of your own (TOML segments, as "
                                                                     "vehicle_sim/data/courses/)")
-    p.add_argument("--driver-seed", metavar="N", type=int, default=0,
+    p.add_argument("--driver-seed", metavar="N", type=seed_int(), default=0,
                    help="courses: the seed of this run's driver (late start, braking, slower sections)")
     p.add_argument("--no-variation", action="store_true", help="courses: the nominal driver, no variation")
-    p.add_argument("--duration", metavar="S", type=float, help="drive only the first S seconds")
+    p.add_argument("--duration", metavar="S", type=positive_float(MAX_DURATION_S, "s"),
+                   help="drive only the first S seconds")
 
 
 def resolve_cycle(args: argparse.Namespace):
@@ -45,10 +61,16 @@ def add_plant_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file (default: the shipped prototype)")
     p.add_argument("--sync", dest="sync", action=argparse.BooleanOptionalAction, default=True,
                    help="model the front clutch's speed synchronisation (default on; --no-sync: ideal clutch of thesis §3.2)")
-    p.add_argument("--hold-temperatures", metavar="C", type=float, default=None,
+    p.add_argument("--hold-temperatures", metavar="C", type=finite_float(*HELD_TEMPERATURE_C, unit="°C"), default=None,
                    help="hold all motor temperatures at C °C (thesis ch. 3 uses 60) instead of running the thermal plant")
-    p.add_argument("--ambient", metavar="C", type=float, default=None, help="ambient temperature (default from the parameter file)")
-    p.add_argument("--soc", metavar="X", type=float, default=None, help="initial state of charge, 0-1")
+    p.add_argument("--ambient", metavar="C", type=finite_float(*AMBIENT_C, unit="°C"), default=None,
+                   help="ambient temperature (default from the parameter file)")
+    p.add_argument("--soc", metavar="X", type=soc_fraction(), default=None, help="initial state of charge, 0-1")
+
+
+def soc_fraction():
+    """An argparse ``type``: an initial state of charge in (0, 1]."""
+    return finite_float(0.0, 1.0, lo_open=True)
 
 
 def resolve_plant(args: argparse.Namespace):

@@ -6,19 +6,24 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dbc import load_database
-from dbc.codec import Codec
+from dbc import DbcError
+from dbc.codec import load_codec
 from dbc.errors import EXIT_FAILED, OpenerError, UsageError
+from firmware_py.shell import finite_float
 from vehicle_sim.bench.studies import track_analysis as ta
 from vehicle_sim.bench.studies.track_report import format_summary, write_outputs
 from vehicle_sim.loop.report import print_json
+
+STEP_M = (0.01, 100.0)     # distance step D_d: the thesis's 0.5 m / 50 .. x 200 (a course is 1-5 km)
+SIGMA_FLOOR_KMH = (0.0, 100.0)
 
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("analyze", help="distance-based analysis of MCAP logs (ch. 5): ±2σ corridor, exclusion, "
                                               "tables 5.1/5.2, fig. 5.2-5.5")
     p.add_argument("logs", nargs="+", type=Path, metavar="LOG", help="MCAP logs (any recorder's, with the signals)")
-    p.add_argument("--step", type=float, default=0.5, metavar="M", help="distance step D_d (default 0.5 m, §5.1)")
+    p.add_argument("--step", type=finite_float(*STEP_M, unit="m"), default=0.5, metavar="M",
+                   help="distance step D_d (default 0.5 m, §5.1)")
     p.add_argument("--dbc", type=Path, metavar="FILE", help="DBC to decode the frames (default dbc/opener.dbc)")
     p.add_argument("--signal", action="append", metavar="ROLE=MSG.SIG",
                    help="where a signal is (roles speed, voltage, current, u_f; default "
@@ -30,7 +35,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--time", choices=("auto", "sim", "log"), default="auto",
                    help="time base: sim = lock-step ticks x 10 ms, log = the recorder's time; auto: sim where the "
                         "log has ticks")
-    p.add_argument("--sigma-floor", type=float, default=0.0, metavar="KMH",
+    p.add_argument("--sigma-floor", type=finite_float(*SIGMA_FLOOR_KMH, unit="km/h"), default=0.0, metavar="KMH",
                    help="lower bound on σ (km/h) where runs are nearly identical (default 0, the thesis)")
     p.add_argument("--out", type=Path, metavar="DIR", help="tables, CSV, JSON and plots (default logs/analysis)")
     p.add_argument("--no-plots", action="store_true")
@@ -39,13 +44,26 @@ def add_subparser(subparsers) -> None:
     p.set_defaults(func=_do_analyze)
 
 
+def check_analysis_signals(path, codec, signals: dict) -> None:
+    """Before any log is read: the DBC has every signal the analysis reads, and where it has
+    SIM_Sync (the lock-step time base), the signals the ticks are read from. DbcError: bad input, 2."""
+    where = path or "dbc/opener.dbc"
+    absent = [f"{m}.{s}" for m, s in signals.values() if m not in codec.by_name or s not in codec[m].signal_names]
+    if absent:
+        raise DbcError(f"{where}: has no {', '.join(absent)} (name others with --signal ROLE=Message.signal)")
+    sync = codec.by_name.get("SIM_Sync")
+    if sync is not None and not {"tick", "sync_flags"} <= set(sync.signal_names):
+        raise DbcError(f"{where}: message SIM_Sync lacks its signals tick and sync_flags (the lock-step time base)")
+
+
 def _do_analyze(args: argparse.Namespace) -> int:
     """Chapter 5's distance-based analysis of MCAP logs: corridor, exclusion, tables 5.1/5.2, fig. 5.2-5.5."""
-    codec = Codec(load_database(args.dbc))
+    codec = load_codec(args.dbc)
     signals = dict(ta.SIGNALS)
     for spec in args.signal or []:
         role, ref = ta.parse_signal(spec)
         signals[role] = ref
+    check_analysis_signals(args.dbc, codec, signals)
     if args.label and len(args.label) != len(args.logs):
         raise UsageError(f"--label: give one per log ({len(args.logs)}), got {len(args.label)}")
     warn = (lambda m: None) if args.quiet else ta.stderr_warn

@@ -9,9 +9,11 @@ from pathlib import Path
 
 from dbc.errors import EXIT_FAILED, OpenerError, UsageError
 from firmware_py.calibration import load_calibration
+from firmware_py.shell import MAX_DURATION_S, finite_float
 from vehicle_sim.commands.options import add_calibration_args
 from vehicle_sim.driving.cycles import canonical_name, get_cycle
 from vehicle_sim.loop.report import print_json
+from vehicle_sim.options import AMBIENT_C
 from vehicle_sim.plant.parameters import load_params
 
 
@@ -19,18 +21,22 @@ def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("optimize", help="temperature optimisation of ch. 4: problem 4.3 on a cycle segment by SQP "
                                                "(and DP), beside the chapter-3 splits")
     p.add_argument("--cycle", metavar="NAME")
-    p.add_argument("--from", dest="t_from", type=float, metavar="S", help="segment start [s] (default 0)")
-    p.add_argument("--to", dest="t_to", type=float, metavar="S", help="segment end [s]")
+    p.add_argument("--from", dest="t_from", type=finite_float(0.0, MAX_DURATION_S, unit="s"), metavar="S",
+                   help="segment start [s] (default 0)")
+    p.add_argument("--to", dest="t_to", type=finite_float(0.0, MAX_DURATION_S, unit="s"), metavar="S",
+                   help="segment end [s]")
     p.add_argument("--scenario", metavar="NAME", help="one of §4.6's four (fig. 4.9-4.12): ftp75, artemis-urban, "
                                                      "artemis-rural, artemis-motorway130 - segment and temperatures")
     p.add_argument("--init", metavar="Tf,Tr,Tc,Tfr,Trr",
                    help="initial T_f,stat, T_r,stat, T_cool and the held rotor temperatures T_f,rot, T_r,rot [°C]")
-    p.add_argument("--ambient", type=float, default=25.0, metavar="C", help="ambient temperature (default 25, §4.6)")
+    p.add_argument("--ambient", type=finite_float(*AMBIENT_C, unit="°C"), default=25.0, metavar="C",
+                   help="ambient temperature (default 25, §4.6)")
     p.add_argument("--hold-temperatures", action="store_true",
                    help="every temperature stays at its initial value and u_f <= 0.5 (the check of §4.5.2)")
     p.add_argument("--recuperation", choices=["both", "rear"],
                    help="which motors recuperate (default: both, §4.6; rear with --hold-temperatures, as ch. 3)")
-    p.add_argument("--u0", type=float, default=0.5, help="SQP's initial u_f (thesis: 0.5; fig. 4.8: 0.25)")
+    p.add_argument("--u0", type=finite_float(0.0, 1.0), default=0.5, metavar="U",
+                   help="SQP's initial u_f in [0, 1] (thesis: 0.5; fig. 4.8: 0.25)")
     p.add_argument("--declutch", action="store_true",
                    help="u_f = 0 decouples the front motor, as our vehicle does (default: both clutches closed, §4.5.2)")
     p.add_argument("--dp", action="store_true", help="also the global optimum by dynamic programming")

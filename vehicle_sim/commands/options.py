@@ -9,11 +9,13 @@ The plant's own options (what is driven, the plant's set-up) are in
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from dbc import bus as busmod
 from dbc.errors import UsageError
 from firmware_py.calibration import load_calibration
+from firmware_py.shell import number_list, positive_int
 from vehicle_sim.bench.offline.executors import make_executor
 from vehicle_sim.bench.studies.designs import with_design
 
@@ -41,6 +43,16 @@ def strategy_name(cal, name: str) -> str:
 
 
 # -- the executor of the studies -----------------------------------------------------
+MAX_JOBS = 256  # parallel workers: more CPUs than one machine has today; a study has ~100 runs to share out
+GRID_NM = (0.0, 1000.0)   # α/β hysteresis half-widths: the motors' peak torque is 210 Nm each
+MAX_GRID_POINTS = 50      # per axis: a 50 x 50 heat map is 2500 runs a cycle (the thesis's is 9 x 9)
+
+
+def jobs_type():
+    """An argparse ``type`` for --jobs."""
+    return positive_int(MAX_JOBS)
+
+
 def add_executor_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--executor", choices=["local", "dask"], default="local",
                    help="local worker processes (default) or a Dask cluster")
@@ -119,30 +131,54 @@ def expand_strategies(names: list[str]) -> list[str]:
 
 
 def grid_arg(flag: str, text: str | None) -> tuple[float, ...]:
-    """START:STOP:STEP (STOP included) or a comma list, in Nm."""
+    """START:STOP:STEP (STOP included) or a comma list, in Nm; at most MAX_GRID_POINTS values in GRID_NM."""
     if not text:
         return ()
+    lo, hi = GRID_NM
+    shown = text if len(text) <= 40 else text[:40] + "..."
     try:
         if ":" in text:
             a, b, st = (float(x) for x in text.split(":"))
-            if st <= 0 or b < a:
+            if not all(math.isfinite(x) for x in (a, b, st)) or st <= 0 or b < a:
                 raise ValueError
+            if a < lo or b > hi:
+                raise UsageError(f"{flag} {shown}: hysteresis half-widths lie in {lo:g}..{hi:g} Nm")
+            if not (b - a) / st < MAX_GRID_POINTS - 0.5:  # checked before it is counted: 1000/1e-300 is inf
+                raise UsageError(f"{flag} {shown}: more than {MAX_GRID_POINTS} grid points")
             n = int(round((b - a) / st))
             vals = [a + i * st for i in range(n + 1) if a + i * st <= b + 1e-9]
         else:
-            vals = [float(x) for x in text.split(",")]
+            items = text.split(",")
+            if len(items) > MAX_GRID_POINTS:
+                raise UsageError(f"{flag} {shown}: {len(items)} values, more than {MAX_GRID_POINTS}")
+            vals = [float(x) for x in items]
+            if not all(math.isfinite(v) for v in vals):
+                raise ValueError
+    except UsageError:
+        raise
     except ValueError:
-        raise UsageError(f"{flag} {text}: expected START:STOP:STEP with STEP > 0 or a comma list, in Nm") from None
-    if any(v < 0 for v in vals):
-        raise UsageError(f"{flag} {text}: hysteresis half-widths are >= 0 Nm")
+        raise UsageError(f"{flag} {shown}: expected START:STOP:STEP with STEP > 0 or a comma list, in Nm") from None
+    if any(v < lo for v in vals):
+        raise UsageError(f"{flag} {shown}: hysteresis half-widths are >= 0 Nm")
+    if any(v > hi for v in vals):
+        raise UsageError(f"{flag} {shown}: hysteresis half-widths lie in {lo:g}..{hi:g} Nm")
     return tuple(round(v, 6) for v in vals)
 
 
-def float_list(flag: str, text: str, positive: bool = True) -> list[float]:
+def grid_type(flag: str):
+    """An argparse ``type`` for --alpha/--beta: grid_arg's values, or its one-line reason."""
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            return grid_arg(flag, text)
+        except UsageError as exc:
+            raise argparse.ArgumentTypeError(str(exc).removeprefix(f"{flag} ")) from None
+    parse.__name__ = "grid"
+    return parse
+
+
+def float_list(flag: str, text: str, positive: bool = True, hi: float = math.inf, max_count: int = 100) -> list[float]:
+    """A comma list of finite numbers (> 0 where ``positive``), each <= hi, at most max_count of them."""
     try:
-        vals = [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise UsageError(f"{flag} {text}: expected a comma list of numbers") from None
-    if not vals or (positive and any(v <= 0 for v in vals)):
-        raise UsageError(f"{flag} {text}: expected numbers > 0")
-    return vals
+        return number_list(0.0 if positive else -math.inf, hi, max_count, lo_open=positive)(text)
+    except argparse.ArgumentTypeError as exc:
+        raise UsageError(f"{flag} {exc}") from None

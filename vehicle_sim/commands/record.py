@@ -12,6 +12,7 @@ from pathlib import Path
 from dbc import bus as busmod
 from dbc.bus import add_bus_args
 from dbc.errors import EXIT_FAILED, EXIT_OK
+from firmware_py.shell import MAX_DURATION_S, positive_float
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
 
 
@@ -19,7 +20,8 @@ def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("record", help="record any bus to an MCAP file until Ctrl-C")
     add_bus_args(p)
     p.add_argument("file", type=Path, metavar="FILE")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=positive_float(MAX_DURATION_S, "s"), metavar="S",
+                   help="stop after S seconds (at most a day; without it: until Ctrl-C)")
     p.set_defaults(func=_do_record)
 
 

@@ -11,15 +11,19 @@ from pathlib import Path
 from dbc import bus as busmod
 from dbc.bus import add_bus_args
 from dbc.errors import EXIT_FAILED, EXIT_OK, UsageError
+from firmware_py.shell import finite_float
 from vehicle_sim.bench.logs import replay
 from vehicle_sim.commands.options import add_calibration_args
+
+SPEED = (0.01, 100.0)  # real-time replay speed factor: a 2474 s cycle in 41 h .. 25 s
 
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("replay", help="replay a recorded log's plant frames into the ECU and compare its outputs")
     p.add_argument("log", type=Path, metavar="LOG")
     p.add_argument("--realtime", action="store_true", help="send the frames over a bus at their recorded times")
-    p.add_argument("--speed", type=float, default=1.0, help="real time: speed factor (2 = twice as fast)")
+    p.add_argument("--speed", type=finite_float(*SPEED), default=1.0, metavar="X",
+                   help="real time: speed factor (2 = twice as fast; 0.01..100)")
     p.add_argument("--strategy", metavar="BMx", help="ECU design (default: the one recorded in the log)")
     add_calibration_args(p)
     add_bus_args(p)

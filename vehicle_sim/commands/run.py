@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import threading
 from pathlib import Path
 
 from dbc import bus as busmod
-from dbc import load_database
 from dbc.bus import add_bus_args
-from dbc.codec import Codec
+from dbc.codec import load_rig_codec
 from dbc.errors import EXIT_LOG_LOST, EXIT_OK
 from dbc.faults import faults_from_args
 from vehicle_sim.bench.offline.simulate import JSON_KEYS
@@ -26,7 +26,7 @@ from vehicle_sim.commands.options import (
     strategy_name,
 )
 from vehicle_sim.loop.report import format_report, print_json
-from vehicle_sim.options import add_cycle_args, add_plant_args, resolve_cycle, resolve_plant
+from vehicle_sim.options import ack_timeout, add_cycle_args, add_plant_args, resolve_cycle, resolve_plant
 
 
 def add_subparser(subparsers) -> None:
@@ -38,7 +38,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--log", type=Path, metavar="FILE", help="MCAP file (default logs/<time>_<cycle>_<strategy>_<mode>.mcap)")
     p.add_argument("--embedded", action="store_true",
                    help="run all three in this process on python-can's virtual bus even where vcan0 exists")
-    p.add_argument("--ack-timeout", type=float, default=2.0, metavar="S", help="lock-step acknowledgement timeout")
+    p.add_argument("--ack-timeout", type=ack_timeout(), default=2.0, metavar="S", help="lock-step acknowledgement timeout")
     p.add_argument("--fault", action="append", metavar="SPEC",
                    help="inject a fault, e.g. drop:VEH_Pedals@10-11, freeze:front_stator_c@5, kill:ecu@20 (repeatable; docs/robustness.md)")
     p.add_argument("--scenario", type=Path, metavar="FILE", help="TOML scenario file of [[fault]] entries")
@@ -58,8 +58,10 @@ def _do_run(args: argparse.Namespace) -> int:
     cfg_bus, note = choose_bus(args)
     log_path = args.log or default_log_path(cyc.name, strategy, args.mode)
     cal_args = passthrough_calibration(args)
-    codec = Codec(load_database(args.dbc))  # a malformed DBC: one line now, not in a child
+    codec, warnings = load_rig_codec(args.dbc)  # a malformed DBC, or one the rig cannot run on: one line now
     faults_from_args(args.fault, args.scenario, codec)  # so is a bad fault spec
+    for w in warnings:
+        print(f"opener run: warning: {w}", file=sys.stderr, flush=True)
     fault_args = [a for spec in (args.fault or []) for a in ("--fault", spec)]
     if args.scenario:
         fault_args += ["--scenario", str(args.scenario)]

@@ -8,18 +8,21 @@ from datetime import datetime
 from pathlib import Path
 
 from dbc.errors import EXIT_FAILED, OpenerError, UsageError
+from firmware_py.shell import MAX_DURATION_S, finite_float, positive_float, seed_int
 from vehicle_sim.bench.studies import chapter3 as study
 from vehicle_sim.commands.options import (
     add_calibration_args,
     add_executor_args,
     executor_from_args,
     expand_strategies,
-    grid_arg,
+    grid_type,
+    jobs_type,
     resolve_calibration,
     strategy_name,
 )
 from vehicle_sim.driving.cycles import canonical_name, get_cycle
 from vehicle_sim.loop.report import print_json
+from vehicle_sim.options import AMBIENT_C, HELD_TEMPERATURE_C
 from vehicle_sim.plant.model import PlantOptions
 from vehicle_sim.plant.parameters import load_params
 
@@ -38,19 +41,21 @@ def add_subparser(subparsers) -> None:
                         "PRED<N> the predictive designs, PERFECT<N> the perfect-prediction oracle")
     p.add_argument("--sync", dest="sync", action=argparse.BooleanOptionalAction, default=None,
                    help="the front clutch's speed synchronisation (default off: the ideal clutch of §3.2)")
-    p.add_argument("--hold-temperatures", metavar="C", type=float, default=60.0,
+    p.add_argument("--hold-temperatures", metavar="C", type=finite_float(*HELD_TEMPERATURE_C, unit="°C"), default=60.0,
                    help="motor temperatures held at C °C (default 60, as the thesis)")
     p.add_argument("--thermal", action="store_true", help="run the thermal plant instead of holding temperatures")
-    p.add_argument("--ambient", metavar="C", type=float, default=None)
+    p.add_argument("--ambient", metavar="C", type=finite_float(*AMBIENT_C, unit="°C"), default=None)
     p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")
     add_calibration_args(p)
-    p.add_argument("--jobs", type=int, metavar="N", help="parallel runs (default: one per CPU)")
+    p.add_argument("--jobs", type=jobs_type(), metavar="N", help="parallel runs (default: one per CPU)")
     p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default out/study_<time>)")
-    p.add_argument("--duration", type=float, metavar="S", help="drive only the first S seconds of each cycle")
-    p.add_argument("--seed", type=int, default=0, help="the driver's pedal-jitter seed (same seed, same numbers)")
-    p.add_argument("--alpha", metavar="A:B:STEP", help="sweep threshold hysteresis α over a grid (Nm), with --beta: "
-                                                       "a heat map of ΔSOC_imp and switches/s")
-    p.add_argument("--beta", metavar="A:B:STEP", help="β grid (Nm), e.g. 0:40:5")
+    p.add_argument("--duration", type=positive_float(MAX_DURATION_S, "s"), metavar="S",
+                   help="drive only the first S seconds of each cycle")
+    p.add_argument("--seed", type=seed_int(), default=0, help="the driver's pedal-jitter seed (same seed, same numbers)")
+    p.add_argument("--alpha", metavar="A:B:STEP", type=grid_type("--alpha"), default=(),
+                   help="sweep threshold hysteresis α over a grid (Nm), with --beta: a heat map of ΔSOC_imp and "
+                        "switches/s")
+    p.add_argument("--beta", metavar="A:B:STEP", type=grid_type("--beta"), default=(), help="β grid (Nm), e.g. 0:40:5")
     p.add_argument("--no-held-out", action="store_true",
                    help="predictive designs use the ECU's network on every cycle (default: the one trained without it)")
     add_executor_args(p)
@@ -79,7 +84,7 @@ def _do_study(args: argparse.Namespace) -> int:
     if args.duration is not None and args.duration <= 0:
         raise UsageError(f"--duration must be > 0, got {args.duration:g}")
     load_params(args.params)  # a malformed parameter file: one line now
-    alphas, betas = grid_arg("--alpha", args.alpha), grid_arg("--beta", args.beta)
+    alphas, betas = args.alpha, args.beta
     if bool(alphas) != bool(betas):
         raise UsageError("an α/β sweep needs both --alpha and --beta")
     out = args.out or Path("out") / f"study_{datetime.now().strftime('%Y%m%d-%H%M%S')}"

@@ -11,6 +11,7 @@ from pathlib import Path
 from dbc import bus as busmod
 from dbc.bus import add_bus_args
 from dbc.errors import EXIT_INTERRUPTED, EXIT_LOG_LOST, EXIT_OK, UsageError
+from firmware_py.shell import MAX_SEED, finite_float, positive_int, seed_int
 from vehicle_sim.bench.rig.track import TRACK_LOG_DIR, TrackRequest, run_track
 from vehicle_sim.commands.options import (
     add_calibration_args,
@@ -22,7 +23,9 @@ from vehicle_sim.commands.options import (
 )
 from vehicle_sim.driving.courses import get_course, load_course_file
 from vehicle_sim.loop.report import print_json
-from vehicle_sim.options import resolve_plant
+from vehicle_sim.options import AMBIENT_C, ack_timeout, resolve_plant, soc_fraction
+
+MAX_RUNS = 100  # each run drives a whole course in lock-step (minutes); the thesis drove 3
 
 
 def add_subparser(subparsers) -> None:
@@ -32,16 +35,17 @@ def add_subparser(subparsers) -> None:
     g.add_argument("--course", metavar="N", help="1 (fast, radii 54-100 m) or 2 (tight, mountain pass)")
     g.add_argument("--course-file", metavar="FILE", type=Path, help="a course of your own (TOML segments)")
     p.add_argument("--strategy", metavar="BMx", required=True, help="ECU design (the thesis: BM5, BM2, BM13)")
-    p.add_argument("--runs", type=int, default=3, metavar="N", help="runs (default 3, as the thesis)")
-    p.add_argument("--seed", type=int, default=1, metavar="S",
+    p.add_argument("--runs", type=positive_int(MAX_RUNS), default=3, metavar="N", help="runs (default 3, as the thesis)")
+    p.add_argument("--seed", type=seed_int(), default=1, metavar="S",
                    help="driver seed of the first run; run i gets S+i-1 (same seed, same drivers for every strategy)")
     add_bus_args(p)
     p.add_argument("--embedded", action="store_true", help="all in this process on python-can's virtual bus")
     p.add_argument("--log-dir", type=Path, metavar="DIR", help="where the logs go (default logs/track)")
-    p.add_argument("--ack-timeout", type=float, default=2.0, metavar="S", help="lock-step acknowledgement timeout")
+    p.add_argument("--ack-timeout", type=ack_timeout(), default=2.0, metavar="S", help="lock-step acknowledgement timeout")
     p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")
-    p.add_argument("--ambient", metavar="C", type=float, default=None, help="ambient temperature")
-    p.add_argument("--soc", metavar="X", type=float, default=None, help="initial state of charge, 0-1")
+    p.add_argument("--ambient", metavar="C", type=finite_float(*AMBIENT_C, unit="°C"), default=None,
+                   help="ambient temperature")
+    p.add_argument("--soc", metavar="X", type=soc_fraction(), default=None, help="initial state of charge, 0-1")
     add_calibration_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON list (a record per run)")
     p.set_defaults(func=_do_track)
@@ -52,6 +56,8 @@ def _do_track(args: argparse.Namespace) -> int:
     course = load_course_file(args.course_file) if args.course_file else get_course(args.course)
     if args.runs < 1:
         raise UsageError(f"--runs must be >= 1, got {args.runs}")
+    if args.seed + args.runs - 1 > MAX_SEED:
+        raise UsageError(f"--seed {args.seed} with --runs {args.runs}: the last run's seed passes {MAX_SEED}")
     cal = resolve_calibration(args)
     strategy = strategy_name(cal, args.strategy)
     args.sync, args.hold_temperatures, args.ambient, args.soc = True, None, args.ambient, args.soc

@@ -8,10 +8,16 @@ from datetime import datetime
 from pathlib import Path
 
 from dbc.errors import EXIT_FAILED, OpenerError, UsageError
-from vehicle_sim.commands.options import add_calibration_args, executor_from_args, float_list, resolve_calibration
+from firmware_py.shell import MAX_DURATION_S, MAX_SEED, number_list, positive_float, positive_int, seed_int
+from vehicle_sim.commands.options import add_calibration_args, executor_from_args, jobs_type, resolve_calibration
 from vehicle_sim.driving.cycles import canonical_name, get_cycle
 from vehicle_sim.plant.model import PlantOptions
 from vehicle_sim.plant.parameters import load_params
+
+MAX_HIDDEN = 1000        # hidden units: 50 times the thesis's 20
+MAX_RESTARTS = 100       # initialisations per network: 20 times the default 5
+MAX_HORIZON_S = 60.0     # prediction interval: 10 times the thesis's longest (6 s)
+MAX_LIST = 20            # data seeds or horizons: each multiplies the data runs or the networks trained
 
 
 def add_subparser(subparsers) -> None:
@@ -20,20 +26,25 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--cycles", nargs="+", metavar="NAME", default=["ftp75", "artemis-urban", "artemis-rural",
                                                                    "artemis-motorway130"],
                    help="default: FTP-75 and the stand-ins for the AVL Urban, Extraurban and Highway cycles")
-    p.add_argument("--seeds", default="0,1,2,3,4", metavar="S,S,...", help="driver seeds of the data runs")
-    p.add_argument("--horizons", default="2,4,6", metavar="N,N,...", help="prediction intervals N [s]")
-    p.add_argument("--hidden", type=int, default=20, help="hidden sigmoid units (thesis: 20)")
-    p.add_argument("--restarts", type=int, default=5, help="random initialisations per network; the best is kept")
-    p.add_argument("--seed", type=int, default=0, help="training seed (same seed, same weights)")
+    p.add_argument("--seeds", default="0,1,2,3,4", metavar="S,S,...", type=number_list(0, MAX_SEED, MAX_LIST, integer=True),
+                   help="driver seeds of the data runs")
+    p.add_argument("--horizons", default="2,4,6", metavar="N,N,...", type=number_list(0.0, MAX_HORIZON_S, MAX_LIST,
+                                                                                       lo_open=True, unit="s"),
+                   help="prediction intervals N [s]")
+    p.add_argument("--hidden", type=positive_int(MAX_HIDDEN), default=20, help="hidden sigmoid units (thesis: 20)")
+    p.add_argument("--restarts", type=positive_int(MAX_RESTARTS), default=5,
+                   help="random initialisations per network; the best is kept")
+    p.add_argument("--seed", type=seed_int(), default=0, help="training seed (same seed, same weights)")
     p.add_argument("--sync", dest="sync", action=argparse.BooleanOptionalAction, default=True,
                    help="data runs with the clutch synchronisation (default on, as §3.3.3)")
     p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")
     add_calibration_args(p)
-    p.add_argument("--duration", type=float, metavar="S", help="drive only the first S seconds of each cycle")
+    p.add_argument("--duration", type=positive_float(MAX_DURATION_S, "s"), metavar="S",
+                   help="drive only the first S seconds of each cycle")
     p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default out/predictor_<time>)")
     p.add_argument("--weights", type=Path, metavar="FILE",
                    help="where to write the weights (default <out>/predictor.npz; the ECU's: firmware_py/cal/predictor.npz)")
-    p.add_argument("--jobs", type=int, metavar="N", help="parallel data runs (default: one per CPU)")
+    p.add_argument("--jobs", type=jobs_type(), metavar="N", help="parallel data runs (default: one per CPU)")
     p.add_argument("--executor", choices=["local", "dask"], default="local")
     p.add_argument("--scheduler", metavar="ADDR")
     p.add_argument("--no-figures", action="store_true")
@@ -49,13 +60,7 @@ def _do_train_predictor(args: argparse.Namespace) -> int:
         get_cycle(c)
     if len(cycles) < 2:
         raise UsageError("--cycles: leave-one-cycle-out needs at least two cycles")
-    try:
-        seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
-    except ValueError:
-        raise UsageError(f"--seeds {args.seeds}: expected a comma list of integers") from None
-    if not seeds:
-        raise UsageError("--seeds: at least one driver seed")
-    horizons = float_list("--horizons", args.horizons)
+    seeds, horizons = args.seeds, args.horizons  # checked by their argparse types
     if args.hidden < 1 or args.restarts < 1:
         raise UsageError("--hidden and --restarts must be >= 1")
     if args.duration is not None and args.duration <= 0:

@@ -20,17 +20,18 @@ from pathlib import Path
 import numpy as np
 import orjson
 
-from dbc import load_database
 from dbc.bus import add_bus_args, describe, open_bus, resolve
-from dbc.codec import Codec
+from dbc.codec import load_rig_codec
 from dbc.faults import FaultyBus, faults_from_args
 from dbc.units import TICK_S
 from firmware_py.realtime import quiet_interpreter, realtime_setup
-from firmware_py.shell import OneLineParser, add_debug_arg, run_main
+from firmware_py.shell import OneLineParser, add_debug_arg, positive_float, run_main
 from vehicle_sim.loop.report import format_report, print_json
 from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.node.can_node import LockstepMaster, RealtimeMaster
-from vehicle_sim.options import add_cycle_args, add_plant_args, resolve_cycle, resolve_plant
+from vehicle_sim.options import ack_timeout, add_cycle_args, add_plant_args, resolve_cycle, resolve_plant
+
+HELLO_TIMEOUT_S = 3600.0  # how long the plant waits for an energy manager: an hour, 120 times the default 30 s
 
 
 def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser:
@@ -40,9 +41,9 @@ def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser
     add_bus_args(ap)
     ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     ap.add_argument("--dbc", type=Path, metavar="FILE", help="communication matrix (default dbc/opener.dbc)")
-    ap.add_argument("--ack-timeout", type=float, default=2.0, metavar="S",
+    ap.add_argument("--ack-timeout", type=ack_timeout(), default=2.0, metavar="S",
                     help="lock-step: wait this long for the EM's acknowledgement of a tick (default 2)")
-    ap.add_argument("--hello-timeout", type=float, default=30.0, metavar="S",
+    ap.add_argument("--hello-timeout", type=positive_float(HELLO_TIMEOUT_S, "s"), default=30.0, metavar="S",
                     help="lock-step: wait this long for an energy manager to answer (default 30)")
     ap.add_argument("--report", type=Path, metavar="FILE", help="also write the report as JSON to FILE")
     ap.add_argument("--fault", action="append", metavar="SPEC",
@@ -129,7 +130,9 @@ def _run(args: argparse.Namespace) -> int:
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     cycle = resolve_cycle(args)
     params, opts = resolve_plant(args)
-    codec = Codec(load_database(args.dbc))
+    codec, warnings = load_rig_codec(args.dbc)
+    for w in warnings:
+        log(f"sim: warning: {w}")
     faults = faults_from_args(args.fault, args.scenario, codec)
     cfg = resolve(args)
     bus = open_bus(cfg)
