@@ -9,11 +9,11 @@ from pathlib import Path
 
 from dbc.errors import EXIT_FAILED, OpenerError, UsageError
 from firmware_py.calibration import load_calibration
-from firmware_py.shell import MAX_DURATION_S, finite_float
+from firmware_py.shell import MAX_DURATION_S, finite_float, number_list
 from vehicle_sim.commands.options import add_calibration_args
 from vehicle_sim.driving.cycles import canonical_name, get_cycle
 from vehicle_sim.loop.report import print_json
-from vehicle_sim.options import AMBIENT_C
+from vehicle_sim.options import AMBIENT_C, HELD_TEMPERATURE_C
 from vehicle_sim.plant.parameters import load_params
 
 
@@ -27,7 +27,7 @@ def add_subparser(subparsers) -> None:
                    help="segment end [s]")
     p.add_argument("--scenario", metavar="NAME", help="one of §4.6's four (fig. 4.9-4.12): ftp75, artemis-urban, "
                                                      "artemis-rural, artemis-motorway130 - segment and temperatures")
-    p.add_argument("--init", metavar="Tf,Tr,Tc,Tfr,Trr",
+    p.add_argument("--init", metavar="Tf,Tr,Tc,Tfr,Trr", type=number_list(*HELD_TEMPERATURE_C, 5, unit="°C"),
                    help="initial T_f,stat, T_r,stat, T_cool and the held rotor temperatures T_f,rot, T_r,rot [°C]")
     p.add_argument("--ambient", type=finite_float(*AMBIENT_C, unit="°C"), default=25.0, metavar="C",
                    help="ambient temperature (default 25, §4.6)")
@@ -69,12 +69,10 @@ def _do_optimize(args: argparse.Namespace) -> int:
     if t_to is None:
         raise UsageError("--to S: the segment's end (s)")
     if args.init:
-        try:
-            init = tuple(float(x) for x in args.init.split(","))
-        except ValueError:
-            init = ()
+        init = tuple(args.init)  # numbers in -40..200 °C (its argparse type)
         if len(init) != 5:
-            raise UsageError(f"--init {args.init}: expected Tf_stat,Tr_stat,T_cool,Tf_rot,Tr_rot in °C")
+            raise UsageError(f"--init {','.join(f'{x:g}' for x in init)}: expected Tf_stat,Tr_stat,T_cool,Tf_rot,Tr_rot "
+                             "in °C")
     elif scen:
         init = scen.init
     else:
