@@ -10,6 +10,7 @@ from pathlib import Path
 from dbc import bus as busmod
 from dbc.bus import add_bus_args
 from dbc.errors import EXIT_FAILED, EXIT_OK, EXIT_USAGE
+from firmware_py.shell import MAX_DURATION_S, positive_float
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
 from vehicle_sim.commands.options import SignalStop, refuse_existing_log
 
@@ -19,7 +20,8 @@ def add_subparser(subparsers) -> None:
     add_bus_args(p)
     p.add_argument("file", type=Path, metavar="FILE", help="the MCAP file to write (an existing file is refused "
                                                             "unless --overwrite)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=positive_float(MAX_DURATION_S, "s"), metavar="S",
+                   help="stop after S seconds (at most a day; without it: until Ctrl-C)")
     p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
     p.set_defaults(func=_do_record)
 

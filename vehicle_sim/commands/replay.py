@@ -11,17 +11,19 @@ from pathlib import Path
 from dbc import bus as busmod
 from dbc.bus import add_bus_args
 from dbc.errors import EXIT_FAILED, EXIT_OK, UsageError
+from firmware_py.shell import finite_float
 from vehicle_sim.bench.logs import replay
 from vehicle_sim.commands.options import add_calibration_args
 
-MIN_SPEED, MAX_SPEED = 0.01, 1000.0  # --speed: 100x slower (a 30 s log in 50 min) to 1000x faster
+SPEED = (0.01, 1000.0)  # --speed: 100x slower (a 30 s log in 50 min) to 1000x faster
 
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("replay", help="replay a recorded log's plant frames into the ECU and compare its outputs")
     p.add_argument("log", type=Path, metavar="LOG")
     p.add_argument("--realtime", action="store_true", help="send the frames over a bus at their recorded times")
-    p.add_argument("--speed", type=float, default=1.0, help="real time: speed factor (2 = twice as fast)")
+    p.add_argument("--speed", type=finite_float(*SPEED), default=1.0, metavar="X",
+                   help="real time: speed factor (2 = twice as fast; 0.01..1000)")
     p.add_argument("--strategy", metavar="BMx", help="ECU design (default: the one recorded in the log)")
     add_calibration_args(p)
     add_bus_args(p)
@@ -30,8 +32,6 @@ def add_subparser(subparsers) -> None:
 
 def _do_replay(args: argparse.Namespace) -> int:
     # A log that cannot be read (LogError) is bad input: exit 2, its code.
-    if not MIN_SPEED <= args.speed <= MAX_SPEED:  # also NaN; 0 would divide by zero, a tiny one sleep for ever
-        raise UsageError(f"--speed {args.speed:g}: give a factor from {MIN_SPEED:g} to {MAX_SPEED:g}")
     if args.realtime:
         cfg = busmod.resolve(args)
         bus = busmod.open_bus(cfg)
