@@ -2,22 +2,19 @@
 
 import subprocess
 import sys
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_no_import_cycle_between_the_projects_modules():
-    out = subprocess.run([sys.executable, str(ROOT / "scripts" / "check_import_cycles.py")],
-                         capture_output=True, text=True, cwd=ROOT)
+def test_no_import_cycle_between_the_projects_modules(root):
+    out = subprocess.run([sys.executable, str(root / "scripts" / "check_import_cycles.py")],
+                         capture_output=True, text=True, cwd=root)
     assert out.returncode == 0, out.stdout + out.stderr
     assert out.stdout.startswith("no import cycles")
 
 
-def test_the_cycle_finder_finds_a_cycle_hidden_three_modules_deep():
+def test_the_cycle_finder_finds_a_cycle_hidden_three_modules_deep(root):
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("check_import_cycles", ROOT / "scripts" / "check_import_cycles.py")
+    spec = importlib.util.spec_from_file_location("check_import_cycles", root / "scripts" / "check_import_cycles.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
 

@@ -7,16 +7,14 @@ bad in a particular way are made per test from the shipped ones.
 import os
 
 import pytest
-from conftest import ROOT, assert_one_line_error, run_cli
 
 from dbc import DBC_PATH
 
-GOLDEN = ROOT / "tests" / "golden" / "nedc_30s_bm13_lockstep.mcap"
 NO_VCAN9 = not os.path.exists("/sys/class/net/vcan9")
 
 
 @pytest.fixture(scope="module")
-def bad(tmp_path_factory):
+def bad(tmp_path_factory, golden):
     d = tmp_path_factory.mktemp("bad")
     files = {
         "dbc": d / "bad.dbc", "cal": d / "ecu.toml", "params": d / "params.toml", "cycle": d / "cycle.csv",
@@ -30,7 +28,7 @@ def bad(tmp_path_factory):
     files["junk"].write_bytes(b"not an mcap at all")
     files["empty"].write_bytes(b"")
     files["afile"].write_text("a file, not a directory\n")
-    return {k: str(v) for k, v in files.items()}
+    return {"golden": str(golden), **{k: str(v) for k, v in files.items()}}
 
 
 VIRTUAL = ["-i", "virtual", "-c", "bad-input"]
@@ -65,8 +63,8 @@ CASES = [
     ("replay empty file", ["replay", "{empty}"], ["{empty}", "empty"]),
     ("replay missing file", ["replay", "/nonexistent.mcap"], ["cannot read log"]),
     ("replay a directory", ["replay", "/tmp"], ["cannot read log"]),
-    ("replay unknown strategy", ["replay", str(GOLDEN), "--strategy", "BM99"], ["unknown strategy 'BM99'"]),
-    ("replay malformed calibration", ["replay", str(GOLDEN), "--ecu-calibration", "{cal}"], ["{cal}"]),
+    ("replay unknown strategy", ["replay", "{golden}", "--strategy", "BM99"], ["unknown strategy 'BM99'"]),
+    ("replay malformed calibration", ["replay", "{golden}", "--ecu-calibration", "{cal}"], ["{cal}"]),
     ("record unwritable", ["record", *VIRTUAL, "{afile}/x.mcap", "--duration", "1"], ["is not a directory"]),
     # study
     ("study unknown cycle", ["study", "--cycles", "nope"], ["unknown cycle 'nope'"]),
@@ -84,34 +82,34 @@ if NO_VCAN9:
         ("ecu missing bus", ["ecu", "-i", "socketcan", "-c", "vcan9"], ["vcan9"]),
         ("sim missing bus", ["sim", "--cycle", "nedc", "-i", "socketcan", "-c", "vcan9"], ["vcan9"]),
         ("record missing bus", ["record", "-i", "socketcan", "-c", "vcan9", "/tmp/x.mcap"], ["vcan9"]),
-        ("replay onto a missing bus", ["replay", str(GOLDEN), "--realtime", "-i", "socketcan", "-c", "vcan9"], ["vcan9"]),
+        ("replay onto a missing bus", ["replay", "{golden}", "--realtime", "-i", "socketcan", "-c", "vcan9"], ["vcan9"]),
     ]
 
 
 @pytest.mark.parametrize("argv,fragments", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
-def test_bad_input_is_one_line_and_non_zero(argv, fragments, bad):
+def test_bad_input_is_one_line_and_non_zero(argv, fragments, bad, one_line_error, opener_process):
     argv = [a.format(**bad) for a in argv]
-    p = run_cli(*argv, timeout=120)
-    assert_one_line_error(p, *[f.format(**bad) for f in fragments])
+    p = opener_process(*argv, timeout=120)
+    one_line_error(p, *[f.format(**bad) for f in fragments])
 
 
-def test_a_missing_bus_says_how_to_create_it():
+def test_a_missing_bus_says_how_to_create_it(opener_process):
     if not NO_VCAN9:
         pytest.skip("vcan9 exists here")
-    p = run_cli("run", "--cycle", "nedc", "-i", "socketcan", "-c", "vcan9")
+    p = opener_process("run", "--cycle", "nedc", "-i", "socketcan", "-c", "vcan9")
     assert "setup_vcan.sh" in p.stderr or "vcan_vm.sh" in p.stderr, p.stderr
 
 
-def test_replay_of_a_corrupted_log_uses_what_is_readable_and_says_where(tmp_path):
+def test_replay_of_a_corrupted_log_uses_what_is_readable_and_says_where(tmp_path, golden, opener_process):
     """Damaged bytes mid-file (not a cut): everything before them is replayed, the damage is
     named, nothing is lost silently."""
-    data = bytearray(GOLDEN.read_bytes())
+    data = bytearray(golden.read_bytes())
     mid = len(data) // 2
     for i in range(mid, mid + 64):
         data[i] ^= 0xA5
     f = tmp_path / "corrupt.mcap"
     f.write_bytes(bytes(data))
-    p = run_cli("replay", str(f), timeout=300)
+    p = opener_process("replay", str(f), timeout=300)
     assert "Traceback" not in p.stderr
     assert p.returncode == 0 and "identical" in p.stdout, p.stdout + p.stderr
     assert "damaged data there" in p.stdout and "truncated" in p.stderr

@@ -5,7 +5,6 @@ import subprocess
 import sys
 
 import pytest
-from conftest import ROOT, assert_one_line_error
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -102,14 +101,14 @@ def test_saturation():
     assert d["torque_cmd_front_nm"] == pytest.approx(409.55) and d["torque_cmd_rear_nm"] == pytest.approx(-409.6)
 
 
-def test_bus_load_below_35_percent():
-    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "bus_load.py")], capture_output=True, text=True)
+def test_bus_load_below_35_percent(root):
+    p = subprocess.run([sys.executable, str(root / "scripts" / "bus_load.py")], capture_output=True, text=True)
     assert p.returncode == 0, p.stdout
     load = float(p.stdout.strip().splitlines()[-1].split(":")[1].split("%")[0])
     assert 10 < load <= 35
 
 
-def test_malformed_dbc_is_one_line(tmp_path):
+def test_malformed_dbc_is_one_line(tmp_path, one_line_error):
     bad = tmp_path / "bad.dbc"
     bad.write_text(DBC_PATH.read_text().replace("BO_ 512 EM_TorqueCmd: 6 EM", "BO_ 512 EM_TorqueCmd: six EM"))
     with pytest.raises(DbcError) as exc:
@@ -123,7 +122,7 @@ def test_malformed_dbc_is_one_line(tmp_path):
         load_database(tmp_path / "none.dbc")
     p = subprocess.run([sys.executable, "-m", "firmware_py", "--dbc", str(bad), "-i", "virtual", "-c", "x"],
                        capture_output=True, text=True, timeout=60)
-    assert_one_line_error(p, "malformed DBC")
+    one_line_error(p, "malformed DBC")
 
 
 def test_state_enums_agree_with_the_dbc_value_tables():

@@ -1,7 +1,6 @@
 """One executor interface for sweeps: local processes, or a Dask cluster (here a LocalCluster)."""
 
 import pytest
-from conftest import assert_one_line_error, run_cli
 
 from vehicle_sim.bench.offline.executors import DaskExecutor, ExecutorError, LocalExecutor, make_executor
 from vehicle_sim.bench.studies.designs import Job, run_jobs
@@ -38,20 +37,20 @@ def test_a_sweep_on_a_dask_local_cluster_gives_the_local_numbers():
         assert _key(dask[k]) == _key(local[k])
 
 
-def test_the_study_command_runs_on_dask(tmp_path):
+def test_the_study_command_runs_on_dask(tmp_path, opener_process):
     pytest.importorskip("distributed")
-    r = run_cli("study", "--cycles", "nedc", "--strategies", "BM2", "--duration", "20", "--executor", "dask",
-                "--jobs", "2", "--out", str(tmp_path / "s"), "--no-figures", "--no-progress")
+    r = opener_process("study", "--cycles", "nedc", "--strategies", "BM2", "--duration", "20", "--executor", "dask",
+                       "--jobs", "2", "--out", str(tmp_path / "s"), "--no-figures", "--no-progress")
     assert r.returncode == 0, r.stderr
     assert "Dask LocalCluster of 2 workers" in r.stderr
     assert (tmp_path / "s" / "results.csv").exists()
 
 
-def test_executor_errors_are_one_line():
+def test_executor_errors_are_one_line(one_line_error, opener_process):
     with pytest.raises(ExecutorError, match="unknown executor"):
         make_executor("ray")
-    assert_one_line_error(run_cli("study", "--cycles", "nedc", "--scheduler", "tcp://127.0.0.1:1"),
-                          "--scheduler needs --executor dask")
-    r = run_cli("study", "--cycles", "nedc", "--strategies", "BM2", "--duration", "5", "--executor", "dask",
-                "--scheduler", "tcp://127.0.0.1:9", "--no-figures", "--no-progress", timeout=120)
-    assert_one_line_error(r, "cannot reach the Dask scheduler tcp://127.0.0.1:9")
+    one_line_error(opener_process("study", "--cycles", "nedc", "--scheduler", "tcp://127.0.0.1:1"),
+                   "--scheduler needs --executor dask")
+    r = opener_process("study", "--cycles", "nedc", "--strategies", "BM2", "--duration", "5", "--executor", "dask",
+                       "--scheduler", "tcp://127.0.0.1:9", "--no-figures", "--no-progress", timeout=120)
+    one_line_error(r, "cannot reach the Dask scheduler tcp://127.0.0.1:9")

@@ -13,7 +13,6 @@ import subprocess
 import sys
 
 import pytest
-from conftest import ROOT
 
 from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, run_scenario
 
@@ -59,10 +58,10 @@ NETNS = ("ip link set lo up && ip link set lo multicast on && ip route add 224.0
 
 @pytest.mark.skipif(not _netns_ok(), reason="needs root, unshare, ip and msgpack for udp_multicast in a private network namespace")
 @pytest.mark.parametrize("sc", PROCESSES, ids=[s.name for s in PROCESSES])
-def test_process_kill_scenario_in_a_private_network_namespace(sc, tmp_path):
-    cmd = ["unshare", "-n", "sh", "-c", NETNS, "sh", sys.executable, str(ROOT / "scripts" / "fault_matrix.py"),
+def test_process_kill_scenario_in_a_private_network_namespace(sc, tmp_path, root):
+    cmd = ["unshare", "-n", "sh", "-c", NETNS, "sh", sys.executable, str(root / "scripts" / "fault_matrix.py"),
            "-i", "udp_multicast", "-c", "239.74.163.2", "--only", sc.name, "--workdir", str(tmp_path), "--json"]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=root)
     assert "Traceback" not in p.stderr and p.stdout.strip(), p.stderr
     [o] = [x for x in json.loads(p.stdout) if x["scenario"] == sc.name]
     # Keeping the 10 ms step is a timing target: the script measures and prints it

@@ -7,7 +7,6 @@ import sys
 
 import can
 import pytest
-from conftest import ROOT
 
 from dbc.bus import SendStats, recv_or_none, send_with_retry
 from dbc.codec import default_codec
@@ -244,16 +243,15 @@ def test_silence_and_kill_in_one_process(pair):
     assert len(q.received()) == 1
 
 
-def test_kill_takes_the_process_down():
+def test_kill_takes_the_process_down(root):
     p = subprocess.run([sys.executable, "-m", "firmware_py", "-i", "virtual", "-c", "x", "--mode", "realtime",
                         "--duration", "5", "--fault", "kill:ecu@0.3", "--no-rt-priority"],
-                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+                       capture_output=True, text=True, timeout=60, cwd=root)
     assert p.returncode == -9, p.stderr
     assert "killed by an injected fault at 0.30 s" in p.stderr
 
 
-def test_opener_run_rejects_a_bad_fault_in_one_line():
-    p = subprocess.run([sys.executable, "-m", "vehicle_sim.commands", "run", "--embedded", "--cycle", "nedc", "--fault", "drop:NOPE"],
-                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+def test_opener_run_rejects_a_bad_fault_in_one_line(opener_process):
+    p = opener_process("run", "--embedded", "--cycle", "nedc", "--fault", "drop:NOPE", timeout=60)
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "no message 'NOPE'" in p.stderr
     assert "Traceback" not in p.stderr

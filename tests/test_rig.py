@@ -11,22 +11,20 @@ import time
 
 import can
 import pytest
-from conftest import ROOT, assert_one_line_error, run_cli
 
 from dbc import load_database
 from dbc.codec import default_codec
 from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames, iter_messages
 
-GOLDEN = ROOT / "tests" / "golden" / "nedc_30s_bm13_lockstep.mcap"
 SIM_KEYS = {"cycle", "strategy", "duration_s", "distance_km", "dsoc_pct", "energy_kwh", "kwh_per_100km", "switches",
             "switches_per_s", "min_dt_s", "speed_rms_error_kmh", "wall_s", "log"}
 
 
 @pytest.fixture(scope="module")
-def embedded_run(tmp_path_factory):
+def embedded_run(tmp_path_factory, opener_process):
     log = tmp_path_factory.mktemp("run") / "run.mcap"
-    p = run_cli("run", "--cycle", "ftp75", "--duration", "40", "--strategy", "BM2", "--embedded",
-                "--log", str(log), "--json")
+    p = opener_process("run", "--cycle", "ftp75", "--duration", "40", "--strategy", "BM2", "--embedded",
+                       "--log", str(log), "--json")
     assert p.returncode == 0, p.stderr
     return json.loads(p.stdout), log
 
@@ -74,32 +72,32 @@ def test_lockstep_over_the_bus_equals_the_offline_result(embedded_run, params):
     assert rep["dsoc_pct"] == pytest.approx(off.metrics["dsoc_pct"], rel=0.001)
 
 
-def test_replay_of_the_golden_log_is_identical():
-    p = run_cli("replay", str(GOLDEN))
+def test_replay_of_the_golden_log_is_identical(golden, opener_process):
+    p = opener_process("replay", str(golden))
     assert p.returncode == 0, p.stdout + p.stderr
     assert "differing 0" in p.stdout and "result: identical" in p.stdout
 
 
-def test_replay_detects_a_different_ecu():
-    p = run_cli("replay", str(GOLDEN), "--strategy", "BM5")
+def test_replay_detects_a_different_ecu(golden, opener_process):
+    p = opener_process("replay", str(golden), "--strategy", "BM5")
     assert p.returncode == 1 and "first difference: tick" in p.stdout and "MISMATCH" in p.stdout
 
 
-def test_replay_of_a_truncated_log(tmp_path):
+def test_replay_of_a_truncated_log(tmp_path, golden, opener_process):
     cut = tmp_path / "cut.mcap"
-    data = GOLDEN.read_bytes()
+    data = golden.read_bytes()
     cut.write_bytes(data[: len(data) // 2])
-    p = run_cli("replay", str(cut))
+    p = opener_process("replay", str(cut))
     assert p.returncode == 0, p.stdout
     assert "truncated" in p.stdout and "identical" in p.stdout
     assert "Traceback" not in p.stderr
 
 
-def test_replay_of_bad_files_is_one_line(tmp_path):
+def test_replay_of_bad_files_is_one_line(tmp_path, one_line_error, opener_process):
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"not an mcap at all")
-    assert_one_line_error(run_cli("replay", str(junk)), "not an MCAP file")
-    assert_one_line_error(run_cli("replay", str(tmp_path / "none.mcap")), "cannot read log")
+    one_line_error(opener_process("replay", str(junk)), "not an MCAP file")
+    one_line_error(opener_process("replay", str(tmp_path / "none.mcap")), "cannot read log")
 
 
 def test_python_can_logger_and_player_use_the_mcap_plugin(tmp_path):
@@ -134,26 +132,26 @@ def test_python_can_logger_and_player_use_the_mcap_plugin(tmp_path):
     assert not rr.truncated
 
 
-def test_opener_record_stops_cleanly(tmp_path):
+def test_opener_record_stops_cleanly(tmp_path, opener_process):
     f = tmp_path / "rec.mcap"
-    p = run_cli("record", "-i", "virtual", "-c", "x", str(f), "--duration", "1")
+    p = opener_process("record", "-i", "virtual", "-c", "x", str(f), "--duration", "1")
     assert p.returncode == 0, p.stderr
     assert f.read_bytes()[-8:] == b"\x89MCAP0\r\n"  # finished: footer written
 
 
-def test_missing_bus_says_how_to_create_it():
+def test_missing_bus_says_how_to_create_it(one_line_error, opener_process):
     if os.path.exists("/sys/class/net/vcan9"):
         pytest.skip("vcan9 exists here")
-    assert_one_line_error(run_cli("ecu", "-i", "socketcan", "-c", "vcan9"), "vcan9")
-    p = run_cli("run", "--cycle", "nedc", "-i", "socketcan", "-c", "vcan9")
-    assert_one_line_error(p, "vcan9")
+    one_line_error(opener_process("ecu", "-i", "socketcan", "-c", "vcan9"), "vcan9")
+    p = opener_process("run", "--cycle", "nedc", "-i", "socketcan", "-c", "vcan9")
+    one_line_error(p, "vcan9")
     assert "setup_vcan.sh" in p.stderr or "SocketCAN" in p.stderr
 
 
-def test_sigterm_ends_the_run_cleanly_with_a_report(tmp_path):
+def test_sigterm_ends_the_run_cleanly_with_a_report(tmp_path, root):
     log = tmp_path / "term.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--cycle", "nedc", "--embedded",
-                             "--log", str(log), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
+                             "--log", str(log), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=root)
     time.sleep(8)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=60)
@@ -165,11 +163,11 @@ def test_sigterm_ends_the_run_cleanly_with_a_report(tmp_path):
     assert not rr.truncated and n == rep["recorded_frames"] == rep["plant_tx_frames"] + rep["ecu_tx_frames"]
 
 
-def test_kill_9_loses_at_most_the_last_second_and_every_reader_goes_on(tmp_path):
+def test_kill_9_loses_at_most_the_last_second_and_every_reader_goes_on(tmp_path, opener_process, root):
     """The recorder flushes a complete MCAP chunk once a second: SIGKILL costs at most that."""
     log = tmp_path / "killed.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--cycle", "ftp75", "--embedded",
-                             "--log", str(log), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
+                             "--log", str(log), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=root)
     t_end = time.monotonic() + 120
     while not (log.exists() and log.stat().st_size > 200_000) and time.monotonic() < t_end:
         time.sleep(0.2)  # running and recording (a cold interpreter takes a while)
@@ -183,18 +181,18 @@ def test_kill_9_loses_at_most_the_last_second_and_every_reader_goes_on(tmp_path)
     lost_s = t_kill - frames[-1][0] * 1e-9
     assert 0.0 <= lost_s <= 1.3, lost_s  # one flush interval, and the writer thread's scheduling
     assert len(frames) > 5000
-    p = run_cli("replay", str(log))
+    p = opener_process("replay", str(log))
     assert p.returncode == 0 and "truncated" in p.stdout and "identical" in p.stdout, p.stdout + p.stderr
     p = subprocess.run([sys.executable, "-m", "can.player", "-i", "virtual", "-c", "kill9", str(log)],
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0 and "truncated" in p.stderr and "Traceback" not in p.stderr, p.stderr
 
 
-def test_a_log_that_cannot_be_written_does_not_stop_the_run(tmp_path):
+def test_a_log_that_cannot_be_written_does_not_stop_the_run(tmp_path, opener_process):
     """An unwritable place: said at once on stderr, the run goes on and reports, exit 4."""
     (tmp_path / "afile").write_text("not a directory")
-    p = run_cli("run", "--cycle", "nedc", "--duration", "20", "--embedded",
-                "--log", str(tmp_path / "afile" / "x.mcap"), "--json")
+    p = opener_process("run", "--cycle", "nedc", "--duration", "20", "--embedded",
+                       "--log", str(tmp_path / "afile" / "x.mcap"), "--json")
     assert p.returncode == 4, p.stderr
     assert "Traceback" not in p.stderr and "recording stopped" in p.stderr and "keep running" in p.stderr
     rep = json.loads(p.stdout)
@@ -203,8 +201,8 @@ def test_a_log_that_cannot_be_written_does_not_stop_the_run(tmp_path):
 
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
-def test_a_full_disk_mid_run_stops_the_recording_not_the_run():
-    p = run_cli("run", "--cycle", "nedc", "--duration", "60", "--embedded", "--log", "/dev/full")
+def test_a_full_disk_mid_run_stops_the_recording_not_the_run(opener_process):
+    p = opener_process("run", "--cycle", "nedc", "--duration", "60", "--embedded", "--log", "/dev/full")
     assert p.returncode == 4, p.stderr
     assert "No space left on device" in p.stderr and "keep running" in p.stderr and "Traceback" not in p.stderr
     assert "ΔSOC" in p.stdout and "RECORDING: recording to /dev/full stopped" in p.stdout
@@ -302,13 +300,13 @@ def _netns_ok():
 
 
 @pytest.mark.skipif(not _netns_ok(), reason="needs root to make a private network namespace")
-def test_two_processes_over_udp_multicast_in_a_private_netns(tmp_path, params):
+def test_two_processes_over_udp_multicast_in_a_private_netns(tmp_path, params, root):
     pytest.importorskip("msgpack")
     log = tmp_path / "udp.mcap"
     script = ("ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && "
               f"{sys.executable} -m vehicle_sim.commands run --cycle nedc --duration 20 --strategy BM13 "
               f"-i udp_multicast -c 239.74.163.2 --log {log} --json")
-    p = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    p = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=300, cwd=root)
     assert p.returncode == 0, p.stderr
     rep = json.loads(p.stdout)
     assert rep["topology"] == "two processes"
@@ -324,7 +322,7 @@ def test_two_processes_over_udp_multicast_in_a_private_netns(tmp_path, params):
     assert rep["recorded_frames"] >= 0.98 * (rep["plant_tx_frames"] + rep["ecu_tx_frames"])
 
 
-def test_realtime_replay_onto_a_bus_with_a_lockstep_ecu_listening():
+def test_realtime_replay_onto_a_bus_with_a_lockstep_ecu_listening(golden):
     """--realtime: the plant's frames paced by their recorded times (10x faster), an ECU on the bus answers."""
     from firmware_py.calibration import load_calibration
     from firmware_py.energy_manager import EnergyManager
@@ -338,7 +336,7 @@ def test_realtime_replay_onto_a_bus_with_a_lockstep_ecu_listening():
     th.start()
     t0 = time.monotonic()
     try:
-        cmp, info = replay_realtime(GOLDEN, rep_bus, speed=10.0, collect_s=10.0)
+        cmp, info = replay_realtime(golden, rep_bus, speed=10.0, collect_s=10.0)
     finally:
         rt.stop_event.set()
         th.join(timeout=5)
@@ -351,13 +349,13 @@ def test_realtime_replay_onto_a_bus_with_a_lockstep_ecu_listening():
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
-def test_the_rigs_children_end_with_a_rig_killed_by_sigkill():
+def test_the_rigs_children_end_with_a_rig_killed_by_sigkill(root):
     code = ("import subprocess, sys, time\n"
             "from vehicle_sim.bench.rig.two_process import _child_setup\n"
             "p = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'], preexec_fn=_child_setup(None))\n"
             "print(p.pid, flush=True)\n"
             "time.sleep(60)\n")
-    rig = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    rig = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=root)
     child = int(rig.stdout.readline())
     rig.kill()
     rig.wait()

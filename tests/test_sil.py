@@ -3,7 +3,6 @@
 import json
 
 import pytest
-from conftest import assert_one_line_error, run_cli
 
 from vehicle_sim.bench.studies.designs import ORACLE, Job, add_improvements, run_jobs
 from vehicle_sim.plant.model import PlantOptions
@@ -44,8 +43,8 @@ def test_designs_rank_as_in_the_thesis(results):
     assert t9["min_dt_s"] >= 5.0 - 1e-6                         # time hysteresis ΔT = 5 s
 
 
-def test_simulate_with_a_strategy_json():
-    p = run_cli("simulate", "--cycle", "nedc", "--duration", "150", "--strategy", "bm13", "--json")
+def test_simulate_with_a_strategy_json(opener_process):
+    p = opener_process("simulate", "--cycle", "nedc", "--duration", "150", "--strategy", "bm13", "--json")
     assert p.returncode == 0, p.stderr
     obj = json.loads(p.stdout)
     assert obj["strategy"] == "BM13" and obj["cycle"] == "nedc" and "dsoc_imp_pct" in obj
@@ -54,13 +53,13 @@ def test_simulate_with_a_strategy_json():
         assert k in obj
 
 
-def test_unknown_strategy_and_bad_calibration_are_one_line(tmp_path):
-    assert_one_line_error(run_cli("simulate", "--cycle", "nedc", "--strategy", "BM99"), "unknown strategy 'BM99'")
+def test_unknown_strategy_and_bad_calibration_are_one_line(tmp_path, one_line_error, opener_process):
+    one_line_error(opener_process("simulate", "--cycle", "nedc", "--strategy", "BM99"), "unknown strategy 'BM99'")
     bad = tmp_path / "ecu.toml"
     bad.write_text("[meta]\n")
-    assert_one_line_error(run_cli("simulate", "--cycle", "nedc", "--strategy", "BM2", "--ecu-calibration", str(bad)),
-                          str(bad), "missing section")
+    one_line_error(opener_process("simulate", "--cycle", "nedc", "--strategy", "BM2", "--ecu-calibration", str(bad)),
+                   str(bad), "missing section")
     m = tmp_path / "map.npz"
     m.write_bytes(b"PK\x03\x04 truncated")
-    assert_one_line_error(run_cli("simulate", "--cycle", "nedc", "--strategy", "BM2", "--motor-map", str(m)),
-                          str(m), "not a readable motor map")
+    one_line_error(opener_process("simulate", "--cycle", "nedc", "--strategy", "BM2", "--motor-map", str(m)),
+                   str(m), "not a readable motor map")

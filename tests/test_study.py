@@ -4,7 +4,6 @@ import csv
 import json
 
 import pytest
-from conftest import assert_one_line_error, run_cli
 
 from vehicle_sim.bench.studies import chapter3 as study
 from vehicle_sim.commands.options import expand_strategies
@@ -35,9 +34,9 @@ def test_the_study_writes_tables_figures_and_a_report(small):
 
 
 @pytest.mark.parametrize("design", ["BM2", "BM13"])
-def test_table_values_equal_opener_simulate(small, design):
-    p = run_cli("simulate", "--cycle", "ftp75", "--duration", "150", "--strategy", design, "--no-sync",
-                "--hold-temperatures", "60", "--no-reference", "--json")
+def test_table_values_equal_opener_simulate(small, design, opener_process):
+    p = opener_process("simulate", "--cycle", "ftp75", "--duration", "150", "--strategy", design, "--no-sync",
+                       "--hold-temperatures", "60", "--no-reference", "--json")
     assert p.returncode == 0, p.stderr
     sim = json.loads(p.stdout)
     m = small.results[("ftp75", design)]
@@ -96,10 +95,10 @@ def test_strategy_ranges():
     assert expand_strategies(["BM1-BM20"]) == [f"BM{i}" for i in range(1, 21)]
 
 
-def test_bad_study_input_is_one_line(tmp_path):
-    assert_one_line_error(run_cli("study", "--cycles", "nope", "--out", str(tmp_path)), "unknown cycle 'nope'")
-    assert_one_line_error(run_cli("study", "--strategies", "BM99", "--out", str(tmp_path)), "unknown strategy 'BM99'")
-    assert_one_line_error(run_cli("study", "--jobs", "0", "--out", str(tmp_path)), "--jobs")
+def test_bad_study_input_is_one_line(tmp_path, one_line_error, opener_process):
+    one_line_error(opener_process("study", "--cycles", "nope", "--out", str(tmp_path)), "unknown cycle 'nope'")
+    one_line_error(opener_process("study", "--strategies", "BM99", "--out", str(tmp_path)), "unknown strategy 'BM99'")
+    one_line_error(opener_process("study", "--jobs", "0", "--out", str(tmp_path)), "--jobs")
 
 
 def test_an_alpha_beta_sweep_runs_each_grid_point_and_maps_it(tmp_path):
@@ -155,9 +154,9 @@ def test_the_chapter_3_3_outputs(predictive):
         assert r[(c, "BM2")]["syncs"] > r[(c, "PERFECT4")]["syncs"] > 0
 
 
-def test_predictive_table_values_equal_opener_simulate(predictive):
-    p = run_cli("simulate", "--cycle", "ftp75", "--duration", "200", "--strategy", "PRED4", "--sync",
-                "--hold-temperatures", "60", "--no-reference", "--json")
+def test_predictive_table_values_equal_opener_simulate(predictive, opener_process):
+    p = opener_process("simulate", "--cycle", "ftp75", "--duration", "200", "--strategy", "PRED4", "--sync",
+                       "--hold-temperatures", "60", "--no-reference", "--json")
     assert p.returncode == 0, p.stderr
     sim = json.loads(p.stdout)
     m = predictive.results[("ftp75", "PRED4")]

@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from conftest import assert_one_line_error, run_cli
 from scipy.optimize import check_grad
 
 from firmware_py import observer as fo
@@ -117,17 +116,17 @@ def test_thermal_lookup_reads_the_table_at_the_temperatures_and_mirrors_for_a_ho
     assert thermal_lookup(mm, -50.0, n, v, 20.0, 140.0, False) == 0.0       # rear-only recuperation
 
 
-def test_thermal_design_runs_in_the_ecu_through_opener_simulate():
-    r = run_cli("simulate", "--cycle", "nedc", "--duration", "120", "--strategy", "THERMAL", "--json",
-                "--no-reference")
+def test_thermal_design_runs_in_the_ecu_through_opener_simulate(opener_process):
+    r = opener_process("simulate", "--cycle", "nedc", "--duration", "120", "--strategy", "THERMAL", "--json",
+                       "--no-reference")
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert d["strategy"] == "THERMAL" and d["dsoc_pct"] > 0 and d["switches"] > 0
 
 
-def test_opener_optimize_json_and_files(tmp_path):
-    r = run_cli("optimize", "--cycle", "nedc", "--from", "0", "--to", "80", "--hold-temperatures", "--dp",
-                "--json", "--out", str(tmp_path / "o"))
+def test_opener_optimize_json_and_files(tmp_path, opener_process):
+    r = opener_process("optimize", "--cycle", "nedc", "--from", "0", "--to", "80", "--hold-temperatures", "--dp",
+                       "--json", "--out", str(tmp_path / "o"))
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     for k in ("j_kwh", "lut_kwh", "dp_kwh", "fifty_kwh", "kkt_residual_wh"):
@@ -136,8 +135,8 @@ def test_opener_optimize_json_and_files(tmp_path):
     assert d["dp_kwh"] <= d["j_kwh"] * (1 + 1e-9)
     names = {p.name for p in (tmp_path / "o").iterdir()}
     assert {"u_opt.csv", "fig4_8_sqp_vs_table.png"} <= names
-    r = run_cli("optimize", "--cycle", "ftp75", "--from", "690", "--to", "720", "--init", "50,40,40,60,50",
-                "--json", "--no-figures", "--out", str(tmp_path / "p"))
+    r = opener_process("optimize", "--cycle", "ftp75", "--from", "690", "--to", "720", "--init", "50,40,40,60,50",
+                       "--json", "--no-figures", "--out", str(tmp_path / "p"))
     d = json.loads(r.stdout)
     assert r.returncode == 0 and "blind_kwh" in d and "thermal_kwh" in d and d["steps"] == 30
 
@@ -149,8 +148,8 @@ def test_opener_optimize_json_and_files(tmp_path):
     (["--cycle", "nowhere", "--to", "10"], "nowhere"),
     (["--cycle", "nedc"], "--to S"),
 ])
-def test_bad_optimize_input_is_one_line(args, message):
-    assert_one_line_error(run_cli("optimize", *args), message)
+def test_bad_optimize_input_is_one_line(args, message, one_line_error, opener_process):
+    one_line_error(opener_process("optimize", *args), message)
 
 
 # -- the observer's validation ------------------------------------------------------------------
@@ -173,9 +172,9 @@ def test_the_fit_recovers_known_parameters_from_data_they_made(cal):
     assert r.t_err_max_k < 1.0
 
 
-def test_thermal_design_runs_over_can_with_opener_run(tmp_path):
-    r = run_cli("run", "--cycle", "nedc", "--duration", "15", "--strategy", "THERMAL", "--embedded", "--json",
-                "--log", str(tmp_path / "t.mcap"))
+def test_thermal_design_runs_over_can_with_opener_run(tmp_path, opener_process):
+    r = opener_process("run", "--cycle", "nedc", "--duration", "15", "--strategy", "THERMAL", "--embedded", "--json",
+                       "--log", str(tmp_path / "t.mcap"))
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert d["strategy"] == "THERMAL" and d["recorded_frames"] > 1000 and (tmp_path / "t.mcap").stat().st_size > 0

@@ -1,10 +1,10 @@
 """Chapter 5: courses, the course driver, `opener track` and the distance-based analysis."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, assert_one_line_error, run_cli
 
 from dbc.codec import default_codec
 from vehicle_sim.bench.logs.mcap_log import McapLog
@@ -38,7 +38,7 @@ def short_course(tmp_path):
 
 
 # -- courses and the driver ----------------------------------------------------------------
-def test_the_shipped_courses_match_chapter_5():
+def test_the_shipped_courses_match_chapter_5(root):
     try:
         import tomllib
     except ModuleNotFoundError:
@@ -46,7 +46,7 @@ def test_the_shipped_courses_match_chapter_5():
 
     c1, c2 = get_course("1"), get_course("2")
     # Course 1: every curve between 54 and 100 m; the blended (clothoid-like) ends never tighter.
-    radii = [seg["radius_m"] for seg in tomllib.loads((ROOT / "vehicle_sim/data/courses/course1.toml").read_text())["segment"]
+    radii = [seg["radius_m"] for seg in tomllib.loads((root / "vehicle_sim/data/courses/course1.toml").read_text())["segment"]
              if "radius_m" in seg]
     assert min(radii) == 54 and max(radii) == 100
     assert c1.min_radius_m == pytest.approx(54.0)
@@ -97,13 +97,13 @@ def test_a_course_is_driven_to_its_end_and_the_car_stops_there(params, short_cou
     assert m["duration_s"] == pytest.approx(s["t"][-1], abs=0.011)
 
 
-def test_course_errors_are_one_line(tmp_path):
-    assert_one_line_error(run_cli("simulate", "--course", "7", "--strategy", "BM13"), "unknown course '7'")
+def test_course_errors_are_one_line(tmp_path, one_line_error, opener_process):
+    one_line_error(opener_process("simulate", "--course", "7", "--strategy", "BM13"), "unknown course '7'")
     bad = tmp_path / "bad.toml"
     bad.write_text("straight_limit_kmh = 60\nlateral_accel_ms2 = 4\naccel_ms2 = 2\ndecel_ms2 = 2\n"
                    "[[segment]]\nradius_m = 2\nangle_deg = 90\n")
-    assert_one_line_error(run_cli("simulate", "--course-file", str(bad), "--strategy", "BM13"),
-                          "segment 1", "radius_m = 2 is outside")
+    one_line_error(opener_process("simulate", "--course-file", str(bad), "--strategy", "BM13"),
+                   "segment 1", "radius_m = 2 is outside")
     with pytest.raises(CourseError, match="not a TOML"):
         (tmp_path / "x.toml").write_text("[[segment]\n")
         load_course_file(tmp_path / "x.toml")
@@ -203,7 +203,7 @@ def synthetic_runs(n=9, outlier=4, section=(400.0, 600.0), seed=0):
         p = 2000.0 * v + 500.0 * (i % 3)        # a strategy-dependent offset
         x = np.concatenate([[0.0], np.cumsum(v[:-1] * 0.01)])
         label = ("BM5", "BM2", "BM13")[i % 3]
-        runs.append(ta.RunLog(ROOT / f"run{i}.mcap", label, "synthetic", t, v, p, x, np.array([]), "sim"))
+        runs.append(ta.RunLog(Path(f"run{i}.mcap"), label, "synthetic", t, v, p, x, np.array([]), "sim"))
     return runs
 
 
@@ -245,12 +245,12 @@ def test_nothing_excluded_energy_equals_the_time_domain_energy():
 
 # -- on the rig's own logs ----------------------------------------------------------------
 @pytest.fixture(scope="module")
-def track_logs(tmp_path_factory):
+def track_logs(tmp_path_factory, opener_process):
     d = tmp_path_factory.mktemp("track")
     course = d / "short.toml"
     course.write_text(SHORT_COURSE)
-    p = run_cli("track", "--course-file", str(course), "--strategy", "BM13", "--runs", "2", "--seed", "3",
-                "--embedded", "--log-dir", str(d), "--json", timeout=600)
+    p = opener_process("track", "--course-file", str(course), "--strategy", "BM13", "--runs", "2", "--seed", "3",
+                       "--embedded", "--log-dir", str(d), "--json", timeout=600)
     assert p.returncode == 0, p.stderr
     return json.loads(p.stdout), d
 
@@ -268,12 +268,12 @@ def test_track_records_one_log_per_run_with_its_driver(track_logs):
     assert reps[0]["duration_s"] != reps[1]["duration_s"]   # two drivers, two runs
 
 
-def test_analyze_on_rig_logs_matches_the_plants_energy(track_logs, tmp_path):
+def test_analyze_on_rig_logs_matches_the_plants_energy(track_logs, tmp_path, opener_process):
     """Nothing excluded (two runs): the energy from the logged CAN signals is the plant's
     own battery-terminal energy within 0.1 %."""
     reps, _ = track_logs
     out = tmp_path / "an"
-    p = run_cli("analyze", *[r["log"] for r in reps], "--out", str(out), "--json")
+    p = opener_process("analyze", *[r["log"] for r in reps], "--out", str(out), "--json")
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout)
     assert len(res) == 1 and res[0]["course"] == "short"
@@ -285,24 +285,24 @@ def test_analyze_on_rig_logs_matches_the_plants_energy(track_logs, tmp_path):
         assert (out / f).stat().st_size > 0
 
 
-def test_a_log_without_the_signals_names_them(tmp_path):
+def test_a_log_without_the_signals_names_them(tmp_path, one_line_error, opener_process):
     n = 200
     t = np.arange(n) * 0.01
     log = write_log(tmp_path / "nobms.mcap", t, np.full(n, 30.0), np.zeros(n), np.zeros(n), np.zeros(n),
                     drop=("BMS_Status",))
-    p = run_cli("analyze", str(log), "--out", str(tmp_path / "o"))
-    assert_one_line_error(p, "missing signals BMS_Status.battery_voltage_v, BMS_Status.battery_current_a")
+    p = opener_process("analyze", str(log), "--out", str(tmp_path / "o"))
+    one_line_error(p, "missing signals BMS_Status.battery_voltage_v, BMS_Status.battery_current_a")
     assert p.returncode == 1
-    p = run_cli("analyze", str(log), "--signal", "speed=VEH_Dynamics.no_such_signal")
-    assert_one_line_error(p, "the DBC has no VEH_Dynamics.no_such_signal")
+    p = opener_process("analyze", str(log), "--signal", "speed=VEH_Dynamics.no_such_signal")
+    one_line_error(p, "the DBC has no VEH_Dynamics.no_such_signal")
 
 
-def test_a_truncated_log_is_used_up_to_where_it_ends(track_logs, tmp_path):
+def test_a_truncated_log_is_used_up_to_where_it_ends(track_logs, tmp_path, one_line_error, opener_process):
     reps, _ = track_logs
     data = open(reps[0]["log"], "rb").read()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: int(len(data) * 0.6)])
-    p = run_cli("analyze", str(cut), reps[1]["log"], "--out", str(tmp_path / "o"), "--json")
+    p = opener_process("analyze", str(cut), reps[1]["log"], "--out", str(tmp_path / "o"), "--json")
     assert p.returncode == 0, p.stderr
     assert "truncated log" in p.stderr and "Traceback" not in p.stderr
     res = json.loads(p.stdout)[0]
@@ -313,9 +313,9 @@ def test_a_truncated_log_is_used_up_to_where_it_ends(track_logs, tmp_path):
     assert any("ends after" in n for n in res["notes"])
     garbage = tmp_path / "garbage.mcap"
     garbage.write_bytes(b"not a log")
-    assert_one_line_error(run_cli("analyze", str(garbage)), "not an MCAP file")
+    one_line_error(opener_process("analyze", str(garbage)), "not an MCAP file")
 
 
-def test_track_needs_a_known_strategy_and_course():
-    assert_one_line_error(run_cli("track", "--course", "3", "--strategy", "BM13", "--embedded"), "unknown course")
-    assert_one_line_error(run_cli("track", "--course", "1", "--strategy", "BM99", "--embedded"), "BM99")
+def test_track_needs_a_known_strategy_and_course(one_line_error, opener_process):
+    one_line_error(opener_process("track", "--course", "3", "--strategy", "BM13", "--embedded"), "unknown course")
+    one_line_error(opener_process("track", "--course", "1", "--strategy", "BM99", "--embedded"), "BM99")

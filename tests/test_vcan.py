@@ -10,7 +10,6 @@ import sys
 import time
 
 import pytest
-from conftest import ROOT
 
 from dbc.bus import default_bus_available
 from dbc.codec import default_codec
@@ -24,17 +23,16 @@ SLOW = os.environ.get("OPENER_IN_VCAN_VM") == "1"
 ACK = "20" if SLOW else "2"
 
 
-def opener(*args, timeout=1800):
-    return subprocess.run([sys.executable, "-m", "vehicle_sim.commands", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+# An emulated guest runs 10-30x slower than the host: opener_process(..., timeout=VM_TIMEOUT).
+VM_TIMEOUT = 1800
 
 
 @pytest.fixture(scope="module")
-def lockstep_run(tmp_path_factory):
+def lockstep_run(tmp_path_factory, opener_process):
     log = tmp_path_factory.mktemp("vcan") / "lockstep.mcap"
     t0 = time.monotonic()
-    p = opener("run", "--cycle", "hwfet", "--duration", "25", "--strategy", "BM13", *BUS, "--ack-timeout", ACK,
-               "--log", str(log), "--json")
+    p = opener_process("run", "--cycle", "hwfet", "--duration", "25", "--strategy", "BM13", *BUS, "--ack-timeout", ACK,
+                       "--log", str(log), "--json", timeout=VM_TIMEOUT)
     assert p.returncode == 0, p.stderr
     rep = json.loads(p.stdout)
     print(f"\nvcan0 lock-step, 25 s of HWFET: {time.monotonic() - t0:.0f} s wall, "
@@ -73,13 +71,13 @@ def test_the_log_holds_every_frame_both_processes_sent(lockstep_run):
     assert n == rep["recorded_frames"] == rep["plant_tx_frames"] + rep["ecu_tx_frames"]
 
 
-def test_ecu_and_plant_started_by_hand_in_two_terminals(tmp_path):
+def test_ecu_and_plant_started_by_hand_in_two_terminals(tmp_path, root):
     """The README's rehearsal: python -m firmware_py in one terminal, python -m vehicle_sim in another."""
     ecu = subprocess.Popen([sys.executable, "-m", "firmware_py", *BUS, "--exit-on-stop"], stderr=subprocess.PIPE,
-                           text=True, cwd=ROOT)
+                           text=True, cwd=root)
     try:
         p = subprocess.run([sys.executable, "-m", "vehicle_sim", "--cycle", "nedc", "--duration", "15", *BUS,
-                            "--ack-timeout", ACK, "--json"], capture_output=True, text=True, timeout=1800, cwd=ROOT)
+                            "--ack-timeout", ACK, "--json"], capture_output=True, text=True, timeout=1800, cwd=root)
         assert p.returncode == 0, p.stderr
         rep = json.loads(p.stdout)
         assert rep["ticks"] == 1501 and rep["distance_km"] > 0
@@ -120,13 +118,14 @@ def safe_stop_gaps(log):
 
 @pytest.mark.skipif(SLOW, reason="real time cannot be judged in a software-emulated guest (10-30x slower, "
                     "1400-2800 ECU overruns in 12 s); the real-time paths run on the host over udp_multicast")
-def test_realtime_run_completes_without_a_safe_state(tmp_path):
+def test_realtime_run_completes_without_a_safe_state(tmp_path, opener_process):
     """The ECU waits in INIT (no torque, no fault) until the plant's frames have come, then
     runs NORMAL to the end: no input ever times out on a healthy bus. Emulated (10-30x
     slower, SLOW) the plant cannot keep 10 ms and the ECU rightly degrades and stops; what
     must hold there is that every safe stop had a real gap on the bus behind it."""
     log = tmp_path / "rt.mcap"
-    p = opener("run", "--cycle", "nedc", "--duration", "12", "--mode", "realtime", *BUS, "--log", str(log), "--json")
+    p = opener_process("run", "--cycle", "nedc", "--duration", "12", "--mode", "realtime", *BUS, "--log", str(log), "--json",
+                       timeout=VM_TIMEOUT)
     assert p.returncode == 0, p.stderr
     rep = json.loads(p.stdout)
     codec = default_codec()
@@ -149,7 +148,7 @@ def test_realtime_run_completes_without_a_safe_state(tmp_path):
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="ip link set vcan0 down needs root")
-def test_vcan0_taken_down_and_up_mid_run(tmp_path):
+def test_vcan0_taken_down_and_up_mid_run(tmp_path, root):
     """The real thing behind the 'busdown' fault: the kernel answers ENETDOWN to every
     socket on vcan0 for a second. In lock-step nothing is lost but time: the plant's
     tick goes unanswered, it retries once the link is up, and the run completes - every
@@ -157,7 +156,7 @@ def test_vcan0_taken_down_and_up_mid_run(tmp_path):
     log = tmp_path / "down.mcap"
     run = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--cycle", "nedc", "--duration", "20",
                             *BUS, "--ack-timeout", ACK, "--log", str(log), "--json"], stdout=subprocess.PIPE,
-                           stderr=subprocess.PIPE, text=True, cwd=ROOT)
+                           stderr=subprocess.PIPE, text=True, cwd=root)
     try:
         sync = default_codec()["SIM_Sync"].frame_id
         t_end = time.monotonic() + 900
@@ -209,20 +208,21 @@ def test_process_killed_in_lockstep(name, tmp_path):
     assert o.passed, [(w, d) for w, ok, d in o.checks if not ok]
 
 
-def test_track_runs_over_vcan0_and_analyze_reads_their_logs(tmp_path):
+def test_track_runs_over_vcan0_and_analyze_reads_their_logs(tmp_path, opener_process):
     """Chapter 5 over real SocketCAN: `opener track` on a short course of one's own (the
     shipped ones take an emulated guest too long), two drivers, then `opener analyze`."""
     course = tmp_path / "short.toml"
     course.write_text('name = "short"\nstraight_limit_kmh = 40\nlateral_accel_ms2 = 4\naccel_ms2 = 2\n'
                       'decel_ms2 = 2\n[[segment]]\nlength_m = 40\n[[segment]]\nradius_m = 25\nangle_deg = 60\n'
                       'grade_pct = 2\n[[segment]]\nlength_m = 30\n')
-    p = opener("track", "--course-file", str(course), "--strategy", "BM13", "--runs", "2", *BUS,
-               "--ack-timeout", ACK, "--log-dir", str(tmp_path), "--json")
+    p = opener_process("track", "--course-file", str(course), "--strategy", "BM13", "--runs", "2", *BUS,
+                       "--ack-timeout", ACK, "--log-dir", str(tmp_path), "--json", timeout=VM_TIMEOUT)
     assert p.returncode == 0, p.stderr
     reps = json.loads(p.stdout)
     assert [r["topology"] for r in reps] == ["two processes"] * 2 and all(r["course_completed"] for r in reps)
     assert not any(r.get("recorder_missed_frames") for r in reps)
-    a = opener("analyze", *[r["log"] for r in reps], "--out", str(tmp_path / "an"), "--json", "--no-plots")
+    a = opener_process("analyze", *[r["log"] for r in reps], "--out", str(tmp_path / "an"), "--json", "--no-plots",
+                       timeout=VM_TIMEOUT)
     assert a.returncode == 0, a.stderr
     rows = json.loads(a.stdout)[0]["runs"]
     for rep, row in zip(reps, rows):
