@@ -67,8 +67,9 @@ FRAME_SCHEMA = {
     },
 }
 
-# After close(), the bus recorder takes what the socket still holds from before the close, for this long at most.
-DRAIN_MAX_S = 2.0
+# After close(), the bus recorder takes what the socket still holds from before the close (a recorder
+# that fell behind in an emulated guest may hold seconds of it), for this long at most.
+DRAIN_MAX_S = 30.0
 
 
 class RecordingError(OpenerError, RuntimeError):
