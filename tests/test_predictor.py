@@ -271,10 +271,10 @@ def test_train_predictor_regenerates_everything_and_the_same_seed_the_same_weigh
 
 
 @pytest.mark.parametrize("args,message", [
-    (["--horizons", "0,4"], "--horizons 0,4: expected numbers > 0"),
+    (["--horizons", "0,4"], "--horizons must be > 0 and at most 60 s, got '0' (in '0,4')"),
     (["--cycles", "ftp75"], "leave-one-cycle-out needs at least two cycles"),
     (["--cycles", "ftp75", "nowhere"], "nowhere"),
-    (["--seeds", "a"], "--seeds a: expected a comma list of integers"),
+    (["--seeds", "a"], "--seeds must be a whole number in 0..4294967295, got 'a'"),
 ])
 def test_bad_train_predictor_input_is_one_line(args, message, one_line_error, opener_process):
     one_line_error(opener_process("train-predictor", *args), message)
