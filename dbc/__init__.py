@@ -35,11 +35,16 @@ CLASSIC_CAN_MAX_BYTES = 8
 # A signal the codec packs into one integer of a classic frame: at most 64 bits, inside bits 0..63.
 MAX_SIGNAL_BITS = 8 * CLASSIC_CAN_MAX_BYTES
 
-# What cantools's tokenizer reads as a message or a signal header (whitespace, newlines
-# included, between any two tokens; possessive quantifiers: linear on any text).
-_BO = re.compile(r"\bBO_\s++([+-]?\d++)\s++(\w++)\s*+:\s*+([+-]?\d++)")
-_SG = re.compile(r"\bSG_\s++(\w++)\s*+(?:\w++\s*+)?:\s*+([+-]?\d++)\s*+\|\s*+([+-]?\d++)\s*+@")
-_SG_MUL_VAL = re.compile(r"\bSG_MUL_VAL_\s++[+-]?\d")
+# The pre-scan reads the text as cantools's DBC tokenizer does (cantools.database.can.formats.dbc.
+# dbc_loader: its token rules), so no spelling gets a number past it: comments (//...) and strings
+# first, in one left-to-right pass as the tokenizer meets them; then a message's and a signal's
+# header with any whitespace (newlines too) between the tokens. Possessive quantifiers: linear.
+_COMMENT_OR_STRING = re.compile(r'//.*?\n|"(?:\\"|[^"])*?"', re.DOTALL)
+_W, _S = "[A-Za-z0-9_]", "[ \r\n\t]"
+_BO = re.compile(rf"(?<!{_W})BO_{_S}++[+-]?\d++{_S}++({_W}++){_S}*+:{_S}*+([+-]?\d++)(?![.\deE])")
+_SG = re.compile(rf"(?<!{_W})SG_{_S}++({_W}++){_S}*+(?:{_W}++{_S}*+)?:{_S}*+([+-]?\d++)(?![.\deE]){_S}*+\|{_S}*+"
+                 rf"([+-]?\d++)(?![.\deE]){_S}*+@")
+_SG_MUL_VAL = re.compile(rf"(?<!{_W})SG_MUL_VAL_{_S}++[+-]?\d")
 
 
 class DbcError(OpenerError, ValueError):
@@ -95,14 +100,17 @@ def _read_text(path: Path) -> str:
 
 
 def _prescan(path: Path, text: str) -> None:
-    """Refuse, before cantools sees them, the numbers cantools would allocate in proportion to."""
+    """Refuse, before cantools sees them, the numbers cantools would allocate in proportion to:
+    ``BO_ id name : LENGTH``, ``SG_ name [mux] : START|LENGTH@``, and any ``SG_MUL_VAL_`` entry
+    (cantools expands its ranges into lists)."""
+    text = _COMMENT_OR_STRING.sub(" ", text)
     if _SG_MUL_VAL.search(text):
         raise DbcError(f"{path}: extended multiplexing (SG_MUL_VAL_) is not supported: the rig's codec has "
                        "no multiplexed signals")
     for m in _BO.finditer(text):
-        size = int(m.group(3))
+        size = int(m.group(2))
         if not 0 <= size <= CLASSIC_CAN_MAX_BYTES:
-            raise DbcError(f"{path}: message {shown(m.group(2))} is {size} bytes long: the rig runs classic CAN, "
+            raise DbcError(f"{path}: message {shown(m.group(1))} is {size} bytes long: the rig runs classic CAN, "
                            f"0 to {CLASSIC_CAN_MAX_BYTES} bytes a frame (CAN FD is not supported)")
     for m in _SG.finditer(text):
         start, length = int(m.group(2)), int(m.group(3))

@@ -54,6 +54,11 @@ REFUSED = {
     "9-byte message": (_sub("BO_ 288 INV_F_Status: 8 INV_F", "BO_ 288 INV_F_Status: 9 INV_F"), "classic CAN"),
     "signal of 999999999 bits": (_sub(" SG_ tick : 12|32@1+", " SG_ tick : 12|999999999@1+"),
                                  "tick is 999999999 bits long"),
+    "long signal behind a comment": (_sub(" SG_ tick : 12|32@1+", " SG_ tick : 12|// 32\n999999999@1+"),
+                                     "tick is 999999999 bits long"),
+    "long signal across lines": (_sub(" SG_ tick : 12|32@1+", " SG_\ntick\n:\n12\n|\n999999999\n@1+"),
+                                 "tick is 999999999 bits long"),
+    "long multiplexed signal": (_sub(" SG_ sync_flags : 44|8@1+", " SG_ sync_flags m0 : 44|99999@1+"), "99999 bits"),
     "signal of 65 bits": (_sub(" SG_ tick : 12|32@1+", " SG_ tick : 12|65@1+"), "65 bits long"),
     "start bit outside": (_sub(" SG_ tick : 12|32@1+", " SG_ tick : 999999999|32@1+"), "starts at bit 999999999"),
     "message of 999999999 bytes": (_sub("BO_ 16 SIM_Sync: 7 SIM", "BO_ 16 SIM_Sync: 999999999 SIM"), "999999999 bytes"),
@@ -200,6 +205,13 @@ def test_size_cap_and_non_regular_files(tmp_path):
         load_database(fifo)  # would block on open
     with pytest.raises(DbcError, match="no such DBC file"):
         load_database(tmp_path / "missing.dbc")
+
+
+def test_the_prescan_reads_strings_and_comments_as_cantools_does(tmp_path):
+    """Numbers inside a comment string or a // comment are not a frame: such a file still loads."""
+    text = _sub('CM_ BU_ EM "The energy manager under test."', 'CM_ BU_ EM "SG_ x : 0|99999999@1+ BO_ 1 X: 99999 //"')
+    text += "\n// SG_ y : 0|99999999@1+ and BO_ 2 Y: 99999\n"
+    assert len(load_codec(_write(tmp_path, "comments", text)).messages) == len(load_codec().messages)
 
 
 def test_undecodable_bytes_read_as_cantools_reads_them(tmp_path):
@@ -370,7 +382,8 @@ def test_hostile_dbcs_in_a_child_with_a_memory_cap(tmp_path):
     """cantools alone spends > 1 GiB and minutes on a 999999999-bit signal (it builds the bit
     pattern); the pre-scan refuses it first. One opener run, then the loader over the rest."""
     files = {k: _write(tmp_path, k, REFUSED[k][0]) for k in ("signal of 999999999 bits", "message of 999999999 bytes",
-                                                            "start bit outside", "SG_MUL_VAL_ range of 2^32")}
+                                                            "start bit outside", "SG_MUL_VAL_ range of 2^32",
+                                                            "long signal behind a comment", "long signal across lines")}
     cap = (f"import resource, sys; resource.setrlimit(resource.RLIMIT_AS, ({MEMORY_CAP}, {MEMORY_CAP})); "
            f"sys.path.insert(0, {str(ROOT)!r}); ")
     env = dict(os.environ, PYTHONPATH=str(ROOT), OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")

@@ -50,7 +50,7 @@ def check_analysis_signals(path, codec, signals: dict) -> None:
     where = path or "dbc/opener.dbc"
     absent = [f"{m}.{s}" for m, s in signals.values() if m not in codec.by_name or s not in codec[m].signal_names]
     if absent:
-        raise DbcError(f"{where}: has no {', '.join(absent)} (name others with --signal ROLE=Message.signal)")
+        raise DbcError(f"{where}: the DBC has no {', '.join(absent)} (name others with --signal ROLE=Message.signal)")
     sync = codec.by_name.get("SIM_Sync")
     if sync is not None and not {"tick", "sync_flags"} <= set(sync.signal_names):
         raise DbcError(f"{where}: message SIM_Sync lacks its signals tick and sync_flags (the lock-step time base)")
