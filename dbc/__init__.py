@@ -99,6 +99,15 @@ def _read_text(path: Path) -> str:
     return io.TextIOWrapper(io.BytesIO(raw), encoding="cp1252", errors="replace").read()
 
 
+def _int(digits: str) -> int:
+    """A length or bit number as written; past 18 digits only its sign matters (and int() refuses
+    more than 4300 digits)."""
+    body = digits.lstrip("+-")
+    if len(body) > 18:
+        return -(10**19) if digits.startswith("-") else 10**19
+    return int(digits)
+
+
 def _prescan(path: Path, text: str) -> None:
     """Refuse, before cantools sees them, the numbers cantools would allocate in proportion to:
     ``BO_ id name : LENGTH``, ``SG_ name [mux] : START|LENGTH@``, and any ``SG_MUL_VAL_`` entry
@@ -108,15 +117,15 @@ def _prescan(path: Path, text: str) -> None:
         raise DbcError(f"{path}: extended multiplexing (SG_MUL_VAL_) is not supported: the rig's codec has "
                        "no multiplexed signals")
     for m in _BO.finditer(text):
-        size = int(m.group(2))
+        size = _int(m.group(2))
         if not 0 <= size <= CLASSIC_CAN_MAX_BYTES:
-            raise DbcError(f"{path}: message {shown(m.group(1))} is {size} bytes long: the rig runs classic CAN, "
+            raise DbcError(f"{path}: message {shown(m.group(1))} is {shown(m.group(2), 24)} bytes long: the rig runs classic CAN, "
                            f"0 to {CLASSIC_CAN_MAX_BYTES} bytes a frame (CAN FD is not supported)")
     for m in _SG.finditer(text):
-        start, length = int(m.group(2)), int(m.group(3))
+        start, length = _int(m.group(2)), _int(m.group(3))
         if not 1 <= length <= MAX_SIGNAL_BITS:
-            raise DbcError(f"{path}: signal {shown(m.group(1))} is {length} bits long: a signal has 1 to "
+            raise DbcError(f"{path}: signal {shown(m.group(1))} is {shown(m.group(3), 24)} bits long: a signal has 1 to "
                            f"{MAX_SIGNAL_BITS} bits in a classic CAN frame")
         if not 0 <= start < MAX_SIGNAL_BITS:
-            raise DbcError(f"{path}: signal {shown(m.group(1))} starts at bit {start}: outside a classic CAN frame "
+            raise DbcError(f"{path}: signal {shown(m.group(1))} starts at bit {shown(m.group(2), 24)}: outside a classic CAN frame "
                            f"(bits 0 to {MAX_SIGNAL_BITS - 1})")

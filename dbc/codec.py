@@ -71,13 +71,22 @@ class SignalSpec:
 
 
 def _v(x) -> str:
-    """A value read from the DBC, for a one-line message (a 400-digit number is cut short)."""
+    """A value read from the DBC, for a one-line message (a 400-digit number is cut short; one of
+    more than 4300 digits, which repr() refuses to write, is named by its size)."""
+    if isinstance(x, int) and not isinstance(x, bool) and x.bit_length() > 128:
+        return f"{'-' if x < 0 else ''}<a {int(x.bit_length() * 0.30103) + 1}-digit number>"
     r = repr(x)
     return r if len(r) <= 40 else r[:40] + "..."
 
 
 def _finite(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    """A number a float can hold (an int of 400 digits cannot)."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return False
+    try:
+        return math.isfinite(x)
+    except OverflowError:
+        return False
 
 
 def _as_int(x):
@@ -139,7 +148,7 @@ class MessageCodec:
         if not isinstance(self.frame_id, int) or not 0 <= self.frame_id <= MAX_STANDARD_ID:
             raise DbcError(f"{where}: frame id {_v(self.frame_id)} is not a standard 11-bit id")
         if getattr(msg, "is_fd", False) or not 0 <= self.length <= CLASSIC_CAN_MAX_BYTES:
-            raise DbcError(f"{where}: {self.length} bytes long: the rig runs classic CAN, 0 to "
+            raise DbcError(f"{where}: {_v(self.length)} bytes long: the rig runs classic CAN, 0 to "
                            f"{CLASSIC_CAN_MAX_BYTES} bytes a frame (CAN FD is not supported)")
         cycle = msg.cycle_time or 0
         c = _as_int(cycle)
@@ -159,8 +168,8 @@ class MessageCodec:
             names.add(s.name)
             shift = _shift(s, self.length)
             if shift < 0 or s.start < 0:
-                raise DbcError(f"{sw}: bits outside the {self.length}-byte frame (start bit {s.start}, "
-                               f"{s.length} bits, {s.byte_order.replace('_', '-')})")
+                raise DbcError(f"{sw}: bits outside the {self.length}-byte frame (start bit {_v(s.start)}, "
+                               f"{_v(s.length)} bits, {s.byte_order.replace('_', '-')})")
             bits = _bits(s, shift, self.length)
             if bits & used:
                 raise DbcError(f"{sw}: overlaps another signal of the message")
@@ -222,7 +231,7 @@ class MessageCodec:
         if s.byte_order not in ("little_endian", "big_endian"):
             raise DbcError(f"{sw}: unknown byte order {_v(s.byte_order)}")
         if not isinstance(s.length, int) or not 1 <= s.length <= MAX_SIGNAL_BITS:
-            raise DbcError(f"{sw}: {s.length} bits: a signal has 1 to {MAX_SIGNAL_BITS} bits")
+            raise DbcError(f"{sw}: {_v(s.length)} bits: a signal has 1 to {MAX_SIGNAL_BITS} bits")
         if not _finite(s.scale) or s.scale == 0:
             raise DbcError(f"{sw}: scale {_v(s.scale)}: a scale must be a finite number other than 0")
         if not _finite(s.offset):

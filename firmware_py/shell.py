@@ -1,4 +1,6 @@
-"""Command-line conventions shared by every entry point (opener, python -m firmware_py, python -m vehicle_sim).
+"""Command-line conventions shared by every entry point (opener, python -m firmware_py, python -m vehicle_sim):
+the one-line argparse, the types every numeric option takes its value through (NaN, infinities and
+values out of the stated range are refused in one line, exit 2), and the top-level error handler.
 
 It lives in ``firmware_py`` because the ECU process may import only ``dbc`` and
 ``firmware_py``, and every other program may import ``firmware_py``.

@@ -59,6 +59,14 @@ REFUSED = {
     "long signal across lines": (_sub(" SG_ tick : 12|32@1+", " SG_\ntick\n:\n12\n|\n999999999\n@1+"),
                                  "tick is 999999999 bits long"),
     "long multiplexed signal": (_sub(" SG_ sync_flags : 44|8@1+", " SG_ sync_flags m0 : 44|99999@1+"), "99999 bits"),
+    "a 400-digit scale": (_sub("(0.025,0) [0|102.375]", "(" + "9" * 400 + ",0) [0|102.375]"),
+                          "scale <a 401-digit number>"),
+    "a 400-digit minimum": (_sub("(0.025,0) [0|102.375]", "(0.025,0) [-" + "9" * 400 + "|0]"), "minimum -<a 401-digit"),
+    "a 5000-digit data id": (_sub('BA_ "E2EDataId" BO_ 16 4112;', 'BA_ "E2EDataId" BO_ 16 ' + "9" * 5000 + ";"),
+                             "E2EDataId <a 5001-digit number>"),
+    "a 5000-digit signal length": (_sub(" SG_ tick : 12|32@1+", " SG_ tick : 12|" + "9" * 5000 + "@1+"),
+                                   "tick is 99999999"),
+    "a 5000-digit frame id": (_sub("BO_ 16 SIM_Sync: 7 SIM", "BO_ " + "9" * 5000 + " SIM_Sync: 7 SIM"), "malformed DBC"),
     "signal of 65 bits": (_sub(" SG_ tick : 12|32@1+", " SG_ tick : 12|65@1+"), "65 bits long"),
     "start bit outside": (_sub(" SG_ tick : 12|32@1+", " SG_ tick : 999999999|32@1+"), "starts at bit 999999999"),
     "message of 999999999 bytes": (_sub("BO_ 16 SIM_Sync: 7 SIM", "BO_ 16 SIM_Sync: 999999999 SIM"), "999999999 bytes"),
@@ -325,7 +333,7 @@ def test_codec_matches_cantools_bit_exactly_in_both_byte_orders(text, data):
 # -- hypothesis: the shipped text, mutated ----------------------------------------------------------
 _LINES = BASE.splitlines()
 _HOSTILE_NUMBERS = ["0", "-1", "65", "64", "9", "4294967296", "99999999999999999999", "1e999", "-1e999", "1e-320",
-                    "+5", "00007", "2147484179", "3.5"]
+                    "+5", "00007", "2147484179", "3.5", "9" * 400, "9" * 5000, "-" + "9" * 400]
 
 
 @st.composite
