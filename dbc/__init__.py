@@ -35,11 +35,16 @@ CLASSIC_CAN_MAX_BYTES = 8
 # A signal the codec packs into one integer of a classic frame: at most 64 bits, inside bits 0..63.
 MAX_SIGNAL_BITS = 8 * CLASSIC_CAN_MAX_BYTES
 
-# What cantools's tokenizer reads as a message or a signal header (whitespace, newlines
-# included, between any two tokens; possessive quantifiers: linear on any text).
-_BO = re.compile(r"\bBO_\s++([+-]?\d++)\s++(\w++)\s*+:\s*+([+-]?\d++)")
-_SG = re.compile(r"\bSG_\s++(\w++)\s*+(?:\w++\s*+)?:\s*+([+-]?\d++)\s*+\|\s*+([+-]?\d++)\s*+@")
-_SG_MUL_VAL = re.compile(r"\bSG_MUL_VAL_\s++[+-]?\d")
+# The pre-scan reads the text as cantools's DBC tokenizer does (cantools.database.can.formats.dbc.
+# dbc_loader: its token rules), so no spelling gets a number past it: comments (//...) and strings
+# first, in one left-to-right pass as the tokenizer meets them; then a message's and a signal's
+# header with any whitespace (newlines too) between the tokens. Possessive quantifiers: linear.
+_COMMENT_OR_STRING = re.compile(r'//.*?\n|"(?:\\"|[^"])*?"', re.DOTALL)
+_W, _S = "[A-Za-z0-9_]", "[ \r\n\t]"
+_BO = re.compile(rf"(?<!{_W})BO_{_S}++[+-]?\d++{_S}++({_W}++){_S}*+:{_S}*+([+-]?\d++)(?![.\deE])")
+_SG = re.compile(rf"(?<!{_W})SG_{_S}++({_W}++){_S}*+(?:{_W}++{_S}*+)?:{_S}*+([+-]?\d++)(?![.\deE]){_S}*+\|{_S}*+"
+                 rf"([+-]?\d++)(?![.\deE]){_S}*+@")
+_SG_MUL_VAL = re.compile(rf"(?<!{_W})SG_MUL_VAL_{_S}++[+-]?\d")
 
 
 class DbcError(OpenerError, ValueError):
@@ -94,21 +99,33 @@ def _read_text(path: Path) -> str:
     return io.TextIOWrapper(io.BytesIO(raw), encoding="cp1252", errors="replace").read()
 
 
+def _int(digits: str) -> int:
+    """A length or bit number as written; past 18 digits only its sign matters (and int() refuses
+    more than 4300 digits)."""
+    body = digits.lstrip("+-")
+    if len(body) > 18:
+        return -(10**19) if digits.startswith("-") else 10**19
+    return int(digits)
+
+
 def _prescan(path: Path, text: str) -> None:
-    """Refuse, before cantools sees them, the numbers cantools would allocate in proportion to."""
+    """Refuse, before cantools sees them, the numbers cantools would allocate in proportion to:
+    ``BO_ id name : LENGTH``, ``SG_ name [mux] : START|LENGTH@``, and any ``SG_MUL_VAL_`` entry
+    (cantools expands its ranges into lists)."""
+    text = _COMMENT_OR_STRING.sub(" ", text)
     if _SG_MUL_VAL.search(text):
         raise DbcError(f"{path}: extended multiplexing (SG_MUL_VAL_) is not supported: the rig's codec has "
                        "no multiplexed signals")
     for m in _BO.finditer(text):
-        size = int(m.group(3))
+        size = _int(m.group(2))
         if not 0 <= size <= CLASSIC_CAN_MAX_BYTES:
-            raise DbcError(f"{path}: message {shown(m.group(2))} is {size} bytes long: the rig runs classic CAN, "
+            raise DbcError(f"{path}: message {shown(m.group(1))} is {shown(m.group(2), 24)} bytes long: the rig runs classic CAN, "
                            f"0 to {CLASSIC_CAN_MAX_BYTES} bytes a frame (CAN FD is not supported)")
     for m in _SG.finditer(text):
-        start, length = int(m.group(2)), int(m.group(3))
+        start, length = _int(m.group(2)), _int(m.group(3))
         if not 1 <= length <= MAX_SIGNAL_BITS:
-            raise DbcError(f"{path}: signal {shown(m.group(1))} is {length} bits long: a signal has 1 to "
+            raise DbcError(f"{path}: signal {shown(m.group(1))} is {shown(m.group(3), 24)} bits long: a signal has 1 to "
                            f"{MAX_SIGNAL_BITS} bits in a classic CAN frame")
         if not 0 <= start < MAX_SIGNAL_BITS:
-            raise DbcError(f"{path}: signal {shown(m.group(1))} starts at bit {start}: outside a classic CAN frame "
+            raise DbcError(f"{path}: signal {shown(m.group(1))} starts at bit {shown(m.group(2), 24)}: outside a classic CAN frame "
                            f"(bits 0 to {MAX_SIGNAL_BITS - 1})")

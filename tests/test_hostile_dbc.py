@@ -54,6 +54,19 @@ REFUSED = {
     "9-byte message": (_sub("BO_ 288 INV_F_Status: 8 INV_F", "BO_ 288 INV_F_Status: 9 INV_F"), "classic CAN"),
     "signal of 999999999 bits": (_sub(" SG_ tick : 12|32@1+", " SG_ tick : 12|999999999@1+"),
                                  "tick is 999999999 bits long"),
+    "long signal behind a comment": (_sub(" SG_ tick : 12|32@1+", " SG_ tick : 12|// 32\n999999999@1+"),
+                                     "tick is 999999999 bits long"),
+    "long signal across lines": (_sub(" SG_ tick : 12|32@1+", " SG_\ntick\n:\n12\n|\n999999999\n@1+"),
+                                 "tick is 999999999 bits long"),
+    "long multiplexed signal": (_sub(" SG_ sync_flags : 44|8@1+", " SG_ sync_flags m0 : 44|99999@1+"), "99999 bits"),
+    "a 400-digit scale": (_sub("(0.025,0) [0|102.375]", "(" + "9" * 400 + ",0) [0|102.375]"),
+                          "scale <a 401-digit number>"),
+    "a 400-digit minimum": (_sub("(0.025,0) [0|102.375]", "(0.025,0) [-" + "9" * 400 + "|0]"), "minimum -<a 401-digit"),
+    "a 5000-digit data id": (_sub('BA_ "E2EDataId" BO_ 16 4112;', 'BA_ "E2EDataId" BO_ 16 ' + "9" * 5000 + ";"),
+                             "E2EDataId <a 5001-digit number>"),
+    "a 5000-digit signal length": (_sub(" SG_ tick : 12|32@1+", " SG_ tick : 12|" + "9" * 5000 + "@1+"),
+                                   "tick is 99999999"),
+    "a 5000-digit frame id": (_sub("BO_ 16 SIM_Sync: 7 SIM", "BO_ " + "9" * 5000 + " SIM_Sync: 7 SIM"), "malformed DBC"),
     "signal of 65 bits": (_sub(" SG_ tick : 12|32@1+", " SG_ tick : 12|65@1+"), "65 bits long"),
     "start bit outside": (_sub(" SG_ tick : 12|32@1+", " SG_ tick : 999999999|32@1+"), "starts at bit 999999999"),
     "message of 999999999 bytes": (_sub("BO_ 16 SIM_Sync: 7 SIM", "BO_ 16 SIM_Sync: 999999999 SIM"), "999999999 bytes"),
@@ -202,6 +215,13 @@ def test_size_cap_and_non_regular_files(tmp_path):
         load_database(tmp_path / "missing.dbc")
 
 
+def test_the_prescan_reads_strings_and_comments_as_cantools_does(tmp_path):
+    """Numbers inside a comment string or a // comment are not a frame: such a file still loads."""
+    text = _sub('CM_ BU_ EM "The energy manager under test."', 'CM_ BU_ EM "SG_ x : 0|99999999@1+ BO_ 1 X: 99999 //"')
+    text += "\n// SG_ y : 0|99999999@1+ and BO_ 2 Y: 99999\n"
+    assert len(load_codec(_write(tmp_path, "comments", text)).messages) == len(load_codec().messages)
+
+
 def test_undecodable_bytes_read_as_cantools_reads_them(tmp_path):
     p = tmp_path / "bytes.dbc"
     p.write_bytes(BASE.encode("cp1252").replace(b"under test", b"under \x81\x8d test"))  # not cp1252: replaced
@@ -313,7 +333,7 @@ def test_codec_matches_cantools_bit_exactly_in_both_byte_orders(text, data):
 # -- hypothesis: the shipped text, mutated ----------------------------------------------------------
 _LINES = BASE.splitlines()
 _HOSTILE_NUMBERS = ["0", "-1", "65", "64", "9", "4294967296", "99999999999999999999", "1e999", "-1e999", "1e-320",
-                    "+5", "00007", "2147484179", "3.5"]
+                    "+5", "00007", "2147484179", "3.5", "9" * 400, "9" * 5000, "-" + "9" * 400]
 
 
 @st.composite
@@ -370,7 +390,8 @@ def test_hostile_dbcs_in_a_child_with_a_memory_cap(tmp_path):
     """cantools alone spends > 1 GiB and minutes on a 999999999-bit signal (it builds the bit
     pattern); the pre-scan refuses it first. One opener run, then the loader over the rest."""
     files = {k: _write(tmp_path, k, REFUSED[k][0]) for k in ("signal of 999999999 bits", "message of 999999999 bytes",
-                                                            "start bit outside", "SG_MUL_VAL_ range of 2^32")}
+                                                            "start bit outside", "SG_MUL_VAL_ range of 2^32",
+                                                            "long signal behind a comment", "long signal across lines")}
     cap = (f"import resource, sys; resource.setrlimit(resource.RLIMIT_AS, ({MEMORY_CAP}, {MEMORY_CAP})); "
            f"sys.path.insert(0, {str(ROOT)!r}); ")
     env = dict(os.environ, PYTHONPATH=str(ROOT), OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
