@@ -107,14 +107,15 @@ class McapLog:
         self.flush_interval_s = flush_interval_s
         self._on_fail = on_fail
         self._failed: str | None = None
+        # O_EXCL for files; a device or a pipe (/dev/null, a FIFO) exists and is written to.
+        excl = not overwrite and (self.path.is_file() or not self.path.exists())
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            # O_EXCL for files; a device or a pipe (/dev/null, a FIFO) exists and is written to.
-            excl = not overwrite and (self.path.is_file() or not self.path.exists())
-            self._fh = open(self.path, "xb" if excl else "wb")
-        except FileExistsError:
-            raise RecordingError(f"{self.path} exists: refusing to overwrite a log (choose another file, "
-                                 "or add --overwrite)", EXIT_USAGE) from None
+            self.path.parent.mkdir(parents=True, exist_ok=True)  # (FileExistsError here: a parent is a file)
+            try:
+                self._fh = open(self.path, "xb" if excl else "wb")
+            except FileExistsError:
+                raise RecordingError(f"{self.path} exists: refusing to overwrite a log (choose another file, "
+                                     "or add --overwrite)", EXIT_USAGE) from None
         except OSError as exc:
             bad = next((p for p in self.path.parents if p.exists() and not p.is_dir()), None)
             why = f"cannot write log {self.path}: " + (f"{bad} is not a directory" if bad else (exc.strerror or str(exc)))

@@ -18,7 +18,7 @@ from dbc.faults import FaultyBus, faults_from_args
 from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime
-from vehicle_sim.bench.logs.mcap_log import McapLog
+from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
 from vehicle_sim.bench.rig.config import RigConfig, RigError
 from vehicle_sim.bench.rig.report import finish, say_recording_stopped
 from vehicle_sim.node.can_node import LockstepError
@@ -38,10 +38,15 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
     channel = f"opener-{os.getpid()}-{time.monotonic_ns()}"
     bus_cfg = {"interface": "virtual", "channel": channel}
     ecu_bus, plant_bus, rec_bus = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
-    mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(bus_cfg), "mode": cfg.mode, "strategy": cfg.strategy,
-                                                  "topology": "embedded (one process)", "argv": " ".join(sys.argv),
-                                                  **cfg.metadata},
-                   bus=rec_bus, strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite)
+    try:
+        mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(bus_cfg), "mode": cfg.mode, "strategy": cfg.strategy,
+                                                      "topology": "embedded (one process)", "argv": " ".join(sys.argv),
+                                                      **cfg.metadata},
+                       bus=rec_bus, strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite)
+    except RecordingError:  # the log exists: refused before anything ran
+        for b in (ecu_bus, plant_bus, rec_bus):
+            b.shutdown()
+        raise
 
     faults = faults_from_args(args.fault, args.scenario, codec)
     holder: dict = {}

@@ -19,7 +19,7 @@ from typing import Any
 import orjson
 
 from dbc.bus import describe, open_bus
-from vehicle_sim.bench.logs.mcap_log import McapLog
+from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
 from vehicle_sim.bench.rig.config import RigConfig, RigError
 from vehicle_sim.bench.rig.report import finish, say_recording_stopped
 
@@ -84,11 +84,15 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
     if mine:
         os.sched_setaffinity(0, mine)
     rec_bus = open_bus(cfg.bus, recorder=True)
-    mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(cfg.bus), "mode": cfg.mode, "strategy": cfg.strategy,
-                                                  "topology": "two processes", "argv": " ".join(sys.argv),
-                                                  "recorder_rcvbuf_bytes": getattr(rec_bus, "rcvbuf_bytes", 0),
-                                                  **cfg.metadata}, bus=rec_bus,
-                   strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite)
+    try:
+        mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(cfg.bus), "mode": cfg.mode, "strategy": cfg.strategy,
+                                                      "topology": "two processes", "argv": " ".join(sys.argv),
+                                                      "recorder_rcvbuf_bytes": getattr(rec_bus, "rcvbuf_bytes", 0),
+                                                      **cfg.metadata}, bus=rec_bus,
+                       strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite)
+    except RecordingError:  # the log exists: refused before either process starts
+        rec_bus.shutdown()
+        raise
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     report_file = Path(tempfile.mkstemp(prefix="opener-plant-", suffix=".json")[1])
     ecu_cmd = [sys.executable, "-m", "firmware_py", "--mode", cfg.mode, "--exit-on-stop", "--emit-state",
