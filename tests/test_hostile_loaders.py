@@ -183,7 +183,7 @@ EDITS = st.lists(st.tuples(st.integers(0, 1 << 30), st.integers(0, 2), st.intege
 # == the shared TOML reader: every loader, every structural attack ======================
 STRUCTURAL = {
     "deep arrays": ("a = " + "[" * 5000 + "]" * 5000, "nested too deeply"),
-    "deep inline tables": ("a = " + "{b = " * 3000 + "1" + "}" * 3000, "nested too deeply"),
+    "deep inline tables": ("a = " + "{b = " * 3000 + "1" + "}" * 3000, "nested"),  # tomllib may parse it: then the depth check
     "deep dotted key": ("a." * 12 + "b = 1", "nested more than 8"),
     "quadratic dotted key": ("a." * 40000 + "b = 1", "dotted key"),     # tomllib: ~90 s before
     "5000-digit integer": ("a = " + "9" * 5000, "more than 4300 digits"),

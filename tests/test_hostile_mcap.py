@@ -166,7 +166,10 @@ def cli(*argv: str) -> tuple[int, str, str]:
     """``opener`` in this process (its own top-level handler): (exit status, stdout, stderr)."""
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main(list(argv))
+        try:
+            rc = main(list(argv))
+        except SystemExit as exc:  # argparse's own refusals (an option's type) exit through SystemExit
+            rc = exc.code
     return rc, out.getvalue(), err.getvalue()
 
 

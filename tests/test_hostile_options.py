@@ -70,7 +70,7 @@ OPTIONS = [
     ("track", "--runs", I, 1, 100, False),
     ("analyze", "--step", F, 0.01, 100.0, False),
     ("analyze", "--sigma-floor", F, 0.0, 100.0, False),
-    ("replay", "--speed", F, 0.01, 100.0, False),
+    ("replay", "--speed", F, 0.01, 1000.0, False),
     ("ecu", "--idle-timeout", F, 0.0, DAY, True),
     ("sim", "--hello-timeout", F, 0.0, 3600.0, True),
 ]
@@ -128,7 +128,7 @@ def test_the_message_says_the_range(capsys):
     _, err, _ = _main(["simulate", "--cycle", "nedc", "--duration", "nan"], capsys)
     assert _one_line(err).startswith("opener simulate: error: --duration must be > 0 and at most 86400 s, got 'nan'")
     _, err, _ = _main(["replay", "x.mcap", "--speed", "0"], capsys)
-    _one_line(err, "--speed must be a finite number in [0.01, 100], got '0'")
+    _one_line(err, "--speed must be a finite number in [0.01, 1000], got '0'")
     _, err, _ = _main(["track", "--course", "1", "--strategy", "BM5", "--runs", "1000000000"], capsys)
     _one_line(err, "--runs must be a whole number in 1..100")
     _, err, _ = _main(["ecu", "--idle-timeout", "-1"], capsys)
