@@ -14,7 +14,7 @@ import sys
 
 import pytest
 
-from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, run_scenario
+from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, TIMING_PREFIX, run_scenario
 
 EMBEDDED = [s for s in SCENARIOS if not s.processes]
 PROCESSES = [s for s in SCENARIOS if s.processes]
@@ -66,10 +66,10 @@ def test_process_kill_scenario_in_a_private_network_namespace(sc, tmp_path, root
     [o] = [x for x in json.loads(p.stdout) if x["scenario"] == sc.name]
     # Keeping the 10 ms step is a timing target: the script measures and prints it
     # (docs/fault_matrix.md); a test on a shared 2-core machine only reports it.
-    timing = [c for c in o["checks"] if c["what"].startswith("10 ms step kept")]
+    timing = [c for c in o["checks"] if c["what"].startswith(TIMING_PREFIX)]
     for c in timing:
-        print(f"\n{sc.name}: {c['what']}: {'yes' if c['ok'] else 'no'} (ECU overruns during it: {c['detail']}, "
-              f"lateness p99 {o['ecu_lateness_p99_us']} us)")
+        print(f"\n{sc.name}: {c['what']}: {'yes' if c['ok'] else 'no'} ({c['detail']}; ECU lateness p99 "
+              f"{o['ecu_lateness_p99_us']:.0f} us)")
     bad = [c for c in o["checks"] if not c["ok"] and c not in timing]
     assert not bad, bad or p.stderr
     assert o["two_process"] and o["checks"]
