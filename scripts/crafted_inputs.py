@@ -65,9 +65,8 @@ def _w(d: Path, name: str, content: str | bytes) -> str:
 
 
 # -- cycle CSV ----------------------------------------------------------------------------
-def cycle_cases(d: Path) -> list[Case]:
+def cycle_cases(d: Path, big: bool = True) -> list[Case]:
     sim = lambda f: ["simulate", "--cycle-file", f, "--duration", "1", "--no-reference"]  # noqa: E731
-    big_rows = "time_s,speed_kmh\n" + "".join(f"{i},10\n" for i in range(3_000_000))
     texts = {
         "empty": "",
         "header only": "time_s,speed_kmh\n",
@@ -81,13 +80,14 @@ def cycle_cases(d: Path) -> list[Case]:
         "last time 1e12 s": "time_s,speed_kmh\n0,0\n1e12,0\n",
         "grade 1e6 %": "time_s,speed_kmh,grade_pct\n0,0,0\n1,10,1e6\n2,0,0\n",
         "missing column": "time_s\n0\n1\n",
-        "a 50 MB field": "time_s,speed_kmh\n0," + "9" * 50_000_000 + "\n",
-        "3 million rows": big_rows,
         "binary garbage": bytes(range(256)) * 100,
         "utf-16": "time_s,speed_kmh\n0,0\n1,10\n".encode("utf-16"),
         "5000-digit number": "time_s,speed_kmh\n0,0\n1," + "9" * 5000 + "\n",
         "one row": "time_s,speed_kmh\n0,0\n",
     }
+    if big:  # tens of MB each: worth a run of this script, not of every test run
+        texts["a 50 MB field"] = "time_s,speed_kmh\n0," + "9" * 50_000_000 + "\n"
+        texts["3 million rows"] = "time_s,speed_kmh\n" + "".join(f"{i},10\n" for i in range(3_000_000))
     cases = [Case("cycle CSV", n, sim(_w(d, f"cycle_{i}.csv", t))) for i, (n, t) in enumerate(texts.items())]
     cases += [Case("cycle CSV", "a directory", sim(str(d))),
               Case("cycle CSV", "no such file", sim(str(d / "nope.csv"))),
@@ -102,7 +102,7 @@ def _shipped(rel: str) -> str:
     return (ROOT / rel).read_text(encoding="utf-8")
 
 
-def toml_cases(d: Path) -> list[Case]:
+def toml_cases(d: Path, big: bool = True) -> list[Case]:
     params = _shipped("vehicle_sim/params/e4wd_prototype.toml")
     ecu = _shipped("firmware_py/cal/ecu.toml")
     course = _shipped("vehicle_sim/data/courses/course1.toml")
@@ -113,8 +113,9 @@ def toml_cases(d: Path) -> list[Case]:
         "5000-digit integer": "x = " + "9" * 5000 + "\n",
         "empty": "",
         "binary": bytes(range(256)) * 50,
-        "huge file (60 MB comment)": "#" + "x" * 60_000_000 + "\n",
     }
+    if big:
+        generic["huge file (60 MB comment)"] = "#" + "x" * 60_000_000 + "\n"
 
     def sub(text: str, old: str, new: str) -> str:
         assert old in text, old
@@ -192,7 +193,7 @@ def toml_cases(d: Path) -> list[Case]:
 
 
 # -- DBC --------------------------------------------------------------------------------
-def dbc_cases(d: Path) -> list[Case]:
+def dbc_cases(d: Path, big: bool = True) -> list[Case]:
     dbc = _shipped("dbc/opener.dbc")
     lines = dbc.splitlines(keepends=True)
     pedal_sig = next(i for i, line in enumerate(lines) if line.strip().startswith("SG_ accel_pedal_pct"))
@@ -219,7 +220,8 @@ def dbc_cases(d: Path) -> list[Case]:
     edits["duplicate frame id"] = dbc.replace("BO_ 272 VEH_Dynamics", "BO_ 256 VEH_Dynamics", 1)
     edits["garbage"] = "BO_ x y z\nSG_ ???\n" * 10
     edits["empty"] = ""
-    edits["huge (40 MB comment)"] = dbc + 'CM_ "' + "x" * 40_000_000 + '";\n'
+    if big:
+        edits["huge (40 MB comment)"] = dbc + 'CM_ "' + "x" * 40_000_000 + '";\n'
     edits["signal beyond the frame"] = dbc.replace("BO_ 256 VEH_Pedals: 5 VEHICLE", "BO_ 256 VEH_Pedals: 2 VEHICLE", 1)
     cases = []
     for i, (n, t) in enumerate(edits.items()):
@@ -240,7 +242,7 @@ def _npy_header(shape: tuple, dtype: str = "<f8") -> bytes:
     return b"\x93NUMPY\x01\x00" + struct.pack("<H", len(hdr)) + hdr
 
 
-def npz_cases(d: Path) -> list[Case]:
+def npz_cases(d: Path, big: bool = True) -> list[Case]:
     import numpy as np
 
     files = {}
@@ -255,9 +257,9 @@ def npz_cases(d: Path) -> list[Case]:
             z.open("trac_uf.npy", "w", force_zip64=True) as m:
         m.write(_npy_header((256 << 20,)))
         block = b"\0" * (16 << 20)
-        for _ in range(128):  # 2 GiB of zeros, a few MB deflated
+        for _ in range(128 if big else 4):  # 2 GiB of zeros, a few MB deflated (64 MiB: twice the member cap)
             m.write(block)
-    files["zip bomb (2 GiB of zeros)"] = p.read_bytes()
+    files["zip bomb (2 GiB of zeros)" if big else "zip bomb (64 MiB of zeros)"] = p.read_bytes()
     p = d / "npz_obj.npz"
     np.savez(p, meta=np.array([{"a": 1}], dtype=object))
     files["pickled object array"] = p.read_bytes()
@@ -310,7 +312,7 @@ def _frame(fid: int, data: bytes, t_ns: int = 0) -> bytes:
                        "dlc": len(data), "data": base64.b64encode(data).decode()}).encode()
 
 
-def mcap_cases(d: Path) -> list[Case]:
+def mcap_cases(d: Path, big: bool = True) -> list[Case]:
     sys.path.insert(0, str(ROOT))
     from dbc.codec import default_codec
     from dbc.lockstep import sync_data
@@ -366,7 +368,7 @@ def mcap_cases(d: Path) -> list[Case]:
 
 
 # -- fault specs and numeric options ------------------------------------------------------
-def spec_cases(d: Path) -> list[Case]:
+def spec_cases(d: Path, big: bool = True) -> list[Case]:
     specs = ["noise@1-2,rate=inf", "noise@1-2,rate=nan", "noise@1-2,rate=1e9", "txfull@1-2,fail=inf",
              "jump:front_stator_c@1,delta=inf", "drop:VEH_Pedals@nan-2", "drop:VEH_Pedals@5-1", "drop:NOPE@1-2",
              "kill:ecu@-1", "", "drop:VEH_Pedals@1-2,ms=1e300", "delay:VEH_Pedals@1-2,ms=-5", "explode:x@1",

@@ -141,6 +141,16 @@ def opener(root):
 
 
 @pytest.fixture(scope="session")
+def opener_in():
+    """``opener_in(cwd, *args, timeout=300)``: like ``opener``, run in the folder ``cwd``
+    (for commands whose defaults write beside them)."""
+    def run(cwd, *args, timeout: float = 300) -> subprocess.CompletedProcess:
+        return run_in_process(args, Path(cwd), timeout)
+
+    return run
+
+
+@pytest.fixture(scope="session")
 def opener_process(root):
     """``opener_process(*args, timeout=300, console_script=False, **kw)``: an ``opener``
     command run as a user would, a fresh interpreter (``python -m vehicle_sim.commands``,

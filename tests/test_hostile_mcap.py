@@ -792,7 +792,7 @@ def test_the_cli_and_python_can_player_on_a_bomb_in_a_capped_process(bombs, tmp_
     p = subprocess.run([sys.executable, "-m", "vehicle_sim.commands", "analyze", str(bombs["lying chunk"]), "--no-plots",
                         "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=120, cwd=ROOT, env=env,
                        preexec_fn=_limit)
-    assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "opener analyze: error: " in lines[0] and "missing signals" in lines[0], lines
     p = subprocess.run([sys.executable, "-m", "can.player", "-i", "virtual", "-c", f"bomb-{os.getpid()}",

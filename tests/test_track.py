@@ -292,7 +292,7 @@ def test_a_log_without_the_signals_names_them(tmp_path, one_line_error, opener_p
                     drop=("BMS_Status",))
     p = opener_process("analyze", str(log), "--out", str(tmp_path / "o"))
     one_line_error(p, "missing signals BMS_Status.battery_voltage_v, BMS_Status.battery_current_a")
-    assert p.returncode == 1
+    assert p.returncode == 2  # refused input
     p = opener_process("analyze", str(log), "--signal", "speed=VEH_Dynamics.no_such_signal")
     one_line_error(p, "the DBC has no VEH_Dynamics.no_such_signal")
 

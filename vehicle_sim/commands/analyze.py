@@ -67,14 +67,13 @@ def _do_analyze(args: argparse.Namespace) -> int:
     if args.label and len(args.label) != len(args.logs):
         raise UsageError(f"--label: give one per log ({len(args.logs)}), got {len(args.label)}")
     warn = (lambda m: None) if args.quiet else ta.stderr_warn
-    try:
-        runs = [ta.read_run(p, codec, signals, args.time, args.label[i] if args.label else None, warn=warn)
-                for i, p in enumerate(args.logs)]
-        groups = ta.group_by_course(runs)
-        results = [ta.analyse(g, args.step, sigma_floor_ms=args.sigma_floor / 3.6, warn=warn) for g in groups.values()]
-    except (ta.AnalysisError, ta.LogError) as exc:
-        # A log that cannot be read or analysed fails the run (1); replay reports an unreadable log as bad input (2).
-        raise OpenerError(str(exc), EXIT_FAILED) from None
+    # A log that cannot be read (LogError) or analysed (AnalysisError: no frames, missing
+    # signals, a vehicle that never moved) is refused input: both end the command with 2,
+    # as replay does, through the top-level handler.
+    runs = [ta.read_run(p, codec, signals, args.time, args.label[i] if args.label else None, warn=warn)
+            for i, p in enumerate(args.logs)]
+    groups = ta.group_by_course(runs)
+    results = [ta.analyse(g, args.step, sigma_floor_ms=args.sigma_floor / 3.6, warn=warn) for g in groups.values()]
     out = args.out or (Path("logs") / "analysis")
     written = []
     try:

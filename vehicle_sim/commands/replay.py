@@ -47,6 +47,11 @@ def _do_replay(args: argparse.Namespace) -> int:
         mode = "lock-step, in-process"
     if info.get("ticks_in_log", 0) == 0:
         raise UsageError(f"{args.log}: no lock-step ticks in this log (nothing to replay)")
+    if cmp.compared == 0 and cmp.missing == 0:
+        # ticks but no frame of the energy manager on either side: a log of the plant
+        # alone (or crafted) holds nothing to judge the ECU by, which is not a mismatch
+        raise UsageError(f"{args.log}: the log has {info['ticks_in_log']} lock-step ticks but no frame of the energy "
+                         "manager to compare (record the ECU on the bus too)")
     print(replay.format_summary(cmp, info, mode))
     if cmp.truncated:
         print(f"opener replay: warning: {args.log} is truncated {cmp.truncated}", file=sys.stderr)
