@@ -33,7 +33,7 @@ from dbc.codec import Codec
 from dbc.lockstep import FLAG_STOP, HELLO_TICK, read_sync
 from firmware_py.can_io import TICK_S, InputAssembler, OutputEncoder
 from firmware_py.energy_manager import EnergyManager
-from firmware_py.realtime import quiet_interpreter, realtime_setup, sleep_until
+from firmware_py.scheduler import quiet_interpreter, realtime_setup, sleep_until
 from firmware_py.signals import OUTPUT_FIELDS, Outputs
 
 

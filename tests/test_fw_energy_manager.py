@@ -24,7 +24,7 @@ def test_firmware_never_imports_the_plant_or_a_clock():
             if isinstance(node, (ast.Import, ast.ImportFrom)):
                 names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""]
                 assert not any(n.split(".")[0] == "vehicle_sim" for n in names), f
-        if f.name not in ("__main__.py", "runtime.py", "realtime.py", "process.py", "scheduler.py", "app.py"):
+        if f.name not in ("__main__.py", "runtime.py", "process.py", "scheduler.py", "app.py"):
             src = f.read_text()
             for clock in ("time.time(", "time.monotonic(", "time.perf_counter(", "time.sleep("):
                 assert clock not in src, (f, clock)

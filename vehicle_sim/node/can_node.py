@@ -23,7 +23,7 @@ from dbc.bus import SendStats, recv_or_none, send_with_retry
 from dbc.e2e import E2EReceiver
 from dbc.errors import EXIT_FAILED, OpenerError
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, read_sync, sync_data
-from firmware_py.realtime import sleep_until
+from firmware_py.scheduler import sleep_until
 from vehicle_sim.loop.controller import Commands
 from vehicle_sim.node.signals import sensor_signals
 from vehicle_sim.plant.model import DT, Sensors

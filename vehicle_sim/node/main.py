@@ -24,7 +24,7 @@ from dbc.bus import add_bus_args, describe, open_bus, resolve
 from dbc.codec import load_rig_codec
 from dbc.faults import FaultyBus, faults_from_args
 from dbc.units import TICK_S
-from firmware_py.realtime import quiet_interpreter, realtime_setup
+from firmware_py.scheduler import quiet_interpreter, realtime_setup
 from firmware_py.shell import OneLineParser, add_debug_arg, positive_float, run_main
 from vehicle_sim.loop.report import format_report, print_json
 from vehicle_sim.loop.runner import run_offline

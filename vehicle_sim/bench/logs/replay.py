@@ -31,7 +31,7 @@ from dbc.units import TICK_S
 from firmware_py.calibration import load_calibration
 from firmware_py.can_io import InputAssembler, OutputEncoder
 from firmware_py.energy_manager import EnergyManager
-from firmware_py.realtime import sleep_until
+from firmware_py.scheduler import sleep_until
 from firmware_py.runtime import supervision_signals
 from vehicle_sim.bench.logs.mcap_log import ReadReport, read_metadata
 from vehicle_sim.bench.logs.ticks import MAX_GAP_S, MAX_RUN_S, split_ticks
