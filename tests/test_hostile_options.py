@@ -330,3 +330,25 @@ def test_a_fault_spec_parses_within_its_bounds_or_is_refused(spec):
     for key, v in f.params.items():
         lo, hi, integer, _ = PARAMS[f.kind][key]
         assert math.isfinite(v) and lo <= v <= hi and (not integer or float(v).is_integer()), (spec, key, v)
+
+
+# -- analyze --signal ROLE=Message.signal ---------------------------------------------------
+_signal_specs = st.one_of(
+    st.text(max_size=60),
+    st.builds(lambda r, m, s: f"{r}={m}.{s}", st.sampled_from(["speed", "voltage", "current", "u_f", "x", ""]),
+              st.text(max_size=20), st.text(max_size=20)),
+    st.sampled_from(["speed=VEH_Dynamics.vehicle_speed_kmh", "speed=VEH_Dynamics.no_such", "speed=A\nB.c",
+                     "u_f=EM_Status.u_f", "speed=" + "M" * 5000 + ".s"]))
+
+
+@settings(max_examples=300, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(_signal_specs)
+def test_any_signal_spec_is_taken_or_refused_in_one_line(opener, tmp_path, spec):
+    # before any log is read: the spec and the DBC are checked first, so a log that is not
+    # there is the only thing a valid spec can trip over next (one line, exit 2 either way)
+    p = opener("analyze", str(tmp_path / "none.mcap"), "--signal", spec, "--no-plots", "--out", str(tmp_path / "o"))
+    lines = [x for x in p.stderr.splitlines() if x.strip()]
+    assert p.returncode == 2 and len(lines) == 1 and "Traceback" not in p.stderr, (spec, p.stderr[-500:])
+    assert len(lines[0]) < 600, lines[0][:200]
+    assert not (tmp_path / "o").exists()

@@ -74,9 +74,16 @@ def parse_signal(spec: str) -> tuple[str, tuple[str, str]]:
     """``role=Message.signal`` (``--signal``) -> (role, (message, signal))."""
     role, _, ref = spec.partition("=")
     msg, _, sig = ref.partition(".")
-    if role not in SIGNALS or not msg or not sig:
-        raise AnalysisError(f"--signal {spec!r}: expected ROLE=Message.signal with ROLE one of {', '.join(SIGNALS)}")
+    if role not in SIGNALS or not _dbc_name(msg) or not _dbc_name(sig):
+        raise AnalysisError(f"--signal {spec[:200]!r}: expected ROLE=Message.signal with ROLE one of "
+                            f"{', '.join(SIGNALS)} and DBC names (letters, digits, _)")
     return role, (msg, sig)
+
+
+def _dbc_name(name: str) -> bool:
+    # DBC names are C identifiers; anything else (a newline, a 100 kB argument) would
+    # only come back in an error message
+    return 0 < len(name) <= 128 and name.isascii() and name.isidentifier()
 
 
 @dataclass
