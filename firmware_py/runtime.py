@@ -14,7 +14,10 @@ inputs and the time it is handed.
   to 1 ms before the deadline, then spin. After a stall the loop skips the
   missed ticks instead of catching up - an ECU must step on fresh inputs, and
   running several steps back to back on the same frames would only replay
-  stale data - and counts them as overruns.
+  stale data - and counts them as overruns; so does a wake-up a whole tick
+  late. Each tick reads frames for at most half the period, and a frame is
+  stamped with the tick it is read in: frames that come faster than the ECU
+  reads them wait in the queue, never hold the step back (issue 13).
 """
 
 from __future__ import annotations
@@ -35,6 +38,9 @@ from firmware_py.can_io import TICK_S, InputAssembler, OutputEncoder
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.realtime import quiet_interpreter, realtime_setup, sleep_until
 from firmware_py.signals import OUTPUT_FIELDS, Outputs
+
+# The share of the 10 ms period the real-time loop spends reading frames before it steps.
+DRAIN_SHARE = 0.5
 
 
 @dataclass
@@ -259,8 +265,16 @@ class EcuRuntime:
             wake = sleep_until(deadline)
             late = (wake - deadline) * 1e6
             self._lat_window.append(late)
+            if wake - deadline >= period:  # woke a whole tick late or more: step in the tick it is now
+                skip = int((wake - deadline) // period)
+                s.overruns += skip
+                k += skip
+            drain_end = wake + period * DRAIN_SHARE
             stop = False
-            while True:  # everything that arrived since the last step
+            # What arrived since the last step, for at most DRAIN_SHARE of the period: a frame is
+            # stamped with the tick it is read in, and frames that keep coming faster than this
+            # process reads them wait for the next tick instead of holding the step back.
+            while time.monotonic() < drain_end:
                 msg = recv_or_none(bus, 0.0, self.rx_errors)
                 if msg is None:
                     break
