@@ -127,12 +127,41 @@ def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: in
         if isinstance(exc, OSError) and exc.errno == errno.ENODEV:
             reason = f"no such device '{channel}': {SETUP_HINT}"
         raise BusError(f"cannot open {interface}:{channel}: {reason}") from None
-    sock = getattr(bus, "socket", None)
-    if sock is None:  # udp_multicast keeps its socket one level down
-        sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    sock = _socket_of(bus)
     if sock is not None and rcvbuf:
         bus.rcvbuf_bytes = _enlarge_rcvbuf(sock, rcvbuf, force=recorder)
     return bus
+
+
+def _socket_of(bus):
+    """The kernel socket behind a python-can bus, or None (virtual buses have none)."""
+    sock = getattr(bus, "socket", None)
+    if sock is None:  # udp_multicast keeps its socket one level down
+        sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    return sock if hasattr(sock, "getsockopt") else None
+
+
+# SO_MEMINFO (Linux 3.17+, asm-generic/socket.h): the socket's memory counters, u32 each;
+# the ninth (SK_MEMINFO_DROPS) counts the frames the kernel dropped because the
+# receive queue was full - what SO_RXQ_OVFL would report per message.
+SO_MEMINFO = getattr(socket, "SO_MEMINFO", 55)
+SK_MEMINFO_DROPS = 8
+
+
+def rx_queue_drops(bus) -> int | None:
+    """Frames the kernel dropped at this bus's full receive queue since it was opened (a
+    node that was starved longer than its queue lasts), or None where that cannot be read
+    (no socket, or not Linux)."""
+    sock = _socket_of(bus)
+    if sock is None or not sys.platform.startswith("linux"):
+        return None
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, 4 * (SK_MEMINFO_DROPS + 1))
+    except OSError:
+        return None
+    if len(raw) < 4 * (SK_MEMINFO_DROPS + 1):
+        return None
+    return int.from_bytes(raw[4 * SK_MEMINFO_DROPS:4 * (SK_MEMINFO_DROPS + 1)], sys.byteorder)
 
 
 # Python's socket module has no SO_RCVBUFFORCE; Linux's value (asm-generic/socket.h).

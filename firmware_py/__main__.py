@@ -18,7 +18,7 @@ from pathlib import Path
 
 import orjson
 
-from dbc.bus import add_bus_args, describe, open_bus, resolve
+from dbc.bus import add_bus_args, describe, open_bus, resolve, rx_queue_drops
 from dbc.codec import load_rig_codec
 from dbc.faults import FaultyBus, faults_from_args
 from firmware_py.calibration import load_calibration
@@ -100,7 +100,7 @@ def _run(args: argparse.Namespace) -> int:
         log(f"ecu: warning: {w}")
     faults = faults_from_args(args.fault, args.scenario, codec)
     cfg = resolve(args)
-    bus = open_bus(cfg)
+    bus = raw_bus = open_bus(cfg)
     writer = StateWriter(sys.stdout) if args.emit_state else None
     clock = {"rt": None}
     if faults:
@@ -123,6 +123,7 @@ def _run(args: argparse.Namespace) -> int:
         else:
             summary = rt.run_realtime(args.duration, rt=not args.no_rt_priority)
     finally:
+        drops = rx_queue_drops(raw_bus)  # before shutdown closes the socket
         bus.shutdown()
     t = summary.timing()
     if writer is not None:
@@ -134,7 +135,7 @@ def _run(args: argparse.Namespace) -> int:
                              "rejected_sync": summary.rejected_sync,
                              "faults": bus.stats.as_dict() if isinstance(bus, FaultyBus) else {},
                              "tx_by_id": {hex(k): v for k, v in summary.tx_by_id.items()},
-                             "rx_frames": summary.rx_frames, "duplicates": summary.duplicates, "gaps": summary.gaps,
+                             "rx_frames": summary.rx_frames, "rx_queue_drops": drops, "duplicates": summary.duplicates, "gaps": summary.gaps,
                              "overruns": summary.overruns, "rt_note": summary.rt_note, **t}})
         writer.close()
     msg = (f"ecu: {summary.steps} steps ({summary.stopped_by}); rx {summary.rx_frames} tx {summary.tx_frames} frames; "
@@ -144,6 +145,8 @@ def _run(args: argparse.Namespace) -> int:
                 f"max {t['lateness_max_us']:.0f} us; overruns {summary.overruns}")
     else:
         msg += f"; repeated ticks {summary.duplicates}, missed ticks {summary.gaps}"
+    if drops:
+        msg += f"; {drops} frames lost at the full receive queue"
     sup = rt.assembler.supervisor
     if sup is not None and sup.counts():
         msg += "; rejected " + ", ".join(f"{m} {c}" for m, c in sup.counts().items())

@@ -8,7 +8,7 @@ import sys
 import can
 import pytest
 
-from dbc.bus import SendStats, recv_or_none, send_with_retry
+from dbc.bus import SendStats, recv_or_none, rx_queue_drops, send_with_retry
 from dbc.codec import default_codec
 from dbc.e2e import E2EReceiver
 from dbc.faults import Fault, FaultError, FaultyBus, load_scenario, parse_fault
@@ -219,6 +219,41 @@ def test_bus_down_fails_sends_at_once_and_reports_once_on_receive(pair):
     p.t = 2.5
     p.send()
     assert len(p.received()) == 1
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SO_MEMINFO is Linux's")
+def test_the_kernels_receive_queue_drops_are_counted():
+    """What a starved node lost at its full receive queue (SO_MEMINFO's drop count): every
+    datagram sent to a socket with the smallest queue and not read is counted, nothing more."""
+    import socket
+    import types
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1)  # the kernel's minimum: a few datagrams
+        rx.bind(("127.0.0.1", 0))
+        bus = types.SimpleNamespace(socket=rx)
+        assert rx_queue_drops(bus) == 0
+        for _ in range(200):
+            tx.sendto(bytes(16), rx.getsockname())
+        rx.setblocking(False)
+        got = 0
+        while True:
+            try:
+                rx.recv(64)
+            except BlockingIOError:
+                break
+            got += 1
+        assert 0 < got < 200 and rx_queue_drops(bus) == 200 - got
+    finally:
+        rx.close()
+        tx.close()
+
+
+def test_a_bus_without_a_socket_has_no_drop_count():
+    with can.Bus(interface="virtual", channel="drops") as bus:
+        assert rx_queue_drops(bus) is None
 
 
 def test_noise_rate(pair):

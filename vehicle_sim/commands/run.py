@@ -96,6 +96,9 @@ def _do_run(args: argparse.Namespace) -> int:
             print(f"  ECU timing                 lateness p50 {rep.get('ecu_lateness_p50_us', float('nan')):.0f} us, "
                   f"p99 {rep.get('ecu_lateness_p99_us', float('nan')):.0f} us, max {rep.get('ecu_lateness_max_us', float('nan')):.0f} us, "
                   f"overruns {rep.get('ecu_overruns')}")
+        if rep.get("ecu_rx_queue_drops"):
+            print(f"  ECU receive queue          {rep['ecu_rx_queue_drops']} frames dropped by the kernel "
+                  "(the ECU was starved longer than its queue lasts)")
         for line in supervision_lines(rep, args.fault, args.scenario):
             print(line)
         if rep.get("stopped_early"):

@@ -181,6 +181,7 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
         rep["ecu_send_retries"] = ecu_summary.get("send_retries", 0)
         rep["ecu_faults"] = ecu_summary.get("faults", {})
         rep["ecu_rx_errors"] = ecu_summary.get("rx_errors", {})
+        rep["ecu_rx_queue_drops"] = ecu_summary.get("rx_queue_drops")
         rep["ecu_send_errors"] = ecu_summary.get("send_errors", {})
         if cfg.mode == "realtime":
             rep.update({f"ecu_{k}": ecu_summary.get(k) for k in ("lateness_p50_us", "lateness_p99_us", "lateness_max_us",
