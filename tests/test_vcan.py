@@ -116,8 +116,9 @@ def safe_stop_gaps(log):
     return out
 
 
-@pytest.mark.skipif(SLOW, reason="real time cannot be judged in a software-emulated guest (10-30x slower, "
-                    "1400-2800 ECU overruns in 12 s); the real-time paths run on the host over udp_multicast")
+@pytest.mark.skipif(SLOW, reason="real time cannot be judged in a software-emulated guest (the plant runs at "
+                    "0.15-0.3x real time and its frames reach the sockets once a second: docs/rig.md, issue 13); "
+                    "the real-time paths run on the host over udp_multicast")
 def test_realtime_run_completes_without_a_safe_state(tmp_path, opener_process):
     """The ECU waits in INIT (no torque, no fault) until the plant's frames have come, then
     runs NORMAL to the end: no input ever times out on a healthy bus. Emulated (10-30x
