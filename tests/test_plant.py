@@ -2,6 +2,7 @@
 
 import copy
 import math
+import threading
 
 import pytest
 
@@ -96,3 +97,13 @@ def test_energy_balance_closes_on_a_segment(params):
     assert abs(r.metrics["energy_balance_residual_pct"]) < 1e-6
     assert abs(r.metrics["energy_balance_soc_residual_pct"]) < 0.01
     assert r.metrics["syncs"] > 0 and r.metrics["sync_kwh"] > 0
+
+
+def test_a_run_stopped_before_its_first_step_reports_that_one_step(params):
+    # SIGTERM to `opener run` before its first tick once gave an IndexError from the
+    # empty rows; the run covers the one step it always drives
+    stop = threading.Event()
+    stop.set()
+    r = run_offline(get_cycle("nedc"), policy_factory("fifty"), params, stop=stop)
+    assert r.metrics["duration_s"] == pytest.approx(0.01) and r.metrics["distance_km"] == 0.0
+    assert len(r.series["t"]) == 1

@@ -107,7 +107,9 @@ def run_offline(
     done = n
     try:
         for k in range(n):
-            if stop is not None and stop.is_set():
+            # a stop before the first step still drives that one step: a report covers at
+            # least one tick (the metrics are reductions over the rows driven)
+            if k and stop is not None and stop.is_set():
                 done = k
                 break
             accel, brake = drv_step(k, state.v, state.x)
