@@ -28,7 +28,7 @@ from dbc.errors import OpenerError
 from dbc.lockstep import HELLO_TICK, ack_data, read_ack, read_sync, sync_data
 from vehicle_sim.commands import main
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 BASE = DBC_PATH.read_text()
 TICK_LE = ' SG_ tick : 12|32@1+ (1,0) [0|4294967295] "" EM\n SG_ sync_flags : 44|8@1+'
 NO_IDS = "\n".join(line for line in BASE.splitlines() if not line.startswith('BA_ "E2EDataId" BO_'))

@@ -14,7 +14,7 @@ from firmware_py.limits import allocate, envelope_torque
 from firmware_py.signals import ClutchState, Inputs
 
 CAL = load_calibration()
-FW = pathlib.Path(__file__).resolve().parents[1] / "firmware_py"
+FW = pathlib.Path(__file__).resolve().parents[2] / "firmware_py"
 
 
 def test_firmware_never_imports_the_plant_or_a_clock():

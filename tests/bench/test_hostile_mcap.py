@@ -41,7 +41,7 @@ from vehicle_sim.bench.logs.ticks import MAX_RUN_S, split_ticks
 from vehicle_sim.bench.studies import track_analysis as ta
 from vehicle_sim.commands import main
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = ROOT / "tests" / "golden" / "nedc_30s_bm13_lockstep.mcap"
 CODEC = default_codec()
 RAW = ml.RAW_TOPIC

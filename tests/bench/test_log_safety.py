@@ -25,7 +25,7 @@ from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames
 from vehicle_sim.bench.rig.config import default_log_path
 from vehicle_sim.commands import main
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 # A child: a 2000 frames/s flood on a virtual bus and `opener record` on it, in one process
 # (python-can's virtual bus reaches only within a process). The signal handler `record`
