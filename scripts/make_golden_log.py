@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Regenerate the golden log that tests/test_rig.py replays against the current ECU.
+"""Regenerate the golden log that tests/bench/test_rig.py replays against the current ECU.
 
     python scripts/make_golden_log.py
 
