@@ -46,11 +46,11 @@ def test_the_study_command_runs_on_dask(tmp_path, opener_process):
     assert (tmp_path / "s" / "results.csv").exists()
 
 
-def test_executor_errors_are_one_line(one_line_error, opener_process):
+def test_executor_errors_are_one_line(one_line_error, opener):
     with pytest.raises(ExecutorError, match="unknown executor"):
         make_executor("ray")
-    one_line_error(opener_process("study", "--cycles", "nedc", "--scheduler", "tcp://127.0.0.1:1"),
+    one_line_error(opener("study", "--cycles", "nedc", "--scheduler", "tcp://127.0.0.1:1"),
                    "--scheduler needs --executor dask")
-    r = opener_process("study", "--cycles", "nedc", "--strategies", "BM2", "--duration", "5", "--executor", "dask",
-                       "--scheduler", "tcp://127.0.0.1:9", "--no-figures", "--no-progress", timeout=120)
+    r = opener("study", "--cycles", "nedc", "--strategies", "BM2", "--duration", "5", "--executor", "dask",
+               "--scheduler", "tcp://127.0.0.1:9", "--no-figures", "--no-progress", timeout=120)
     one_line_error(r, "cannot reach the Dask scheduler tcp://127.0.0.1:9")

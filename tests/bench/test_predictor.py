@@ -139,7 +139,7 @@ def test_weights_round_trip_and_one_scalar_call_matches_the_batch(tmp_path):
     ("shape", "array shapes do not form a 7-input network"),
     ("nan", "expected finite numbers"),
 ])
-def test_a_malformed_predictor_file_is_a_one_line_calibration_error(tmp_path, breakage, message, one_line_error, opener_process):
+def test_a_malformed_predictor_file_is_a_one_line_calibration_error(tmp_path, breakage, message, one_line_error, opener):
     p = tmp_path / "bad.npz"
     if breakage == "notzip":
         p.write_bytes(b"not a zip")
@@ -157,7 +157,7 @@ def test_a_malformed_predictor_file_is_a_one_line_calibration_error(tmp_path, br
     with pytest.raises(CalibrationError, match=message) as e:
         load_predictors(p)
     assert "\n" not in str(e.value)
-    r = opener_process("simulate", "--cycle", "nedc", "--duration", "5", "--strategy", "PRED4", "--predictor", str(p))
+    r = opener("simulate", "--cycle", "nedc", "--duration", "5", "--strategy", "PRED4", "--predictor", str(p))
     one_line_error(r, message)
 
 
@@ -276,13 +276,13 @@ def test_train_predictor_regenerates_everything_and_the_same_seed_the_same_weigh
     (["--cycles", "ftp75", "nowhere"], "nowhere"),
     (["--seeds", "a"], "--seeds must be a whole number in 0..4294967295, got 'a'"),
 ])
-def test_bad_train_predictor_input_is_one_line(args, message, one_line_error, opener_process):
-    one_line_error(opener_process("train-predictor", *args), message)
+def test_bad_train_predictor_input_is_one_line(args, message, one_line_error, opener):
+    one_line_error(opener("train-predictor", *args), message)
 
 
-def test_too_little_data_ends_with_one_error_line_after_the_progress_line(tmp_path, opener_process):
-    r = opener_process("train-predictor", "--cycles", "nedc", "hwfet", "--seeds", "0", "--duration", "15",
-                       "--horizons", "2", "--out", str(tmp_path))
+def test_too_little_data_ends_with_one_error_line_after_the_progress_line(tmp_path, opener):
+    r = opener("train-predictor", "--cycles", "nedc", "hwfet", "--seeds", "0", "--duration", "15",
+               "--horizons", "2", "--out", str(tmp_path))
     assert r.returncode == 1 and "Traceback" not in r.stderr
     last = r.stderr.strip().splitlines()[-1]
     assert last.startswith("opener train-predictor: error: N = 2 s: only") and "smaller class" in last

@@ -93,11 +93,11 @@ def test_replay_of_a_truncated_log(tmp_path, golden, opener_process):
     assert "Traceback" not in p.stderr
 
 
-def test_replay_of_bad_files_is_one_line(tmp_path, one_line_error, opener_process):
+def test_replay_of_bad_files_is_one_line(tmp_path, one_line_error, opener):
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"not an mcap at all")
-    one_line_error(opener_process("replay", str(junk)), "not an MCAP file")
-    one_line_error(opener_process("replay", str(tmp_path / "none.mcap")), "cannot read log")
+    one_line_error(opener("replay", str(junk)), "not an MCAP file")
+    one_line_error(opener("replay", str(tmp_path / "none.mcap")), "cannot read log")
 
 
 def test_python_can_logger_and_player_use_the_mcap_plugin(tmp_path):
@@ -139,11 +139,11 @@ def test_opener_record_stops_cleanly(tmp_path, opener_process):
     assert f.read_bytes()[-8:] == b"\x89MCAP0\r\n"  # finished: footer written
 
 
-def test_missing_bus_says_how_to_create_it(one_line_error, opener_process):
+def test_missing_bus_says_how_to_create_it(one_line_error, opener):
     if os.path.exists("/sys/class/net/vcan9"):
         pytest.skip("vcan9 exists here")
-    one_line_error(opener_process("ecu", "-i", "socketcan", "-c", "vcan9"), "vcan9")
-    p = opener_process("run", "--cycle", "nedc", "-i", "socketcan", "-c", "vcan9")
+    one_line_error(opener("ecu", "-i", "socketcan", "-c", "vcan9"), "vcan9")
+    p = opener("run", "--cycle", "nedc", "-i", "socketcan", "-c", "vcan9")
     one_line_error(p, "vcan9")
     assert "setup_vcan.sh" in p.stderr or "SocketCAN" in p.stderr
 

@@ -53,13 +53,13 @@ def test_simulate_with_a_strategy_json(opener_process):
         assert k in obj
 
 
-def test_unknown_strategy_and_bad_calibration_are_one_line(tmp_path, one_line_error, opener_process):
-    one_line_error(opener_process("simulate", "--cycle", "nedc", "--strategy", "BM99"), "unknown strategy 'BM99'")
+def test_unknown_strategy_and_bad_calibration_are_one_line(tmp_path, one_line_error, opener):
+    one_line_error(opener("simulate", "--cycle", "nedc", "--strategy", "BM99"), "unknown strategy 'BM99'")
     bad = tmp_path / "ecu.toml"
     bad.write_text("[meta]\n")
-    one_line_error(opener_process("simulate", "--cycle", "nedc", "--strategy", "BM2", "--ecu-calibration", str(bad)),
+    one_line_error(opener("simulate", "--cycle", "nedc", "--strategy", "BM2", "--ecu-calibration", str(bad)),
                    str(bad), "missing section")
     m = tmp_path / "map.npz"
     m.write_bytes(b"PK\x03\x04 truncated")
-    one_line_error(opener_process("simulate", "--cycle", "nedc", "--strategy", "BM2", "--motor-map", str(m)),
+    one_line_error(opener("simulate", "--cycle", "nedc", "--strategy", "BM2", "--motor-map", str(m)),
                    str(m), "not a readable motor map")

@@ -95,10 +95,10 @@ def test_strategy_ranges():
     assert expand_strategies(["BM1-BM20"]) == [f"BM{i}" for i in range(1, 21)]
 
 
-def test_bad_study_input_is_one_line(tmp_path, one_line_error, opener_process):
-    one_line_error(opener_process("study", "--cycles", "nope", "--out", str(tmp_path)), "unknown cycle 'nope'")
-    one_line_error(opener_process("study", "--strategies", "BM99", "--out", str(tmp_path)), "unknown strategy 'BM99'")
-    one_line_error(opener_process("study", "--jobs", "0", "--out", str(tmp_path)), "--jobs")
+def test_bad_study_input_is_one_line(tmp_path, one_line_error, opener):
+    one_line_error(opener("study", "--cycles", "nope", "--out", str(tmp_path)), "unknown cycle 'nope'")
+    one_line_error(opener("study", "--strategies", "BM99", "--out", str(tmp_path)), "unknown strategy 'BM99'")
+    one_line_error(opener("study", "--jobs", "0", "--out", str(tmp_path)), "--jobs")
 
 
 def test_an_alpha_beta_sweep_runs_each_grid_point_and_maps_it(tmp_path):

@@ -148,8 +148,8 @@ def test_opener_optimize_json_and_files(tmp_path, opener_process):
     (["--cycle", "nowhere", "--to", "10"], "nowhere"),
     (["--cycle", "nedc"], "--to S"),
 ])
-def test_bad_optimize_input_is_one_line(args, message, one_line_error, opener_process):
-    one_line_error(opener_process("optimize", *args), message)
+def test_bad_optimize_input_is_one_line(args, message, one_line_error, opener):
+    one_line_error(opener("optimize", *args), message)
 
 
 # -- the observer's validation ------------------------------------------------------------------

@@ -97,12 +97,12 @@ def test_a_course_is_driven_to_its_end_and_the_car_stops_there(params, short_cou
     assert m["duration_s"] == pytest.approx(s["t"][-1], abs=0.011)
 
 
-def test_course_errors_are_one_line(tmp_path, one_line_error, opener_process):
-    one_line_error(opener_process("simulate", "--course", "7", "--strategy", "BM13"), "unknown course '7'")
+def test_course_errors_are_one_line(tmp_path, one_line_error, opener):
+    one_line_error(opener("simulate", "--course", "7", "--strategy", "BM13"), "unknown course '7'")
     bad = tmp_path / "bad.toml"
     bad.write_text("straight_limit_kmh = 60\nlateral_accel_ms2 = 4\naccel_ms2 = 2\ndecel_ms2 = 2\n"
                    "[[segment]]\nradius_m = 2\nangle_deg = 90\n")
-    one_line_error(opener_process("simulate", "--course-file", str(bad), "--strategy", "BM13"),
+    one_line_error(opener("simulate", "--course-file", str(bad), "--strategy", "BM13"),
                    "segment 1", "radius_m = 2 is outside")
     with pytest.raises(CourseError, match="not a TOML"):
         (tmp_path / "x.toml").write_text("[[segment]\n")
@@ -285,19 +285,19 @@ def test_analyze_on_rig_logs_matches_the_plants_energy(track_logs, tmp_path, ope
         assert (out / f).stat().st_size > 0
 
 
-def test_a_log_without_the_signals_names_them(tmp_path, one_line_error, opener_process):
+def test_a_log_without_the_signals_names_them(tmp_path, one_line_error, opener):
     n = 200
     t = np.arange(n) * 0.01
     log = write_log(tmp_path / "nobms.mcap", t, np.full(n, 30.0), np.zeros(n), np.zeros(n), np.zeros(n),
                     drop=("BMS_Status",))
-    p = opener_process("analyze", str(log), "--out", str(tmp_path / "o"))
+    p = opener("analyze", str(log), "--out", str(tmp_path / "o"))
     one_line_error(p, "missing signals BMS_Status.battery_voltage_v, BMS_Status.battery_current_a")
     assert p.returncode == 2  # refused input
-    p = opener_process("analyze", str(log), "--signal", "speed=VEH_Dynamics.no_such_signal")
+    p = opener("analyze", str(log), "--signal", "speed=VEH_Dynamics.no_such_signal")
     one_line_error(p, "the DBC has no VEH_Dynamics.no_such_signal")
 
 
-def test_a_truncated_log_is_used_up_to_where_it_ends(track_logs, tmp_path, one_line_error, opener_process):
+def test_a_truncated_log_is_used_up_to_where_it_ends(track_logs, tmp_path, one_line_error, opener_process, opener):
     reps, _ = track_logs
     data = open(reps[0]["log"], "rb").read()
     cut = tmp_path / "cut.mcap"
@@ -313,9 +313,9 @@ def test_a_truncated_log_is_used_up_to_where_it_ends(track_logs, tmp_path, one_l
     assert any("ends after" in n for n in res["notes"])
     garbage = tmp_path / "garbage.mcap"
     garbage.write_bytes(b"not a log")
-    one_line_error(opener_process("analyze", str(garbage)), "not an MCAP file")
+    one_line_error(opener("analyze", str(garbage)), "not an MCAP file")
 
 
-def test_track_needs_a_known_strategy_and_course(one_line_error, opener_process):
-    one_line_error(opener_process("track", "--course", "3", "--strategy", "BM13", "--embedded"), "unknown course")
-    one_line_error(opener_process("track", "--course", "1", "--strategy", "BM99", "--embedded"), "BM99")
+def test_track_needs_a_known_strategy_and_course(one_line_error, opener):
+    one_line_error(opener("track", "--course", "3", "--strategy", "BM13", "--embedded"), "unknown course")
+    one_line_error(opener("track", "--course", "1", "--strategy", "BM99", "--embedded"), "BM99")

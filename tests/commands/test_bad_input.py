@@ -1,7 +1,10 @@
 """Every command with bad input: one line on stderr, a non-zero exit, never a traceback.
 
-Each case runs the command as a user would (a fresh interpreter). Files that are
-bad in a particular way are made per test from the shipped ones.
+Each refusal runs the command in this process (``vehicle_sim.commands.main``, the
+``opener`` fixture: stdout, stderr and exit status as a fresh interpreter shows them;
+nothing is started before the input is checked). The corrupted log's replay runs as a
+user would (a fresh interpreter). Files that are bad in a particular way are made per
+test from the shipped ones.
 """
 
 import os
@@ -87,16 +90,16 @@ if NO_VCAN9:
 
 
 @pytest.mark.parametrize("argv,fragments", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
-def test_bad_input_is_one_line_and_non_zero(argv, fragments, bad, one_line_error, opener_process):
+def test_bad_input_is_one_line_and_non_zero(argv, fragments, bad, one_line_error, opener):
     argv = [a.format(**bad) for a in argv]
-    p = opener_process(*argv, timeout=120)
+    p = opener(*argv, timeout=120)
     one_line_error(p, *[f.format(**bad) for f in fragments])
 
 
-def test_a_missing_bus_says_how_to_create_it(opener_process):
+def test_a_missing_bus_says_how_to_create_it(opener):
     if not NO_VCAN9:
         pytest.skip("vcan9 exists here")
-    p = opener_process("run", "--cycle", "nedc", "-i", "socketcan", "-c", "vcan9")
+    p = opener("run", "--cycle", "nedc", "-i", "socketcan", "-c", "vcan9")
     assert "setup_vcan.sh" in p.stderr or "vcan_vm.sh" in p.stderr, p.stderr
 
 

@@ -1,4 +1,4 @@
-"""`opener` as a user runs it: output shapes and one-line errors."""
+"""`opener` as a user runs it: output shapes (a fresh interpreter) and one-line errors (in this process)."""
 
 import json
 
@@ -28,22 +28,22 @@ def test_simulate_table(opener_process):
     assert "ΔSOC" in p.stdout and "#switches" in p.stdout
 
 
-def test_unknown_cycle_is_one_line(one_line_error, opener_process):
-    one_line_error(opener_process("simulate", "--cycle", "nope"), "unknown cycle 'nope'")
+def test_unknown_cycle_is_one_line(one_line_error, opener):
+    one_line_error(opener("simulate", "--cycle", "nope"), "unknown cycle 'nope'")
 
 
-def test_bad_cycle_file_is_one_line(tmp_path, one_line_error, opener_process):
+def test_bad_cycle_file_is_one_line(tmp_path, one_line_error, opener):
     f = tmp_path / "c.csv"
     f.write_text("time_s,speed_kmh\n0,0\n1,x\n")
-    one_line_error(opener_process("simulate", "--cycle-file", str(f)), str(f), "line 3")
+    one_line_error(opener("simulate", "--cycle-file", str(f)), str(f), "line 3")
 
 
-def test_bad_parameter_file_is_one_line(tmp_path, one_line_error, opener_process):
+def test_bad_parameter_file_is_one_line(tmp_path, one_line_error, opener):
     f = tmp_path / "p.toml"
     f.write_text("[meta]\nname = 'x'\n")
-    one_line_error(opener_process("simulate", "--cycle", "nedc", "--params", str(f)), str(f), "missing")
+    one_line_error(opener("simulate", "--cycle", "nedc", "--params", str(f)), str(f), "missing")
 
 
-def test_bad_duration_and_soc(one_line_error, opener_process):
-    one_line_error(opener_process("simulate", "--cycle", "nedc", "--duration", "-5"), "duration must be > 0")
-    one_line_error(opener_process("simulate", "--cycle", "nedc", "--soc", "2"), "--soc")
+def test_bad_duration_and_soc(one_line_error, opener):
+    one_line_error(opener("simulate", "--cycle", "nedc", "--duration", "-5"), "duration must be > 0")
+    one_line_error(opener("simulate", "--cycle", "nedc", "--soc", "2"), "--soc")

@@ -286,7 +286,7 @@ def test_kill_takes_the_process_down(root):
     assert "killed by an injected fault at 0.30 s" in p.stderr
 
 
-def test_opener_run_rejects_a_bad_fault_in_one_line(opener_process):
-    p = opener_process("run", "--embedded", "--cycle", "nedc", "--fault", "drop:NOPE", timeout=60)
+def test_opener_run_rejects_a_bad_fault_in_one_line(opener):
+    p = opener("run", "--embedded", "--cycle", "nedc", "--fault", "drop:NOPE", timeout=60)
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "no message 'NOPE'" in p.stderr
     assert "Traceback" not in p.stderr
