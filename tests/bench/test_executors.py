@@ -1,5 +1,11 @@
 """One executor interface for sweeps: local processes, or a Dask cluster (here a LocalCluster)."""
 
+import os
+import signal
+import subprocess
+import sys
+import time
+
 import pytest
 
 from vehicle_sim.bench.offline.executors import DaskExecutor, ExecutorError, LocalExecutor, make_executor
@@ -54,3 +60,46 @@ def test_executor_errors_are_one_line(one_line_error, opener):
     r = opener("study", "--cycles", "nedc", "--strategies", "BM2", "--duration", "5", "--executor", "dask",
                "--scheduler", "tcp://127.0.0.1:9", "--no-figures", "--no-progress", timeout=120)
     one_line_error(r, "cannot reach the Dask scheduler tcp://127.0.0.1:9")
+
+
+CTRL_C_CHILD = """
+import sys, time
+from vehicle_sim.bench.offline.executors import LocalExecutor
+print("started", flush=True)
+try:
+    for _ in LocalExecutor(2).map_unordered(time.sleep, [60.0] * 6):
+        pass
+except KeyboardInterrupt:
+    sys.exit(130)
+"""
+
+
+def test_ctrl_c_ends_a_local_sweep_at_once_and_its_workers_with_it(root):
+    # Ctrl-C in a terminal reaches the whole process group. The pool's own exit used to
+    # wait for every queued run (`opener study` hung on Ctrl-C); now the sweep ends in a
+    # moment, its workers with it, and no worker prints a traceback of its own.
+    p = subprocess.Popen([sys.executable, "-c", CTRL_C_CHILD], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        assert p.stdout.readline().strip() == "started"
+        time.sleep(1.5)  # the two workers are sleeping in their first runs
+        t = time.monotonic()
+        os.killpg(p.pid, signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+        assert p.returncode == 130 and time.monotonic() - t < 10, err
+        assert "Traceback" not in err, err
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            try:
+                os.killpg(p.pid, 0)  # anything left of the group (a worker still sleeping)?
+            except ProcessLookupError:
+                break
+            time.sleep(0.1)
+        else:
+            pytest.fail("a worker process outlived the interrupted sweep")
+    finally:
+        try:
+            os.killpg(p.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass

@@ -15,6 +15,7 @@ and closed after it: the same code path as a remote cluster, on one machine.
 from __future__ import annotations
 
 import os
+import signal
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Callable, Iterable, Iterator
 
@@ -27,6 +28,12 @@ class ExecutorError(OpenerError, RuntimeError):
     """The executor cannot run (missing package, unreachable scheduler); one line."""
 
 
+def _worker_ignores_sigint() -> None:
+    # Ctrl-C reaches the whole process group: the parent handles it (and ends the
+    # workers); a worker would only print a KeyboardInterrupt traceback of its own.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class LocalExecutor:
     def __init__(self, workers: int | None = None) -> None:
         self.workers = workers or os.cpu_count() or 1
@@ -36,9 +43,19 @@ class LocalExecutor:
         if self.workers <= 1 or len(items) <= 1:
             yield from map(fn, items)
             return
-        with ProcessPoolExecutor(min(self.workers, len(items))) as ex:
+        ex = ProcessPoolExecutor(min(self.workers, len(items)), initializer=_worker_ignores_sigint)
+        try:
             for fut in as_completed([ex.submit(fn, it) for it in items]):
                 yield fut.result()
+        except BaseException:
+            # Ctrl-C, a failed run, or a consumer that stopped: the pool's own exit would
+            # wait for every queued run (a study's 100, an hour); no queued run starts and
+            # the running ones are ended. The pool has no public way to end its workers.
+            for proc in list((getattr(ex, "_processes", None) or {}).values()):
+                proc.terminate()
+            ex.shutdown(wait=False, cancel_futures=True)
+            raise
+        ex.shutdown(wait=True)
 
     def describe(self) -> str:
         return f"{self.workers} local worker process{'es' if self.workers != 1 else ''}"
