@@ -176,7 +176,7 @@ def test_kill_9_loses_at_most_the_last_second_and_every_reader_goes_on(tmp_path,
     proc.kill()
     proc.communicate(timeout=60)
     rr = ReadReport()
-    frames = list(iter_frames(log, rr))
+    frames = list(iter_frames(log, rr, publish_time=True))  # a lock-step log: publish_time is the receive time
     assert rr.truncated and "s into the log" in rr.where, rr.where
     lost_s = t_kill - frames[-1][0] * 1e-9
     assert 0.0 <= lost_s <= 1.3, lost_s  # one flush interval, and the writer thread's scheduling

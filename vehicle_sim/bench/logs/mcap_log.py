@@ -1,18 +1,34 @@
 """MCAP logs of the bus: writing off the control thread, reading what survived.
 
-Layout of a log (JSON message encoding, so Foxglove plots any signal):
+Layout of a log (JSON message encoding, a JSON schema for every channel, so
+Foxglove plots any signal and checks every message):
 
 * ``/can/raw`` - every frame as received, shaped like ROS ``can_msgs/Frame``
-  (header.stamp, id, is_rtr, is_extended, is_error, is_fd, dlc, data as base64);
+  (header.stamp, header.frame_id = the bus channel, id, is_rtr, is_extended,
+  is_error, is_fd, dlc, data as base64);
 * ``/can/<Message>`` - each frame the DBC knows, decoded to flat signals
-  (``/can/INV_F_Status.front_speed_rpm`` in Foxglove's Plot panel), plus
-  ``e2e_ok`` where the frame is E2E-protected;
+  (``/can/INV_F_Status.front_speed_rpm`` in Foxglove's Plot panel); a signal
+  with a value table (``ecu_mode``) carries the table's name (``"normal"``)
+  and beside it the number (``ecu_mode_value``, plottable); ``e2e_ok`` where
+  the frame is E2E-protected;
 * ``/ecu/state`` - the ECU's internal state after every step;
-* ``/rig/events`` - run start and end, recording problems.
+* ``/rig/events`` - run start and end, the nodes' own log lines, recording
+  problems, as ``foxglove.Log`` (Foxglove's Log panel);
+* attachments: the DBC the run used and its calibration files; the metadata
+  record ``opener``: project version, their SHA-256, cycle, strategy, mode, ...
 
-log_time is the bus receive time in integer nanoseconds. The writer thread
-flushes (finishes the MCAP chunk) at least once a second, so a recorder that
-is killed loses at most the last second; a clean stop writes the summary.
+Times are integer nanoseconds. A real-time log's ``log_time`` is the bus
+receive time. A lock-step log's (``tick_time=True``) is simulated time: the
+run's start epoch + tick x 10 ms for everything that belongs to a tick (the
+plant's frames before ``SIM_Sync(k)`` and the sync itself: tick k; the ECU's
+answer after it: tick k; its state after step k: tick k); its
+``publish_time`` keeps the wall-clock receive time, so bus timing can still be
+studied (``iter_messages(..., publish_time=True)``). Every index MCAP defines
+is written (chunk, message, metadata, attachment), so an indexed reader (the
+Foxglove app's ``@mcap/core``, the Python ``mcap`` reader's seeking path)
+reads every message. The writer thread flushes (finishes the MCAP chunk) at
+least once a second, so a recorder that is killed loses at most the last
+second; a clean stop writes the summary.
 
 Reading (``iter_messages``, ``iter_frames``, ``read_metadata``) walks the
 records itself rather than through the ``mcap`` library's StreamReader, which
@@ -35,7 +51,7 @@ import threading
 import time
 import zlib
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -45,7 +61,10 @@ from mcap.writer import CompressionType, IndexType, Writer
 from dbc.bus import recv_or_none
 from dbc.codec import default_codec
 from dbc.errors import EXIT_USAGE, OpenerError
+from dbc.lockstep import FLAG_RETRY, HELLO_TICK, read_sync
+from dbc.units import TICK_S
 from firmware_py.runtime import state_record
+from firmware_py.signals import Outputs
 
 RAW_TOPIC = "/can/raw"
 STATE_TOPIC = "/ecu/state"
@@ -76,11 +95,101 @@ class RecordingError(OpenerError, RuntimeError):
     """The log cannot be written; the message is one line."""
 
 
+TICK_NS = round(TICK_S * 1e9)
+MAX_PENDING_FRAMES = 4096
+"""Frames a lock-step recorder holds while it waits for the sync that says their tick: a plant sends
+about 10 a tick; a node that floods the bus without syncs gets its frames written at the last
+tick's time once this many wait (memory stays bounded)."""
+
+_NUMBER = {"type": ["number", "null"]}   # null: a signal's SNA value (decoded as NaN)
+
+
 def _message_schema(m) -> dict:
-    props = {s.name: {"type": "number", "description": s.unit} for s in m.signals}
+    props: dict[str, dict] = {}
+    for s in m.signals:
+        if s.choices:
+            table = ", ".join(f"{int(k)}: {v}" for k, v in sorted(s.choices.items()))
+            props[s.name] = {"type": "string", "description": f"value table: {table}"}
+            props[s.name + "_value"] = {**_NUMBER, "description": f"{s.name} as a number ({table})"}
+        else:
+            props[s.name] = {**_NUMBER, "description": s.unit}
     if m.protected:
-        props["e2e_ok"] = {"type": "boolean"}
+        props["e2e_ok"] = {"type": "boolean", "description": "the frame's CRC and length check"}
     return {"title": m.name, "type": "object", "properties": props}
+
+
+def _choices(m) -> tuple[tuple[str, dict[int, str]], ...]:
+    return tuple((s.name, {int(k): str(v) for k, v in s.choices.items()}) for s in m.signals if s.choices)
+
+
+def decoded_record(m, data: bytes, choices=None) -> dict | None:
+    """A frame as its /can/<Message> record (value-table names beside their numbers, e2e_ok),
+    or None where the DBC cannot decode it. ``choices``: ``_choices(m)``, computed once by a writer."""
+    try:
+        dec = m.decode(data)
+    except Exception:  # noqa: BLE001 - a frame the DBC cannot decode is not decoded, only kept raw
+        return None
+    for name, table in (choices if choices is not None else _choices(m)):
+        v = dec.get(name)
+        dec[name + "_value"] = v
+        dec[name] = table.get(int(v), str(int(v))) if v == v and v is not None else None
+    if m.protected:
+        dec["e2e_ok"] = m.check(data) is None
+    return dec
+
+
+def _state_schema() -> dict:
+    kinds = {bool: {"type": "boolean"}, int: {"type": "integer"}, float: {"type": "number"}}
+    props = {"tick": {"type": "integer", "description": "the step (lock-step: the plant's tick)"},
+             "now_s": {"type": "number", "description": "s, the ECU's time"},
+             "strategy": {"type": "string", "description": "the ECU design (BM1, BM2, BM13, ...)"}}
+    for f in fields(Outputs):
+        props[f.name] = dict(kinds[type(f.default)])
+    props["split_two_motor"] = {"type": "boolean"}
+    props["split_last_switch_s"] = {"type": ["number", "null"], "description": "s, the last split switch (null: none yet)"}
+    return {"title": "opener/EcuState", "type": "object", "properties": props}
+
+
+# foxglove.Log as Foxglove's schemas define it (JSON schema), so the Log panel shows the rig's events.
+LOG_SCHEMA = {
+    "title": "foxglove.Log",
+    "description": "A log message",
+    "type": "object",
+    "properties": {
+        "timestamp": {"type": "object", "title": "time", "properties": {"sec": {"type": "integer", "minimum": 0},
+                                                                         "nsec": {"type": "integer", "minimum": 0}}},
+        "level": {"title": "foxglove.LogLevel", "description": "Log level",
+                  "oneOf": [{"title": "UNKNOWN", "const": 0}, {"title": "DEBUG", "const": 1}, {"title": "INFO", "const": 2},
+                            {"title": "WARNING", "const": 3}, {"title": "ERROR", "const": 4}, {"title": "FATAL", "const": 5}]},
+        "message": {"type": "string"},
+        "name": {"type": "string", "description": "the process or node that logged it (rig, ecu, plant)"},
+        "file": {"type": "string"},
+        "line": {"type": "integer", "minimum": 0},
+        "event": {"type": "string", "description": "opener: what happened (run-start, ecu, plant, run-end, ...)"},
+    },
+}
+LOG_INFO, LOG_WARNING, LOG_ERROR = 2, 3, 4
+
+
+def event_record(t_ns: int, kind: str, info: dict) -> dict:
+    """A rig event as foxglove.Log: the message is a node's own line (kind "ecu", "plant"), or the event and its details."""
+    text = info.get("line")
+    name = kind if kind in ("ecu", "plant") else "rig"
+    if not isinstance(text, str):
+        text = kind + "".join(f" {k}={v}" for k, v in info.items())
+    level = LOG_ERROR if ("error" in info or kind.endswith("stopped")) else (
+        LOG_WARNING if name != "rig" and ("warning" in text or "error" in text) else LOG_INFO)
+    rest = {k: v for k, v in info.items() if k != "line"}
+    return {"timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}, "level": level,
+            "message": text, "name": name, "file": "", "line": 0, "event": kind, **rest}
+
+
+def event_text(rec: dict) -> str:
+    """A /rig/events record's text: foxglove.Log's message, or an older log's "line"."""
+    text = rec.get("message")
+    if not isinstance(text, str):
+        text = rec.get("line")
+    return text if isinstance(text, str) else ""
 
 
 class McapLog:
@@ -88,7 +197,8 @@ class McapLog:
 
     def __init__(self, path: str | Path, codec=None, metadata: dict[str, str] | None = None,
                  flush_interval_s: float = 1.0, bus_name: str = "can0", bus=None, strict: bool = True,
-                 on_fail: Callable[[str], None] | None = None, overwrite: bool = False) -> None:
+                 on_fail: Callable[[str], None] | None = None, overwrite: bool = False, tick_time: bool = False,
+                 attachments: list[tuple[str, bytes, str]] | None = None, tap=None) -> None:
         """With ``bus``, the writer thread itself receives from it (one thread, no
         hand-off per frame); producers may still add states and events.
 
@@ -98,7 +208,13 @@ class McapLog:
         why - as it does, once, when writing fails later (disk full).
 
         An existing file is never replaced unless ``overwrite``: the file is created
-        with O_EXCL, so two runs can never write the same log (RecordingError, exit 2)."""
+        with O_EXCL, so two runs can never write the same log (RecordingError, exit 2).
+
+        ``tick_time``: a lock-step run; log_time is simulated time (the module's
+        docstring), publish_time the receive time. ``attachments``: (name, data,
+        media type) stored in the file. ``tap``: a live view, told every channel
+        (``tap.channel(topic, schema_name, schema)``) and, from the writer thread,
+        every message (``tap.message(topic, log_time_ns, json_bytes)``)."""
         if codec is None:
             codec = default_codec()
         self.path = Path(path)
@@ -107,6 +223,7 @@ class McapLog:
         self.flush_interval_s = flush_interval_s
         self._on_fail = on_fail
         self._failed: str | None = None
+        self._tap = tap
         # O_EXCL for files; a device or a pipe (/dev/null, a FIFO) exists and is written to.
         excl = not overwrite and (self.path.is_file() or not self.path.exists())
         try:
@@ -123,26 +240,42 @@ class McapLog:
                 raise RecordingError(why) from None
             self._fh = io.BytesIO()  # the writer's records go nowhere; nothing is recorded
             self.failed = f"recording stopped: {why}"
-        # Chunk indexes only: per-message indexes would be a third of the file (16 uncompressed
-        # bytes a message) and no reader here needs them; seeking by chunk still works.
+        # Every index: the Foxglove app's reader (@mcap/core's indexed reader) needs the message
+        # indexes; they cost about 16 bytes a message uncompressed (docs/rig.md states the size cost).
         self._w = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024,
-                         index_types=IndexType.CHUNK | IndexType.METADATA)
+                         index_types=IndexType.ALL)
         self._w.start(profile="", library="opener")
-        raw_schema = self._w.register_schema("can_msgs/Frame", "jsonschema", orjson.dumps(FRAME_SCHEMA))
-        self._raw = self._w.register_channel(RAW_TOPIC, "json", raw_schema, {"bus": bus_name})
+        self._raw = self._channel(RAW_TOPIC, "can_msgs/Frame", FRAME_SCHEMA, {"bus": bus_name})
         self._chan: dict[int, int] = {}
+        self._choices: dict[int, tuple] = {}
+        self._topic: dict[int, str] = {}
         for m in codec.messages:
-            sid = self._w.register_schema(m.name, "jsonschema", orjson.dumps(_message_schema(m)))
-            self._chan[m.frame_id] = self._w.register_channel(f"/can/{m.name}", "json", sid,
-                                                              {"frame_id": hex(m.frame_id)})
-        state_schema = self._w.register_schema("opener/EcuState", "jsonschema",
-                                               orjson.dumps({"title": "opener/EcuState", "type": "object"}))
-        self._state = self._w.register_channel(STATE_TOPIC, "json", state_schema, {})
-        ev_schema = self._w.register_schema("opener/Event", "jsonschema",
-                                            orjson.dumps({"title": "opener/Event", "type": "object"}))
-        self._events = self._w.register_channel(EVENT_TOPIC, "json", ev_schema, {})
-        if metadata:
-            self._w.add_metadata("opener", {k: str(v) for k, v in metadata.items()})
+            self._chan[m.frame_id] = self._channel(f"/can/{m.name}", m.name, _message_schema(m),
+                                                   {"frame_id": hex(m.frame_id)})
+            self._choices[m.frame_id] = _choices(m)
+            self._topic[m.frame_id] = f"/can/{m.name}"
+        self._state = self._channel(STATE_TOPIC, "opener/EcuState", _state_schema(), {})
+        self._events = self._channel(EVENT_TOPIC, "foxglove.Log", LOG_SCHEMA, {})
+        now = time.time_ns()
+        try:  # written at once (the others are buffered): a full disk shows here
+            for name, data, media_type in attachments or ():
+                self._w.add_attachment(create_time=now, log_time=now, name=name, media_type=media_type, data=data)
+            if metadata:
+                self._w.add_metadata("opener", {k: str(v) for k, v in metadata.items()})
+        except OSError as exc:
+            if strict:
+                self._fh.close()
+                raise RecordingError(f"cannot write log {self.path}: {exc.strerror or exc}") from None
+            self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
+        # Simulated time (lock-step): t0 + tick x 10 ms; the plant's frames wait for the sync naming their tick.
+        sync = codec.by_name.get("SIM_Sync") if tick_time else None
+        self._tick_time = sync is not None
+        self._sync_id = sync.frame_id if sync is not None else None
+        self._ecu_ids = {m.frame_id for m in codec.messages if "EM" in m.senders}
+        self._t0 = now - now % 1_000_000   # the run's start epoch (whole ms: the ticks read well)
+        self._tick: int | None = None
+        self._t_sim = self._t0
+        self._pending: list = []
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self.frames_by_id: Counter = Counter()
         self.frames = 0
@@ -158,6 +291,12 @@ class McapLog:
                                         daemon=True)
         self._closed = False
         self._thread.start()
+
+    def _channel(self, topic: str, schema_name: str, schema: dict, meta: dict) -> int:
+        sid = self._w.register_schema(schema_name, "jsonschema", orjson.dumps(schema))
+        if self._tap is not None:
+            self._tap.channel(topic, schema_name, schema)
+        return self._w.register_channel(topic, "json", sid, meta)
 
     @property
     def failed(self) -> str | None:
@@ -189,7 +328,7 @@ class McapLog:
         self._q.put((1, t_ns, record))
 
     def event(self, kind: str, **info: Any) -> None:
-        self._q.put((2, time.time_ns(), {"event": kind, **info}))
+        self._q.put((2, time.time_ns(), kind, info))
 
     def close(self) -> None:
         """Write what is queued, the summary, and close the file."""
@@ -214,37 +353,76 @@ class McapLog:
                 self.failed = f"finishing {self.path}: {exc.strerror or exc}"
 
     # -- the writer thread -------------------------------------------------------------
+    def _add(self, channel: int, topic: str, t: int, pub: int, seq: int, data: bytes) -> None:
+        self._w.add_message(channel, log_time=t, publish_time=pub, sequence=seq, data=data)
+        if self._tap is not None:
+            self._tap.message(topic, t, data)
+
+    def _write_frame(self, t: int, pub: int, fid: int, data: bytes, ext: bool, err: bool, fd: bool, rtr: bool) -> None:
+        self._seq += 1
+        body = {"header": {"stamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}, "frame_id": self.bus_name},
+                "id": fid, "is_rtr": rtr, "is_extended": ext, "is_error": err, "is_fd": fd, "dlc": len(data),
+                "data": base64.b64encode(data).decode()}
+        self._add(self._raw, RAW_TOPIC, t, pub, self._seq, orjson.dumps(body))
+        self.frames += 1
+        self.frames_by_id[fid] += 1
+        m = self.codec.by_id.get(fid)
+        if m is not None and not err and not ext:
+            dec = decoded_record(m, data, self._choices[fid])
+            if dec is not None:
+                self._add(self._chan[fid], self._topic[fid], t, pub, self._seq, orjson.dumps(dec))
+
+    def _on_frame(self, pub: int, fid: int, data: bytes, ext: bool = False, err: bool = False, fd: bool = False,
+                  rtr: bool = False) -> None:
+        """One received frame; in simulated time, the plant's wait for the sync that names their tick."""
+        if not self._tick_time:
+            self._write_frame(pub, pub, fid, data, ext, err, fd, rtr)
+            return
+        if fid == self._sync_id and not (ext or err):
+            got = read_sync(self.codec, data)
+            if got is not None:
+                tick, flags = got
+                if tick == HELLO_TICK:
+                    if self._tick is not None:  # a new run in the same log: its ticks start after the last
+                        self._t0 = self._t_sim + TICK_NS
+                        self._tick = None
+                    self._t_sim = self._t0
+                else:
+                    if not flags & FLAG_RETRY or self._tick is None:
+                        self._tick = tick
+                    self._t_sim = self._t0 + TICK_NS * tick   # a retry: the same tick again
+                self._release(self._t_sim)
+        elif fid not in self._ecu_ids or ext or err:
+            self._pending.append((pub, fid, data, ext, err, fd, rtr))
+            if len(self._pending) >= MAX_PENDING_FRAMES:
+                self._release(self._t_sim)
+            return
+        self._write_frame(self._t_sim, pub, fid, data, ext, err, fd, rtr)
+
+    def _release(self, t: int) -> None:
+        for p in self._pending:
+            self._write_frame(t, *p)
+        self._pending = []
+
     def _write(self, item) -> None:
         kind = item[0]
-        w = self._w
         if kind == 0:
-            _, t, fid, data, ext, err, fd, rtr = item
-            self._seq += 1
-            body = {"header": {"stamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}, "frame_id": self.bus_name},
-                    "id": fid, "is_rtr": rtr, "is_extended": ext, "is_error": err, "is_fd": fd, "dlc": len(data),
-                    "data": base64.b64encode(data).decode()}
-            w.add_message(self._raw, log_time=t, publish_time=t, sequence=self._seq, data=orjson.dumps(body))
-            self.frames += 1
-            self.frames_by_id[fid] += 1
-            m = self.codec.by_id.get(fid)
-            if m is not None and not err and not ext:
-                try:
-                    dec = m.decode(data)
-                except Exception:
-                    return
-                if m.protected:
-                    dec["e2e_ok"] = m.check(data) is None
-                w.add_message(self._chan[fid], log_time=t, publish_time=t, sequence=self._seq, data=orjson.dumps(dec))
+            _, pub, fid, data, ext, err, fd, rtr = item
+            self._on_frame(pub, fid, data, ext, err, fd, rtr)
         elif kind == 1:
-            _, t, rec = item
+            _, pub, rec = item
             if isinstance(rec, tuple):  # an ECU snapshot (embedded rig): made into a record here, off its thread
-
                 rec = state_record(rec)
-            w.add_message(self._state, log_time=t, publish_time=t, sequence=self.states, data=orjson.dumps(rec))
+            t = pub
+            if self._tick_time:
+                k = rec.get("tick")
+                t = self._t0 + TICK_NS * k if type(k) is int and 0 <= k < HELLO_TICK else self._t_sim
+            self._add(self._state, STATE_TOPIC, t, pub, self.states, orjson.dumps(rec))
             self.states += 1
         else:
-            _, t, rec = item
-            w.add_message(self._events, log_time=t, publish_time=t, sequence=0, data=orjson.dumps(rec))
+            _, pub, kind_, info = item
+            t = self._t_sim if self._tick_time else pub
+            self._add(self._events, EVENT_TOPIC, t, pub, 0, orjson.dumps(event_record(t, kind_, info)))
 
     def _run_bus(self) -> None:
         """Receive from the bus and write, in this one thread; drain queued states between frames.
@@ -264,8 +442,8 @@ class McapLog:
             try:
                 if msg is not None:
                     if self.failed is None:
-                        self._write((0, int(msg.timestamp * 1e9), msg.arbitration_id, bytes(msg.data),
-                                     msg.is_extended_id, msg.is_error_frame, msg.is_fd, msg.is_remote_frame))
+                        self._on_frame(int(msg.timestamp * 1e9), msg.arbitration_id, bytes(msg.data),
+                                       msg.is_extended_id, msg.is_error_frame, msg.is_fd, msg.is_remote_frame)
                     else:
                         self.dropped += 1
                 while True:
@@ -287,6 +465,7 @@ class McapLog:
                 self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
         if self.failed is None:
             try:
+                self._release(self._t_sim)  # frames after the last sync (a run stopped mid-tick)
                 self._flush()
             except OSError as exc:
                 self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
@@ -317,6 +496,7 @@ class McapLog:
                 self.dropped += 1
         if self.failed is None:
             try:
+                self._release(self._t_sim)  # frames after the last sync (a run stopped mid-tick)
                 self._flush()
             except OSError as exc:
                 self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
@@ -562,7 +742,7 @@ def _count(rep: ReadReport, topic: str, t: int) -> None:
     rep.topics[topic] += 1
 
 
-def _chunk_messages(buf, channels: dict[int, str], topics: set[str] | None, rep: ReadReport
+def _chunk_messages(buf, channels: dict[int, str], topics: set[str] | None, rep: ReadReport, publish: bool = False
                     ) -> Iterator[tuple[str, int, bytes]]:
     """The messages of one decompressed chunk, in order; its channels go into ``channels``."""
     off, end = 0, len(buf)
@@ -579,7 +759,7 @@ def _chunk_messages(buf, channels: dict[int, str], topics: set[str] | None, rep:
         if opcode == _OP_MESSAGE:
             if length < _MSG.size:
                 raise _Damage("a message record cut short")
-            cid, _, t, _ = msg(buf, off)
+            cid, _, t, pub = msg(buf, off)
             topic = channels.get(cid, "?")
             rep.messages += 1  # _count, inlined: this is the loop every reader spends its time in
             if rep.first_log_time_ns is None:
@@ -590,15 +770,16 @@ def _chunk_messages(buf, channels: dict[int, str], topics: set[str] | None, rep:
                 if length - _MSG.size > MAX_MESSAGE_BYTES:
                     rep.reject(f"a message of {length - _MSG.size} bytes, over the cap of {MAX_MESSAGE_BYTES}")
                 else:
-                    yield topic, t, bytes(buf[off + _MSG.size:off + length])
+                    yield topic, pub if publish else t, bytes(buf[off + _MSG.size:off + length])
         elif opcode == _OP_CHANNEL:
             _channel(buf, off, off + length, channels)
         off += length
 
 
-def iter_messages(path: str | Path, topics: set[str] | None = None, report: ReadReport | None = None
-                  ) -> Iterator[tuple[str, int, bytes]]:
-    """(topic, log_time_ns, data) in file order. A file whose writer was killed has
+def iter_messages(path: str | Path, topics: set[str] | None = None, report: ReadReport | None = None,
+                  publish_time: bool = False) -> Iterator[tuple[str, int, bytes]]:
+    """(topic, log_time_ns, data) in file order (``publish_time``: the message's publish time
+    instead, a lock-step log's receive time; ``report`` counts log times). A file whose writer was killed has
     no summary: everything in its complete chunks is yielded, then ``report``
     says that it was truncated and where. Damage (a broken record, a chunk over a
     cap) ends the read the same way, naming what was wrong."""
@@ -615,11 +796,11 @@ def iter_messages(path: str | Path, topics: set[str] | None = None, report: Read
                         raise _Damage(f"a chunk record of {length} bytes, over the cap of {MAX_RECORD_BYTES}")
                     records = _inflate(_exact(fh, length), budget)
                     budget -= len(records)
-                    yield from _chunk_messages(records, channels, topics, rep)
+                    yield from _chunk_messages(records, channels, topics, rep, publish_time)
                 elif opcode == _OP_MESSAGE:
                     if length < _MSG.size:
                         raise _Damage("a message record cut short")
-                    cid, _, t, _ = _MSG.unpack(_exact(fh, _MSG.size))
+                    cid, _, t, pub = _MSG.unpack(_exact(fh, _MSG.size))
                     topic = channels.get(cid, "?")
                     _count(rep, topic, t)
                     if topics is None or topic in topics:
@@ -627,7 +808,7 @@ def iter_messages(path: str | Path, topics: set[str] | None = None, report: Read
                         if n > MAX_MESSAGE_BYTES:
                             rep.reject(f"a message of {n} bytes, over the cap of {MAX_MESSAGE_BYTES}")
                         else:
-                            yield topic, t, _exact(fh, n)
+                            yield topic, pub if publish_time else t, _exact(fh, n)
                 elif opcode == _OP_CHANNEL:
                     _channel(fh.read(min(length, 8 + MAX_TOPIC_BYTES)), 0, length, channels)
         except (_Damage, struct.error, OSError) as exc:
@@ -673,12 +854,12 @@ def parse_frame(data: bytes) -> tuple[int, bytes, dict] | str:
     return fid, payload, d
 
 
-def iter_frames(path: str | Path, report: ReadReport | None = None, topic: str = RAW_TOPIC
-                ) -> Iterator[tuple[int, int, bytes, dict]]:
-    """(log_time_ns, id, data, frame dict) of every raw frame. A message that is not a CAN
-    frame (``parse_frame``) is skipped and counted in ``report.rejected``."""
+def iter_frames(path: str | Path, report: ReadReport | None = None, topic: str = RAW_TOPIC,
+                publish_time: bool = False) -> Iterator[tuple[int, int, bytes, dict]]:
+    """(log_time_ns, id, data, frame dict) of every raw frame (``publish_time``: see iter_messages).
+    A message that is not a CAN frame (``parse_frame``) is skipped and counted in ``report.rejected``."""
     rep = report if report is not None else ReadReport()
-    for _, t, data in iter_messages(path, {topic}, rep):
+    for _, t, data in iter_messages(path, {topic}, rep, publish_time):
         got = parse_frame(data)
         if isinstance(got, str):
             rep.reject(got)

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import secrets
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
-from dbc import load_database
+import vehicle_sim
+from dbc import DBC_PATH, load_database
 from dbc.codec import Codec, default_codec
 from dbc.errors import EXIT_FAILED, OpenerError
 
@@ -51,6 +53,40 @@ class RigConfig:
     def dbc_args(self) -> list[str]:
         return ["--dbc", str(self.dbc)] if self.dbc is not None else []
 
+
+
+# The calibration files a run reads, by their option (the ECU's defaults where not given).
+_CAL_OPTIONS = (("--ecu-calibration", "ecu_calibration"), ("--motor-map", "motor_map"), ("--predictor", "predictor"))
+MEDIA_TYPES = {".dbc": "text/x-dbc", ".toml": "application/toml", ".npz": "application/x-npz"}
+
+
+def log_provenance(cfg: RigConfig) -> tuple[dict[str, str], list[tuple[str, bytes, str]]]:
+    """What a log carries so that it says how it was made: metadata (project version, the
+    SHA-256 of the DBC and of each calibration file, what was driven, strategy, mode) and
+    the files themselves as attachments (name, data, media type)."""
+    from firmware_py.calibration import DEFAULT_ECU, DEFAULT_MAP
+    from firmware_py.predictor import DEFAULT_PATH as DEFAULT_PREDICTOR
+
+    given = {cfg.cal_args[i]: cfg.cal_args[i + 1] for i in range(0, len(cfg.cal_args) - 1, 2)}
+    defaults = {"--ecu-calibration": DEFAULT_ECU, "--motor-map": DEFAULT_MAP, "--predictor": DEFAULT_PREDICTOR}
+    files = [("dbc", Path(cfg.dbc) if cfg.dbc is not None else DBC_PATH)]
+    for opt, role in _CAL_OPTIONS:
+        path = Path(given[opt]) if opt in given else defaults[opt]
+        if opt in given or path.exists():  # the predictor's weights are optional
+            files.append((role, path))
+    meta = {"version": vehicle_sim.__version__, "strategy": cfg.strategy, "mode": cfg.mode,
+            "time": "simulated (start + tick x 10 ms; publish_time: receive time)" if cfg.mode == "lockstep"
+            else "bus receive time", "driven": " ".join(cfg.cycle_args) or "(default cycle)"}
+    attachments = []
+    for role, path in files:
+        try:
+            data = path.read_bytes()  # read and checked by the nodes already; small (the largest is 0.2 MB)
+        except OSError:
+            continue
+        meta[f"{role}_file"] = path.name
+        meta[f"{role}_sha256"] = hashlib.sha256(data).hexdigest()
+        attachments.append((f"{role}/{path.name}", data, MEDIA_TYPES.get(path.suffix, "application/octet-stream")))
+    return meta, attachments
 
 
 def run_stamp() -> str:

@@ -19,7 +19,7 @@ from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
-from vehicle_sim.bench.rig.config import RigConfig, RigError
+from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance
 from vehicle_sim.bench.rig.report import finish, say_recording_stopped
 from vehicle_sim.node.can_node import LockstepError
 from vehicle_sim.node.main import build_parser, drive, report_dict
@@ -39,10 +39,12 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
     bus_cfg = {"interface": "virtual", "channel": channel}
     ecu_bus, plant_bus, rec_bus = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
     try:
-        mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(bus_cfg), "mode": cfg.mode, "strategy": cfg.strategy,
+        provenance, attachments = log_provenance(cfg)
+        mlog = McapLog(cfg.log_path, codec, metadata={**provenance, "bus": describe(bus_cfg), "mode": cfg.mode, "strategy": cfg.strategy,
                                                       "topology": "embedded (one process)", "argv": " ".join(sys.argv),
                                                       **cfg.metadata},
-                       bus=rec_bus, strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite)
+                       bus=rec_bus, strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite,
+                       tick_time=cfg.mode == "lockstep", bus_name=channel, attachments=attachments)
     except RecordingError:  # the log exists: refused before anything ran
         for b in (ecu_bus, plant_bus, rec_bus):
             b.shutdown()

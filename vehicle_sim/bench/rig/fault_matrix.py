@@ -35,7 +35,7 @@ from dbc.codec import default_codec
 from dbc.faults import parse_fault
 from dbc.units import RPM, TICK_S
 from firmware_py.signals import EcuMode
-from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, STATE_TOPIC, ReadReport, iter_messages
+from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, STATE_TOPIC, ReadReport, event_text, iter_messages
 from vehicle_sim.bench.logs.ticks import split_ticks
 from vehicle_sim.bench.rig import session
 from vehicle_sim.bench.rig.config import RigConfig, RigError
@@ -280,9 +280,7 @@ def analyse(out: Outcome, log: Path) -> None:
     # The plant's own log: when it took the traction off for want of commands, and when they came back.
     off, back = [], []
     for _, _, data in iter_messages(log, {EVENT_TOPIC}, rr):
-        line = _record(data).get("line", "")
-        if not isinstance(line, str):
-            continue
+        line = event_text(_record(data))
         if (m := TRACTION_OFF.search(line)) is not None:
             last_valid = int(m.group(1)) if m.group(1) != "None" else int(m.group(2))
             off.append((int(m.group(2)), last_valid))

@@ -20,7 +20,7 @@ import orjson
 
 from dbc.bus import describe, open_bus
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
-from vehicle_sim.bench.rig.config import RigConfig, RigError
+from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance
 from vehicle_sim.bench.rig.report import finish, say_recording_stopped
 
 
@@ -85,11 +85,13 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
         os.sched_setaffinity(0, mine)
     rec_bus = open_bus(cfg.bus, recorder=True)
     try:
-        mlog = McapLog(cfg.log_path, codec, metadata={"bus": describe(cfg.bus), "mode": cfg.mode, "strategy": cfg.strategy,
+        provenance, attachments = log_provenance(cfg)
+        mlog = McapLog(cfg.log_path, codec, metadata={**provenance, "bus": describe(cfg.bus), "mode": cfg.mode, "strategy": cfg.strategy,
                                                       "topology": "two processes", "argv": " ".join(sys.argv),
                                                       "recorder_rcvbuf_bytes": getattr(rec_bus, "rcvbuf_bytes", 0),
                                                       **cfg.metadata}, bus=rec_bus,
-                       strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite)
+                       strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite,
+                       tick_time=cfg.mode == "lockstep", bus_name=str(cfg.bus.get('channel')), attachments=attachments)
     except RecordingError:  # the log exists: refused before either process starts
         rec_bus.shutdown()
         raise
