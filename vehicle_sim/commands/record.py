@@ -31,8 +31,9 @@ def _do_record(args: argparse.Namespace) -> int:
     cfg = busmod.resolve(args)
     bus = busmod.open_bus(cfg, recorder=True)
     try:
-        log = McapLog(args.file, metadata={"bus": busmod.describe(cfg), "recorder": "opener record"}, bus=bus,
-                      overwrite=args.overwrite)
+        log = McapLog(args.file, metadata={"bus": busmod.describe(cfg), "recorder": "opener record",
+                                           "time": "bus receive time"}, bus=bus, overwrite=args.overwrite,
+                      bus_name=str(cfg.get("channel")))
     except RecordingError as exc:
         bus.shutdown()
         if exc.code == EXIT_USAGE:
