@@ -16,10 +16,24 @@ import argparse
 import sys
 
 from firmware_py.shell import OneLineParser, add_debug_arg, run_main
-from vehicle_sim.commands import analyze, cycles, ecu, optimize, record, replay, run, sim, simulate, study, track, train_predictor
+from vehicle_sim.commands import (
+    analyze,
+    cycles,
+    ecu,
+    export,
+    optimize,
+    record,
+    replay,
+    run,
+    sim,
+    simulate,
+    study,
+    track,
+    train_predictor,
+)
 
 # In the order of opener --help.
-COMMANDS = (cycles, simulate, run, study, optimize, train_predictor, track, analyze, ecu, sim, replay, record)
+COMMANDS = (cycles, simulate, run, study, optimize, train_predictor, track, analyze, ecu, sim, replay, record, export)
 PROCESSES = {"ecu": ecu.run, "sim": sim.run}
 
 
