@@ -312,6 +312,9 @@ def _frame(fid: int, data: bytes, t_ns: int = 0) -> bytes:
                        "dlc": len(data), "data": base64.b64encode(data).decode()}).encode()
 
 
+EXPORTABLE = ("SIM_Sync tick 2^32-2", "course name ../../escape")  # MCAP cases with valid frames
+
+
 def mcap_cases(d: Path, big: bool = True) -> list[Case]:
     sys.path.insert(0, str(ROOT))
     from dbc.codec import default_codec
@@ -364,6 +367,12 @@ def mcap_cases(d: Path, big: bool = True) -> list[Case]:
         out = d / f"an_{Path(f).stem}"
         cases.append(Case("MCAP log (analyze)", n, ["analyze", f, "--out", str(out), "--no-plots"],
                           must_not_exist=[d / "escaped", d / "escaped2", ROOT / "escaped", ROOT / "escaped2"]))
+        # export writes whatever frames the log has (these two hold valid ones) and nothing
+        # for a log it refuses
+        exported = d / f"ex_{Path(f).stem}.asc"
+        cases.append(Case("MCAP log (export)", n, ["export", f, str(exported)],
+                          expect="ok" if n in EXPORTABLE else "refused",
+                          must_not_exist=[] if n in EXPORTABLE else [exported]))
     return cases
 
 
