@@ -24,6 +24,9 @@ import stat
 from pathlib import Path
 
 from dbc.errors import OpenerError
+from dbc.pycan import import_can
+
+import_can()  # before any module of the rig imports python-can (dbc/pycan.py says why)
 
 DBC_PATH = Path(__file__).with_name("opener.dbc")
 

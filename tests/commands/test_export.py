@@ -19,6 +19,7 @@ import can
 import pytest
 from mcap.writer import CompressionType, Writer
 
+from dbc.pycan import mf4_module
 from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames
 
 TICK = 0.01
@@ -45,6 +46,8 @@ RESOLUTION = {
 
 
 def _reader(path: Path):
+    if path.suffix == ".mf4":  # python-can's MF4 reader, with asammdf loaded (the rig imports python-can without it)
+        return mf4_module().MF4Reader(path)
     # python-can's ASC reader gives times relative to the measurement's start unless told otherwise
     return can.LogReader(path, relative_timestamp=False) if path.suffix == ".asc" else can.LogReader(path)
 

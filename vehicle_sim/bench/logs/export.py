@@ -17,6 +17,7 @@ import os
 import re
 import secrets
 import threading
+import functools
 from collections import Counter
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -25,9 +26,9 @@ from typing import Callable
 
 import can
 import numpy as np
-from can.io import mf4 as _mf4
 
 from dbc.errors import EXIT_FAILED, OpenerError
+from dbc.pycan import mf4_module
 from vehicle_sim.bench.logs.mcap_log import RAW_TOPIC, ReadReport, iter_frames, read_metadata
 
 MF4_INSTALL = "pip install 'opener-hil[mf4]'"
@@ -58,46 +59,53 @@ class _TrcWriter(can.TRCWriter):
         self.filepath = os.path.abspath(out)
 
 
-class _Mf4Writer(_mf4.MF4Writer):
-    """python-can's, with two changes.
+@functools.cache
+def _mf4_writer() -> type:
+    """python-can's MF4 writer, made where it is first needed: asammdf is loaded only then (dbc/pycan.py)."""
+    mf4 = mf4_module()
 
-    It starts the measurement at the time of the export and stores each frame's time
-    relative to that: a log's frames would all lie before its start. Here the measurement
-    starts at the first frame (UTC, as MDF's header time is).
+    class _Mf4Writer(mf4.MF4Writer):
+        """python-can's, with two changes.
 
-    It appends each frame to the MDF on its own (asammdf's ``extend``, 1.6 ms a frame
-    here: an hour's log would take longer to export than to record). Here its records
-    are collected and appended in blocks."""
+        It starts the measurement at the time of the export and stores each frame's time
+        relative to that: a log's frames would all lie before its start. Here the measurement
+        starts at the first frame (UTC, as MDF's header time is).
 
-    BLOCK = 10_000   # frames a group appends at once (about 1 MB)
+        It appends each frame to the MDF on its own (asammdf's ``extend``, 1.6 ms a frame
+        here: an hour's log would take longer to export than to record). Here its records
+        are collected and appended in blocks."""
 
-    def __init__(self, file, start_s: float, **kwargs) -> None:
-        super().__init__(file, **kwargs)
-        self._mdf.header.start_time = datetime.fromtimestamp(start_s, timezone.utc)
-        # what a reader adds back: the header keeps microseconds
-        self.last_timestamp = self._start_time = self._mdf.header.start_time.timestamp()
-        self._pending: dict[int, list] = {}
-        self._append = self._mdf.extend
-        self._mdf.extend = self._collect  # the writer's one call of it, per frame
+        BLOCK = 10_000   # frames a group appends at once (about 1 MB)
 
-    def _collect(self, index: int, signals) -> None:
-        # python-can hands over fresh one-record arrays each time: kept as they are
-        (times, _), (record, _) = signals
-        got = self._pending.setdefault(index, [])
-        got.append((times, record))
-        if len(got) >= self.BLOCK:
-            self._flush(index)
+        def __init__(self, file, start_s: float, **kwargs) -> None:
+            super().__init__(file, **kwargs)
+            self._mdf.header.start_time = datetime.fromtimestamp(start_s, timezone.utc)
+            # what a reader adds back: the header keeps microseconds
+            self.last_timestamp = self._start_time = self._mdf.header.start_time.timestamp()
+            self._pending: dict[int, list] = {}
+            self._append = self._mdf.extend
+            self._mdf.extend = self._collect  # the writer's one call of it, per frame
 
-    def _flush(self, index: int) -> None:
-        got = self._pending.pop(index, [])
-        if got:
-            self._append(index, [(np.concatenate([t for t, _ in got]), None),
-                                 (np.concatenate([r for _, r in got]), None)])
+        def _collect(self, index: int, signals) -> None:
+            # python-can hands over fresh one-record arrays each time: kept as they are
+            (times, _), (record, _) = signals
+            got = self._pending.setdefault(index, [])
+            got.append((times, record))
+            if len(got) >= self.BLOCK:
+                self._flush(index)
 
-    def stop(self) -> None:
-        for index in list(self._pending):
-            self._flush(index)
-        super().stop()
+        def _flush(self, index: int) -> None:
+            got = self._pending.pop(index, [])
+            if got:
+                self._append(index, [(np.concatenate([t for t, _ in got]), None),
+                                     (np.concatenate([r for _, r in got]), None)])
+
+        def stop(self) -> None:
+            for index in list(self._pending):
+                self._flush(index)
+            super().stop()
+
+    return _Mf4Writer
 
 
 @dataclass(frozen=True)
@@ -120,7 +128,7 @@ FORMATS: dict[str, Format] = {
                    frozenset({"error", "remote", "fd"})),
     ".csv": Format("python-can CSV", "a spreadsheet, python-can", lambda p, t0, out: can.CSVWriter(p), "",
                    loses_fd_flag=True),
-    ".mf4": Format("ASAM MDF 4 bus logging", "asammdf GUI, INCA, MDA", lambda p, t0, out: _Mf4Writer(p, t0), "number1"),
+    ".mf4": Format("ASAM MDF 4 bus logging", "asammdf GUI, INCA, MDA", lambda p, t0, out: _mf4_writer()(p, t0), "number1"),
 }
 
 
@@ -134,8 +142,11 @@ def check_format(out: Path) -> Format:
     if fmt is None:
         said = f"unknown format '{out.suffix}'" if out.suffix else "no suffix to tell the format by"
         raise ExportError(f"{out}: {said} (supported: {supported()})")
-    if out.suffix.lower() == ".mf4" and _mf4.asammdf is None:
-        raise ExportError(f"{out}: .mf4 needs asammdf: {MF4_INSTALL}")
+    if out.suffix.lower() == ".mf4":
+        try:
+            _mf4_writer()
+        except ImportError:
+            raise ExportError(f"{out}: .mf4 needs asammdf: {MF4_INSTALL}") from None
     return fmt
 
 

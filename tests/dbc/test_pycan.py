@@ -1,0 +1,28 @@
+"""python-can without asammdf in the rig's processes (dbc/pycan.py), MF4 still where it is asked for."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+
+def _fresh(code: str) -> str:
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    return p.stdout.strip()
+
+
+@pytest.mark.parametrize("package", ["dbc", "firmware_py", "vehicle_sim"])
+def test_the_rigs_processes_import_python_can_without_asammdf(package):
+    pytest.importorskip("asammdf")  # installed (the test extra has it): python-can would import it and pandas
+    got = _fresh(f"import sys, {package}, can, can.io; print('asammdf' in sys.modules, 'pandas' in sys.modules)")
+    assert got == "False False"
+
+
+def test_mf4_is_loaded_where_it_is_asked_for():
+    pytest.importorskip("asammdf")
+    got = _fresh("import sys, firmware_py\nfrom dbc.pycan import mf4_module\n"
+                 "m = mf4_module()\nprint(m.asammdf is not None, 'asammdf' in sys.modules)")
+    assert got == "True True"
