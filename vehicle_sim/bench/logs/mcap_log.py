@@ -138,6 +138,32 @@ def decoded_record(m, data: bytes, choices=None) -> dict | None:
     return dec
 
 
+def frame_records(codec, bus_name: str, t: int, fid: int, data: bytes, ext: bool = False, err: bool = False,
+                  fd: bool = False, rtr: bool = False, choices: dict[int, tuple] | None = None
+                  ) -> tuple[bytes, str | None, bytes | None]:
+    """One frame's JSON records at log time ``t``, as a log writes them: its /can/raw record, and the topic
+    and record of its /can/<Message> (None, None: an error or extended frame, or one the DBC does not know or
+    cannot decode). ``choices``: frame id -> ``_choices(m)``, computed once by a writer. McapLog and the live
+    view (``live.LiveView``) both build their messages here, so a viewer gets what the log has."""
+    body = {"header": {"stamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}, "frame_id": bus_name},
+            "id": fid, "is_rtr": rtr, "is_extended": ext, "is_error": err, "is_fd": fd, "dlc": len(data),
+            "data": base64.b64encode(data).decode()}
+    raw = orjson.dumps(body)
+    m = codec.by_id.get(fid)
+    if m is None or err or ext:
+        return raw, None, None
+    dec = decoded_record(m, data, choices[fid] if choices is not None else None)
+    if dec is None:
+        return raw, None, None
+    return raw, f"/can/{m.name}", orjson.dumps(dec)
+
+
+def bus_channels(codec) -> list[tuple[str, str, dict]]:
+    """(topic, schema name, JSON schema) of the channels ``frame_records`` fills: /can/raw, /can/<Message>."""
+    return [(RAW_TOPIC, "can_msgs/Frame", FRAME_SCHEMA)] + [(f"/can/{m.name}", m.name, _message_schema(m))
+                                                            for m in codec.messages]
+
+
 def _state_schema() -> dict:
     kinds = {bool: {"type": "boolean"}, int: {"type": "integer"}, float: {"type": "number"}}
     props = {"tick": {"type": "integer", "description": "the step (lock-step: the plant's tick)"},
@@ -248,12 +274,10 @@ class McapLog:
         self._raw = self._channel(RAW_TOPIC, "can_msgs/Frame", FRAME_SCHEMA, {"bus": bus_name})
         self._chan: dict[int, int] = {}
         self._choices: dict[int, tuple] = {}
-        self._topic: dict[int, str] = {}
         for m in codec.messages:
             self._chan[m.frame_id] = self._channel(f"/can/{m.name}", m.name, _message_schema(m),
                                                    {"frame_id": hex(m.frame_id)})
             self._choices[m.frame_id] = _choices(m)
-            self._topic[m.frame_id] = f"/can/{m.name}"
         self._state = self._channel(STATE_TOPIC, "opener/EcuState", _state_schema(), {})
         self._events = self._channel(EVENT_TOPIC, "foxglove.Log", LOG_SCHEMA, {})
         now = time.time_ns()
@@ -360,17 +384,12 @@ class McapLog:
 
     def _write_frame(self, t: int, pub: int, fid: int, data: bytes, ext: bool, err: bool, fd: bool, rtr: bool) -> None:
         self._seq += 1
-        body = {"header": {"stamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}, "frame_id": self.bus_name},
-                "id": fid, "is_rtr": rtr, "is_extended": ext, "is_error": err, "is_fd": fd, "dlc": len(data),
-                "data": base64.b64encode(data).decode()}
-        self._add(self._raw, RAW_TOPIC, t, pub, self._seq, orjson.dumps(body))
+        raw, topic, dec = frame_records(self.codec, self.bus_name, t, fid, data, ext, err, fd, rtr, self._choices)
+        self._add(self._raw, RAW_TOPIC, t, pub, self._seq, raw)
         self.frames += 1
         self.frames_by_id[fid] += 1
-        m = self.codec.by_id.get(fid)
-        if m is not None and not err and not ext:
-            dec = decoded_record(m, data, self._choices[fid])
-            if dec is not None:
-                self._add(self._chan[fid], self._topic[fid], t, pub, self._seq, orjson.dumps(dec))
+        if dec is not None:
+            self._add(self._chan[fid], topic, t, pub, self._seq, dec)
 
     def _on_frame(self, pub: int, fid: int, data: bytes, ext: bool = False, err: bool = False, fd: bool = False,
                   rtr: bool = False) -> None:
