@@ -11,6 +11,7 @@ from dbc.bus import add_bus_args
 from dbc.codec import load_rig_codec
 from dbc.errors import EXIT_LOG_LOST, EXIT_OK
 from dbc.faults import faults_from_args
+from vehicle_sim.bench.logs import live
 from vehicle_sim.bench.offline.simulate import JSON_KEYS
 from vehicle_sim.bench.rig import session
 from vehicle_sim.bench.rig.config import RigConfig, default_log_path
@@ -49,6 +50,9 @@ def add_subparser(subparsers) -> None:
                    help="communication matrix for both nodes and the recorder (default dbc/opener.dbc)")
     add_plant_args(p)
     add_calibration_args(p)
+    p.add_argument("--live", nargs="?", const=live.DEFAULT_ADDRESS, type=live.address_arg, metavar="HOST:PORT",
+                   help=f"serve the log's channels live over the Foxglove WebSocket protocol while the car drives "
+                        f"(default {live.DEFAULT_ADDRESS}, loopback; port 0: a free one; docs/rig.md)")
     p.add_argument("--json", action="store_true", help="print one JSON object (the keys of simulate --json, plus log)")
     p.set_defaults(func=_do_run)
 
@@ -70,14 +74,17 @@ def _do_run(args: argparse.Namespace) -> int:
     if args.scenario:
         fault_args += ["--scenario", str(args.scenario)]
     cfg = RigConfig(passthrough_cycle(args), passthrough_plant(args), cal_args, strategy, args.mode, cfg_bus,
-                        log_path, args.ack_timeout, fault_args=fault_args, dbc=args.dbc, overwrite=args.overwrite)
+                        log_path, args.ack_timeout, fault_args=fault_args, dbc=args.dbc, overwrite=args.overwrite,
+                        live=args.live)
     if not args.json:
         print(f"opener run: {note}", flush=True)
     # A RigError (the run could not go on) ends the command with its code, 1.
     if cfg_bus is not None:
         busmod.open_bus(cfg_bus).shutdown()  # one-line error now if it cannot be opened
     with SignalStop() as sig:
-        rep = session.run(cfg, sig.event)
+        # What the rig says while it runs (the live view's address): one flushed line, on stderr under --json.
+        rep = session.run(cfg, sig.event, lambda line: print(f"opener run: {line}", flush=True,
+                                                             file=sys.stderr if args.json else sys.stdout))
     rep["plant"] = f"{params.meta.name} {params.meta.version}"
     rep["sync"], rep["hold_temperatures_c"] = opts.sync, opts.hold_temperatures_c
     dur = rep.get("duration_s") or cyc.duration_s

@@ -42,6 +42,7 @@ class RigConfig:
     dbc: Path | None = None        # None: the shipped dbc/opener.dbc
     metadata: dict = field(default_factory=dict)  # more for the log's "opener" record (e.g. course, run, seed)
     overwrite: bool = False        # replace an existing log file (else the run refuses it)
+    live: tuple[str, int] | None = None  # (host, port): serve the log's channels live (Foxglove WebSocket)
 
     def codec(self):
         if self.dbc is None:

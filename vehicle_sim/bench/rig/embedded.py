@@ -18,6 +18,7 @@ from dbc.faults import FaultyBus, faults_from_args
 from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime
+from vehicle_sim.bench.logs import live as live_view
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
 from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance
 from vehicle_sim.bench.rig.report import finish, say_recording_stopped
@@ -27,7 +28,17 @@ from vehicle_sim.options import resolve_cycle, resolve_plant
 
 
 def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, Any]:
-    """ECU, plant and recorder in this process, on python-can's virtual bus."""
+    """ECU, plant and recorder in this process, on python-can's virtual bus; with ``cfg.live``
+    a live view of the log's channels (its address said through ``log``), stopped with the run."""
+    live = live_view.start(cfg.live, log)  # first: an address in use is refused before anything starts
+    try:
+        return _run_embedded(cfg, stop, live)
+    finally:
+        if live is not None:
+            live.close()
+
+
+def _run_embedded(cfg: RigConfig, stop: threading.Event, live) -> dict[str, Any]:
     args = build_parser().parse_args(cfg.cycle_args + cfg.plant_args + cfg.fault_args
                                      + ["--mode", cfg.mode, "--ack-timeout", str(cfg.ack_timeout)])
     cal_ns = _cal_namespace(cfg.cal_args)
@@ -44,7 +55,7 @@ def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, 
                                                       "topology": "embedded (one process)", "argv": " ".join(sys.argv),
                                                       **cfg.metadata},
                        bus=rec_bus, strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite,
-                       tick_time=cfg.mode == "lockstep", bus_name=channel, attachments=attachments)
+                       tick_time=cfg.mode == "lockstep", bus_name=channel, attachments=attachments, tap=live)
     except RecordingError:  # the log exists: refused before anything ran
         for b in (ecu_bus, plant_bus, rec_bus):
             b.shutdown()

@@ -19,6 +19,7 @@ from typing import Any
 import orjson
 
 from dbc.bus import describe, open_bus
+from vehicle_sim.bench.logs import live as live_view
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
 from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance
 from vehicle_sim.bench.rig.report import finish, say_recording_stopped
@@ -77,12 +78,29 @@ def _pinning(mode: str):
 
 
 def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, Any]:
-    """ECU and plant as child processes on cfg.bus; recorder here."""
-    codec = cfg.codec()
-    ecu_pre, plant_pre, placement, mine = _pinning(cfg.mode)
+    """ECU and plant as child processes on cfg.bus; recorder here; with ``cfg.live`` a live view
+    of the log's channels (its address said through ``log``), stopped with the run."""
+    pinning = _pinning(cfg.mode)
+    mine = pinning[3]
     previous = os.sched_getaffinity(0) if mine else None
     if mine:
         os.sched_setaffinity(0, mine)
+    live = None
+    try:
+        # After the pinning (its threads stay off the nodes' CPU), before anything else starts
+        # (an address in use is refused first).
+        live = live_view.start(cfg.live, log)
+        return _run_two_process(cfg, stop, live, pinning)
+    finally:
+        if live is not None:
+            live.close()
+        if previous:
+            os.sched_setaffinity(0, previous)
+
+
+def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning) -> dict[str, Any]:
+    codec = cfg.codec()
+    ecu_pre, plant_pre, placement, mine = pinning
     rec_bus = open_bus(cfg.bus, recorder=True)
     try:
         provenance, attachments = log_provenance(cfg)
@@ -91,7 +109,8 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
                                                       "recorder_rcvbuf_bytes": getattr(rec_bus, "rcvbuf_bytes", 0),
                                                       **cfg.metadata}, bus=rec_bus,
                        strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite,
-                       tick_time=cfg.mode == "lockstep", bus_name=str(cfg.bus.get('channel')), attachments=attachments)
+                       tick_time=cfg.mode == "lockstep", bus_name=str(cfg.bus.get('channel')), attachments=attachments,
+                       tap=live)
     except RecordingError:  # the log exists: refused before either process starts
         rec_bus.shutdown()
         raise
@@ -162,8 +181,6 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
         mlog.event("run-end", stopped_early=stopped_early)
         mlog.close()  # drains the bus until it goes quiet, then finishes the file
         rec_bus.shutdown()
-        if previous:
-            os.sched_setaffinity(0, previous)
     if plant.returncode != 0:
         report_file.unlink(missing_ok=True)
         errs = [e for e in plant_err if e.startswith("sim: error:")]
