@@ -23,6 +23,7 @@ import threading
 import time
 from collections import Counter, defaultdict
 
+import can
 import orjson
 import pytest
 
@@ -187,6 +188,13 @@ def test_a_live_port_in_use_is_one_line_and_exit_2_before_anything_runs(tmp_path
     assert p.returncode == 2 and not log.exists()
 
 
+def test_replay_live_needs_realtime_and_a_good_address(golden, opener, one_line_error):
+    one_line_error(opener("replay", golden, "--live"), "--live needs --realtime")
+    p = opener("replay", golden, "--realtime", "-i", "virtual", "-c", "x", "--live", "nowhere")
+    one_line_error(p, "--live", "HOST:PORT")
+    assert p.returncode == 2
+
+
 def test_the_pacing_rule_thins_per_topic_and_never_the_events():
     with LiveView("127.0.0.1", 0) as live:
         live.channel("/can/X", "X", {"type": "object"})
@@ -241,3 +249,48 @@ def test_frames_fed_to_a_live_view_reach_a_client_exactly_as_the_log_writes_them
     for topic, t, payload in got:
         assert payload == sent[(topic, t)], (topic, t)
     assert b'"frame_id":"vcan-live"' in next(p for topic, _, p in got if topic == RAW_TOPIC)
+
+
+def test_a_realtime_replay_feeds_its_frames_and_the_ecus_answers_into_the_live_view(golden):
+    """replay_realtime with ``live``: the plant frames it sends (VEH_Pedals) and the ECU frames it
+    receives (EM_TorqueCmd), on python-can's virtual bus with an ECU listening."""
+    from firmware_py.calibration import load_calibration
+    from firmware_py.energy_manager import EnergyManager
+    from firmware_py.runtime import EcuRuntime
+    from vehicle_sim.bench.logs.replay import replay_realtime
+
+    pedals = "/can/VEH_Pedals"
+    in_log: dict[str, list] = defaultdict(list)
+    for topic, _, data in iter_messages(golden, {TORQUE, pedals}):
+        in_log[topic].append(orjson.loads(data))
+    ch = f"live-replay-{time.monotonic_ns()}"
+    ecu_bus, rep_bus = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    rt = EcuRuntime(EnergyManager(load_calibration(), "BM13"), default_codec(), ecu_bus)
+    ecu = threading.Thread(target=rt.run_lockstep, kwargs={"exit_on_stop": True}, daemon=True)
+    ecu.start()
+    result: dict = {}
+    stop = threading.Event()
+    with LiveView("127.0.0.1", 0) as live:
+        def run_replay() -> None:
+            result["cmp"], result["info"] = replay_realtime(golden, rep_bus, speed=5.0, stop=stop, collect_s=1.0,
+                                                            live=live, bus_name=ch)
+
+        replay = threading.Thread(target=run_replay, daemon=True)
+        try:
+            with _connect(live.url) as ws:
+                replay.start()
+                _, chans = _advertised(ws, {TORQUE, pedals}, time.monotonic() + 30)
+                subs = _subscribe(ws, chans, [TORQUE, pedals])
+                got = _collect(ws, subs, 30, time.monotonic() + 60)
+        finally:
+            stop.set()
+            replay.join(timeout=30)
+            rt.stop_event.set()
+            ecu.join(timeout=5)
+            ecu_bus.shutdown()
+            rep_bus.shutdown()
+    assert not replay.is_alive() and "cmp" in result
+    counts = Counter(topic for topic, _, _ in got)
+    assert counts[TORQUE] >= 30 and counts[pedals] >= 30, counts
+    for topic, _, payload in got:
+        assert orjson.loads(payload) in in_log[topic], (topic, payload)

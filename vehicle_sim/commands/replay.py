@@ -12,7 +12,7 @@ from dbc import bus as busmod
 from dbc.bus import add_bus_args
 from dbc.errors import EXIT_FAILED, EXIT_OK, UsageError
 from firmware_py.shell import finite_float
-from vehicle_sim.bench.logs import replay
+from vehicle_sim.bench.logs import live, replay
 from vehicle_sim.commands.options import add_calibration_args
 
 SPEED = (0.01, 1000.0)  # --speed: 100x slower (a 30 s log in 50 min) to 1000x faster
@@ -25,6 +25,9 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--speed", type=finite_float(*SPEED), default=1.0, metavar="X",
                    help="real time: speed factor (2 = twice as fast; 0.01..1000)")
     p.add_argument("--strategy", metavar="BMx", help="ECU design (default: the one recorded in the log)")
+    p.add_argument("--live", nargs="?", const=live.DEFAULT_ADDRESS, type=live.address_arg, metavar="HOST:PORT",
+                   help=f"with --realtime: serve the frames sent and the ECU's answers live over the Foxglove "
+                        f"WebSocket protocol (default {live.DEFAULT_ADDRESS}, loopback; port 0: a free one)")
     add_calibration_args(p)
     add_bus_args(p)
     p.set_defaults(func=_do_replay)
@@ -32,14 +35,21 @@ def add_subparser(subparsers) -> None:
 
 def _do_replay(args: argparse.Namespace) -> int:
     # A log that cannot be read (LogError) is bad input: exit 2, its code.
+    if args.live is not None and not args.realtime:
+        raise UsageError("--live needs --realtime (a lock-step replay runs in this process, on no bus)")
     if args.realtime:
         cfg = busmod.resolve(args)
         bus = busmod.open_bus(cfg)
         stop = threading.Event()
         signal.signal(signal.SIGINT, lambda *a: stop.set())
+        view = None
         try:
-            cmp, info = replay.replay_realtime(args.log, bus, args.speed, stop)
+            view = live.start(args.live, lambda line: print(f"opener replay: {line}", flush=True))
+            cmp, info = replay.replay_realtime(args.log, bus, args.speed, stop, live=view,
+                                               bus_name=str(cfg.get("channel")))
         finally:
+            if view is not None:
+                view.close()
             bus.shutdown()
         mode = f"real time x{args.speed:g} on {busmod.describe(cfg)}"
     else:

@@ -143,9 +143,13 @@ def _recorded_extra(codec, frames) -> dict:
 
 
 def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.Event | None = None,
-                    collect_s: float = 1.0) -> tuple[Comparison, dict]:
-    """Send the plant's frames paced by their recorded times; compare the ECU's answers per tick."""
+                    collect_s: float = 1.0, live=None, bus_name: str = "can0") -> tuple[Comparison, dict]:
+    """Send the plant's frames paced by their recorded times; compare the ECU's answers per tick.
+    ``live``: a ``live.LiveView`` that gets the frames sent (at their send time) and the ECU's frames
+    received (at their receive time) as a recorder on ``bus_name`` would write them."""
     codec = default_codec()
+    if live is not None:
+        live.add_bus(codec, bus_name)
     rep = ReadReport()
     ticks = split_ticks(path, rep)
     sync = codec["SIM_Sync"]
@@ -162,6 +166,9 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
             if msg is None:
                 continue
             fid = msg.arbitration_id
+            if live is not None and fid in ecu_ids:
+                live.frame(int(msg.timestamp * 1e9), fid, bytes(msg.data), msg.is_extended_id, msg.is_error_frame,
+                           msg.is_fd, msg.is_remote_frame)
             if fid == ack_id:
                 ack = read_ack(codec, bytes(msg.data))
                 if ack is not None and ack[0] != HELLO:
@@ -183,9 +190,13 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
     t_rec0 = ticks[0].input_times[0] if ticks and ticks[0].input_times else (ticks[0].t_ns if ticks else 0)
     cmp = Comparison()
     ticks = _schedulable(ticks, t_rec0, cmp.notes)
+    def send(fid: int, data: bytes) -> None:
+        bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        if live is not None:
+            live.frame(time.time_ns(), fid, data)
+
     t0 = time.monotonic() + 0.2
-    bus.send(can.Message(arbitration_id=sync.frame_id, data=sync_data(codec, HELLO),
-                         is_extended_id=False))
+    send(sync.frame_id, sync_data(codec, HELLO))
     unsendable = 0
     for tf in ticks:
         if stop is not None and stop.is_set():
@@ -195,10 +206,9 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
                 unsendable += 1  # not a classic 11-bit frame: no plant frame, and a classic bus refuses it
                 continue
             sleep_until(t0 + (t - t_rec0) / 1e9 / speed)
-            bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+            send(fid, data)
         sleep_until(t0 + (tf.t_ns - t_rec0) / 1e9 / speed)
-        bus.send(can.Message(arbitration_id=sync.frame_id, data=sync_data(codec, tf.tick),
-                             is_extended_id=False))
+        send(sync.frame_id, sync_data(codec, tf.tick))
     # The ECU's answer to the last tick, or collect_s at most (an ECU that fell behind catches up).
     t_end = time.monotonic() + collect_s
     while ticks and ticks[-1].tick not in received and time.monotonic() < t_end:
