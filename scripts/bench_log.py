@@ -8,13 +8,14 @@
    where this script may make one - it re-executes itself under ``unshare -n`` as root
    - else the embedded default) and prints the frames sent and recorded: the
    recorder keeps up when none is missed.
-2. Rewrites the log's own messages twice with the ``mcap`` library, chunk for chunk
-   (the same chunk boundaries, zstd, the same records), once with every index (what
-   the rig writes now) and once with chunk and metadata indexes only (what it wrote
-   before message indexes), and prints both sizes and the difference: the cost of
-   the message indexes, measured on the same messages. The rewrite with every index
-   must come out within a few bytes of the rig's own file (it shows the rewrite is
-   faithful; attachments are not copied, so they are subtracted).
+2. The cost of the message indexes in that file, exactly, from its summary: every
+   chunk index records the length of the message index records after its chunk
+   (``message_index_length``) and one 10-byte offset per channel for them; the file
+   without them is what the rig wrote before (chunk and metadata indexes only). With
+   ``--rewrite`` it also rewrites the log's own messages chunk for chunk with the
+   ``mcap`` library both ways (the same chunk boundaries, zstd, the same records;
+   attachments left out) and prints both sizes - a check of the first figure, slow
+   on a long log (minutes for a full FTP-75).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, IndexType, Writer
@@ -72,11 +74,23 @@ def rewrite(path: Path, index_types: IndexType) -> tuple[int, int]:
     return len(out.getvalue()), attachments
 
 
+def index_cost(path: Path) -> tuple[int, int, int]:
+    """(bytes of message indexes, messages, chunks) of a finished log, from its summary."""
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    if summary is None or summary.statistics is None:
+        raise SystemExit(f"bench_log: {path} has no summary (a recorder killed before its end?)")
+    chunks = summary.chunk_indexes
+    cost = sum(c.message_index_length + 10 * len(c.message_index_offsets) for c in chunks)
+    return cost, summary.statistics.message_count, len(chunks)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cycle", default="ftp75")
     ap.add_argument("--duration", type=float, help="s of the cycle (default: all of it)")
     ap.add_argument("--log", type=Path, help="measure this log instead of driving a new one")
+    ap.add_argument("--rewrite", action="store_true", help="also rewrite the log both ways (slow on a long log)")
     ap.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="opener-bench-log-"))
@@ -88,7 +102,7 @@ def main() -> int:
                 argv = " ".join([sys.executable, __file__, "--in-netns", *sys.argv[1:]])
                 return subprocess.call(["unshare", "-n", "sh", "-c", f"{setup} && {argv}"])
             bus = ["-i", "udp_multicast", "-c", UDP_GROUP] if a.in_netns else ["--embedded"]
-            log = tmp / "run.mcap"
+            log = Path(os.environ.get("BENCH_LOG_KEEP", tmp / "run.mcap"))
             cmd = [sys.executable, "-m", "vehicle_sim.commands", "run", "--cycle", a.cycle, "--strategy", "BM13",
                    *(["--duration", str(a.duration)] if a.duration else []), *bus, "--log", str(log), "--json"]
             p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
@@ -98,14 +112,20 @@ def main() -> int:
             sent = r["plant_tx_frames"] + r["ecu_tx_frames"]
             print(f"1. {a.cycle} {r['duration_s']:.0f} s in lock-step, {r['topology']} on {r['bus']}: "
                   f"{r['wall_s']:.0f} s wall ({r['duration_s'] / r['wall_s']:.1f}x real time); frames sent {sent}, "
-                  f"recorded {r['recorded_frames']}, missed {r.get('recorder_missed_frames', 0)}")
+                  f"recorded {r['recorded_frames']}, missed {r.get('recorder_missed_frames', 0)}", flush=True)
+        if not log.is_file():
+            raise SystemExit(f"bench_log: {log}: no such log")
         size = log.stat().st_size
-        full, att = rewrite(log, IndexType.ALL)
-        old, _ = rewrite(log, IndexType.CHUNK | IndexType.METADATA)
-        print(f"2. {log.name}: {size} bytes ({att} of them attachments); rewritten chunk for chunk without "
-              f"attachments: every index {full} bytes (the rig's file less its attachments: {size - att}), "
-              f"chunk and metadata indexes only {old} bytes")
-        print(f"   message indexes cost {full - old} bytes, +{(full - old) / old * 100:.0f} % on the file without them")
+        cost, messages, chunks = index_cost(log)
+        print(f"2. {log.name}: {size} bytes, {messages} messages in {chunks} chunks; message indexes {cost} bytes "
+              f"({cost / messages:.1f} a message): without them {size - cost} bytes, so +{cost / (size - cost) * 100:.0f} %",
+              flush=True)
+        if a.rewrite:
+            full, att = rewrite(log, IndexType.ALL)
+            old, _ = rewrite(log, IndexType.CHUNK | IndexType.METADATA)
+            print(f"   rewritten chunk for chunk without its {att} bytes of attachments: every index {full} bytes, "
+                  f"chunk and metadata indexes only {old} bytes: message indexes {full - old} bytes, "
+                  f"+{(full - old) / old * 100:.0f} %")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return 0
