@@ -1,6 +1,6 @@
 """No run destroys a log, and a recording ends when it is told to (issue: hostile input and data safety).
 
-* default log names cannot collide (time, pid, random token; files opened O_EXCL);
+* default log names cannot collide (time, pid, run number, random token; files opened O_EXCL);
 * an existing --log / record FILE is refused unless --overwrite;
 * ``opener record`` stops within 100 ms of SIGINT/SIGTERM under a 2000 frames/s flood, with a complete,
   indexed log; Ctrl-C exits 130 after writing what it has.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 import secrets
 from dataclasses import dataclass, field
@@ -90,10 +91,14 @@ def log_provenance(cfg: RigConfig) -> tuple[dict[str, str], list[tuple[str, byte
     return meta, attachments
 
 
+_RUNS = itertools.count()  # this process's runs: no two of them share a stamp
+
+
 def run_stamp() -> str:
-    """The time, the process id and a short random token: two runs started in the same
-    second (by two processes, or one) never share a default log name."""
-    return f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{os.getpid()}-{secrets.token_hex(2)}"
+    """The time, the process id, this process's run number and a random token: two runs
+    started in the same second never share a default log name - in one process by the
+    number, in two by the pid (a pid reused within the second: the token, 1 in 65536)."""
+    return f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{os.getpid()}-{next(_RUNS)}{secrets.token_hex(2)}"
 
 
 def default_log_path(cycle: str, strategy: str, mode: str) -> Path:
