@@ -250,7 +250,7 @@ def test_a_dbc_without_any_e2e_runs_with_one_warning_line(tmp_path, capsys, monk
     class Started(OpenerError):
         pass
 
-    def started(cfg, stop):
+    def started(cfg, stop, log=print):
         raise Started("the run would start here")
 
     monkeypatch.setattr(run_cmd.session, "run", started)
