@@ -332,3 +332,18 @@ def test_an_interrupted_export_leaves_the_old_file_and_no_part(signum, status, r
     assert "interrupted" in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert out.read_text() == "mine\n"
     assert _leftovers(tmp_path) == []
+
+
+def test_an_asc_file_starts_at_its_first_frame_to_the_millisecond(tmp_path):
+    """python-can writes the header's milliseconds unpadded (".81" for 81 ms, read back as 810 ms):
+    a measurement whose first frame is in the first 100 ms of a second must still start there."""
+    from vehicle_sim.bench.logs.export import _AscWriter
+
+    out = tmp_path / "x.asc"
+    t0 = 1797446685.081
+    w = _AscWriter(str(out), t0)
+    for k in range(3):
+        w.on_message_received(can.Message(timestamp=t0 + 0.01 * k, arbitration_id=0x10 + k, data=bytes([k])))
+    w.stop()
+    got = [m.timestamp for m in can.LogReader(out, relative_timestamp=False)]
+    assert [round(t - t0, 6) for t in got] == [0.0, 0.01, 0.02]

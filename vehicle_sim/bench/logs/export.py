@@ -49,7 +49,9 @@ class _AscWriter(can.ASCWriter):
         super().__init__(file, **kwargs)
 
     def _format_header_datetime(self, dt: datetime) -> str:
-        return super()._format_header_datetime(self._start)
+        # python-can 4.6 writes the milliseconds unpadded (12:00:05.81 for 5.081 s), which every ASC
+        # reader takes as 810 ms: the whole measurement then starts up to 0.9 s late. Three digits.
+        return self._start.strftime(self.FORMAT_DATE.format(f"{self._start.microsecond // 1000:03d}"))
 
 
 class _TrcWriter(can.TRCWriter):
