@@ -26,6 +26,12 @@ name, and an E2E layout that does not hold together: a message with an
 ``e2e_crc`` or ``e2e_counter`` signal is protected, needs both (the CRC byte 0,
 the counter 4 bits in one byte) and an ``E2EDataId`` (1..65535, one per
 message); an ``E2EDataId`` without those signals is refused too.
+A message with ``secoc_fv`` and ``secoc_mac`` is *secured* (dbc.secoc): it
+needs both, laid out as SecOC profile 1 on 8 bytes (the authentic signals in
+bytes 0..3, the freshness byte 4, the 24-bit MAC bytes 5..7), a
+``SecOCDataId`` (1..65535, one per message), and no E2E signals (the MAC and
+the freshness value do their work). A message with ``fv_kind``, ``fv_nonce``
+and ``secoc_mac`` is a freshness handshake message (its own SecOCDataId).
 
 ``check_rig`` then checks a codec against what the rig's two nodes use by
 name (``RIG_MESSAGES``), before either starts.
@@ -43,6 +49,14 @@ from dbc import CLASSIC_CAN_MAX_BYTES, MAX_SIGNAL_BITS, DbcError, e2e, load_data
 CRC_SIGNAL = "e2e_crc"
 COUNTER_SIGNAL = "e2e_counter"
 E2E_SIGNALS = (CRC_SIGNAL, COUNTER_SIGNAL)
+FV_SIGNAL = "secoc_fv"        # the freshness value's low bits (SecOC: the truncated freshness value)
+MAC_SIGNAL = "secoc_mac"      # the truncated AES-128 CMAC
+KIND_SIGNAL = "fv_kind"       # handshake messages: request / response / confirm / hint
+NONCE_SIGNAL = "fv_nonce"     # handshake messages: the sender's fresh random number
+SECOC_SIGNALS = (FV_SIGNAL, MAC_SIGNAL)
+# SecOC profile 1 ("24Bit-CMAC-8Bit-FV") on a classic 8-byte frame: 4 authentic bytes, 1 + 3 bytes of security.
+SECURED_LENGTH = 8
+AUTHENTIC_BYTES = 4
 MAX_DATA_ID = 0xFFFF          # the data id enters the CRC as two bytes
 MAX_CYCLE_TIME_MS = 0xFFFF    # GenMsgCycleTime's range in opener.dbc (BA_DEF_ ... INT 0 65535)
 MAX_STANDARD_ID = 0x7FF       # 11-bit identifiers: the rig sends standard frames only
@@ -134,7 +148,7 @@ def _one_byte_lsb(s, length_bytes: int) -> int | None:
 class MessageCodec:
     __slots__ = ("frame_id", "name", "length", "cycle_time_ms", "senders", "signals", "data_id",
                  "protected", "_enc", "_dec", "_crc_mask", "_counter_shift", "signal_names", "is_extended",
-                 "_motorola")
+                 "_motorola", "secured", "handshake", "sec_data_id")
 
     def __init__(self, msg) -> None:
         self.frame_id = msg.frame_id
@@ -194,6 +208,7 @@ class MessageCodec:
                            "the protection")
         self.protected = bool(layout)
         self.data_id = data_id if self.protected else None
+        self.secured, self.handshake, self.sec_data_id = self._secoc_layout(msg, names, layout)
         self._counter_shift = 0
         if self.protected:
             crc = next(s for s in msg.signals if s.name == CRC_SIGNAL)
@@ -220,6 +235,49 @@ class MessageCodec:
             dec = [d[:-1] for d in dec]
         self._enc = tuple(enc)
         self._dec = tuple(dec)
+
+    def _secoc_layout(self, msg, names: set[str], e2e_layout: list) -> tuple[bool, bool, int | None]:
+        """(secured, handshake, SecOCDataId) of a message, or DbcError for a layout dbc.secoc cannot use."""
+        where = f"message {shown(msg.name)}"
+        raw_id = _attr(msg, "SecOCDataId")
+        sec_id = _as_int(raw_id) if raw_id is not None else 0
+        if sec_id is None or not 0 <= sec_id <= MAX_DATA_ID:
+            raise DbcError(f"{where}: SecOCDataId {_v(raw_id)} is not a 16-bit data id (1..{MAX_DATA_ID})")
+        has_fv, has_mac = FV_SIGNAL in names, MAC_SIGNAL in names
+        handshake = KIND_SIGNAL in names and NONCE_SIGNAL in names and has_mac and not has_fv
+        secured = has_fv or has_mac
+        if not secured and not sec_id:
+            return False, False, None
+        if not secured:
+            raise DbcError(f"{where}: SecOCDataId {sec_id} but no {FV_SIGNAL}/{MAC_SIGNAL} signals to carry the "
+                           "authentication")
+        if not has_mac or (not has_fv and not handshake):
+            missing = MAC_SIGNAL if not has_mac else FV_SIGNAL
+            raise DbcError(f"{where}: a secured layout needs both {FV_SIGNAL} and {MAC_SIGNAL}; {missing} is missing")
+        if not sec_id:
+            raise DbcError(f"{where}: has {FV_SIGNAL}/{MAC_SIGNAL} signals but no SecOCDataId: the frame would go "
+                           f"unauthenticated (give it BA_ \"SecOCDataId\" BO_ {msg.frame_id} <1..{MAX_DATA_ID}>;)")
+        if e2e_layout:
+            raise DbcError(f"{where}: secured (SecOC) and E2E-protected at once: the MAC and the freshness value "
+                           f"replace {CRC_SIGNAL}/{COUNTER_SIGNAL}, and 8 bytes do not hold both")
+        if self.length != SECURED_LENGTH:
+            raise DbcError(f"{where}: a secured message is {SECURED_LENGTH} bytes (SecOC profile 1: "
+                           f"{AUTHENTIC_BYTES} authentic bytes, the freshness byte, 3 MAC bytes), not {self.length}")
+        want = {FV_SIGNAL: (32, 8), MAC_SIGNAL: (40, 24)}
+        if handshake:
+            want.pop(FV_SIGNAL)
+            want.update({KIND_SIGNAL: (0, 8), NONCE_SIGNAL: (8, 32)})
+        for s in msg.signals:
+            if s.name in want:
+                start, length = want[s.name]
+                if (s.start, s.length, s.byte_order, s.is_signed, s.scale, s.offset) != (start, length, "little_endian",
+                                                                                         False, 1, 0):
+                    raise DbcError(f"{where}: {s.name} must be the raw unsigned little-endian bits {start}|{length} "
+                                   "(SecOC profile 1 layout)")
+            elif s.byte_order != "little_endian" or s.start + s.length > 8 * AUTHENTIC_BYTES:
+                raise DbcError(f"{where}, signal {shown(s.name)}: a secured message carries its signals in the "
+                               f"{AUTHENTIC_BYTES} authentic bytes (bits 0..{8 * AUTHENTIC_BYTES - 1}, little-endian)")
+        return not handshake, handshake, sec_id
 
     @staticmethod
     def _signal(msg, s) -> SignalSpec:
@@ -359,6 +417,7 @@ class Codec:
         self.by_id: dict[int, MessageCodec] = {}
         self.by_name: dict[str, MessageCodec] = {}
         data_ids: dict[int, str] = {}
+        sec_ids: dict[int, str] = {}
         for m in self.messages:
             if m.frame_id in self.by_id:
                 raise DbcError(f"messages {shown(self.by_id[m.frame_id].name)} and {shown(m.name)} have the same frame id "
@@ -371,6 +430,11 @@ class Codec:
                     raise DbcError(f"messages {shown(data_ids[m.data_id])} and {shown(m.name)} have the same E2EDataId "
                                    f"{m.data_id}: a frame on the wrong id would pass the CRC")
                 data_ids[m.data_id] = m.name
+            if m.sec_data_id is not None:
+                if m.sec_data_id in sec_ids:
+                    raise DbcError(f"messages {shown(sec_ids[m.sec_data_id])} and {shown(m.name)} have the same "
+                                   f"SecOCDataId {m.sec_data_id}: a frame copied to the other id would verify")
+                sec_ids[m.sec_data_id] = m.name
             self.by_id[m.frame_id] = m
             self.by_name[m.name] = m
 
@@ -379,8 +443,13 @@ class Codec:
 
     @property
     def protected(self) -> bool:
-        """Whether any message carries E2E protection."""
-        return any(m.protected for m in self.messages)
+        """Whether any message carries E2E protection or authentication."""
+        return any(m.protected or m.secured for m in self.messages)
+
+    @property
+    def secured(self) -> bool:
+        """Whether any message is authenticated (SecOC)."""
+        return any(m.secured for m in self.messages)
 
 
 def load_codec(path: str | Path | None = None) -> Codec:
@@ -421,8 +490,8 @@ RIG_MESSAGES: dict[str, tuple[str, tuple[str, ...]]] = {
     "CLU_Status": ("plant", ("clutch_state", "rear_clutch_closed")),
     "ESP_Brake": ("plant", ("brake_decel_request_ms2", "regen_request_nm", "friction_brake_active")),
 }
-# Values the lock-step protocol must carry exactly (dbc.lockstep: HELLO_TICK is 0xFFFFFFFF).
-_EXACT = {("SIM_Sync", "tick"): (0, 1, 15, 16, 1 << 31, 0xFFFFFFFF), ("EM_Ack", "tick"): (0, 1, 15, 16, 1 << 31, 0xFFFFFFFF),
+# Values the lock-step protocol must carry exactly (dbc.lockstep: HELLO_TICK is 0xFFFFFF).
+_EXACT = {("SIM_Sync", "tick"): (0, 1, 15, 16, 1 << 23, 0xFFFFFF), ("EM_Ack", "tick"): (0, 1, 15, 16, 1 << 23, 0xFFFFFF),
           ("SIM_Sync", "sync_flags"): (0, 1, 2, 3), ("EM_Ack", "ecu_mode"): (0, 1, 2, 3)}
 
 

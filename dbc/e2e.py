@@ -54,21 +54,27 @@ class E2EReceiver:
     again: a stuck sender or a duplicate) or 'counter_jump' (more than
     MAX_DELTA_COUNTER - 1 frames lost, or a sender that restarted). After a
     jump the receiver re-synchronises on that counter, so the next frame in
-    sequence is accepted again."""
+    sequence is accepted again. An authenticated message (SecOC) is checked by
+    the node's ``dbc.secoc.SecOC`` instead: 'bad_mac', 'stale', 'no_session'."""
 
-    __slots__ = ("codec", "last", "rejected")
+    __slots__ = ("codec", "last", "rejected", "secoc")
 
-    def __init__(self, codec) -> None:
+    def __init__(self, codec, secoc=None) -> None:
         self.codec = codec
+        self.secoc = secoc  # dbc.secoc.SecOC: verifies an authenticated (secured) message
         self.last: int | None = None
         self.rejected: dict[str, int] = {}
 
     def reset(self) -> None:
         self.last = None
 
-    def check(self, data: bytes) -> str | None:
+    def check(self, data: bytes, now: float = 0.0) -> str | None:
         why = self.codec.check(data)
-        if why is None and self.codec.protected:
+        if why is None and self.codec.secured:
+            # Authenticated: the MAC and the freshness value replace CRC and counter. Without the
+            # node's SecOC nothing can verify it, and an unverified frame is never used.
+            why = self.secoc.verify(self.codec, data, now) if self.secoc is not None else "no_session"
+        elif why is None and self.codec.protected:
             c = self.codec.counter(data)
             if self.last is not None:
                 step = counter_step(self.last, c)

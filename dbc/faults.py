@@ -13,8 +13,8 @@ in such a message, itself), so the same list can be handed to both:
 | delay | message | sent ``ms`` later (default 50) |
 | duplicate | message | sent twice |
 | corrupt | message | one data bit flipped after the CRC was computed |
-| badcrc | message | CRC byte inverted |
-| stale | message | alive counter stuck at its last value |
+| badcrc | message | CRC byte inverted (an authenticated message: the MAC's last byte) |
+| stale | message | alive counter stuck at its last value (authenticated: the last freshness value, signed again) |
 | freeze | signal | the signal keeps the value it had when the fault began (or ``value``), valid E2E: a stuck sensor |
 | jump | signal | ``delta`` added to the signal, valid E2E: a jumping sensor |
 | nan | signal | the signal 'not available' (its SNA raw value), valid E2E |
@@ -268,6 +268,10 @@ class FaultyBus(can.BusABC):
         self._rng = random.Random(int(next((f.params.get("seed", 0) for f in self.faults if f.kind == "noise"), 0)))
         self._killed = False
         self._down_reported = False
+        # The node's dbc.secoc.SecOC, set by the node once it has one: a frame of an authenticated
+        # message that a fault alters is signed again, as its sender would have (a sensor fault is
+        # a valid frame with a wrong value), and 'stale' re-sends the last freshness value.
+        self.secoc = None
         super().__init__(channel=getattr(bus, "channel_info", "faulty"))
         self.channel_info = f"{getattr(bus, 'channel_info', bus)} + faults({node})"
 
@@ -333,6 +337,9 @@ class FaultyBus(can.BusABC):
         if self._active("badcrc", m.name) and m.protected:
             data[0] ^= 0xFF
             self.stats.corrupted += 1
+        elif self._active("badcrc", m.name) and m.secured:
+            data[-1] ^= 0xFF  # the MAC's last byte: the check value of an authenticated frame
+            self.stats.corrupted += 1
         if self._active("corrupt", m.name) and len(data) > 1:
             data[1 + self._rng.randrange(len(data) - 1)] ^= 1 << self._rng.randrange(8)
             self.stats.corrupted += 1
@@ -343,6 +350,13 @@ class FaultyBus(can.BusABC):
                 self.stats.corrupted += 1
             else:
                 self._last_counter[msg.arbitration_id] = c
+        elif m.secured and self.secoc is not None and m.frame_id in self.secoc.tx:
+            counter = self.secoc.tx[m.frame_id]
+            if self._active("stale", m.name) and msg.arbitration_id in self._last_counter:
+                data = bytearray(self.secoc.sign(m, bytes(data), self._last_counter[msg.arbitration_id]))
+                self.stats.corrupted += 1
+            else:
+                self._last_counter[msg.arbitration_id] = counter
         out = can.Message(arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=msg.is_extended_id)
         delay = self._active("delay", m.name)
         if delay:
@@ -369,6 +383,7 @@ class FaultyBus(can.BusABC):
             return data
         values = m.decode(bytes(data))
         counter = m.counter(bytes(data)) if m.protected else 0
+        resign = m.secured and self.secoc is not None and m.frame_id in self.secoc.tx
         for name, f in changes.items():
             if f.kind == "nan":
                 values[name] = math.nan
@@ -380,6 +395,8 @@ class FaultyBus(can.BusABC):
                     self._frozen[key] = f.params.get("value", values[name])
                 values[name] = self._frozen[key]
         self.stats.altered += 1
+        if resign:
+            return bytearray(self.secoc.sign(m, m.encode(values, counter), self.secoc.tx[m.frame_id]))
         return bytearray(m.encode(values, counter))
 
     def _release(self, t: float) -> None:

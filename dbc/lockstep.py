@@ -1,29 +1,35 @@
 """The rig's own control frames, SIM_Sync and EM_Ack, in one place.
 
-Both carry a CRC like every other protected frame, with the tick's low four
-bits as their alive counter: a retried tick is the same frame again (so the
-receivers check only length and CRC, and use the tick itself as sequence).
-Without the CRC a single foreign frame on id 0x10 with bit 0 of byte 4 set
-would end a real-time run.
+Both are authenticated (dbc.secoc): a retried tick is a new frame with the
+same tick and the next freshness value, and a node verifies each before it
+uses it, so no other node on the bus can pace the lock-step, or end a run
+with a forged STOP. With a DBC that only E2E-protects them (a CRC, the tick's
+low four bits as alive counter), the receivers check length and CRC.
 """
 
 from __future__ import annotations
 
-HELLO_TICK = 0xFFFFFFFF   # SIM_Sync(HELLO): a new run starts; the EM resets and acknowledges
+HELLO_TICK = 0xFFFFFF     # SIM_Sync(HELLO): a new run starts; the EM resets and acknowledges
 FLAG_STOP = 1             # the last tick of the run
 FLAG_RETRY = 2            # the plant repeats a tick whose acknowledgement did not come
 
 
-def sync_data(codec, tick: int, flags: int = 0) -> bytes:
-    return codec["SIM_Sync"].encode({"tick": tick, "sync_flags": flags}, tick & 0xF)
+def sync_data(codec, tick: int, flags: int = 0, secoc=None) -> bytes:
+    """A SIM_Sync frame; signed by ``secoc`` (the plant's dbc.secoc.SecOC) where the DBC authenticates it."""
+    m = codec["SIM_Sync"]
+    data = m.encode({"tick": tick, "sync_flags": flags}, tick & 0xF)
+    return secoc.sign(m, data) if m.secured and secoc is not None else data
 
 
-def ack_data(codec, tick: int, ecu_mode: int) -> bytes:
-    return codec["EM_Ack"].encode({"tick": tick, "ecu_mode": ecu_mode}, tick & 0xF)
+def ack_data(codec, tick: int, ecu_mode: int, secoc=None) -> bytes:
+    m = codec["EM_Ack"]
+    data = m.encode({"tick": tick, "ecu_mode": ecu_mode}, tick & 0xF)
+    return secoc.sign(m, data) if m.secured and secoc is not None else data
 
 
 def read_sync(codec, data: bytes) -> tuple[int, int] | None:
-    """(tick, flags) of a SIM_Sync frame, or None if it does not check (length, CRC)."""
+    """(tick, flags) of a SIM_Sync frame, or None if it does not check (length, CRC). An
+    authenticated one is only decoded here: a node verifies it first (dbc.secoc)."""
     m = codec["SIM_Sync"]
     if m.check(data) is not None:
         return None

@@ -21,6 +21,7 @@ import orjson
 from dbc.bus import add_bus_args, describe, open_bus, resolve, rx_queue_drops
 from dbc.codec import load_rig_codec
 from dbc.faults import FaultyBus, faults_from_args
+from dbc.secoc import add_keys_arg, node_secoc
 from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime, state_record
@@ -36,6 +37,7 @@ def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser
     ap.add_argument("--motor-map", type=Path, metavar="FILE")
     ap.add_argument("--predictor", type=Path, metavar="FILE", help="switch-predictor weights (predictive designs)")
     ap.add_argument("--dbc", type=Path, metavar="FILE", help="communication matrix (default dbc/opener.dbc)")
+    add_keys_arg(ap)
     ap.add_argument("--duration", type=positive_float(MAX_DURATION_S, "s"), metavar="S",
                     help="real time: stop after S seconds (at most a day)")
     ap.add_argument("--exit-on-stop", action="store_true", help="lock-step: exit when the plant ends its run")
@@ -100,6 +102,7 @@ def _run(args: argparse.Namespace) -> int:
         log(f"ecu: warning: {w}")
     faults = faults_from_args(args.fault, args.scenario, codec)
     cfg = resolve(args)
+    secoc = node_secoc(codec, args.keys, cfg, "ecu", log)  # before the bus opens: a refused key file starts nothing
     bus = raw_bus = open_bus(cfg)
     writer = StateWriter(sys.stdout) if args.emit_state else None
     clock = {"rt": None}
@@ -107,8 +110,10 @@ def _run(args: argparse.Namespace) -> int:
         bus = FaultyBus(bus, faults, "ecu", codec, lambda: clock["rt"].now_s if clock["rt"] else 0.0, log=log,
                         bus_clock=lambda: clock["rt"].bus_time() if clock["rt"] else 0.0)
         log("ecu: injecting " + ", ".join(f.describe() for f in bus.faults))
-    rt = EcuRuntime(EnergyManager(cal, design.name), codec, bus, state_sink=writer, log=log)
+    rt = EcuRuntime(EnergyManager(cal, design.name), codec, bus, state_sink=writer, log=log, secoc=secoc)
     clock["rt"] = rt
+    if isinstance(bus, FaultyBus):
+        bus.secoc = secoc
 
     def _stop(signum, frame):
         rt.stop_event.set()
@@ -133,6 +138,7 @@ def _run(args: argparse.Namespace) -> int:
                              "send_retries": rt.send_stats.retries, "send_dropped": rt.send_stats.dropped,
                              "send_errors": dict(rt.send_stats.errors), "rx_errors": dict(rt.rx_errors),
                              "rejected_sync": summary.rejected_sync,
+                             "secoc": secoc.report() if secoc is not None else None,
                              "faults": bus.stats.as_dict() if isinstance(bus, FaultyBus) else {},
                              "tx_by_id": {hex(k): v for k, v in summary.tx_by_id.items()},
                              "rx_frames": summary.rx_frames, "rx_queue_drops": drops, "duplicates": summary.duplicates, "gaps": summary.gaps,

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import fields
 
 from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, Codec, MessageCodec
+from dbc.e2e import E2EReceiver
 from dbc.lockstep import ack_data
 from dbc.units import TICK_S
 from firmware_py.signals import INPUT_FIELDS, Inputs, Outputs
@@ -34,7 +35,7 @@ def input_messages(codec: Codec) -> tuple[MessageCodec, ...]:
 
 
 def output_messages(codec: Codec) -> tuple[MessageCodec, ...]:
-    return tuple(m for m in codec.messages if NODE in m.senders and m.name != "EM_Ack")
+    return tuple(m for m in codec.messages if NODE in m.senders and m.name != "EM_Ack" and not m.handshake)
 
 
 class InputAssembler:
@@ -44,14 +45,17 @@ class InputAssembler:
     first (E2E, plausibility; rejected as a whole or not at all), and the
     snapshot carries the supervision's verdict and substitutes."""
 
-    def __init__(self, codec: Codec, supervision=None) -> None:
+    def __init__(self, codec: Codec, supervision=None, secoc=None) -> None:
         self.codec = codec
+        self.secoc = secoc
         self.messages = input_messages(codec)
         self.by_id = {m.frame_id: m for m in self.messages}
         self.values: dict[str, float] = {f.name: getattr(Inputs(), f.name) for f in fields(Inputs)}
         self._fields = {m.frame_id: tuple(n for n in m.signal_names if n in self.values) for m in self.messages}
         self.received = {m.frame_id: 0 for m in self.messages}
-        self.supervisor = InputSupervisor(self.messages, supervision, set(INPUT_FIELDS)) if supervision else None
+        self.supervisor = InputSupervisor(self.messages, supervision, set(INPUT_FIELDS), secoc) if supervision else None
+        # Without a supervision calibration the frames are still checked (E2E, SecOC): never used unverified.
+        self._e2e = {m.frame_id: E2EReceiver(m, secoc) for m in self.messages} if not supervision else {}
         self.state: SupervisionState | None = None
 
     def accepts(self, frame_id: int) -> bool:
@@ -65,6 +69,8 @@ class InputAssembler:
         self.received[frame_id] += 1
         if self.supervisor is not None:
             return self.supervisor.on_frame(frame_id, data, now, self.values)
+        if self._e2e[frame_id].check(data, now) is not None:
+            return False
         decoded = m.decode(data)
         vals = self.values
         for name in self._fields[frame_id]:
@@ -91,10 +97,12 @@ class InputAssembler:
 
 
 class OutputEncoder:
-    """Encodes the ECU's frames due at a tick, with alive counters and CRC (from the DBC)."""
+    """Encodes the ECU's frames due at a tick, with alive counters and CRC, or freshness and MAC
+    for an authenticated message (from the DBC; ``secoc`` signs)."""
 
-    def __init__(self, codec: Codec) -> None:
+    def __init__(self, codec: Codec, secoc=None) -> None:
         self.codec = codec
+        self.secoc = secoc
         self.messages = output_messages(codec)
         self.counters = {m.frame_id: 0 for m in self.messages}
         self.ack = codec["EM_Ack"]
@@ -113,11 +121,16 @@ class OutputEncoder:
             if tick % self.period_ticks(m):
                 continue
             c = self.counters[m.frame_id]
-            result.append((m.frame_id, m.encode(values, c)))
+            data = m.encode(values, c)
+            if m.secured:
+                if self.secoc is None or self.secoc.session is None:
+                    continue  # no freshness session: an unauthenticated command is never sent
+                data = self.secoc.sign(m, data)
+            result.append((m.frame_id, data))
             self.counters[m.frame_id] = (c + 1) % 16
             self.sent[m.frame_id] += 1
         return result
 
     def ack_frame(self, tick: int, ecu_mode: int) -> tuple[int, bytes]:
         self.sent[self.ack.frame_id] += 1
-        return self.ack.frame_id, ack_data(self.codec, tick, ecu_mode)
+        return self.ack.frame_id, ack_data(self.codec, tick, ecu_mode, self.secoc)

@@ -34,6 +34,7 @@ import numpy as np
 from dbc.bus import SendStats, recv_or_none, send_with_retry
 from dbc.codec import Codec
 from dbc.lockstep import FLAG_STOP, HELLO_TICK, read_sync
+from dbc.secoc import SecOC, load_keys
 from firmware_py.can_io import TICK_S, InputAssembler, OutputEncoder
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.scheduler import quiet_interpreter, realtime_setup, sleep_until
@@ -71,12 +72,18 @@ class RunSummary:
 
 class EcuRuntime:
     def __init__(self, em: EnergyManager, codec: Codec, bus, state_sink: Callable[[dict], None] | None = None,
-                 log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None, secoc: SecOC | None = None) -> None:
         self.em = em
         self.codec = codec
         self.bus = bus
         self.state_sink = state_sink
         self.log = log or (lambda s: None)
+        if secoc is None and codec.secured:
+            # In-process users (tests, benches) that name no keys: the development set. The process
+            # entry point chooses the keys itself (dbc.secoc.keys_for_bus), and says which.
+            secoc = SecOC(codec, load_keys(), "ecu", log=self.log)
+        self.secoc = secoc
+        self._peer_sync = secoc.peer_sync if secoc is not None else None
         self.stop_event = threading.Event()
         self._msgs: dict = {}
         self.send_stats = SendStats()
@@ -92,8 +99,8 @@ class EcuRuntime:
         else:
             self._tx_total: dict[int, int] = {}
         self.em.reset()
-        self.assembler = InputAssembler(self.codec, self.em.cal.ecu.supervision)
-        self.encoder = OutputEncoder(self.codec)
+        self.assembler = InputAssembler(self.codec, self.em.cal.ecu.supervision, self.secoc)
+        self.encoder = OutputEncoder(self.codec, self.secoc)
         self.last_tick: int | None = None
         self.summary: RunSummary | None = None
         self._lat_window: list[float] = []
@@ -152,14 +159,36 @@ class EcuRuntime:
             self.state_sink((tick, now, inp, out, self.em.strategy, sp.two_motor, sp.last_switch_t))
         return out
 
-    def _receive(self, msg, tick_hint: int) -> None:
-        fid = msg.arbitration_id
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+    def _foreign(self, msg) -> bool:
+        """A frame of no message of this matrix (error, remote, extended id, or FD on a classic
+        id): counted and never read, whatever its id."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd:
             if self.summary is not None:
                 self.summary.foreign += 1
+            return True
+        return False
+
+    def _handshake(self, msg) -> bool:
+        """The plant's freshness handshake frame: answered here. True if ``msg`` was one."""
+        if self._peer_sync is None or msg.arbitration_id != self._peer_sync.frame_id:
+            return False
+        self._send(self.secoc.on_sync(bytes(msg.data), time.monotonic()))
+        return True
+
+    def _hint(self) -> None:
+        """Without a freshness session (this ECU restarted): ask the plant for one, now and then."""
+        if self.secoc is not None and self.secoc.session is None:
+            h = self.secoc.hint(time.monotonic())
+            if h is not None:
+                self._send([h])
+
+    def _receive(self, msg, tick_hint: int) -> None:
+        fid = msg.arbitration_id
+        if self._foreign(msg):
             return
         if self.assembler.accepts(fid):
-            self.assembler.update(fid, bytes(msg.data), tick_hint * TICK_S)
+            if not self.assembler.update(fid, bytes(msg.data), tick_hint * TICK_S):
+                self._hint()
             if self.summary is not None:
                 self.summary.rx_frames += 1
         elif self.summary is not None:
@@ -204,14 +233,28 @@ class EcuRuntime:
                 return
             self.handle_lockstep(msg)
 
+    def _read_sync(self, msg) -> tuple[int, int] | None:
+        """(tick, flags) of a SIM_Sync this ECU may act on: intact, and verified where authenticated."""
+        data = bytes(msg.data)
+        sync = self.codec["SIM_Sync"]
+        got = read_sync(self.codec, data)
+        if got is not None and sync.secured:
+            if self.secoc.verify(sync, data, time.monotonic()) is not None:
+                got = None
+                self._hint()
+        if got is None and self.summary is not None:
+            self.summary.rejected_sync += 1  # a forged, replayed or damaged frame on the sync id: not a tick
+        return got
+
     def handle_lockstep(self, msg) -> None:
         sync = self._sync
+        if self._foreign(msg) or self._handshake(msg):
+            return
         if msg.arbitration_id != sync.frame_id:
             self._receive(msg, self.last_tick + 1 if self.last_tick is not None else 0)
             return
-        got = read_sync(self.codec, bytes(msg.data))
+        got = self._read_sync(msg)
         if got is None:
-            self.summary.rejected_sync += 1  # a foreign or damaged frame on the sync id: not a tick
             return
         tick, flags = got
         if tick == HELLO_TICK:
@@ -278,10 +321,12 @@ class EcuRuntime:
                 msg = recv_or_none(bus, 0.0, self.rx_errors)
                 if msg is None:
                     break
+                if self._foreign(msg) or self._handshake(msg):
+                    continue
                 if msg.arbitration_id == sync.frame_id:
-                    got = read_sync(self.codec, bytes(msg.data))
+                    got = self._read_sync(msg)
                     if got is None:
-                        s.rejected_sync += 1
+                        pass
                     elif got[1] & FLAG_STOP and (last_sync is None or 0 <= got[0] - last_sync <= 100):
                         stop = True  # only the plant's own tick stream may end the run
                     elif got[0] != HELLO_TICK:
@@ -319,6 +364,8 @@ def supervision_signals(assembler: InputAssembler, tick: int) -> dict:
 
     A function of the frames received, so a replay computes them as the live ECU did."""
     extra: dict = {"input_validity": assembler.validity()}
+    if tick % 100 == 0 and assembler.secoc is not None:
+        extra.update(assembler.secoc.diag_signals())  # EM_AuthDiag
     sup = assembler.supervisor
     if tick % 100 == 0 and sup is not None:
         t = sup.totals()

@@ -2,8 +2,9 @@
 
 Every input message has its expected period from the DBC. Per message:
 
-* each frame is checked as a whole - length, CRC, alive counter (dbc.e2e) -
-  and rejected as a whole if any check fails; so is a frame with a signal
+* each frame is checked as a whole - length, CRC, alive counter (dbc.e2e), or
+  for an authenticated message its MAC and freshness (dbc.secoc) - and
+  rejected as a whole if any check fails; so is a frame with a signal
   'not available' (SNA) or outside its plausible range: the message is not
   refreshed, all its signals keep their last valid values (never a partial
   update);
@@ -66,7 +67,8 @@ class SupervisionState:
 
 
 class InputSupervisor:
-    def __init__(self, messages: tuple[MessageCodec, ...], cal: SupervisionCal, input_fields: set[str]) -> None:
+    def __init__(self, messages: tuple[MessageCodec, ...], cal: SupervisionCal, input_fields: set[str],
+                 secoc=None) -> None:
         self.cal = cal
         self.by_id: dict[int, MessageSupervisor] = {}
         self.order: list[MessageSupervisor] = []
@@ -79,7 +81,7 @@ class InputSupervisor:
             period = (m.cycle_time_ms or 10) / 1000.0
             action = "safe_stop" if m.name in cal.safe_stop else "substitute"
             sigs = tuple(s for s in m.signal_names if s in input_fields and s not in (CRC_SIGNAL, COUNTER_SIGNAL))
-            ms = MessageSupervisor(m, period, action, E2EReceiver(m), sigs)
+            ms = MessageSupervisor(m, period, action, E2EReceiver(m, secoc), sigs)
             self.by_id[m.frame_id] = ms
             self.order.append(ms)
         self.plausible = cal.plausible
@@ -97,7 +99,7 @@ class InputSupervisor:
         ms = self.by_id.get(fid)
         if ms is None:
             return False
-        if ms.e2e.check(data) is not None:
+        if ms.e2e.check(data, now) is not None:
             return False  # rejected as a whole, counted by reason in ms.e2e.rejected
         decoded = ms.codec.decode(data)
         plaus = self.plausible

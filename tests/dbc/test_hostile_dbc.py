@@ -29,7 +29,10 @@ from dbc.lockstep import HELLO_TICK, ack_data, read_ack, read_sync, sync_data
 from vehicle_sim.commands import main
 
 ROOT = Path(__file__).resolve().parents[2]
-BASE = DBC_PATH.read_text()
+# The refusals of the E2E layout and of everything else a DBC can get wrong are made on the matrix
+# as it was before authentication (E2E on every protected message): the codec still runs such a
+# matrix. The SecOC layout's own refusals are tests/dbc/test_secoc.py's.
+BASE = (ROOT / "tests" / "data" / "opener_e2e_only.dbc").read_text()
 TICK_LE = ' SG_ tick : 12|32@1+ (1,0) [0|4294967295] "" EM\n SG_ sync_flags : 44|8@1+'
 NO_IDS = "\n".join(line for line in BASE.splitlines() if not line.startswith('BA_ "E2EDataId" BO_'))
 

@@ -23,6 +23,7 @@ from dbc.bus import SendStats, recv_or_none, send_with_retry
 from dbc.e2e import E2EReceiver
 from dbc.errors import EXIT_FAILED, OpenerError
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, read_sync, sync_data
+from dbc.secoc import SecOC, load_keys
 from firmware_py.scheduler import sleep_until
 from vehicle_sim.loop.controller import Commands
 from vehicle_sim.node.signals import sensor_signals
@@ -30,6 +31,7 @@ from vehicle_sim.plant.model import DT, Sensors
 
 PLANT_NODES = ("VEHICLE", "INV_F", "INV_R", "BMS", "ESP", "CLUTCH")
 COMMAND_TIMEOUT_TICKS = 3   # as the EM's own inputs: three periods of its 10 ms command frame
+HANDSHAKE_RETRY_S = 0.5     # the plant repeats an unanswered freshness-session request this often
 
 
 class LockstepError(OpenerError, RuntimeError):
@@ -44,7 +46,7 @@ class PortStats:
     rx_by_id: dict = field(default_factory=dict)
     retries: int = 0
     late_acks: int = 0
-    rx_rejected: int = 0      # frames on EM_Ack's id that fail its CRC
+    rx_rejected: int = 0      # frames on EM_Ack's id that fail its CRC or authentication
     rx_errors: dict = field(default_factory=dict)   # receive errors (a link that went down), by kind
     foreign: int = 0          # frames not of this matrix: extended ids, error, remote and FD frames
     foreign_syncs: list = field(default_factory=list)   # SIM_Sync (tick, flags) this plant did not send
@@ -57,9 +59,14 @@ class PortStats:
 class PlantPort:
     """Encodes the plant ECUs' frames from the sensors, decodes the EM's frames."""
 
-    def __init__(self, codec, bus) -> None:
+    def __init__(self, codec, bus, secoc: SecOC | None = None) -> None:
         self.codec = codec
         self.bus = bus
+        if secoc is None and codec.secured:
+            secoc = SecOC(codec, load_keys(), "plant")  # in-process users naming no keys: the development set
+        self.secoc = secoc
+        self.hs_id = secoc.peer_sync.frame_id if secoc is not None and secoc.peer_sync is not None else None
+        self.unsent_no_session = 0  # authenticated frames not sent for want of a freshness session
         self.messages = tuple(m for m in codec.messages if set(m.senders) & set(PLANT_NODES))
         self.period = {m.frame_id: max(1, int(round((m.cycle_time_ms or 10) / 10))) for m in self.messages}
         self.counters = {m.frame_id: 0 for m in self.messages}
@@ -74,11 +81,12 @@ class PlantPort:
                      for m in self.messages}
         self._sync_msg = can.Message(arbitration_id=self.sync.frame_id, data=bytes(self.sync.length), is_extended_id=False)
         self._wanted = {self.ack_id, self.cmd.frame_id, self.status.frame_id}
+        self._ack = codec["EM_Ack"]
         self._sent_syncs: dict[tuple[int, int], None] = {}   # the last syncs sent, to tell our echo from a forgery
         self.send_stats = SendStats()
         # The plant checks what it receives too: E2E on the commands, and their timeout.
-        self.cmd_e2e = E2EReceiver(self.cmd)
-        self.status_e2e = E2EReceiver(self.status)
+        self.cmd_e2e = E2EReceiver(self.cmd, secoc)
+        self.status_e2e = E2EReceiver(self.status, secoc)
         self.last_cmd_tick: int | None = None
         self.tick = 0
         self.timeout_ticks = 0          # ticks driven with the traction off for want of commands
@@ -89,6 +97,7 @@ class PlantPort:
     def send_frames(self, sens: Sensors, tick: int) -> None:
         values = sensor_signals(sens)
         bus, stats, msgs, counters, period = self.bus, self.stats.tx_by_id, self._msg, self.counters, self.period
+        secoc = self.secoc
         for m in self.messages:
             fid = m.frame_id
             if tick % period[fid]:
@@ -96,13 +105,19 @@ class PlantPort:
             c = counters[fid]
             counters[fid] = (c + 1) % 16
             msg = msgs[fid]
-            msg.data = bytearray(m.encode(values, c))
+            data = m.encode(values, c)
+            if m.secured:
+                if secoc is None or secoc.session is None:
+                    self.unsent_no_session += 1  # never an unauthenticated frame of a secured message
+                    continue
+                data = secoc.sign(m, data)
+            msg.data = bytearray(data)
             send_with_retry(bus, msg, self.send_stats)
             stats[fid] += 1
 
     def send_sync(self, tick: int, flags: int = 0) -> None:
         msg = self._sync_msg
-        msg.data = bytearray(sync_data(self.codec, tick, flags))
+        msg.data = bytearray(sync_data(self.codec, tick, flags, self.secoc))
         sent = self._sent_syncs
         sent[(tick, flags)] = None
         if len(sent) > 8:
@@ -120,18 +135,24 @@ class PlantPort:
         if fid == self.sync.frame_id:
             self._foreign_sync(bytes(msg.data))
             return None
+        if fid == self.hs_id:
+            self.send_raw(self.secoc.on_sync(bytes(msg.data), self.tick * DT))
+            return None
         if fid not in self._wanted:
             return None  # our own frames (echoed by some transports) and foreign traffic
         self.stats.rx_by_id[fid] = self.stats.rx_by_id.get(fid, 0) + 1
         if fid == self.ack_id:
-            ack = read_ack(self.codec, bytes(msg.data))
+            data = bytes(msg.data)
+            ack = read_ack(self.codec, data)
+            if ack is not None and self._ack.secured and self.secoc.verify(self._ack, data, self.tick * DT) is not None:
+                ack = None  # forged or replayed: not the EM's acknowledgement
             if ack is None:
                 self.stats.rx_rejected += 1  # not a frame the EM sent: ignore it
                 return None
             return ack[0]
         if fid == self.cmd.frame_id:
             data = bytes(msg.data)
-            if self.cmd_e2e.check(data) is not None:
+            if self.cmd_e2e.check(data, self.tick * DT) is not None:
                 return None  # rejected as a whole, counted in cmd_e2e.rejected
             d = self.cmd.decode(data)
             self.last_cmd_tick = self.tick
@@ -140,7 +161,7 @@ class PlantPort:
                                      d["sync_request"] > 0.5, c.u_f, c.torque_demand_nm)
         elif fid == self.status.frame_id:
             data = bytes(msg.data)
-            if self.status_e2e.check(data) is not None:
+            if self.status_e2e.check(data, self.tick * DT) is not None:
                 return None  # rejected as a whole, counted in status_e2e.rejected
             d = self.status.decode(data)
             c = self.commands
@@ -148,6 +169,20 @@ class PlantPort:
                                      d["u_f"], d["torque_demand_nm"])
         return None
 
+
+    def send_raw(self, frames: list[tuple[int, bytes]]) -> None:
+        for fid, data in frames:
+            send_with_retry(self.bus, can.Message(arbitration_id=fid, data=data, is_extended_id=False), self.send_stats)
+            self.stats.tx_by_id[fid] = self.stats.tx_by_id.get(fid, 0) + 1
+
+    def start_session(self) -> None:
+        """Ask the EM for a new freshness session (the answer is taken in by ``handle``)."""
+        if self.secoc is not None:
+            self.send_raw([self.secoc.start()])
+
+    @property
+    def has_session(self) -> bool:
+        return self.secoc is None or self.secoc.session is not None
 
     def _foreign_sync(self, data: bytes) -> None:
         """A SIM_Sync on the bus that this plant did not send (its own echo aside): another node paces
@@ -189,9 +224,9 @@ class LockstepMaster:
     name = "ecu-over-can"
 
     def __init__(self, codec, bus, ack_timeout_s: float = 2.0, hello_timeout_s: float = 30.0, log=None,
-                 pump=None) -> None:
+                 pump=None, secoc=None) -> None:
         self.pump = pump  # a cooperative ECU in the same thread (embedded rig), else None
-        self.port = PlantPort(codec, bus)
+        self.port = PlantPort(codec, bus, secoc)
         self.bus = bus
         self.ack_timeout = ack_timeout_s
         self.hello_timeout = hello_timeout_s
@@ -201,8 +236,23 @@ class LockstepMaster:
         self.started = False
 
     def hello(self) -> None:
-        """Start a run: repeat SIM_Sync(HELLO) until the EM answers (it resets itself)."""
+        """Start a run: a new freshness session (dbc.secoc), then SIM_Sync(HELLO) repeated until
+        the EM answers (it resets itself)."""
         t_end = time.monotonic() + self.hello_timeout
+        port = self.port
+        while port.secoc is not None and time.monotonic() < t_end:
+            port.start_session()
+            if self.pump is not None:
+                self.pump()
+            t_try = time.monotonic() + HANDSHAKE_RETRY_S
+            while time.monotonic() < t_try and port.secoc.starting:
+                msg = recv_or_none(self.bus, max(0.0, t_try - time.monotonic()), port.stats.rx_errors)
+                if msg is not None:
+                    port.handle(msg)
+            if not port.secoc.starting:
+                if self.pump is not None:
+                    self.pump()  # the EM takes in the CONFIRM before the HELLO
+                break
         while time.monotonic() < t_end:
             self.port.send_sync(HELLO_TICK)
             if self.pump is not None:
@@ -268,8 +318,8 @@ class RealtimeMaster:
 
     name = "ecu-over-can-realtime"
 
-    def __init__(self, codec, bus, period: float = DT, log=None) -> None:
-        self.port = PlantPort(codec, bus)
+    def __init__(self, codec, bus, period: float = DT, log=None, secoc=None) -> None:
+        self.port = PlantPort(codec, bus, secoc)
         self.bus = bus
         self.period = period
         self.tick = 0
@@ -291,6 +341,9 @@ class RealtimeMaster:
             if msg is None:
                 break
             self.port.handle(msg)
+        port = self.port
+        if port.secoc is not None and port.secoc.session is None and k % int(HANDSHAKE_RETRY_S / self.period) == 0:
+            port.start_session()  # until the EM answers: no authenticated frame goes out before
         self.port.send_frames(sens, k)
         self.port.send_sync(k)
         self.tick += 1

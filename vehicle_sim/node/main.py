@@ -23,6 +23,7 @@ import orjson
 from dbc.bus import add_bus_args, describe, open_bus, resolve
 from dbc.codec import load_rig_codec
 from dbc.faults import FaultyBus, faults_from_args
+from dbc.secoc import add_keys_arg, node_secoc
 from dbc.units import TICK_S
 from firmware_py.scheduler import quiet_interpreter, realtime_setup
 from firmware_py.shell import OneLineParser, add_debug_arg, positive_float, run_main
@@ -41,6 +42,7 @@ def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser
     add_bus_args(ap)
     ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     ap.add_argument("--dbc", type=Path, metavar="FILE", help="communication matrix (default dbc/opener.dbc)")
+    add_keys_arg(ap)
     ap.add_argument("--ack-timeout", type=ack_timeout(), default=2.0, metavar="S",
                     help="lock-step: wait this long for the EM's acknowledgement of a tick (default 2)")
     ap.add_argument("--hello-timeout", type=positive_float(HELLO_TIMEOUT_S, "s"), default=30.0, metavar="S",
@@ -56,7 +58,7 @@ def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser
 
 
 def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pump=None, faults=None,
-          embedded: bool = False):
+          embedded: bool = False, secoc=None):
     """Run the cycle over the bus; returns (RunResult, master). ``pump``: a cooperative
     ECU served from this thread (the embedded rig). ``faults``: injected into what the plant sends."""
     holder = {}
@@ -68,10 +70,12 @@ def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pum
 
     def make(plant):
         if args.mode == "lockstep":
-            m = LockstepMaster(codec, bus, args.ack_timeout, args.hello_timeout, log, pump=pump)
+            m = LockstepMaster(codec, bus, args.ack_timeout, args.hello_timeout, log, pump=pump, secoc=secoc)
         else:
-            m = RealtimeMaster(codec, bus, log=log)
+            m = RealtimeMaster(codec, bus, log=log, secoc=secoc)
         holder["m"] = m
+        if "faulty" in holder:
+            holder["faulty"].secoc = m.port.secoc
         return m
 
     try:
@@ -110,6 +114,9 @@ def report_dict(res, master, bus_desc: str, mode: str) -> dict:
     m["send_errors"], m["rx_errors"] = dict(port.send_stats.errors), dict(port.stats.rx_errors)
     m["plant_foreign_frames"] = port.stats.foreign
     m["foreign_syncs"] = len(port.stats.foreign_syncs)
+    if port.secoc is not None:
+        m["plant_secoc"] = port.secoc.report()
+        m["plant_unsent_no_session"] = port.unsent_no_session
     if "plant_faults" in res.extra:
         m["plant_faults"] = res.extra["plant_faults"]
     m["ticks"] = getattr(master, "tick", None)
@@ -137,6 +144,7 @@ def _run(args: argparse.Namespace) -> int:
         log(f"sim: warning: {w}")
     faults = faults_from_args(args.fault, args.scenario, codec)
     cfg = resolve(args)
+    secoc = node_secoc(codec, args.keys, cfg, "sim", log)
     bus = open_bus(cfg)
     stop = threading.Event()
 
@@ -147,7 +155,8 @@ def _run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, _stop)
     log(f"sim: {cycle.name} ({cycle.duration_s:.0f} s) on {describe(cfg)}, {args.mode}")
     try:
-        res, master = drive(args, cycle, params, opts, codec, bus, stop, log, faults=faults)  # LockstepError: exit 1
+        res, master = drive(args, cycle, params, opts, codec, bus, stop, log, faults=faults,
+                            secoc=secoc)  # LockstepError: exit 1
     finally:
         bus.shutdown()
     rep = report_dict(res, master, describe(cfg), args.mode)

@@ -44,6 +44,7 @@ class RigConfig:
     metadata: dict = field(default_factory=dict)  # more for the log's "opener" record (e.g. course, run, seed)
     overwrite: bool = False        # replace an existing log file (else the run refuses it)
     live: tuple[str, int] | None = None  # (host, port): serve the log's channels live (Foxglove WebSocket)
+    keys: Path | None = None       # SecOC key file of both nodes (None: the development keys, virtual buses only)
 
     def codec(self):
         if self.dbc is None:
@@ -53,7 +54,8 @@ class RigConfig:
 
     @property
     def dbc_args(self) -> list[str]:
-        return ["--dbc", str(self.dbc)] if self.dbc is not None else []
+        return (["--dbc", str(self.dbc)] if self.dbc is not None else []) + (
+            ["--keys", str(self.keys)] if self.keys is not None else [])
 
 
 

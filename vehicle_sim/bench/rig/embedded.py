@@ -15,6 +15,7 @@ import can
 
 from dbc.bus import describe
 from dbc.faults import FaultyBus, faults_from_args
+from dbc.secoc import node_secoc
 from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime
@@ -62,12 +63,16 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live) -> dict[str, Any]
         raise
 
     faults = faults_from_args(args.fault, args.scenario, codec)
+    say = (lambda line: mlog.event("rig", line=line))
+    ecu_secoc = node_secoc(codec, cfg.keys, bus_cfg, "ecu", say)
+    plant_secoc = node_secoc(codec, cfg.keys, bus_cfg, "sim", say)
     holder: dict = {}
     if faults:
         ecu_bus = FaultyBus(ecu_bus, faults, "ecu", codec, lambda: holder["rt"].now_s if "rt" in holder else 0.0,
                             embedded=True, bus_clock=lambda: holder["rt"].bus_time() if "rt" in holder else 0.0)
+        ecu_bus.secoc = ecu_secoc
     rt = EcuRuntime(EnergyManager(cal, cfg.strategy), codec, ecu_bus,
-                    state_sink=lambda snap: mlog.state(time.time_ns(), snap))
+                    state_sink=lambda snap: mlog.state(time.time_ns(), snap), secoc=ecu_secoc)
     holder["rt"] = rt
     # Lock-step: the ECU is served cooperatively from the plant's thread (no thread
     # hand-offs per tick, same frames on the same bus). Real time: its own thread.
@@ -82,7 +87,8 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live) -> dict[str, Any]
 
     try:
         res, master = drive(args, cycle, params, opts, codec, plant_bus, stop,
-                            lambda line: mlog.event("plant", line=line), pump=pump, faults=faults, embedded=True)
+                            lambda line: mlog.event("plant", line=line), pump=pump, faults=faults, embedded=True,
+                            secoc=plant_secoc)
     except LockstepError as exc:
         mlog.event("run-stopped", error=str(exc))
         raise RigError(str(exc)) from None
@@ -110,6 +116,9 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live) -> dict[str, Any]
         sup = rt.assembler.supervisor
         rep["ecu_rejected"] = sup.counts() if sup else {}
         rep["ecu_foreign_frames"] = s.foreign
+        rep["ecu_rejected_sync"] = s.rejected_sync
+        if ecu_secoc is not None:
+            rep["ecu_secoc"] = ecu_secoc.report()
         rep["ecu_send_retries"] = rt.send_stats.retries
         rep["ecu_send_errors"] = dict(rt.send_stats.errors)
         rep["ecu_rx_errors"] = dict(rt.rx_errors)

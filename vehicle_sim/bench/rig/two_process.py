@@ -197,6 +197,9 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning) -> di
         rep["ecu_tx_frames"] = sum(rep["ecu_tx_by_id"].values())
         rep["ecu_rejected"] = ecu_summary.get("rejected", {})
         rep["ecu_foreign_frames"] = ecu_summary.get("foreign", 0)
+        rep["ecu_rejected_sync"] = ecu_summary.get("rejected_sync", 0)
+        if ecu_summary.get("secoc"):
+            rep["ecu_secoc"] = ecu_summary["secoc"]
         rep["ecu_send_retries"] = ecu_summary.get("send_retries", 0)
         rep["ecu_faults"] = ecu_summary.get("faults", {})
         rep["ecu_rx_errors"] = ecu_summary.get("rx_errors", {})
