@@ -23,13 +23,23 @@ in such a message, itself), so the same list can be handed to both:
 | busdown | - | the bus is down: sends fail (ENETDOWN), a receive reports it once, then nothing is received |
 | txfull | ecu / plant | the transmit queue is full: each send fails ``fail`` times (default 2) before it goes |
 | noise | - | ``rate`` random frames a second (default 2000), random ids, lengths and data, sent by the plant |
+| spoof | message | a third node forges the message every tick: ``value`` in its attacked signal, ``frame`` classic / extended / error / fd |
+| replay | message | a third node re-sends authentic frames it recorded before the window, ``per_tick`` a tick (default 2) |
+| forge-stop | - | a third node forges a SIM_Sync STOP (at the start; with an end, every tick until it) |
+
+The last three are attacks: no node of the rig applies them to what it sends;
+the rig's attacker node (vehicle_sim/bench/rig/attacker.py), on the same bus,
+runs them (``attack_faults``), scheduled by the plant's tick it reads on the
+bus. ``SPOOF_SIGNALS`` names the signal a spoof of a message forges and its
+default value (another message: its first signal, at its maximum).
 
 Every value is checked when the fault is read, so a bad one is refused in one
 line before a node starts: times lie in 0..86400 s (a day; the end after the
 start, or left out), and each kind takes only its own parameters, within
 ``PARAMS``: ``ms`` in (0, 10000], ``fail`` a whole number in [1, 1000],
 ``rate`` in (0, 10000] frames/s (what a 500 kbit/s bus carries), ``seed`` a
-whole number in [0, 2^32-1], ``delta`` and ``value`` in [-1e6, 1e6]; at most
+whole number in [0, 2^32-1], ``delta`` and ``value`` in [-1e6, 1e6],
+``per_tick`` a whole number in [1, 8], ``frame`` one of ``FRAME_KINDS``; at most
 ``MAX_FAULTS`` (100) faults. A signal fault's target is a signal the DBC has,
 other than the E2E ones (use badcrc or stale on those).
 """
@@ -47,16 +57,25 @@ from typing import Callable
 
 import can
 
+from dbc.codec import E2E_SIGNALS, SECOC_SIGNALS
 from dbc.errors import OpenerError
 from dbc.tomlfile import load_toml
 
 KINDS = ("drop", "delay", "duplicate", "corrupt", "badcrc", "stale", "freeze", "jump", "nan", "kill", "silence",
-         "busdown", "txfull", "noise")
+         "busdown", "txfull", "noise", "spoof", "replay", "forge-stop")
 MESSAGE_KINDS = {"drop", "delay", "duplicate", "corrupt", "badcrc", "stale"}
 SIGNAL_KINDS = {"freeze", "jump", "nan"}
 NODE_KINDS = {"kill", "silence", "txfull"}
 BUS_KINDS = {"busdown", "noise"}
+ATTACK_KINDS = {"spoof", "replay", "forge-stop"}   # run by a third node on the bus, not by the ECU or the plant
 NODES = ("ecu", "plant")
+# What a spoof of a message forges by default: the signal that does the harm, at the value that does it
+# (the rear motor's 210 Nm envelope, the accelerator floored).
+SPOOF_SIGNALS = {"EM_TorqueCmd": ("torque_cmd_rear_nm", 210.0), "VEH_Pedals": ("accel_pedal_pct", 100.0)}
+# How a spoofed frame goes on the bus: a classic 11-bit data frame, or the same id and bytes as a
+# 29-bit (extended) frame, an error frame or a CAN FD frame - kinds of frame the matrix has no message of.
+FRAME_KINDS = ("classic", "extended", "error", "fd")
+MAX_PER_TICK = 8              # replayed frames per tick: 8 x 100 ticks/s is 800 frames/s, a sixth of the bus
 
 
 class FaultError(OpenerError, ValueError):
@@ -99,7 +118,11 @@ PARAMS: dict[str, dict[str, tuple[float, float, bool, str]]] = {
               "seed": (0, MAX_SEED, True, "the noise's random seed")},
     "jump": {"delta": (-MAX_SIGNAL_VALUE, MAX_SIGNAL_VALUE, False, "added to the signal")},
     "freeze": {"value": (-MAX_SIGNAL_VALUE, MAX_SIGNAL_VALUE, False, "the value held")},
+    "spoof": {"value": (-MAX_SIGNAL_VALUE, MAX_SIGNAL_VALUE, False, "the forged signal's value")},
+    "replay": {"per_tick": (1, MAX_PER_TICK, True, "recorded frames re-sent a tick")},
 }
+# kind -> {parameter: the words it takes}: parameters that are names, not numbers.
+CHOICES: dict[str, dict[str, tuple[str, ...]]] = {"spoof": {"frame": FRAME_KINDS}}
 _OPEN_LOW = {("delay", "ms"), ("noise", "rate")}  # these exclude their lowest value
 
 
@@ -146,7 +169,8 @@ def parse_fault(spec: str, codec=None) -> Fault:
         k, sep, v = o.partition("=")
         if not sep:
             raise FaultError(f"{where}: expected key=value, got '{_q(o)}'")
-        params[k.strip()] = _num(where, k.strip(), v)
+        k = k.strip()
+        params[k] = v.strip() if k in CHOICES.get(kind, {}) else _num(where, k, v)
     f = Fault(kind, target.strip(), start, end, params)
     _validate(f, where, codec)
     return f
@@ -155,14 +179,18 @@ def parse_fault(spec: str, codec=None) -> Fault:
 def _validate(f: Fault, where: str, codec) -> None:
     if f.kind in NODE_KINDS and f.target not in NODES:
         raise FaultError(f"{where}: {f.kind} needs a node, ecu or plant")
-    if f.kind in BUS_KINDS and f.target:
+    if (f.kind in BUS_KINDS or f.kind == "forge-stop") and f.target:
         raise FaultError(f"{where}: {f.kind} takes no target")
+    if f.kind in ("spoof", "replay") and not f.target:
+        raise FaultError(f"{where}: {f.kind} needs a message (e.g. {f.kind}:EM_TorqueCmd)")
     _check_times(f, where)
     _check_params(f, where)
     if codec is None:
         return
-    if f.kind in MESSAGE_KINDS and f.target not in codec.by_name:
+    if (f.kind in MESSAGE_KINDS or f.kind in ("spoof", "replay")) and f.target not in codec.by_name:
         raise FaultError(f"{where}: no message '{_q(f.target)}' in the DBC")
+    if f.kind == "spoof" and not spoof_signal(codec[f.target]):
+        raise FaultError(f"{where}: {f.target} has no signal to forge")
     if f.kind in SIGNAL_KINDS:
         if not any(f.target in m.signal_names for m in codec.messages):
             raise FaultError(f"{where}: no signal '{_q(f.target)}' in the DBC")
@@ -182,9 +210,14 @@ def _check_times(f: Fault, where: str) -> None:
 
 def _check_params(f: Fault, where: str) -> None:
     allowed = PARAMS.get(f.kind, {})
+    words = CHOICES.get(f.kind, {})
     for key, v in f.params.items():
+        if key in words:
+            if v not in words[key]:
+                raise FaultError(f"{where}: {key}={_q(v)} is not one of {', '.join(words[key])}")
+            continue
         if key not in allowed:
-            takes = ", ".join(allowed) if allowed else "none"
+            takes = ", ".join([*allowed, *words]) if allowed or words else "none"
             raise FaultError(f"{where}: {f.kind} has no parameter '{_q(key)}' (parameters: {takes})")
         lo, hi, integer, what = allowed[key]
         low_ok = v > lo if (f.kind, key) in _OPEN_LOW else v >= lo
@@ -213,7 +246,8 @@ def load_scenario(path: str | Path, codec=None) -> list[Fault]:
         target = e.get("target", "")
         if not isinstance(target, str):
             raise FaultError(f"{where}: target must be a name, got {_q(repr(target))}")
-        params = {k: _num(where, k, v) for k, v in e.items() if k not in ("kind", "target", "start_s", "end_s")}
+        params = {k: v if k in CHOICES.get(kind, {}) else _num(where, k, v)
+                  for k, v in e.items() if k not in ("kind", "target", "start_s", "end_s")}
         f = Fault(kind, target, _num(where, "start_s", e.get("start_s", 0.0)),
                   _num(where, "end_s", e.get("end_s", math.inf)), params)
         if f.end_s <= f.start_s:
@@ -441,11 +475,34 @@ class FaultyBus(can.BusABC):
         super().shutdown()
 
 
+def spoof_signal(m) -> tuple[str, float] | None:
+    """(signal, default value) a spoof of message ``m`` forges: SPOOF_SIGNALS, else its first
+    signal that is neither protection nor authentication, at its largest value; None: it has none."""
+    if m.name in SPOOF_SIGNALS and SPOOF_SIGNALS[m.name][0] in m.signal_names:
+        return SPOOF_SIGNALS[m.name]
+    for sp in m.signals:
+        if sp.name not in E2E_SIGNALS and sp.name not in SECOC_SIGNALS:
+            return sp.name, sp.raw_max * sp.scale + sp.offset if sp.scale > 0 else sp.raw_min * sp.scale + sp.offset
+    return None
+
+
+def attack_faults(faults: list[Fault]) -> list[Fault]:
+    """The attacks among ``faults``: what the rig's third node runs."""
+    return [f for f in faults if f.kind in ATTACK_KINDS]
+
+
+def node_faults(faults: list[Fault]) -> list[Fault]:
+    """The faults a node of the rig applies itself (everything but the attacks)."""
+    return [f for f in faults if f.kind not in ATTACK_KINDS]
+
+
 def _sent_by(m, node: str) -> bool:
     return ("EM" in m.senders) == (node == "ecu")
 
 
 def _applies(f: Fault, node: str, codec, sends: set[int]) -> bool:
+    if f.kind in ATTACK_KINDS:
+        return False  # the attacker's, never what a node of the rig does to its own frames
     if f.kind in NODE_KINDS:
         return f.target == node
     if f.kind in BUS_KINDS:

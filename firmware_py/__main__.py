@@ -20,7 +20,7 @@ import orjson
 
 from dbc.bus import add_bus_args, describe, open_bus, resolve, rx_queue_drops
 from dbc.codec import load_rig_codec
-from dbc.faults import FaultyBus, faults_from_args
+from dbc.faults import FaultyBus, faults_from_args, node_faults
 from dbc.secoc import add_keys_arg, node_secoc
 from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
@@ -100,7 +100,7 @@ def _run(args: argparse.Namespace) -> int:
     codec, warnings = load_rig_codec(args.dbc)
     for w in warnings:
         log(f"ecu: warning: {w}")
-    faults = faults_from_args(args.fault, args.scenario, codec)
+    faults = node_faults(faults_from_args(args.fault, args.scenario, codec))  # the attacks are the rig's third node's
     cfg = resolve(args)
     secoc = node_secoc(codec, args.keys, cfg, "ecu", log)  # before the bus opens: a refused key file starts nothing
     bus = raw_bus = open_bus(cfg)

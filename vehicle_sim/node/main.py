@@ -22,7 +22,7 @@ import orjson
 
 from dbc.bus import add_bus_args, describe, open_bus, resolve
 from dbc.codec import load_rig_codec
-from dbc.faults import FaultyBus, faults_from_args
+from dbc.faults import FaultyBus, faults_from_args, node_faults
 from dbc.secoc import add_keys_arg, node_secoc
 from dbc.units import TICK_S
 from firmware_py.scheduler import quiet_interpreter, realtime_setup
@@ -142,7 +142,7 @@ def _run(args: argparse.Namespace) -> int:
     codec, warnings = load_rig_codec(args.dbc)
     for w in warnings:
         log(f"sim: warning: {w}")
-    faults = faults_from_args(args.fault, args.scenario, codec)
+    faults = node_faults(faults_from_args(args.fault, args.scenario, codec))  # the attacks are the rig's third node's
     cfg = resolve(args)
     secoc = node_secoc(codec, args.keys, cfg, "sim", log)
     bus = open_bus(cfg)
