@@ -14,15 +14,16 @@ from typing import Any
 import can
 
 from dbc.bus import describe
-from dbc.faults import FaultyBus, faults_from_args
+from dbc.faults import FaultyBus, attack_faults, faults_from_args, node_faults
 from dbc.secoc import node_secoc
 from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime
 from vehicle_sim.bench.logs import live as live_view
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
+from vehicle_sim.bench.rig.attacker import Attacker
 from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance
-from vehicle_sim.bench.rig.report import finish, say_recording_stopped
+from vehicle_sim.bench.rig.report import finish, node_rejections, say_recording_stopped
 from vehicle_sim.node.can_node import LockstepError
 from vehicle_sim.node.main import build_parser, drive, report_dict
 from vehicle_sim.options import resolve_cycle, resolve_plant
@@ -63,6 +64,7 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live) -> dict[str, Any]
         raise
 
     faults = faults_from_args(args.fault, args.scenario, codec)
+    attacks, faults = attack_faults(faults), node_faults(faults)
     say = (lambda line: mlog.event("rig", line=line))
     ecu_secoc = node_secoc(codec, cfg.keys, bus_cfg, "ecu", say)
     plant_secoc = node_secoc(codec, cfg.keys, bus_cfg, "sim", say)
@@ -71,6 +73,11 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live) -> dict[str, Any]
         ecu_bus = FaultyBus(ecu_bus, faults, "ecu", codec, lambda: holder["rt"].now_s if "rt" in holder else 0.0,
                             embedded=True, bus_clock=lambda: holder["rt"].bus_time() if "rt" in holder else 0.0)
         ecu_bus.secoc = ecu_secoc
+    buses = [ecu_bus, plant_bus, rec_bus]
+    attacker = None
+    if attacks:
+        buses.append(can.Bus(interface="virtual", channel=channel))  # a third node: a connection of its own
+        attacker = Attacker(codec, buses[-1], attacks, log=lambda line: mlog.event("attacker", line=line))
     rt = EcuRuntime(EnergyManager(cal, cfg.strategy), codec, ecu_bus,
                     state_sink=lambda snap: mlog.state(time.time_ns(), snap), secoc=ecu_secoc)
     holder["rt"] = rt
@@ -80,41 +87,59 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live) -> dict[str, Any]
     pump = None
     if cfg.mode == "lockstep":
         pump = rt.pump
+        if attacker is not None:
+            def pump():
+                # The attacker first: it sees the plant's SIM_Sync(k) and injects before the ECU answers it.
+                attacker.pump()
+                rt.pump()
     else:
         th = threading.Thread(target=rt.run_realtime, kwargs={"rt": False}, name="ecu", daemon=True)
         th.start()
+        if attacker is not None:
+            attacker.start()
     mlog.event("run-start", cycle=cycle.name, strategy=cfg.strategy, mode=cfg.mode)
 
     try:
-        res, master = drive(args, cycle, params, opts, codec, plant_bus, stop,
-                            lambda line: mlog.event("plant", line=line), pump=pump, faults=faults, embedded=True,
-                            secoc=plant_secoc)
-    except LockstepError as exc:
-        mlog.event("run-stopped", error=str(exc))
-        raise RigError(str(exc)) from None
+        try:
+            res, master = drive(args, cycle, params, opts, codec, plant_bus, stop,
+                                lambda line: mlog.event("plant", line=line), pump=pump, faults=faults, embedded=True,
+                                secoc=plant_secoc)
+        except LockstepError as exc:
+            mlog.event("run-stopped", error=str(exc))
+            raise RigError(str(exc)) from None
+        finally:
+            if th is not None:
+                time.sleep(0.05)
+                th.join(timeout=10)
+                rt.stop_event.set()
+                th.join(timeout=5)
+            else:
+                rt.pump()
+                rt._end_lockstep()
+            if attacker is not None:
+                attacker.stop()
+                mlog.event("attack-report", **attacker.report())
+        rep = report_dict(res, master, describe(bus_cfg), cfg.mode)
+        if stop.is_set():
+            rep["stopped_early"] = True
+        s = rt.summary
+        sup = rt.assembler.supervisor
+        ecu_summary = {"rejected": sup.counts() if sup else {}, "foreign": s.foreign if s else 0,
+                       "rejected_sync": s.rejected_sync if s else 0,
+                       "secoc": ecu_secoc.report() if ecu_secoc is not None else None}
+        mlog.event("rejected", **node_rejections(ecu_summary, rep))
     finally:
-        if th is not None:
-            time.sleep(0.05)
-            th.join(timeout=10)
-            rt.stop_event.set()
-            th.join(timeout=5)
-        else:
-            rt.pump()
-            rt._end_lockstep()
         mlog.event("run-end", stopped_early=stop.is_set())
         mlog.close()
-        for b in (ecu_bus, plant_bus, rec_bus):
+        for b in buses:
             b.shutdown()
-    rep = report_dict(res, master, describe(bus_cfg), cfg.mode)
-    if stop.is_set():
-        rep["stopped_early"] = True
-    s = rt.summary
+    if attacker is not None:
+        rep["attacker"] = attacker.report()
     if s is not None:
         rep["ecu_steps"] = s.steps
         rep["ecu_tx_by_id"] = {hex(k): v for k, v in s.tx_by_id.items()}
         rep["ecu_tx_frames"] = sum(s.tx_by_id.values())
-        sup = rt.assembler.supervisor
-        rep["ecu_rejected"] = sup.counts() if sup else {}
+        rep["ecu_rejected"] = ecu_summary["rejected"]
         rep["ecu_foreign_frames"] = s.foreign
         rep["ecu_rejected_sync"] = s.rejected_sync
         if ecu_secoc is not None:

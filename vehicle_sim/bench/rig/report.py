@@ -32,3 +32,24 @@ def finish(rep: dict, mlog: McapLog, cfg: RigConfig, topology: str) -> dict:
         rep["recording_error"] = mlog.failed
     return rep
 
+
+
+def node_rejections(ecu: dict, plant: dict) -> dict:
+    """What each node refused in a run, per message and reason, for the log's "rejected" event:
+    with the attacker's "attack-report" the bench measures an attack from the log alone.
+    ``ecu``: the ECU's summary (firmware_py's ``_summary``: rejected, foreign, rejected_sync,
+    secoc); ``plant``: the plant's report (vehicle_sim.node.main.report_dict)."""
+    ecu_by_msg = {m: dict(c) for m, c in (ecu.get("rejected") or {}).items()}
+    # The ECU's input supervision counts every input message; SIM_Sync, the tick, is verified
+    # before it (its SecOC counts it), so it is taken from there.
+    sync = (((ecu.get("secoc") or {}).get("rejected") or {}).get("SIM_Sync"))
+    if sync:
+        ecu_by_msg["SIM_Sync"] = dict(sync)
+    plant_by_msg = {}
+    if plant.get("command_rejects"):
+        plant_by_msg["EM_TorqueCmd"] = dict(plant["command_rejects"])
+    if plant.get("status_rejects"):
+        plant_by_msg["EM_Status"] = dict(plant["status_rejects"])
+    return {"ecu": ecu_by_msg, "plant": plant_by_msg,
+            "ecu_foreign": ecu.get("foreign", 0), "ecu_rejected_sync": ecu.get("rejected_sync", 0),
+            "plant_foreign": plant.get("plant_foreign_frames", 0), "plant_foreign_syncs": plant.get("foreign_syncs", 0)}

@@ -19,10 +19,12 @@ from typing import Any
 import orjson
 
 from dbc.bus import describe, open_bus
+from dbc.faults import attack_faults, faults_from_args
 from vehicle_sim.bench.logs import live as live_view
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
+from vehicle_sim.bench.rig.attacker import Attacker
 from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance
-from vehicle_sim.bench.rig.report import finish, say_recording_stopped
+from vehicle_sim.bench.rig.report import finish, node_rejections, say_recording_stopped
 
 
 def _bus_args(cfg: dict) -> list[str]:
@@ -98,6 +100,23 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
             os.sched_setaffinity(0, previous)
 
 
+def _faults(cfg: RigConfig, codec) -> list:
+    """The run's faults, read as the children read them (checked by ``opener run`` before)."""
+    args = cfg.fault_args
+    specs = [args[i + 1] for i in range(len(args) - 1) if args[i] == "--fault"]
+    scenario = next((args[i + 1] for i in range(len(args) - 1) if args[i] == "--scenario"), None)
+    return faults_from_args(specs, scenario, codec)
+
+
+def _read_report(path: Path) -> dict | None:
+    """The plant's report file, or None where it was not written whole."""
+    try:
+        rep = orjson.loads(path.read_bytes())
+    except (OSError, orjson.JSONDecodeError):
+        return None
+    return rep if isinstance(rep, dict) else None
+
+
 def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning) -> dict[str, Any]:
     codec = cfg.codec()
     ecu_pre, plant_pre, placement, mine = pinning
@@ -123,6 +142,18 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning) -> di
     plant_cmd = [sys.executable, "-m", "vehicle_sim", *cfg.cycle_args, *cfg.plant_args, "--mode", cfg.mode,
                  "--report", str(report_file), "--ack-timeout", str(cfg.ack_timeout), *_bus_args(cfg.bus),
                  *cfg.dbc_args, *cfg.fault_args]
+    attacker = None
+    attacks = attack_faults(_faults(cfg, codec))
+    if attacks:
+        # A third node: a bus connection of its own, in a thread here (on udp_multicast, in the same
+        # network namespace as the nodes), listening before the plant sends its first frame.
+        try:
+            att_bus = open_bus(cfg.bus)
+        except Exception:
+            mlog.close()
+            rec_bus.shutdown()
+            raise
+        attacker = Attacker(codec, att_bus, attacks, log=lambda line: mlog.event("attacker", line=line))
     ecu = subprocess.Popen(ecu_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, preexec_fn=_child_setup(ecu_pre))
     ecu_summary: dict = {}
     ecu_err: list[str] = []
@@ -155,6 +186,8 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning) -> di
     threads = [threading.Thread(target=pump_state, daemon=True), threading.Thread(target=pump_err, daemon=True)]
     for t in threads:
         t.start()
+    if attacker is not None:
+        attacker.start()
     plant = subprocess.Popen(plant_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, preexec_fn=_child_setup(plant_pre))
     threads.append(threading.Thread(target=pump_plant_err, daemon=True))
     threads[-1].start()
@@ -178,19 +211,28 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning) -> di
                 p.kill()
         for t in threads:
             t.join(timeout=5)
+        if attacker is not None:
+            attacker.stop()
+            att_bus.shutdown()
+            mlog.event("attack-report", **attacker.report())
+        plant_rep = _read_report(report_file) if plant.returncode == 0 else None
+        if plant_rep is not None:
+            mlog.event("rejected", **node_rejections(ecu_summary, plant_rep))
         mlog.event("run-end", stopped_early=stopped_early)
         mlog.close()  # drains the bus until it goes quiet, then finishes the file
         rec_bus.shutdown()
-    if plant.returncode != 0:
+    if plant.returncode != 0 or plant_rep is None:
         report_file.unlink(missing_ok=True)
         errs = [e for e in plant_err if e.startswith("sim: error:")]
         msg = errs[-1] if errs else (plant_err[-1] if plant_err else f"plant exited with {plant.returncode}")
         if plant.returncode < 0:
             msg = f"the plant process died (signal {-plant.returncode})"
         raise RigError(msg.removeprefix("sim: error: "))
-    rep = orjson.loads(report_file.read_bytes())
+    rep = plant_rep
     report_file.unlink(missing_ok=True)
     rep["ecu_log"] = ecu_err[-3:]
+    if attacker is not None:
+        rep["attacker"] = attacker.report()
     if ecu_summary:
         rep["ecu_steps"] = ecu_summary.get("steps")
         rep["ecu_tx_by_id"] = ecu_summary.get("tx_by_id", {})
