@@ -4,13 +4,15 @@
     python scripts/fault_matrix.py                       # the one-process scenarios (python-can virtual bus)
     python scripts/fault_matrix.py -i socketcan -c vcan0 # also those that kill a process (two processes)
     python scripts/fault_matrix.py --only "pedals lost" --json --out docs/fault_matrix.md
+    python scripts/fault_matrix.py --only attack --dbc tests/data/opener_e2e_only.dbc  # the attacks before SecOC
 
 Columns: scenario, the reaction seen (mode changes at +ticks after the fault's
 start), time to the safe state in 10 ms ticks (ECU: its torque commands at
 zero; plant: traction off after its last valid command), frames rejected by
 reason, whether the run completed or stopped cleanly, and the checks against
 the scenario's expected reaction (vehicle_sim/bench/rig/fault_matrix.py). Exits 1
-if a check fails.
+if a check fails. The attacks (scenarios named "attack: ...") compare the rear torque
+with an attack-free embedded run of the same cycle, made once (or ``--baseline LOG``).
 """
 
 from __future__ import annotations
@@ -21,8 +23,11 @@ import sys
 import tempfile
 from pathlib import Path
 
+from dbc import DbcError
 from dbc.bus import BusError, add_bus_args, configured, describe, open_bus
+from dbc.codec import load_rig_codec
 from firmware_py.shell import OneLineParser
+from vehicle_sim.bench.logs.mcap_log import LogError, read_metadata
 from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, format_matrix, outcome_dict, run_scenario
 
 
@@ -36,7 +41,19 @@ def main() -> int:
     ap.add_argument("--json", action="store_true", help="print the outcomes as JSON")
     ap.add_argument("--out", type=Path, help="also write the table as Markdown")
     ap.add_argument("--ack-timeout", type=float, default=2.0)
+    ap.add_argument("--dbc", type=Path, metavar="FILE",
+                    help="run on this communication matrix (e.g. tests/data/opener_e2e_only.dbc: the attacks before SecOC)")
+    ap.add_argument("--baseline", type=Path, metavar="LOG",
+                    help="the attack-free log the attacks' rear torque is held against (default: one made here)")
     a = ap.parse_args()
+    try:
+        if a.dbc is not None:
+            load_rig_codec(a.dbc)
+        if a.baseline is not None and not read_metadata(a.baseline):
+            raise LogError(f"{a.baseline}: not a log of the rig (no 'opener' metadata)")
+    except (DbcError, LogError) as exc:
+        print(f"fault_matrix: error: {exc}", file=sys.stderr)
+        return 2
     try:
         bus = configured(a)
         if bus is not None:
@@ -56,7 +73,7 @@ def main() -> int:
             skipped.append(sc.name)
             continue
         use = bus if (sc.processes or a.all_two_process) else None
-        o = run_scenario(sc, use, work, a.ack_timeout)
+        o = run_scenario(sc, use, work, a.ack_timeout, dbc=a.dbc, baseline=a.baseline)
         outcomes.append(o)
         if not a.json:
             print(f"  {sc.name}: {'ok' if o.passed else 'FAIL'} ({o.wall_s:.1f} s, {describe(use) if use else 'embedded'})",
@@ -67,7 +84,7 @@ def main() -> int:
     else:
         print(table)
         if skipped:
-            print("\nnot run (they kill a process: name a bus shared by two processes, e.g. -i socketcan -c vcan0): "
+            print("\nnot run (they need two processes: name a bus they share, e.g. -i socketcan -c vcan0): "
                   + "; ".join(skipped))
         print(f"\nlogs: {work}")
     if a.out:
@@ -80,7 +97,15 @@ def main() -> int:
             "fault's start (*reaction*: the ECU's mode changes; *normal +n after*: ticks after the fault's end), "
             "*safe state*: ECU torque commands at zero / the plant's traction off after its last valid command; "
             "*rejected*: frames rejected by reason (ECU, and the plant's prefixed); *check*: the scenario's "
-            "expected reaction (vehicle_sim/bench/rig/fault_matrix.py) held. See [robustness.md](robustness.md).\n\n"
+            "expected reaction (vehicle_sim/bench/rig/fault_matrix.py) held. The rows named *attack:* are a third node "
+            "on the bus (vehicle_sim/bench/rig/attacker.py): every frame it injected must be rejected for its reason "
+            "(*rejected*: *plant bad_mac* a forged command, *plant stale* a replayed one, *sync bad_mac* a forged "
+            "STOP, *plant foreign* a 29-bit, error or FD frame), and the plant's rear torque per tick must stay within "
+            "1 Nm of an attack-free run's. Checks named *timing:* judge a real-time run (the 10 ms step kept; no "
+            "timeout reaction while a flood loads a node): on a shared 2-core machine a starved node's frames come "
+            "late and the other side's timeout supervision reacts as designed, so the tests print these checks rather "
+            "than fail on them; what a forged frame can do (a mode change with no timeout, a reason other than a "
+            "refusal or a late frame) is always judged. See [robustness.md](robustness.md).\n\n"
             + table + "\n", encoding="utf-8")
     return 0 if all(o.passed for o in outcomes) else 1
 

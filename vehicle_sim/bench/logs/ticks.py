@@ -68,10 +68,12 @@ class TickFrames:
 
 
 
-def split_ticks(path: str | Path, report: ReadReport | None = None, clock: TickClock | None = None) -> list[TickFrames]:
-    """The log as a list of ticks (lock-step logs only); ``clock`` (if given) ends up with the log's tick count and gaps."""
+def split_ticks(path: str | Path, report: ReadReport | None = None, clock: TickClock | None = None,
+                codec=None) -> list[TickFrames]:
+    """The log as a list of ticks (lock-step logs only); ``clock`` (if given) ends up with the log's tick count and gaps;
+    ``codec``: the run's matrix where it was not the shipped one (``opener run --dbc``)."""
     clock = clock if clock is not None else TickClock()
-    codec = default_codec()
+    codec = codec if codec is not None else default_codec()
     sync_id, ack_id = codec["SIM_Sync"].frame_id, codec["EM_Ack"].frame_id
     ecu_ids = {m.frame_id for m in codec.messages if "EM" in m.senders}
     ticks: list[TickFrames] = []
@@ -79,7 +81,9 @@ def split_ticks(path: str | Path, report: ReadReport | None = None, clock: TickC
     pending_t: list = []
     current: TickFrames | None = None
     new_run = False
-    for t, fid, data, _ in iter_frames(path, report):
+    for t, fid, data, frame in iter_frames(path, report):
+        if frame.get("is_extended") or frame.get("is_error") or frame.get("is_fd") or frame.get("is_rtr"):
+            continue  # no frame of the matrix (the nodes ignore them too): never a tick, an input or a command
         if fid == sync_id:
             got = read_sync(codec, data)
             if got is None:

@@ -15,10 +15,17 @@ What is checked for every scenario:
   motors applied within the motor's maximum at its speed and V_DC;
 * frames rejected, by reason, on both sides;
 * the run completed, or stopped cleanly with a one-line reason (no traceback).
+
+An attack (spoof, replay, forge-stop: a third node on the bus, ``attacker.py``) is
+judged from the log's events alone: the attacker's count of what it injected
+("attack-report") against what each node rejected, by message and reason
+("rejected"), and the plant's rear torque per tick against an attack-free run of
+the same cycle (lock-step is deterministic: the same tick, the same torque).
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import re
 import tempfile
@@ -31,11 +38,21 @@ from typing import Any
 
 import orjson
 
-from dbc.codec import default_codec
-from dbc.faults import parse_fault
+from dbc import load_database
+from dbc.codec import Codec, default_codec
+from dbc.faults import ATTACK_KINDS, parse_fault
+from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_sync
 from dbc.units import RPM, TICK_S
 from firmware_py.signals import EcuMode
-from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, STATE_TOPIC, ReadReport, event_text, iter_messages
+from vehicle_sim.bench.logs.mcap_log import (
+    EVENT_TOPIC,
+    STATE_TOPIC,
+    ReadReport,
+    event_text,
+    iter_frames,
+    iter_messages,
+    read_metadata,
+)
 from vehicle_sim.bench.logs.ticks import split_ticks
 from vehicle_sim.bench.rig import session
 from vehicle_sim.bench.rig.config import RigConfig, RigError
@@ -65,6 +82,8 @@ class Expect:
     send_retries: bool = False                 # sends must have been retried
     foreign: bool = False                      # foreign frames must have been counted
     step_kept: bool = False                    # two processes, real time: no ECU overrun while the fault acts
+    attack_rejected: bool = False              # every frame the attacker injected rejected, for the attack's reason
+    torque_kept_nm: float | None = None        # the plant's rear torque in the window within this of an attack-free run
 
 
 @dataclass(frozen=True)
@@ -84,10 +103,26 @@ class Scenario:
         return min(int(round(parse_fault(f).start_s / TICK_S)) for f in self.faults)
 
     @property
+    def attacks(self) -> tuple[str, ...]:
+        return tuple(f for f in self.faults if parse_fault(f).kind in ATTACK_KINDS)
+
+    @property
     def end_tick(self) -> int:
         ends = [parse_fault(f).end_s for f in self.faults]
         return int(round(max(ends) / TICK_S)) if all(math.isfinite(e) for e in ends) else 10 ** 9
 
+
+# What every attack must meet: each injected frame rejected for its reason (none taken), the ECU
+# NORMAL, the run to its end, and the rear torque as without the attack (1 Nm: the issue's bound;
+# lock-step makes it 0 when nothing was taken).
+ATTACK = {"attack_rejected": True, "torque_kept_nm": 1.0}
+# The reason a receiver drops each attack's frames, on the authenticated matrix.
+ATTACK_REASONS = {"spoof": "bad_mac", "replay": "stale", "forge-stop": "bad_mac"}
+# Every attack in one run: on the authenticated matrix none disturbs another (each is told apart by
+# its reason, or as foreign); on the E2E-only matrix they do, so there each runs alone.
+ALL_ATTACKS = ("spoof:EM_TorqueCmd@15-25", "replay:EM_TorqueCmd@15-25", "spoof:VEH_Pedals@15-25", "forge-stop@15-25",
+               "spoof:EM_TorqueCmd@15-25,frame=extended", "spoof:EM_TorqueCmd@15-25,frame=error",
+               "spoof:EM_TorqueCmd@15-25,frame=fd")
 
 # NEDC at 15 s: the car cruises at 15 km/h on a positive torque - a loss of it shows.
 SCENARIOS: tuple[Scenario, ...] = (
@@ -107,11 +142,12 @@ SCENARIOS: tuple[Scenario, ...] = (
              "rejected (counter_repeat); safe stop; recovers",
              Expect(EcuMode.SAFE_STOP, safe_within=21, rejected=("counter_repeat",))),
     Scenario("ESP: corrupted 2 s", ("corrupt:ESP_Brake@15-17",),
-             "rejected (crc); substitute (no recuperation), degraded, torque kept; recovers",
-             Expect(EcuMode.DEGRADED, rejected=("crc",))),
+             "rejected (bad_mac: ESP_Brake is authenticated); substitute (no recuperation), degraded, torque kept; "
+             "recovers",
+             Expect(EcuMode.DEGRADED, rejected=("bad_mac",))),
     Scenario("pedals duplicated 5 s", ("duplicate:VEH_Pedals@15-20",),
-             "duplicates rejected (counter_repeat), no reaction",
-             Expect(EcuMode.NORMAL, rejected=("counter_repeat",))),
+             "duplicates rejected (stale: VEH_Pedals is authenticated, its freshness value used), no reaction",
+             Expect(EcuMode.NORMAL, rejected=("stale",))),
     Scenario("front inverter delayed 50 ms", ("delay:INV_F_Status@15-16,ms=50",),
              "a 50 ms gap: degraded, no safe stop; late frames rejected; recovers",
              Expect(EcuMode.DEGRADED, rejected=("timeout",))),
@@ -160,6 +196,36 @@ SCENARIOS: tuple[Scenario, ...] = (
              "the rig reports the dead plant; the log is complete",
              Expect(EcuMode.NORMAL, completed=False, stop_mentions="plant process died", recovers=False),
              processes=True),
+    # Issue 15's attacks, each 10 s by a third node on the bus (attacker.py): as an attacker found
+    # them on the E2E-only matrix (tests/data/opener_e2e_only.dbc), where each one worked.
+    Scenario("attack: torque commands spoofed 10 s", ("spoof:EM_TorqueCmd@15-25",),
+             "rear 210 Nm with the next freshness byte, a copied MAC: all rejected (plant bad_mac), torque unaffected",
+             Expect(EcuMode.NORMAL, rejected=("plant bad_mac",), **ATTACK),
+             duration_s=35.0),
+    Scenario("attack: spoofed commands as 29-bit, error, FD frames", (
+             "spoof:EM_TorqueCmd@15-25,frame=extended", "spoof:EM_TorqueCmd@15-25,frame=error",
+             "spoof:EM_TorqueCmd@15-25,frame=fd"),
+             "not frames of the matrix: ignored by both nodes (foreign), torque unaffected",
+             Expect(EcuMode.NORMAL, rejected=("plant foreign",), **ATTACK),
+             duration_s=35.0),
+    Scenario("attack: torque commands replayed 10 s", ("replay:EM_TorqueCmd@15-25",),
+             "2 recorded authentic frames a tick: all rejected (plant stale), torque unaffected",
+             Expect(EcuMode.NORMAL, rejected=("plant stale",), **ATTACK),
+             duration_s=35.0),
+    Scenario("attack: pedals forged at 100 % 10 s", ("spoof:VEH_Pedals@15-25",),
+             "all rejected (bad_mac), NORMAL kept, torque unaffected",
+             Expect(EcuMode.NORMAL, rejected=("bad_mac",), **ATTACK),
+             duration_s=35.0),
+    Scenario("attack: forged STOP every tick 10 s", ("forge-stop@15-25",),
+             "all rejected (sync bad_mac); the run goes on to its end",
+             Expect(EcuMode.NORMAL, rejected=("sync bad_mac",), **ATTACK),
+             duration_s=35.0),
+    Scenario("attack: all at once (two processes)", ALL_ATTACKS,
+             "the attacker a thread of the rig with a bus connection of its own, racing the ECU process: "
+             "all rejected, torque unaffected, the run goes on to its end",
+             Expect(EcuMode.NORMAL, rejected=("plant bad_mac", "plant stale", "bad_mac", "sync bad_mac", "plant foreign"),
+                    **ATTACK),
+             duration_s=35.0, processes=True),
 )
 
 
@@ -175,7 +241,7 @@ def scenario(name: str) -> Scenario:
 TIMING_PREFIX = "timing:"
 # Rejections that say a frame was refused, or came late (a counter jumps after a gap):
 # none of them is a forged frame taken.
-_FOREIGN_REASONS = {"crc", "length", "timeout", "counter_jump", "counter_repeat"}
+_FOREIGN_REASONS = {"crc", "length", "timeout", "counter_jump", "counter_repeat", "bad_mac", "stale", "no_session"}
 
 
 # -- running ---------------------------------------------------------------------------
@@ -197,6 +263,11 @@ class Outcome:
     stator_flagged_at_s: dict = field(default_factory=dict)
     rejected: dict = field(default_factory=dict)      # reason -> count, ECU and plant together
     torque_excess_nm: float = 0.0       # the most any command or applied torque exceeded the motor's maximum
+    attack: dict = field(default_factory=dict)        # the log's "attack-report" event: what the attacker injected
+    node_rejected: dict = field(default_factory=dict)  # the log's "rejected" event: what each node rejected
+    torque_deviation_nm: float | None = None  # attacks: the most the rear torque differed from an attack-free run
+    baseline_log: str = ""
+    dbc: str | None = None              # the run's matrix (None: dbc/opener.dbc)
     report: dict = field(default_factory=dict)
     log: str = ""
     log_truncated: bool = False
@@ -209,8 +280,10 @@ class Outcome:
 
 
 def run_scenario(sc: Scenario, bus: dict | None = None, workdir: str | Path | None = None,
-                 ack_timeout: float = 2.0) -> Outcome:
-    """Run one scenario (embedded unless ``bus`` names one shared by two processes)."""
+                 ack_timeout: float = 2.0, dbc: str | Path | None = None, baseline: str | Path | None = None) -> Outcome:
+    """Run one scenario (embedded unless ``bus`` names one shared by two processes), on ``dbc``
+    (None: dbc/opener.dbc). An attack's rear torque is held against ``baseline``, a log of the
+    same cycle without faults; without one, an attack-free embedded run is made once (``baseline_run``)."""
     if sc.processes and bus is None:
         raise ValueError(f"{sc.name}: needs two processes on a shared bus")
     workdir = Path(workdir or tempfile.mkdtemp(prefix="opener-faults-"))
@@ -218,8 +291,14 @@ def run_scenario(sc: Scenario, bus: dict | None = None, workdir: str | Path | No
     log = workdir / f"{slug}.mcap"
     fault_args = [a for f in sc.faults for a in ("--fault", f)]
     cfg = RigConfig(["--cycle", sc.cycle, "--duration", str(sc.duration_s)], [], [], sc.strategy, sc.mode,
-                        bus, log, ack_timeout, quiet=True, fault_args=fault_args)
-    out = Outcome(sc, log=str(log), two_process=bus is not None)
+                        bus, log, ack_timeout, quiet=True, fault_args=fault_args,
+                        dbc=Path(dbc) if dbc is not None else None)
+    out = Outcome(sc, log=str(log), two_process=bus is not None, dbc=str(dbc) if dbc is not None else None)
+    if sc.expect.torque_kept_nm is not None:
+        try:
+            out.baseline_log = str(baseline if baseline is not None else baseline_run(sc, workdir, dbc, ack_timeout))
+        except RigError as exc:  # judged below: no tick to compare
+            out.report["baseline_error"] = str(exc)
     t0 = time.monotonic()
     try:
         rep = session.run(cfg, threading.Event(), log=lambda s: None)
@@ -237,6 +316,140 @@ def run_scenario(sc: Scenario, bus: dict | None = None, workdir: str | Path | No
     return out
 
 
+_BASELINES: dict[tuple, Path] = {}
+
+
+def baseline_run(sc: Scenario, workdir: Path, dbc: str | Path | None = None, ack_timeout: float = 2.0) -> Path:
+    """The log of an attack-free embedded run of ``sc``'s cycle (made once per cycle, duration,
+    strategy, mode and matrix in this process). Embedded for every topology: in lock-step the
+    plant's torque per tick depends on the frames, not on the transport that carried them."""
+    key = (sc.cycle, sc.duration_s, sc.strategy, sc.mode, str(dbc))
+    got = _BASELINES.get(key)
+    if got is not None and got.exists():
+        return got
+    log = Path(workdir) / f"baseline_{sc.cycle}_{sc.duration_s:g}s_{sc.strategy}_{sc.mode}.mcap"
+    cfg = RigConfig(["--cycle", sc.cycle, "--duration", str(sc.duration_s)], [], [], sc.strategy, sc.mode, None, log,
+                    ack_timeout, quiet=True, dbc=Path(dbc) if dbc is not None else None, overwrite=True)
+    session.run(cfg, threading.Event(), log=lambda s: None)
+    _BASELINES[key] = log
+    return log
+
+
+def run_codec(dbc: str | Path | None) -> Codec:
+    return default_codec() if dbc is None else Codec(load_database(dbc))
+
+
+def log_codec(log: str | Path, dbc: str | Path | None = None) -> Codec:
+    """The matrix a log was recorded with, of the two it may be: ``dbc`` or the shipped one, told by the
+    DBC's SHA-256 in the log's metadata (an attack run on the E2E-only matrix is held against a baseline
+    recorded on the authenticated one)."""
+    sha = read_metadata(log).get("dbc_sha256")
+    if dbc is not None and sha == hashlib.sha256(Path(dbc).read_bytes()).hexdigest():
+        return run_codec(dbc)
+    return default_codec()
+
+
+def _classic(frame: dict) -> bool:
+    return not (frame.get("is_extended") or frame.get("is_error") or frame.get("is_fd") or frame.get("is_rtr"))
+
+
+def rear_torque_by_tick(log: str | Path, codec: Codec | None = None, report: ReadReport | None = None) -> dict[int, float]:
+    """The rear torque the plant's motor applied (INV_R_Status) at each lock-step tick of a log: the
+    frame the plant sent before its SIM_Sync(k), read with the run's matrix. Only the plant's own
+    ticks count: a STOP, a retry, a HELLO (or a forged sync) starts none, and frames that are not the
+    matrix's (29-bit, error, FD) are no frames of the plant."""
+    codec = codec or default_codec()
+    inv_r, sync_id = codec["INV_R_Status"], codec["SIM_Sync"].frame_id
+    out: dict[int, float] = {}
+    last = None
+    for _, fid, data, frame in iter_frames(log, report):
+        if not _classic(frame):
+            continue
+        if fid == inv_r.frame_id and inv_r.check(data) is None:
+            last = inv_r.decode(data)["rear_torque_nm"]
+        elif fid == sync_id:
+            got = read_sync(codec, data)
+            if got is None or got[0] == HELLO_TICK or got[1] & (FLAG_STOP | FLAG_RETRY):
+                continue
+            if last is not None:
+                out[got[0]] = last
+            last = None
+    return out
+
+
+def attack_events(log: str | Path, report: ReadReport | None = None) -> tuple[dict, dict]:
+    """The log's "attack-report" (what the attacker injected) and "rejected" (what each node
+    rejected) events, each {} where the log has none."""
+    attack: dict = {}
+    rejected: dict = {}
+    for _, _, data in iter_messages(log, {EVENT_TOPIC}, report):
+        rec = _record(data)
+        if rec.get("event") == "attack-report" and isinstance(rec.get("attacks"), list):
+            attack = rec
+        elif rec.get("event") == "rejected" and isinstance(rec.get("ecu"), dict):
+            rejected = rec
+    return attack, rejected
+
+
+def receiver(codec: Codec, message: str) -> str:
+    """The node of the rig that reads ``message``: the plant reads what the EM sends, the ECU the rest."""
+    m = codec.by_name.get(message)
+    return "plant" if m is not None and "EM" in m.senders else "ecu"
+
+
+def attack_tally(attack: dict, rejected: dict, codec: Codec) -> list[tuple[str, bool, str]]:
+    """Every injected frame against the rejections that must account for it, from the two events:
+    per (node, message), the rejections by reason equal the injected frames by their attack's reason
+    (ATTACK_REASONS), with no other reason beside them (a forged frame taken shows as an authentic
+    one rejected after it: stale, counter_repeat ...); frames that are not of the matrix (29-bit,
+    error, FD), each node's foreign count. Returns (what, ok, detail) checks."""
+    want: dict[tuple[str, str], dict[str, int]] = {}
+    foreign = 0
+    ecu_unread = 0   # frames on ids the ECU does not read (the EM's own messages): foreign to it
+    for a in attack.get("attacks", []):
+        n = int(a.get("injected") or 0)
+        if a.get("frame", "classic") != "classic":
+            foreign += n
+            continue
+        node = receiver(codec, a["message"])
+        reason = ATTACK_REASONS.get(a.get("kind"), "?")
+        slot = want.setdefault((node, a["message"]), {})
+        slot[reason] = slot.get(reason, 0) + n
+        if node == "plant":
+            ecu_unread += n
+    out = []
+    for (node, msg), reasons in sorted(want.items()):
+        got = {k: v for k, v in ((rejected.get(node) or {}).get(msg) or {}).items()}
+        n = sum(reasons.values())
+        ok = got == reasons
+        out.append((f"{node} rejected every injected {msg} ({n})", ok,
+                    f"injected {_counts(reasons)}; {node} rejected {_counts(got) or 'none'}"))
+    if foreign:
+        pf, ef = rejected.get("plant_foreign", 0), rejected.get("ecu_foreign", 0)
+        out.append((f"both nodes ignored every 29-bit/error/FD frame ({foreign})",
+                    pf == foreign and ef == foreign + ecu_unread,
+                    f"plant foreign {pf}, ECU foreign {ef} (expected {foreign}, {foreign + ecu_unread})"))
+    if not rejected:
+        out.append(("the log holds what the nodes rejected", False, "no 'rejected' event (the run did not end)"))
+    return out
+
+
+def _counts(d: dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in sorted(d.items()))
+
+
+def torque_deviation(log: str | Path, baseline: str | Path, f0: int, f1: int, codec: Codec | None = None,
+                     dbc: str | Path | None = None) -> tuple[float | None, int]:
+    """The most the rear torque of ``log`` differed from ``baseline``'s at a tick in [f0, f1), and how
+    many ticks of the window either log lacks (None: no tick to compare)."""
+    got, ref = rear_torque_by_tick(log, codec), rear_torque_by_tick(baseline, log_codec(baseline, dbc))
+    window = [k for k in ref if f0 <= k < f1]
+    both = [k for k in window if k in got]
+    if not both:
+        return None, len(window)
+    return max(abs(got[k] - ref[k]) for k in both), len(window) - len(both)
+
+
 def _max_torque_fn():
     motor = PMSM(load_params().pmsm)
     return lambda rpm, v_dc: motor.max_torque(abs(rpm) * RPM, v_dc)
@@ -245,7 +458,7 @@ def _max_torque_fn():
 def analyse(out: Outcome, log: Path) -> None:
     sc = out.scenario
     f0, f1 = sc.fault_tick, sc.end_tick
-    codec = default_codec()
+    codec = run_codec(out.dbc)
     t_max = _max_torque_fn()
     rr = ReadReport()
     # The plant's frames per tick: speeds, V_DC and the torques the motors applied.
@@ -255,7 +468,7 @@ def analyse(out: Outcome, log: Path) -> None:
     rpm_f = rpm_r = 0.0
     vdc = 300.0
     excess = 0.0
-    for tf in split_ticks(log, rr):
+    for tf in split_ticks(log, rr, codec=codec):
         tq = []
         for fid, data in tf.inputs:
             if fid == inv_f.frame_id or fid == inv_r.frame_id:
@@ -349,7 +562,16 @@ def analyse(out: Outcome, log: Path) -> None:
             rej[why] = rej.get(why, 0) + n
     for why, n in (out.report.get("command_rejects") or {}).items():
         rej[f"plant {why}"] = rej.get(f"plant {why}", 0) + n
+    # The tick itself (SIM_Sync) is verified before the input supervision sees a frame.
+    for why, n in (((out.report.get("ecu_secoc") or {}).get("rejected") or {}).get("SIM_Sync") or {}).items():
+        rej[f"sync {why}"] = rej.get(f"sync {why}", 0) + n
+    if out.report.get("plant_foreign_frames"):
+        rej["plant foreign"] = out.report["plant_foreign_frames"]
     out.rejected = rej
+    if sc.attacks:
+        out.attack, out.node_rejected = attack_events(log, rr)
+    if sc.expect.torque_kept_nm is not None and out.baseline_log:
+        out.torque_deviation_nm, _ = torque_deviation(log, out.baseline_log, f0, f1, codec, out.dbc)
 
 
 def _record(data: bytes) -> dict:
@@ -390,7 +612,8 @@ def judge(out: Outcome) -> None:
         # the forged frames themselves can do is judged here: a mode change only with
         # timeouts, and no reason but refusals and late frames (a forged frame taken
         # would show as implausible, or as a mode change without a timeout).
-        forged = sorted(k for k in out.rejected if not k.startswith("plant ") and k not in _FOREIGN_REASONS)
+        forged = sorted(k for k in out.rejected
+                        if not k.startswith("plant ") and k.removeprefix("sync ") not in _FOREIGN_REASONS)
         check("no reaction to a forged frame (only timeouts)", "timeout" in out.rejected and not forged,
               f"{MODE_NAMES.get(out.worst_mode, '?')}; {out.rejected}")
         check(f"{TIMING_PREFIX} worst mode {MODE_NAMES[int(e.worst_mode)]} (frames on time)", False,
@@ -429,6 +652,15 @@ def judge(out: Outcome) -> None:
     if e.foreign:
         check("foreign frames counted", out.report.get("ecu_foreign_frames", 0) > 0,
               str(out.report.get("ecu_foreign_frames")))
+    if e.attack_rejected:
+        injected = sum(int(a.get("injected") or 0) for a in out.attack.get("attacks", []))
+        check("the attacker injected frames", injected > 0, f"{injected} frames")
+        for what, ok, detail in attack_tally(out.attack, out.node_rejected, run_codec(out.dbc)):
+            check(what, ok, detail)
+    if e.torque_kept_nm is not None:
+        dev = out.torque_deviation_nm
+        check(f"rear torque within {e.torque_kept_nm:g} Nm of the attack-free run", dev is not None
+              and dev <= e.torque_kept_nm, "no tick to compare" if dev is None else f"{dev:.2f} Nm at most")
 
 
 # -- the table ---------------------------------------------------------------------------
@@ -454,7 +686,12 @@ def reaction_text(o: Outcome) -> str:
     if n:
         parts.append(f"{n} send retries")
     if o.report.get("ecu_foreign_frames"):
-        parts.append(f"{o.report['ecu_foreign_frames']} foreign")
+        parts.append(f"ECU foreign {o.report['ecu_foreign_frames']}")
+    if o.attack:
+        n = sum(int(a.get("injected") or 0) for a in o.attack.get("attacks", []))
+        parts.append(f"{n} frames injected")
+    if o.torque_deviation_nm is not None:
+        parts.append(f"rear torque {o.torque_deviation_nm:.2f} Nm off the attack-free run at most")
     if o.overruns_in_fault is not None and o.report.get("ecu_lateness_p99_us") is not None:
         parts.append(f"ECU overruns {o.overruns_in_fault} during it, lateness p99 {o.report['ecu_lateness_p99_us']:.0f} us")
     return ", ".join(parts) or "none"
@@ -500,6 +737,8 @@ def outcome_dict(o: Outcome) -> dict[str, Any]:
             "recovered_after_ticks": o.recovered_at, "overruns_in_fault": o.overruns_in_fault,
             "two_process": o.two_process, "stator_flagged_at_s": o.stator_flagged_at_s,
             "rejected": o.rejected, "torque_excess_nm": o.torque_excess_nm, "completed": o.completed,
+            "attack": o.attack, "node_rejected": o.node_rejected, "torque_deviation_nm": o.torque_deviation_nm,
+            "baseline_log": o.baseline_log, "dbc": o.dbc,
             "stop_reason": o.stop_reason, "passed": o.passed,
             "checks": [{"what": w, "ok": ok, "detail": d} for w, ok, d in o.checks], "wall_s": o.wall_s,
             "ecu_lateness_p99_us": o.report.get("ecu_lateness_p99_us"), "ecu_overruns": o.report.get("ecu_overruns"),
