@@ -4,6 +4,7 @@ The one-process scenarios run on python-can's virtual bus. Those that kill a
 process need two processes on a shared bus: here, python-can's udp_multicast
 bus inside a network namespace of the test's own (root and iproute2 needed),
 so no datagram leaves loopback; over real SocketCAN they run in test_vcan.py.
+The attacks are test_attacks.py's.
 """
 
 import json
@@ -16,8 +17,10 @@ import pytest
 
 from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, TIMING_PREFIX, run_scenario
 
-EMBEDDED = [s for s in SCENARIOS if not s.processes]
-PROCESSES = [s for s in SCENARIOS if s.processes]
+# The attacks (scenarios "attack: ...") run in test_attacks.py, all of them in one run per topology,
+# judged by the same code, against one attack-free run shared by its tests.
+EMBEDDED = [s for s in SCENARIOS if not s.processes and not s.attacks]
+PROCESSES = [s for s in SCENARIOS if s.processes and not s.attacks]
 
 
 def _failed(o) -> str:

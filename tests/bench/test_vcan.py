@@ -228,3 +228,23 @@ def test_track_runs_over_vcan0_and_analyze_reads_their_logs(tmp_path, opener_pro
     rows = json.loads(a.stdout)[0]["runs"]
     for rep, row in zip(reps, rows):
         assert row["energy_kwh"] == pytest.approx(rep["energy_kwh"], rel=1e-3)
+
+
+def test_attacks_over_vcan0_are_rejected(tmp_path):
+    """Issue 15's attack bench over real SocketCAN, shortened for the emulated guest (2 s of
+    attack in 8 s, not 10 s in 35: ~30 ticks/s there): the attacker a thread of the rig with its
+    own socket on vcan0. Its 29-bit frames go; error and FD frames do not (vcan0 has the classic
+    MTU, and a socket gets error frames only with an error filter), so those two are
+    udp_multicast's (test_attacks.py)."""
+    import dataclasses
+
+    from vehicle_sim.bench.rig.fault_matrix import run_scenario, scenario
+
+    sc = scenario("attack: all at once (two processes)")
+    faults = ("spoof:EM_TorqueCmd@3-5", "replay:EM_TorqueCmd@3-5", "spoof:VEH_Pedals@3-5", "forge-stop@3-5",
+              "spoof:EM_TorqueCmd@3-5,frame=extended")
+    sc = dataclasses.replace(sc, faults=faults, duration_s=8.0)
+    o = run_scenario(sc, {"interface": "socketcan", "channel": "vcan0"}, tmp_path, 20.0 if SLOW else 2.0)
+    print(f"\nattacks over vcan0: {o.attack.get('attacks')}; rejected {o.node_rejected}; "
+          f"rear torque {o.torque_deviation_nm} Nm off the attack-free run")
+    assert o.passed, [(w, d) for w, ok, d in o.checks if not ok]

@@ -44,7 +44,9 @@ def add_subparser(subparsers) -> None:
                    help="run all three in this process on python-can's virtual bus even where vcan0 exists")
     p.add_argument("--ack-timeout", type=ack_timeout(), default=2.0, metavar="S", help="lock-step acknowledgement timeout")
     p.add_argument("--fault", action="append", metavar="SPEC",
-                   help="inject a fault, e.g. drop:VEH_Pedals@10-11, freeze:front_stator_c@5, kill:ecu@20 (repeatable; docs/robustness.md)")
+                   help="inject a fault, e.g. drop:VEH_Pedals@10-11, freeze:front_stator_c@5, kill:ecu@20, or an attack by a "
+                        "third node on the bus: spoof:EM_TorqueCmd@15-25[,frame=extended|error|fd], "
+                        "replay:EM_TorqueCmd@15-25, forge-stop@25 (repeatable; docs/robustness.md)")
     p.add_argument("--scenario", type=Path, metavar="FILE", help="TOML scenario file of [[fault]] entries")
     p.add_argument("--dbc", type=Path, metavar="FILE",
                    help="communication matrix for both nodes and the recorder (default dbc/opener.dbc)")
@@ -130,6 +132,13 @@ def supervision_lines(rep: dict, faults, scenario) -> list[str]:
         done = {**{f"plant {k}": v for k, v in (rep.get("plant_faults") or {}).items() if k != "onset_s"},
                 **{f"ECU {k}": v for k, v in (rep.get("ecu_faults") or {}).items() if k != "onset_s"}}
         lines.append(f"  faults injected            {spec}" + (f" ({counts(done)})" if done else ""))
+    att = rep.get("attacker")
+    if att:
+        lines.append("  attacker (third node)      " + "; ".join(f"{a['attack']}: {a['injected']} frames injected"
+                                                             for a in att["attacks"]))
+    sync = ((rep.get("ecu_secoc") or {}).get("rejected") or {}).get("SIM_Sync")
+    if sync:
+        lines.append(f"  ECU SIM_Sync refused       {counts(sync)}")
     rej = rep.get("ecu_rejected") or {}
     if rej:
         lines.append("  ECU supervision            " + "; ".join(f"{m}: {counts(c)}" for m, c in sorted(rej.items())))
@@ -140,6 +149,10 @@ def supervision_lines(rep: dict, faults, scenario) -> list[str]:
         plant.append("EM_TorqueCmd rejected: " + counts(rep["command_rejects"]))
     if rep.get("status_rejects"):
         plant.append("EM_Status rejected: " + counts(rep["status_rejects"]))
+    if rep.get("plant_foreign_frames"):
+        plant.append(f"{rep['plant_foreign_frames']} frames not of the matrix ignored (29-bit, error, remote, FD)")
+    if rep.get("foreign_syncs"):
+        plant.append(f"{rep['foreign_syncs']} SIM_Sync frames it did not send seen")
     if rep.get("torque_commands_clamped"):
         plant.append(f"{rep['torque_commands_clamped']} commands beyond the envelope clamped")
     if plant:

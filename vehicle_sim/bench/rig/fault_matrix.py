@@ -405,7 +405,7 @@ def attack_tally(attack: dict, rejected: dict, codec: Codec) -> list[tuple[str, 
     error, FD), each node's foreign count. Returns (what, ok, detail) checks."""
     want: dict[tuple[str, str], dict[str, int]] = {}
     foreign = 0
-    ecu_unread = 0   # frames on ids the ECU does not read (the EM's own messages): foreign to it
+    ecu_unread = 0   # classic frames on ids the ECU does not read (the EM's own messages): foreign to it too
     for a in attack.get("attacks", []):
         n = int(a.get("injected") or 0)
         if a.get("frame", "classic") != "classic":
@@ -425,10 +425,13 @@ def attack_tally(attack: dict, rejected: dict, codec: Codec) -> list[tuple[str, 
         out.append((f"{node} rejected every injected {msg} ({n})", ok,
                     f"injected {_counts(reasons)}; {node} rejected {_counts(got) or 'none'}"))
     if foreign:
+        # The plant counts as foreign only frames that are not classic data frames: exactly these. The
+        # ECU counts every frame it does not read besides, and a transport that loops a node's own
+        # frames back (udp_multicast) hands it its own: at least these.
         pf, ef = rejected.get("plant_foreign", 0), rejected.get("ecu_foreign", 0)
         out.append((f"both nodes ignored every 29-bit/error/FD frame ({foreign})",
-                    pf == foreign and ef == foreign + ecu_unread,
-                    f"plant foreign {pf}, ECU foreign {ef} (expected {foreign}, {foreign + ecu_unread})"))
+                    pf == foreign and ef >= foreign + ecu_unread,
+                    f"plant foreign {pf} (expected {foreign}), ECU foreign {ef} (at least {foreign + ecu_unread})"))
     if not rejected:
         out.append(("the log holds what the nodes rejected", False, "no 'rejected' event (the run did not end)"))
     return out

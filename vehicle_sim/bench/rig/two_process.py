@@ -148,7 +148,8 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning) -> di
         # A third node: a bus connection of its own, in a thread here (on udp_multicast, in the same
         # network namespace as the nodes), listening before the plant sends its first frame.
         try:
-            att_bus = open_bus(cfg.bus)
+            # As deep a receive queue as the recorder's: while it waits for the GIL it must miss no tick.
+            att_bus = open_bus(cfg.bus, recorder=True)
         except Exception:
             mlog.close()
             rec_bus.shutdown()
