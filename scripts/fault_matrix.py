@@ -88,7 +88,11 @@ def main() -> int:
                   + "; ".join(skipped))
         print(f"\nlogs: {work}")
     if a.out:
-        cmd = " ".join(sys.argv[1:]).replace(f"--out {a.out}", "").strip()
+        # As it was run, less where its files went (they do not change the table).
+        cmd = " ".join(sys.argv[1:]).replace(f"--out {a.out}", "")
+        if a.workdir is not None:
+            cmd = cmd.replace(f"--workdir {a.workdir}", "")
+        cmd = " ".join(cmd.split())
         a.out.write_text(
             "# Fault matrix\n\n"
             f"Written by `python scripts/fault_matrix.py {cmd}`"

@@ -103,7 +103,7 @@ class Attacker:
             return  # no frame of the matrix (and this node's own non-classic frames, handed back)
         fid, data = msg.arbitration_id, bytes(msg.data)
         if self._echo[(fid, data)]:
-            self._echo[(fid, data)] -= 1  # our own frame, looped back by the transport
+            self._forget((fid, data))  # our own frame, looped back by the transport
             return
         m = self.codec.by_id.get(fid)
         if m is None:
@@ -208,15 +208,19 @@ class Attacker:
             self._echo[key] += 1
             self._echo_order.append(key)
             if len(self._echo_order) > ECHO_MEMORY:
-                old = self._echo_order.popleft()
-                if self._echo[old]:
-                    self._echo[old] -= 1
+                self._forget(self._echo_order.popleft())
         try:
             self.bus.send(msg)
         except (can.CanError, OSError):
             self.send_failures += 1  # not on the bus: not counted as injected
             return
         a.injected += 1
+
+    def _forget(self, key) -> None:
+        if self._echo[key] > 1:
+            self._echo[key] -= 1
+        else:
+            self._echo.pop(key, None)
 
     # -- reporting -----------------------------------------------------------------------
     def report(self) -> dict:
