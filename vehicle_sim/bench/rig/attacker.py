@@ -35,25 +35,38 @@ The attacks (``opener run --fault``, dbc.faults' grammar):
 Every injected frame is counted, per attack and message (``report``); the rig puts the
 counts into its report and its log (/rig/events, event "attack-report"), beside what each
 node rejected (event "rejected"), so the bench measures an attack from the log alone.
+
+Where the ECU and the plant are two processes, the attacker is a third one
+(``python -m vehicle_sim.bench.rig.attacker -i ... -c ... --fault ...``, started by the
+rig): an interpreter of its own, so that neither it nor the rig's recorder waits for the
+other's GIL (as a thread of the rig on udp_multicast, the recorder lost a tenth of a
+window's frames). It says "listening" on stderr once its bus is open, and prints its
+report as one JSON line on stdout when SIGTERM or SIGINT ends it.
 """
 
 from __future__ import annotations
 
 import math
+import signal
+import sys
 import threading
 from collections import Counter, deque
 from dataclasses import dataclass
+from pathlib import Path
 
 import can
+import orjson
 
-from dbc.bus import recv_or_none
-from dbc.codec import AUTHENTIC_BYTES, Codec, MessageCodec
-from dbc.faults import Fault, spoof_signal
+from dbc.bus import add_bus_args, describe, open_bus, recv_or_none, resolve
+from dbc.codec import AUTHENTIC_BYTES, Codec, MessageCodec, load_rig_codec
+from dbc.faults import Fault, FaultError, attack_faults, faults_from_args, spoof_signal
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_sync
 from dbc.units import TICK_S
+from firmware_py.shell import OneLineParser, run_main
 
 RECORD_FRAMES = 500     # authentic frames kept per replayed message: its last 5 s at 10 ms
 ECHO_MEMORY = 256       # frames this node sent that a transport may hand back to it (udp_multicast loops them)
+LISTENING = "attacker: listening"   # the process's first line: the rig starts the plant after it
 
 
 @dataclass
@@ -94,7 +107,7 @@ class Attacker:
         self.rx_errors: dict[str, int] = {}
         self._echo: Counter = Counter()
         self._echo_order: deque = deque()
-        self._stop = threading.Event()
+        self.stop_event = threading.Event()
         self._thread: threading.Thread | None = None
 
     # -- sniffing ------------------------------------------------------------------------
@@ -132,7 +145,7 @@ class Attacker:
             self.handle(msg)
 
     def run(self) -> None:
-        while not self._stop.is_set():
+        while not self.stop_event.is_set():
             msg = recv_or_none(self.bus, 0.1, self.rx_errors)
             if msg is not None:
                 self.handle(msg)
@@ -143,7 +156,7 @@ class Attacker:
         self._thread.start()
 
     def stop(self) -> None:
-        self._stop.set()
+        self.stop_event.set()
         if self._thread is not None:
             self._thread.join(timeout=5)
 
@@ -229,3 +242,42 @@ class Attacker:
                              "injected": a.injected, "first_tick": a.first_tick, "last_tick": a.last_tick}
                             for a in self.attacks],
                 "injected": sum(a.injected for a in self.attacks), "send_failures": self.send_failures}
+
+
+def main(argv: list[str] | None = None, prog: str = "python -m vehicle_sim.bench.rig.attacker") -> int:
+    ap = OneLineParser(prog=prog, description="The rig's attacker: a third node on the bus that runs the attacks "
+                                              "among --fault (spoof, replay, forge-stop) until SIGTERM")
+    add_bus_args(ap)
+    ap.add_argument("--dbc", type=Path, metavar="FILE", help="communication matrix (default dbc/opener.dbc)")
+    ap.add_argument("--fault", action="append", metavar="SPEC", help="an attack (other faults are the nodes'; repeatable)")
+    ap.add_argument("--scenario", type=Path, metavar="FILE", help="TOML file of [[fault]] entries")
+    args = ap.parse_args(argv)
+    return run_main("attacker", _run, args)
+
+
+def _run(args) -> int:
+    codec, _ = load_rig_codec(args.dbc)
+    attacks = attack_faults(faults_from_args(args.fault, args.scenario, codec))
+    if not attacks:
+        raise FaultError("no attack among the faults (spoof, replay, forge-stop): nothing to run")
+    cfg = resolve(args)
+    bus = open_bus(cfg, recorder=True)  # a queue as deep as the recorder's: it must miss no tick
+
+    def say(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    att = Attacker(codec, bus, attacks, log=say)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda signum, frame: att.stop_event.set())
+    say(f"{LISTENING} on {describe(cfg)}: {', '.join(f.describe() for f in attacks)}")
+    try:
+        att.run()
+    finally:
+        bus.shutdown()
+    sys.stdout.buffer.write(orjson.dumps(att.report()) + b"\n")
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

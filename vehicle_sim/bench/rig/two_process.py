@@ -22,7 +22,7 @@ from dbc.bus import describe, open_bus
 from dbc.faults import attack_faults, faults_from_args
 from vehicle_sim.bench.logs import live as live_view
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
-from vehicle_sim.bench.rig.attacker import Attacker
+from vehicle_sim.bench.rig.attacker import LISTENING
 from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance
 from vehicle_sim.bench.rig.report import finish, node_rejections, say_recording_stopped
 
@@ -108,6 +108,60 @@ def _faults(cfg: RigConfig, codec) -> list:
     return faults_from_args(specs, scenario, codec)
 
 
+ATTACKER_START_S = 120.0   # the attacker's interpreter up and its bus open: ~1 s here, 10-30x that in an emulated guest
+
+
+def _start_attacker(cfg: RigConfig, env: dict, mlog: McapLog, pin) -> tuple[subprocess.Popen, threading.Thread]:
+    """The attacker as a third process on the bus (vehicle_sim.bench.rig.attacker), listening before
+    the plant starts (RigError where it cannot); its lines go into the log. ``pin``: the plant's CPU
+    placement - in lock-step it races the ECU on the nodes' CPU and leaves the recorder's alone (on
+    the recorder's, udp_multicast lost a third of the attack window's frames at the recorder); in
+    real time it stays off the ECU's CPU, as a node on a real bus would."""
+    cmd = [sys.executable, "-m", "vehicle_sim.bench.rig.attacker", *_bus_args(cfg.bus),
+           *(["--dbc", str(cfg.dbc)] if cfg.dbc is not None else []), *cfg.fault_args]
+    att = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, preexec_fn=_child_setup(pin))
+    listening = threading.Event()
+    said: list[str] = []
+
+    def pump() -> None:
+        for line in att.stderr:
+            text = line.decode(errors="replace").rstrip()
+            said.append(text)
+            mlog.event("attacker", line=text)
+            if text.startswith(LISTENING):
+                listening.set()
+        listening.set()  # it ended (a bus it could not open): no more waiting
+
+    th = threading.Thread(target=pump, daemon=True)
+    th.start()
+    if not listening.wait(ATTACKER_START_S) or att.poll() is not None:
+        att.kill()
+        att.wait()
+        th.join(timeout=5)
+        why = next((x for x in reversed(said) if x), f"it did not say it was listening within {ATTACKER_START_S:g} s")
+        raise RigError(f"the attacker could not start: {why.removeprefix('attacker: error: ')}")
+    return att, th
+
+
+def _stop_attacker(att: subprocess.Popen, th: threading.Thread) -> dict:
+    """SIGTERM, then its report: the one JSON line it prints on its stdout."""
+    if att.poll() is None:
+        att.terminate()
+    try:
+        out, _ = att.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        att.kill()
+        out, _ = att.communicate()
+    th.join(timeout=5)
+    try:
+        got = orjson.loads(out.strip().splitlines()[-1]) if out.strip() else None
+    except orjson.JSONDecodeError:
+        got = None
+    if isinstance(got, dict):
+        return got
+    return {"attacks": [], "injected": 0, "error": f"the attacker left no report (exit status {att.returncode})"}
+
+
 def _read_report(path: Path) -> dict | None:
     """The plant's report file, or None where it was not written whole."""
     try:
@@ -142,19 +196,6 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning) -> di
     plant_cmd = [sys.executable, "-m", "vehicle_sim", *cfg.cycle_args, *cfg.plant_args, "--mode", cfg.mode,
                  "--report", str(report_file), "--ack-timeout", str(cfg.ack_timeout), *_bus_args(cfg.bus),
                  *cfg.dbc_args, *cfg.fault_args]
-    attacker = None
-    attacks = attack_faults(_faults(cfg, codec))
-    if attacks:
-        # A third node: a bus connection of its own, in a thread here (on udp_multicast, in the same
-        # network namespace as the nodes), listening before the plant sends its first frame.
-        try:
-            # As deep a receive queue as the recorder's: while it waits for the GIL it must miss no tick.
-            att_bus = open_bus(cfg.bus, recorder=True)
-        except Exception:
-            mlog.close()
-            rec_bus.shutdown()
-            raise
-        attacker = Attacker(codec, att_bus, attacks, log=lambda line: mlog.event("attacker", line=line))
     ecu = subprocess.Popen(ecu_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, preexec_fn=_child_setup(ecu_pre))
     ecu_summary: dict = {}
     ecu_err: list[str] = []
@@ -187,8 +228,19 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning) -> di
     threads = [threading.Thread(target=pump_state, daemon=True), threading.Thread(target=pump_err, daemon=True)]
     for t in threads:
         t.start()
-    if attacker is not None:
-        attacker.start()
+    attacker = att_report = None
+    if attack_faults(_faults(cfg, codec)):
+        try:
+            attacker = _start_attacker(cfg, env, mlog, plant_pre)
+        except RigError:
+            ecu.kill()
+            ecu.wait()
+            for t in threads:
+                t.join(timeout=5)
+            report_file.unlink(missing_ok=True)
+            mlog.close()
+            rec_bus.shutdown()
+            raise
     plant = subprocess.Popen(plant_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, preexec_fn=_child_setup(plant_pre))
     threads.append(threading.Thread(target=pump_plant_err, daemon=True))
     threads[-1].start()
@@ -207,15 +259,14 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning) -> di
             ecu.terminate()
             ecu.wait(timeout=5)
     finally:
+        if attacker is not None:
+            att_report = _stop_attacker(*attacker)
+            mlog.event("attack-report", **att_report)
         for p in (plant, ecu):
             if p.poll() is None:
                 p.kill()
         for t in threads:
             t.join(timeout=5)
-        if attacker is not None:
-            attacker.stop()
-            att_bus.shutdown()
-            mlog.event("attack-report", **attacker.report())
         plant_rep = _read_report(report_file) if plant.returncode == 0 else None
         if plant_rep is not None:
             mlog.event("rejected", **node_rejections(ecu_summary, plant_rep))
@@ -233,7 +284,7 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning) -> di
     report_file.unlink(missing_ok=True)
     rep["ecu_log"] = ecu_err[-3:]
     if attacker is not None:
-        rep["attacker"] = attacker.report()
+        rep["attacker"] = att_report
     if ecu_summary:
         rep["ecu_steps"] = ecu_summary.get("steps")
         rep["ecu_tx_by_id"] = ecu_summary.get("tx_by_id", {})
