@@ -70,7 +70,7 @@ def _events(log) -> list[str]:
 def assert_repelled(log, baseline_log, every_tick: bool = True):
     """Everything issue 15 asks of an attack on the authenticated matrix, read from the log alone.
     ``every_tick``: the attacker saw every tick of the window (one process: it is pumped before the
-    ECU; two processes on a loaded machine its thread may fall behind and see fewer)."""
+    ECU; a process of its own on a loaded machine may fall behind and miss some)."""
     attack, rejected = attack_events(log)
     by = {a["attack"]: a for a in attack["attacks"]}
     assert set(by) == set(ALL.faults)
@@ -128,7 +128,7 @@ NETNS = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.
 
 @pytest.mark.skipif(not _netns_ok(), reason="needs root, unshare, ip and msgpack for udp_multicast in a private network namespace")
 def test_every_attack_is_rejected_between_two_processes_over_udp_multicast(tmp_path, baseline, root):
-    """The attacker a thread of the rig with its own udp_multicast socket, racing the ECU's process
+    """The attacker a third process with its own udp_multicast socket, racing the ECU's process
     (no datagram leaves the test's own network namespace)."""
     cmd = ["unshare", "-n", "sh", "-c", NETNS, "sh", sys.executable, str(root / "scripts" / "fault_matrix.py"),
            "-i", "udp_multicast", "-c", "239.74.163.2", "--only", ALL.name, "--baseline", str(baseline),

@@ -232,7 +232,7 @@ def test_track_runs_over_vcan0_and_analyze_reads_their_logs(tmp_path, opener_pro
 
 def test_attacks_over_vcan0_are_rejected(tmp_path):
     """Issue 15's attack bench over real SocketCAN, shortened for the emulated guest (2 s of
-    attack in 8 s, not 10 s in 35: ~30 ticks/s there): the attacker a thread of the rig with its
+    attack in 8 s, not 10 s in 35: ~30 ticks/s there): the attacker a third process with its
     own socket on vcan0. Its 29-bit frames go; error and FD frames do not (vcan0 has the classic
     MTU, and a socket gets error frames only with an error filter), so those two are
     udp_multicast's (test_attacks.py)."""

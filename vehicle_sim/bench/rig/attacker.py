@@ -8,8 +8,8 @@ saw before the replay's window. It *injects* on the plant's tick, which it reads
 plant's SIM_Sync frames like any node: each time a SIM_Sync(k) goes by, every attack whose
 window holds k x 10 ms sends its frames at once. In lock-step that is between the plant's
 SIM_Sync(k) and the ECU's answer to it - a node racing the ECU (the embedded rig pumps the
-attacker before the ECU, so it always wins the race there; on a shared bus it is a thread
-that answers the sync as fast as it can).
+attacker before the ECU, so it always wins the race there; on a shared bus it is a process
+of its own that answers the sync as fast as it can).
 
 The attacks (``opener run --fault``, dbc.faults' grammar):
 
@@ -39,8 +39,8 @@ node rejected (event "rejected"), so the bench measures an attack from the log a
 Where the ECU and the plant are two processes, the attacker is a third one
 (``python -m vehicle_sim.bench.rig.attacker -i ... -c ... --fault ...``, started by the
 rig): an interpreter of its own, so that neither it nor the rig's recorder waits for the
-other's GIL (as a thread of the rig on udp_multicast, the recorder lost a tenth of a
-window's frames). It says "listening" on stderr once its bus is open, and prints its
+other's GIL (as a thread of the rig on udp_multicast, the recorder lost up to a third
+of the attack window's frames). It says "listening" on stderr once its bus is open, and prints its
 report as one JSON line on stdout when SIGTERM or SIGINT ends it.
 """
 
@@ -151,7 +151,7 @@ class Attacker:
                 self.handle(msg)
 
     def start(self) -> None:
-        """Listen and inject in a thread of its own (a bus shared by processes; real time)."""
+        """Listen and inject in a thread of its own (the embedded rig in real time)."""
         self._thread = threading.Thread(target=self.run, name="attacker", daemon=True)
         self._thread.start()
 

@@ -221,7 +221,7 @@ SCENARIOS: tuple[Scenario, ...] = (
              Expect(EcuMode.NORMAL, rejected=("sync bad_mac",), **ATTACK),
              duration_s=35.0),
     Scenario("attack: all at once (two processes)", ALL_ATTACKS,
-             "the attacker a thread of the rig with a bus connection of its own, racing the ECU process: "
+             "the attacker a third process with a bus connection of its own, racing the ECU's process: "
              "all rejected, torque unaffected, the run goes on to its end",
              Expect(EcuMode.NORMAL, rejected=("plant bad_mac", "plant stale", "bad_mac", "sync bad_mac", "plant foreign"),
                     **ATTACK),
