@@ -231,20 +231,24 @@ def test_track_runs_over_vcan0_and_analyze_reads_their_logs(tmp_path, opener_pro
 
 
 def test_attacks_over_vcan0_are_rejected(tmp_path):
-    """Issue 15's attack bench over real SocketCAN, shortened for the emulated guest (2 s of
-    attack in 8 s, not 10 s in 35: ~30 ticks/s there): the attacker a third process with its
-    own socket on vcan0. Its 29-bit frames go; error and FD frames do not (vcan0 has the classic
-    MTU, and a socket gets error frames only with an error filter), so those two are
-    udp_multicast's (test_attacks.py)."""
+    """Issue 15's attack bench over real SocketCAN, cut down for the emulated guest (1 s of attack
+    in 4 s; the first version, 2 s in 8 with the attack-free run beside it, took 9 min there): the
+    attacker a third process with its own socket on vcan0, every injected frame rejected for its
+    reason, NORMAL kept, the run to its end despite the forged STOPs. The rear torque against an
+    attack-free run is test_attacks.py's (on the host, the same code). Its 29-bit frames go; error
+    and FD frames do not (vcan0 has the classic MTU, and a socket gets error frames only with an
+    error filter), so those two are udp_multicast's there."""
     import dataclasses
 
     from vehicle_sim.bench.rig.fault_matrix import run_scenario, scenario
 
     sc = scenario("attack: all at once (two processes)")
-    faults = ("spoof:EM_TorqueCmd@3-5", "replay:EM_TorqueCmd@3-5", "spoof:VEH_Pedals@3-5", "forge-stop@3-5",
-              "spoof:EM_TorqueCmd@3-5,frame=extended")
-    sc = dataclasses.replace(sc, faults=faults, duration_s=8.0)
+    faults = ("spoof:EM_TorqueCmd@2-3", "replay:EM_TorqueCmd@2-3", "spoof:VEH_Pedals@2-3", "forge-stop@2-3",
+              "spoof:EM_TorqueCmd@2-3,frame=extended")
+    sc = dataclasses.replace(sc, faults=faults, duration_s=4.0, expect=dataclasses.replace(sc.expect, torque_kept_nm=None))
     o = run_scenario(sc, {"interface": "socketcan", "channel": "vcan0"}, tmp_path, 20.0 if SLOW else 2.0)
-    print(f"\nattacks over vcan0: {o.attack.get('attacks')}; rejected {o.node_rejected}; "
-          f"rear torque {o.torque_deviation_nm} Nm off the attack-free run")
+    print(f"\nattacks over vcan0: {[(a['attack'], a['injected']) for a in o.attack.get('attacks', [])]}; "
+          f"rejected {o.node_rejected.get('ecu')} (ECU), {o.node_rejected.get('plant')} (plant), "
+          f"{o.node_rejected.get('plant_foreign')} foreign (plant); {o.wall_s:.0f} s")
     assert o.passed, [(w, d) for w, ok, d in o.checks if not ok]
+    assert sum(a["injected"] for a in o.attack["attacks"]) == 6 * 100
