@@ -402,6 +402,53 @@ class SecOC:
                 "handshake_rejected": self.sync_rejected, "keys": self.keys.describe()}
 
 
+class LogSessions:
+    """The ECU's freshness sessions again, from a recording of the bus: for readers of a log
+    that feed its plant frames into an ECU (replay). The ECU's nonces were random; the log
+    holds them, in the EM's RESPONSE frames, so an ECU-side ``SecOC`` fed the log's handshake
+    frames through ``on_frame`` comes to the recorded sessions, and signs and verifies as the
+    recorded ECU did. A REQUEST is taken in once the RESPONSE that answers it is there (its
+    MAC names the request's nonce): a lock-step log writes the EM's answer first, as the
+    plant's frames wait for their tick."""
+
+    KEEP = 8  # unmatched handshake frames kept (a plant repeats an unanswered request)
+
+    def __init__(self, ecu: SecOC) -> None:
+        self.ecu = ecu
+        self._requests: deque = deque(maxlen=self.KEEP)
+        self._responses: deque = deque(maxlen=self.KEEP)
+        self._nonce: int | None = None
+        ecu.nonce = self._recorded_nonce
+
+    def _recorded_nonce(self) -> int:
+        n, self._nonce = self._nonce, None
+        return n if n is not None else int.from_bytes(os.urandom(4), "little") or 1
+
+    def on_frame(self, fid: int, data: bytes) -> list[tuple[int, bytes]]:
+        """A handshake frame of the log (either side's); returns what the ECU answered."""
+        plant, em = self.ecu.peer_sync, self.ecu.own_sync
+        data = bytes(data)
+        if plant is None or em is None or len(data) != em.length:
+            return []
+        if fid == plant.frame_id and data[0] != REQUEST:
+            return self.ecu.on_sync(data)
+        if fid == plant.frame_id:
+            self._requests.append(data)
+        elif fid == em.frame_id and data[0] == RESPONSE:
+            self._responses.append(data)
+        else:
+            return []
+        for resp in list(self._responses):
+            for req in list(self._requests):
+                resp_nonce, req_nonce = int.from_bytes(resp[1:5], "little"), int.from_bytes(req[1:5], "little")
+                if self.ecu._sync_mac(em, RESPONSE, resp_nonce, req_nonce) == resp[AUTHENTIC_BYTES + 1:]:
+                    self._responses.remove(resp)
+                    self._requests.remove(req)
+                    self._nonce = resp_nonce
+                    return self.ecu.on_sync(req)
+        return []
+
+
 def session_pair(codec: Codec, keys: KeySet | None = None) -> tuple[SecOC, SecOC]:
     """A plant's and an ECU's SecOC with a session set up between them in memory: the
     handshake's three frames handed over directly (tests, the offline benches)."""

@@ -4,7 +4,7 @@
   (tests/js/read_mcap.mjs), which reads every message through the summary, the chunk
   indexes and each chunk's message indexes. Before every index was written it threw
   "Encountered a chunk index without message indexes and non-zero start and end times"
-  on our logs; the golden log (tests/golden/, written then) still makes it throw.
+  on our logs; a log written then (tests/data/log_before_issue14.mcap) still makes it throw.
 - The Python ``mcap`` package's seeking reader (its indexed path), and every message
   checked against its channel's JSON schema with ``jsonschema``; /rig/events also against
   Foxglove's own published foxglove.Log schema (``@foxglove/schemas``).
@@ -146,14 +146,16 @@ def test_foxglove_sees_the_attachments_metadata_and_schemas(fresh_fox, root):
     assert fox["channels"]["/can/EM_Status"]["schema_name"] == "EM_Status"
 
 
-def test_an_old_log_throws_in_foxglove_but_our_readers_read_it(node, golden, fresh_fox):
-    """The golden log was written before every index was (chunk indexes only). Foxglove's
+def test_an_old_log_throws_in_foxglove_but_our_readers_read_it(node, root, fresh_fox):
+    """tests/data/log_before_issue14.mcap (the golden log until the frames were authenticated)
+    was written before every index was (chunk indexes only). Foxglove's
     indexed reader throws on it, run by hand and here: "Encountered a chunk index without
     message indexes and non-zero start and end times" (exit 1, nothing read) - while it
     reads the fresh log (fresh_fox): the message indexes are the fix. Our reader and the
-    Python mcap reader (which needs only the chunk indexes) read all of it; ``opener replay``
-    of it is test_rig.py's test_replay_of_the_golden_log_is_identical."""
+    Python mcap reader (which needs only the chunk indexes) read all of it."""
     from mcap.reader import make_reader
+
+    golden = root / "tests" / "data" / "log_before_issue14.mcap"
 
     p = foxglove_read(node, golden)
     assert p.returncode != 0 and OLD_ERROR in p.stderr, (p.returncode, p.stderr)

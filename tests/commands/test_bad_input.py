@@ -23,7 +23,7 @@ def bad(tmp_path_factory, golden):
         "dbc": d / "bad.dbc", "cal": d / "ecu.toml", "params": d / "params.toml", "cycle": d / "cycle.csv",
         "scenario": d / "scenario.toml", "junk": d / "junk.mcap", "empty": d / "empty.mcap", "afile": d / "afile",
     }
-    files["dbc"].write_text(DBC_PATH.read_text().replace("BO_ 512 EM_TorqueCmd: 6 EM", "BO_ 512 EM_TorqueCmd: six EM"))
+    files["dbc"].write_text(DBC_PATH.read_text().replace("BO_ 512 EM_TorqueCmd: 8 EM", "BO_ 512 EM_TorqueCmd: six EM"))
     files["cal"].write_text("[meta]\n")
     files["params"].write_text("[meta]\nname = 'x'\n")
     files["cycle"].write_text("time_s,speed_kmh\n0,0\n1,-3\n")

@@ -19,7 +19,8 @@ CODEC = Codec(DB)
 def test_strict_load_and_every_frame_has_a_cycle_time_and_sender():
     assert len(DB.messages) >= 14
     for m in DB.messages:
-        assert m.cycle_time and m.senders, m.name
+        event = m.dbc.attributes["GenMsgSendType"].value == "Event" if "GenMsgSendType" in m.dbc.attributes else False
+        assert (m.cycle_time or (event and CODEC[m.name].handshake)) and m.senders, m.name
         for s in m.signals:
             assert s.byte_order == "little_endian"
 
@@ -35,7 +36,7 @@ def test_required_content():
             "BMS_Status", "BMS_Limits", "CLU_Status", "ESP_Brake", "EM_TorqueCmd", "EM_Status", "EM_Status2",
             "SIM_Sync", "EM_Ack"} <= names
     for name in ("VEH_Pedals", "INV_F_Status", "BMS_Status", "ESP_Brake", "EM_TorqueCmd"):
-        assert CODEC[name].protected, name  # safety-relevant: counter + CRC
+        assert CODEC[name].protected or CODEC[name].secured, name  # safety-relevant: counter + CRC, or MAC + freshness
 
 
 def test_crc8_sae_j1850_check_values():
@@ -49,8 +50,8 @@ def test_crc8_sae_j1850_check_values():
 
 
 def test_e2e_frames_check_and_detect_corruption():
-    m = CODEC["EM_TorqueCmd"]
-    data = m.encode({"torque_cmd_front_nm": 12.3, "torque_cmd_rear_nm": 45.6, "front_clutch_close": 1}, counter=7)
+    m = CODEC["INV_F_Status"]
+    data = m.encode({"front_speed_rpm": 1234.5, "front_torque_nm": 45.6, "front_motor_state": 1}, counter=7)
     assert m.check(data) is None and m.counter(data) == 7
     assert data[0] == frame_crc(m.data_id, data[1:])
     bad = bytes([data[0]]) + bytes([data[1] ^ 0x10]) + data[2:]
@@ -110,12 +111,12 @@ def test_bus_load_below_35_percent(root):
 
 def test_malformed_dbc_is_one_line(tmp_path, one_line_error):
     bad = tmp_path / "bad.dbc"
-    bad.write_text(DBC_PATH.read_text().replace("BO_ 512 EM_TorqueCmd: 6 EM", "BO_ 512 EM_TorqueCmd: six EM"))
+    bad.write_text(DBC_PATH.read_text().replace("BO_ 512 EM_TorqueCmd: 8 EM", "BO_ 512 EM_TorqueCmd: six EM"))
     with pytest.raises(DbcError) as exc:
         load_database(bad)
     assert str(bad) in str(exc.value) and "\n" not in str(exc.value)
     overlap = tmp_path / "overlap.dbc"
-    overlap.write_text(DBC_PATH.read_text().replace(" SG_ torque_cmd_rear_nm : 26|14@1-", " SG_ torque_cmd_rear_nm : 20|14@1-"))
+    overlap.write_text(DBC_PATH.read_text().replace(" SG_ torque_cmd_rear_nm : 14|14@1-", " SG_ torque_cmd_rear_nm : 10|14@1-"))
     with pytest.raises(DbcError, match="malformed DBC"):
         load_database(overlap)
     with pytest.raises(DbcError, match="no such DBC file"):

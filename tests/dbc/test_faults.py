@@ -12,6 +12,7 @@ from dbc.bus import SendStats, recv_or_none, rx_queue_drops, send_with_retry
 from dbc.codec import default_codec
 from dbc.e2e import E2EReceiver
 from dbc.faults import Fault, FaultError, FaultyBus, load_scenario, parse_fault
+from dbc.secoc import session_pair
 
 CODEC = default_codec()
 PEDALS = CODEC["VEH_Pedals"]
@@ -76,12 +77,16 @@ class Pair:
                             CODEC, lambda: self.t, embedded=True)
         self.rx = can.Bus(interface="virtual", channel=ch)
         self.counter = 0
+        self.plant, self.ecu = session_pair(CODEC)  # the sender's SecOC and a receiver's
+        self.tx.secoc = self.plant
 
     def send(self, values=None, t=None, name="VEH_Pedals"):
         if t is not None:
             self.t = t
         m = CODEC[name]
         data = m.encode(values or {"accel_pedal_pct": 30.0, "brake_pedal_pct": 0.0}, self.counter)
+        if m.secured:
+            data = self.plant.sign(m, data)
         self.counter = (self.counter + 1) % 16
         self.tx.send(can.Message(arbitration_id=m.frame_id, data=data, is_extended_id=False))
 
@@ -120,16 +125,23 @@ def test_duplicate_is_rejected_by_the_receivers_counter_check(pair):
     p = pair(["duplicate:VEH_Pedals"])
     p.send()
     got = p.received()
-    rx = E2EReceiver(PEDALS)
-    assert len(got) == 2 and [rx.check(bytes(m.data)) for m in got] == [None, "counter_repeat"]
+    rx = E2EReceiver(PEDALS, p.ecu)
+    assert len(got) == 2 and [rx.check(bytes(m.data)) for m in got] == [None, "stale"]  # authenticated: a replay
+    q = pair(["duplicate:BMS_Status"])
+    q.send({"battery_voltage_v": 300.0, "battery_soc_pct": 50.0}, name="BMS_Status")
+    rx = E2EReceiver(CODEC["BMS_Status"])
+    assert [rx.check(bytes(m.data)) for m in q.received()] == [None, "counter_repeat"]  # E2E: a repeated counter
 
 
-@pytest.mark.parametrize("kind, why", [("badcrc", "crc"), ("corrupt", "crc")])
-def test_damaged_frames_fail_the_check(pair, kind, why):
-    p = pair([f"{kind}:VEH_Pedals"])
+@pytest.mark.parametrize("kind, name, why", [("badcrc", "BMS_Status", "crc"), ("corrupt", "BMS_Status", "crc"),
+                                             ("badcrc", "VEH_Pedals", "bad_mac"), ("corrupt", "VEH_Pedals", "bad_mac")])
+def test_damaged_frames_fail_the_check(pair, kind, name, why):
+    p = pair([f"{kind}:{name}"])
+    m = CODEC[name]
     for _ in range(20):
-        p.send()
-    assert all(PEDALS.check(bytes(m.data)) == why for m in p.received())
+        p.send({"accel_pedal_pct": 30.0, "battery_voltage_v": 300.0, "battery_soc_pct": 50.0}, name=name)
+    rx = E2EReceiver(m, p.ecu)
+    assert [rx.check(bytes(f.data)) for f in p.received()] == [why] * 20
 
 
 def test_stale_counter(pair):
@@ -140,6 +152,15 @@ def test_stale_counter(pair):
     got = p.received()
     assert [PEDALS.counter(bytes(m.data)) for m in got] == [0] * 6
     assert all(PEDALS.check(bytes(m.data)) is None for m in got)  # a stuck sender: CRC fine, counter not
+
+
+def test_a_stale_authenticated_sender_repeats_its_freshness_value(pair):
+    p = pair(["stale:VEH_Pedals@0.05"])
+    p.send(t=0.0)
+    for k in range(5):
+        p.send({"accel_pedal_pct": 31.0 + k, "brake_pedal_pct": 0.0}, t=0.1 + k * 0.01)
+    rx = E2EReceiver(PEDALS, p.ecu)
+    assert [rx.check(bytes(m.data)) for m in p.received()] == [None] + ["stale"] * 5
 
 
 def test_delay_holds_frames_until_their_time(pair):
@@ -161,8 +182,8 @@ def test_signal_faults_keep_valid_e2e(pair, spec, expect):
     for v in (30.0, 40.0, 50.0):
         p.send({"accel_pedal_pct": v, "brake_pedal_pct": 0.0})
     got = p.received()
-    rx = E2EReceiver(PEDALS)
-    assert [rx.check(bytes(m.data)) for m in got] == [None] * 3  # a stuck sensor, not a broken frame
+    rx = E2EReceiver(PEDALS, p.ecu)
+    assert [rx.check(bytes(m.data)) for m in got] == [None] * 3  # a stuck sensor, not a broken frame: signed again
     assert [PEDALS.decode(bytes(m.data))["accel_pedal_pct"] for m in got] == pytest.approx(expect)
 
 

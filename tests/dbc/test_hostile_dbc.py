@@ -34,6 +34,7 @@ ROOT = Path(__file__).resolve().parents[2]
 # matrix. The SecOC layout's own refusals are tests/dbc/test_secoc.py's.
 BASE = (ROOT / "tests" / "data" / "opener_e2e_only.dbc").read_text()
 TICK_LE = ' SG_ tick : 12|32@1+ (1,0) [0|4294967295] "" EM\n SG_ sync_flags : 44|8@1+'
+BASE_MESSAGES = BASE.count("\nBO_ ")
 NO_IDS = "\n".join(line for line in BASE.splitlines() if not line.startswith('BA_ "E2EDataId" BO_'))
 
 
@@ -222,13 +223,13 @@ def test_the_prescan_reads_strings_and_comments_as_cantools_does(tmp_path):
     """Numbers inside a comment string or a // comment are not a frame: such a file still loads."""
     text = _sub('CM_ BU_ EM "The energy manager under test."', 'CM_ BU_ EM "SG_ x : 0|99999999@1+ BO_ 1 X: 99999 //"')
     text += "\n// SG_ y : 0|99999999@1+ and BO_ 2 Y: 99999\n"
-    assert len(load_codec(_write(tmp_path, "comments", text)).messages) == len(load_codec().messages)
+    assert len(load_codec(_write(tmp_path, "comments", text)).messages) == BASE_MESSAGES
 
 
 def test_undecodable_bytes_read_as_cantools_reads_them(tmp_path):
     p = tmp_path / "bytes.dbc"
     p.write_bytes(BASE.encode("cp1252").replace(b"under test", b"under \x81\x8d test"))  # not cp1252: replaced
-    assert len(Codec(load_database(p)).messages) == len(load_codec().messages)
+    assert len(Codec(load_database(p)).messages) == BASE_MESSAGES
 
 
 # -- what is supported: Motorola, and a matrix without E2E ------------------------------------------

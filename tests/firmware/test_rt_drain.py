@@ -42,6 +42,20 @@ class SlowReader:
         pass
 
 
+def recorded_secoc(golden):
+    """An ECU-side SecOC in the freshness session the golden run's ECU had (its handshake frames)."""
+    from dbc.secoc import LogSessions, SecOC, load_keys
+
+    codec = default_codec()
+    secoc = SecOC(codec, load_keys(), "ecu")
+    follow = LogSessions(secoc)
+    for _, fid, data, _ in iter_frames(golden):
+        if codec.by_id.get(fid) is not None and codec.by_id[fid].handshake:
+            follow.on_frame(fid, bytes(data))
+    assert secoc.session is not None
+    return secoc
+
+
 @pytest.fixture
 def plant_frames(golden):
     """The plant's input frames of the golden (lock-step) run, valid CRCs and counters, each
@@ -63,7 +77,7 @@ def plant_frames(golden):
     return out
 
 
-def run_on_simulated_clock(monkeypatch, frames, read_s, duration_s, late=None):
+def run_on_simulated_clock(monkeypatch, frames, read_s, duration_s, late=None, secoc=None):
     """``late``: (deadline s, by s) - the one wake-up that comes late (the process was not run)."""
     clock = [0.0]
     fake_time = types.SimpleNamespace(monotonic=lambda: clock[0], perf_counter=lambda: clock[0])
@@ -78,16 +92,16 @@ def run_on_simulated_clock(monkeypatch, frames, read_s, duration_s, late=None):
     monkeypatch.setattr(rtmod, "sleep_until", sleep_until)
     modes = []
     rt = rtmod.EcuRuntime(EnergyManager(load_calibration(), "BM13"), default_codec(), SlowReader(frames, clock, read_s),
-                          state_sink=lambda snap: modes.append(snap[3].ecu_mode))
+                          state_sink=lambda snap: modes.append(snap[3].ecu_mode), secoc=secoc)
     s = rt.run_realtime(duration_s, rt=False)
     return s, modes
 
 
-def test_an_ecu_that_reads_slower_than_frames_come_still_steps_and_sees_them(monkeypatch, plant_frames):
+def test_an_ecu_that_reads_slower_than_frames_come_still_steps_and_sees_them(monkeypatch, plant_frames, golden):
     frames = [f for f in plant_frames if f[0] < 5.0]   # frames for all of the 2 s run and beyond
     per_tick = sum(1 for t, _, _ in frames if t < 1.0) / 100
     read_s = 0.012 / per_tick                         # reading takes 1.2 periods' worth of frames
-    s, modes = run_on_simulated_clock(monkeypatch, frames, read_s, 2.0)
+    s, modes = run_on_simulated_clock(monkeypatch, frames, read_s, 2.0, secoc=recorded_secoc(golden))
     assert s.steps == 200
     assert EcuMode.SAFE_STOP not in modes, f"SAFE_STOP at step {modes.index(EcuMode.SAFE_STOP)}"
     assert EcuMode.NORMAL in modes
@@ -95,21 +109,22 @@ def test_an_ecu_that_reads_slower_than_frames_come_still_steps_and_sees_them(mon
     assert s.overruns <= 2
 
 
-def test_a_healthy_ecu_reads_every_frame_of_its_tick(monkeypatch, plant_frames):
+def test_a_healthy_ecu_reads_every_frame_of_its_tick(monkeypatch, plant_frames, golden):
     frames = [f for f in plant_frames if f[0] < 3.0]
-    s, modes = run_on_simulated_clock(monkeypatch, frames, 20e-6, 2.0)
+    s, modes = run_on_simulated_clock(monkeypatch, frames, 20e-6, 2.0, secoc=recorded_secoc(golden))
     assert s.steps == 200 and s.overruns == 0
     # everything sent before the last tick's read (at 2.04 s: the loop starts at 0.05 s)
     assert sum(1 for t, _, _ in frames if t < 2.03) <= s.rx_frames <= sum(1 for t, _, _ in frames if t < 2.05)
     assert set(modes[20:]) == {EcuMode.NORMAL}
 
 
-def test_a_late_wake_up_steps_in_the_tick_it_is_and_stamps_its_frames_so(monkeypatch, plant_frames):
+def test_a_late_wake_up_steps_in_the_tick_it_is_and_stamps_its_frames_so(monkeypatch, plant_frames, golden):
     """Woken 70 ms late (at 1.02 s for the 0.95 s deadline), the loop used to read the frames
     there as the 0.95 s tick's and only then skip: a 60 ms gap on the bus right after
     looked 120 ms long to the supervision - failed, SAFE_STOP. It is a gap: missing, DEGRADED."""
     frames = [f for f in plant_frames if f[0] < 3.0 and not 1.015 < f[0] < 1.065]
-    s, modes = run_on_simulated_clock(monkeypatch, frames, 20e-6, 2.0, late=(0.95, 0.07))
+    s, modes = run_on_simulated_clock(monkeypatch, frames, 20e-6, 2.0, late=(0.95, 0.07),
+                                     secoc=recorded_secoc(golden))
     assert s.steps == 200 and s.overruns == 7
     assert EcuMode.SAFE_STOP not in modes, f"SAFE_STOP at step {modes.index(EcuMode.SAFE_STOP)}"
     assert EcuMode.DEGRADED in modes

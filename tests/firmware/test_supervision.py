@@ -6,6 +6,7 @@ import pytest
 
 from dbc.codec import default_codec
 from dbc.e2e import MAX_DELTA_COUNTER, E2EReceiver
+from dbc.secoc import session_pair
 from firmware_py.calibration import load_calibration
 from firmware_py.can_io import InputAssembler, input_messages
 from firmware_py.energy_manager import EnergyManager
@@ -27,11 +28,13 @@ VALUES = {"accel_pedal_pct": 20.0, "brake_pedal_pct": 0.0, "vehicle_speed_kmh": 
 
 
 class Sender:
-    """The vehicle's side: every input message at its DBC period, with its own alive counter."""
+    """The vehicle's side: every input message at its DBC period, with its own alive counter, or
+    signed by the plant's SecOC (a session set up with ``self.ecu``, the ECU's side)."""
 
     def __init__(self):
         self.msgs = input_messages(CODEC)
         self.counter = {m.frame_id: 0 for m in self.msgs}
+        self.plant, self.ecu = session_pair(CODEC)
 
     def frames(self, tick, values=VALUES, skip=()):
         out = []
@@ -40,7 +43,8 @@ class Sender:
                 continue
             c = self.counter[m.frame_id]
             self.counter[m.frame_id] = (c + 1) % 16
-            out.append((m.frame_id, m.encode(values, c)))
+            data = m.encode(values, c)
+            out.append((m.frame_id, self.plant.sign(m, data) if m.secured else data))
         return out
 
 
@@ -61,14 +65,14 @@ def _frames(name, n, start=0):
 
 
 def test_a_counter_sequence_is_accepted_across_its_wrap():
-    m, frames = _frames("VEH_Pedals", 40)
+    m, frames = _frames("BMS_Status", 40)
     rx = E2EReceiver(m)
     assert all(rx.check(f) is None for f in frames) and rx.rejected == {}
 
 
 @pytest.mark.parametrize("lost", range(0, 6))
 def test_lost_frames_up_to_max_delta_are_accepted_more_is_a_jump(lost):
-    m, frames = _frames("VEH_Pedals", 10)
+    m, frames = _frames("BMS_Status", 10)
     rx = E2EReceiver(m)
     assert rx.check(frames[0]) is None
     why = rx.check(frames[1 + lost])
@@ -123,7 +127,8 @@ def test_an_implausible_signal_holds_the_whole_message():
 
 # -- timeouts -----------------------------------------------------------------------------
 def _after_loss(name, lost_ticks):
-    asm, tx = InputAssembler(CODEC, SUP), Sender()
+    tx = Sender()
+    asm = InputAssembler(CODEC, SUP, tx.ecu)
     assert drive(asm, tx, 100)[-1] == EcuMode.NORMAL
     return asm, tx, drive(asm, tx, lost_ticks, start=100, skip=(name,))
 
@@ -168,7 +173,8 @@ def test_validity_bits_follow_the_messages():
 
 
 def test_nothing_received_yet_is_init_and_the_timeouts_start_at_the_first_frame():
-    asm, tx = InputAssembler(CODEC, SUP), Sender()
+    tx = Sender()
+    asm = InputAssembler(CODEC, SUP, tx.ecu)
     assert asm.inputs(0.0).supervision_mode == EcuMode.INIT
     assert asm.inputs(5.0).supervision_mode == EcuMode.INIT  # a node booting late is not a fault
     modes = drive(asm, tx, 10, start=500)
@@ -178,7 +184,8 @@ def test_nothing_received_yet_is_init_and_the_timeouts_start_at_the_first_frame(
 
 def test_init_holds_zero_torque_and_ramps_in_once_the_inputs_have_come():
     em = EnergyManager(CAL, "BM13")
-    asm, tx = InputAssembler(CODEC, SUP), Sender()
+    tx = Sender()
+    asm = InputAssembler(CODEC, SUP, tx.ecu)
     pedal = dict(VALUES, accel_pedal_pct=40.0)
     first = em.step(asm.inputs(0.0), 0.0)
     assert first.ecu_mode == EcuMode.INIT and first.torque_cmd_front_nm == first.torque_cmd_rear_nm == 0.0
@@ -195,7 +202,8 @@ def test_init_holds_zero_torque_and_ramps_in_once_the_inputs_have_come():
 # -- the safe stop in the energy manager ---------------------------------------------------
 def test_safe_stop_ramps_torque_to_zero_within_100_ms_and_back_in_after_recovery():
     em = EnergyManager(CAL, "BM13")
-    asm, tx = InputAssembler(CODEC, SUP), Sender()
+    tx = Sender()
+    asm = InputAssembler(CODEC, SUP, tx.ecu)
     pedal = dict(VALUES, accel_pedal_pct=40.0)
     torque = []
     for k in range(300):
