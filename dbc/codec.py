@@ -498,7 +498,7 @@ _EXACT = {("SIM_Sync", "tick"): (0, 1, 15, 16, 1 << 23, 0xFFFFFF), ("EM_Ack", "t
 def check_rig(codec: Codec) -> list[str]:
     """Refuse (DbcError, one line) a codec the rig's two nodes cannot run on: a message or signal
     of RIG_MESSAGES missing, sent by the wrong side, or a lock-step value it cannot carry.
-    Returns the warnings worth a line on stderr (no E2E protection anywhere)."""
+    Returns the warnings worth a line on stderr (no E2E protection anywhere, no authentication)."""
     missing = [n for n in RIG_MESSAGES if n not in codec.by_name]
     if missing:
         raise DbcError(f"the rig needs the messages {', '.join(RIG_MESSAGES)}; missing: {', '.join(missing)}")
@@ -525,6 +525,9 @@ def check_rig(codec: Codec) -> list[str]:
     if not codec.protected:
         return ["the DBC has no E2E-protected message (no e2e_crc/e2e_counter with an E2EDataId): frames are "
                 "checked by length only"]
+    if not codec.secured:
+        return ["the DBC authenticates no message (no secoc_fv/secoc_mac with a SecOCDataId): any node on the bus "
+                "can command torque"]
     return []
 
 

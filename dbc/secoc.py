@@ -162,18 +162,19 @@ def add_keys_arg(p) -> None:
                    help="SecOC key file (default: the development keys, on virtual buses only; docs/security.md)")
 
 
-def node_secoc(codec: Codec, keys_path, bus_cfg: dict | None, side: str, log) -> SecOC | None:
-    """A node's SecOC for a DBC with authenticated messages (None for one without), its keys
-    said in one line: the keys of ``--keys``, or the development set on a virtual bus."""
+def node_secoc(codec: Codec, keys_path, bus_cfg: dict | None, side: str, log) -> tuple[SecOC | None, list[str]]:
+    """A node's SecOC for a DBC with authenticated messages (None for one without): the keys of
+    ``--keys``, or the development set on a virtual bus; KeyFileError in one line. Also the
+    lines that say which keys (or that there are none), for the node to print once its bus is
+    open (a node that cannot start says one line only)."""
     if not codec.secured:
-        log(f"{side}: warning: the DBC authenticates no message: any node on the bus can command torque")
-        return None
+        return None, []  # dbc.codec.check_rig's warning says so
     keys = keys_for_bus(keys_path, bus_cfg)
+    lines = [f"{side}: SecOC with {keys.describe()}"]
     if keys.development and bus_cfg is not None and not is_virtual_bus(bus_cfg):
-        log(f"{side}: warning: running the DEVELOPMENT SecOC keys on {bus_cfg.get('interface')}:"
-            f"{bus_cfg.get('channel')}: they are public")
-    log(f"{side}: SecOC: {keys.describe()}")
-    return SecOC(codec, keys, "ecu" if side == "ecu" else "plant", log=lambda s: log(f"{side}: {s}"))
+        lines.append(f"{side}: warning: running the DEVELOPMENT SecOC keys on {bus_cfg.get('interface')}:"
+                     f"{bus_cfg.get('channel')}: they are public")
+    return SecOC(codec, keys, "ecu" if side == "ecu" else "plant", log=lambda s: log(f"{side}: {s}")), lines
 
 
 def secured_senders(codec: Codec) -> tuple[str, ...]:

@@ -102,8 +102,10 @@ def _run(args: argparse.Namespace) -> int:
         log(f"ecu: warning: {w}")
     faults = faults_from_args(args.fault, args.scenario, codec)
     cfg = resolve(args)
-    secoc = node_secoc(codec, args.keys, cfg, "ecu", log)  # before the bus opens: a refused key file starts nothing
+    secoc, key_lines = node_secoc(codec, args.keys, cfg, "ecu", log)  # a refused key file starts nothing
     bus = raw_bus = open_bus(cfg)
+    for line in key_lines:
+        log(line)
     writer = StateWriter(sys.stdout) if args.emit_state else None
     clock = {"rt": None}
     if faults:

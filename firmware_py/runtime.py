@@ -172,15 +172,22 @@ class EcuRuntime:
         """The plant's freshness handshake frame: answered here. True if ``msg`` was one."""
         if self._peer_sync is None or msg.arbitration_id != self._peer_sync.frame_id:
             return False
-        self._send(self.secoc.on_sync(bytes(msg.data), time.monotonic()))
+        self._send_counted(self.secoc.on_sync(bytes(msg.data), time.monotonic()))
         return True
+
+    def _send_counted(self, frames: list[tuple[int, bytes]]) -> None:
+        """Frames outside the encoder's (the handshake's), counted with its per-id counts."""
+        sent = self.encoder.sent
+        for fid, _ in frames:
+            sent[fid] = sent.get(fid, 0) + 1
+        self._send(frames)
 
     def _hint(self) -> None:
         """Without a freshness session (this ECU restarted): ask the plant for one, now and then."""
         if self.secoc is not None and self.secoc.session is None:
             h = self.secoc.hint(time.monotonic())
             if h is not None:
-                self._send([h])
+                self._send_counted([h])
 
     def _receive(self, msg, tick_hint: int) -> None:
         fid = msg.arbitration_id

@@ -215,20 +215,23 @@ def dbc_cases(d: Path, big: bool = True) -> list[Case]:
     zero = list(lines)
     zero[pedal_sig] = zero[pedal_sig].replace("(0.025,0)", "(0,0)", 1)
     edits["scale 0"] = "".join(zero)
-    edits["64-byte message"] = dbc.replace("BO_ 256 VEH_Pedals: 5 VEHICLE", "BO_ 256 VEH_Pedals: 64 VEHICLE", 1)
+    edits["64-byte message"] = dbc.replace("BO_ 256 VEH_Pedals: 8 VEHICLE", "BO_ 256 VEH_Pedals: 64 VEHICLE", 1)
     edits["no E2E data ids"] = "".join(line for line in lines if "E2EDataId" not in line)
+    edits["no SecOC data ids"] = "".join(line for line in lines if "SecOCDataId" not in line)
+    edits["two messages, one SecOC data id"] = dbc.replace('BA_ "SecOCDataId" BO_ 256 8448;', 'BA_ "SecOCDataId" BO_ 256 8704;', 1)
     edits["duplicate frame id"] = dbc.replace("BO_ 272 VEH_Dynamics", "BO_ 256 VEH_Dynamics", 1)
     edits["garbage"] = "BO_ x y z\nSG_ ???\n" * 10
     edits["empty"] = ""
     if big:
         edits["huge (40 MB comment)"] = dbc + 'CM_ "' + "x" * 40_000_000 + '";\n'
-    edits["signal beyond the frame"] = dbc.replace("BO_ 256 VEH_Pedals: 5 VEHICLE", "BO_ 256 VEH_Pedals: 2 VEHICLE", 1)
+    edits["signal beyond the frame"] = dbc.replace("BO_ 256 VEH_Pedals: 8 VEHICLE", "BO_ 256 VEH_Pedals: 2 VEHICLE", 1)
     cases = []
     for i, (n, t) in enumerate(edits.items()):
         f = _w(d, f"dbc_{i}.dbc", t)
         cases.append(Case("DBC", n, RUN + ["--dbc", f]))
         # analyze needs only its four signals' messages: a DBC without the pedals may serve it
-        either = n in ("missing VEH_Pedals", "no E2E data ids", "64-byte message", "big-endian signal")
+        either = n in ("missing VEH_Pedals", "no E2E data ids", "64-byte message", "big-endian signal",
+                       "no SecOC data ids", "two messages, one SecOC data id")
         cases.append(Case("DBC (analyze)", n, ["analyze", "--dbc", f, str(ROOT / "tests" / "golden" / "nedc_30s_bm13_lockstep.mcap"),
                                                "--out", str(d / f"an_dbc_{i}"), "--no-plots"],
                           expect="either" if either else "refused"))

@@ -477,10 +477,10 @@ def test_parse_frame_on_anything_returns_a_valid_frame_or_says_why(obj, junk, ra
 
 
 # -- values that would size arrays or sleeps ------------------------------------------------------------
-def test_a_sync_tick_near_2_32_is_cut_not_a_32_gib_grid(tmp_path):
+def test_a_sync_tick_near_2_24_is_cut_not_a_gib_grid(tmp_path):
     frames = analysis_frames()
     k = len(frames) // 2                       # the sync of tick 300, its three frames after it
-    frames[k] = (frames[k][0], CODEC["SIM_Sync"].frame_id, sync_data(CODEC, 2 ** 32 - 2))
+    frames[k] = (frames[k][0], CODEC["SIM_Sync"].frame_id, sync_data(CODEC, 2 ** 24 - 2))  # the largest tick (46 h)
     log = write_mcap(tmp_path / "tick.mcap", raw_messages(frames), {"strategy": "BM5", "course": "c"})
     warnings: list[str] = []
     run, peak = peak_bytes(lambda: ta.read_run(log, CODEC, warn=warnings.append))
@@ -530,10 +530,10 @@ def test_time_that_does_not_advance_is_one_line(tmp_path):
 def test_a_realtime_replay_cuts_its_schedule_at_a_jump_and_does_not_sleep_for_it(tmp_path):
     frames, meta = golden_head()
     sync = CODEC["SIM_Sync"].frame_id
-    # the 20th sync says tick 10^9 (115 days at 10 ms): the replay must stop before it, not wait
+    # the 20th sync says tick 10^7 (28 h at 10 ms): the replay must stop before it, not wait
     k = [i for i, (_, fid, _) in enumerate(frames) if fid == sync][20]
     bad = list(frames)
-    bad[k] = (bad[k][0], sync, sync_data(CODEC, 10 ** 9))
+    bad[k] = (bad[k][0], sync, sync_data(CODEC, 10 ** 7))
     log = write_mcap(tmp_path / "rt.mcap", raw_messages(bad), meta)
     import can
 
@@ -755,7 +755,7 @@ def bombs(tmp_path_factory) -> dict[str, Path]:
            "3 GiB frame": with_chunk_first(d / "frame.mcap", chunk_record(zstd_rle(3 << 30, content_size=3 << 30), 1 << 20)),
            "honest 3 GiB": with_chunk_first(d / "honest.mcap", chunk_record(zstd_rle(3 << 30), 3 << 30))}
     frames = analysis_frames(300)
-    frames[600] = (frames[600][0], CODEC["SIM_Sync"].frame_id, sync_data(CODEC, 2 ** 32 - 2))
+    frames[600] = (frames[600][0], CODEC["SIM_Sync"].frame_id, sync_data(CODEC, 2 ** 24 - 2))  # the largest tick (46 h)
     out["tick 2^32-2"] = write_mcap(d / "tick.mcap", raw_messages(frames), {"strategy": "BM5", "course": "../../x"})
     jump = [(t + (10 ** 12 if i > 450 else 0), fid, dd) for i, (t, fid, dd) in enumerate(analysis_frames(300, ticks=False))]
     out["log-time jump"] = write_mcap(d / "jump.mcap", raw_messages(jump), {"course": "/abs/path"})

@@ -292,5 +292,11 @@ def test_a_realtime_replay_feeds_its_frames_and_the_ecus_answers_into_the_live_v
     assert not replay.is_alive() and "cmp" in result
     counts = Counter(topic for topic, _, _ in got)
     assert counts[TORQUE] >= 30 and counts[pedals] >= 30, counts
+    # The replayer is the plant to this ECU: a new freshness session, so the authenticated frames'
+    # freshness and MAC are new; their signals are the log's.
+    def signals(rec: dict) -> dict:
+        return {k: v for k, v in rec.items() if not k.startswith("secoc_")}
+
+    logged = {topic: [signals(r) for r in recs] for topic, recs in in_log.items()}
     for topic, _, payload in got:
-        assert orjson.loads(payload) in in_log[topic], (topic, payload)
+        assert signals(orjson.loads(payload)) in logged[topic], (topic, payload)

@@ -22,7 +22,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dbc import DBC_PATH, MAX_DBC_BYTES, DbcError, load_database
+from dbc import MAX_DBC_BYTES, DbcError, load_database
 from dbc.codec import RIG_MESSAGES, RIG_PLANT_NODES, Codec, check_rig, load_codec, load_rig_codec
 from dbc.errors import OpenerError
 from dbc.lockstep import HELLO_TICK, ack_data, read_ack, read_sync, sync_data
@@ -235,7 +235,7 @@ def test_undecodable_bytes_read_as_cantools_reads_them(tmp_path):
 # -- what is supported: Motorola, and a matrix without E2E ------------------------------------------
 def test_a_motorola_tick_runs_the_lockstep_protocol(tmp_path):
     codec, warnings = load_rig_codec(_write(tmp_path, "motorola", MOTOROLA_TICK))
-    assert warnings == []
+    assert len(warnings) == 1 and "authenticates no message" in warnings[0]  # the E2E-only matrix
     assert codec["SIM_Sync"].signals[2].byte_order == "big_endian"
     ref = cantools.database.load_string(MOTOROLA_TICK, database_format="dbc").get_message_by_name("SIM_Sync")
     for tick in (0, 1, 0x12345678, HELLO_TICK):

@@ -209,7 +209,7 @@ SECRET = "00112233445566778899aabbccddeeff"
     (f"develop = true\n[keys]\nEM = \"{SECRET}\"\n", "unknown key develop"),
     (f"development = 1\n[keys]\nEM = \"{SECRET}\"\n", "development must be true or false"),
     ("[keys\n", "not valid TOML"),
-    ("".join(f'[keys]\n' if i == 0 else f'K{i} = "{SECRET}"\n' for i in range(70)), "more than 64"),
+    ("".join('[keys]\n' if i == 0 else f'K{i} = "{SECRET}"\n' for i in range(70)), "more than 64"),
 ])
 def test_a_bad_key_file_is_one_line_without_a_key_in_it(tmp_path, text, why):
     p = tmp_path / "k.toml"

@@ -11,6 +11,7 @@ from pathlib import Path
 from dbc import bus as busmod
 from dbc.bus import add_bus_args
 from dbc.errors import EXIT_FAILED, EXIT_OK, UsageError
+from dbc.secoc import add_keys_arg, keys_for_bus
 from firmware_py.shell import finite_float
 from vehicle_sim.bench.logs import live, replay
 from vehicle_sim.commands.options import add_calibration_args
@@ -30,6 +31,7 @@ def add_subparser(subparsers) -> None:
                         f"WebSocket protocol (default {live.DEFAULT_ADDRESS}, loopback; port 0: a free one)")
     add_calibration_args(p)
     add_bus_args(p)
+    add_keys_arg(p)
     p.set_defaults(func=_do_replay)
 
 
@@ -39,6 +41,7 @@ def _do_replay(args: argparse.Namespace) -> int:
         raise UsageError("--live needs --realtime (a lock-step replay runs in this process, on no bus)")
     if args.realtime:
         cfg = busmod.resolve(args)
+        keys = keys_for_bus(args.keys, cfg)  # the replayer is the plant on that bus: its keys
         bus = busmod.open_bus(cfg)
         stop = threading.Event()
         signal.signal(signal.SIGINT, lambda *a: stop.set())
@@ -46,14 +49,15 @@ def _do_replay(args: argparse.Namespace) -> int:
         try:
             view = live.start(args.live, lambda line: print(f"opener replay: {line}", flush=True))
             cmp, info = replay.replay_realtime(args.log, bus, args.speed, stop, live=view,
-                                               bus_name=str(cfg.get("channel")))
+                                               bus_name=str(cfg.get("channel")), keys=keys)
         finally:
             if view is not None:
                 view.close()
             bus.shutdown()
         mode = f"real time x{args.speed:g} on {busmod.describe(cfg)}"
     else:
-        cmp, info = replay.replay_lockstep(args.log, args.strategy, args.ecu_calibration, args.motor_map)
+        cmp, info = replay.replay_lockstep(args.log, args.strategy, args.ecu_calibration, args.motor_map,
+                                           keys_for_bus(args.keys, None))
         mode = "lock-step, in-process"
     if info.get("ticks_in_log", 0) == 0:
         raise UsageError(f"{args.log}: no lock-step ticks in this log (nothing to replay)")

@@ -11,6 +11,7 @@ from dbc.bus import add_bus_args
 from dbc.codec import load_rig_codec
 from dbc.errors import EXIT_LOG_LOST, EXIT_OK
 from dbc.faults import faults_from_args
+from dbc.secoc import SecOC, add_keys_arg, keys_for_bus
 from vehicle_sim.bench.logs import live
 from vehicle_sim.bench.offline.simulate import JSON_KEYS
 from vehicle_sim.bench.rig import session
@@ -48,6 +49,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--scenario", type=Path, metavar="FILE", help="TOML scenario file of [[fault]] entries")
     p.add_argument("--dbc", type=Path, metavar="FILE",
                    help="communication matrix for both nodes and the recorder (default dbc/opener.dbc)")
+    add_keys_arg(p)
     add_plant_args(p)
     add_calibration_args(p)
     p.add_argument("--live", nargs="?", const=live.DEFAULT_ADDRESS, type=live.address_arg, metavar="HOST:PORT",
@@ -68,6 +70,10 @@ def _do_run(args: argparse.Namespace) -> int:
     cal_args = passthrough_calibration(args)
     codec, warnings = load_rig_codec(args.dbc)  # a malformed DBC, or one the rig cannot run on: one line now
     faults_from_args(args.fault, args.scenario, codec)  # so is a bad fault spec
+    keys = keys_for_bus(args.keys, cfg_bus) if codec.secured else None  # a key file that cannot be used: one line now
+    if keys is not None:
+        SecOC(codec, keys, "plant")  # ... and one that lacks a node's key
+        note += f"; SecOC with {keys.describe()}"
     for w in warnings:
         print(f"opener run: warning: {w}", file=sys.stderr, flush=True)
     fault_args = [a for spec in (args.fault or []) for a in ("--fault", spec)]
@@ -75,7 +81,7 @@ def _do_run(args: argparse.Namespace) -> int:
         fault_args += ["--scenario", str(args.scenario)]
     cfg = RigConfig(passthrough_cycle(args), passthrough_plant(args), cal_args, strategy, args.mode, cfg_bus,
                         log_path, args.ack_timeout, fault_args=fault_args, dbc=args.dbc, overwrite=args.overwrite,
-                        live=args.live)
+                        live=args.live, keys=args.keys)
     if not args.json:
         print(f"opener run: {note}", flush=True)
     # A RigError (the run could not go on) ends the command with its code, 1.

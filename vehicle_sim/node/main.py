@@ -144,8 +144,10 @@ def _run(args: argparse.Namespace) -> int:
         log(f"sim: warning: {w}")
     faults = faults_from_args(args.fault, args.scenario, codec)
     cfg = resolve(args)
-    secoc = node_secoc(codec, args.keys, cfg, "sim", log)
+    secoc, key_lines = node_secoc(codec, args.keys, cfg, "sim", log)
     bus = open_bus(cfg)
+    for line in key_lines:
+        log(line)
     stop = threading.Event()
 
     def _stop(signum, frame):

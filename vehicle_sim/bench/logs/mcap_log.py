@@ -296,6 +296,9 @@ class McapLog:
         self._tick_time = sync is not None
         self._sync_id = sync.frame_id if sync is not None else None
         self._ecu_ids = {m.frame_id for m in codec.messages if "EM" in m.senders}
+        # The freshness handshake (dbc.secoc) belongs to no tick: written as it comes, so its three
+        # frames keep their bus order (the plant's would otherwise wait for the next sync).
+        self._hs_ids = {m.frame_id for m in codec.messages if m.handshake}
         self._t0 = now - now % 1_000_000   # the run's start epoch (whole ms: the ticks read well)
         self._tick: int | None = None
         self._t_sim = self._t0
@@ -411,7 +414,7 @@ class McapLog:
                         self._tick = tick
                     self._t_sim = self._t0 + TICK_NS * tick   # a retry: the same tick again
                 self._release(self._t_sim)
-        elif fid not in self._ecu_ids or ext or err:
+        elif (fid not in self._ecu_ids and fid not in self._hs_ids) or ext or err:
             self._pending.append((pub, fid, data, ext, err, fd, rtr))
             if len(self._pending) >= MAX_PENDING_FRAMES:
                 self._release(self._t_sim)

@@ -27,6 +27,7 @@ import can
 from dbc.codec import default_codec
 from dbc.lockstep import HELLO_TICK as HELLO
 from dbc.lockstep import read_ack, sync_data
+from dbc.secoc import LogSessions, SecOC, load_keys
 from dbc.units import TICK_S
 from firmware_py.calibration import load_calibration
 from firmware_py.can_io import InputAssembler, OutputEncoder
@@ -90,8 +91,12 @@ def compare_tick(codec, cmp: Comparison, tick: int, produced: list, recorded: li
                 cmp.first = f"tick {tick}: the recording has 0x{fid:x}, the replay sent none"
 
 
-def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None, map_path=None) -> tuple[Comparison, dict]:
-    """In-process lock-step replay into a fresh EnergyManager."""
+def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None, map_path=None,
+                    keys=None) -> tuple[Comparison, dict]:
+    """In-process lock-step replay into a fresh EnergyManager. An authenticated log: the ECU's
+    freshness sessions come from the log's handshakes (dbc.secoc.LogSessions), so it verifies
+    the plant's frames and signs its own as the recorded ECU did; ``keys``: a dbc.secoc.KeySet
+    (default: the development keys)."""
     meta = read_metadata(path)
     strategy = strategy or meta.get("strategy", "")[:64] or None  # a longer name is no strategy (and no 1 MB error line)
     cal = load_calibration(ecu_path, map_path)
@@ -102,11 +107,15 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
     cmp = Comparison()
     sup = cal.ecu.supervision
     em = EnergyManager(cal, design.name)
-    asm, enc = InputAssembler(codec, sup), OutputEncoder(codec)
+    secoc = SecOC(codec, keys or load_keys(), "ecu") if codec.secured else None
+    sessions = LogSessions(secoc) if secoc is not None else None
+    asm, enc = InputAssembler(codec, sup, secoc), OutputEncoder(codec, secoc)
     for tf in ticks:
+        for fid, data in tf.handshake if sessions is not None else ():
+            sessions.on_frame(fid, data)
         if tf.new_run:
             em = EnergyManager(cal, design.name)
-            asm, enc = InputAssembler(codec, sup), OutputEncoder(codec)
+            asm, enc = InputAssembler(codec, sup, secoc), OutputEncoder(codec, secoc)
         now = tf.tick * TICK_S  # frames of tick k reach the live ECU before its step at k x 10 ms
         for fid, data in tf.inputs:
             if asm.accepts(fid):
@@ -123,6 +132,9 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
         cmp.truncated = rep.where
     if rep.rejected:
         cmp.notes.append(rep.rejected_text())
+    if secoc is not None and secoc.sessions == 0 and any(tf.handshake for tf in ticks):
+        cmp.notes.append(f"its freshness handshakes do not verify with {secoc.keys.describe()}: recorded with "
+                         "other keys? (give them with --keys FILE)")
     return cmp, {**meta, "strategy": design.name, "ticks_in_log": len(ticks)}
 
 
@@ -142,12 +154,21 @@ def _recorded_extra(codec, frames) -> dict:
     return extra
 
 
+HANDSHAKE_WAIT_S = 5.0  # real time: how long the replayer waits for the ECU to answer its session request
+
+
 def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.Event | None = None,
-                    collect_s: float = 1.0, live=None, bus_name: str = "can0") -> tuple[Comparison, dict]:
+                    collect_s: float = 1.0, live=None, bus_name: str = "can0", keys=None) -> tuple[Comparison, dict]:
     """Send the plant's frames paced by their recorded times; compare the ECU's answers per tick.
     ``live``: a ``live.LiveView`` that gets the frames sent (at their send time) and the ECU's frames
-    received (at their receive time) as a recorder on ``bus_name`` would write them."""
+    received (at their receive time) as a recorder on ``bus_name`` would write them.
+
+    An authenticated log: the replayer is the plant to the ECU on the bus, so it sets up a new
+    freshness session with it (the recorded one was the recorded ECU's) and signs the recorded
+    plant frames again; the ECU's authenticated frames are verified and compared by their
+    signals' bytes (their freshness and MAC belong to the new session)."""
     codec = default_codec()
+    plant = SecOC(codec, keys or load_keys(), "plant") if codec.secured else None
     if live is not None:
         live.add_bus(codec, bus_name)
     rep = ReadReport()
@@ -169,16 +190,33 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
             if live is not None and fid in ecu_ids:
                 live.frame(int(msg.timestamp * 1e9), fid, bytes(msg.data), msg.is_extended_id, msg.is_error_frame,
                            msg.is_fd, msg.is_remote_frame)
+            m = codec.by_id.get(fid)
+            if plant is not None and m is not None and m.handshake and fid != plant.own_sync.frame_id:
+                for f, d in plant.on_sync(bytes(msg.data)):
+                    bus.send(can.Message(arbitration_id=f, data=d, is_extended_id=False))
+                continue
             if fid == ack_id:
                 ack = read_ack(codec, bytes(msg.data))
                 if ack is not None and ack[0] != HELLO:
                     received[ack[0]] = pending
                 pending = []
             elif fid in ecu_ids:
-                pending.append((fid, bytes(msg.data)))
+                data = bytes(msg.data)
+                if plant is not None and m.secured:
+                    data = _authentic(m, data) if plant.verify(m, data) is None else data
+                pending.append((fid, data))
 
     th = threading.Thread(target=listen, daemon=True)
     th.start()
+    if plant is not None:
+        bus.send(can.Message(arbitration_id=plant.own_sync.frame_id, data=plant.start()[1], is_extended_id=False))
+        t_hs = time.monotonic() + HANDSHAKE_WAIT_S
+        while plant.session is None and time.monotonic() < t_hs and not (stop is not None and stop.is_set()):
+            time.sleep(0.01)
+        if plant.session is None:
+            cmp_note = f"no ECU answered the freshness-session request within {HANDSHAKE_WAIT_S:g} s"
+        else:
+            cmp_note = ""
     # A lock-step log's receive times say how fast the recording machine was, not
     # vehicle time: pace it by its ticks (k x 10 ms). A real-time log by its times.
     lockstep_log = read_metadata(path).get("mode", "lockstep") == "lockstep"
@@ -189,14 +227,20 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
             tf.t_ns = base
     t_rec0 = ticks[0].input_times[0] if ticks and ticks[0].input_times else (ticks[0].t_ns if ticks else 0)
     cmp = Comparison()
+    if plant is not None and cmp_note:
+        cmp.notes.append(cmp_note)
     ticks = _schedulable(ticks, t_rec0, cmp.notes)
+
     def send(fid: int, data: bytes) -> None:
+        m = codec.by_id.get(fid)
+        if plant is not None and m is not None and m.secured:
+            data = plant.sign(m, data)  # the recorded signals, this session's freshness and MAC
         bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
         if live is not None:
             live.frame(time.time_ns(), fid, data)
 
     t0 = time.monotonic() + 0.2
-    send(sync.frame_id, sync_data(codec, HELLO))
+    send(sync.frame_id, sync_data(codec, HELLO))  # (send signs it where the matrix authenticates it)
     unsendable = 0
     for tf in ticks:
         if stop is not None and stop.is_set():
@@ -222,11 +266,19 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
     for tf in ticks:
         got = received.get(tf.tick, [])
         rec_extra_ids = {m.frame_id for m in codec.messages if any(s in m.signal_names for s in _RUNTIME_SIGNALS)}
-        compare_tick(codec, cmp, tf.tick, [f for f in got if f[0] not in rec_extra_ids],
-                     [f for f in tf.ecu if f[0] not in rec_extra_ids])
+        recorded = [(f, _authentic(codec.by_id[f], d) if plant is not None and f in codec.by_id and codec.by_id[f].secured
+                     else d) for f, d in tf.ecu if f not in rec_extra_ids]
+        compare_tick(codec, cmp, tf.tick, [f for f in got if f[0] not in rec_extra_ids], recorded)
     if rep.truncated:
         cmp.truncated = rep.where
     return cmp, {"ticks_in_log": len(ticks)}
+
+
+def _authentic(m, data: bytes) -> bytes:
+    """An authenticated frame's signal bytes, its freshness and MAC blanked (dbc.secoc's layout)."""
+    from dbc.codec import AUTHENTIC_BYTES
+
+    return bytes(data[:AUTHENTIC_BYTES]) + bytes(len(data) - AUTHENTIC_BYTES)
 
 
 def _schedulable(ticks: list, t_rec0: int, notes: list) -> list:

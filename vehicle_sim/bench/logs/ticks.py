@@ -65,6 +65,7 @@ class TickFrames:
     new_run: bool = False                          # a HELLO came before this tick
     input_times: list = field(default_factory=list)
     acked: bool = False                            # the log holds the ECU's ack (the tick is complete)
+    handshake: list = field(default_factory=list)  # (id, data) of the freshness handshakes (dbc.secoc) before it
 
 
 
@@ -74,13 +75,17 @@ def split_ticks(path: str | Path, report: ReadReport | None = None, clock: TickC
     codec = default_codec()
     sync_id, ack_id = codec["SIM_Sync"].frame_id, codec["EM_Ack"].frame_id
     ecu_ids = {m.frame_id for m in codec.messages if "EM" in m.senders}
+    hs_ids = {m.frame_id for m in codec.messages if m.handshake}
+    hs_pending: list = []   # handshakes come before a run's HELLO: kept across it, for the next tick
     ticks: list[TickFrames] = []
     pending: list = []
     pending_t: list = []
     current: TickFrames | None = None
     new_run = False
     for t, fid, data, _ in iter_frames(path, report):
-        if fid == sync_id:
+        if fid in hs_ids:
+            hs_pending.append((fid, data))
+        elif fid == sync_id:
             got = read_sync(codec, data)
             if got is None:
                 continue  # damaged or foreign: not a tick of the run
@@ -93,9 +98,9 @@ def split_ticks(path: str | Path, report: ReadReport | None = None, clock: TickC
             if kind != TICK:
                 continue
             tick = got[0]
-            current = TickFrames(tick, pending, [], t, new_run, pending_t)
+            current = TickFrames(tick, pending, [], t, new_run, pending_t, handshake=hs_pending)
             ticks.append(current)
-            pending, pending_t, new_run = [], [], False
+            pending, pending_t, new_run, hs_pending = [], [], False, []
         elif fid == ack_id:
             ack = read_ack(codec, data)
             if current is not None and ack is not None and ack[0] == current.tick:

@@ -80,7 +80,9 @@ def log_provenance(cfg: RigConfig) -> tuple[dict[str, str], list[tuple[str, byte
             files.append((role, path))
     meta = {"version": vehicle_sim.__version__, "strategy": cfg.strategy, "mode": cfg.mode,
             "time": "simulated (start + tick x 10 ms; publish_time: receive time)" if cfg.mode == "lockstep"
-            else "bus receive time", "driven": " ".join(cfg.cycle_args) or "(default cycle)"}
+            else "bus receive time", "driven": " ".join(cfg.cycle_args) or "(default cycle)",
+            # Which keys, never the keys (nor a hash of them: an offline guess would check against it).
+            "secoc_keys": f"key file {cfg.keys.name}" if cfg.keys is not None else "development (dbc/dev_keys.toml)"}
     attachments = []
     for role, path in files:
         try:

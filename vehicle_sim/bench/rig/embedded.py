@@ -64,8 +64,10 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live) -> dict[str, Any]
 
     faults = faults_from_args(args.fault, args.scenario, codec)
     say = (lambda line: mlog.event("rig", line=line))
-    ecu_secoc = node_secoc(codec, cfg.keys, bus_cfg, "ecu", say)
-    plant_secoc = node_secoc(codec, cfg.keys, bus_cfg, "sim", say)
+    ecu_secoc, lines = node_secoc(codec, cfg.keys, bus_cfg, "ecu", say)
+    plant_secoc, _ = node_secoc(codec, cfg.keys, bus_cfg, "sim", say)
+    for line in lines:
+        say(line)
     holder: dict = {}
     if faults:
         ecu_bus = FaultyBus(ecu_bus, faults, "ecu", codec, lambda: holder["rt"].now_s if "rt" in holder else 0.0,
