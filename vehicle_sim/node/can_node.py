@@ -116,6 +116,9 @@ class PlantPort:
             stats[fid] += 1
 
     def send_sync(self, tick: int, flags: int = 0) -> None:
+        if self.sync.secured and not self.has_session:
+            self.unsent_no_session += 1  # a tick nobody could verify (real time, before the EM answered)
+            return
         msg = self._sync_msg
         msg.data = bytearray(sync_data(self.codec, tick, flags, self.secoc))
         sent = self._sent_syncs
