@@ -380,6 +380,30 @@ def mcap_cases(d: Path, big: bool = True) -> list[Case]:
 
 
 # -- fault specs and numeric options ------------------------------------------------------
+# -- SecOC key files --------------------------------------------------------------------
+def key_cases(d: Path, big: bool = True) -> list[Case]:
+    key = "00112233445566778899aabbccddeeff"
+    texts = {
+        "empty": "", "garbage": "\x00\xff not toml at all", "no [keys]": "development = false\n",
+        "a key of 15 bytes": f'[keys]\nEM = "{key[:-2]}"\n', "a key not hex": f'[keys]\nEM = "{key[:-1]}g"\n',
+        "a key as a number": "[keys]\nEM = 7\n", "unknown key": f'[keys]\nEM = "{key}"\nextra = 1\n',
+        "development as a string": f'development = "yes"\n[keys]\nEM = "{key}"\n',
+        "a node missing": f'[keys]\nEM = "{key}"\nSIM = "{key}"\n',
+        "1000 keys": "[keys]\n" + "".join(f'K{i} = "{key}"\n' for i in range(1000)),
+        "10 MB": "# " + "x" * (10 << 20),
+    }
+    cases = [Case("key file", n, RUN + ["--keys", _w(d, f"keys_{i}.toml", t)]) for i, (n, t) in enumerate(texts.items())]
+    cases.append(Case("key file", "missing", RUN + ["--keys", str(d / "no_such_keys.toml")]))
+    cases.append(Case("key file", "a directory", RUN + ["--keys", str(d)]))
+    if big:
+        cases.append(Case("key file", "/dev/zero", RUN + ["--keys", "/dev/zero"]))
+    cases.append(Case("key file", "ecu: a key of 15 bytes", ["ecu", "-i", "virtual", "-c", "crafted", "--keys",
+                                                             _w(d, "keys_ecu.toml", texts["a key of 15 bytes"])]))
+    cases.append(Case("key file", "replay: garbage", ["replay", str(ROOT / "tests/golden/nedc_30s_bm13_lockstep.mcap"),
+                                                      "--keys", _w(d, "keys_replay.toml", texts["garbage"])]))
+    return cases
+
+
 def spec_cases(d: Path, big: bool = True) -> list[Case]:
     specs = ["noise@1-2,rate=inf", "noise@1-2,rate=nan", "noise@1-2,rate=1e9", "txfull@1-2,fail=inf",
              "jump:front_stator_c@1,delta=inf", "drop:VEH_Pedals@nan-2", "drop:VEH_Pedals@5-1", "drop:NOPE@1-2",
@@ -472,7 +496,7 @@ def main(argv: list[str] | None = None) -> int:
         d = Path(tmp)
         (d / "cwd").mkdir()
         cases = []
-        for make in (cycle_cases, toml_cases, dbc_cases, npz_cases, mcap_cases, spec_cases):
+        for make in (cycle_cases, toml_cases, dbc_cases, npz_cases, mcap_cases, key_cases, spec_cases):
             cases += make(d)
         if args.only:
             cases = [c for c in cases if args.only.lower() in c.cls.lower()]

@@ -31,10 +31,10 @@ def _crafted():
 
 CRAFTED = _crafted()
 MAKERS = (CRAFTED.cycle_cases, CRAFTED.toml_cases, CRAFTED.dbc_cases, CRAFTED.npz_cases, CRAFTED.mcap_cases,
-          CRAFTED.spec_cases)
+          CRAFTED.key_cases, CRAFTED.spec_cases)
 CLASSES = ("cycle CSV", "params TOML", "ECU calibration TOML", "scenario TOML", "course TOML", "DBC", "DBC (analyze)",
            "motor map .npz", "predictor .npz", "MCAP log (replay)", "MCAP log (analyze)",
-           "MCAP log (export)", "fault spec", "numeric option")
+           "MCAP log (export)", "key file", "fault spec", "numeric option")
 
 
 def _small(case) -> bool:
