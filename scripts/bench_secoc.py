@@ -29,7 +29,7 @@ matrix before authentication (E2E CRC + alive counter only).
    median over --repeats. Target: the tick < 50 µs p99. Then the MAC's cost
    per frame inside the tick: one more drive (at most 60 s) with the on ECU's
    SecOC.sign/verify and its CMACs timed call by call (the timers' own cost,
-   under 1 µs a call, included).
+   measured, included).
 3. Bus load at 500 kbit/s from each DBC (DLC and GenMsgCycleTime; SIM_Sync and
    EM_Ack are sent once per 10 ms tick; the freshness handshake only at the
    start), classic CAN 11-bit frames with worst-case bit stuffing
@@ -303,6 +303,8 @@ def ecu_tick(on, off, cycle_name: str, duration: float, strategy: str, repeats: 
     skip = WARMUP_TICKS * 3   # about the warm-up ticks' calls (2 signatures, 3 verifications a tick)
     out["in_tick"] = {k: (len(v) / (seconds * 100), *_pcts(np.array(v[skip:]) / 1e3)[:2]) for k, v in timed.items()}
     out["in_tick_s"] = seconds
+    empty = _Timer(lambda: None, [])
+    out["timer_us"] = med(_per_call_us(empty, [()] * 20000) - _per_call_us(empty.fn, [()] * 20000) for _ in range(5))
     return out
 
 
@@ -384,7 +386,8 @@ def print_ecu_tick(r: dict, pf: dict, on, repeats: int, duration: float) -> None
           + ", ".join(f"{k} p50 {v[1]:.1f} p99 {v[2]:.1f} ({v[0]:.1f}/tick)" for k, v in it.items()))
     print(f"   = {it['sign'][0] * it['sign'][1] + it['verify'][0] * it['verify'][1]:.1f} us a tick at p50, of which the "
           f"CMACs {it['cmac'][0] * it['cmac'][1]:.1f} us (1.: sign {pf['sign']:.1f}, verify {pf['verify_ok']:.1f}, "
-          f"CMAC {pf['cmac']:.1f} per frame in a hot loop)")
+          f"CMAC {pf['cmac']:.1f} per frame in a hot loop; a timer adds {r['timer_us']:.1f} us a call, sign and verify "
+          "hold their CMAC's timer too)")
     w, c = r["on_tick_wall"][1], r["on_tick_cpu"][1]
     verdict = "holds" if w < TICK_TARGET_US else ("holds in CPU time only" if c < TICK_TARGET_US else "MISSED")
     print(f"   target: tick p99 < {TICK_TARGET_US:g} us: on {w:.1f} us wall, {c:.1f} us CPU -> {verdict} "
