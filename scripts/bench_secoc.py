@@ -380,7 +380,8 @@ def print_ecu_tick(r: dict, pf: dict, on, repeats: int, duration: float) -> None
         a, b = r[f"on_tick_{clock}"], r[f"off_tick_{clock}"]
         print(f"   authentication adds ({clock}) {a[0] - b[0]:+.1f} us at p50 ({a[0] / b[0]:.2f}x), {a[1] - b[1]:+.1f} us at "
               f"p99 ({a[1] / b[1]:.2f}x)")
-    print(f"   from 1.: {ver:g} verifications + {sig:g} signatures a tick instead of E2E = {predicted:+.1f} us")
+    print(f"   from 1. (measured at another moment of this shared machine): {ver:g} verifications + {sig:g} signatures "
+          f"a tick instead of E2E = {predicted:+.1f} us")
     it = r["in_tick"]
     print(f"   the MAC's cost inside the tick (one more {r['in_tick_s']:g} s drive, the on ECU's SecOC timed per call), us: "
           + ", ".join(f"{k} p50 {v[1]:.1f} p99 {v[2]:.1f} ({v[0]:.1f}/tick)" for k, v in it.items()))
@@ -506,8 +507,9 @@ def main() -> int:
     ap.add_argument("--strategy", default="BM13")
     ap.add_argument("--duration", type=float, default=300.0, help="2.: seconds of the cycle driven per repeat")
     ap.add_argument("--repeats", type=int, default=3, help="2.: drives")
-    ap.add_argument("--frames", type=int, default=20000, help="1.: frames per timed loop")
-    ap.add_argument("--micro-repeats", type=int, default=7, help="1.: timed loops per operation")
+    ap.add_argument("--frames", type=int, default=2000, help="1.: frames per timed loop")
+    ap.add_argument("--micro-repeats", type=int, default=41,
+                    help="1.: timed loops per operation (short loops, many: every operation sees the machine's noise alike)")
     ap.add_argument("--segment", type=float, default=60.0, help="4.: seconds of the cycle per two-process run")
     ap.add_argument("--segments", type=int, default=3, help="4.: runs each way")
     ap.add_argument("--bitrate", type=int, default=500_000)
@@ -515,7 +517,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="fewer and shorter repeats (a smoke run, not figures)")
     a = ap.parse_args()
     if a.quick:
-        a.duration, a.repeats, a.frames, a.micro_repeats, a.segment, a.segments = 60.0, 1, 2000, 3, 10.0, 1
+        a.duration, a.repeats, a.frames, a.micro_repeats, a.segment, a.segments = 60.0, 1, 1000, 5, 10.0, 1
     on, _ = load_rig_codec(None)
     off, _ = load_rig_codec(OFF_DBC)
     if not on.secured or off.secured:
