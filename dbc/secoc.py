@@ -162,18 +162,19 @@ def add_keys_arg(p) -> None:
                    help="SecOC key file (default: the development keys, on virtual buses only; docs/security.md)")
 
 
-def node_secoc(codec: Codec, keys_path, bus_cfg: dict | None, side: str, log) -> SecOC | None:
-    """A node's SecOC for a DBC with authenticated messages (None for one without), its keys
-    said in one line: the keys of ``--keys``, or the development set on a virtual bus."""
+def node_secoc(codec: Codec, keys_path, bus_cfg: dict | None, side: str, log) -> tuple[SecOC | None, list[str]]:
+    """A node's SecOC for a DBC with authenticated messages (None for one without): the keys of
+    ``--keys``, or the development set on a virtual bus; KeyFileError in one line. Also the
+    lines that say which keys (or that there are none), for the node to print once its bus is
+    open (a node that cannot start says one line only)."""
     if not codec.secured:
-        log(f"{side}: warning: the DBC authenticates no message: any node on the bus can command torque")
-        return None
+        return None, []  # dbc.codec.check_rig's warning says so
     keys = keys_for_bus(keys_path, bus_cfg)
+    lines = [f"{side}: SecOC with {keys.describe()}"]
     if keys.development and bus_cfg is not None and not is_virtual_bus(bus_cfg):
-        log(f"{side}: warning: running the DEVELOPMENT SecOC keys on {bus_cfg.get('interface')}:"
-            f"{bus_cfg.get('channel')}: they are public")
-    log(f"{side}: SecOC: {keys.describe()}")
-    return SecOC(codec, keys, "ecu" if side == "ecu" else "plant", log=lambda s: log(f"{side}: {s}"))
+        lines.append(f"{side}: warning: running the DEVELOPMENT SecOC keys on {bus_cfg.get('interface')}:"
+                     f"{bus_cfg.get('channel')}: they are public")
+    return SecOC(codec, keys, "ecu" if side == "ecu" else "plant", log=lambda s: log(f"{side}: {s}")), lines
 
 
 def secured_senders(codec: Codec) -> tuple[str, ...]:
@@ -400,6 +401,53 @@ class SecOC:
     def report(self) -> dict:
         return {"sessions": self.sessions, "rejected": {k: dict(v) for k, v in self.rejected.items()},
                 "handshake_rejected": self.sync_rejected, "keys": self.keys.describe()}
+
+
+class LogSessions:
+    """The ECU's freshness sessions again, from a recording of the bus: for readers of a log
+    that feed its plant frames into an ECU (replay). The ECU's nonces were random; the log
+    holds them, in the EM's RESPONSE frames, so an ECU-side ``SecOC`` fed the log's handshake
+    frames through ``on_frame`` comes to the recorded sessions, and signs and verifies as the
+    recorded ECU did. A REQUEST is taken in once the RESPONSE that answers it is there (its
+    MAC names the request's nonce): a lock-step log writes the EM's answer first, as the
+    plant's frames wait for their tick."""
+
+    KEEP = 8  # unmatched handshake frames kept (a plant repeats an unanswered request)
+
+    def __init__(self, ecu: SecOC) -> None:
+        self.ecu = ecu
+        self._requests: deque = deque(maxlen=self.KEEP)
+        self._responses: deque = deque(maxlen=self.KEEP)
+        self._nonce: int | None = None
+        ecu.nonce = self._recorded_nonce
+
+    def _recorded_nonce(self) -> int:
+        n, self._nonce = self._nonce, None
+        return n if n is not None else int.from_bytes(os.urandom(4), "little") or 1
+
+    def on_frame(self, fid: int, data: bytes) -> list[tuple[int, bytes]]:
+        """A handshake frame of the log (either side's); returns what the ECU answered."""
+        plant, em = self.ecu.peer_sync, self.ecu.own_sync
+        data = bytes(data)
+        if plant is None or em is None or len(data) != em.length:
+            return []
+        if fid == plant.frame_id and data[0] != REQUEST:
+            return self.ecu.on_sync(data)
+        if fid == plant.frame_id:
+            self._requests.append(data)
+        elif fid == em.frame_id and data[0] == RESPONSE:
+            self._responses.append(data)
+        else:
+            return []
+        for resp in list(self._responses):
+            for req in list(self._requests):
+                resp_nonce, req_nonce = int.from_bytes(resp[1:5], "little"), int.from_bytes(req[1:5], "little")
+                if self.ecu._sync_mac(em, RESPONSE, resp_nonce, req_nonce) == resp[AUTHENTIC_BYTES + 1:]:
+                    self._responses.remove(resp)
+                    self._requests.remove(req)
+                    self._nonce = resp_nonce
+                    return self.ecu.on_sync(req)
+        return []
 
 
 def session_pair(codec: Codec, keys: KeySet | None = None) -> tuple[SecOC, SecOC]:

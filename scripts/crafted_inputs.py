@@ -215,20 +215,23 @@ def dbc_cases(d: Path, big: bool = True) -> list[Case]:
     zero = list(lines)
     zero[pedal_sig] = zero[pedal_sig].replace("(0.025,0)", "(0,0)", 1)
     edits["scale 0"] = "".join(zero)
-    edits["64-byte message"] = dbc.replace("BO_ 256 VEH_Pedals: 5 VEHICLE", "BO_ 256 VEH_Pedals: 64 VEHICLE", 1)
+    edits["64-byte message"] = dbc.replace("BO_ 256 VEH_Pedals: 8 VEHICLE", "BO_ 256 VEH_Pedals: 64 VEHICLE", 1)
     edits["no E2E data ids"] = "".join(line for line in lines if "E2EDataId" not in line)
+    edits["no SecOC data ids"] = "".join(line for line in lines if "SecOCDataId" not in line)
+    edits["two messages, one SecOC data id"] = dbc.replace('BA_ "SecOCDataId" BO_ 256 8448;', 'BA_ "SecOCDataId" BO_ 256 8704;', 1)
     edits["duplicate frame id"] = dbc.replace("BO_ 272 VEH_Dynamics", "BO_ 256 VEH_Dynamics", 1)
     edits["garbage"] = "BO_ x y z\nSG_ ???\n" * 10
     edits["empty"] = ""
     if big:
         edits["huge (40 MB comment)"] = dbc + 'CM_ "' + "x" * 40_000_000 + '";\n'
-    edits["signal beyond the frame"] = dbc.replace("BO_ 256 VEH_Pedals: 5 VEHICLE", "BO_ 256 VEH_Pedals: 2 VEHICLE", 1)
+    edits["signal beyond the frame"] = dbc.replace("BO_ 256 VEH_Pedals: 8 VEHICLE", "BO_ 256 VEH_Pedals: 2 VEHICLE", 1)
     cases = []
     for i, (n, t) in enumerate(edits.items()):
         f = _w(d, f"dbc_{i}.dbc", t)
         cases.append(Case("DBC", n, RUN + ["--dbc", f]))
         # analyze needs only its four signals' messages: a DBC without the pedals may serve it
-        either = n in ("missing VEH_Pedals", "no E2E data ids", "64-byte message", "big-endian signal")
+        either = n in ("missing VEH_Pedals", "no E2E data ids", "64-byte message", "big-endian signal",
+                       "no SecOC data ids", "two messages, one SecOC data id")
         cases.append(Case("DBC (analyze)", n, ["analyze", "--dbc", f, str(ROOT / "tests" / "golden" / "nedc_30s_bm13_lockstep.mcap"),
                                                "--out", str(d / f"an_dbc_{i}"), "--no-plots"],
                           expect="either" if either else "refused"))
@@ -377,6 +380,30 @@ def mcap_cases(d: Path, big: bool = True) -> list[Case]:
 
 
 # -- fault specs and numeric options ------------------------------------------------------
+# -- SecOC key files --------------------------------------------------------------------
+def key_cases(d: Path, big: bool = True) -> list[Case]:
+    key = "00112233445566778899aabbccddeeff"
+    texts = {
+        "empty": "", "garbage": "\x00\xff not toml at all", "no [keys]": "development = false\n",
+        "a key of 15 bytes": f'[keys]\nEM = "{key[:-2]}"\n', "a key not hex": f'[keys]\nEM = "{key[:-1]}g"\n',
+        "a key as a number": "[keys]\nEM = 7\n", "unknown key": f'[keys]\nEM = "{key}"\nextra = 1\n',
+        "development as a string": f'development = "yes"\n[keys]\nEM = "{key}"\n',
+        "a node missing": f'[keys]\nEM = "{key}"\nSIM = "{key}"\n',
+        "1000 keys": "[keys]\n" + "".join(f'K{i} = "{key}"\n' for i in range(1000)),
+        "10 MB": "# " + "x" * (10 << 20),
+    }
+    cases = [Case("key file", n, RUN + ["--keys", _w(d, f"keys_{i}.toml", t)]) for i, (n, t) in enumerate(texts.items())]
+    cases.append(Case("key file", "missing", RUN + ["--keys", str(d / "no_such_keys.toml")]))
+    cases.append(Case("key file", "a directory", RUN + ["--keys", str(d)]))
+    if big:
+        cases.append(Case("key file", "/dev/zero", RUN + ["--keys", "/dev/zero"]))
+    cases.append(Case("key file", "ecu: a key of 15 bytes", ["ecu", "-i", "virtual", "-c", "crafted", "--keys",
+                                                             _w(d, "keys_ecu.toml", texts["a key of 15 bytes"])]))
+    cases.append(Case("key file", "replay: garbage", ["replay", str(ROOT / "tests/golden/nedc_30s_bm13_lockstep.mcap"),
+                                                      "--keys", _w(d, "keys_replay.toml", texts["garbage"])]))
+    return cases
+
+
 def spec_cases(d: Path, big: bool = True) -> list[Case]:
     specs = ["noise@1-2,rate=inf", "noise@1-2,rate=nan", "noise@1-2,rate=1e9", "txfull@1-2,fail=inf",
              "jump:front_stator_c@1,delta=inf", "drop:VEH_Pedals@nan-2", "drop:VEH_Pedals@5-1", "drop:NOPE@1-2",
@@ -469,7 +496,7 @@ def main(argv: list[str] | None = None) -> int:
         d = Path(tmp)
         (d / "cwd").mkdir()
         cases = []
-        for make in (cycle_cases, toml_cases, dbc_cases, npz_cases, mcap_cases, spec_cases):
+        for make in (cycle_cases, toml_cases, dbc_cases, npz_cases, mcap_cases, key_cases, spec_cases):
             cases += make(d)
         if args.only:
             cases = [c for c in cases if args.only.lower() in c.cls.lower()]

@@ -22,7 +22,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dbc import DBC_PATH, MAX_DBC_BYTES, DbcError, load_database
+from dbc import MAX_DBC_BYTES, DbcError, load_database
 from dbc.codec import RIG_MESSAGES, RIG_PLANT_NODES, Codec, check_rig, load_codec, load_rig_codec
 from dbc.errors import OpenerError
 from dbc.lockstep import HELLO_TICK, ack_data, read_ack, read_sync, sync_data
@@ -34,6 +34,7 @@ ROOT = Path(__file__).resolve().parents[2]
 # matrix. The SecOC layout's own refusals are tests/dbc/test_secoc.py's.
 BASE = (ROOT / "tests" / "data" / "opener_e2e_only.dbc").read_text()
 TICK_LE = ' SG_ tick : 12|32@1+ (1,0) [0|4294967295] "" EM\n SG_ sync_flags : 44|8@1+'
+BASE_MESSAGES = BASE.count("\nBO_ ")
 NO_IDS = "\n".join(line for line in BASE.splitlines() if not line.startswith('BA_ "E2EDataId" BO_'))
 
 
@@ -222,19 +223,19 @@ def test_the_prescan_reads_strings_and_comments_as_cantools_does(tmp_path):
     """Numbers inside a comment string or a // comment are not a frame: such a file still loads."""
     text = _sub('CM_ BU_ EM "The energy manager under test."', 'CM_ BU_ EM "SG_ x : 0|99999999@1+ BO_ 1 X: 99999 //"')
     text += "\n// SG_ y : 0|99999999@1+ and BO_ 2 Y: 99999\n"
-    assert len(load_codec(_write(tmp_path, "comments", text)).messages) == len(load_codec().messages)
+    assert len(load_codec(_write(tmp_path, "comments", text)).messages) == BASE_MESSAGES
 
 
 def test_undecodable_bytes_read_as_cantools_reads_them(tmp_path):
     p = tmp_path / "bytes.dbc"
     p.write_bytes(BASE.encode("cp1252").replace(b"under test", b"under \x81\x8d test"))  # not cp1252: replaced
-    assert len(Codec(load_database(p)).messages) == len(load_codec().messages)
+    assert len(Codec(load_database(p)).messages) == BASE_MESSAGES
 
 
 # -- what is supported: Motorola, and a matrix without E2E ------------------------------------------
 def test_a_motorola_tick_runs_the_lockstep_protocol(tmp_path):
     codec, warnings = load_rig_codec(_write(tmp_path, "motorola", MOTOROLA_TICK))
-    assert warnings == []
+    assert len(warnings) == 1 and "authenticates no message" in warnings[0]  # the E2E-only matrix
     assert codec["SIM_Sync"].signals[2].byte_order == "big_endian"
     ref = cantools.database.load_string(MOTOROLA_TICK, database_format="dbc").get_message_by_name("SIM_Sync")
     for tick in (0, 1, 0x12345678, HELLO_TICK):
