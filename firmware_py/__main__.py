@@ -31,10 +31,14 @@ from firmware_py.shell import MAX_DURATION_S, OneLineParser, add_debug_arg, posi
 def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser:
     ap = OneLineParser(prog=prog, description="Energy-manager ECU process (10 ms step) on a CAN bus")
     add_bus_args(ap)
-    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                    help="lockstep (default): step when the plant's SIM_Sync says so; realtime: on this process's own "
+                         "10 ms clock")
     ap.add_argument("--strategy", metavar="BMx", help="design to run (default: the calibration's strategy.active)")
-    ap.add_argument("--ecu-calibration", type=Path, metavar="FILE")
-    ap.add_argument("--motor-map", type=Path, metavar="FILE")
+    ap.add_argument("--ecu-calibration", type=Path, metavar="FILE",
+                    help="ECU calibration (default firmware_py/cal/ecu.toml)")
+    ap.add_argument("--motor-map", type=Path, metavar="FILE",
+                    help="generated split tables (default firmware_py/cal/motor_map.npz)")
     ap.add_argument("--predictor", type=Path, metavar="FILE", help="switch-predictor weights (predictive designs)")
     ap.add_argument("--dbc", type=Path, metavar="FILE", help="communication matrix (default dbc/opener.dbc)")
     add_keys_arg(ap)
@@ -48,7 +52,7 @@ def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser
     ap.add_argument("--fault", action="append", metavar="SPEC",
                     help="inject a fault into what this node sends (see dbc/faults.py; repeatable)")
     ap.add_argument("--scenario", type=Path, metavar="FILE", help="TOML file of [[fault]] entries")
-    ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--quiet", action="store_true", help="no start-up and end lines on stderr")
     add_debug_arg(ap)
     return ap
 

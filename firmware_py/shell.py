@@ -16,9 +16,41 @@ from typing import Any, Callable
 from dbc.errors import EXIT_INTERRUPTED, EXIT_OK, OpenerError
 
 
+def version_line() -> str:
+    """The project's version, and the versions a bug report needs beside it."""
+    import platform
+    from importlib import metadata
+
+    try:
+        ours = metadata.version("opener-hil")
+    except metadata.PackageNotFoundError:  # run from a source tree that was never installed
+        from firmware_py import __version__ as ours
+    try:
+        pycan = metadata.version("python-can")
+    except metadata.PackageNotFoundError:
+        pycan = "?"
+    return f"opener-hil {ours} (python-can {pycan}, Python {platform.python_version()})"
+
+
+class _VersionAction(argparse.Action):
+    """``--version``, its line computed only when asked (importlib.metadata is slow to load)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(version_line())  # stdout, as argparse's own version action
+        parser.exit(0)
+
+
 class OneLineParser(argparse.ArgumentParser):
     """argparse, but a usage error is one line (what is wrong, where to look), like every
-    other error of the project; ``--help`` still shows the full usage."""
+    other error of the project; ``--help`` still shows the full usage. Every program and
+    subcommand has ``--version``."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.add_argument("--version", action=_VersionAction, help="print the version and exit")
 
     def error(self, message: str):  # type: ignore[override]
         # "argument --duration: must be > 0 ..." (a numeric type below) reads "--duration must be > 0 ..."

@@ -44,6 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     for command in COMMANDS:
         command.add_subparser(sub)
+    for name, p in sub.choices.items():
+        # A command's one-line help (opener --help) is also the first line of its own -h.
+        if p.description is None:
+            p.description = next(a.help for a in sub._choices_actions if a.dest == name)
     return ap
 
 

@@ -10,6 +10,7 @@ from dbc import DbcError
 from dbc.codec import load_codec
 from dbc.errors import EXIT_FAILED, OpenerError, UsageError
 from firmware_py.shell import finite_float
+from vehicle_sim.bench.rig.config import LOG_DIR_RULE, log_dir
 from vehicle_sim.bench.studies import track_analysis as ta
 from vehicle_sim.bench.studies.track_report import format_summary, write_outputs
 from vehicle_sim.loop.report import print_json
@@ -37,8 +38,8 @@ def add_subparser(subparsers) -> None:
                         "log has ticks")
     p.add_argument("--sigma-floor", type=finite_float(*SIGMA_FLOOR_KMH, unit="km/h"), default=0.0, metavar="KMH",
                    help="lower bound on σ (km/h) where runs are nearly identical (default 0, the thesis)")
-    p.add_argument("--out", type=Path, metavar="DIR", help="tables, CSV, JSON and plots (default logs/analysis)")
-    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--out", type=Path, metavar="DIR", help=f"tables, CSV, JSON and plots (default analysis/ in {LOG_DIR_RULE})")
+    p.add_argument("--no-plots", action="store_true", help="tables, CSV and JSON only, no PNG figures")
     p.add_argument("--quiet", action="store_true", help="no warnings on stderr")
     p.add_argument("--json", action="store_true", help="print one JSON list (a record per course)")
     p.set_defaults(func=_do_analyze)
@@ -74,7 +75,7 @@ def _do_analyze(args: argparse.Namespace) -> int:
             for i, p in enumerate(args.logs)]
     groups = ta.group_by_course(runs)
     results = [ta.analyse(g, args.step, sigma_floor_ms=args.sigma_floor / 3.6, warn=warn) for g in groups.values()]
-    out = args.out or (Path("logs") / "analysis")
+    out = args.out or (log_dir() / "analysis")
     written = []
     try:
         for a in results:

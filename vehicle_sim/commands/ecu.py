@@ -14,7 +14,7 @@ from firmware_py.__main__ import main as ecu_main
 def add_subparser(subparsers) -> None:
     # For opener --help only: the options are the process's own (opener ecu --help).
     p = subparsers.add_parser("ecu", help="the energy-manager process (same as python -m firmware_py)", add_help=False)
-    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="the options of python -m firmware_py (opener ecu --help)")
 
 
 def run(argv: list[str]) -> int:

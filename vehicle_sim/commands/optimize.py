@@ -20,7 +20,7 @@ from vehicle_sim.plant.parameters import load_params
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("optimize", help="temperature optimisation of ch. 4: problem 4.3 on a cycle segment by SQP "
                                                "(and DP), beside the chapter-3 splits")
-    p.add_argument("--cycle", metavar="NAME")
+    p.add_argument("--cycle", metavar="NAME", help="the driving cycle (opener cycles lists them; default: the --scenario's)")
     p.add_argument("--from", dest="t_from", type=finite_float(0.0, MAX_DURATION_S, unit="s"), metavar="S",
                    help="segment start [s] (default 0)")
     p.add_argument("--to", dest="t_to", type=finite_float(0.0, MAX_DURATION_S, unit="s"), metavar="S",
@@ -43,8 +43,8 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--multistart", action="store_true", help="also SQP from several initial guesses, the best kept")
     p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")
     add_calibration_args(p)
-    p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default out/optimize_<cycle>_<segment>_<time>)")
-    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default ./out/optimize_<cycle>_<segment>_<time>)")
+    p.add_argument("--no-figures", action="store_true", help="tables and JSON only, no PNG figures")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_do_optimize)
 

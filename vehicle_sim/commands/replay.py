@@ -21,7 +21,7 @@ SPEED = (0.01, 1000.0)  # --speed: 100x slower (a 30 s log in 50 min) to 1000x f
 
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("replay", help="replay a recorded log's plant frames into the ECU and compare its outputs")
-    p.add_argument("log", type=Path, metavar="LOG")
+    p.add_argument("log", type=Path, metavar="LOG", help="an MCAP log recorded by opener run (or any recorder with the ECU on the bus)")
     p.add_argument("--realtime", action="store_true", help="send the frames over a bus at their recorded times")
     p.add_argument("--speed", type=finite_float(*SPEED), default=1.0, metavar="X",
                    help="real time: speed factor (2 = twice as fast; 0.01..1000)")

@@ -15,7 +15,7 @@ from dbc.secoc import SecOC, add_keys_arg, keys_for_bus
 from vehicle_sim.bench.logs import live
 from vehicle_sim.bench.offline.simulate import JSON_KEYS
 from vehicle_sim.bench.rig import session
-from vehicle_sim.bench.rig.config import RigConfig, default_log_path
+from vehicle_sim.bench.rig.config import LOG_DIR_RULE, RigConfig, default_log_path
 from vehicle_sim.commands.options import (
     SignalStop,
     add_calibration_args,
@@ -35,11 +35,13 @@ def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("run", help="the main job: ECU + plant + recorder over CAN, one driving cycle, report and MCAP log")
     add_cycle_args(p)
     p.add_argument("--strategy", metavar="BMx", help="ECU design (default: the calibration's active one, BM13)")
-    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep (default): the plant paces the ECU tick by tick over CAN, as fast as both can go, "
+                        "reproducible frame for frame; realtime: both run on their own 10 ms clocks, as in a car")
     add_bus_args(p)
     p.add_argument("--log", type=Path, metavar="FILE",
-                   help="MCAP file (default logs/<time>-<pid>-<token>_<cycle>_<strategy>_<mode>.mcap); an existing file "
-                        "is refused unless --overwrite")
+                   help=f"MCAP file (default <time>-<pid>-<token>_<cycle>_<strategy>_<mode>.mcap in {LOG_DIR_RULE}); an existing "
+                        "file is refused unless --overwrite")
     p.add_argument("--overwrite", action="store_true", help="replace the --log file if it exists")
     p.add_argument("--embedded", action="store_true",
                    help="run all three in this process on python-can's virtual bus even where vcan0 exists")

@@ -14,7 +14,7 @@ from vehicle_sim.node.main import main as sim_main
 def add_subparser(subparsers) -> None:
     # For opener --help only: the options are the process's own (opener sim --help).
     p = subparsers.add_parser("sim", help="the vehicle-simulator process (same as python -m vehicle_sim)", add_help=False)
-    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="the options of python -m vehicle_sim (opener sim --help)")
 
 
 def run(argv: list[str]) -> int:

@@ -44,11 +44,12 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--hold-temperatures", metavar="C", type=finite_float(*HELD_TEMPERATURE_C, unit="°C"), default=60.0,
                    help="motor temperatures held at C °C (default 60, as the thesis)")
     p.add_argument("--thermal", action="store_true", help="run the thermal plant instead of holding temperatures")
-    p.add_argument("--ambient", metavar="C", type=finite_float(*AMBIENT_C, unit="°C"), default=None)
+    p.add_argument("--ambient", metavar="C", type=finite_float(*AMBIENT_C, unit="°C"), default=None,
+                   help="ambient temperature [°C] of the thermal plant (with --thermal; default the plant file's)")
     p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")
     add_calibration_args(p)
     p.add_argument("--jobs", type=jobs_type(), metavar="N", help="parallel runs (default: one per CPU)")
-    p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default out/study_<time>)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default ./out/study_<time>)")
     p.add_argument("--duration", type=positive_float(MAX_DURATION_S, "s"), metavar="S",
                    help="drive only the first S seconds of each cycle")
     p.add_argument("--seed", type=seed_int(), default=0, help="the driver's pedal-jitter seed (same seed, same numbers)")
@@ -60,7 +61,7 @@ def add_subparser(subparsers) -> None:
                    help="predictive designs use the ECU's network on every cycle (default: the one trained without it)")
     add_executor_args(p)
     p.add_argument("--no-figures", action="store_true", help="tables and report only")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
     p.set_defaults(func=_do_study)
 

@@ -10,7 +10,8 @@ from dbc import bus as busmod
 from dbc.bus import add_bus_args
 from dbc.errors import EXIT_LOG_LOST, EXIT_OK, UsageError
 from firmware_py.shell import MAX_SEED, finite_float, positive_int, seed_int
-from vehicle_sim.bench.rig.track import TRACK_LOG_DIR, TrackRequest, run_track
+from vehicle_sim.bench.rig.config import LOG_DIR_RULE
+from vehicle_sim.bench.rig.track import TrackRequest, run_track, track_log_dir
 from vehicle_sim.commands.options import (
     SignalStop,
     add_calibration_args,
@@ -39,7 +40,7 @@ def add_subparser(subparsers) -> None:
                    help="driver seed of the first run; run i gets S+i-1 (same seed, same drivers for every strategy)")
     add_bus_args(p)
     p.add_argument("--embedded", action="store_true", help="all in this process on python-can's virtual bus")
-    p.add_argument("--log-dir", type=Path, metavar="DIR", help="where the logs go (default logs/track)")
+    p.add_argument("--log-dir", type=Path, metavar="DIR", help=f"where the logs go (default track/ in {LOG_DIR_RULE})")
     p.add_argument("--ack-timeout", type=ack_timeout(), default=2.0, metavar="S", help="lock-step acknowledgement timeout")
     p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")
     p.add_argument("--ambient", metavar="C", type=finite_float(*AMBIENT_C, unit="°C"), default=None,
@@ -66,7 +67,7 @@ def _do_track(args: argparse.Namespace) -> int:
         busmod.open_bus(bus_cfg).shutdown()  # one-line error now if it cannot be opened
     cal_args = passthrough_calibration(args)
     req = TrackRequest(["--course-file", str(args.course_file)] if args.course_file else ["--course", args.course],
-                       course.name, strategy, args.runs, args.seed, bus_cfg, args.log_dir or TRACK_LOG_DIR, cal_args,
+                       course.name, strategy, args.runs, args.seed, bus_cfg, args.log_dir or track_log_dir(), cal_args,
                        passthrough_plant(args), args.ack_timeout)
     say = (lambda line: None) if args.json else (lambda line: print(line, flush=True))
     seeds = f"driver seeds {args.seed}-{args.seed + args.runs - 1}" if args.runs > 1 else f"driver seed {args.seed}"

@@ -41,13 +41,15 @@ def add_subparser(subparsers) -> None:
     add_calibration_args(p)
     p.add_argument("--duration", type=positive_float(MAX_DURATION_S, "s"), metavar="S",
                    help="drive only the first S seconds of each cycle")
-    p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default out/predictor_<time>)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default ./out/predictor_<time>)")
     p.add_argument("--weights", type=Path, metavar="FILE",
                    help="where to write the weights (default <out>/predictor.npz; the ECU's: firmware_py/cal/predictor.npz)")
     p.add_argument("--jobs", type=jobs_type(), metavar="N", help="parallel data runs (default: one per CPU)")
-    p.add_argument("--executor", choices=["local", "dask"], default="local")
-    p.add_argument("--scheduler", metavar="ADDR")
-    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--executor", choices=["local", "dask"], default="local",
+                   help="local worker processes (default) or a Dask cluster, for the data set's simulations")
+    p.add_argument("--scheduler", metavar="ADDR",
+                   help="with --executor dask: an existing scheduler (tcp://host:8786); without, a LocalCluster")
+    p.add_argument("--no-figures", action="store_true", help="tables, weights and JSON only, no PNG figures")
     p.set_defaults(func=_do_train_predictor)
 
 

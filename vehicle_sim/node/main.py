@@ -40,7 +40,9 @@ def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser
     add_cycle_args(ap)
     add_plant_args(ap)
     add_bus_args(ap)
-    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                    help="lockstep (default): pace the ECU tick by tick with SIM_Sync and wait for its EM_Ack; "
+                         "realtime: run on this process's own 10 ms clock")
     ap.add_argument("--dbc", type=Path, metavar="FILE", help="communication matrix (default dbc/opener.dbc)")
     add_keys_arg(ap)
     ap.add_argument("--ack-timeout", type=ack_timeout(), default=2.0, metavar="S",
@@ -52,7 +54,7 @@ def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser
                     help="inject a fault into what this node sends (see dbc/faults.py; repeatable)")
     ap.add_argument("--scenario", type=Path, metavar="FILE", help="TOML file of [[fault]] entries")
     ap.add_argument("--json", action="store_true", help="print the report as one JSON object")
-    ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--quiet", action="store_true", help="no report and no start-up lines (errors still print)")
     add_debug_arg(ap)
     return ap
 

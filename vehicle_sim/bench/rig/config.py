@@ -17,7 +17,16 @@ from dbc.errors import EXIT_FAILED, OpenerError
 
 ROOT = Path(__file__).resolve().parents[3]
 
-LOG_DIR = ROOT / "logs"
+# Where the logs go unless a command is told: $OPENER_LOG_DIR, else logs/ in the working
+# directory - never the package's own folder, which for an installed package is in
+# site-packages. (Run from a clone's root, that is the clone's logs/, the README's example.)
+LOG_DIR_ENV = "OPENER_LOG_DIR"
+LOG_DIR_RULE = f"${LOG_DIR_ENV}, else ./logs"
+
+
+def log_dir() -> Path:
+    """The logs' folder by the rule above, read when a run starts (not at import)."""
+    return Path(os.environ.get(LOG_DIR_ENV) or "logs")
 
 
 
@@ -106,5 +115,5 @@ def run_stamp() -> str:
 
 
 def default_log_path(cycle: str, strategy: str, mode: str) -> Path:
-    return LOG_DIR / f"{run_stamp()}_{cycle}_{strategy}_{mode}.mcap"
+    return log_dir() / f"{run_stamp()}_{cycle}_{strategy}_{mode}.mcap"
 

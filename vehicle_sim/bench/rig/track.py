@@ -18,9 +18,12 @@ from pathlib import Path
 from typing import Callable
 
 from vehicle_sim.bench.rig import session
-from vehicle_sim.bench.rig.config import LOG_DIR, RigConfig, run_stamp
+from vehicle_sim.bench.rig.config import RigConfig, log_dir, run_stamp
 
-TRACK_LOG_DIR = LOG_DIR / "track"
+
+def track_log_dir() -> Path:
+    """Where the test-track logs go unless told: track/ in the logs' folder (config.log_dir)."""
+    return log_dir() / "track"
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,112 @@
+"""What a new user meets first: --version, a description and help text on every command,
+option and argument, and one rule for where the logs go (config.log_dir)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+
+def _pyproject_version(root: Path) -> str:
+    return tomllib.loads((root / "pyproject.toml").read_text())["project"]["version"]
+
+
+@pytest.mark.parametrize("program", [["-m", "vehicle_sim.commands"], ["-m", "firmware_py"], ["-m", "vehicle_sim"],
+                                     ["-m", "vehicle_sim.commands", "run"], ["-m", "vehicle_sim.commands", "ecu"]])
+def test_version_on_stdout_exit_0(program, root):
+    import subprocess
+
+    proc = subprocess.run([sys.executable, *program, "--version"], capture_output=True, text=True, cwd=root, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""
+    m = re.fullmatch(r"opener-hil (\S+) \(python-can (\S+), Python (\S+)\)\n", proc.stdout)
+    assert m, proc.stdout
+    assert m[1] == _pyproject_version(root)  # the installed version is the pyproject's, not a stale copy
+    import can
+
+    assert m[2] == can.__version__
+
+
+def test_package_versions_match_pyproject(root):
+    import firmware_py
+    import vehicle_sim
+
+    assert firmware_py.__version__ == vehicle_sim.__version__ == _pyproject_version(root)
+
+
+def _undocumented(parser: argparse.ArgumentParser, name: str) -> list[str]:
+    """Every command without a description, every option or argument without help, under ``parser``."""
+    out = [] if parser.description else [f"{name}: no description"]
+    for a in parser._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            for sub, sp in a.choices.items():
+                out += _undocumented(sp, f"{name} {sub}")
+        elif not a.help or a.help == argparse.SUPPRESS:
+            out.append(f"{name} {'/'.join(a.option_strings) or a.dest}: no help")
+    return out
+
+
+def test_every_command_option_and_argument_is_described():
+    import firmware_py.__main__ as ecu_main
+    from vehicle_sim.commands import build_parser
+    from vehicle_sim.node import main as plant_main
+
+    missing = (_undocumented(build_parser(), "opener") + _undocumented(ecu_main.build_parser(), "python -m firmware_py")
+               + _undocumented(plant_main.build_parser(), "python -m vehicle_sim"))
+    assert missing == []
+
+
+def test_the_rule_is_caught_when_broken():
+    """The check above finds an option without help (it would pass on anything otherwise)."""
+    p = argparse.ArgumentParser(prog="x", description="d")
+    p.add_argument("--bare")
+    sub = p.add_subparsers().add_parser("cmd")
+    sub.add_argument("arg", help="documented")
+    assert _undocumented(p, "x") == ["x --bare: no help", "x cmd: no description"]
+
+
+def test_a_command_help_starts_with_its_description(opener):
+    r = opener("run", "--help")
+    assert r.returncode == 0
+    assert "the main job: ECU + plant + recorder over CAN" in r.stdout
+    assert "$OPENER_LOG_DIR, else ./logs" in " ".join(r.stdout.split())  # the log-location rule is in -h
+
+
+def _run_log(result) -> Path:
+    assert result.returncode == 0, result.stderr
+    return Path(json.loads(result.stdout.splitlines()[-1])["log"])
+
+
+def test_logs_go_to_the_working_directory(tmp_path, opener_in, golden):
+    """Without --log and without $OPENER_LOG_DIR: ./logs of the folder the user stands in,
+    never the package's own folder."""
+    r = opener_in(tmp_path, "run", "--embedded", "--cycle", "nedc", "--duration", "1", "--json")
+    log = _run_log(r)
+    assert (tmp_path / log).resolve().parent == (tmp_path / "logs").resolve()
+    assert (tmp_path / log).stat().st_size > 0
+    # and an analysis without --out goes beside them: logs/analysis (of the golden log: the
+    # first second of NEDC stands still, nothing to analyse)
+    a = opener_in(tmp_path, "analyze", str(golden), "--no-plots", "--quiet", "--json")
+    assert a.returncode == 0, a.stderr
+    assert (tmp_path / "logs" / "analysis").is_dir()
+    assert any((tmp_path / "logs" / "analysis").iterdir())
+
+
+def test_opener_log_dir_overrides(tmp_path, opener_in, monkeypatch):
+    where = tmp_path / "elsewhere" / "runs"
+    monkeypatch.setenv("OPENER_LOG_DIR", str(where))
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    log = _run_log(opener_in(cwd, "run", "--embedded", "--cycle", "nedc", "--duration", "1", "--json"))
+    assert log.resolve().parent == where.resolve()
+    assert not (cwd / "logs").exists()
