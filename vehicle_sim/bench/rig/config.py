@@ -15,8 +15,6 @@ from dbc import DBC_PATH, load_database
 from dbc.codec import Codec, default_codec
 from dbc.errors import EXIT_FAILED, OpenerError
 
-ROOT = Path(__file__).resolve().parents[3]
-
 # Where the logs go unless a command is told: $OPENER_LOG_DIR, else logs/ in the working
 # directory - never the package's own folder, which for an installed package is in
 # site-packages. (Run from a clone's root, that is the clone's logs/, the README's example.)
