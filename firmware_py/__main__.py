@@ -18,7 +18,7 @@ from pathlib import Path
 
 import orjson
 
-from dbc.bus import add_bus_args, describe, open_bus, resolve, rx_queue_drops
+from dbc.bus import VIRTUAL_REACH, BusError, add_bus_args, describe, open_bus, resolve, rx_queue_drops, virtual_alone
 from dbc.codec import load_rig_codec
 from dbc.faults import FaultyBus, faults_from_args, node_faults
 from dbc.secoc import add_keys_arg, node_secoc
@@ -102,6 +102,13 @@ def _run(args: argparse.Namespace) -> int:
         log(f"ecu: warning: {w}")
     faults = node_faults(faults_from_args(args.fault, args.scenario, codec))  # the attacks are the rig's third node's
     cfg = resolve(args)
+    if virtual_alone(cfg):
+        # A lock-step ECU would wait for ticks no plant in another process can send; a real-time
+        # one runs its loop on nothing (a smoke test of the node alone): said, and let run.
+        if args.mode == "lockstep":
+            raise BusError(f"{VIRTUAL_REACH}: no plant in another process can reach {describe(cfg)}; run all three "
+                           f"in one with opener run -i virtual, or share udp_multicast or vcan0 (docs/rig.md)")
+        log(f"ecu: warning: {VIRTUAL_REACH}: nothing outside this process reaches {describe(cfg)}; running alone")
     secoc, key_lines = node_secoc(codec, args.keys, cfg, "ecu", log)  # a refused key file starts nothing
     bus = raw_bus = open_bus(cfg)
     for line in key_lines:
@@ -122,8 +129,8 @@ def _run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    log(f"ecu: {design.name} on {describe(cfg)}, {args.mode}; waiting for the plant" if args.mode == "lockstep"
-        else f"ecu: {design.name} on {describe(cfg)}, real time")
+    log(f"ecu: {design.name} on {describe(cfg, raw_bus)}, {args.mode}; waiting for the plant" if args.mode == "lockstep"
+        else f"ecu: {design.name} on {describe(cfg, raw_bus)}, real time")
     try:
         if args.mode == "lockstep":
             summary = rt.run_lockstep(exit_on_stop=args.exit_on_stop, idle_timeout=args.idle_timeout)

@@ -114,10 +114,15 @@ def executor_from_args(args: argparse.Namespace):
 
 # -- the rig: its bus and what it passes on to the two processes ----------------------
 def choose_bus(args) -> tuple[dict | None, str]:
-    """The rig's bus: the one named (-i/-c or python-can's config), else vcan0 where it
-    exists, else None - the ECU, the plant and the recorder in one process on python-can's
-    virtual bus (the same lock-step protocol). Also a line saying which."""
-    named = None if args.embedded else busmod.configured(args)
+    """The rig's bus: the one named (python-can's options or config), else vcan0 where it
+    exists, else None - the ECU, the plant and the recorder in this process on python-can's
+    virtual bus (the same lock-step protocol). A virtual bus named (-i virtual, or in
+    python-can's config) is that bus, in this process: it reaches no other. Also a line saying which."""
+    virtual_given = busmod.given(args).get("interface") == "virtual"
+    named = busmod.configured(args) if not args.embedded or virtual_given else None
+    if busmod.is_virtual(named):
+        return named, (f"running the ECU, the plant and the recorder in this process on {busmod.describe(named)} "
+                       f"({busmod.VIRTUAL_REACH})")
     if args.embedded or (named is None and not busmod.default_bus_available()):
         return None, ("no vcan0 here and no bus named: " if not args.embedded else "") + (
             "running the ECU, the plant and the recorder in this process on python-can's virtual bus")

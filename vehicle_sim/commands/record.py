@@ -29,9 +29,13 @@ def add_subparser(subparsers) -> None:
 def _do_record(args: argparse.Namespace) -> int:
     refuse_existing_log(args.file, args.overwrite)
     cfg = busmod.resolve(args)
+    if busmod.virtual_alone(cfg):
+        raise busmod.BusError(f"nothing in this process sends on {busmod.describe(cfg)} ({busmod.VIRTUAL_REACH}): "
+                              "it would record 0 frames; record udp_multicast or vcan0, or the rig's own run "
+                              "with opener run --log")
     bus = busmod.open_bus(cfg, recorder=True)
     try:
-        log = McapLog(args.file, metadata={"bus": busmod.describe(cfg), "recorder": "opener record",
+        log = McapLog(args.file, metadata={"bus": busmod.describe(cfg, bus), "recorder": "opener record",
                                            "time": "bus receive time"}, bus=bus, overwrite=args.overwrite,
                       bus_name=str(cfg.get("channel")))
     except RecordingError as exc:
@@ -40,7 +44,7 @@ def _do_record(args: argparse.Namespace) -> int:
             raise  # the file appeared meanwhile: refused, as above
         raise RecordingError(str(exc), EXIT_FAILED) from None  # the recording itself failed: 1, not bad input
     with SignalStop() as sig:
-        print(f"opener record: recording {busmod.describe(cfg)} to {args.file} (Ctrl-C to stop)", file=sys.stderr,
+        print(f"opener record: recording {busmod.describe(cfg, bus)} to {args.file} (Ctrl-C to stop)", file=sys.stderr,
               flush=True)
         deadline = None if args.duration is None else time.monotonic() + args.duration
         # Wake on the signal at once (the Event), else at the duration's end.

@@ -41,6 +41,10 @@ def _do_replay(args: argparse.Namespace) -> int:
         raise UsageError("--live needs --realtime (a lock-step replay runs in this process, on no bus)")
     if args.realtime:
         cfg = busmod.resolve(args)
+        if busmod.virtual_alone(cfg):
+            raise busmod.BusError(f"no ECU in another process can answer on {busmod.describe(cfg)} "
+                                  f"({busmod.VIRTUAL_REACH}): replay lock-step (without --realtime), or onto a bus "
+                                  "python -m firmware_py shares (vcan0, udp_multicast)")
         keys = keys_for_bus(args.keys, cfg)  # the replayer is the plant on that bus: its keys
         bus = busmod.open_bus(cfg)
         stop = threading.Event()
@@ -54,7 +58,7 @@ def _do_replay(args: argparse.Namespace) -> int:
             if view is not None:
                 view.close()
             bus.shutdown()
-        mode = f"real time x{args.speed:g} on {busmod.describe(cfg)}"
+        mode = f"real time x{args.speed:g} on {busmod.describe(cfg, bus)}"
     else:
         cmp, info = replay.replay_lockstep(args.log, args.strategy, args.ecu_calibration, args.motor_map,
                                            keys_for_bus(args.keys, None))

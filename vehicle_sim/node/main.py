@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import orjson
 
-from dbc.bus import add_bus_args, describe, open_bus, resolve
+from dbc.bus import VIRTUAL_REACH, BusError, add_bus_args, describe, open_bus, resolve, virtual_alone
 from dbc.codec import load_rig_codec
 from dbc.faults import FaultyBus, faults_from_args, node_faults
 from dbc.secoc import add_keys_arg, node_secoc
@@ -144,6 +144,13 @@ def _run(args: argparse.Namespace) -> int:
         log(f"sim: warning: {w}")
     faults = node_faults(faults_from_args(args.fault, args.scenario, codec))  # the attacks are the rig's third node's
     cfg = resolve(args)
+    if virtual_alone(cfg):
+        # In lock-step the plant would wait --hello-timeout for an energy manager no other
+        # process can be; in real time it drives against nothing (the ECU's commands time out).
+        if args.mode == "lockstep":
+            raise BusError(f"{VIRTUAL_REACH}: no energy manager in another process can reach {describe(cfg)}; run all "
+                           f"three in one with opener run -i virtual, or share udp_multicast or vcan0 (docs/rig.md)")
+        log(f"sim: warning: {VIRTUAL_REACH}: nothing outside this process reaches {describe(cfg)}; driving alone")
     secoc, key_lines = node_secoc(codec, args.keys, cfg, "sim", log)
     bus = open_bus(cfg)
     for line in key_lines:
@@ -155,13 +162,14 @@ def _run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    log(f"sim: {cycle.name} ({cycle.duration_s:.0f} s) on {describe(cfg)}, {args.mode}")
+    bus_desc = describe(cfg, bus)  # what was opened (CAN FD read off the bus)
+    log(f"sim: {cycle.name} ({cycle.duration_s:.0f} s) on {bus_desc}, {args.mode}")
     try:
         res, master = drive(args, cycle, params, opts, codec, bus, stop, log, faults=faults,
                             secoc=secoc)  # LockstepError: exit 1
     finally:
         bus.shutdown()
-    rep = report_dict(res, master, describe(cfg), args.mode)
+    rep = report_dict(res, master, bus_desc, args.mode)
     if stop.is_set():
         rep["stopped_early"] = True
     if args.report:

@@ -35,7 +35,7 @@ class RigConfig:
     cal_args: list[str]            # --ecu-calibration, --motor-map, --predictor
     strategy: str
     mode: str = "lockstep"
-    bus: dict | None = None        # None: embedded virtual bus
+    bus: dict | None = None        # the resolved bus config (dbc.bus.configured); None: embedded on a virtual bus of its own
     log_path: Path | None = None
     ack_timeout: float = 2.0
     quiet: bool = False

@@ -1,5 +1,6 @@
 """Embedded: the ECU, the plant and the recorder in this process on python-can's in-process
-``virtual`` bus - where no vcan0 exists and no bus was named - still through the encoded frames,
+``virtual`` bus - where no vcan0 exists and no bus was named (a channel of its own), or on the
+virtual bus named (its channel and keyword arguments) - still through the encoded frames,
 the lock-step protocol and the recorder. In lock-step the ECU is served from the plant's thread
 (no thread hand-off per tick); in real time it has its own thread."""
 
@@ -11,9 +12,7 @@ import threading
 import time
 from typing import Any
 
-import can
-
-from dbc.bus import describe
+from dbc.bus import describe, open_bus
 from dbc.faults import FaultyBus, attack_faults, faults_from_args, node_faults
 from dbc.secoc import node_secoc
 from firmware_py.calibration import load_calibration
@@ -48,12 +47,12 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live) -> dict[str, Any]
     cycle = resolve_cycle(args)
     params, opts = resolve_plant(args)
     codec = cfg.codec()
-    channel = f"opener-{os.getpid()}-{time.monotonic_ns()}"
-    bus_cfg = {"interface": "virtual", "channel": channel}
-    ecu_bus, plant_bus, rec_bus = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
+    bus_cfg = cfg.bus or {"interface": "virtual", "channel": f"opener-{os.getpid()}-{time.monotonic_ns()}"}
+    channel = str(bus_cfg["channel"])
+    ecu_bus, plant_bus, rec_bus = (open_bus(bus_cfg) for _ in range(3))
     try:
         provenance, attachments = log_provenance(cfg)
-        mlog = McapLog(cfg.log_path, codec, metadata={**provenance, "bus": describe(bus_cfg), "mode": cfg.mode, "strategy": cfg.strategy,
+        mlog = McapLog(cfg.log_path, codec, metadata={**provenance, "bus": describe(bus_cfg, rec_bus), "mode": cfg.mode, "strategy": cfg.strategy,
                                                       "topology": "embedded (one process)", "argv": " ".join(sys.argv),
                                                       **cfg.metadata},
                        bus=rec_bus, strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite,
@@ -78,7 +77,7 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live) -> dict[str, Any]
     buses = [ecu_bus, plant_bus, rec_bus]
     attacker = None
     if attacks:
-        buses.append(can.Bus(interface="virtual", channel=channel))  # a third node: a connection of its own
+        buses.append(open_bus(bus_cfg))  # a third node: a connection of its own
         attacker = Attacker(codec, buses[-1], attacks, log=lambda line: mlog.event("attacker", line=line))
     rt = EcuRuntime(EnergyManager(cal, cfg.strategy), codec, ecu_bus,
                     state_sink=lambda snap: mlog.state(time.time_ns(), snap), secoc=ecu_secoc)
@@ -121,7 +120,7 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live) -> dict[str, Any]
             if attacker is not None:
                 attacker.stop()
                 mlog.event("attack-report", **attacker.report())
-        rep = report_dict(res, master, describe(bus_cfg), cfg.mode)
+        rep = report_dict(res, master, describe(bus_cfg, plant_bus), cfg.mode)
         if stop.is_set():
             rep["stopped_early"] = True
         s = rt.summary

@@ -4,7 +4,7 @@ On a real bus (vcan0, or whatever was named) the ECU and the plant are two
 separate processes (``python -m firmware_py`` and ``python -m vehicle_sim``)
 and this process records every frame to MCAP, with the ECU's internal state
 arriving as JSON lines on the ECU's stdout. Where no vcan0 exists and no bus
-was named, all three run in this process, as threads on python-can's
+was named, or the bus named is python-can's virtual one, all three run in this process, as threads on python-can's
 in-process ``virtual`` bus - still through the encoded frames, the protocol
 and the recorder.
 """
@@ -14,13 +14,15 @@ from __future__ import annotations
 import threading
 from typing import Any
 
+from dbc.bus import is_virtual
 from vehicle_sim.bench.rig.config import RigConfig
 from vehicle_sim.bench.rig.embedded import run_embedded
 from vehicle_sim.bench.rig.two_process import run_two_process
 
 
 def run(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, Any]:
-    """One run of the rig: embedded on the virtual bus when ``cfg.bus`` is None, else two processes on it."""
-    if cfg.bus is None:
+    """One run of the rig: embedded when ``cfg.bus`` is None (a virtual bus of its own) or python-can's
+    virtual bus (that one: it reaches no other process), else two processes on it."""
+    if cfg.bus is None or is_virtual(cfg.bus):
         return run_embedded(cfg, stop, log)
     return run_two_process(cfg, stop, log)

@@ -18,7 +18,7 @@ from typing import Any
 
 import orjson
 
-from dbc.bus import describe, open_bus
+from dbc.bus import bus_argv, describe, open_bus
 from dbc.faults import attack_faults, faults_from_args
 from vehicle_sim.bench.logs import live as live_view
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
@@ -28,10 +28,8 @@ from vehicle_sim.bench.rig.report import finish, node_rejections, say_recording_
 
 
 def _bus_args(cfg: dict) -> list[str]:
-    out = ["-i", str(cfg["interface"]), "-c", str(cfg["channel"])]
-    if cfg.get("bitrate"):
-        out += ["-b", str(cfg["bitrate"])]
-    return out
+    """The bus as python-can's options: each child opens the same one (fd, timing, filters, kwargs too)."""
+    return bus_argv(cfg)
 
 
 
@@ -177,7 +175,7 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning) -> di
     rec_bus = open_bus(cfg.bus, recorder=True)
     try:
         provenance, attachments = log_provenance(cfg)
-        mlog = McapLog(cfg.log_path, codec, metadata={**provenance, "bus": describe(cfg.bus), "mode": cfg.mode, "strategy": cfg.strategy,
+        mlog = McapLog(cfg.log_path, codec, metadata={**provenance, "bus": describe(cfg.bus, rec_bus), "mode": cfg.mode, "strategy": cfg.strategy,
                                                       "topology": "two processes", "argv": " ".join(sys.argv),
                                                       "recorder_rcvbuf_bytes": getattr(rec_bus, "rcvbuf_bytes", 0),
                                                       **cfg.metadata}, bus=rec_bus,
