@@ -549,9 +549,12 @@ def test_a_realtime_replay_cuts_its_schedule_at_a_jump_and_does_not_sleep_for_it
 
 def test_a_realtime_replay_that_mismatches_exits_1(tmp_path):
     log = lockstep_log(tmp_path / "rt.mcap")
-    rc, out, err = cli("replay", str(log), "--realtime", "-i", "virtual", "-c", f"nobody-{time.monotonic_ns()}",
-                       "--speed", "50")
-    assert "MISMATCH" in out and rc == 1, (rc, out, err)   # no ECU listened: nothing matched
+    import can
+
+    ch = f"nobody-{time.monotonic_ns()}"
+    with can.Bus(interface="virtual", channel=ch):  # a silent node of this process (alone there, the replay is refused)
+        rc, out, err = cli("replay", str(log), "--realtime", "-i", "virtual", "-c", ch, "--speed", "50")
+    assert "MISMATCH" in out and rc == 1, (rc, out, err)   # no ECU answered: nothing matched
     for bad in ("0", "-1", "nan", "1e-9", "1e9"):
         rc, _, err = cli("replay", str(log), "--realtime", "-i", "virtual", "-c", "x", "--speed", bad)
         assert rc == 2

@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+import can
 import pytest
 from mcap.reader import make_reader
 
@@ -48,8 +49,8 @@ def wrapped(signum, handler):
 signal.signal = wrapped
 
 done = threading.Event()
+bus = can.Bus(interface="virtual", channel="flood")  # open before record is: alone there, record is refused
 def flood():
-    bus = can.Bus(interface="virtual", channel="flood")
     period, n, t0 = 1 / 2000, 0, time.monotonic()
     while not done.is_set():
         bus.send(can.Message(arbitration_id=0x123, data=n.to_bytes(8, "little"), is_extended_id=False))
@@ -88,11 +89,13 @@ def test_default_log_names_never_collide():
 def test_an_existing_log_is_refused_unless_overwrite(tmp_path, command):
     f = tmp_path / "precious.mcap"
     f.write_bytes(b"a log someone cares about")
-    rc, out, err = _in_process(*command, str(f))
-    assert rc == 2, err
-    assert len(err.strip().splitlines()) == 1 and "exists" in err and "--overwrite" in err
-    assert f.read_bytes() == b"a log someone cares about"
-    rc, out, err = _in_process(*command, str(f), "--overwrite")
+    # A node of this process on record's virtual bus: alone on it, record is refused (nothing could send there).
+    with can.Bus(interface="virtual", channel="x"):
+        rc, out, err = _in_process(*command, str(f))
+        assert rc == 2, err
+        assert len(err.strip().splitlines()) == 1 and "exists" in err and "--overwrite" in err
+        assert f.read_bytes() == b"a log someone cares about"
+        rc, out, err = _in_process(*command, str(f), "--overwrite")
     assert rc == 0, err
     assert f.read_bytes()[:8] == b"\x89MCAP0\r\n" and f.read_bytes()[-8:] == b"\x89MCAP0\r\n"
 

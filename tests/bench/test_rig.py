@@ -132,9 +132,10 @@ def test_python_can_logger_and_player_use_the_mcap_plugin(tmp_path):
     assert not rr.truncated
 
 
-def test_opener_record_stops_cleanly(tmp_path, opener_process):
+def test_opener_record_stops_cleanly(tmp_path, opener):
     f = tmp_path / "rec.mcap"
-    p = opener_process("record", "-i", "virtual", "-c", "x", str(f), "--duration", "1")
+    with can.Bus(interface="virtual", channel="x"):  # a node of this process there (alone on it, record is refused)
+        p = opener("record", "-i", "virtual", "-c", "x", str(f), "--duration", "1")
     assert p.returncode == 0, p.stderr
     assert f.read_bytes()[-8:] == b"\x89MCAP0\r\n"  # finished: footer written
 

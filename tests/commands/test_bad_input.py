@@ -36,6 +36,16 @@ def bad(tmp_path_factory, golden):
 
 VIRTUAL = ["-i", "virtual", "-c", "bad-input"]
 
+
+@pytest.fixture(autouse=True)
+def _a_node_of_this_process_on_the_virtual_bus():
+    """Another bus of this process on VIRTUAL's channel: alone there, ``record`` (and a lock-step
+    node) is refused before its own input is read (python-can's virtual bus reaches no other process)."""
+    import can
+
+    with can.Bus(interface="virtual", channel=VIRTUAL[-1]):
+        yield
+
 # (id, argv with {placeholders} for the bad files, fragments the error line must contain)
 CASES = [
     # opener run: everything is checked before a process is started
