@@ -56,11 +56,16 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
             a.type = _rate("data bit rate", MAX_DATA_BITRATE)
             a.help = f"CAN FD: the data phase's bit rate in bit/s, 1..{MAX_DATA_BITRATE}"
         elif a.dest == "interface":
-            a.help = "python-can interface (default socketcan, or python-can's config)"
+            a.metavar = "IFACE"  # the usage line, not python-can's two dozen choices (still checked)
+            a.help = f"python-can interface, one of {', '.join(a.choices)} (default socketcan, or python-can's config)"
         elif a.dest == "channel":
             a.help = "channel (default vcan0; for virtual and udp_multicast: any name / a multicast group)"
         elif a.dest in ("can_filters", "timing"):
             a.__class__ = _quiet(type(a))
+            if a.dest == "can_filters":  # python-can's help is written for its own formatter ("R|...")
+                a.metavar = "ID:MASK"
+                a.help = ("receive filters, hex: ID:MASK passes a frame whose id & MASK == ID & MASK, "
+                          "ID~MASK one whose id & MASK != ID & MASK (e.g. --filter 100:7FC 200:7F0)")
 
 
 def _quiet(action_cls: type) -> type:
