@@ -4,7 +4,8 @@ On a real bus (vcan0, or whatever was named) the ECU and the plant are two
 separate processes (``python -m firmware_py`` and ``python -m vehicle_sim``)
 and this process records every frame to MCAP, with the ECU's internal state
 arriving as JSON lines on the ECU's stdout. Where no vcan0 exists and no bus
-was named, or the bus named is python-can's virtual one, all three run in this process, as threads on python-can's
+was named, or the bus named is python-can's virtual one (it reaches no other
+process), all three run in this process, as threads on python-can's
 in-process ``virtual`` bus - still through the encoded frames, the protocol
 and the recorder.
 """
