@@ -50,6 +50,8 @@ def run_metrics(series, s0, s1, balance, cycle, plant) -> dict[str, Any]:
         "duration_s": dur,
         "distance_km": dist_km,
         "dsoc_pct": (s0.soc - s1.soc) * 100.0,
+        "soc_start_pct": s0.soc * 100.0,
+        "soc_end_pct": s1.soc * 100.0,
         "energy_kwh": e_term,
         "kwh_per_100km": e_term / dist_km * 100.0 if dist_km > 0 else None,
         "battery_chemical_kwh": balance["e_batt_chem"] / J_PER_KWH,

@@ -13,33 +13,65 @@ def _fmt(x, spec: str, none: str = "-") -> str:
     return none if x is None else format(x, spec)
 
 
+def _imp(x) -> str:
+    return _fmt(x, "+.2f")
+
+
 def format_report(m: dict[str, Any], cycle: Cycle, label_key: str = "policy") -> str:
+    """The human report. Keys beyond the metrics, where present: ``<label_key>_why`` (why this
+    strategy: e.g. the calibration's default), ``reference`` / ``reference_dsoc_pct`` /
+    ``reference_wall_s`` (the BM5 run), ``reference_why`` (why there is none), ``thesis`` (the
+    thesis's own values, ``bench.offline.simulate.thesis_values``), ``wall_total_s``."""
     thermal = (f"temperatures held at {m['hold_temperatures_c']:g} °C" if m.get("hold_temperatures_c") is not None
                else "thermal plant running")
     # A course's duration is the run's own (the driver ends it); a cycle's is its trace's.
     dur = m.get("duration_s") or cycle.duration_s
     kind = "course" if m.get("course_completed") is not None else "cycle"
+    why = m.get(f"{label_key}_why")
     lines = [
         f"{kind} {cycle.name} ({dur:.0f} s, {cycle.distance_km:.2f} km)"
         + (f", stand-in for {cycle.stand_in_for}" if cycle.stand_in_for else "")
-        + f"; {label_key} {m[label_key]}",
+        + f"; {label_key} {m[label_key]}" + (f" ({why})" if why else ""),
         f"plant {m['plant']}; clutch synchronisation {'on' if m['sync'] else 'off (ideal clutch)'}; {thermal}",
         "",
-        f"  ΔSOC                       {m['dsoc_pct']:.3f} %",
     ]
+    if m.get("soc_start_pct") is not None:
+        lines.append(f"  SOC                        {m['soc_start_pct']:.2f} % at the start, {m['soc_end_pct']:.2f} % at the end")
+    lines.append(f"  ΔSOC                       {m['dsoc_pct']:.3f} % (SOC points used: start - end)")
+    ref_name = m.get("reference", "BM5")
     if "dsoc_imp_pct" in m:
-        lines.append(f"  ΔSOC_imp vs BM5 (50:50)    {m['dsoc_imp_pct']:.2f} %")
+        ref = (f"BM5's ΔSOC {m['reference_dsoc_pct']:.3f} %" if m.get("reference_dsoc_pct") is not None
+               else f"{m[label_key]} is the reference itself")
+        lines.append(f"  ΔSOC_imp vs {ref_name} (50:50)    {_imp(m['dsoc_imp_pct'])} % "
+                     f"(relative: (ΔSOC_BM5 - ΔSOC) / ΔSOC_BM5, thesis §3.2.3; {ref})")
+    elif m.get("reference_why"):
+        lines.append(f"  ΔSOC_imp vs BM5 (50:50)    - ({m['reference_why']})")
+    th = m.get("thesis")
+    if th:
+        lines.append(f"  thesis ({th['thesis_cycle']}, {th['source']})".ljust(29)
+                     + f"ΔSOC {_fmt(th['dsoc_pct'], '.3f')} %, ΔSOC_imp {_imp(th['dsoc_imp_pct'])} %, "
+                     f"#switches {_fmt(th['switches'], '.0f')}, min ΔT {_fmt(th['min_dt_s'], 'g')} s")
+    min_dt = (f"min ΔT {m['min_dt_s']:.2f} s" if m.get("min_dt_s") is not None
+              else "no min ΔT: fewer than two switches")
     lines += [
         f"  energy from battery        {m['energy_kwh']:.3f} kWh ({_fmt(m['kwh_per_100km'], '.1f')} kWh/100 km over {m['distance_km']:.2f} km)",
-        f"  #switches                  {m['switches']} ({m['switches_per_s']:.3f} /s, min ΔT {_fmt(m['min_dt_s'], '.2f')} s)",
+        f"  #switches                  {m['switches']} ({m['switches_per_s']:.3f} /s, {min_dt})",
         f"  speed tracking             RMS {m['speed_rms_error_kmh']:.2f} km/h, max {m['speed_max_error_kmh']:.2f} km/h",
         f"  wheels                     traction {m['traction_wheel_kwh']:.3f} kWh, recuperated {m['recuperated_wheel_kwh']:.3f} kWh",
         f"  friction brakes            {m['friction_brake_kwh']:.3f} kWh",
         f"  synchronisation            {m['sync_kwh'] * 1000:.1f} Wh over {m['syncs']} syncs",
         f"  losses                     motors+inverters {m['motor_losses_kwh']:.3f} kWh, gears {m['gear_losses_kwh']:.3f} kWh, battery {m['battery_losses_kwh']:.3f} kWh",
         f"  energy balance residual    {m['energy_balance_residual_pct']:.1e} %",
-        f"  wall time                  {m['wall_s']:.2f} s ({_fmt(m['real_time_factor'], '.0f')}x real time)",
     ]
+    run_wall = (f"the run {m['wall_s']:.2f} s = {_fmt(m['real_time_factor'], '.0f')}x real time "
+                f"({dur:.0f} s simulated)")
+    if m.get("wall_total_s") is not None:
+        parts = [run_wall]
+        if m.get("reference_wall_s") is not None:
+            parts.append(f"the {ref_name} reference {m['reference_wall_s']:.2f} s")
+        lines.append(f"  wall time                  {m['wall_total_s']:.2f} s in all: " + ", ".join(parts))
+    else:
+        lines.append(f"  wall time                  {run_wall}")
     if m.get("battery_limit_violations"):
         lines.append(f"  WARNING: battery power limit exceeded in {m['battery_limit_violations']} steps")
     return "\n".join(lines)

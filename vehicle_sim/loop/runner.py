@@ -34,6 +34,9 @@ COLUMNS = (
 )
 
 
+PROGRESS_TICKS = 50  # on_progress every 0.5 s of simulated time: ~100 calls a wall second at 50x real time
+
+
 @dataclass
 class RunResult:
     cycle: str
@@ -74,6 +77,7 @@ def run_offline(
     record: bool = True,
     stop=None,
     on_step=None,
+    on_progress: Callable[[float], None] | None = None,
 ) -> RunResult:
     """Drive ``cycle`` with the controller built by ``make_controller(plant)``: a time-based
     cycle, or a course (``CourseRun``) that its driver follows by position to its end.
@@ -81,7 +85,8 @@ def run_offline(
     The controller has ``step(sensors) -> Commands``, a ``name`` and optionally
     ``close()`` (called at the end, also after an error). ``stop`` (a
     threading.Event) ends the run early: the result then covers the part
-    driven. ``on_step(k, state)`` is called after every step."""
+    driven. ``on_step(k, state)`` is called after every step; ``on_progress(t_sim_s)``
+    every PROGRESS_TICKS steps (a progress bar: a call per half second of simulated time, not per step)."""
     plant = Plant(params, options)
     ctrl = make_controller(plant)
     course = isinstance(cycle, CourseRun)
@@ -131,6 +136,8 @@ def run_offline(
                 ))
             if on_step is not None:
                 on_step(k, state)
+            if on_progress is not None and k % PROGRESS_TICKS == 0:
+                on_progress(k * dt)
             if drv.done:  # a course driven to its end
                 done = k + 1
                 break

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import csv
+import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from vehicle_sim.bench.offline.policies import POLICIES
@@ -21,10 +24,35 @@ JSON_KEYS = (
     "energy_balance_residual_pct", "wall_s",
 )
 
+THESIS_DIR = Path(__file__).resolve().parents[2] / "data" / "thesis"
+
+
+def thesis_values(cycle: str, design: str, sync: bool) -> dict[str, Any] | None:
+    """The thesis's own result for this cycle and design where it gives one, for a report to
+    set beside ours: with synchronisation modelled its §3.3.3 tables where they hold the design
+    (appendix_b_predictive.csv), else appendix B (the ideal clutch of §3.2). ``source`` says which."""
+    tables = [("appendix_b_predictive.csv", "§3.3.3, synchronisation modelled")] if sync else []
+    tables.append(("appendix_b.csv", "appendix B, ideal clutch"))
+    for name, source in tables:
+        with open(THESIS_DIR / name, newline="", encoding="utf-8") as fh:
+            for r in csv.DictReader(fh):
+                if r["cycle"] == cycle and r["design"] == design:
+                    vals = {k: float(r[k]) if r[k] else None for k in ("dsoc_pct", "dsoc_imp_pct", "switches", "min_dt_s")}
+                    return {**vals, "source": source, "thesis_cycle": r["thesis_cycle"]}
+    return None
+
 
 def policy_factory(name: str):
     cls = POLICIES[name]
     return lambda plant: ReferenceController(plant, cls(plant))
+
+
+def add_thesis(m: dict[str, Any], cycle: str, design: str, sync: bool, whole: bool) -> None:
+    """``m["thesis"]``: the thesis's value for a whole cycle it ran with this design (none for a
+    part of one: its values are the whole cycle's)."""
+    th = thesis_values(cycle, "BM5" if design == "fifty" else design, sync)
+    if th is not None and whole:
+        m["thesis"] = th
 
 
 @dataclass
@@ -36,21 +64,27 @@ class SimulateOutcome:
 
 def simulate(cycle: Cycle, params: PlantParams, options: PlantOptions, make_controller, label: str,
              label_key: str = "policy", reference: bool = True, make_reference=None,
-             driver=None) -> SimulateOutcome:
+             driver=None, on_progress=None, on_reference_progress=None) -> SimulateOutcome:
     """Run ``cycle`` with the controller, and BM5 (50:50) on the same set-up as reference
-    (``make_reference``; the bench's fifty policy unless given)."""
-    res = run_offline(cycle, make_controller, params, options, driver=driver)
+    (``make_reference``; the bench's fifty policy unless given). ``on_progress(t_sim_s)`` /
+    ``on_reference_progress(t_sim_s)``: as the run / the reference run goes (runner.run_offline)."""
+    t0 = time.perf_counter()
+    res = run_offline(cycle, make_controller, params, options, driver=driver, on_progress=on_progress)
     ref = None
     m = dict(res.metrics)
     if reference:
         if label in ("fifty", "BM5"):
             m["dsoc_imp_pct"] = 0.0
         else:
-            ref = run_offline(cycle, make_reference or policy_factory("fifty"), params, options, driver=driver)
+            ref = run_offline(cycle, make_reference or policy_factory("fifty"), params, options, driver=driver,
+                              on_progress=on_reference_progress)
             m["dsoc_imp_pct"] = improvement_pct(m["dsoc_pct"], ref.metrics["dsoc_pct"])
             m["reference_dsoc_pct"] = ref.metrics["dsoc_pct"]
+            m["reference_wall_s"] = ref.wall_s
+        m["reference"] = "BM5"
     m[label_key] = label
-    m["wall_s"] = res.wall_s
+    m["wall_s"] = res.wall_s   # the run's own loop (what real_time_factor refers to)
+    m["wall_total_s"] = time.perf_counter() - t0  # run + reference + the reports' reductions
     m["real_time_factor"] = m["duration_s"] / res.wall_s if res.wall_s > 0 else None
     m["plant"] = f"{params.meta.name} {params.meta.version}"
     m["sync"] = options.sync

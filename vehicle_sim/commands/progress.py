@@ -1,0 +1,113 @@
+"""The progress bar of the long commands (``run``, ``simulate``, ``replay``, ``track``, ``analyze``).
+
+The bench knows nothing of it: a command makes a bar and hands the bench its plain
+callback ``on_progress(t_sim_s, total_s=None)`` (the simulated seconds driven so far;
+the total where the bench learns it only as it goes, e.g. a log's length). The bar
+goes to stderr, never stdout (``--json``'s line stays the last line of stdout), and
+only where stderr is a terminal; ``--no-progress`` turns it off.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import time
+from typing import Callable, Iterator
+
+from tqdm import tqdm
+
+REFRESH_S = 0.1  # at most ten redraws a second: the callback costs a clock read between them
+
+# "nedc BM13:  42%|████      | 497/1180 s of the cycle [00:09<00:13, 53x real time]"
+_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s {unit} [{elapsed}<{remaining}{postfix}]"
+_FORMAT_OPEN = "{desc}: {n:.0f} s {unit} [{elapsed}{postfix}]"  # no total known (a course: its end decides)
+
+
+def add_progress_arg(p) -> None:
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (there is none anyway where stderr is not a terminal)")
+
+
+def wanted(args) -> bool:
+    """A bar: asked for (not --no-progress) and somewhere to see it (stderr a terminal)."""
+    return not getattr(args, "no_progress", False) and sys.stderr.isatty()
+
+
+class Bar:
+    """One bar of simulated seconds: done, x real time, time left."""
+
+    def __init__(self, desc: str, total_s: float | None, unit: str = "of the cycle") -> None:
+        self._t0 = time.monotonic()
+        self._next = 0.0
+        self._bar = tqdm(total=total_s, desc=desc, unit=unit, file=sys.stderr, leave=False, dynamic_ncols=True,
+                         bar_format=_FORMAT if total_s else _FORMAT_OPEN, mininterval=REFRESH_S)
+
+    def __call__(self, t_sim_s: float, total_s: float | None = None) -> None:
+        now = time.monotonic()
+        if now < self._next:
+            return
+        self._next = now + REFRESH_S
+        bar = self._bar
+        if total_s and bar.total != total_s:
+            bar.total = total_s
+            bar.bar_format = _FORMAT
+        bar.n = min(t_sim_s, bar.total) if bar.total else t_sim_s
+        wall = now - self._t0
+        if wall > 0 and t_sim_s > 0:
+            bar.set_postfix_str(f"{t_sim_s / wall:.0f}x real time", refresh=False)
+        bar.refresh()
+
+    def close(self) -> None:
+        self._bar.close()
+
+
+@contextlib.contextmanager
+def bar(args, desc: str, total_s: float | None, unit: str = "of the cycle") -> Iterator[Bar | None]:
+    """The bar, or None where none is wanted (the bench then skips the calls altogether)."""
+    if not wanted(args):
+        yield None
+        return
+    b = Bar(desc, total_s, unit)
+    try:
+        yield b
+    finally:
+        b.close()
+
+
+class Later:
+    """A bar drawn from its first call on (a run that comes after another, e.g. the BM5 reference)."""
+
+    def __init__(self, args, desc: str, total_s: float | None, unit: str = "of the cycle") -> None:
+        self._make = (lambda: Bar(desc, total_s, unit)) if wanted(args) else None
+        self._bar: Bar | None = None
+
+    @property
+    def callback(self):
+        return self if self._make is not None else None
+
+    def __call__(self, t_sim_s: float, total_s: float | None = None) -> None:
+        if self._bar is None:
+            self._bar = self._make()
+        self._bar(t_sim_s, total_s)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+
+def counting(args, desc: str, total: int, unit: str) -> tqdm:
+    """A bar of items (logs read, runs made) where there is no simulated time to show."""
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False, dynamic_ncols=True,
+                disable=not wanted(args), mininterval=REFRESH_S)
+
+
+def say_through(b: Bar | None, say: Callable[[str], None]) -> Callable[[str], None]:
+    """``say`` as is without a bar; with one, the bar cleared for each line and drawn again after it."""
+    if b is None:
+        return say
+
+    def said(line: str) -> None:
+        with tqdm.external_write_mode(file=sys.stderr):
+            say(line)
+    return said
