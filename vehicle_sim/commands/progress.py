@@ -37,7 +37,7 @@ class Bar:
     """One bar of simulated seconds: done, x real time, time left."""
 
     def __init__(self, desc: str, total_s: float | None, unit: str = "of the cycle") -> None:
-        self._t0 = time.monotonic()
+        self._first: tuple[float, float] | None = None  # (wall, simulated) time of the first progress
         self._next = 0.0
         self._bar = tqdm(total=total_s, desc=desc, unit=unit, file=sys.stderr, leave=False, dynamic_ncols=True,
                          bar_format=_FORMAT if total_s else _FORMAT_OPEN, mininterval=REFRESH_S)
@@ -52,9 +52,14 @@ class Bar:
             bar.total = total_s
             bar.bar_format = _FORMAT
         bar.n = min(t_sim_s, bar.total) if bar.total else t_sim_s
-        wall = now - self._t0
-        if wall > 0 and t_sim_s > 0:
-            bar.set_postfix_str(f"{t_sim_s / wall:.0f}x real time", refresh=False)
+        # x real time from the first simulated second on: the set-up before it (a process
+        # starting, a log opening) is no part of the rate
+        if self._first is None:
+            if t_sim_s > 0:
+                self._first = (now, t_sim_s)
+        elif now > self._first[0]:
+            x = (t_sim_s - self._first[1]) / (now - self._first[0])
+            bar.set_postfix_str(f"{x:.1f}x real time" if x < 10 else f"{x:.0f}x real time", refresh=False)
         bar.refresh()
 
     def close(self) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 from dbc import bus as busmod
@@ -13,9 +14,10 @@ from dbc.errors import EXIT_LOG_LOST, EXIT_OK
 from dbc.faults import faults_from_args
 from dbc.secoc import SecOC, add_keys_arg, keys_for_bus
 from vehicle_sim.bench.logs import live
-from vehicle_sim.bench.offline.simulate import JSON_KEYS
+from vehicle_sim.bench.offline.simulate import JSON_KEYS, BackgroundReference, add_thesis
 from vehicle_sim.bench.rig import session
 from vehicle_sim.bench.rig.config import RigConfig, default_log_path
+from vehicle_sim.commands import progress
 from vehicle_sim.commands.options import (
     SignalStop,
     add_calibration_args,
@@ -27,6 +29,7 @@ from vehicle_sim.commands.options import (
     resolve_calibration,
     strategy_name,
 )
+from vehicle_sim.loop.metrics import improvement_pct
 from vehicle_sim.loop.report import format_report, print_json
 from vehicle_sim.options import ack_timeout, add_cycle_args, add_plant_args, resolve_cycle, resolve_plant
 
@@ -58,10 +61,15 @@ def add_subparser(subparsers) -> None:
                    help=f"serve the log's channels live over the Foxglove WebSocket protocol while the car drives "
                         f"(default {live.DEFAULT_ADDRESS}, loopback; port 0: a free one; docs/rig.md)")
     p.add_argument("--json", action="store_true", help="print one JSON object (the keys of simulate --json, plus log)")
+    p.add_argument("--no-reference", action="store_true",
+                   help="skip the BM5 reference (an offline run of the same cycle and set-up, in a process of its own "
+                        "while the rig runs): no ΔSOC_imp")
+    progress.add_progress_arg(p)
     p.set_defaults(func=_do_run)
 
 
 def _do_run(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
     cyc = resolve_cycle(args)          # validate everything before starting anything
     params, opts = resolve_plant(args)
     cal = resolve_calibration(args)
@@ -89,14 +97,30 @@ def _do_run(args: argparse.Namespace) -> int:
     # A RigError (the run could not go on) ends the command with its code, 1.
     if cfg_bus is not None:
         busmod.open_bus(cfg_bus).shutdown()  # one-line error now if it cannot be opened
-    with SignalStop() as sig:
-        # What the rig says while it runs (the live view's address): one flushed line, on stderr under --json.
-        rep = session.run(cfg, sig.event, lambda line: print(f"opener run: {line}", flush=True,
-                                                             file=sys.stderr if args.json else sys.stdout))
+    # The ΔSOC_imp reference: BM5 offline, in a process of its own while the rig runs.
+    ref = None if args.no_reference or strategy == "BM5" else BackgroundReference(
+        cyc, params, opts, args.ecu_calibration, args.motor_map)
+    try:
+        with SignalStop() as sig, progress.bar(args, f"{cyc.name} {strategy} {args.mode}",
+                                               getattr(cyc, "duration_s", None)) as bar:
+            # What the rig says while it runs (the live view's address): one flushed line, on stderr under --json.
+            say = progress.say_through(bar, lambda line: print(f"opener run: {line}", flush=True,
+                                                               file=sys.stderr if args.json else sys.stdout))
+            rep = session.run(cfg, sig.event, say, on_progress=bar)
+    except BaseException:
+        if ref is not None:
+            ref.cancel()
+        raise
     rep["plant"] = f"{params.meta.name} {params.meta.version}"
     rep["sync"], rep["hold_temperatures_c"] = opts.sync, opts.hold_temperatures_c
     dur = rep.get("duration_s") or cyc.duration_s
     rep["real_time_factor"] = dur / rep["wall_s"] if rep.get("wall_s") else None
+    if args.strategy is None:
+        rep["strategy_why"] = "default: the calibration's strategy.active"
+    reference(rep, ref, strategy, args)
+    add_thesis(rep, cyc.name, strategy, opts.sync,
+               whole=not rep.get("stopped_early") and args.duration is None and not args.cycle_file)
+    rep["wall_total_s"] = time.perf_counter() - t0  # the whole command: checks, rig, recorder, reference
     if args.json:
         obj = {k: rep.get(k) for k in JSON_KEYS if k != "policy"}
         obj.update({k: v for k, v in rep.items() if k not in obj})
@@ -125,6 +149,27 @@ def _do_run(args: argparse.Namespace) -> int:
         print(f"log: {rep['log']}" + (" (incomplete)" if rep.get("recording_error") else ""))
     # The run itself is reported; a log that is missing or cut short is still a failure of the job.
     return EXIT_LOG_LOST if rep.get("recording_error") else sig.status(EXIT_OK)
+
+
+def reference(rep: dict, ref: BackgroundReference | None, strategy: str, args) -> None:
+    """ΔSOC_imp against BM5 into ``rep`` (or ``reference_why``: why there is none)."""
+    rep["reference"] = "BM5"
+    if args.no_reference:
+        rep["reference_why"] = "--no-reference"
+    elif strategy == "BM5":
+        rep["dsoc_imp_pct"] = 0.0
+    elif rep.get("stopped_early"):
+        ref.cancel()
+        rep["reference_why"] = "stopped early: the reference covers the whole cycle"
+    else:
+        got = ref.result()
+        if isinstance(got, str):
+            rep["reference_why"] = got
+        else:
+            rep["dsoc_imp_pct"] = improvement_pct(rep["dsoc_pct"], got["dsoc_pct"])
+            rep["reference_dsoc_pct"] = got["dsoc_pct"]
+            rep["reference_wall_s"] = got["wall_s"]
+            rep["reference_waited_s"] = got["waited_s"]  # what it added to the command after the rig
 
 
 def supervision_lines(rep: dict, faults, scenario) -> list[str]:

@@ -67,7 +67,10 @@ def format_report(m: dict[str, Any], cycle: Cycle, label_key: str = "policy") ->
                 f"({dur:.0f} s simulated)")
     if m.get("wall_total_s") is not None:
         parts = [run_wall]
-        if m.get("reference_wall_s") is not None:
+        if m.get("reference_waited_s") is not None:  # opener run: beside the rig, in a process of its own
+            parts.append(f"the {ref_name} reference {m['reference_wall_s']:.2f} s beside it "
+                         f"(waited for {m['reference_waited_s']:.2f} s after the rig)")
+        elif m.get("reference_wall_s") is not None:
             parts.append(f"the {ref_name} reference {m['reference_wall_s']:.2f} s")
         lines.append(f"  wall time                  {m['wall_total_s']:.2f} s in all: " + ", ".join(parts))
     else:

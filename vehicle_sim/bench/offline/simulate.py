@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import csv
+import multiprocessing
+import os
+import signal
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from firmware_py.calibration import load_calibration
+from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
 from vehicle_sim.bench.offline.policies import POLICIES
 from vehicle_sim.driving.cycles import Cycle
 from vehicle_sim.loop.metrics import improvement_pct
@@ -90,3 +96,53 @@ def simulate(cycle: Cycle, params: PlantParams, options: PlantOptions, make_cont
     m["sync"] = options.sync
     m["hold_temperatures_c"] = options.hold_temperatures_c
     return SimulateOutcome(res, ref, m)
+
+
+def _background_child() -> None:
+    # Below the rig in the scheduler's eyes (it must not take the CPU from a real-time run),
+    # and deaf to the terminal's Ctrl-C: the rig stops, then this is dropped.
+    os.nice(19)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def reference_metrics(cycle, params: PlantParams, options: PlantOptions, ecu_path, map_path) -> dict[str, Any]:
+    """BM5 (the ECU's 50:50 design) offline on ``cycle``: the ΔSOC_imp reference of a rig run."""
+    res = run_offline(cycle, ecu_factory(load_calibration(ecu_path, map_path), "BM5"), params, options)
+    return {"dsoc_pct": res.metrics["dsoc_pct"], "wall_s": res.wall_s}
+
+
+class BackgroundReference:
+    """The BM5 reference of ``opener run``, driven offline in a process of its own while the rig
+    runs (the rig's own CPU stays the rig's: niced; a fresh interpreter, not a fork of a process
+    with threads)."""
+
+    def __init__(self, cycle, params: PlantParams, options: PlantOptions, ecu_path=None, map_path=None) -> None:
+        self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=_background_child)
+        self._future = self._pool.submit(reference_metrics, cycle, params, options,
+                                         None if ecu_path is None else str(ecu_path),
+                                         None if map_path is None else str(map_path))
+
+    def result(self) -> dict[str, Any] | str:
+        """The reference's metrics (with ``waited_s``: how long the command waited for it after
+        the rig), or why there are none (one line)."""
+        t = time.perf_counter()
+        try:
+            got = self._future.result()
+        except Exception as exc:  # noqa: BLE001 - a reference that failed leaves the run's report without ΔSOC_imp
+            return f"the reference run failed: {type(exc).__name__}: {exc}".splitlines()[0]
+        finally:
+            waited = time.perf_counter() - t
+            self._end()
+        return {**got, "waited_s": waited}
+
+    def cancel(self) -> None:
+        """A run stopped early (its reference would cover the whole cycle) or failed: drop it."""
+        self._future.cancel()
+        self._end()
+
+    def _end(self) -> None:
+        # Ended, not waited for: a niced interpreter's own teardown on a busy machine took seconds.
+        for p in list((getattr(self._pool, "_processes", None) or {}).values()):
+            p.terminate()
+        self._pool.shutdown(wait=True, cancel_futures=True)

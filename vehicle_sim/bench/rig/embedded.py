@@ -21,6 +21,7 @@ from firmware_py.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime
 from vehicle_sim.bench.logs import live as live_view
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
+from vehicle_sim.bench.rig import progress as rig_progress
 from vehicle_sim.bench.rig.attacker import Attacker
 from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance
 from vehicle_sim.bench.rig.report import finish, node_rejections, say_recording_stopped
@@ -29,18 +30,18 @@ from vehicle_sim.node.main import build_parser, drive, report_dict
 from vehicle_sim.options import resolve_cycle, resolve_plant
 
 
-def run_embedded(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, Any]:
+def run_embedded(cfg: RigConfig, stop: threading.Event, log=print, on_progress=None) -> dict[str, Any]:
     """ECU, plant and recorder in this process, on python-can's virtual bus; with ``cfg.live``
     a live view of the log's channels (its address said through ``log``), stopped with the run."""
     live = live_view.start(cfg.live, log)  # first: an address in use is refused before anything starts
     try:
-        return _run_embedded(cfg, stop, live)
+        return _run_embedded(cfg, stop, live, on_progress)
     finally:
         if live is not None:
             live.close()
 
 
-def _run_embedded(cfg: RigConfig, stop: threading.Event, live) -> dict[str, Any]:
+def _run_embedded(cfg: RigConfig, stop: threading.Event, live, on_progress=None) -> dict[str, Any]:
     args = build_parser().parse_args(cfg.cycle_args + cfg.plant_args + cfg.fault_args
                                      + ["--mode", cfg.mode, "--ack-timeout", str(cfg.ack_timeout)])
     cal_ns = _cal_namespace(cfg.cal_args)
@@ -103,9 +104,10 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live) -> dict[str, Any]
 
     try:
         try:
-            res, master = drive(args, cycle, params, opts, codec, plant_bus, stop,
-                                lambda line: mlog.event("plant", line=line), pump=pump, faults=faults, embedded=True,
-                                secoc=plant_secoc)
+            with rig_progress.watch(mlog, cfg.mode, on_progress):
+                res, master = drive(args, cycle, params, opts, codec, plant_bus, stop,
+                                    lambda line: mlog.event("plant", line=line), pump=pump, faults=faults,
+                                    embedded=True, secoc=plant_secoc)
         except LockstepError as exc:
             mlog.event("run-stopped", error=str(exc))
             raise RigError(str(exc)) from None

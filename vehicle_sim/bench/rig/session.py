@@ -19,8 +19,9 @@ from vehicle_sim.bench.rig.embedded import run_embedded
 from vehicle_sim.bench.rig.two_process import run_two_process
 
 
-def run(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, Any]:
-    """One run of the rig: embedded on the virtual bus when ``cfg.bus`` is None, else two processes on it."""
+def run(cfg: RigConfig, stop: threading.Event, log=print, on_progress=None) -> dict[str, Any]:
+    """One run of the rig: embedded on the virtual bus when ``cfg.bus`` is None, else two processes on it.
+    ``on_progress(t_sim_s)``: the simulated seconds driven, about ten times a second (bench.rig.progress)."""
     if cfg.bus is None:
-        return run_embedded(cfg, stop, log)
-    return run_two_process(cfg, stop, log)
+        return run_embedded(cfg, stop, log, on_progress)
+    return run_two_process(cfg, stop, log, on_progress)

@@ -22,6 +22,7 @@ from dbc.bus import describe, open_bus
 from dbc.faults import attack_faults, faults_from_args
 from vehicle_sim.bench.logs import live as live_view
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
+from vehicle_sim.bench.rig import progress as rig_progress
 from vehicle_sim.bench.rig.attacker import LISTENING
 from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance
 from vehicle_sim.bench.rig.report import finish, node_rejections, say_recording_stopped
@@ -79,7 +80,7 @@ def _pinning(mode: str):
 
 
 
-def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, Any]:
+def run_two_process(cfg: RigConfig, stop: threading.Event, log=print, on_progress=None) -> dict[str, Any]:
     """ECU and plant as child processes on cfg.bus; recorder here; with ``cfg.live`` a live view
     of the log's channels (its address said through ``log``), stopped with the run."""
     pinning = _pinning(cfg.mode)
@@ -92,7 +93,7 @@ def run_two_process(cfg: RigConfig, stop: threading.Event, log=print) -> dict[st
         # After the pinning (its threads stay off the nodes' CPU), before anything else starts
         # (an address in use is refused first).
         live = live_view.start(cfg.live, log)
-        return _run_two_process(cfg, stop, live, pinning)
+        return _run_two_process(cfg, stop, live, pinning, on_progress)
     finally:
         if live is not None:
             live.close()
@@ -171,7 +172,7 @@ def _read_report(path: Path) -> dict | None:
     return rep if isinstance(rep, dict) else None
 
 
-def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning) -> dict[str, Any]:
+def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning, on_progress=None) -> dict[str, Any]:
     codec = cfg.codec()
     ecu_pre, plant_pre, placement, mine = pinning
     rec_bus = open_bus(cfg.bus, recorder=True)
@@ -247,10 +248,11 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning) -> di
     mlog.event("run-start", cycle=" ".join(cfg.cycle_args), strategy=cfg.strategy, mode=cfg.mode)
     stopped_early = False
     try:
-        while plant.poll() is None:
-            if stop.wait(0.2) and not stopped_early:
-                stopped_early = True
-                plant.send_signal(signal.SIGTERM)
+        with rig_progress.watch(mlog, cfg.mode, on_progress):
+            while plant.poll() is None:
+                if stop.wait(0.2) and not stopped_early:
+                    stopped_early = True
+                    plant.send_signal(signal.SIGTERM)
         if plant.returncode != 0 and ecu.poll() is None:
             ecu.terminate()  # the plant is gone: no stop frame will come, end the ECU now
         try:
