@@ -12,6 +12,7 @@ from dbc.errors import EXIT_FAILED, OpenerError, UsageError
 from firmware_py.shell import finite_float
 from vehicle_sim.bench.studies import track_analysis as ta
 from vehicle_sim.bench.studies.track_report import format_summary, write_outputs
+from vehicle_sim.commands import progress
 from vehicle_sim.loop.report import print_json
 
 STEP_M = (0.01, 100.0)     # distance step D_d: the thesis's 0.5 m / 50 .. x 200 (a course is 1-5 km)
@@ -41,6 +42,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no warnings on stderr")
     p.add_argument("--json", action="store_true", help="print one JSON list (a record per course)")
+    progress.add_progress_arg(p)
     p.set_defaults(func=_do_analyze)
 
 
@@ -70,17 +72,31 @@ def _do_analyze(args: argparse.Namespace) -> int:
     # A log that cannot be read (LogError) or analysed (AnalysisError: no frames, missing
     # signals, a vehicle that never moved) is refused input: both end the command with 2,
     # as replay does, through the top-level handler.
-    runs = [ta.read_run(p, codec, signals, args.time, args.label[i] if args.label else None, warn=warn)
-            for i, p in enumerate(args.logs)]
-    groups = ta.group_by_course(runs)
-    results = [ta.analyse(g, args.step, sigma_floor_ms=args.sigma_floor / 3.6, warn=warn) for g in groups.values()]
     out = args.out or (Path("logs") / "analysis")
-    written = []
-    try:
-        for a in results:
-            written += write_outputs(a, out, args.reference, plots=not args.no_plots)
-    except OSError as exc:
-        raise OpenerError(f"cannot write to {out}: {exc.strerror or exc}", EXIT_FAILED) from None
+    bar = progress.counting(args, "analyze", len(args.logs), "steps")
+    warn = progress.say_through(None if bar.disable else bar, warn)
+    # The steps, for the bar: each log read, each course analysed, each course's outputs written.
+    with bar:
+        runs = []
+        for i, p in enumerate(args.logs):
+            bar.set_postfix_str(f"reading {p.name}")
+            runs.append(ta.read_run(p, codec, signals, args.time, args.label[i] if args.label else None, warn=warn))
+            bar.update()
+        groups = ta.group_by_course(runs)
+        bar.total += 2 * len(groups)
+        results = []
+        for course, g in groups.items():
+            bar.set_postfix_str(f"analysing {course}")
+            results.append(ta.analyse(g, args.step, sigma_floor_ms=args.sigma_floor / 3.6, warn=warn))
+            bar.update()
+        written = []
+        try:
+            for a in results:
+                bar.set_postfix_str(f"writing {a.course}" + (" (plots)" if not args.no_plots else ""))
+                written += write_outputs(a, out, args.reference, plots=not args.no_plots)
+                bar.update()
+        except OSError as exc:
+            raise OpenerError(f"cannot write to {out}: {exc.strerror or exc}", EXIT_FAILED) from None
     if args.json:
         print_json([{"course": a.course, "step_m": a.step_m, "length_m": float(a.s[-1]), "table": a.table(args.reference),
                      "runs": [r.__dict__ for r in a.rows], "notes": a.notes} for a in results])

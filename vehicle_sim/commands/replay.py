@@ -14,6 +14,7 @@ from dbc.errors import EXIT_FAILED, EXIT_OK, UsageError
 from dbc.secoc import add_keys_arg, keys_for_bus
 from firmware_py.shell import finite_float
 from vehicle_sim.bench.logs import live, replay
+from vehicle_sim.commands import progress
 from vehicle_sim.commands.options import add_calibration_args
 
 SPEED = (0.01, 1000.0)  # --speed: 100x slower (a 30 s log in 50 min) to 1000x faster
@@ -32,6 +33,7 @@ def add_subparser(subparsers) -> None:
     add_calibration_args(p)
     add_bus_args(p)
     add_keys_arg(p)
+    progress.add_progress_arg(p)
     p.set_defaults(func=_do_replay)
 
 
@@ -47,17 +49,21 @@ def _do_replay(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGINT, lambda *a: stop.set())
         view = None
         try:
-            view = live.start(args.live, lambda line: print(f"opener replay: {line}", flush=True))
-            cmp, info = replay.replay_realtime(args.log, bus, args.speed, stop, live=view,
-                                               bus_name=str(cfg.get("channel")), keys=keys)
+            with progress.bar(args, f"replay {args.log.name} x{args.speed:g}", None, "of the log") as bar:
+                view = live.start(args.live, progress.say_through(
+                    bar, lambda line: print(f"opener replay: {line}", flush=True)))
+                cmp, info = replay.replay_realtime(args.log, bus, args.speed, stop, live=view,
+                                                   bus_name=str(cfg.get("channel")), keys=keys, on_progress=bar)
         finally:
             if view is not None:
                 view.close()
             bus.shutdown()
         mode = f"real time x{args.speed:g} on {busmod.describe(cfg)}"
     else:
-        cmp, info = replay.replay_lockstep(args.log, args.strategy, args.ecu_calibration, args.motor_map,
-                                           keys_for_bus(args.keys, None))
+        keys = keys_for_bus(args.keys, None)
+        with progress.bar(args, f"replay {args.log.name}", None, "of the log") as bar:
+            cmp, info = replay.replay_lockstep(args.log, args.strategy, args.ecu_calibration, args.motor_map, keys,
+                                               on_progress=bar)
         mode = "lock-step, in-process"
     if info.get("ticks_in_log", 0) == 0:
         raise UsageError(f"{args.log}: no lock-step ticks in this log (nothing to replay)")

@@ -11,6 +11,7 @@ from dbc.bus import add_bus_args
 from dbc.errors import EXIT_LOG_LOST, EXIT_OK, UsageError
 from firmware_py.shell import MAX_SEED, finite_float, positive_int, seed_int
 from vehicle_sim.bench.rig.track import TRACK_LOG_DIR, TrackRequest, run_track
+from vehicle_sim.commands import progress
 from vehicle_sim.commands.options import (
     SignalStop,
     add_calibration_args,
@@ -20,7 +21,7 @@ from vehicle_sim.commands.options import (
     resolve_calibration,
     strategy_name,
 )
-from vehicle_sim.driving.courses import get_course, load_course_file
+from vehicle_sim.driving.courses import get_course, load_course_file, plan_duration_s, speed_plan
 from vehicle_sim.loop.report import print_json
 from vehicle_sim.options import AMBIENT_C, ack_timeout, resolve_plant, soc_fraction
 
@@ -47,6 +48,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--soc", metavar="X", type=soc_fraction(), default=None, help="initial state of charge, 0-1")
     add_calibration_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON list (a record per run)")
+    progress.add_progress_arg(p)
     p.set_defaults(func=_do_track)
 
 
@@ -72,8 +74,12 @@ def _do_track(args: argparse.Namespace) -> int:
     seeds = f"driver seeds {args.seed}-{args.seed + args.runs - 1}" if args.runs > 1 else f"driver seed {args.seed}"
     say(f"opener track: {course.name} ({course.length_m:.0f} m), {strategy}, {args.runs} run{'s' * (args.runs > 1)}, "
         f"{seeds}, lock-step, clutch synchronisation on; {note}")
-    with SignalStop() as sig:
-        reps = run_track(req, sig.event, say)  # a RigError (the run could not go on) ends the command with its code, 1
+    # The bar's total: the nominal driver's time a run (the seeded ones differ by seconds).
+    planned_s = plan_duration_s(speed_plan(course)) * args.runs
+    with SignalStop() as sig, progress.bar(args, f"{course.name} {strategy} x{args.runs}", planned_s,
+                                           "of the runs (planned)") as bar:
+        # a RigError (the run could not go on) ends the command with its code, 1
+        reps = run_track(req, sig.event, progress.say_through(bar, say), on_progress=bar)
     if args.json:
         print_json([{k: r.get(k) for k in ("run", "driver_seed", "strategy", "duration_s", "distance_km",
                                            "energy_kwh", "switches", "min_dt_s", "course_completed", "log",

@@ -91,12 +91,15 @@ def compare_tick(codec, cmp: Comparison, tick: int, produced: list, recorded: li
                 cmp.first = f"tick {tick}: the recording has 0x{fid:x}, the replay sent none"
 
 
+PROGRESS_TICKS = 50  # on_progress every 0.5 s of the log's simulated time
+
+
 def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None, map_path=None,
-                    keys=None) -> tuple[Comparison, dict]:
+                    keys=None, on_progress=None) -> tuple[Comparison, dict]:
     """In-process lock-step replay into a fresh EnergyManager. An authenticated log: the ECU's
     freshness sessions come from the log's handshakes (dbc.secoc.LogSessions), so it verifies
     the plant's frames and signs its own as the recorded ECU did; ``keys``: a dbc.secoc.KeySet
-    (default: the development keys)."""
+    (default: the development keys). ``on_progress(t_sim_s, total_s)``: as the ticks are stepped."""
     meta = read_metadata(path)
     strategy = strategy or meta.get("strategy", "")[:64] or None  # a longer name is no strategy (and no 1 MB error line)
     cal = load_calibration(ecu_path, map_path)
@@ -110,7 +113,10 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
     secoc = SecOC(codec, keys or load_keys(), "ecu") if codec.secured else None
     sessions = LogSessions(secoc) if secoc is not None else None
     asm, enc = InputAssembler(codec, sup, secoc), OutputEncoder(codec, secoc)
-    for tf in ticks:
+    total_s = len(ticks) * TICK_S
+    for i, tf in enumerate(ticks):
+        if on_progress is not None and i % PROGRESS_TICKS == 0:
+            on_progress(i * TICK_S, total_s)
         for fid, data in tf.handshake if sessions is not None else ():
             sessions.on_frame(fid, data)
         if tf.new_run:
@@ -158,7 +164,8 @@ HANDSHAKE_WAIT_S = 5.0  # real time: how long the replayer waits for the ECU to 
 
 
 def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.Event | None = None,
-                    collect_s: float = 1.0, live=None, bus_name: str = "can0", keys=None) -> tuple[Comparison, dict]:
+                    collect_s: float = 1.0, live=None, bus_name: str = "can0", keys=None,
+                    on_progress=None) -> tuple[Comparison, dict]:
     """Send the plant's frames paced by their recorded times; compare the ECU's answers per tick.
     ``live``: a ``live.LiveView`` that gets the frames sent (at their send time) and the ECU's frames
     received (at their receive time) as a recorder on ``bus_name`` would write them.
@@ -166,7 +173,8 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
     An authenticated log: the replayer is the plant to the ECU on the bus, so it sets up a new
     freshness session with it (the recorded one was the recorded ECU's) and signs the recorded
     plant frames again; the ECU's authenticated frames are verified and compared by their
-    signals' bytes (their freshness and MAC belong to the new session)."""
+    signals' bytes (their freshness and MAC belong to the new session). ``on_progress(t_s, total_s)``:
+    the log's seconds sent, once a tick."""
     codec = default_codec()
     plant = SecOC(codec, keys or load_keys(), "plant") if codec.secured else None
     if live is not None:
@@ -242,9 +250,12 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
     t0 = time.monotonic() + 0.2
     send(sync.frame_id, sync_data(codec, HELLO))  # (send signs it where the matrix authenticates it)
     unsendable = 0
+    total_s = (ticks[-1].t_ns - t_rec0) / 1e9 if ticks else 0.0
     for tf in ticks:
         if stop is not None and stop.is_set():
             break
+        if on_progress is not None:
+            on_progress((tf.t_ns - t_rec0) / 1e9, total_s)
         for (fid, data), t in zip(tf.inputs, tf.input_times):
             if fid > 0x7FF or len(data) > 8:
                 unsendable += 1  # not a classic 11-bit frame: no plant frame, and a classic bus refuses it

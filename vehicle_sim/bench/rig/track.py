@@ -42,10 +42,13 @@ def log_path(req: TrackRequest, run: int, stamp: str) -> Path:
     return req.log_dir / f"{stamp}_{req.course_name}_{req.strategy}_run{run}_seed{req.seed + run - 1}.mcap"
 
 
-def run_track(req: TrackRequest, stop: threading.Event, say: Callable[[str], None] = print) -> list[dict]:
-    """Drive the runs one after the other; a report per run (with its log's path)."""
+def run_track(req: TrackRequest, stop: threading.Event, say: Callable[[str], None] = print,
+              on_progress: Callable[[float], None] | None = None) -> list[dict]:
+    """Drive the runs one after the other; a report per run (with its log's path).
+    ``on_progress(t_sim_s)``: the simulated seconds of all runs so far."""
     stamp = run_stamp()
     reports = []
+    driven_s = 0.0
     for i in range(1, req.runs + 1):
         if stop.is_set():
             break
@@ -53,7 +56,9 @@ def run_track(req: TrackRequest, stop: threading.Event, say: Callable[[str], Non
         cfg = RigConfig(req.course_args + ["--driver-seed", str(seed)], req.plant_args, req.cal_args,
                             req.strategy, "lockstep", req.bus, log_path(req, i, stamp), req.ack_timeout, dbc=req.dbc,
                             metadata={"course": req.course_name, "run": i, "runs": req.runs, "driver_seed": seed})
-        rep = session.run(cfg, stop)
+        before = driven_s
+        rep = session.run(cfg, stop, on_progress=None if on_progress is None else (lambda t: on_progress(before + t)))
+        driven_s += rep.get("duration_s") or 0.0
         rep["run"], rep["driver_seed"] = i, seed
         reports.append(rep)
         say(f"  run {i}/{req.runs} (driver seed {seed}): {rep['duration_s']:.1f} s, {rep['energy_kwh']:.4f} kWh, "
