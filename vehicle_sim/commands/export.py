@@ -8,6 +8,7 @@ from pathlib import Path
 
 from dbc.errors import EXIT_FAILED, EXIT_OK
 from vehicle_sim.bench.logs import export
+from vehicle_sim.commands import progress
 from vehicle_sim.commands.options import SignalStop, refuse_existing_log
 
 
@@ -26,6 +27,7 @@ def add_subparser(subparsers) -> None:
                         "time; receive = the wall-clock time the recorder received each frame (a lock-step log's "
                         "publish_time: how fast the recording ran)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    progress.add_progress_arg(p)
     p.set_defaults(func=_do_export)
 
 
@@ -35,8 +37,8 @@ def _do_export(args: argparse.Namespace) -> int:
     export.check_format(args.out)
     export.check_out(args.out, args.log)
     refuse_existing_log(args.out, args.overwrite)
-    with SignalStop() as sig:
-        res = export.export_log(args.log, args.out, args.time, args.overwrite, sig.event)
+    with SignalStop() as sig, progress.bar(args, f"export {args.log.name}", None, "of the log") as bar:
+        res = export.export_log(args.log, args.out, args.time, args.overwrite, sig.event, on_progress=bar)
     if res.stopped:
         print(f"opener export: interrupted: nothing written to {args.out}", file=sys.stderr)
         return sig.status(EXIT_FAILED)

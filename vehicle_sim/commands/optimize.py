@@ -10,6 +10,7 @@ from pathlib import Path
 from dbc.errors import EXIT_FAILED, OpenerError, UsageError
 from firmware_py.calibration import load_calibration
 from firmware_py.shell import MAX_DURATION_S, finite_float, number_list
+from vehicle_sim.commands import progress
 from vehicle_sim.commands.options import add_calibration_args
 from vehicle_sim.driving.cycles import canonical_name, get_cycle
 from vehicle_sim.loop.report import print_json
@@ -46,6 +47,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default out/optimize_<cycle>_<segment>_<time>)")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    progress.add_progress_arg(p)
     p.set_defaults(func=_do_optimize)
 
 
@@ -90,12 +92,22 @@ def _do_optimize(args: argparse.Namespace) -> int:
                                 both_regen=regen == "both", declutch=args.declutch)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    res = opt.optimize(prob, cal.motor_map, args.u0, dp=args.dp, multistart=args.multistart, scenario=scen)
+    steps = opt.phases(args.dp, args.multistart) + ["writing"]
     out = args.out or Path("out") / f"optimize_{cycle}_{t_from:g}-{t_to:g}_{datetime.now().strftime('%Y%m%d-%H%M%S')}"
-    try:
-        files = opt.write(res, out, figures=not args.no_figures)
-    except OSError as exc:
-        raise OpenerError(f"cannot write to {out}: {exc.strerror or exc}", EXIT_FAILED) from None
+    # No simulated time here: a bar of the steps, the one under way named.
+    with progress.counting(args, f"optimize {cycle} {t_from:g}-{t_to:g} s", len(steps), "steps") as bar:
+        def phase(name: str) -> None:
+            if name != steps[0]:
+                bar.update()
+            bar.set_postfix_str(name)
+        res = opt.optimize(prob, cal.motor_map, args.u0, dp=args.dp, multistart=args.multistart, scenario=scen,
+                           on_phase=phase)
+        phase("writing")
+        try:
+            files = opt.write(res, out, figures=not args.no_figures)
+        except OSError as exc:
+            raise OpenerError(f"cannot write to {out}: {exc.strerror or exc}", EXIT_FAILED) from None
+        bar.update()
     if args.json:
         print_json({**res.summary(), "files": [str(f) for f in files]})
     else:

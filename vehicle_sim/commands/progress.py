@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import sys
+import threading
 import time
 from typing import Callable, Iterator
 
@@ -102,9 +103,18 @@ class Later:
 
 
 def counting(args, desc: str, total: int, unit: str) -> tqdm:
-    """A bar of items (logs read, runs made) where there is no simulated time to show."""
-    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False, dynamic_ncols=True,
-                disable=not wanted(args), mininterval=REFRESH_S)
+    """A bar of steps (logs read, phases of an optimisation) where there is no simulated time to
+    show; redrawn twice a second by a thread of its own, so that its clock runs through a long step."""
+    b = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False, dynamic_ncols=True,
+             disable=not wanted(args), mininterval=REFRESH_S)
+    if not b.disable:
+        def redraw() -> None:
+            while not b.disable:  # tqdm.close sets it
+                time.sleep(0.5)
+                if not b.disable:
+                    b.refresh()
+        threading.Thread(target=redraw, name="progress", daemon=True).start()
+    return b
 
 
 def say_through(b: Bar | None, say: Callable[[str], None]) -> Callable[[str], None]:

@@ -4,11 +4,13 @@ leave-one-cycle-out table 3.5, weights for the ECU."""
 from __future__ import annotations
 
 import argparse
+import sys
 from datetime import datetime
 from pathlib import Path
 
 from dbc.errors import EXIT_FAILED, OpenerError, UsageError
 from firmware_py.shell import MAX_DURATION_S, MAX_SEED, number_list, positive_float, positive_int, seed_int
+from vehicle_sim.commands import progress
 from vehicle_sim.commands.options import add_calibration_args, executor_from_args, jobs_type, resolve_calibration
 from vehicle_sim.driving.cycles import canonical_name, get_cycle
 from vehicle_sim.plant.model import PlantOptions
@@ -48,6 +50,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--executor", choices=["local", "dask"], default="local")
     p.add_argument("--scheduler", metavar="ADDR")
     p.add_argument("--no-figures", action="store_true")
+    progress.add_progress_arg(p)
     p.set_defaults(func=_do_train_predictor)
 
 
@@ -79,7 +82,13 @@ def _do_train_predictor(args: argparse.Namespace) -> int:
                          ecu_path=str(args.ecu_calibration) if args.ecu_calibration else None,
                          map_path=str(args.motor_map) if args.motor_map else None,
                          duration_s=args.duration, figures=not args.no_figures)
-    tr = pp.run(cfg, executor)  # a TrainingError (too little data) ends the command with its code, 1
+    with progress.counting(args, "train-predictor", pp.steps(cfg), "steps") as bar:
+        def step(what: str) -> None:
+            bar.set_postfix_str(what, refresh=False)
+            bar.update()
+        say = progress.say_through(None if bar.disable else bar, lambda s: print(s, file=sys.stderr))
+        # a TrainingError (too little data) ends the command with its code, 1
+        tr = pp.run(cfg, executor, log=say, on_step=step)
     files = pp.write(tr)
     print(pp.table_3_5(tr))
     print(f"\n{sum(tr.samples.values())} samples over {len(horizons)} horizons; {len(tr.networks)} networks "

@@ -285,11 +285,15 @@ def _message(t_s: float, fid: int, data: bytes, d: dict, channel) -> tuple[can.M
     return msg, "error" if err else "remote" if rtr else "fd" if fd else None
 
 
+PROGRESS_FRAMES = 1000  # a lock-step log has ~1150 frames a simulated second
+
+
 def export_log(log: Path, out: Path, base: str = "log", overwrite: bool = False,
-               stop: threading.Event | None = None) -> Export:
+               stop: threading.Event | None = None, on_progress=None) -> Export:
     """Write LOG's frames to OUT in the format of its suffix. ExportError: OUT unusable, no frame to
     export, or the writing failed (then nothing is left at OUT: a file there before is untouched).
-    ``stop`` set: the export ends without a file (``Export.stopped``). LogError: LOG is no MCAP log."""
+    ``stop`` set: the export ends without a file (``Export.stopped``). LogError: LOG is no MCAP log.
+    ``on_progress(t_s)``: the log's seconds exported, every PROGRESS_FRAMES frames."""
     fmt = check_format(out)
     check_out(out, log)
     if base not in TIME_BASES:
@@ -299,12 +303,15 @@ def export_log(log: Path, out: Path, base: str = "log", overwrite: bool = False,
     writer = None
     tmp: str | None = None
     try:
-        last = None
-        for t_ns, fid, data, d in iter_frames(log, res.report, publish_time=base == "receive"):
+        last = first = None
+        for i, (t_ns, fid, data, d) in enumerate(iter_frames(log, res.report, publish_time=base == "receive")):
             if stop is not None and stop.is_set():
                 res.stopped = True
                 break
             t = t_ns / 1e9
+            if on_progress is not None and i % PROGRESS_FRAMES == 0:
+                first = t if first is None else first
+                on_progress(t - first)
             if last is not None and t < last:
                 res.held_back += 1
                 t = last

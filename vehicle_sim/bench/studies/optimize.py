@@ -66,10 +66,19 @@ class OptimizeResult:
         return d
 
 
+def phases(dp: bool = False, multistart: bool = False) -> list[str]:
+    """The steps ``optimize`` reports through ``on_phase``, in order."""
+    return ["SQP", "the chapter-3 splits"] + (["DP"] if dp else []) + (["multistart SQP"] if multistart else [])
+
+
 def optimize(prob: to.Problem, mm, u0: float = 0.5, dp: bool = False, multistart: bool = False,
-             scenario: to.Scenario | None = None) -> OptimizeResult:
+             scenario: to.Scenario | None = None, on_phase=None) -> OptimizeResult:
+    """``on_phase(name)``: as each of ``phases(dp, multistart)`` begins (a progress bar)."""
+    say = on_phase or (lambda name: None)
     t0 = time.perf_counter()
+    say("SQP")
     sqp = to.solve_sqp(prob, u0)
+    say("the chapter-3 splits")
     # The chapter-3 splits on the same segment and thermal set-up. "lut": the table read at the
     # set-up's stator temperatures (held, or the model's current ones); "blind": read at 60 °C.
     blind = to.table_split(prob, mm, thermal=False)
@@ -82,8 +91,10 @@ def optimize(prob: to.Problem, mm, u0: float = 0.5, dp: bool = False, multistart
         table_wh["thermal"] = table_wh["lut"]
     res = OptimizeResult(prob, sqp, table_u, table_wh, kkt=to.kkt_residual(prob, sqp.u), scenario=scenario)
     if dp:
+        say("DP")
         res.dp = to.solve_dp(prob)
     if multistart:
+        say("multistart SQP")
         res.multistart, res.starts = to.multistart_sqp(prob)
     res.wall_s = time.perf_counter() - t0
     return res

@@ -99,13 +99,25 @@ def _rng(seed: int, horizon_s: float, fold: int) -> np.random.Generator:
     return np.random.default_rng([seed, int(round(horizon_s * 1000)), fold])
 
 
-def run(cfg: TrainConfig, executor, log=lambda s: print(s, file=sys.stderr)) -> Training:
+def steps(cfg: TrainConfig) -> int:
+    """What ``run`` counts through ``on_step``: each trace recorded, each network fitted."""
+    return len(cfg.cycles) * len(cfg.seeds) + len(cfg.horizons) * (len(cfg.cycles) + 1)
+
+
+def run(cfg: TrainConfig, executor, log=lambda s: print(s, file=sys.stderr), on_step=None) -> Training:
+    """``on_step(what)``: after each of the ``steps(cfg)`` (a progress bar)."""
+    done = on_step or (lambda what: None)
     t0 = time.perf_counter()
     tasks = [(c, s, cfg.options, cfg.params_path, cfg.ecu_path, cfg.map_path, cfg.duration_s)
              for c in cfg.cycles for s in cfg.seeds]
     log(f"opener train-predictor: {len(tasks)} {SOURCE_DESIGN} runs ({len(cfg.cycles)} cycles x "
         f"{len(cfg.seeds)} seeds, sync {'on' if cfg.options.sync else 'off'}) on {executor.describe()}")
-    traces = sorted(executor.map_unordered(_trace_task, tasks), key=lambda tr: (cfg.cycles.index(tr.cycle), tr.seed))
+    def recorded(it):
+        for tr in it:
+            done(f"trace {tr.cycle} seed {tr.seed}")
+            yield tr
+    traces = sorted(recorded(executor.map_unordered(_trace_task, tasks)),
+                    key=lambda tr: (cfg.cycles.index(tr.cycle), tr.seed))
     log(f"  traces recorded in {time.perf_counter() - t0:.0f} s")
     networks: list[Network] = []
     loco: dict[tuple[float, str], dict[str, Any]] = {}
@@ -134,6 +146,7 @@ def run(cfg: TrainConfig, executor, log=lambda s: print(s, file=sys.stderr)) -> 
                                    monitor=(Xb, yb) if c and len(yb) else None)
             networks.append(net)
             fits[(h, c)] = fit
+            done(f"N = {h:g} s, " + (f"test {c}" if c else "all cycles"))
             if c:
                 loco[(h, c)] = {"rate_balanced": classification_rate(net, Xb, yb),
                                 "rate_all": classification_rate(net, Xt, yt),
