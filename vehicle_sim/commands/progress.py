@@ -10,6 +10,7 @@ only where stderr is a terminal; ``--no-progress`` turns it off.
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 import threading
 import time
@@ -22,6 +23,26 @@ REFRESH_S = 0.1  # at most ten redraws a second: the callback costs a clock read
 # "nedc BM13:  42%|████      | 497/1180 s of the cycle [00:09<00:13, 53x real time]"
 _FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s {unit} [{elapsed}<{remaining}{postfix}]"
 _FORMAT_OPEN = "{desc}: {n:.0f} s {unit} [{elapsed}{postfix}]"  # no total known (a course: its end decides)
+
+
+def _width() -> dict:
+    """tqdm's size: the terminal's as it changes, or where the terminal says it has no size (a
+    pty nobody sized: `script`, some CI runners; tqdm then hides every bar) $COLUMNS x $LINES,
+    else 80 x 24."""
+    try:
+        size = os.get_terminal_size(sys.stderr.fileno())
+        if size.columns > 0 and size.lines > 0:
+            return {"dynamic_ncols": True}
+    except (OSError, ValueError):
+        pass
+
+    def env(name: str, default: int) -> int:
+        try:
+            n = int(os.environ.get(name, ""))
+        except ValueError:
+            return default
+        return n if n > 0 else default
+    return {"ncols": env("COLUMNS", 80), "nrows": env("LINES", 24)}
 
 
 def add_progress_arg(p) -> None:
@@ -40,7 +61,7 @@ class Bar:
     def __init__(self, desc: str, total_s: float | None, unit: str = "of the cycle") -> None:
         self._first: tuple[float, float] | None = None  # (wall, simulated) time of the first progress
         self._next = 0.0
-        self._bar = tqdm(total=total_s, desc=desc, unit=unit, file=sys.stderr, leave=False, dynamic_ncols=True,
+        self._bar = tqdm(total=total_s, desc=desc, unit=unit, file=sys.stderr, leave=False, **_width(),
                          bar_format=_FORMAT if total_s else _FORMAT_OPEN, mininterval=REFRESH_S)
 
     def __call__(self, t_sim_s: float, total_s: float | None = None) -> None:
@@ -105,8 +126,9 @@ class Later:
 def counting(args, desc: str, total: int, unit: str) -> tqdm:
     """A bar of steps (logs read, phases of an optimisation) where there is no simulated time to
     show; redrawn twice a second by a thread of its own, so that its clock runs through a long step."""
-    b = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False, dynamic_ncols=True,
-             disable=not wanted(args), mininterval=REFRESH_S)
+    on = wanted(args)
+    b = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False, **(_width() if on else {}),
+             disable=not on, mininterval=REFRESH_S)
     if not b.disable:
         def redraw() -> None:
             while not b.disable:  # tqdm.close sets it
