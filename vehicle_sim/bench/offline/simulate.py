@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import csv
+import ctypes
 import multiprocessing
 import os
 import signal
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -103,6 +105,18 @@ def _background_child() -> None:
     # and deaf to the terminal's Ctrl-C: the rig stops, then this is dropped.
     os.nice(19)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        # Dead with its parent (PR_SET_PDEATHSIG): a command killed with SIGKILL cannot end it,
+        # and it would drive a whole cycle on for nobody.
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)
+        if os.getppid() == 1:  # the parent died before the line above
+            os._exit(0)
+    # Nor does it hold the command's stdout and stderr: a reader waiting for their end (a pipe)
+    # would wait for the reference. It says nothing; its result and its errors come back by the pool.
+    null = os.open(os.devnull, os.O_RDWR)
+    for fd in (0, 1, 2):
+        os.dup2(null, fd)
+    os.close(null)
 
 
 def reference_metrics(cycle, params: PlantParams, options: PlantOptions, ecu_path, map_path) -> dict[str, Any]:
