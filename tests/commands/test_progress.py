@@ -115,7 +115,8 @@ def test_the_report_explains_itself(params, cal):
     add_thesis(m, "nedc", "BM13", True, whole=True)
     text = format_report(m, nedc, "strategy")
     line = next(x for x in text.splitlines() if x.strip().startswith("thesis"))
-    assert "NEDC, appendix B, ideal clutch" in line and "ΔSOC 3.950 %" in line and "+6.43 %" in line
+    assert line.startswith("  thesis, appendix B ") and "(NEDC, ideal clutch)" in line
+    assert "ΔSOC 3.950 %" in line and "+6.43 %" in line
     assert "min ΔT 25.9 s" in line
 
 

@@ -48,9 +48,11 @@ def format_report(m: dict[str, Any], cycle: Cycle, label_key: str = "policy") ->
         lines.append(f"  ΔSOC_imp vs BM5 (50:50)    - ({m['reference_why']})")
     th = m.get("thesis")
     if th:
-        lines.append(f"  thesis ({th['thesis_cycle']}, {th['source']})".ljust(29)
+        table, _, model = th["source"].partition(", ")
+        lines.append(f"  thesis, {table}".ljust(29)
                      + f"ΔSOC {_fmt(th['dsoc_pct'], '.3f')} %, ΔSOC_imp {_imp(th['dsoc_imp_pct'])} %, "
-                     f"#switches {_fmt(th['switches'], '.0f')}, min ΔT {_fmt(th['min_dt_s'], 'g')} s")
+                     f"#switches {_fmt(th['switches'], '.0f')}, min ΔT {_fmt(th['min_dt_s'], 'g')} s "
+                     f"({th['thesis_cycle']}, {model})")
     min_dt = (f"min ΔT {m['min_dt_s']:.2f} s" if m.get("min_dt_s") is not None
               else "no min ΔT: fewer than two switches")
     lines += [
