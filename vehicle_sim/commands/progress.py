@@ -104,9 +104,12 @@ def bar(args, desc: str, total_s: float | None, unit: str = "of the cycle") -> I
 class Later:
     """A bar drawn from its first call on (a run that comes after another, e.g. the BM5 reference)."""
 
-    def __init__(self, args, desc: str, total_s: float | None, unit: str = "of the cycle") -> None:
+    def __init__(self, args, desc: str, total_s: float | None, unit: str = "of the cycle", after=None) -> None:
+        """``after``: the bar of the run before, closed as this one starts (one bar at a time: two
+        stacked bars closing out of order left the cursor mid-line for the report)."""
         self._make = (lambda: Bar(desc, total_s, unit)) if wanted(args) else None
         self._bar: Bar | None = None
+        self.after = after
 
     @property
     def callback(self):
@@ -114,6 +117,8 @@ class Later:
 
     def __call__(self, t_sim_s: float, total_s: float | None = None) -> None:
         if self._bar is None:
+            if self.after is not None:
+                self.after.close()
             self._bar = self._make()
         self._bar(t_sim_s, total_s)
 

@@ -37,6 +37,7 @@ def _do_simulate(args: argparse.Namespace) -> int:
     ref_bar = progress.Later(args, f"{cyc.name} BM5 reference", cyc.duration_s)
     try:
         with progress.bar(args, f"{cyc.name} {name}", cyc.duration_s) as bar:
+            ref_bar.after = bar
             if args.strategy:
                 cal = resolve_calibration(args)
                 name = strategy_name(cal, args.strategy)

@@ -49,10 +49,11 @@ def format_report(m: dict[str, Any], cycle: Cycle, label_key: str = "policy") ->
     th = m.get("thesis")
     if th:
         table, _, model = th["source"].partition(", ")
-        lines.append(f"  thesis, {table}".ljust(29)
-                     + f"ΔSOC {_fmt(th['dsoc_pct'], '.3f')} %, ΔSOC_imp {_imp(th['dsoc_imp_pct'])} %, "
-                     f"#switches {_fmt(th['switches'], '.0f')}, min ΔT {_fmt(th['min_dt_s'], 'g')} s "
-                     f"({th['thesis_cycle']}, {model})")
+        given = [(k, f) for k, f in (("dsoc_pct", "ΔSOC {:.3f} %"), ("dsoc_imp_pct", "ΔSOC_imp {:+.2f} %"),
+                                     ("switches", "#switches {:.0f}"), ("min_dt_s", "min ΔT {:g} s"))
+                 if th.get(k) is not None]  # the §3.3.3 tables give some of them only
+        lines.append(f"  thesis, {table}".ljust(29) + ", ".join(f.format(th[k]) for k, f in given)
+                     + f" ({th['thesis_cycle']}, {model})")
     min_dt = (f"min ΔT {m['min_dt_s']:.2f} s" if m.get("min_dt_s") is not None
               else "no min ΔT: fewer than two switches")
     lines += [
