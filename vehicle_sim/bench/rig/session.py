@@ -21,9 +21,10 @@ from vehicle_sim.bench.rig.embedded import run_embedded
 from vehicle_sim.bench.rig.two_process import run_two_process
 
 
-def run(cfg: RigConfig, stop: threading.Event, log=print) -> dict[str, Any]:
+def run(cfg: RigConfig, stop: threading.Event, log=print, on_progress=None) -> dict[str, Any]:
     """One run of the rig: embedded when ``cfg.bus`` is None (a virtual bus of its own) or python-can's
-    virtual bus (that one: it reaches no other process), else two processes on it."""
+    virtual bus (that one: it reaches no other process), else two processes on it.
+    ``on_progress(t_sim_s)``: the simulated seconds driven, about ten times a second (bench.rig.progress)."""
     if cfg.bus is None or is_virtual(cfg.bus):
-        return run_embedded(cfg, stop, log)
-    return run_two_process(cfg, stop, log)
+        return run_embedded(cfg, stop, log, on_progress)
+    return run_two_process(cfg, stop, log, on_progress)
