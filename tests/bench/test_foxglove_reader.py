@@ -79,7 +79,7 @@ def our_topics(path: Path) -> dict[str, int]:
 def _run_log(opener_process, path: Path, *args: str) -> tuple[Path, int, int]:
     """``opener run ... --log path`` as a user runs it; (path, wall-clock ns before, after)."""
     before = time.time_ns()
-    p = opener_process("run", "--cycle", "NEDC", *args, "--embedded", "--log", str(path), timeout=300)
+    p = opener_process("run", "--no-reference", "--cycle", "NEDC", *args, "--embedded", "--log", str(path), timeout=300)
     after = time.time_ns()
     assert p.returncode == 0, p.stdout + p.stderr
     return path, before, after

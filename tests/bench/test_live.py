@@ -102,7 +102,7 @@ def test_a_run_serves_its_log_live_and_the_viewer_gets_a_subset_of_the_log(tmp_p
     log = tmp_path / "live.mcap"
     t_start = time.monotonic()
     # SIG_DFL in the child (a shell's background job would hand it SIGINT ignored); its own session.
-    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--cycle", "NEDC", "--embedded",
+    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--no-reference", "--cycle", "NEDC", "--embedded",
                              "--live", "127.0.0.1:0", "--log", str(log)],
                             cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))

@@ -128,7 +128,7 @@ def test_record_stops_within_100_ms_of_a_signal_under_a_flood(tmp_path, sig, sta
 
 def test_two_runs_started_together_keep_both_logs_and_both_replay_byte_exact(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    cmd = [sys.executable, "-m", "vehicle_sim.commands", "run", "--cycle", "nedc", "--duration", "4", "--embedded",
+    cmd = [sys.executable, "-m", "vehicle_sim.commands", "run", "--no-reference", "--cycle", "nedc", "--duration", "4", "--embedded",
            "--json"]
     procs = [subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
              for _ in range(2)]
@@ -150,7 +150,7 @@ def test_two_runs_started_together_keep_both_logs_and_both_replay_byte_exact(tmp
 
 def test_ctrl_c_of_opener_run_exits_130_with_the_log_written(tmp_path):
     log = tmp_path / "int.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--cycle", "nedc", "--embedded",
+    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--no-reference", "--cycle", "nedc", "--embedded",
                              "--log", str(log), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     t_end = time.monotonic() + 120

@@ -23,7 +23,7 @@ SIM_KEYS = {"cycle", "strategy", "duration_s", "distance_km", "dsoc_pct", "energ
 @pytest.fixture(scope="module")
 def embedded_run(tmp_path_factory, opener_process):
     log = tmp_path_factory.mktemp("run") / "run.mcap"
-    p = opener_process("run", "--cycle", "ftp75", "--duration", "40", "--strategy", "BM2", "--embedded",
+    p = opener_process("run", "--no-reference", "--cycle", "ftp75", "--duration", "40", "--strategy", "BM2", "--embedded",
                        "--log", str(log), "--json")
     assert p.returncode == 0, p.stderr
     return json.loads(p.stdout), log
@@ -151,7 +151,7 @@ def test_missing_bus_says_how_to_create_it(one_line_error, opener):
 
 def test_sigterm_ends_the_run_cleanly_with_a_report(tmp_path, root):
     log = tmp_path / "term.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--cycle", "nedc", "--embedded",
+    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--no-reference", "--cycle", "nedc", "--embedded",
                              "--log", str(log), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=root)
     time.sleep(8)
     proc.send_signal(signal.SIGTERM)
@@ -167,7 +167,7 @@ def test_sigterm_ends_the_run_cleanly_with_a_report(tmp_path, root):
 def test_kill_9_loses_at_most_the_last_second_and_every_reader_goes_on(tmp_path, opener_process, root):
     """The recorder flushes a complete MCAP chunk once a second: SIGKILL costs at most that."""
     log = tmp_path / "killed.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--cycle", "ftp75", "--embedded",
+    proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--no-reference", "--cycle", "ftp75", "--embedded",
                              "--log", str(log), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=root)
     t_end = time.monotonic() + 120
     while not (log.exists() and log.stat().st_size > 200_000) and time.monotonic() < t_end:
@@ -192,7 +192,7 @@ def test_kill_9_loses_at_most_the_last_second_and_every_reader_goes_on(tmp_path,
 def test_a_log_that_cannot_be_written_does_not_stop_the_run(tmp_path, opener_process):
     """An unwritable place: said at once on stderr, the run goes on and reports, exit 4."""
     (tmp_path / "afile").write_text("not a directory")
-    p = opener_process("run", "--cycle", "nedc", "--duration", "20", "--embedded",
+    p = opener_process("run", "--no-reference", "--cycle", "nedc", "--duration", "20", "--embedded",
                        "--log", str(tmp_path / "afile" / "x.mcap"), "--json")
     assert p.returncode == 4, p.stderr
     assert "Traceback" not in p.stderr and "recording stopped" in p.stderr and "keep running" in p.stderr
@@ -203,7 +203,7 @@ def test_a_log_that_cannot_be_written_does_not_stop_the_run(tmp_path, opener_pro
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
 def test_a_full_disk_mid_run_stops_the_recording_not_the_run(opener_process):
-    p = opener_process("run", "--cycle", "nedc", "--duration", "60", "--embedded", "--log", "/dev/full")
+    p = opener_process("run", "--no-reference", "--cycle", "nedc", "--duration", "60", "--embedded", "--log", "/dev/full")
     assert p.returncode == 4, p.stderr
     assert "No space left on device" in p.stderr and "keep running" in p.stderr and "Traceback" not in p.stderr
     assert "ΔSOC" in p.stdout and "RECORDING: recording to /dev/full stopped" in p.stdout

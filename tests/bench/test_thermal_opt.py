@@ -173,7 +173,7 @@ def test_the_fit_recovers_known_parameters_from_data_they_made(cal):
 
 
 def test_thermal_design_runs_over_can_with_opener_run(tmp_path, opener_process):
-    r = opener_process("run", "--cycle", "nedc", "--duration", "15", "--strategy", "THERMAL", "--embedded", "--json",
+    r = opener_process("run", "--no-reference", "--cycle", "nedc", "--duration", "15", "--strategy", "THERMAL", "--embedded", "--json",
                        "--log", str(tmp_path / "t.mcap"))
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)

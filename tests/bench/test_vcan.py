@@ -31,7 +31,7 @@ VM_TIMEOUT = 1800
 def lockstep_run(tmp_path_factory, opener_process):
     log = tmp_path_factory.mktemp("vcan") / "lockstep.mcap"
     t0 = time.monotonic()
-    p = opener_process("run", "--cycle", "hwfet", "--duration", "25", "--strategy", "BM13", *BUS, "--ack-timeout", ACK,
+    p = opener_process("run", "--no-reference", "--cycle", "hwfet", "--duration", "25", "--strategy", "BM13", *BUS, "--ack-timeout", ACK,
                        "--log", str(log), "--json", timeout=VM_TIMEOUT)
     assert p.returncode == 0, p.stderr
     rep = json.loads(p.stdout)
@@ -125,7 +125,7 @@ def test_realtime_run_completes_without_a_safe_state(tmp_path, opener_process):
     slower, SLOW) the plant cannot keep 10 ms and the ECU rightly degrades and stops; what
     must hold there is that every safe stop had a real gap on the bus behind it."""
     log = tmp_path / "rt.mcap"
-    p = opener_process("run", "--cycle", "nedc", "--duration", "12", "--mode", "realtime", *BUS, "--log", str(log), "--json",
+    p = opener_process("run", "--no-reference", "--cycle", "nedc", "--duration", "12", "--mode", "realtime", *BUS, "--log", str(log), "--json",
                        timeout=VM_TIMEOUT)
     assert p.returncode == 0, p.stderr
     rep = json.loads(p.stdout)
@@ -155,7 +155,7 @@ def test_vcan0_taken_down_and_up_mid_run(tmp_path, root):
     tick goes unanswered, it retries once the link is up, and the run completes - every
     process counts the errors, none dies, the log is whole, the ECU never stops."""
     log = tmp_path / "down.mcap"
-    run = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--cycle", "nedc", "--duration", "20",
+    run = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--no-reference", "--cycle", "nedc", "--duration", "20",
                             *BUS, "--ack-timeout", ACK, "--log", str(log), "--json"], stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True, cwd=root)
     try:

@@ -66,7 +66,7 @@ def run_log(tmp_path_factory, opener):
     """A fresh lock-step log of 10 s (simulated time) and its frames as iter_frames reads them."""
     d = tmp_path_factory.mktemp("export")
     log = d / "run.mcap"
-    p = opener("run", "--cycle", "NEDC", "--duration", "10", "--embedded", "--log", log, timeout=240)
+    p = opener("run", "--no-reference", "--cycle", "NEDC", "--duration", "10", "--embedded", "--log", log, timeout=240)
     assert p.returncode == 0, p.stderr
     rep = ReadReport()
     frames = list(iter_frames(log, rep))
