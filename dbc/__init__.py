@@ -30,7 +30,7 @@ import_can()  # before any module of the rig imports python-can (dbc/pycan.py sa
 
 DBC_PATH = Path(__file__).with_name("opener.dbc")
 
-# The shipped opener.dbc is 11 KiB; 1 MiB is 90 times that and still a whole vehicle's
+# The shipped opener.dbc is 35 KiB (two thirds of it comments); 1 MiB is 30 times that and still a whole vehicle's
 # matrix of ~3000 messages. cantools parses 1 MiB in ~6 s and ~90 MB on the rig's machine.
 MAX_DBC_BYTES = 1 << 20
 # Classic CAN carries at most 8 data bytes a frame; the rig does not run CAN FD.

@@ -26,8 +26,12 @@ def test_strict_load_and_every_frame_has_a_cycle_time_and_sender():
 
 
 def test_cantools_dump_shows_it():
-    p = subprocess.run([sys.executable, "-m", "cantools", "dump", str(DBC_PATH)], capture_output=True, text=True)
+    p = subprocess.run([sys.executable, "-m", "cantools", "dump", "--with-comments", str(DBC_PATH)], capture_output=True,
+                       text=True)
     assert p.returncode == 0 and "EM_TorqueCmd" in p.stdout and "Cycle time:     10 ms" in p.stdout
+    # the signal comments (tests/dbc/test_dbc_docs.py: every signal has one), units and value tables
+    assert "is HELLO" in p.stdout and "No unit: a flag set." in p.stdout and "[km/h]" in p.stdout
+    assert "3 safe_stop" in p.stdout
 
 
 def test_required_content():
