@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vehicle_sim.bench.offline import plotstyle as ps
 from vehicle_sim.bench.studies.track_analysis import AnalysisError, CourseAnalysis, course_slug
 
 THESIS = {  # tables 5.1 and 5.2: (energy kWh, imp vs BM5 %, switches, duration s, switches/s, min ΔT s)
@@ -19,7 +20,6 @@ THESIS = {  # tables 5.1 and 5.2: (energy kWh, imp vs BM5 %, switches, duration 
 ROWS = (("Energy (kWh)", "energy_kwh", "{:.4f}"), ("Energy imp,BM5 (%)", "imp_vs_ref_pct", "{:.1f}"),
         ("# switches", "switches", "{:.0f}"), ("Duration (s)", "duration_s", "{:.1f}"),
         ("# switches/s", "switches_per_s", "{:.2f}"), ("min ΔT (s)", "min_dt_s", "{:.2f}"))
-COLOURS = {"BM5": "tab:gray", "BM2": "tab:blue", "BM13": "tab:red"}
 
 
 def _fmt(v, spec: str) -> str:
@@ -86,8 +86,12 @@ def write_outputs(a: CourseAnalysis, out: Path, reference: str = "BM5", plots: b
     return files
 
 
-def _colour(label: str, i: int) -> str:
-    return COLOURS.get(label, f"C{i % 10}")
+def _subject(a: CourseAnalysis) -> str:
+    """What the figures are of: the course, or - logs without one (a cycle run) - the log."""
+    if any(d.run.course for d in a.runs):
+        return a.course
+    names = sorted({d.run.path.name for d in a.runs})
+    return names[0] if len(names) == 1 else f"{len(names)} logs without a course"
 
 
 def plot_all(a: CourseAnalysis, out: Path) -> list[Path]:
@@ -96,69 +100,70 @@ def plot_all(a: CourseAnalysis, out: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    ps.apply(matplotlib)
     labels = a.labels()
+    subject = _subject(a)
+    kmh = 3.6
     files = []
     # fig. 5.2: speed over distance, corridor, excluded points
     fig, ax = plt.subplots(figsize=(11, 4.2))
-    kmh = 3.6
-    ax.fill_between(a.s, (a.mean - 2 * a.sigma) * kmh, (a.mean + 2 * a.sigma) * kmh, color="0.85", label="mean ± 2σ")
+    if len(a.runs) > 1:
+        ax.fill_between(a.s, (a.mean - 2 * a.sigma) * kmh, (a.mean + 2 * a.sigma) * kmh, color=ps.BAND,
+                        label="mean ± 2σ")
     seen: set[str] = set()
     for i, d in enumerate(a.runs):
         lab = d.run.label
-        ax.plot(a.s, d.v_at * kmh, lw=0.7, color=_colour(lab, labels.index(lab)), alpha=0.8,
+        ax.plot(a.s, d.v_at * kmh, lw=0.8, color=ps.strategy_colour(lab), alpha=0.9,
                 label=None if lab in seen else lab)
         seen.add(lab)
         o = a.outside[i]
         if o.any():
-            ax.plot(a.s[o][::4], d.v_at[o][::4] * kmh, "x", ms=4, color="k")
-    ax.plot(a.s, a.mean * kmh, color="k", lw=1.2, label="mean")
-    ax.plot([], [], "x", color="k", label="excluded")
-    ax.set(xlabel="distance (m)", ylabel="speed (km/h)", title=f"{a.course}: speed over distance, {len(a.runs)} runs "
-           f"(fig. 5.2)")
-    ax.legend(ncol=6, fontsize=8, loc="lower center")
+            ax.plot(a.s[o][::4], d.v_at[o][::4] * kmh, "x", ms=4, color=ps.REFERENCE)
+    ax.plot(a.s, a.mean * kmh, color=ps.REFERENCE, lw=1.2, label="mean")
+    if a.outside.any():
+        ax.plot([], [], "x", color=ps.REFERENCE, label="excluded")
+    ax.set(xlabel=ps.label("distance", "m"), ylabel=ps.label("speed", "km/h"),
+           title=f"{subject}: speed over distance, {len(a.runs)} run{'s' * (len(a.runs) > 1)} (fig. 5.2)")
+    ps.legend_outside(ax)
     ax.grid(alpha=0.3)
-    files.append(_save(fig, output_path(out, a.course, "_fig5_2_speed_corridor.png")))
+    files.append(ps.save(fig, output_path(out, a.course, "_fig5_2_speed_corridor.png")))
     # fig. 5.3: the run with most exclusions, in time
     i = int(np.argmax(a.outside.sum(axis=1)))
     d = a.runs[i]
     fig, ax = plt.subplots(figsize=(11, 3.6))
-    ax.plot(d.run.t, d.run.v * kmh, color=_colour(d.run.label, 0), lw=0.9, label=f"{d.run.label}, {d.run.path.name}")
+    ax.plot(d.run.t, d.run.v * kmh, color=ps.strategy_colour(d.run.label), lw=0.9,
+            label=f"{d.run.label}, {d.run.path.name}")
     o = a.outside[i]
     if o.any():
-        ax.plot(d.t_at[o], d.v_at[o] * kmh, ".", ms=2, color="k", label="excluded")
-    ax.set(xlabel="time (s)", ylabel="speed (km/h)", title=f"{a.course}: the run with the most excluded distance, "
-           f"{a.rows[i].excluded_m:.0f} m (fig. 5.3)")
-    ax.legend(fontsize=8)
+        ax.plot(d.t_at[o], d.v_at[o] * kmh, ".", ms=2, color=ps.REFERENCE, label="excluded")
+        title = f"{subject}: the run with the most excluded distance, {a.rows[i].excluded_m:.0f} m (fig. 5.3)"
+    else:
+        why = "one run, no corridor" if len(a.runs) < 2 else "no run left the ±2σ corridor"
+        title = f"{subject}: speed over time; {why}, nothing excluded (fig. 5.3)"
+    ax.set(xlabel=ps.label("time", "s"), ylabel=ps.label("speed", "km/h"), title=title)
+    ps.legend_outside(ax)
     ax.grid(alpha=0.3)
-    files.append(_save(fig, output_path(out, a.course, "_fig5_3_excluded_run.png")))
+    files.append(ps.save(fig, output_path(out, a.course, "_fig5_3_excluded_run.png")))
     # fig. 5.4 and 5.5: per strategy, mean over runs (after substitution)
     fig4, ax4 = plt.subplots(figsize=(7, 4.2))
     fig5, ax5 = plt.subplots(figsize=(11, 4.2))
-    for j, lab in enumerate(labels):
+    for lab in labels:
         idx = [k for k, r in enumerate(a.runs) if r.run.label == lab]
         t_cum = np.concatenate([[0.0], np.cumsum(a.dt[idx].mean(axis=0))])
         e_cum = np.concatenate([[0.0], np.cumsum(a.de[idx].mean(axis=0))]) / 3.6e6
         e_cum += np.mean([a.runs[k].pre_j for k in idx]) / 3.6e6
-        ax4.plot(t_cum, a.s, color=_colour(lab, j), label=lab)
-        ax5.plot(a.s, e_cum, color=_colour(lab, j), label=lab)
-    ax4.set(xlabel="time (s)", ylabel="distance (m)", title=f"{a.course}: distance over time, mean per strategy (fig. 5.4)")
-    ax5.set(xlabel="distance (m)", ylabel="energy from battery (kWh)",
-            title=f"{a.course}: energy over distance, mean per strategy (fig. 5.5)")
+        ax4.plot(t_cum, a.s, color=ps.strategy_colour(lab), label=lab)
+        ax5.plot(a.s, e_cum, color=ps.strategy_colour(lab), label=lab)
+    ax4.set(xlabel=ps.label("time", "s"), ylabel=ps.label("distance", "m"),
+            title=f"{subject}: distance over time, mean per strategy (fig. 5.4)")
+    ax5.set(xlabel=ps.label("distance", "m"), ylabel=ps.label("energy from the battery", "kWh"),
+            title=f"{subject}: energy over distance, mean per strategy (fig. 5.5)")
     for ax in (ax4, ax5):
-        ax.legend()
+        ps.legend_outside(ax)
         ax.grid(alpha=0.3)
-    files.append(_save(fig4, output_path(out, a.course, "_fig5_4_distance_time.png")))
-    files.append(_save(fig5, output_path(out, a.course, "_fig5_5_energy_distance.png")))
+    files.append(ps.save(fig4, output_path(out, a.course, "_fig5_4_distance_time.png")))
+    files.append(ps.save(fig5, output_path(out, a.course, "_fig5_5_energy_distance.png")))
     return files
-
-
-def _save(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
 
 
 def format_summary(a: CourseAnalysis, reference: str = "BM5") -> str:
