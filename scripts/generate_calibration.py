@@ -128,6 +128,7 @@ def plot(mm, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from vehicle_sim.bench.offline import plotstyle as ps
 
     t = mm.traction
     k = int(np.argmin(np.abs(t.voltage_v - 305.0)))
@@ -139,20 +140,19 @@ def plot(mm, path: Path) -> None:
     pc = ax.pcolormesh(t.speed_rpm, t.torque_nm, u, shading="nearest", cmap="viridis", vmin=0, vmax=0.5)
     n = np.linspace(0, mm.envelope.max_speed_rpm, 400)
     thr = np.array([threshold_torque(mm, x) for x in n])
-    ax.plot(n, thr, "r-", lw=2, label="threshold line M_threshold(n)")
+    ax.plot(n, thr, "-", color=ps.series_colour(3), lw=2, label="threshold line M_threshold(n) (BM2)")
     f, g = zip(*(hysteresis_bounds(threshold_torque(mm, x), x, 40.0, 10.0, mm.envelope.max_speed_rpm) for x in n))
-    ax.plot(n, f, "--", color="tab:orange", lw=1.2, label="BM13 hysteresis (α = 40, β = 10 Nm)")
-    ax.plot(n, g, "--", color="tab:orange", lw=1.2)
-    ax.plot(t.speed_rpm, env2, "k-", lw=1)
+    ax.plot(n, f, "--", color=ps.strategy_colour("BM13"), lw=1.2, label="BM13 hysteresis (α = 40, β = 10 Nm)")
+    ax.plot(n, g, "--", color=ps.strategy_colour("BM13"), lw=1.2)
+    ax.plot(t.speed_rpm, env2, "-", color=ps.REFERENCE, lw=1, label="2-motor envelope")
     ax.set_ylim(0, 430)
     fig.colorbar(pc, ax=ax, label="u_f,opt")
-    ax.set_xlabel("EM speed n (rpm)")
-    ax.set_ylabel("total torque demand M_2EM (Nm)")
+    ax.set_xlabel(ps.label("motor speed n", "rpm"))
+    ax.set_ylabel(ps.label("total torque demand M_2EM", "Nm"))
     ax.set_title("ECU table u_f,opt, traction, V_DC = 305 V, T_rot = T_stat = 60 °C (cf. thesis fig. 3.1)", fontsize=9)
-    ax.legend(loc="upper right", fontsize=8)
+    ps.legend_outside(ax, where="below", ncol=3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    ps.save(fig, path, dpi=120)
 
 
 def main() -> int:

@@ -30,6 +30,7 @@ import pickle
 from firmware_py import observer as fo
 from firmware_py.calibration import load_calibration  # noqa: E402
 from firmware_py.shell import OneLineParser  # noqa: E402
+from vehicle_sim.bench.offline import plotstyle as ps  # noqa: E402
 from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
 from vehicle_sim.bench.offline.executors import LocalExecutor  # noqa: E402
 from vehicle_sim.bench.studies import observer_validation as ov  # noqa: E402
@@ -48,6 +49,7 @@ def plt():
     matplotlib.use("Agg")
     import matplotlib.pyplot as p
 
+    ps.apply(matplotlib)
     return p
 
 
@@ -73,11 +75,10 @@ def sensitivity(out: Path) -> dict:
         a.set_xlabel("temperature [°C]")
         a.set_ylabel("motor + inverter efficiency [%]")
         a.grid(alpha=0.3)
-        a.legend(fontsize=8)
+    ps.legend_outside(axes[1], title="at 30 kW")
     fig.suptitle("fig. 4.3: sensitivity of the PMSM's efficiency to its temperatures at 30 kW, high speed, 360 V", fontsize=10)
     fig.tight_layout()
-    fig.savefig(out / "fig4_3_sensitivity.png", dpi=110)
-    p.close(fig)
+    ps.save(fig, out / "fig4_3_sensitivity.png")
     return rows
 
 
@@ -97,34 +98,33 @@ def observer(out: Path, jobs: int, quick: bool) -> dict:
     fig, axes = p.subplots(1, 2, figsize=(12, 4.2))
     for ax, tr, r, rf in zip(axes, traces[:2], res["thesis"][:2], res["fitted"][:2]):
         tt = tr.t / 60
-        ax.plot(tt, tr.t_stat_f, color="tab:blue", label="front stator, plant ('measured')")
-        ax.plot(tt, r.est_f, color="tab:blue", ls="--", label="front, observer, thesis parameters")
-        ax.plot(tt, rf.est_f, color="tab:blue", ls=":", label="front, observer, fitted parameters")
-        ax.plot(tt, tr.t_stat_r, color="tab:red", label="rear stator, plant")
-        ax.plot(tt, r.est_r, color="tab:red", ls="--", label="rear, observer, thesis parameters")
-        ax.plot(tt, rf.est_r, color="tab:red", ls=":", label="rear, observer, fitted parameters")
+        front, rear = ps.series_colour(0), ps.series_colour(3)
+        ax.plot(tt, tr.t_stat_f, color=front, label="front stator, plant ('measured')")
+        ax.plot(tt, r.est_f, color=front, ls="--", label="front, observer, thesis parameters")
+        ax.plot(tt, rf.est_f, color=front, ls=":", label="front, observer, fitted parameters")
+        ax.plot(tt, tr.t_stat_r, color=rear, label="rear stator, plant")
+        ax.plot(tt, r.est_r, color=rear, ls="--", label="rear, observer, thesis parameters")
+        ax.plot(tt, rf.est_r, color=rear, ls=":", label="rear, observer, fitted parameters")
         ax.set_title(f"{tr.run.name}: T_amb {tr.run.ambient_c:g} °C, T_cool(0) {tr.run.init[2]:g} °C", fontsize=10)
         ax.set_xlabel("time [min]")
         ax.set_ylabel("stator temperature [°C]")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+    ps.legend_outside(axes[-1])
     fig.suptitle("fig. 4.6: the ECU's observer (eq. 4.6, open loop) against the plant's thermal model", fontsize=10)
     fig.tight_layout()
-    fig.savefig(out / "fig4_6_observer.png", dpi=110)
-    p.close(fig)
+    ps.save(fig, out / "fig4_6_observer.png")
     fig, axes = p.subplots(1, 2, figsize=(12, 4))
     for ax, r in zip(axes, res["thesis"][:2]):
-        ax.hist(r.eta_f, bins=60, alpha=0.6, label="front")
-        ax.hist(r.eta_r, bins=60, alpha=0.6, label="rear")
-        ax.axvline(ov.ETA_TARGET_PCT, color="k", ls="--", label="0.8 % (thesis's maximum)")
+        ax.hist(r.eta_f, bins=60, alpha=0.6, color=ps.series_colour(0), label="front")
+        ax.hist(r.eta_r, bins=60, alpha=0.6, color=ps.series_colour(3), label="rear")
+        ax.axvline(ov.ETA_TARGET_PCT, color=ps.REFERENCE, ls="--", label="0.8 % (thesis's maximum)")
         ax.set_yscale("log")
         ax.set_xlabel("|η(observer) - η(plant)| [percentage points]")
         ax.set_title(f"{r.run.name}: max {r.eta_err_max_pct:.2f} pp", fontsize=10)
-        ax.legend(fontsize=8)
+    ps.legend_outside(axes[-1])
     fig.suptitle("fig. 4.7: efficiency error from the observer's temperatures (rotor held at the run's mean)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(out / "fig4_7_efficiency_error.png", dpi=110)
-    p.close(fig)
+    ps.save(fig, out / "fig4_7_efficiency_error.png")
     rotor = [float(max(t.t_rot_f.max() - t.t_rot_f.min(), t.t_rot_r.max() - t.t_rot_r.min())) for t in traces]
     return {"results": res, "fitted": fitted, "fit_info": info, "thesis_params": thesis_p, "rotor_swing_k": rotor}
 

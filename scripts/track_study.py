@@ -39,6 +39,7 @@ def plot_courses(out: Path) -> Path:
     import matplotlib.pyplot as plt
 
     sys.path.insert(0, str(ROOT))
+    from vehicle_sim.bench.offline import plotstyle as ps
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), gridspec_kw={"height_ratios": [3, 1.2]})
     for col, name in enumerate(("1", "2")):
@@ -47,23 +48,21 @@ def plot_courses(out: Path) -> Path:
         v = speed_plan(c) * 3.6
         ax = axes[0, col]
         sc = ax.scatter(x, y, c=v, s=2, cmap="viridis")
-        ax.plot(x[0], y[0], "o", color="k")
+        ax.plot(x[0], y[0], "o", color=ps.REFERENCE)
         ax.set_aspect("equal")
         ax.set_title(f"{c.name}\n{c.description}", fontsize=9)
-        fig.colorbar(sc, ax=ax, label="planned speed (km/h)", shrink=0.8)
+        fig.colorbar(sc, ax=ax, label=ps.label("planned speed", "km/h"), shrink=0.8)
         ax2 = axes[1, col]
-        ax2.plot(c.s, c.elevation_m(), color="tab:brown")
-        ax2.set(xlabel="distance (m)", ylabel="elevation (m)")
+        ax2.plot(c.s, c.elevation_m(), color=ps.series_colour(1))
+        ax2.set(xlabel=ps.label("distance", "m"), ylabel=ps.label("elevation", "m"))
+        ax2.yaxis.label.set_color(ps.series_colour(1))
         ax2.grid(alpha=0.3)
         ax2b = ax2.twinx()
         with np.errstate(divide="ignore"):
             ax2b.plot(c.s, np.minimum(1 / np.maximum(np.abs(c.curvature), 1e-9), 200), color="0.6", lw=0.7)
-        ax2b.set_ylabel("radius (m, capped 200)", color="0.5")
+        ax2b.set_ylabel("curve radius [m] (capped at 200)", color="0.5")
     fig.tight_layout()
-    p = out / "courses.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    return p
+    return ps.save(fig, out / "courses.png")
 
 
 def main() -> int:

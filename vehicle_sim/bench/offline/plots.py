@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dbc.units import RPM  # noqa: E402
+from vehicle_sim.bench.offline import plotstyle as ps  # noqa: E402
 from vehicle_sim.bench.offline.policies import U_GRID, best_split  # noqa: E402
 from vehicle_sim.driving.cycles import list_cycles  # noqa: E402
 from vehicle_sim.plant.parameters import PlantParams  # noqa: E402
@@ -35,20 +36,18 @@ def efficiency_map(params: PlantParams, path: Path, t_stat: float = 60.0, t_rot:
     cf = ax.contourf(n, tq, eta, levels=[60] + levels + [100], cmap="viridis")
     cs = ax.contour(n, tq, eta, levels=levels, colors="k", linewidths=0.5)
     ax.clabel(cs, fmt="%g", fontsize=7)
-    for v, style in ((v_dc, "r-"), (v_low, "r--")):
+    for v, style in ((v_dc, "-"), (v_low, "--")):
         env = np.array([m.max_torque(rpm * RPM, v) for rpm in n])
-        ax.plot(n, env, style, lw=1.5, label=f"envelope at V_DC = {v:g} V")
-        ax.plot(n, -env, style, lw=1.5)
+        ax.plot(n, env, style, color=ps.series_colour(3), lw=1.5, label=f"envelope at V_DC = {v:g} V")
+        ax.plot(n, -env, style, color=ps.series_colour(3), lw=1.5)
     ax.axhline(0, color="k", lw=0.5)
-    fig.colorbar(cf, ax=ax, label="efficiency η (%) (eq. 3.2 motor, 3.3 generator)")
-    ax.set_xlabel("motor speed (rpm)")
-    ax.set_ylabel("torque (Nm)")
+    fig.colorbar(cf, ax=ax, label="efficiency η [%] (eq. 3.2 motor, 3.3 generator)")
+    ax.set_xlabel(ps.label("motor speed n", "rpm"))
+    ax.set_ylabel(ps.label("torque M", "Nm"))
     ax.set_title(f"PMSM + inverter efficiency, T_stat = T_rot = {t_stat:g} °C, V_DC = {v_dc:g} V (cf. thesis fig. 2.5)")
-    ax.legend(loc="upper right", fontsize=8)
+    ps.legend_outside(ax, where="below", ncol=2)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return ps.save(fig, path, dpi=120)
 
 
 def cycle_traces(path: Path) -> Path:
@@ -56,21 +55,19 @@ def cycle_traces(path: Path) -> Path:
     cycles = list_cycles()
     fig, axes = plt.subplots(len(cycles), 1, figsize=(10, 2.0 * len(cycles)))
     for ax, c in zip(axes, cycles):
-        ax.plot(c.time_s, c.speed_kmh, lw=0.8)
-        ax.set_ylabel("km/h")
+        ax.plot(c.time_s, c.speed_kmh, lw=0.8, color=ps.series_colour(0))
+        ax.set_ylabel(ps.label("speed", "km/h"))
         title = f"{c.name}: {c.duration_s:.0f} s, {c.distance_km:.2f} km"
         if c.stand_in_for:
             title += f" (stand-in for {c.stand_in_for})"
             ax2 = ax.twinx()
-            ax2.plot(c.time_s, c.grade_pct, color="tab:orange", lw=0.6)
-            ax2.set_ylabel("grade %", color="tab:orange")
+            ax2.plot(c.time_s, c.grade_pct, color=ps.series_colour(1), lw=0.6)
+            ax2.set_ylabel(ps.label("grade", "%"), color=ps.series_colour(1))
         ax.set_title(title, fontsize=9, loc="left")
         ax.set_xlim(0, c.time_s[-1])
-    axes[-1].set_xlabel("time (s)")
+    axes[-1].set_xlabel(ps.label("time", "s"))
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return ps.save(fig, path, dpi=100)
 
 
 def oracle_split_map(params: PlantParams, path: Path, t: float = 60.0, v_dc: float = 305.0,
@@ -93,15 +90,13 @@ def oracle_split_map(params: PlantParams, path: Path, t: float = 60.0, v_dc: flo
             thr[j] = tq[on[0]]
     fig, ax = plt.subplots(figsize=(8, 6))
     pc = ax.pcolormesh(n, tq, uf, shading="auto", cmap="viridis", vmin=0, vmax=0.5)
-    ax.plot(n, thr, "r-", lw=2, label="threshold line M_threshold(ω)")
+    ax.plot(n, thr, "-", color=ps.series_colour(3), lw=2, label="threshold line M_threshold(ω)")
     env = [2 * m.max_torque(r * RPM, v_dc) for r in n]
-    ax.plot(n, env, "k-", lw=1, label="2-motor envelope")
+    ax.plot(n, env, "-", color=ps.REFERENCE, lw=1, label="2-motor envelope")
     fig.colorbar(pc, ax=ax, label="u_f,opt")
-    ax.set_xlabel("motor speed (rpm)")
-    ax.set_ylabel("total torque demand M_2EM (Nm)")
+    ax.set_xlabel(ps.label("motor speed n", "rpm"))
+    ax.set_ylabel(ps.label("total torque demand M_2EM", "Nm"))
     ax.set_title(f"Optimal torque split (plant oracle), traction, V_DC = {v_dc:g} V, T = {t:g} °C (cf. fig. 3.1)")
-    ax.legend(loc="upper right", fontsize=8)
+    ps.legend_outside(ax, where="below", ncol=2)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return ps.save(fig, path, dpi=120)

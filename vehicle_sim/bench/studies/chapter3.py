@@ -35,6 +35,7 @@ from tqdm import tqdm
 
 from dbc.units import RAD_S_TO_RPM
 from firmware_py.calibration import load_calibration
+from vehicle_sim.bench.offline import plotstyle as ps
 from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
 from vehicle_sim.bench.offline.executors import LocalExecutor
 from vehicle_sim.bench.studies import chapter3_3 as study_prediction
@@ -264,6 +265,7 @@ def _write_figures(study: Study, out: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    ps.apply(matplotlib)
     files = []
     for group, xlabels, xname, stem, num in (
             (TIME, X_TIME, "time hysteresis ΔT [s]", "time", (7, 8)),
@@ -276,18 +278,15 @@ def _write_figures(study: Study, out: Path) -> list[Path]:
             for c in study.config.cycles:
                 pts = [(i, study.results[(c, d)].get(key)) for i, d in enumerate(group) if (c, d) in study.results]
                 if pts:
-                    ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=c)
+                    ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", color=ps.cycle_colour(c), label=c)
             ax.set_xticks(range(len(group)), [f"{d}\n{x}" for d, x in zip(group, xlabels)], fontsize=8)
             ax.set_xlabel(xname)
             ax.set_ylabel(ylabel)
             ax.set_title(f"fig. 3.{n}: {ylabel.split(' [')[0]} over the {stem} hysteresis designs")
             ax.grid(alpha=0.3)
-            ax.legend(fontsize=8)
+            ps.legend_outside(ax, title="cycle")
             fig.tight_layout()
-            path = out / f"fig3_{n}_{stem}_{tag}.png"
-            fig.savefig(path, dpi=110)
-            plt.close(fig)
-            files.append(path)
+            files.append(ps.save(fig, out / f"fig3_{n}_{stem}_{tag}.png"))
     files.append(operating_points_figure(study, out / "fig3_6_operating_points.png"))
     if study.config.sweep:
         files.append(sweep_heatmap(study, out / "sweep_alpha_beta.png"))
@@ -330,9 +329,7 @@ def sweep_heatmap(study: Study, path: Path) -> Path:
                         bbox={"boxstyle": "round,pad=0.15", "fc": "w", "alpha": 0.6, "lw": 0})
         fig.colorbar(im, ax=ax)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return ps.save(fig, path)
 
 
 def operating_points_figure(study: Study, path: Path, design: str = "BM2") -> Path:
@@ -356,20 +353,20 @@ def operating_points_figure(study: Study, path: Path, design: str = "BM2") -> Pa
     rpm = np.abs(s["w_r"]) * RAD_S_TO_RPM
     m = s["m_demand"]
     two = s["u_f"] > 1e-6
+    ps.apply(matplotlib)
     fig, ax = plt.subplots(figsize=(8, 5))
-    ax.scatter(rpm[~two][::5], m[~two][::5], s=2, c="tab:blue", label="one motor (rear)")
-    ax.scatter(rpm[two][::5], m[two][::5], s=2, c="tab:orange", label="two motors")
+    ax.scatter(rpm[~two][::5], m[~two][::5], s=2, c=ps.series_colour(0), label="one motor (rear)")
+    ax.scatter(rpm[two][::5], m[two][::5], s=2, c=ps.series_colour(1), label="two motors")
     mm = cal.motor_map
-    ax.plot(mm.threshold_speed_rpm, mm.threshold_torque_nm, "k-", lw=1.5, label="threshold line M_threshold(n)")
+    ax.plot(mm.threshold_speed_rpm, mm.threshold_torque_nm, "-", color=ps.REFERENCE, lw=1.5,
+            label="threshold line M_threshold(n)")
     ax.set_xlabel("motor speed n [rpm]")
     ax.set_ylabel("total torque demand M_2EM [Nm]")
     ax.set_title(f"fig. 3.6: operating points, {design} on {cycle_name}")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, markerscale=4)
+    ps.legend_outside(ax, markerscale=4)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return ps.save(fig, path)
 
 
 # -- the report ------------------------------------------------------------------------

@@ -25,6 +25,7 @@ import numpy as np
 from dbc.units import RAD_S_TO_RPM, TICK_S
 from firmware_py.calibration import CalibrationError, load_calibration
 from firmware_py.predictor import load_predictors
+from vehicle_sim.bench.offline import plotstyle as ps
 from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
 from vehicle_sim.bench.studies.designs import PERFECT_RE, Job, appendix_b_table, perfect_predictor, setup_text, with_design
 from vehicle_sim.driving.cycles import get_cycle
@@ -157,27 +158,27 @@ def interval_figure(study, path: Path) -> Path | None:
     r, cyc = study.results, study.config.cycles
     if not any((c, f"PRED{h}") in r or (c, f"PERFECT{h}") in r for c in cyc for h in HORIZONS):
         return None
+    ps.apply(matplotlib)
     fig, axes = plt.subplots(1, len(cyc), figsize=(3.4 * len(cyc), 3.8), squeeze=False, sharey=True)
     for ax, c in zip(axes[0], cyc):
-        for stem, style, label in (("PRED", "o-", "predictive"), ("PERFECT", "s--", "perfect prediction")):
+        for stem, style, label, colour in (("PRED", "o-", "predictive (PREDN)", ps.strategy_colour("PRED4")),
+                                           ("PERFECT", "s--", "perfect prediction (PERFECTN)", ps.REFERENCE)):
             pts = [(h, r[(c, f"{stem}{h}")]["dsoc_imp_pct"]) for h in HORIZONS if (c, f"{stem}{h}") in r]
             if pts:
-                ax.plot([p[0] for p in pts], [p[1] for p in pts], style, label=label)
-        for d, color in (("BM2", "tab:red"), ("BM13", "tab:green")):
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], style, color=colour, label=label)
+        for d in ("BM2", "BM13"):
             if (c, d) in r:
-                ax.axhline(r[(c, d)]["dsoc_imp_pct"], color=color, ls=":", label=d)
+                ax.axhline(r[(c, d)]["dsoc_imp_pct"], color=ps.strategy_colour(d), ls=":", lw=1.5, label=d)
         ax.set_title(c, fontsize=10)
         ax.set_xlabel("prediction interval N [s]")
         ax.set_xticks(HORIZONS)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("ΔSOC_imp [% cmp. BM5]")
-    axes[0][0].legend(fontsize=7)
+    ps.legend_outside(axes[0][-1])
     fig.suptitle("fig. 3.19: energy improvement over the prediction interval (clutch synchronisation "
                  + ("on)" if study.config.options.sync else "off)"), fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return ps.save(fig, path)
 
 
 def find_unnecessary_switch(s: dict, dt: float = TICK_S, max_gap_s: float = 1.0, quiet_s: float = 1.5) -> int | None:
@@ -231,45 +232,45 @@ def closeup_figure(study, path: Path) -> Path | None:
     pred = run_offline(cycle, ecu_factory(with_design(cal, "PERFECT4"), "PERFECT4", perfect_predictor(job, 4.0)),
                        params, cfg.options, driver=drv).series
     lo, hi = max(0, u - 100), min(len(sub["t"]), u + 300)
+    ps.apply(matplotlib)
+    rear_c, front_c, power_c, uf_c, clutch_c = (ps.series_colour(i) for i in (2, 0, 3, 1, 4))
     fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True, gridspec_kw={"height_ratios": [3, 2, 3, 2]})
     rpm = RAD_S_TO_RPM
     energy = {}
     for (ax, ax_s), s, title in (((axes[0], axes[1]), sub, "suboptimal design (BM2)"),
                                  ((axes[2], axes[3]), pred, "perfect prediction (PERFECT4)")):
         t = s["t"][lo:hi]
-        ax.plot(t, s["w_r"][lo:hi] * rpm, color="tab:green", label="rear motor (axle) speed")
-        ax.plot(t, s["w_f"][lo:hi] * rpm, color="k", label="front motor speed")
+        ax.plot(t, s["w_r"][lo:hi] * rpm, color=rear_c, label="rear motor (axle) speed")
+        ax.plot(t, s["w_f"][lo:hi] * rpm, color=front_c, label="front motor speed")
         ax.set_ylabel("speed [rpm]")
         ax3 = ax.twinx()
         # The front inverter's electrical power: it shows the spin-up (synchronisation) as well as the drive.
-        ax3.plot(t, s["p_el_f"][lo:hi] / 1000.0, color="tab:red", lw=0.9, label="front motor electrical power")
-        ax3.set_ylabel("front power [kW]", color="tab:red")
+        ax3.plot(t, s["p_el_f"][lo:hi] / 1000.0, color=power_c, lw=0.9, label="front motor electrical power")
+        ax3.set_ylabel("front power [kW]", color=power_c)
         e = float(np.sum(s["v_dc"][lo:hi] * s["i_batt"][lo:hi]) * TICK_S / 1000.0)
         energy[title] = e
         ax.set_title(f"{title}: battery energy over these {len(t) * TICK_S:.0f} s: {e:.1f} kJ", fontsize=10)
         h1, l1 = ax.get_legend_handles_labels()
         h3, l3 = ax3.get_legend_handles_labels()
-        ax.legend(h1 + h3, l1 + l3, fontsize=7, loc="upper left")
+        ps.legend_outside(ax, h1 + h3, l1 + l3)
         ax.grid(alpha=0.3)
-        ax_s.step(t, s["u_f"][lo:hi], where="post", color="tab:blue", label="u_f")
+        ax_s.step(t, s["u_f"][lo:hi], where="post", color=uf_c, label="u_f")
         ax_s.set_ylim(-0.1, 1.0)
-        ax_s.set_ylabel("u_f", color="tab:blue")
+        ax_s.set_ylabel("u_f", color=uf_c)
         ax4 = ax_s.twinx()
-        ax4.step(t, s["clutch"][lo:hi], where="post", color="tab:purple", ls="--", label="front clutch")
+        ax4.step(t, s["clutch"][lo:hi], where="post", color=clutch_c, ls="--", label="front clutch")
         ax4.set_yticks(range(len(CLUTCH_NAMES)), CLUTCH_NAMES, fontsize=7)
         ax4.set_ylim(-0.3, len(CLUTCH_NAMES) - 0.7)
         ax_s.grid(alpha=0.3)
         h1, l1 = ax_s.get_legend_handles_labels()
         h4, l4 = ax4.get_legend_handles_labels()
-        ax_s.legend(h1 + h4, l1 + l4, fontsize=7, loc="upper right")
+        ps.legend_outside(ax_s, h1 + h4, l1 + l4)
     axes[-1].set_xlabel(f"time in {cname} [s]")
     e_sub, e_pred = energy.values()
     fig.suptitle(f"fig. 3.18: an unnecessary switch and its synchronisation; predicted, the window costs "
                  f"{100 * (e_sub - e_pred) / e_sub:.1f} % less battery energy", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return ps.save(fig, path)
 
 
 def write(study, out: Path) -> list[Path]:

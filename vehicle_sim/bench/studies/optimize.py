@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from vehicle_sim.bench.offline import plotstyle as ps
 from vehicle_sim.bench.studies import thermal_opt as to
 
 
@@ -121,6 +122,7 @@ def _figure(res: OptimizeResult, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    ps.apply(matplotlib)
     p = res.problem
     t = p.t
     if p.hold:
@@ -134,7 +136,7 @@ def _figure(res: OptimizeResult, path: Path) -> Path:
         ax2 = ax.twinx()
         ax2.plot(t, p.v * 3.6, "k:", lw=0.8)
         ax2.set_ylabel("speed [km/h] (dotted)")
-        ax.legend(fontsize=8, loc="upper left")
+        ps.legend_outside(ax, where="below", ncol=3)
         ax.set_title(f"fig. 4.8: SQP against the optimal design, {p.cycle} {p.t_from:g}-{p.t_from + p.n:g} s, "
                      f"temperatures held at {p.init[0]:g} °C, u_f <= {np.max(p.hi):g}", fontsize=10)
         ax.grid(alpha=0.3)
@@ -150,25 +152,24 @@ def _figure(res: OptimizeResult, path: Path) -> Path:
         ax2 = a1.twinx()
         ax2.plot(t, p.v * 3.6, "k:", lw=0.8)
         ax2.set_ylabel("speed [km/h] (dotted)")
-        a1.legend(fontsize=8, loc="upper left")
+        ps.legend_outside(a1, where="below", ncol=2)
         a1.grid(alpha=0.3)
-        a2.plot(t, tf, label="front stator (SQP)")
-        a2.plot(t, tr, label="rear stator (SQP)")
+        front, rear = ps.series_colour(0), ps.series_colour(1)
+        a2.plot(t, tf, color=front, label="front stator (SQP)")
+        a2.plot(t, tr, color=rear, label="rear stator (SQP)")
         bf, br = p.temperatures(res.table_u["blind"])
-        a2.plot(t, bf, ls="--", lw=0.8, label="front, temperature-blind table")
-        a2.plot(t, br, ls="--", lw=0.8, label="rear, temperature-blind table")
+        a2.plot(t, bf, color=front, ls="--", lw=0.8, label="front, temperature-blind table")
+        a2.plot(t, br, color=rear, ls="--", lw=0.8, label="rear, temperature-blind table")
         a2.set_ylabel("stator temperature [°C]")
         a2.set_xlabel(f"time in {p.cycle} [s]")
-        a2.legend(fontsize=8)
+        ps.legend_outside(a2, where="below", ncol=2)
         a2.grid(alpha=0.3)
         fig.suptitle(f"{p.cycle} {p.t_from:g}-{p.t_from + p.n:g} s, initial [T_f,stat, T_r,stat, T_cool, T_f,rot, T_r,rot] = "
                      f"{list(p.init)} °C{', front declutched at u_f = 0' if p.declutch else ''}\nJ* (SQP) "
                      f"{res.sqp.j_kwh:.4f} kWh" + (f", DP {res.dp.j_kwh:.4f}" if res.dp is not None else "")
                      + f", temperature-blind table {res.table_wh['blind'] / 1000:.4f}", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return ps.save(fig, path)
 
 
 def text(res: OptimizeResult) -> str:

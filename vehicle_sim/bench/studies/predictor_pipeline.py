@@ -33,6 +33,7 @@ import numpy as np
 from dbc.errors import EXIT_FAILED, OpenerError
 from dbc.units import TICK_S
 from firmware_py.predictor import FEATURES, Network, save_predictors
+from vehicle_sim.bench.offline import plotstyle as ps
 from vehicle_sim.bench.studies.predictor_data import (
     SOURCE_DESIGN,
     Trace,
@@ -227,6 +228,7 @@ def _training_figure(tr: Training, path: Path) -> Path:
     c = "artemis-rural" if (h, "artemis-rural") in tr.fits else tr.config.cycles[0]
     fit = tr.fits[(h, c)]
     hist = np.array(fit.history) if fit.history else np.zeros((0, 2))
+    ps.apply(matplotlib)
     fig, ax = plt.subplots(figsize=(7, 4))
     if len(hist):
         it = np.arange(1, len(hist) + 1)
@@ -234,13 +236,11 @@ def _training_figure(tr: Training, path: Path) -> Path:
         ax.semilogy(it, hist[:, 1], label="validation (early stopping)")
         if hist.shape[1] > 2:
             ax.semilogy(it, hist[:, 2], label=f"test ({c}, never trained on)")
-        ax.axvline(fit.best_iter, color="k", ls="--", lw=0.8, label=f"early stop ({fit.best_iter})")
+        ax.axvline(fit.best_iter, color=ps.REFERENCE, ls="--", lw=0.8, label=f"early stop ({fit.best_iter})")
     ax.set_xlabel("iteration (conjugate gradient)")
     ax.set_ylabel("MSE (eq. 3.21)")
     ax.set_title(f"Predictor training, N = {h:g} s, {c} left out (best of {tr.config.restarts} restarts)")
-    ax.legend()
+    ps.legend_outside(ax, where="below", ncol=2)
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return ps.save(fig, path)
