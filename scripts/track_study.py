@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -50,7 +51,8 @@ def plot_courses(out: Path) -> Path:
         sc = ax.scatter(x, y, c=v, s=2, cmap="viridis")
         ax.plot(x[0], y[0], "o", color=ps.REFERENCE)
         ax.set_aspect("equal")
-        ax.set_title(f"{c.name}\n{c.description}", fontsize=9)
+        ax.set_title(c.name + "\n" + "\n".join(textwrap.wrap(c.description, 50)), fontsize=9)
+        ax.set(xlabel=ps.label("x", "m"), ylabel=ps.label("y", "m"))
         fig.colorbar(sc, ax=ax, label=ps.label("planned speed", "km/h"), shrink=0.8)
         ax2 = axes[1, col]
         ax2.plot(c.s, c.elevation_m(), color=ps.series_colour(1))
