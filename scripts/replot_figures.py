@@ -1,12 +1,13 @@
 #!/usr/bin/env python3
 """Redraw the figures the docs ship from what the studies saved, without running the studies again.
 
-    python scripts/replot_figures.py [--only study|study_chapter3_3|thermal|track]
+    python scripts/replot_figures.py [--only plant|study|study_chapter3_3|thermal|track]
 
 * docs/study (``opener study``, chapter 3.2) and docs/study_chapter3_3 (``--preset chapter3.3``):
   fig. 3.7-3.10 and 3.19 from results.csv; fig. 3.6 and 3.18 need one or two offline runs of
   FTP-75 (under a minute each), run here with the study's set-up.
-* docs/thermal/fig4_3_sensitivity.png and docs/track/courses.png: from the models alone.
+* docs/figures (fig. 2.5, 3.1, C.1; scripts/validate_plant.py and scripts/generate_calibration.py
+  draw them too), docs/thermal/fig4_3_sensitivity.png and docs/track/courses.png: from the models.
 
 What this cannot redraw is made by the run that wrote it: fig. 3.17 (its training history is
 not saved: ``opener train-predictor``), fig. 4.6-4.8 and the scenarios' (scripts/thermal_study.py),
@@ -52,6 +53,21 @@ def study(folder: Path, sync: bool, cycles: list[str]) -> list[Path]:
     return files
 
 
+def plant(folder: Path) -> list[Path]:
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import generate_calibration
+
+    from firmware_py.calibration import DEFAULT_MAP, load_motor_map
+    from vehicle_sim.bench.offline import plots
+    from vehicle_sim.plant.parameters import load_params
+
+    params = load_params()
+    generate_calibration.plot(load_motor_map(DEFAULT_MAP), folder / "fig3_1_uf_table.png")
+    return [plots.efficiency_map(params, folder / "fig2_5_efficiency_map.png"),
+            plots.cycle_traces(folder / "figC_1_cycles.png"),
+            plots.oracle_split_map(params, folder / "fig3_1_oracle_split.png"), folder / "fig3_1_uf_table.png"]
+
+
 def thermal(folder: Path) -> list[Path]:
     sys.path.insert(0, str(ROOT / "scripts"))
     import thermal_study
@@ -69,10 +85,11 @@ def track(folder: Path) -> list[Path]:
 
 def main() -> int:
     ap = OneLineParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=("study", "study_chapter3_3", "thermal", "track"))
+    ap.add_argument("--only", choices=("plant", "study", "study_chapter3_3", "thermal", "track"))
     a = ap.parse_args()
     docs = ROOT / "docs"
-    jobs = {"study": lambda: study(docs / "study", False, ["nedc", *chapter3.REAL_LIFE]),
+    jobs = {"plant": lambda: plant(docs / "figures"),
+            "study": lambda: study(docs / "study", False, ["nedc", *chapter3.REAL_LIFE]),
             "study_chapter3_3": lambda: study(docs / "study_chapter3_3", True, list(chapter3.REAL_LIFE)),
             "thermal": lambda: thermal(docs / "thermal"), "track": lambda: track(docs / "track")}
     for name, job in jobs.items():

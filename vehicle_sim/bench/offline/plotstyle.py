@@ -73,8 +73,9 @@ def apply(matplotlib) -> None:
     matplotlib.rcParams["axes.prop_cycle"] = cycler(color=list(PALETTE))
 
 
-def legend_outside(ax, handles=None, labels=None, where: str = "right", **kw):
-    """The legend beside the axes (``right``) or under them (``below``), off the data."""
+def legend_outside(ax, handles=None, labels=None, where: str = "right", offset: float = 0.0, **kw):
+    """The legend beside the axes (``right``) or under them (``below``), off the data. ``offset``
+    (a share of the axes' width) moves it further right, past a twin axis's labels."""
     if handles is not None:
         args = (handles, labels)
     else:
@@ -83,7 +84,8 @@ def legend_outside(ax, handles=None, labels=None, where: str = "right", **kw):
     if where == "below":
         kw.setdefault("ncol", 6)
         return ax.legend(*args, loc="upper center", bbox_to_anchor=(0.5, -0.18), frameon=False, **kw)
-    return ax.legend(*args, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, frameon=False, **kw)
+    return ax.legend(*args, loc="upper left", bbox_to_anchor=(1.01 + offset, 1.0), borderaxespad=0.0, frameon=False,
+                     **kw)
 
 
 def save(fig, path: Path, dpi: int = 110) -> Path:

@@ -252,7 +252,7 @@ def closeup_figure(study, path: Path) -> Path | None:
         ax.set_title(f"{title}: battery energy over these {len(t) * TICK_S:.0f} s: {e:.1f} kJ", fontsize=10)
         h1, l1 = ax.get_legend_handles_labels()
         h3, l3 = ax3.get_legend_handles_labels()
-        ps.legend_outside(ax, h1 + h3, l1 + l3)
+        ps.legend_outside(ax, h1 + h3, l1 + l3, offset=0.1)  # past the power axis
         ax.grid(alpha=0.3)
         ax_s.step(t, s["u_f"][lo:hi], where="post", color=uf_c, label="u_f")
         ax_s.set_ylim(-0.1, 1.0)
@@ -264,7 +264,7 @@ def closeup_figure(study, path: Path) -> Path | None:
         ax_s.grid(alpha=0.3)
         h1, l1 = ax_s.get_legend_handles_labels()
         h4, l4 = ax4.get_legend_handles_labels()
-        ps.legend_outside(ax_s, h1 + h4, l1 + l4)
+        ps.legend_outside(ax_s, h1 + h4, l1 + l4, offset=0.14)  # past the clutch states
     axes[-1].set_xlabel(f"time in {cname} [s]")
     e_sub, e_pred = energy.values()
     fig.suptitle(f"fig. 3.18: an unnecessary switch and its synchronisation; predicted, the window costs "
