@@ -61,6 +61,12 @@ def series_colour(i: int) -> str:
     return PALETTE[i % len(PALETTE)]
 
 
+def overlap_style(i: int) -> dict:
+    """Line style and width of the i-th of several series that may lie on top of each other (the
+    same drivers for every strategy): wide solid under narrower dashes and dots, so none hides another."""
+    return {"ls": ("-", "--", ":", "-.")[i % 4], "lw": max(0.8, 2.2 - 0.6 * i)}
+
+
 def label(quantity: str, unit: str | None = None) -> str:
     """An axis label: ``speed [km/h]``; no unit: the quantity alone (u_f, a count)."""
     return f"{quantity} [{unit}]" if unit else quantity

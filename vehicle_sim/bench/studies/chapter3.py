@@ -270,8 +270,11 @@ def _write_figures(study: Study, out: Path) -> list[Path]:
     for group, xlabels, xname, stem, num in (
             (TIME, X_TIME, "time hysteresis ΔT [s]", "time", (7, 8)),
             (THRESHOLD, X_THRESHOLD, "threshold hysteresis α/β [Nm]", "threshold", (9, 10))):
-        if not any((c, d) in study.results for c in study.config.cycles for d in group):
+        # the designs of the family this study ran (the chapter-3.3 preset runs BM13 alone)
+        ran = [(d, x) for d, x in zip(group, xlabels) if any((c, d) in study.results for c in study.config.cycles)]
+        if not ran:
             continue
+        group, xlabels = [d for d, _ in ran], [x for _, x in ran]
         for key, ylabel, n, tag in (("dsoc_imp_pct", "ΔSOC_imp [% cmp. BM5]", num[0], "dsoc_imp"),
                                     ("switches_per_s", "u_f switches per second [1/s]", num[1], "switches")):
             fig, ax = plt.subplots(figsize=(8, 4.5))
@@ -282,7 +285,9 @@ def _write_figures(study: Study, out: Path) -> list[Path]:
             ax.set_xticks(range(len(group)), [f"{d}\n{x}" for d, x in zip(group, xlabels)], fontsize=8)
             ax.set_xlabel(xname)
             ax.set_ylabel(ylabel)
-            ax.set_title(f"fig. 3.{n}: {ylabel.split(' [')[0]} over the {stem} hysteresis designs")
+            what = ylabel.split(" [")[0]
+            ax.set_title(f"fig. 3.{n}: {what} over the {stem} hysteresis designs" if len(group) > 1 else
+                         f"fig. 3.{n}: {what} of {group[0]}, the one {stem} hysteresis design run")
             ax.grid(alpha=0.3)
             ps.legend_outside(ax, title="cycle")
             fig.tight_layout()

@@ -113,7 +113,7 @@ def plot_all(a: CourseAnalysis, out: Path) -> list[Path]:
     seen: set[str] = set()
     for i, d in enumerate(a.runs):
         lab = d.run.label
-        ax.plot(a.s, d.v_at * kmh, lw=0.8, color=ps.strategy_colour(lab), alpha=0.9,
+        ax.plot(a.s, d.v_at * kmh, color=ps.strategy_colour(lab), alpha=0.9, **ps.overlap_style(labels.index(lab)),
                 label=None if lab in seen else lab)
         seen.add(lab)
         o = a.outside[i]
@@ -147,13 +147,13 @@ def plot_all(a: CourseAnalysis, out: Path) -> list[Path]:
     # fig. 5.4 and 5.5: per strategy, mean over runs (after substitution)
     fig4, ax4 = plt.subplots(figsize=(7, 4.2))
     fig5, ax5 = plt.subplots(figsize=(11, 4.2))
-    for lab in labels:
+    for j, lab in enumerate(labels):
         idx = [k for k, r in enumerate(a.runs) if r.run.label == lab]
         t_cum = np.concatenate([[0.0], np.cumsum(a.dt[idx].mean(axis=0))])
         e_cum = np.concatenate([[0.0], np.cumsum(a.de[idx].mean(axis=0))]) / 3.6e6
         e_cum += np.mean([a.runs[k].pre_j for k in idx]) / 3.6e6
-        ax4.plot(t_cum, a.s, color=ps.strategy_colour(lab), label=lab)
-        ax5.plot(a.s, e_cum, color=ps.strategy_colour(lab), label=lab)
+        ax4.plot(t_cum, a.s, color=ps.strategy_colour(lab), **ps.overlap_style(j), label=lab)
+        ax5.plot(a.s, e_cum, color=ps.strategy_colour(lab), **ps.overlap_style(j), label=lab)
     ax4.set(xlabel=ps.label("time", "s"), ylabel=ps.label("distance", "m"),
             title=f"{subject}: distance over time, mean per strategy (fig. 5.4)")
     ax5.set(xlabel=ps.label("distance", "m"), ylabel=ps.label("energy from the battery", "kWh"),
