@@ -143,8 +143,8 @@ def test_the_matrix_before_the_docs_fails_the_check():
     ("bit 2 DISCHARGE: the BMS", "bit 2 the BMS", "EM_Status.limit_flags: bit 2 (DISCHARGE in the code) not described"),
     ("16777215 (0xFFFFFF, all ones) is HELLO: a new run starts", "all ones is a new run",
      "SIM_Sync.tick: the HELLO value 16777215"),
-    ("EM steps once on them, with now = k x 10 ms (dbc/units.py TICK_S). 16777215",
-     "EM steps once on them. No unit: a flag. 16777215", "SIM_Sync.tick: a flag of 24 bits"),
+    ("the EM steps once on them, with now = k x 10 ms (dbc/units.py TICK_S). 16777215",
+     "the EM steps once on them. No unit: a flag. 16777215", "SIM_Sync.tick: a flag of 24 bits"),
 ])
 def test_a_matrix_that_lacks_one_thing_fails_the_check_naming_it(tmp_path, old, new, why):
     got = problems(_edited(tmp_path, old, new))
