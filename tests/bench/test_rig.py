@@ -305,7 +305,7 @@ def test_two_processes_over_udp_multicast_in_a_private_netns(tmp_path, params, r
     pytest.importorskip("msgpack")
     log = tmp_path / "udp.mcap"
     script = ("ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && "
-              f"{sys.executable} -m vehicle_sim.commands run --cycle nedc --duration 20 --strategy BM13 "
+              f"{sys.executable} -m vehicle_sim.commands run --no-reference --cycle nedc --duration 20 --strategy BM13 "
               f"-i udp_multicast -c 239.74.163.2 --log {log} --json")
     p = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=300, cwd=root)
     assert p.returncode == 0, p.stderr

@@ -145,7 +145,7 @@ def test_the_two_process_rig_hands_the_whole_bus_to_its_children(tmp_path, root)
     log = tmp_path / "udp.mcap"
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")} | {"HOME": str(home)}
     script = ("ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && "
-              f"{sys.executable} -m vehicle_sim.commands run --cycle nedc --duration 2 -i udp_multicast "
+              f"{sys.executable} -m vehicle_sim.commands run --no-reference --cycle nedc --duration 2 -i udp_multicast "
               f"-c 239.74.163.9 --fd --bus-kwargs port=43219 --log {log} --json")
     p = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=300, cwd=root, env=env)
     assert p.returncode == 0, p.stderr
