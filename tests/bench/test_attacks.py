@@ -14,8 +14,6 @@ transport (a two-process run over udp_multicast matches it to the last bit). On 
 
 import dataclasses
 import json
-import os
-import shutil
 import subprocess
 import sys
 
@@ -26,6 +24,7 @@ from dbc.e2e import E2EReceiver
 from dbc.faults import FaultError, attack_faults, node_faults, parse_fault
 from dbc.secoc import session_pair
 from firmware_py.signals import EcuMode
+from tests.netns import NETNS, netns_ok
 from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, STATE_TOPIC, iter_messages
 from vehicle_sim.bench.rig.attacker import Attacker
 from vehicle_sim.bench.rig.fault_matrix import (
@@ -113,20 +112,7 @@ def test_every_attack_is_rejected_in_one_process(tmp_path, baseline):
     assert o.report["attacker"]["injected"] == 8 * len(WINDOW)  # the run's report says it too
 
 
-def _netns_ok() -> bool:
-    if os.geteuid() != 0 or not shutil.which("unshare") or not shutil.which("ip"):
-        return False
-    try:
-        import msgpack  # noqa: F401 - python-can's udp_multicast needs it (a test dependency)
-    except ImportError:
-        return False
-    return subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode == 0
-
-
-NETNS = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && exec \"$@\""
-
-
-@pytest.mark.skipif(not _netns_ok(), reason="needs root, unshare, ip and msgpack for udp_multicast in a private network namespace")
+@pytest.mark.skipif(not netns_ok(), reason="needs root, unshare, ip and msgpack for udp_multicast in a private network namespace")
 def test_every_attack_is_rejected_between_two_processes_over_udp_multicast(tmp_path, baseline, root):
     """The attacker a third process with its own udp_multicast socket, racing the ECU's process
     (no datagram leaves the test's own network namespace)."""

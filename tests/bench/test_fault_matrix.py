@@ -8,13 +8,12 @@ The attacks are test_attacks.py's.
 """
 
 import json
-import os
-import shutil
 import subprocess
 import sys
 
 import pytest
 
+from tests.netns import NETNS, netns_ok
 from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, TIMING_PREFIX, run_scenario
 
 # The attacks (scenarios "attack: ...") run in test_attacks.py, all of them in one run per topology,
@@ -46,20 +45,7 @@ def test_the_matrix_notices_a_wrong_expectation(tmp_path):
     assert not o.passed and "worst mode normal" in _failed(o)
 
 
-def _netns_ok() -> bool:
-    if os.geteuid() != 0 or not shutil.which("unshare") or not shutil.which("ip"):
-        return False
-    try:
-        import msgpack  # noqa: F401 - python-can's udp_multicast needs it (a test dependency)
-    except ImportError:
-        return False
-    return subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode == 0
-
-
-NETNS = ("ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && exec \"$@\"")
-
-
-@pytest.mark.skipif(not _netns_ok(), reason="needs root, unshare, ip and msgpack for udp_multicast in a private network namespace")
+@pytest.mark.skipif(not netns_ok(), reason="needs root, unshare, ip and msgpack for udp_multicast in a private network namespace")
 @pytest.mark.parametrize("sc", PROCESSES, ids=[s.name for s in PROCESSES])
 def test_process_kill_scenario_in_a_private_network_namespace(sc, tmp_path, root):
     cmd = ["unshare", "-n", "sh", "-c", NETNS, "sh", sys.executable, str(root / "scripts" / "fault_matrix.py"),

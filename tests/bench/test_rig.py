@@ -2,7 +2,6 @@
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -14,6 +13,7 @@ import pytest
 
 from dbc import load_database
 from dbc.codec import default_codec
+from tests.netns import netns_ok
 from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames, iter_messages
 
 SIM_KEYS = {"cycle", "strategy", "duration_s", "distance_km", "dsoc_pct", "energy_kwh", "kwh_per_100km", "switches",
@@ -295,12 +295,7 @@ def test_a_second_loss_stops_the_run_naming_the_tick():
         _lockstep_with_drops(drop)
 
 
-def _netns_ok():
-    return (shutil.which("unshare") and os.geteuid() == 0
-            and subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode == 0)
-
-
-@pytest.mark.skipif(not _netns_ok(), reason="needs root to make a private network namespace")
+@pytest.mark.skipif(not netns_ok(), reason="needs root to make a private network namespace")
 def test_two_processes_over_udp_multicast_in_a_private_netns(tmp_path, params, root):
     pytest.importorskip("msgpack")
     log = tmp_path / "udp.mcap"

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -22,6 +21,7 @@ from can.interfaces import virtual
 
 from dbc import bus as busmod
 from firmware_py.shell import OneLineParser
+from tests.netns import netns_ok
 from vehicle_sim.bench.logs.mcap_log import iter_messages, read_metadata
 
 BUS_COMMANDS = {"run": ["run", "--cycle", "nedc"], "track": ["track", "--course", "1", "--strategy", "BM5"],
@@ -128,12 +128,7 @@ def test_python_cans_config_applies_under_the_command_line(tmp_path, opener, ope
     assert shown.startswith(f"virtual:{ch} (") and "rx_queue_size=4321" in shown and "preserve_timestamps=True" in shown
 
 
-def _netns_ok():
-    return (shutil.which("unshare") and os.geteuid() == 0
-            and subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode == 0)
-
-
-@pytest.mark.skipif(not _netns_ok(), reason="needs root to make a private network namespace")
+@pytest.mark.skipif(not netns_ok(), reason="needs root to make a private network namespace")
 def test_the_two_process_rig_hands_the_whole_bus_to_its_children(tmp_path, root):
     """--fd and --bus-kwargs reach the ECU and the plant processes: each says what it opened. The
     ~/.canrc they all read says fd = False, so a child that was not handed --fd opens classic CAN;
