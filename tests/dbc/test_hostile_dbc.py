@@ -254,7 +254,7 @@ def test_a_dbc_without_any_e2e_runs_with_one_warning_line(tmp_path, capsys, monk
     class Started(OpenerError):
         pass
 
-    def started(cfg, stop, log=print):
+    def started(cfg, stop, log=print, **kw):
         raise Started("the run would start here")
 
     monkeypatch.setattr(run_cmd.session, "run", started)

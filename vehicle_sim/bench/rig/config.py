@@ -23,8 +23,9 @@ LOG_DIR_RULE = f"${LOG_DIR_ENV}, else ./logs"
 
 
 def log_dir() -> Path:
-    """The logs' folder by the rule above, read when a run starts (not at import)."""
-    return Path(os.environ.get(LOG_DIR_ENV) or "logs")
+    """The logs' folder by the rule above, read when a run starts (not at import); absolute, so
+    the path a report or ``--json`` names holds from any folder its reader stands in."""
+    return Path(os.environ.get(LOG_DIR_ENV) or "logs").absolute()
 
 
 
