@@ -110,3 +110,36 @@ def test_opener_log_dir_overrides(tmp_path, opener_in, monkeypatch):
     log = _run_log(opener_in(cwd, "run", "--embedded", "--cycle", "nedc", "--duration", "1", "--json"))
     assert log.resolve().parent == where.resolve()
     assert not (cwd / "logs").exists()
+
+
+def _options(p: argparse.ArgumentParser) -> list[tuple]:
+    return [(tuple(a.option_strings), a.dest, a.default, a.help) for a in p._actions]
+
+
+def test_a_command_parsed_alone_is_the_command_of_the_whole_parser():
+    """opener builds only the parser of the command it runs (issue 17: a run skips the other
+    commands' imports); that parser is the same as the one in opener --help's."""
+    from vehicle_sim.commands import COMMAND_MODULES, build_parser
+
+    whole = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices
+    assert sorted(whole) == sorted(m.replace("_", "-") for m in COMMAND_MODULES)
+    for module in COMMAND_MODULES:
+        alone = next(a for a in build_parser(module)._actions if isinstance(a, argparse._SubParsersAction)).choices
+        name = module.replace("_", "-")
+        assert list(alone) == [name]
+        assert _options(alone[name]) == _options(whole[name]) and alone[name].description == whole[name].description
+
+
+def test_an_offline_run_does_not_import_the_rig_the_logs_or_scipy(root):
+    """What `opener simulate` loads: the plant, the ECU and the report, not the MCAP reader, the
+    CAN rig or scipy.signal (seconds of a short run's start, issue 17)."""
+    import subprocess
+
+    code = ("import sys\nfrom vehicle_sim.commands import main\n"
+            "rc = main(['simulate', '--cycle', 'nedc', '--duration', '2', '--no-reference', '--json'])\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('mcap', 'scipy', 'vehicle_sim.bench.rig', "
+            "'vehicle_sim.bench.logs', 'firmware_py.runtime', 'matplotlib'))), file=sys.stderr)\nsys.exit(rc)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["cycle"] == "nedc"
+    assert proc.stderr.strip().splitlines()[-1] == "[]"

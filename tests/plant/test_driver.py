@@ -5,7 +5,7 @@ import pytest
 
 from vehicle_sim.bench.offline.simulate import policy_factory
 from vehicle_sim.driving.cycles import get_cycle
-from vehicle_sim.driving.driver import DriverVariation
+from vehicle_sim.driving.driver import DriverVariation, ou_filter
 from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.plant.model import PlantOptions
 
@@ -45,3 +45,16 @@ def test_both_motors_recuperate_option(params):
     rear_only = run_offline(get_cycle("nedc").truncated(200), policy_factory("oracle"), params,
                             PlantOptions(sync=False, hold_temperatures_c=60.0))
     assert np.all(rear_only.series["m_f"][rear_only.series["brake_pct"] > 0] >= -1e-9)
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 50_000])
+def test_the_pedal_jitter_filter_is_scipys_lfilter_to_the_bit(n):
+    """ou_filter stands in for scipy.signal.lfilter([1], [1, -a], w) to spare every run
+    scipy.signal's import (issue 17): the same numbers, bit for bit."""
+    from scipy.signal import lfilter
+
+    w = np.random.default_rng(n).standard_normal(n) * 0.1
+    a = float(np.exp(-0.01 / 0.5))
+    y = ou_filter(w, a)
+    assert len(y) == n and all(type(x) is float for x in y)
+    assert np.array_equal(np.array(y, dtype=float), lfilter([1.0], [1.0, -a], w)) if n else y == []

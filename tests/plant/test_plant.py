@@ -25,6 +25,32 @@ def test_step_is_a_pure_function_of_state_and_inputs(params):
     assert sa == sb
 
 
+
+def test_the_step_after_esp_request_is_the_step_without_it(params):
+    """The plant reuses ESP-hev's answer of esp_request for the same state and pedal (issue 17):
+    a step is bit for bit the same with and without the question asked first, and a state
+    changed after the question (a test, a fault injector) is worked out afresh."""
+    s0 = Plant(params).initial_state()
+    s0.v, s0.soc = 15.0, 0.85
+    u = PlantInputs(0.0, 20.0, -60.0, -60.0, True, False, -1.5)
+    asked = Plant(params)
+    a_req, regen = asked.esp_request(s0, u.brake_pedal_pct)
+    assert a_req > 0.0 and regen < 0.0
+    a, sa = asked.step(s0, u, 0.01)
+    b, sb = Plant(params).step(s0, u, 0.01)
+    assert [getattr(a, f) for f in STATE_FIELDS] == [getattr(b, f) for f in STATE_FIELDS]
+    assert sa == sb and sa.regen_request_nm == regen
+
+    changed = Plant(params)
+    changed.esp_request(s0, u.brake_pedal_pct)
+    s1 = copy.deepcopy(s0)
+    s0.soc = 0.995  # the same object, all but full: the charge limit cuts the recuperation request
+    c, sc = changed.step(s0, u, 0.01)
+    d, sd = Plant(params).step(s0, u, 0.01)
+    assert sc == sd and sc.regen_request_nm != sa.regen_request_nm
+    assert [getattr(c, f) for f in STATE_FIELDS] == [getattr(d, f) for f in STATE_FIELDS]
+    assert s1.soc == 0.85
+
 def test_acceleration_matches_eq_2_1(params):
     plant = Plant(params, PlantOptions(sync=False, hold_temperatures_c=60.0))
     s = plant.initial_state()

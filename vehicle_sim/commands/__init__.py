@@ -13,37 +13,34 @@ a bug, and ``opener --debug`` shows one for any error.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
+from types import ModuleType
 
 from firmware_py.shell import OneLineParser, add_debug_arg, run_main
-from vehicle_sim.commands import (
-    analyze,
-    cycles,
-    ecu,
-    export,
-    optimize,
-    record,
-    replay,
-    run,
-    sim,
-    simulate,
-    study,
-    track,
-    train_predictor,
-)
 
-# In the order of opener --help.
-COMMANDS = (cycles, simulate, run, study, optimize, train_predictor, track, analyze, ecu, sim, replay, record, export)
-PROCESSES = {"ecu": ecu.run, "sim": sim.run}
+# The command modules, in the order of opener --help; a command's name is its module's with
+# "-" for "_". A command imports only its own module: every module at each start cost a run
+# of `opener simulate` 2.6 s of imports it did not use (analyze's MCAP reader, the rig, tqdm).
+COMMAND_MODULES = ("cycles", "simulate", "run", "study", "optimize", "train_predictor", "track", "analyze",
+                   "ecu", "sim", "replay", "record", "export")
+PROCESS_MODULES = ("ecu", "sim")  # the two process programs: they take their arguments untouched
 
 
-def build_parser() -> argparse.ArgumentParser:
+def command_module(name: str) -> ModuleType:
+    """The module of the command ``name`` ("train-predictor" or "train_predictor")."""
+    return importlib.import_module(f"vehicle_sim.commands.{name.replace('-', '_')}")
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """opener's parser with every command, or with the command ``only`` alone (its own run)."""
     ap = OneLineParser(prog="opener", description="Energy-manager HIL rehearsal rig (dual-motor EV, thesis Pfeifer 2013)")
     add_debug_arg(ap)
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for command in COMMANDS:
-        command.add_subparser(sub)
+    for name in COMMAND_MODULES:
+        if only is None or name == only:
+            command_module(name).add_subparser(sub)
     for name, p in sub.choices.items():
         # A command's one-line help (opener --help) is also the first line of its own -h.
         if p.description is None:
@@ -54,9 +51,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     lead = 1 if argv[:1] == ["--debug"] else 0
-    if len(argv) > lead and argv[lead] in PROCESSES:
+    name = argv[lead].replace("-", "_") if len(argv) > lead else ""
+    if name in PROCESS_MODULES and argv[lead] == name:
         # The process commands take their own full option set: hand it over untouched
         # (opener --debug ecu ... is opener ecu ... --debug).
-        return PROCESSES[argv[lead]](argv[lead + 1:] + argv[:lead])
-    args = build_parser().parse_args(argv)
+        return command_module(name).run(argv[lead + 1:] + argv[:lead])
+    # A known command's name (not an option, not a typo): parse with its parser alone.
+    only = name if name in COMMAND_MODULES and argv[lead] == name.replace("_", "-") else None
+    args = build_parser(only).parse_args(argv)
     return run_main(f"opener {args.command}", args.func, args, debug=args.debug)

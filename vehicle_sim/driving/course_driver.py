@@ -34,7 +34,7 @@ class CourseDriver(Driver):
         limit = run.time_limit_s or 2.5 * run.duration_s + plan.start_delay_s + 60.0
         self.max_steps = int(round(limit / dt))
         self._car(params)
-        self._noise = self._pedal_noise(self.max_steps).tolist()
+        self._noise = self._pedal_noise(self.max_steps)
         self.v_ref_now = 0.0
         self.grade_now = self._gp[0]
         self._standing = 0

@@ -26,6 +26,7 @@ braking.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -34,6 +35,30 @@ import numpy as np
 from vehicle_sim.plant.longitudinal import Longitudinal
 from vehicle_sim.plant.parameters import PlantParams
 from vehicle_sim.plant.pmsm import PMSM
+
+
+def ou_filter(w: np.ndarray, a: float) -> list[float]:
+    """y[k] = w[k] + a y[k-1], y[-1] = 0: the first-order recursion scipy.signal.lfilter([1], [1, -a], w)
+    computes, to the bit (tests/plant/test_driver.py checks it against scipy). Written out because
+    importing scipy.signal took 2.7 s of every run's start, far longer than this loop over a whole
+    FTP-75; a recursion does not vectorise in numpy. A list: the driver indexes it per step."""
+    y = w.tolist()
+    prev = 0.0
+    for k, x in enumerate(y):
+        prev = y[k] = x + a * prev
+    return y
+
+
+@functools.lru_cache(maxsize=5)  # a default study's five cycles: ~8 MB each for an FTP-75
+def pedal_noise(n: int, dt: float, tau_s: float, rms_pct: float, seed: int) -> tuple[float, ...]:
+    """The foot's seeded jitter over n steps (Ornstein-Uhlenbeck, stationary RMS ``rms_pct``).
+    Kept per process: a study's runs of one cycle share the seed, and a worker would otherwise
+    draw and filter the same 247 401 numbers for each of its FTP-75 runs."""
+    if rms_pct <= 0.0:
+        return (0.0,) * n
+    a = math.exp(-dt / tau_s)
+    w = np.random.default_rng(seed).standard_normal(n) * rms_pct * math.sqrt(1 - a * a)
+    return tuple(ou_filter(w, a))
 
 
 @dataclass(frozen=True)
@@ -118,7 +143,7 @@ class Driver:
         self._ahead = ahead.tolist()
         self._g = self.grade.tolist()
         self._car(params)
-        self._noise = self._pedal_noise(n).tolist()
+        self._noise = self._pedal_noise(n)
 
     def _car(self, params: PlantParams) -> None:
         """The driver's model of the car, and a PI that starts at rest."""
@@ -129,15 +154,10 @@ class Driver:
         self.brake_force_full = params.vehicle.mass_kg * params.esp_hev.max_brake_decel_ms2
         self.integral = 0.0
 
-    def _pedal_noise(self, n: int) -> np.ndarray:
+    def _pedal_noise(self, n: int) -> tuple[float, ...]:
         dp = self.dp
-        if dp.pedal_noise_pct <= 0.0:
-            return np.zeros(n)
-        from scipy.signal import lfilter  # deferred: scipy.signal costs ~2.7 s to import, only a varied driver needs it
-
-        a = math.exp(-self.dt / dp.pedal_noise_tau_s)
-        w = np.random.default_rng(dp.noise_seed).standard_normal(n) * dp.pedal_noise_pct * math.sqrt(1 - a * a)
-        return lfilter([1.0], [1.0, -a], w)  # Ornstein-Uhlenbeck, stationary std = pedal_noise_pct
+        draw = pedal_noise if dp.noise_seed is not None else pedal_noise.__wrapped__  # no seed: fresh each run
+        return draw(n, self.dt, dp.pedal_noise_tau_s, dp.pedal_noise_pct, dp.noise_seed)
 
     def step(self, k: int, v: float, x: float = 0.0) -> tuple[float, float]:
         """(accelerator %, brake %) for step k given the measured speed v (m/s)."""

@@ -34,6 +34,9 @@ COLUMNS = (
 )
 
 
+# Rows are kept as Python tuples only a block at a time: a whole FTP-75's 247 401 rows of 28
+# floats as tuples held ~240 MB (the run's RSS was 443 MB), as float64 blocks 55 MB.
+BLOCK_ROWS = 4096
 PROGRESS_TICKS = 50  # on_progress every 0.5 s of simulated time: ~100 calls a wall second at 50x real time
 
 
@@ -101,6 +104,7 @@ def run_offline(
     state = state0
     sens = _initial_sensors(plant, state)
     rows: list[tuple] = []
+    blocks: list[np.ndarray] = []
     append = rows.append
     step = plant.step
     esp_request = plant.esp_request
@@ -134,6 +138,9 @@ def run_offline(
                     sens.p_el_rear, state.t_stat_f, state.t_rot_f, state.t_stat_r, state.t_rot_r,
                     state.t_cool, sens.friction_force_n, sens.regen_request_nm, state.x,
                 ))
+                if len(rows) == BLOCK_ROWS:
+                    blocks.append(np.array(rows, dtype=float))
+                    rows.clear()
             if on_step is not None:
                 on_step(k, state)
             if on_progress is not None and k % PROGRESS_TICKS == 0:
@@ -148,7 +155,10 @@ def run_offline(
     wall = time.perf_counter() - t0
     series: dict[str, np.ndarray] = {}
     if record:
-        arr = np.array(rows, dtype=float)
+        if rows or not blocks:
+            blocks.append(np.array(rows, dtype=float).reshape(-1, len(COLUMNS)))
+        arr = np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
+        del blocks, rows
         series = {name: arr[:, i] for i, name in enumerate(COLUMNS)}
     extra: dict[str, Any] = {}
     if course:

@@ -26,7 +26,7 @@ def interp(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
 
 
 class Battery:
-    __slots__ = ("p", "r", "q_as", "ocv_soc", "ocv_v", "lim_soc", "dis_w", "chg_w", "aux_w")
+    __slots__ = ("p", "r", "q_as", "ocv_soc", "ocv_v", "lim_soc", "dis_w", "chg_w", "aux_w", "_dis_at", "_chg_at")
 
     def __init__(self, p: BatteryParams) -> None:
         self.p = p
@@ -38,15 +38,27 @@ class Battery:
         self.dis_w = p.discharge_limit_w
         self.chg_w = p.charge_limit_w
         self.aux_w = p.auxiliary_power_w
+        # The limits at the last SOC asked: a step asks for them at its start and its end, ESP-hev
+        # at the start again, and the next step starts where this one ended (4-6 lookups a tick, 1 new).
+        self._dis_at = (math.nan, 0.0)
+        self._chg_at = (math.nan, 0.0)
 
     def ocv(self, soc: float) -> float:
         return interp(soc, self.ocv_soc, self.ocv_v)
 
     def discharge_limit(self, soc: float) -> float:
-        return interp(soc, self.lim_soc, self.dis_w)
+        at, w = self._dis_at
+        if soc != at:
+            w = interp(soc, self.lim_soc, self.dis_w)
+            self._dis_at = (soc, w)
+        return w
 
     def charge_limit(self, soc: float) -> float:
-        return interp(soc, self.lim_soc, self.chg_w)
+        at, w = self._chg_at
+        if soc != at:
+            w = interp(soc, self.lim_soc, self.chg_w)
+            self._chg_at = (soc, w)
+        return w
 
     def current(self, ocv: float, power_w: float) -> tuple[float, bool]:
         """Current for a terminal power; (I, saturated). Saturated means the

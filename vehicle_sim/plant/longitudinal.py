@@ -19,7 +19,7 @@ from vehicle_sim.plant.parameters import DrivelineParams, PMSMParams, VehiclePar
 class Longitudinal:
     __slots__ = (
         "mass", "g", "r", "ratio", "eta", "k_aero", "f_roll", "m_static", "m_axle_motor",
-        "j_motor_side",
+        "j_motor_side", "_grade_at",
     )
 
     def __init__(self, v: VehicleParams, d: DrivelineParams, m: PMSMParams) -> None:
@@ -35,6 +35,9 @@ class Longitudinal:
         # ...and of one motor's rotor + reduction gear, when its clutch is closed.
         self.j_motor_side = m.rotor_inertia_kgm2 + d.gear_inertia_kgm2
         self.m_axle_motor = self.j_motor_side * (d.ratio / v.wheel_radius_m) ** 2
+        # The forces at the last grade asked: a cycle's grade changes seldom, and atan, cos and sin
+        # of it every step were a twentieth of the plant's time.
+        self._grade_at: tuple[float, tuple[float, float]] = (math.nan, (0.0, 0.0))
 
     def motor_speed(self, v: float) -> float:
         """Motor speed (rad/s) of a coupled motor at vehicle speed v (no slip, eq. 2.4)."""
@@ -52,9 +55,14 @@ class Longitudinal:
 
     def grade_forces(self, grade_pct: float) -> tuple[float, float]:
         """(rolling resistance, gravity component) in N for a grade in percent."""
+        at, forces = self._grade_at
+        if grade_pct == at:
+            return forces
         phi = math.atan(grade_pct * 0.01)
         mg = self.mass * self.g
-        return self.f_roll * mg * math.cos(phi), mg * math.sin(phi)
+        forces = (self.f_roll * mg * math.cos(phi), mg * math.sin(phi))
+        self._grade_at = (grade_pct, forces)
+        return forces
 
     def equivalent_mass(self, front_coupled: bool) -> float:
         return self.m_static + self.m_axle_motor * (2.0 if front_coupled else 1.0)

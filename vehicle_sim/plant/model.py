@@ -193,6 +193,9 @@ class Plant:
         self._hold = o.hold_temperatures_c is not None
         self._rotor_share = params.pmsm.iron_loss_rotor_share
         self._alpha = self._lag(DT)
+        # ESP-hev's answer for the last state and brake pedal asked (esp_request): the step for
+        # the same state and pedal takes it instead of working it out a second time.
+        self._esp_at: tuple = (None, math.nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
         self._m_eq_coupled = self.lon.equivalent_mass(True)
         self._m_eq_free = self.lon.equivalent_mass(False)
 
@@ -231,10 +234,13 @@ class Plant:
         total motor torque recuperation may apply, Nm <= 0)."""
         a_req = self.esp.requested_decel(brake_pedal_pct)
         if a_req <= 0.0:
-            return a_req, 0.0
-        lon = self.lon
-        w_r = s.v * lon.ratio / lon.r
-        return a_req, self._regen_request(s, a_req, w_r, self.motor.max_torque(w_r, s.v_dc))
+            regen = 0.0
+        else:
+            lon = self.lon
+            w_r = s.v * lon.ratio / lon.r
+            regen = self._regen_request(s, a_req, w_r, self.motor.max_torque(w_r, s.v_dc))
+        self._esp_at = (s, brake_pedal_pct, a_req, regen, s.v, s.v_dc, s.soc, s.clutch)
+        return a_req, regen
 
     def _regen_request(self, s: PlantState, a_req: float, w_r: float, gen_lim: float) -> float:
         """ESP-hev's recuperation request for a_req > 0; gen_lim is one motor's
@@ -365,9 +371,14 @@ class Plant:
         grade force, front and rear wheel force), forces in N."""
         lon = self.lon
         v0 = s.v
-        a_req = self.esp.requested_decel(u.brake_pedal_pct)
-        # ESP-hev's generator limit is the rear envelope the actuation just used.
-        regen_req = 0.0 if a_req <= 0.0 else self._regen_request(s, a_req, w_r0, m_max_r)
+        at = self._esp_at
+        if (at[0] is s and at[1] == u.brake_pedal_pct and at[4] == v0 and at[5] == s.v_dc and at[6] == s.soc
+                and at[7] == s.clutch):
+            a_req, regen_req = at[2], at[3]  # what esp_request found for this state: the same sums
+        else:
+            a_req = self.esp.requested_decel(u.brake_pedal_pct)
+            # ESP-hev's generator limit is the rear envelope the actuation just used.
+            regen_req = 0.0 if a_req <= 0.0 else self._regen_request(s, a_req, w_r0, m_max_r)
         # Friction brakes make up the requested deceleration from the motors'
         # actual torque (they cannot push).
         f_wheel_f = lon.wheel_force(m_f)

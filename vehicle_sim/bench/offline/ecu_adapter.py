@@ -17,7 +17,15 @@ from vehicle_sim.plant.model import DT, Sensors
 def sensors_to_inputs(s: Sensors) -> Inputs:
     """The ECU's inputs as the bus would carry them (without the bus's quantisation)."""
     sig = sensor_signals(s)
-    return Inputs(**{k: sig[k] for k in INPUT_FIELDS if k in sig})
+    for k in _NOT_INPUTS:
+        del sig[k]
+    return Inputs(**sig)
+
+
+# The sensor signals the ECU does not take (the friction force: the brake ECU's, for the log);
+# dropped from the fresh dict rather than picking the inputs out of it into a second one, a
+# twentieth of a tick's work in the offline loop.
+_NOT_INPUTS = tuple(k for k in sensor_signals(Sensors(*[0.0] * len(Sensors.__slots__))) if k not in INPUT_FIELDS)
 
 
 class EcuController:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
+import os
 import re
 from dataclasses import dataclass
 from typing import Any
@@ -65,7 +67,8 @@ def run_job(job: Job) -> tuple[Job, dict[str, Any]]:
     if job.design == ORACLE:
         factory = policy_factory("oracle")
     else:
-        cal = with_design(load_calibration(job.ecu_path, job.map_path, job.predictor_path), job.design)
+        cal = with_design(_calibration(job.ecu_path, job.map_path, job.predictor_path,
+                                       _stamps(job.ecu_path, job.map_path, job.predictor_path)), job.design)
         factory = ecu_factory(cal, job.design, _predict_for(job, cal))
 
     cycle = get_cycle(job.cycle)
@@ -76,6 +79,26 @@ def run_job(job: Job) -> tuple[Job, dict[str, Any]]:
     m["wall_s"] = r.wall_s
     m["design"] = job.design
     return job, m
+
+
+@functools.lru_cache(maxsize=4)
+def _calibration(ecu_path, map_path, predictor_path, _stamps) -> Any:
+    """The calibration files, loaded once per worker process (they took ~0.3 s a run, a tenth of a
+    NEDC run's loop); ``_stamps`` makes a file changed since a new one. The Calibration is frozen
+    and every run takes its own design from it (with_design), so runs share it safely."""
+    return load_calibration(ecu_path, map_path, predictor_path)
+
+
+def _stamps(*paths) -> tuple:
+    """(mtime, size) of each given file (None: the package's own, which do not change under a run)."""
+    out = []
+    for p in paths:
+        try:
+            st = os.stat(p) if p is not None else None
+        except OSError:
+            st = None  # load_calibration reports it, in one line
+        out.append(None if st is None else (st.st_mtime_ns, st.st_size))
+    return tuple(out)
 
 
 def _predict_for(job: Job, cal):

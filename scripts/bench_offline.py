@@ -1,0 +1,151 @@
+#!/usr/bin/env python3
+"""Speed of the rig's offline commands, measured in one run, each beside its floor.
+
+    python scripts/bench_offline.py [--repeats 3] [--log NEDC.mcap] [--no-study] [--study-repeats N]
+
+Rows (issue 17's targets, measured on the project's 2-core machine):
+
+1. ``opener simulate --cycle ftp75 --strategy BM13 --no-reference``: wall time of
+   the whole command (interpreter start to exit) and its peak RSS (target <= 5 s,
+   <= 200 MB), beside the floor the command cannot go under: a fresh interpreter
+   importing ``vehicle_sim.commands`` and exiting;
+2. ``opener replay`` / ``opener analyze`` of a full NEDC log recorded by ``opener
+   run`` (targets <= 8 s / <= 5 s), beside reading every message of the same MCAP
+   with the mcap library and nothing else (``--log`` reuses a log; else one is
+   recorded first, which takes minutes on a slow machine);
+3. the default ``opener study`` (20 designs x 5 cycles, local executor, target
+   <= 300 s), beside its 100 runs' loop time summed and shared over the cores.
+
+Every figure is the median of ``--repeats`` runs (the study's of
+``--study-repeats``: 1 by default, it takes minutes). Run it on a quiet machine;
+the ratios to the floors measured in the same run say more than the seconds on a
+noisy one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from firmware_py.shell import OneLineParser  # noqa: E402
+
+
+def measured(argv: list[str], timeout: float = 3600) -> tuple[float, float, str]:
+    """(wall s, peak RSS MB, stdout) of ``argv`` run under a small wrapper that reports its
+    child's own peak RSS (os.wait4), so the figures of earlier rows do not leak in."""
+    wrapper = (
+        "import os, subprocess, sys, time, json\n"
+        "t = time.perf_counter()\n"
+        "p = subprocess.Popen(sys.argv[1:], stdout=open(os.environ['BENCH_OUT'], 'w'))\n"
+        "_, status, ru = os.wait4(p.pid, 0)\n"
+        "print(json.dumps({'wall': time.perf_counter() - t, 'rss_kb': ru.ru_maxrss, 'rc': os.waitstatus_to_exitcode(status)}))\n"
+    )
+    with tempfile.NamedTemporaryFile("r", suffix=".out") as f:
+        p = subprocess.run([sys.executable, "-c", wrapper, *argv], capture_output=True, text=True, cwd=ROOT,
+                           timeout=timeout, env={**os.environ, "BENCH_OUT": f.name})
+        if p.returncode != 0:
+            raise SystemExit(f"bench: wrapper failed: {(p.stderr.strip().splitlines() or ['?'])[-1]}")
+        r = json.loads(p.stdout)
+        if r["rc"] != 0:
+            raise SystemExit(f"bench: {' '.join(argv[2:6])} ... exited {r['rc']}: {p.stderr.strip()[-300:]}")
+        return r["wall"], r["rss_kb"] / 1024.0, Path(f.name).read_text()
+
+
+def opener(*args: str) -> list[str]:
+    return [sys.executable, "-m", "vehicle_sim.commands", *args]
+
+
+def median_of(n: int, argv: list[str]) -> tuple[float, float, list[str]]:
+    runs = [measured(argv) for _ in range(n)]
+    return statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs), [r[2] for r in runs]
+
+
+def mcap_read_floor(path: Path, n: int) -> float:
+    """Seconds to read every message of ``path`` with the mcap library (no decoding), median of n."""
+    code = ("import sys\nfrom mcap.reader import make_reader\nk = 0\n"
+            "with open(sys.argv[1], 'rb') as f:\n"
+            "    for _s, _c, m in make_reader(f).iter_messages():\n        k += len(m.data)\n")
+    return median_of(n, [sys.executable, "-c", code, str(path)])[0]
+
+
+def main() -> int:
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=3, help="runs per row; the median is printed (default 3)")
+    ap.add_argument("--log", type=Path, help="a full NEDC log of opener run to replay and analyze (default: record one)")
+    ap.add_argument("--no-study", action="store_true", help="skip the default study (minutes)")
+    ap.add_argument("--study-repeats", type=int, default=1, help="runs of the default study (default 1)")
+    ap.add_argument("--only", choices=("simulate", "logs", "study"), action="append",
+                    help="run only these rows (repeatable)")
+    a = ap.parse_args()
+    if a.repeats < 1 or a.study_repeats < 1:
+        ap.error("--repeats and --study-repeats must be >= 1")
+    rows = set(a.only or ("simulate", "logs", "study"))
+    if a.no_study:
+        rows.discard("study")
+    n = a.repeats
+    tmp = Path(tempfile.mkdtemp(prefix="opener-bench-offline-"))
+    print(f"offline speed, medians of {n}; python {sys.version.split()[0]}, {os.cpu_count()} cores, "
+          f"load average {os.getloadavg()[0]:.2f} at the start")
+
+    floor, floor_rss, _ = median_of(n, [sys.executable, "-c", "import vehicle_sim.commands"])
+    if "simulate" in rows:
+        wall, rss, outs = median_of(n, opener("simulate", "--cycle", "ftp75", "--strategy", "BM13", "--no-reference",
+                                              "--no-progress", "--json"))
+        loop = statistics.median(json.loads(o)["wall_s"] for o in outs)
+        print(f"  1. simulate FTP-75 BM13: {wall:6.2f} s wall, {rss:4.0f} MB peak RSS (targets <= 5 s, <= 200 MB); "
+              f"of it the loop {loop:.2f} s = {247401 / loop:.0f} ticks/s; floor (start + imports) {floor:.2f} s, "
+              f"{floor_rss:.0f} MB")
+
+    if "logs" in rows:
+        log = a.log
+        if log is None:
+            log = tmp / "nedc.mcap"
+            t0 = time.perf_counter()
+            measured(opener("run", "--cycle", "nedc", "--embedded", "--no-reference", "--no-progress", "--log", str(log),
+                            "--json"))
+            print(f"     (recorded a full NEDC log in {time.perf_counter() - t0:.0f} s: {log})")
+        if not log.is_file():
+            raise SystemExit(f"bench: no such log: {log}")
+        raw = mcap_read_floor(log, n)
+        size = log.stat().st_size / 1e6
+        rep, rep_rss, _ = median_of(n, opener("replay", str(log), "--no-progress", "--json"))
+        ana, ana_rss, _ = median_of(n, opener("analyze", str(log), "--out", str(tmp / "analysis"), "--no-progress",
+                                              "--quiet", "--json"))
+        print(f"  2. replay of a full NEDC log ({size:.1f} MB): {rep:6.2f} s wall, {rep_rss:.0f} MB (target <= 8 s); "
+              f"analyze {ana:6.2f} s, {ana_rss:.0f} MB (target <= 5 s); floor: mcap reads it in {raw:.2f} s "
+              f"(+ start {floor:.2f} s)")
+
+    if "study" in rows:
+        walls, loops = [], []
+        for i in range(a.study_repeats):
+            out = tmp / f"study{i}"
+            wall, rss, o = measured(opener("study", "--out", str(out), "--no-progress", "--json"))
+            walls.append(wall)
+            loops.append(_study_loop_s(out))
+        jobs = os.cpu_count() or 1
+        print(f"  3. default study (100 runs, local executor): {statistics.median(walls):6.1f} s wall "
+              f"(median of {a.study_repeats}; target <= 300 s); its runs' loops {statistics.median(loops):.0f} s "
+              f"summed, / {jobs} cores = {statistics.median(loops) / jobs:.0f} s")
+    return 0
+
+
+def _study_loop_s(out: Path) -> float:
+    """The summed loop time (wall_s) of a study's runs, from its results.csv."""
+    import csv
+
+    with open(out / "results.csv", newline="") as f:
+        return sum(float(r.get("wall_s") or 0.0) for r in csv.DictReader(f))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
