@@ -26,3 +26,13 @@ def test_mf4_is_loaded_where_it_is_asked_for():
     got = _fresh("import sys, firmware_py\nfrom dbc.pycan import mf4_module\n"
                  "m = mf4_module()\nprint(m.asammdf is not None, 'asammdf' in sys.modules)")
     assert got == "True True"
+
+
+def test_the_packages_do_not_import_python_can_until_it_is_used():
+    """import_can only arranges how python-can loads (issue 17: a run without a bus skips its
+    0.6 s); python-can loaded later still leaves asammdf out, and with its own loader's files."""
+    got = _fresh("import sys, dbc, firmware_py, vehicle_sim\nprint('can' in sys.modules)\n"
+                 "import can\nfrom can.io import mf4\n"
+                 "print('asammdf' in sys.modules, mf4.asammdf, can.Message(arbitration_id=1).arbitration_id)\n"
+                 "import dbc.pycan\nprint(dbc.pycan._FINDER in sys.meta_path)")
+    assert got.splitlines() == ["False", "False None 1", "False"]
