@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import errno
 import io
 import math
@@ -349,6 +350,40 @@ def _enlarge_rcvbuf(sock, size: int, force: bool) -> int:
         return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
     except OSError:
         return 0
+
+
+class Frame(can.Message):
+    """A python-can ``Message`` that is cheap to copy: python-can's virtual bus deep-copies
+    every frame once for every other bus on its channel (``VirtualBus.send``), and
+    ``Message.__deepcopy__`` (a new Message built through ``__init__``, its bytearray through
+    ``copy.deepcopy``) was a third of the embedded rig's tick. Same fields, same behaviour."""
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo):
+        new = _new_frame(Frame)
+        new.timestamp = self.timestamp
+        new.arbitration_id = self.arbitration_id
+        new.is_extended_id = self.is_extended_id
+        new.is_remote_frame = self.is_remote_frame
+        new.is_error_frame = self.is_error_frame
+        ch = self.channel
+        new.channel = ch if ch is None or type(ch) in (str, int) else copy.deepcopy(ch, memo)
+        new.dlc = self.dlc
+        new.data = bytearray(self.data)
+        new.is_fd = self.is_fd
+        new.is_rx = self.is_rx
+        new.bitrate_switch = self.bitrate_switch
+        new.error_state_indicator = self.error_state_indicator
+        return new
+
+
+_new_frame = object.__new__
+
+
+def frame(arbitration_id: int, data: bytes) -> Frame:
+    """A classic 11-bit data frame to send (``Frame``)."""
+    return Frame(arbitration_id=arbitration_id, data=data, is_extended_id=False)
 
 
 class SendStats:

@@ -108,17 +108,19 @@ class OutputEncoder:
         self.ack = codec["EM_Ack"]
         self.sent = {m.frame_id: 0 for m in self.messages}
         self.sent[self.ack.frame_id] = 0
+        self._names = tuple(f.name for f in fields(Outputs))   # dataclasses.fields() per tick cost a dict's worth
+        self._plan = tuple((m, self.period_ticks(m)) for m in self.messages)
 
     def period_ticks(self, m: MessageCodec) -> int:
         return max(1, int(round(m.cycle_time_ms / 1000.0 / TICK_S))) if m.cycle_time_ms else 1
 
     def frames(self, out: Outputs, extra: dict[str, float], tick: int) -> list[tuple[int, bytes]]:
         """(id, data) of every output message due at ``tick``."""
-        values = {f.name: getattr(out, f.name) for f in fields(Outputs)}
+        values = {n: getattr(out, n) for n in self._names}
         values.update(extra)
         result = []
-        for m in self.messages:
-            if tick % self.period_ticks(m):
+        for m, period in self._plan:
+            if tick % period:
                 continue
             c = self.counters[m.frame_id]
             data = m.encode(values, c)

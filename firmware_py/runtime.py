@@ -28,10 +28,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-import can
 import numpy as np
 
-from dbc.bus import SendStats, recv_or_none, send_with_retry
+from dbc.bus import SendStats, frame, recv_or_none, send_with_retry
 from dbc.codec import Codec
 from dbc.lockstep import FLAG_STOP, HELLO_TICK, read_sync
 from dbc.secoc import SecOC, load_keys
@@ -127,7 +126,7 @@ class EcuRuntime:
         for fid, data in frames:
             msg = msgs.get(fid)
             if msg is None:
-                msg = msgs[fid] = can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+                msg = msgs[fid] = frame(fid, data)
             else:  # reusing the Message object: cheaper than building one per frame
                 msg.data = bytearray(data)
             send_with_retry(self.bus, msg, stats)

@@ -1,19 +1,26 @@
 #!/usr/bin/env python3
-"""Speed of the CAN rig, measured in one run.
+"""Speed of the CAN rig, measured in one run (issue 17's rows).
 
-    python scripts/bench_rig.py [--segment 60] [--no-ftp] [--rt-seconds 60]
+    python scripts/bench_rig.py [--segment 60] [--no-ftp] [--rt-seconds 60] [--repeats 3]
 
-1. lock-step ticks/s, all three nodes in one process on python-can's virtual bus;
+Every row is the median of --repeats runs, each printed beside the raw rate of its
+transport for the same frame pattern (the same frames per tick each way, pre-encoded,
+no decoding, control or recording), measured in the same run, after each rig run:
+on a noisy machine compare the ratios, not the rates.
+
+1. lock-step ticks/s, all three nodes in one process on python-can's virtual bus
+   (``opener run --embedded``; target >= 2000 ticks/s); its raw reference is the
+   same three buses in one thread;
 2. lock-step ticks/s, ECU and plant as two processes with the recorder, over the
    fastest cross-process bus available: vcan0 where it exists, else
    udp_multicast inside a private network namespace (this script re-executes
-   itself under ``unshare -n``; needs root), else none;
-3. that transport's raw rate for the same frame pattern (the same frames per
-   tick each way, pre-encoded, no decoding, control or recording) as the
-   reference, and the ratio of 2 to it (target >= 30 %);
-4. a full FTP-75 in two-process lock-step with recording (target <= 4 min);
-5. real-time wake-up lateness of both processes over --rt-seconds (target p99
+   itself under ``unshare -n``; needs root), else none (target >= 25x real time,
+   2500 ticks/s, and >= 50 % of the raw rate);
+3. a full FTP-75 in two-process lock-step with recording (target <= 100 s);
+4. real-time wake-up lateness of both processes over --rt-seconds (target p99
    <= 1 ms, zero overruns, on an otherwise idle machine).
+
+Every row also says whether the recorder recorded every frame sent.
 """
 
 from __future__ import annotations
@@ -22,15 +29,14 @@ import argparse
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import can
-
-from dbc.bus import default_bus_available, open_bus
+from dbc.bus import default_bus_available, frame, open_bus
 from dbc.codec import default_codec
 from dbc.lockstep import ack_data, sync_data
 from firmware_py.shell import OneLineParser
@@ -66,7 +72,7 @@ def raw_peer(interface: str, channel: str, ticks: int) -> None:
     """The ECU side of the raw reference: answer each sync with the ECU's frames + ack."""
     bus = open_bus({"interface": interface, "channel": channel})
     _, b = frame_pattern()
-    msgs = [[can.Message(arbitration_id=i, data=d, is_extended_id=False) for i, d in tick] for tick in b]
+    msgs = [[frame(i, d) for i, d in tick] for tick in b]
     print("ready", flush=True)
     k = 0
     while k < ticks:
@@ -86,7 +92,7 @@ def raw_rate(interface: str, channel: str, ticks: int = 6000) -> float:
     assert peer.stdout.readline().strip() == "ready"
     bus = open_bus({"interface": interface, "channel": channel})
     a, _ = frame_pattern()
-    msgs = [[can.Message(arbitration_id=i, data=d, is_extended_id=False) for i, d in tick] for tick in a]
+    msgs = [[frame(i, d) for i, d in tick] for tick in a]
     t0 = time.perf_counter()
     for k in range(ticks):
         for x in msgs[k % len(msgs)]:
@@ -103,17 +109,59 @@ def raw_rate(interface: str, channel: str, ticks: int = 6000) -> float:
     return ticks / dt
 
 
+def raw_rate_virtual(ticks: int = 6000) -> float:
+    """The raw reference of the embedded rig: plant, ECU and recorder buses on one virtual
+    channel, served from one thread as the embedded lock-step serves them."""
+    cfg = {"interface": "virtual", "channel": f"bench-raw-{os.getpid()}-{time.monotonic_ns()}"}
+    plant, ecu, rec = (open_bus(cfg) for _ in range(3))
+    a, b = frame_pattern()
+    pa = [[frame(i, d) for i, d in tick] for tick in a]
+    pb = [[frame(i, d) for i, d in tick] for tick in b]
+    t0 = time.perf_counter()
+    for k in range(ticks):
+        for x in pa[k % len(pa)]:
+            plant.send(x)
+        while (m := ecu.recv(0.0)) is not None:
+            if m.arbitration_id == 0x10:
+                for x in pb[k % len(pb)]:
+                    ecu.send(x)
+        while (m := plant.recv(0.0)) is not None and m.arbitration_id != 0x11:
+            pass
+        while rec.recv(0.0) is not None:
+            pass
+    dt = time.perf_counter() - t0
+    for x in (plant, ecu, rec):
+        x.shutdown()
+    return ticks / dt
+
+
+def med(xs: list[float]) -> float:
+    return statistics.median(xs)
+
+
+def spread(xs: list[float], fmt: str = "{:.0f}") -> str:
+    return "" if len(xs) < 2 else " [" + ", ".join(fmt.format(x) for x in xs) + "]"
+
+
+def recorded(r: dict) -> str:
+    sent = r["plant_tx_frames"] + r["ecu_tx_frames"]
+    return f"recorded {r['recorded_frames']} of {sent} frames"
+
+
 def main() -> int:
     ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--segment", type=float, default=60.0, help="seconds of cycle for the tick-rate runs")
     ap.add_argument("--no-ftp", action="store_true", help="skip the full FTP-75 run")
     ap.add_argument("--rt-seconds", type=float, default=60.0)
+    ap.add_argument("--repeats", type=int, default=3, help="runs per row; each row prints their median (default 3)")
     ap.add_argument("--raw-peer", nargs=3, help=argparse.SUPPRESS)
     ap.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.raw_peer:
         raw_peer(a.raw_peer[0], a.raw_peer[1], int(a.raw_peer[2]))
         return 0
+    if a.repeats < 1:
+        ap.error("--repeats must be 1 or more")
 
     if default_bus_available():
         bus = ["-i", "socketcan", "-c", "vcan0"]
@@ -128,30 +176,58 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="opener-bench-"))
     seg = ["--cycle", "ftp75", "--duration", str(a.segment), "--strategy", "BM13"]
     ticks = int(a.segment * 100) + 1
-    print(f"rig speed, {a.segment:g} s of FTP-75 ({ticks} ticks), BM13, recording on; python {sys.version.split()[0]}")
-    r = opener("run", *seg, "--embedded", "--log", str(tmp / "e.mcap"))
-    emb = ticks / r["wall_s"]
-    print(f"  1. one process, virtual bus:        {emb:7.0f} ticks/s ({emb / 100:.1f}x real time)")
+    n = a.repeats
+    print(f"rig speed, {a.segment:g} s of FTP-75 ({ticks} ticks), BM13, recording on; medians of {n}; "
+          f"python {sys.version.split()[0]}")
+    rig, raw, rec = [], [], []
+    for i in range(n):
+        r = opener("run", *seg, "--embedded", "--log", str(tmp / f"e{i}.mcap"))
+        rig.append(ticks / r["wall_s"])
+        rec.append(recorded(r))
+        raw.append(raw_rate_virtual(ticks))
+    emb, emb_raw = med(rig), med(raw)
+    print(f"  1. one process, virtual bus:        {emb:7.0f} ticks/s ({emb / 100:.1f}x real time; target >= 2000)"
+          f"{spread(rig)}; raw virtual bus {emb_raw:.0f} ticks/s{spread(raw)}, rig = {emb / emb_raw * 100:.0f} % of it; "
+          f"{rec[-1]}")
     if bus is None:
-        print("  2-5. no cross-process bus here (no vcan0, no root for a private network namespace)")
+        print("  2-4. no cross-process bus here (no vcan0, no root for a private network namespace)")
         return 0
     transport = f"{bus[1]}:{bus[3]}"
-    r = opener("run", *seg, *bus, "--log", str(tmp / "t.mcap"))
-    two = ticks / r["wall_s"]
-    print(f"  2. two processes, {transport}: {two:7.0f} ticks/s ({two / 100:.1f}x real time), "
-          f"recorded {r['recorded_frames']} of {r['plant_tx_frames'] + r['ecu_tx_frames']} frames")
-    raw = raw_rate(bus[1], bus[3], ticks)
-    print(f"  3. raw reference on the same transport: {raw:7.0f} ticks/s; lock-step = {two / raw * 100:.0f} % of it (target >= 30 %)")
+    rig, raw, ratio, rec = [], [], [], []
+    for i in range(n):
+        r = opener("run", *seg, *bus, "--log", str(tmp / f"t{i}.mcap"))
+        rig.append(ticks / r["wall_s"])
+        rec.append(recorded(r))
+        raw.append(raw_rate(bus[1], bus[3], ticks))
+        ratio.append(rig[-1] / raw[-1] * 100)
+    two = med(rig)
+    print(f"  2. two processes, {transport}: {two:7.0f} ticks/s ({two / 100:.1f}x real time; target >= 25x){spread(rig)}; "
+          f"raw {med(raw):.0f} ticks/s{spread(raw)}; lock-step = {med(ratio):.0f} % of it (target >= 50 %)"
+          f"{spread(ratio)}; {'; '.join(rec)}")
     if not a.no_ftp:
-        r = opener("run", "--cycle", "ftp75", "--strategy", "BM13", *bus, "--log", str(tmp / "ftp.mcap"))
-        print(f"  4. full FTP-75 (2474 s), two processes with recording: {r['wall_s']:.0f} s wall "
-              f"({2474 / r['wall_s']:.1f}x real time; target <= 240 s), {r['recorded_frames']} frames")
-    r = opener("run", "--cycle", "hwfet", "--duration", str(a.rt_seconds), "--mode", "realtime", *bus,
-               "--log", str(tmp / "rt.mcap"))
-    print(f"  5. real time, {a.rt_seconds:g} s: ECU lateness p50 {r.get('ecu_lateness_p50_us', 0):.0f} us, "
-          f"p99 {r.get('ecu_lateness_p99_us', 0):.0f} us, max {r.get('ecu_lateness_max_us', 0):.0f} us, "
-          f"overruns {r.get('ecu_overruns')}; plant p99 {r.get('plant_lateness_p99_us', 0):.0f} us, "
-          f"overruns {r.get('plant_overruns')} ({r.get('ecu_rt_note')})")
+        walls, raw, rec = [], [], []
+        for i in range(n):
+            r = opener("run", "--cycle", "ftp75", "--strategy", "BM13", *bus, "--log", str(tmp / f"ftp{i}.mcap"))
+            (tmp / f"ftp{i}.mcap").unlink(missing_ok=True)
+            walls.append(r["wall_s"])
+            rec.append(recorded(r))
+            raw.append(raw_rate(bus[1], bus[3], ticks))
+        w = med(walls)
+        print(f"  3. full FTP-75 (2474 s), two processes with recording: {w:.0f} s wall "
+              f"({2474 / w:.1f}x real time; target <= 100 s){spread(walls)}; raw {med(raw):.0f} ticks/s{spread(raw)} "
+              f"(the full cycle at the raw rate: {247401 / med(raw):.0f} s); {'; '.join(rec)}")
+    rs = []
+    for i in range(n):
+        rs.append(opener("run", "--cycle", "hwfet", "--duration", str(a.rt_seconds), "--mode", "realtime", *bus,
+                         "--log", str(tmp / f"rt{i}.mcap")))
+
+    def m(key: str) -> float:
+        return med([r.get(key) or 0 for r in rs])
+    print(f"  4. real time, {a.rt_seconds:g} s: ECU lateness p50 {m('ecu_lateness_p50_us'):.0f} us, "
+          f"p99 {m('ecu_lateness_p99_us'):.0f} us{spread([r.get('ecu_lateness_p99_us') or 0 for r in rs])}, "
+          f"max {m('ecu_lateness_max_us'):.0f} us, overruns {[r.get('ecu_overruns') for r in rs]}; "
+          f"plant p99 {m('plant_lateness_p99_us'):.0f} us, overruns {[r.get('plant_overruns') for r in rs]} "
+          f"({rs[-1].get('ecu_rt_note')}; target p99 <= 1 ms, 0 overruns); {recorded(rs[-1])}")
     shutil.rmtree(tmp, ignore_errors=True)
     return 0
 

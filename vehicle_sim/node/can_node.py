@@ -17,9 +17,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-import can
-
-from dbc.bus import SendStats, recv_or_none, send_with_retry
+from dbc.bus import SendStats, frame, recv_or_none, send_with_retry
 from dbc.e2e import E2EReceiver
 from dbc.errors import EXIT_FAILED, OpenerError
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, read_sync, sync_data
@@ -77,9 +75,8 @@ class PlantPort:
         self.stats = PortStats(tx_by_id={m.frame_id: 0 for m in self.messages} | {self.sync.frame_id: 0})
         self.commands = Commands(0.0, 0.0, True, False, 0.5, 0.0)
         # One reusable python-can Message per id: constructing one per frame costs more than encoding it.
-        self._msg = {m.frame_id: can.Message(arbitration_id=m.frame_id, data=bytes(m.length), is_extended_id=False)
-                     for m in self.messages}
-        self._sync_msg = can.Message(arbitration_id=self.sync.frame_id, data=bytes(self.sync.length), is_extended_id=False)
+        self._msg = {m.frame_id: frame(m.frame_id, bytes(m.length)) for m in self.messages}
+        self._sync_msg = frame(self.sync.frame_id, bytes(self.sync.length))
         self._wanted = {self.ack_id, self.cmd.frame_id, self.status.frame_id}
         self._ack = codec["EM_Ack"]
         self._sent_syncs: dict[tuple[int, int], None] = {}   # the last syncs sent, to tell our echo from a forgery
@@ -175,7 +172,7 @@ class PlantPort:
 
     def send_raw(self, frames: list[tuple[int, bytes]]) -> None:
         for fid, data in frames:
-            send_with_retry(self.bus, can.Message(arbitration_id=fid, data=data, is_extended_id=False), self.send_stats)
+            send_with_retry(self.bus, frame(fid, data), self.send_stats)
             self.stats.tx_by_id[fid] = self.stats.tx_by_id.get(fid, 0) + 1
 
     def start_session(self) -> None:
