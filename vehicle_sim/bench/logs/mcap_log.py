@@ -56,6 +56,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import orjson
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
 from dbc.bus import recv_or_none
@@ -218,6 +219,63 @@ def event_text(rec: dict) -> str:
     return text if isinstance(text, str) else ""
 
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")   # MCAP Message record: opcode, length, channel, sequence, log/publish time
+_MESSAGE_OPCODE = 0x05
+_MESSAGE_FIXED = 2 + 4 + 8 + 8
+
+
+def message_adder(w: Writer) -> Callable[[int, int, bytes, int, int], None]:
+    """``add(channel_id, log_time, data, publish_time, sequence)``: ``Writer.add_message``, made
+    cheap. The mcap writer builds a Message dataclass per message and writes it field by field
+    through its RecordBuilder (six struct.pack calls and a seek back for the length): about
+    30 us of the recorder's 85 us a frame (two messages each), which in the embedded rig the
+    control thread waits for (one GIL). This writes the same record with one pack into the
+    writer's open chunk, with the same statistics and message index entries - the same file
+    byte for byte (tests/bench/test_mcap_writer.py) - and falls back to ``add_message`` on an
+    mcap whose writer is laid out otherwise, or one that does not chunk."""
+    try:
+        stats = w._Writer__statistics
+        chunk = w._Writer__chunk_builder
+        finalize = w._Writer__finalize_chunk
+        chunk_size = w._Writer__chunk_size
+        _ = (chunk.record_writer._buffer.tell, stats.channel_message_counts, chunk.message_indices, chunk.num_messages)
+    except AttributeError:
+        chunk = None
+    if chunk is None:
+        def add_public(channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+            w.add_message(channel_id, log_time=log_time, data=data, publish_time=publish_time, sequence=sequence)
+        return add_public
+    head = _MESSAGE_HEAD.pack
+    counts, indices = stats.channel_message_counts, chunk.message_indices
+
+    def add(channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        if stats.message_count == 0:
+            stats.message_start_time = log_time
+        elif log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        counts[channel_id] += 1
+        stats.message_count += 1
+        if chunk.num_messages == 0:
+            chunk.message_start_time = log_time
+        elif log_time < chunk.message_start_time:
+            chunk.message_start_time = log_time
+        if log_time > chunk.message_end_time:
+            chunk.message_end_time = log_time
+        buf = chunk.record_writer._buffer   # a new one after each chunk
+        index = indices.get(channel_id)
+        if index is None:
+            index = indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        index.records.append((log_time, buf.tell()))
+        chunk.num_messages += 1
+        buf.write(head(_MESSAGE_OPCODE, _MESSAGE_FIXED + len(data), channel_id, sequence, log_time, publish_time))
+        buf.write(data)
+        if buf.tell() > chunk_size:   # the writer's own test (__maybe_finalize_chunk), without its two calls
+            finalize()
+    return add
+
+
 class McapLog:
     """An MCAP file being written by a background thread. Thread-safe producers."""
 
@@ -271,6 +329,7 @@ class McapLog:
         self._w = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024,
                          index_types=IndexType.ALL)
         self._w.start(profile="", library="opener")
+        self._add_message = message_adder(self._w)
         self._raw = self._channel(RAW_TOPIC, "can_msgs/Frame", FRAME_SCHEMA, {"bus": bus_name})
         self._chan: dict[int, int] = {}
         self._choices: dict[int, tuple] = {}
@@ -381,7 +440,7 @@ class McapLog:
 
     # -- the writer thread -------------------------------------------------------------
     def _add(self, channel: int, topic: str, t: int, pub: int, seq: int, data: bytes) -> None:
-        self._w.add_message(channel, log_time=t, publish_time=pub, sequence=seq, data=data)
+        self._add_message(channel, t, data, pub, seq)
         if self._tap is not None:
             self._tap.message(topic, t, data)
 
