@@ -36,7 +36,15 @@ import tempfile
 import time
 from pathlib import Path
 
-from dbc.bus import default_bus_available, frame, open_bus
+from dbc.bus import default_bus_available, open_bus
+
+try:
+    from dbc.bus import frame
+except ImportError:  # a tree from before issue 17 (a "before" measurement with this script)
+    import can
+
+    def frame(arbitration_id: int, data: bytes):
+        return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
 from dbc.codec import default_codec
 from dbc.lockstep import ack_data, sync_data
 from firmware_py.shell import OneLineParser

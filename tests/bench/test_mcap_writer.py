@@ -10,7 +10,7 @@ import random
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, IndexType, Writer
 
-from vehicle_sim.bench.logs.mcap_log import message_adder
+from vehicle_sim.bench.logs.mcap_log import message_adder, raw_json, raw_record
 
 
 def _file(fast: bool, messages, chunk_size: int) -> bytes:
@@ -50,3 +50,16 @@ def test_a_writer_without_chunks_gets_the_library_path():
     message_adder(w)(ch, 5, b"{}", 5, 1)
     w.finish()
     assert [m.data for _, _, m in make_reader(io.BytesIO(out.getvalue())).iter_messages()] == [b"{}"]
+
+
+def test_the_raw_frame_record_is_the_dumped_dict_for_every_kind_of_frame():
+    rng = random.Random(3)
+    for _ in range(3000):
+        bus = rng.choice(["can0", "239.74.163.2", 'odd "name" \\ é', ""])
+        fid = rng.choice([0x10, 0x7FF, rng.randrange(1 << 29)])
+        t = rng.choice([0, 1, 999_999_999, rng.randrange(1 << 63), -rng.randrange(1 << 40)])
+        flags = [rng.random() < 0.3 for _ in range(4)]
+        data = bytes(rng.randrange(256) for _ in range(rng.choice([0, 1, 8, 64])))
+        assert raw_record(bus, t, fid, data, *flags) == raw_json(bus, t, fid, data, *flags)
+    # Not bools (a caller's 0/1): the plain path, the same bytes as before.
+    assert raw_record("can0", 5, 1, b"", 0, 1, 0, 0) == raw_json("can0", 5, 1, b"", 0, 1, 0, 0)

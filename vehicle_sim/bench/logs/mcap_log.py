@@ -139,6 +139,36 @@ def decoded_record(m, data: bytes, choices=None) -> dict | None:
     return dec
 
 
+def raw_json(bus_name: str, t: int, fid: int, data: bytes, ext: bool, err: bool, fd: bool, rtr: bool) -> bytes:
+    """A frame's /can/raw record (can_msgs/Frame as JSON), built as a dict and dumped."""
+    body = {"header": {"stamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}, "frame_id": bus_name},
+            "id": fid, "is_rtr": rtr, "is_extended": ext, "is_error": err, "is_fd": fd, "dlc": len(data),
+            "data": base64.b64encode(data).decode()}
+    return orjson.dumps(body)
+
+
+_RAW_PARTS: dict[tuple, bytes] = {}
+_RAW_PARTS_MAX = 4096   # distinct (bus, id, flags, length); a flood of random ids goes the plain way
+
+
+def raw_record(bus_name: str, t: int, fid: int, data: bytes, ext: bool = False, err: bool = False, fd: bool = False,
+               rtr: bool = False) -> bytes:
+    """``raw_json``'s bytes, without building its dicts per frame: all but the time and the data
+    is the same for every frame of an id, so it is dumped once (a test checks both agree)."""
+    if not (type(t) is int and type(ext) is bool and type(err) is bool and type(fd) is bool and type(rtr) is bool):
+        return raw_json(bus_name, t, fid, data, ext, err, fd, rtr)
+    key = (bus_name, fid, ext, err, fd, rtr, len(data))
+    mid = _RAW_PARTS.get(key)
+    if mid is None:
+        tail = orjson.dumps({"id": fid, "is_rtr": rtr, "is_extended": ext, "is_error": err, "is_fd": fd,
+                             "dlc": len(data), "data": ""})
+        mid = b'},"frame_id":' + orjson.dumps(bus_name) + b"}," + tail[1:-3]
+        if len(_RAW_PARTS) < _RAW_PARTS_MAX:
+            _RAW_PARTS[key] = mid
+    sec, nsec = divmod(t, 1_000_000_000)
+    return b'{"header":{"stamp":{"sec":%d,"nsec":%d%s"%s"}' % (sec, nsec, mid, base64.b64encode(data))
+
+
 def frame_records(codec, bus_name: str, t: int, fid: int, data: bytes, ext: bool = False, err: bool = False,
                   fd: bool = False, rtr: bool = False, choices: dict[int, tuple] | None = None
                   ) -> tuple[bytes, str | None, bytes | None]:
@@ -146,10 +176,7 @@ def frame_records(codec, bus_name: str, t: int, fid: int, data: bytes, ext: bool
     and record of its /can/<Message> (None, None: an error or extended frame, or one the DBC does not know or
     cannot decode). ``choices``: frame id -> ``_choices(m)``, computed once by a writer. McapLog and the live
     view (``live.LiveView``) both build their messages here, so a viewer gets what the log has."""
-    body = {"header": {"stamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}, "frame_id": bus_name},
-            "id": fid, "is_rtr": rtr, "is_extended": ext, "is_error": err, "is_fd": fd, "dlc": len(data),
-            "data": base64.b64encode(data).decode()}
-    raw = orjson.dumps(body)
+    raw = raw_record(bus_name, t, fid, data, ext, err, fd, rtr)
     m = codec.by_id.get(fid)
     if m is None or err or ext:
         return raw, None, None
