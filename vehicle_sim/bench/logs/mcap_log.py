@@ -558,6 +558,7 @@ MAX_FRAME_JSON_BYTES = 4096
 
 MAX_CAN_ID = 0x1FFFFFFF   # 29 bits: the largest extended identifier
 MAX_CAN_DATA = 64         # bytes: a CAN FD frame's largest payload
+_MAX_B64_CHARS = 4 * ((MAX_CAN_DATA + 2) // 3)
 
 MAGIC = b"\x89MCAP0\r\n"
 _OP_FOOTER, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_METADATA = 0x02, 0x04, 0x05, 0x06, 0x0C
@@ -708,7 +709,7 @@ def _inflate(body: bytes, budget: int) -> memoryview | bytes:
     if usize > budget:
         raise _Damage(f"the chunks inflate to more than {MAX_INFLATION}x the file's size (a decompression bomb?)")
     if comp == b"":
-        out = data
+        out = bytes(data)  # bytes, not a view: a message is then one slice of it
     elif comp == b"zstd":
         out = _unzstd(data, usize)
     elif comp == b"lz4":
@@ -767,35 +768,61 @@ def _count(rep: ReadReport, topic: str, t: int) -> None:
 def _chunk_messages(buf, channels: dict[int, str], topics: set[str] | None, rep: ReadReport, publish: bool = False
                     ) -> Iterator[tuple[str, int, bytes]]:
     """The messages of one decompressed chunk, in order; its channels go into ``channels``."""
+    # This is the loop every reader spends its time in (a full NEDC log: 2.6 million records):
+    # the counts are kept per channel id in locals and handed to ``rep`` when a channel record
+    # may rename a topic, and when the chunk ends, is damaged, or its reader stops.
     off, end = 0, len(buf)
-    head, msg, counts = _HEAD.unpack_from, _MSG.unpack_from, rep.topics
-    while off < end:
-        if end - off < _HEAD.size:
-            raise _Damage("a record cut short inside a chunk")
-        opcode, length = head(buf, off)
-        off += _HEAD.size
-        if length > end - off:
-            raise _Damage("a record runs past the end of its chunk")
-        if opcode == 0:  # reserved: also what a chunk of zeros (the cheapest bomb) is made of
-            raise _Damage("a record with opcode 0 inside a chunk (reserved: zeroed or overwritten bytes)")
-        if opcode == _OP_MESSAGE:
-            if length < _MSG.size:
-                raise _Damage("a message record cut short")
-            cid, _, t, pub = msg(buf, off)
-            topic = channels.get(cid, "?")
-            rep.messages += 1  # _count, inlined: this is the loop every reader spends its time in
-            if rep.first_log_time_ns is None:
-                rep.first_log_time_ns = t
-            rep.last_log_time_ns = t
-            counts[topic] += 1
-            if topics is None or topic in topics:
-                if length - _MSG.size > MAX_MESSAGE_BYTES:
-                    rep.reject(f"a message of {length - _MSG.size} bytes, over the cap of {MAX_MESSAGE_BYTES}")
-                else:
-                    yield topic, pub if publish else t, bytes(buf[off + _MSG.size:off + length])
-        elif opcode == _OP_CHANNEL:
-            _channel(buf, off, off + length, channels)
-        off += length
+    head, msg = _HEAD.unpack_from, _MSG.unpack_from
+    hsize, msize = _HEAD.size, _MSG.size
+    per_cid: dict[int, int] = {}
+    wanted: dict[int, str | None] = {}   # channel id -> its topic where it is read, None where not
+    first = last = None
+
+    def hand_over() -> None:
+        for cid, n in per_cid.items():
+            rep.topics[channels.get(cid, "?")] += n
+            rep.messages += n
+        per_cid.clear()
+        if first is not None and rep.first_log_time_ns is None:
+            rep.first_log_time_ns = first
+        if last is not None:
+            rep.last_log_time_ns = last
+
+    try:
+        while off < end:
+            if end - off < hsize:
+                raise _Damage("a record cut short inside a chunk")
+            opcode, length = head(buf, off)
+            off += hsize
+            if length > end - off:
+                raise _Damage("a record runs past the end of its chunk")
+            if opcode == _OP_MESSAGE:
+                if length < msize:
+                    raise _Damage("a message record cut short")
+                cid, _, t, pub = msg(buf, off)
+                if first is None:
+                    first = t
+                last = t
+                per_cid[cid] = per_cid.get(cid, 0) + 1
+                try:
+                    topic = wanted[cid]
+                except KeyError:
+                    topic = channels.get(cid, "?")
+                    topic = wanted[cid] = topic if topics is None or topic in topics else None
+                if topic is not None:
+                    if length - msize > MAX_MESSAGE_BYTES:
+                        rep.reject(f"a message of {length - msize} bytes, over the cap of {MAX_MESSAGE_BYTES}")
+                    else:
+                        yield topic, pub if publish else t, buf[off + msize:off + length]
+            elif opcode == 0:  # reserved: also what a chunk of zeros (the cheapest bomb) is made of
+                raise _Damage("a record with opcode 0 inside a chunk (reserved: zeroed or overwritten bytes)")
+            elif opcode == _OP_CHANNEL:
+                hand_over()   # counted under the topic each message had when it came
+                _channel(buf, off, off + length, channels)
+                wanted.clear()
+            off += length
+    finally:
+        hand_over()
 
 
 def iter_messages(path: str | Path, topics: set[str] | None = None, report: ReadReport | None = None,
@@ -856,10 +883,10 @@ def parse_frame(data: bytes) -> tuple[int, bytes, dict] | str:
         return f"id {fid!r:.40} is not a CAN identifier"
     raw = d.get("data")
     if isinstance(raw, str):
-        if len(raw) > 4 * ((MAX_CAN_DATA + 2) // 3):
+        if len(raw) > _MAX_B64_CHARS:
             return f"data longer than {MAX_CAN_DATA} bytes"
-        try:
-            payload = base64.b64decode(raw, validate=True)
+        try:  # base64.b64decode(raw, validate=True), without its two Python-level calls a frame
+            payload = binascii.a2b_base64(raw, strict_mode=True)
         except (binascii.Error, ValueError):
             return "data is not base64"
     elif isinstance(raw, list) and len(raw) <= MAX_CAN_DATA and all(type(b) is int and 0 <= b <= 255 for b in raw):
@@ -883,10 +910,11 @@ def iter_frames(path: str | Path, report: ReadReport | None = None, topic: str =
     rep = report if report is not None else ReadReport()
     for _, t, data in iter_messages(path, {topic}, rep, publish_time):
         got = parse_frame(data)
-        if isinstance(got, str):
+        if got.__class__ is str:
             rep.reject(got)
             continue
-        yield t, got[0], got[1], got[2]
+        fid, payload, d = got
+        yield t, fid, payload, d
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:

@@ -76,8 +76,11 @@ def split_ticks(path: str | Path, report: ReadReport | None = None, clock: TickC
     clock = clock if clock is not None else TickClock()
     codec = codec if codec is not None else default_codec()
     sync_id, ack_id = codec["SIM_Sync"].frame_id, codec["EM_Ack"].frame_id
-    ecu_ids = {m.frame_id for m in codec.messages if "EM" in m.senders}
-    hs_ids = {m.frame_id for m in codec.messages if m.handshake}
+    # A frame's role by one look-up (a full NEDC log: 1.35 million frames); None: a plant input.
+    role: dict[int, str] = {m.frame_id: "ecu" for m in codec.messages if "EM" in m.senders}
+    role[sync_id], role[ack_id] = "sync", "ack"
+    role.update({m.frame_id: "hs" for m in codec.messages if m.handshake})   # (checked first before)
+    get_role = role.get
     hs_pending: list = []   # handshakes come before a run's HELLO: kept across it, for the next tick
     ticks: list[TickFrames] = []
     pending: list = []
@@ -87,9 +90,13 @@ def split_ticks(path: str | Path, report: ReadReport | None = None, clock: TickC
     for t, fid, data, frame in iter_frames(path, report):
         if frame.get("is_extended") or frame.get("is_error") or frame.get("is_fd") or frame.get("is_rtr"):
             continue  # no frame of the matrix (the nodes ignore them too): never a tick, an input or a command
-        if fid in hs_ids:
+        kind = get_role(fid)
+        if kind is None:
+            pending.append((fid, data))
+            pending_t.append(t)
+        elif kind == "hs":
             hs_pending.append((fid, data))
-        elif fid == sync_id:
+        elif kind == "sync":
             got = read_sync(codec, data)
             if got is None:
                 continue  # damaged or foreign: not a tick of the run
@@ -105,15 +112,11 @@ def split_ticks(path: str | Path, report: ReadReport | None = None, clock: TickC
             current = TickFrames(tick, pending, [], t, new_run, pending_t, handshake=hs_pending)
             ticks.append(current)
             pending, pending_t, new_run, hs_pending = [], [], False, []
-        elif fid == ack_id:
+        elif kind == "ack":
             ack = read_ack(codec, data)
             if current is not None and ack is not None and ack[0] == current.tick:
                 current.acked = True
                 current = None
-        elif fid in ecu_ids:
-            if current is not None:
-                current.ecu.append((fid, data))
-        else:
-            pending.append((fid, data))
-            pending_t.append(t)
+        elif current is not None:  # the ECU's
+            current.ecu.append((fid, data))
     return ticks
