@@ -183,13 +183,18 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
         t = ((t_ns - t_first) * 1e-9, 0.0 if tick_t is None else tick_t)
         for c in (0, 1):
             if cut[c] is None:
-                why = _time_jump(c, t[c], lo[c], hi[c])
+                tc, lc, hc = t[c], lo[c], hi[c]
+                # inside the accepted span (most samples): nothing can jump, _time_jump need not say why
+                why = "" if lc <= tc <= hc else _time_jump(c, tc, lc, hc)
                 if why:
                     cut[c] = (why, {r: len(ts) for r, (ts, _) in samples.items()})
                     if c == 1:  # the clock as it was before the tick that jumped: a corrupted tick is no ticks missing
                         frozen = replace(clock, missing=tick_before[0], worst_gap=tick_before[1])
                 else:
-                    lo[c], hi[c] = min(lo[c], t[c]), max(hi[c], t[c])
+                    if tc < lc:
+                        lo[c] = tc
+                    if tc > hc:   # (both at the first sample)
+                        hi[c] = tc
         for role, sname in wanted:
             samples[role][0].append(t)
             samples[role][1].append(float(dec[sname]))
