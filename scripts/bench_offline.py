@@ -8,13 +8,15 @@ Rows (issue 17's targets, measured on the project's 2-core machine):
 1. ``opener simulate --cycle ftp75 --strategy BM13 --no-reference``: wall time of
    the whole command (interpreter start to exit) and its peak RSS (target <= 5 s,
    <= 200 MB), beside the floor the command cannot go under: a fresh interpreter
-   importing ``vehicle_sim.commands`` and exiting;
+   importing the modules of ``opener simulate`` and exiting;
 2. ``opener replay`` / ``opener analyze`` of a full NEDC log recorded by ``opener
    run`` (targets <= 8 s / <= 5 s), beside reading every message of the same MCAP
    with the mcap library and nothing else (``--log`` reuses a log; else one is
    recorded first, which takes minutes on a slow machine);
 3. the default ``opener study`` (20 designs x 5 cycles, local executor, target
-   <= 300 s), beside its 100 runs' loop time summed and shared over the cores.
+   <= 300 s), beside its 100 runs' loop time summed and shared over the cores;
+4. the ECU's step time, p99 over a full FTP-75 (``scripts/bench_ecu.py``, BM13;
+   it stays <= 20 us), beside the median.
 
 Every figure is the median of ``--repeats`` runs (the study's of
 ``--study-repeats``: 1 by default, it takes minutes). Run it on a quiet machine;
@@ -84,12 +86,12 @@ def main() -> int:
     ap.add_argument("--log", type=Path, help="a full NEDC log of opener run to replay and analyze (default: record one)")
     ap.add_argument("--no-study", action="store_true", help="skip the default study (minutes)")
     ap.add_argument("--study-repeats", type=int, default=1, help="runs of the default study (default 1)")
-    ap.add_argument("--only", choices=("simulate", "logs", "study"), action="append",
+    ap.add_argument("--only", choices=("simulate", "logs", "study", "ecu"), action="append",
                     help="run only these rows (repeatable)")
     a = ap.parse_args()
     if a.repeats < 1 or a.study_repeats < 1:
         ap.error("--repeats and --study-repeats must be >= 1")
-    rows = set(a.only or ("simulate", "logs", "study"))
+    rows = set(a.only or ("simulate", "logs", "study", "ecu"))
     if a.no_study:
         rows.discard("study")
     n = a.repeats
@@ -97,7 +99,7 @@ def main() -> int:
     print(f"offline speed, medians of {n}; python {sys.version.split()[0]}, {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.2f} at the start")
 
-    floor, floor_rss, _ = median_of(n, [sys.executable, "-c", "import vehicle_sim.commands"])
+    floor, floor_rss, _ = median_of(n, [sys.executable, "-c", "import vehicle_sim.commands.simulate"])
     if "simulate" in rows:
         wall, rss, outs = median_of(n, opener("simulate", "--cycle", "ftp75", "--strategy", "BM13", "--no-reference",
                                               "--no-progress", "--json"))
@@ -136,6 +138,14 @@ def main() -> int:
         print(f"  3. default study (100 runs, local executor): {statistics.median(walls):6.1f} s wall "
               f"(median of {a.study_repeats}; target <= 300 s); its runs' loops {statistics.median(loops):.0f} s "
               f"summed, / {jobs} cores = {statistics.median(loops) / jobs:.0f} s")
+    if "ecu" in rows:
+        p = subprocess.run([sys.executable, str(ROOT / "scripts" / "bench_ecu.py"), "--strategies", "BM13",
+                            "--repeats", str(n)], capture_output=True, text=True, cwd=ROOT, timeout=3600)
+        line = next((x.split() for x in p.stdout.splitlines() if x.startswith("BM13")), None)
+        if p.returncode != 0 or line is None:
+            raise SystemExit(f"bench: bench_ecu.py failed: {(p.stderr.strip().splitlines() or ['?'])[-1]}")
+        print(f"  4. ECU step over FTP-75, BM13: p99 {float(line[2]):.1f} us (stays <= 20 us), median {float(line[1]):.1f} us, "
+              f"max {float(line[3]):.1f} us")
     return 0
 
 

@@ -34,8 +34,9 @@ COLUMNS = (
 )
 
 
-# Rows are kept as Python tuples only a block at a time: a whole FTP-75's 247 401 rows of 28
-# floats as tuples held ~240 MB (the run's RSS was 443 MB), as float64 blocks 55 MB.
+# Rows are kept as Python tuples only a block at a time, then copied into one float64 array
+# (a cycle's length is known; a course's is not, its blocks are joined at the end): a whole
+# FTP-75's 247 401 rows of 28 floats as tuples held ~240 MB (the run's RSS was 443 MB).
 BLOCK_ROWS = 4096
 PROGRESS_TICKS = 50  # on_progress every 0.5 s of simulated time: ~100 calls a wall second at 50x real time
 
@@ -104,7 +105,9 @@ def run_offline(
     state = state0
     sens = _initial_sensors(plant, state)
     rows: list[tuple] = []
-    blocks: list[np.ndarray] = []
+    blocks: list[np.ndarray] = []  # a course's
+    table = None if course or not record else np.empty((n, len(COLUMNS)))
+    filled = 0
     append = rows.append
     step = plant.step
     esp_request = plant.esp_request
@@ -139,7 +142,11 @@ def run_offline(
                     state.t_cool, sens.friction_force_n, sens.regen_request_nm, state.x,
                 ))
                 if len(rows) == BLOCK_ROWS:
-                    blocks.append(np.array(rows, dtype=float))
+                    if table is None:
+                        blocks.append(np.array(rows, dtype=float))
+                    else:
+                        table[filled:filled + BLOCK_ROWS] = rows
+                        filled += BLOCK_ROWS
                     rows.clear()
             if on_step is not None:
                 on_step(k, state)
@@ -155,9 +162,14 @@ def run_offline(
     wall = time.perf_counter() - t0
     series: dict[str, np.ndarray] = {}
     if record:
-        if rows or not blocks:
-            blocks.append(np.array(rows, dtype=float).reshape(-1, len(COLUMNS)))
-        arr = np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
+        if table is not None:
+            if rows:
+                table[filled:filled + len(rows)] = rows
+            arr = table[:filled + len(rows)]  # a stopped run: the rows driven
+        else:
+            if rows or not blocks:
+                blocks.append(np.array(rows, dtype=float).reshape(-1, len(COLUMNS)))
+            arr = np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
         del blocks, rows
         series = {name: arr[:, i] for i, name in enumerate(COLUMNS)}
     extra: dict[str, Any] = {}
