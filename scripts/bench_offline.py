@@ -120,7 +120,7 @@ def main() -> int:
             raise SystemExit(f"bench: no such log: {log}")
         raw = mcap_read_floor(log, n)
         size = log.stat().st_size / 1e6
-        rep, rep_rss, _ = median_of(n, opener("replay", str(log), "--no-progress", "--json"))
+        rep, rep_rss, _ = median_of(n, opener("replay", str(log), "--no-progress"))
         ana, ana_rss, _ = median_of(n, opener("analyze", str(log), "--out", str(tmp / "analysis"), "--no-progress",
                                               "--quiet", "--json"))
         print(f"  2. replay of a full NEDC log ({size:.1f} MB): {rep:6.2f} s wall, {rep_rss:.0f} MB (target <= 8 s); "
