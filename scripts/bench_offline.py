@@ -11,8 +11,9 @@ Rows (issue 17's targets, measured on the project's 2-core machine):
    importing the modules of ``opener simulate`` and exiting;
 2. ``opener replay`` / ``opener analyze`` of a full NEDC log recorded by ``opener
    run`` (targets <= 8 s / <= 5 s), beside reading every message of the same MCAP
-   with the mcap library and nothing else (``--log`` reuses a log; else one is
-   recorded first, which takes minutes on a slow machine);
+   with the mcap library and nothing else (not a floor: the rig's own reader,
+   ``bench/logs/mcap_log.py``, is faster than the library's; ``--log`` reuses a
+   log, else one is recorded first, which takes minutes on a slow machine);
 3. the default ``opener study`` (20 designs x 5 cycles, local executor, target
    <= 300 s), beside its 100 runs' loop time summed and shared over the cores;
 4. the ECU's step time, p99 over a full FTP-75 (``scripts/bench_ecu.py``, BM13;
@@ -124,8 +125,8 @@ def main() -> int:
         ana, ana_rss, _ = median_of(n, opener("analyze", str(log), "--out", str(tmp / "analysis"), "--no-progress",
                                               "--quiet", "--json"))
         print(f"  2. replay of a full NEDC log ({size:.1f} MB): {rep:6.2f} s wall, {rep_rss:.0f} MB (target <= 8 s); "
-              f"analyze {ana:6.2f} s, {ana_rss:.0f} MB (target <= 5 s); floor: mcap reads it in {raw:.2f} s "
-              f"(+ start {floor:.2f} s)")
+              f"analyze {ana:6.2f} s, {ana_rss:.0f} MB (target <= 5 s); reference: the mcap library reads its "
+              f"messages in {raw:.2f} s")
 
     if "study" in rows:
         walls, loops = [], []
