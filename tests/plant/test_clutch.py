@@ -251,3 +251,50 @@ def test_free_rotor_engaging_follows_the_axle(params):
     assert loss == pytest.approx(heat[0] + heat[3] + drag * w_avg, rel=1e-12)
     assert p_el == pytest.approx(0.5 * j * (wa * wa - w0 * w0) / dt + loss, rel=1e-12)
     assert e_sync == pytest.approx(p_el * dt, rel=1e-12)
+
+
+def test_sync_power_is_drawn_exactly_while_synchronising_and_engaging(params):
+    """sync_power_w (0 in the shipped plant; the sensitivity study's cost knob) adds exactly
+    its power to the electrical power and to the inverter's heat in the synchronising and
+    engaging steps, and nothing while the clutch is open."""
+    import dataclasses
+
+    mot, dt = PMSM(params.pmsm), 0.01
+    j = params.pmsm.rotor_inertia_kgm2 + params.driveline.gear_inertia_kgm2
+    costly = dataclasses.replace(params.clutch, sync_power_w=2500.0)
+    assert params.clutch.sync_power_w == 0.0
+    for state, w0 in ((Clutch.SYNCHRONISING, 200.0), (Clutch.ENGAGING, 298.0)):
+        a = free_rotor(state, state, w0, 300.0, 70.0, 60.0, 400.0, mot, j, params.clutch, dt, 0.0, 0.0)
+        b = free_rotor(state, state, w0, 300.0, 70.0, 60.0, 400.0, mot, j, costly, dt, 0.0, 0.0)
+        assert b[0] == a[0]                                    # the rotor moves the same
+        assert b[1] - a[1] == pytest.approx(2500.0, rel=1e-12)  # electrical power
+        assert b[2] - a[2] == pytest.approx(2500.0, rel=1e-12)  # loss
+        assert b[3][3] - a[3][3] == pytest.approx(2500.0, rel=1e-12) and b[3][:3] == a[3][:3]  # inverter heat
+        assert b[5] - a[5] == pytest.approx(2500.0 * dt, rel=1e-9)  # e_sync
+    a = free_rotor(Clutch.OPEN, Clutch.OPEN, 200.0, 300.0, 70.0, 60.0, 400.0, mot, j, costly, dt, 0.0, 0.0)
+    assert a[1] == 0.0 and a[2] == 0.0
+
+
+def test_a_whole_synchronisation_costs_the_sync_power_times_its_duration(params):
+    """In the plant: one open-close sequence with 2.5 kW more costs 2.5 kW x the steps it
+    spent synchronising and engaging, and the energy balance still closes."""
+    import dataclasses
+
+    from vehicle_sim.plant.model import Plant
+
+    def one(clutch_params):
+        plant = Plant(dataclasses.replace(params, clutch=clutch_params))
+        s = plant.initial_state()
+        s.v = V
+        s.w_front = plant.lon.motor_speed(V)
+        s, _ = cruise(plant, s, True, 20)
+        s, _ = cruise(plant, s, False, 200)
+        e0 = s.e_sync
+        s, closing = cruise(plant, s, True, 150)
+        steps = sum(st.clutch in (Clutch.SYNCHRONISING, Clutch.ENGAGING) for st, _ in closing)
+        return s.e_sync - e0, steps
+
+    base, n0 = one(params.clutch)
+    costly, n1 = one(dataclasses.replace(params.clutch, sync_power_w=2500.0))
+    assert n0 == n1 and 30 < n0 < 100
+    assert costly - base == pytest.approx(2500.0 * n0 * DT, rel=0.02)

@@ -36,6 +36,7 @@ CASES = [
      "pmsm.taper_start_rpm: must be below pmsm.max_speed_rpm"),
     (lambda t: re.sub(r"^both_motors_recuperate = .*$", "both_motors_recuperate = 1", t, flags=re.M),
      "esp_hev.both_motors_recuperate: expected true or false"),
+    (lambda t: t.replace("[clutch]\n", "[clutch]\nsync_power_w = -1.0\n"), "clutch.sync_power_w: must be >= 0"),
     (lambda t: t + "\n[vehicle\n", "not valid TOML"),
     (lambda t: t.replace("[thermal]", "thermal = 3\n[thermal2]"), "unknown section"),
 ]
@@ -58,3 +59,11 @@ def test_missing_file(tmp_path):
 def test_replace_overrides_a_key(params):
     p = params.replace(vehicle__mass_kg=1500.0)
     assert p.vehicle.mass_kg == 1500.0 and params.vehicle.mass_kg != 1500.0
+
+
+def test_a_key_added_after_1_0_0_may_be_left_out(tmp_path, params):
+    # clutch.sync_power_w came with the synchronisation-sensitivity study; a file from before
+    # loads as the plant it described (0 W), one that gives it gets its value.
+    assert "sync_power_w" not in TEXT and params.clutch.sync_power_w == 0.0
+    given = load_params(write(tmp_path, TEXT.replace("[clutch]\n", "[clutch]\nsync_power_w = 1500.0\n")))
+    assert given.clutch.sync_power_w == 1500.0

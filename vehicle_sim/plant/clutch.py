@@ -150,6 +150,9 @@ def free_rotor(
     tot = iron + mech
     q_iron = drag_w * iron / tot if tot > 0.0 else 0.0
     q_mech = drag_w - q_iron
+    # sync_power_w (0 in the shipped plant) is drawn on top while synchronising and engaging
+    # and ends as heat in the inverter: the cost a richer model might add, for the sensitivity study.
+    q_inv += p.sync_power_w
     loss = q_cu + q_inv + drag_w
     # Kinetic energy of the rotor + every loss, exactly: J w dw = ΔKE.
     p_el = 0.5 * j * (w1 * w1 - w_rotor * w_rotor) / dt + loss

@@ -112,6 +112,7 @@ class ClutchParams:
     sync_settle_time_s: float
     engage_time_s: float
     disengage_time_s: float
+    sync_power_w: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -175,7 +176,7 @@ _MAY_BE_ZERO = {
     "auxiliary_power_w", "iron_loss_rotor_share", "friction_loss_w_per_rad_s",
     "windage_loss_w_per_rad3_s3", "eddy_loss_w_per_rad2_s2", "hysteresis_loss_w_per_rad_s",
     "inverter_resistance_ohm", "inverter_standby_w", "inverter_switching_w_per_a",
-    "gear_inertia_kgm2", "fw_torque_factor", "rotor_to_coolant_w_per_k", "fan_w_per_k",
+    "gear_inertia_kgm2", "fw_torque_factor", "rotor_to_coolant_w_per_k", "fan_w_per_k", "sync_power_w",
 }
 _ANY_SIGN = {
     "remanence_coeff_per_k", "ambient_c", "initial_stator_c", "initial_rotor_c",
@@ -252,6 +253,7 @@ RANGES: dict[str, dict[str, tuple[float, float]]] = {
         "sync_settle_time_s": (0.01, 1.0),       # 0.10
         "engage_time_s": (0.035, 3.5),           # 0.35
         "disengage_time_s": (0.01, 1.0),         # 0.10
+        "sync_power_w": (0.0, 50000.0),          # 0 (the synchronisation-sensitivity study's knob)
     },
     "esp_hev": {
         "max_brake_decel_ms2": (1.0, 20.0),      # 10 (2 g: beyond any tyre on a road)
@@ -387,8 +389,12 @@ def params_from_dict(data: dict[str, Any], source: str = "<dict>", digest: str =
         names = [f.name for f in fields(cls)]
         check_keys(table, names, name, ParameterError, source)
         kwargs = {}
+        # A key added after 1.0.0 has a default that leaves the plant as it was: older files load.
+        optional = {f.name for f in fields(cls) if f.default is not dataclasses.MISSING}
         for key in names:
             if key not in table:
+                if key in optional:
+                    continue
                 raise ParameterError(f"{source}: missing key {name}.{key}")
             try:
                 kwargs[key] = _convert(name, key, table[key], hints[key])
