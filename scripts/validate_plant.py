@@ -16,7 +16,16 @@ from pathlib import Path
 
 from firmware_py.shell import OneLineParser
 from vehicle_sim.bench import performance, plots
-from vehicle_sim.bench.offline.validation import check, format_tables, validate_cycles
+from vehicle_sim.bench.offline.validation import (
+    HELD_OUT_CYCLES,
+    THESIS_IMPROVEMENT,
+    check,
+    format_tables,
+    orderings,
+    read_study,
+    single_motor,
+    validate_cycles,
+)
 from vehicle_sim.plant.model import PlantOptions
 from vehicle_sim.plant.parameters import load_params
 
@@ -47,6 +56,19 @@ def main() -> int:
         o = r.metrics["oracle"]
         print(f"  {r.cycle:20s} {r.metrics['fifty']['dsoc_pct']:13.3f} {o['dsoc_pct']:14.3f} {r.improvement_pct:14.2f} "
               f"{o['switches']:5d} {o['syncs']:6d} {o['sync_kwh'] * 1000:8.1f}")
+    print("\nHeld out (what the calibration fit never saw; the orderings from docs/study/results.csv):")
+    by = {r.cycle: r for r in results}
+    for c in HELD_OUT_CYCLES:
+        if c in by:
+            print(f"  optimal split's gain on {c:20s} {by[c].improvement_pct:6.2f} %  (thesis {THESIS_IMPROVEMENT[c]:.2f} %)")
+    study = ROOT / "docs" / "study" / "results.csv"
+    if study.exists():
+        rows = read_study(study)
+        tau, one = orderings(rows), single_motor(rows)
+        print(f"  {'cycle':20s} {'τ ΔSOC_imp':>10s} {'τ #switches':>11s} {'BM3 ours':>9s} {'thesis':>7s} {'BM4 ours':>9s} {'thesis':>7s}")
+        for c, t in tau.items():
+            (o3, t3), (o4, t4) = one[c]["BM3"], one[c]["BM4"]
+            print(f"  {c:20s} {t['dsoc_imp_pct']:10.3f} {t['switches']:11.3f} {o3:9.2f} {t3:7.2f} {o4:9.2f} {t4:7.2f}")
     bad = check(results) + [f"physical set-up: {b}" for b in check(physical)]
     if not 135.0 <= vmax <= 145.0:
         bad.append(f"top speed {vmax:.1f} km/h outside 140 ± 5 km/h")

@@ -1,10 +1,54 @@
-"""The plant against the thesis (appendix B) on every shipped cycle: the bounds of docs/plant.md, Validation."""
+"""Validation of the plant on what its calibration never saw (docs/plant.md, Validation).
+
+The fit (tests/bench/test_plant_fit.py) used four numbers of appendix B: ΔSOC of BM5
+and BM1 on NEDC and FTP-75. Everything here is held out: the ordering of the other
+19 designs of appendix B on all five cycles, front only (BM3) against rear only (BM4),
+the optimal split's gain on the three Artemis cycles. The figures asserted are the ones
+the plant reaches; the thesis's are beside them in docs/plant.md. They are asserted
+tightly on purpose: a change of the plant that moves them must say so there.
+
+The appendix-B orderings come from the shipped study (docs/study/results.csv, 100 full
+runs, 9-35 min here); a fresh run of three of its rows shows the table is this code's.
+"""
+
+import json
 
 import pytest
 
 from vehicle_sim.bench.offline import performance
-from vehicle_sim.bench.offline.validation import THESIS_DSOC, check, validate_cycles
+from vehicle_sim.bench.offline.validation import (
+    HELD_OUT_CYCLES,
+    THESIS_IMPROVEMENT,
+    orderings,
+    read_study,
+    single_motor,
+    validate_cycles,
+)
 from vehicle_sim.driving.cycles import BUILTIN
+
+# Kendall τ-b, ours against the thesis's ordering of the 19 designs other than BM5.
+TAU = {  # cycle: (by ΔSOC_imp, by switches)
+    "nedc": (0.5194, 0.7856),
+    "ftp75": (0.6190, 0.9789),
+    "artemis-urban": (0.8214, 0.8667),
+    "artemis-rural": (0.6071, 0.9850),
+    "artemis-motorway130": (0.5476, 0.8408),
+}
+# ΔSOC_imp % vs BM5 of front only (BM3) and rear only (BM4): ours (thesis: BM3 ≈ BM4).
+SINGLE_MOTOR = {
+    "nedc": (-2.24, 5.26),
+    "ftp75": (-4.05, 3.13),
+    "artemis-urban": (-8.55, -3.25),
+    "artemis-rural": (-2.17, 4.40),
+    "artemis-motorway130": (-0.86, 7.54),
+}
+# The optimal split's gain over 50:50 on the cycles the fit did not use (thesis: 4.58, 4.45, 5.29).
+HELD_OUT_IMPROVEMENT = {"artemis-urban": 3.61, "artemis-rural": 4.51, "artemis-motorway130": 5.13}
+
+
+@pytest.fixture(scope="module")
+def study(root):
+    return read_study(root / "docs" / "study" / "results.csv")
 
 
 @pytest.fixture(scope="module")
@@ -13,15 +57,43 @@ def results():
 
 
 @pytest.mark.slow
-def test_every_bound_holds(results):
-    assert check(results) == []
+@pytest.mark.parametrize("cycle,design", [("nedc", "BM3"), ("nedc", "BM4"), ("artemis-urban", "BM13")])
+def test_the_shipped_study_is_this_codes(study, opener_process, cycle, design):
+    p = opener_process("simulate", "--cycle", cycle, "--strategy", design, "--no-sync", "--hold-temperatures", "60",
+                       "--no-reference", "--json", "--no-progress")
+    assert p.returncode == 0, p.stderr
+    row = next(r for r in study if r["cycle"] == cycle and r["design"] == design)
+    sim = json.loads(p.stdout)
+    assert sim["dsoc_pct"] == pytest.approx(float(row["dsoc_pct"]), rel=1e-9)
+    assert sim["switches"] == int(row["switches"])
+
+
+def test_the_orderings_of_appendix_b(study):
+    tau = orderings(study)
+    assert set(tau) == set(TAU)
+    for cycle, (by_dsoc, by_switches) in TAU.items():
+        assert tau[cycle]["designs"] == 19
+        assert tau[cycle]["dsoc_imp_pct"] == pytest.approx(by_dsoc, abs=0.0001), cycle
+        assert tau[cycle]["switches"] == pytest.approx(by_switches, abs=0.0001), cycle
+
+
+def test_front_only_against_rear_only(study):
+    got = single_motor(study)
+    for cycle, (bm3, bm4) in SINGLE_MOTOR.items():
+        (ours3, thesis3), (ours4, thesis4) = got[cycle]["BM3"], got[cycle]["BM4"]
+        assert abs(thesis3 - thesis4) < 0.03          # the thesis: BM3 ≈ BM4
+        assert (ours3, ours4) == pytest.approx((bm3, bm4), abs=0.005), cycle
+        # Ours: the rear motor, which cannot be decoupled, idles energised behind the front.
+        assert ours4 - ours3 > 5.0
 
 
 @pytest.mark.slow
-def test_dsoc_within_ten_percent_of_thesis(results):
+def test_the_optimal_split_on_the_cycles_the_fit_did_not_use(results):
     by = {r.cycle: r for r in results}
-    for (cyc, pol), ref in THESIS_DSOC.items():
-        assert by[cyc].metrics[pol]["dsoc_pct"] == pytest.approx(ref, rel=0.10)
+    assert set(HELD_OUT_CYCLES) == set(HELD_OUT_IMPROVEMENT)
+    for cycle, ours in HELD_OUT_IMPROVEMENT.items():
+        assert cycle in THESIS_IMPROVEMENT
+        assert by[cycle].improvement_pct == pytest.approx(ours, abs=0.005), cycle
 
 
 @pytest.mark.slow

@@ -62,6 +62,8 @@ OPTIONS = [
     *[(c, "--bitrate", I, 1, 1_000_000, False) for c in ("run", "track", "replay", "record", "ecu", "sim")],
     *[(c, "--jobs", I, 1, 256, False) for c in ("study", "train-predictor")],
     *[(c, "--seed", I, 0, SEED_MAX, False) for c in ("study", "train-predictor", "track")],
+    ("study", "--to-torque", F, 0.0, 10.0, True),
+    ("study", "--sync-power", F, 0.0, 50000.0, False),
     ("optimize", "--from", F, 0.0, DAY, False),
     ("optimize", "--to", F, 0.0, DAY, False),
     ("optimize", "--u0", F, 0.0, 1.0, False),

@@ -124,3 +124,43 @@ def format_tables(results: list[CycleValidation], params: PlantParams) -> str:
                 f"  {r.cycle:20s} {pol:6s} {m['battery_chemical_kwh']:11.4f} {m['traction_wheel_kwh']:9.4f} "
                 f"{m['recuperated_wheel_kwh']:7.4f} {m['friction_brake_kwh']:8.4f} {losses:7.4f} {m['energy_balance_residual_pct']:11.2e} {m['energy_balance_soc_residual_pct']:11.2e}")
     return "\n".join(lines)
+
+
+# -- held out: what the calibration fit (plant_fit) never saw ------------------------------
+
+def read_study(path) -> list[dict[str, Any]]:
+    """The rows of an ``opener study`` results.csv (ours beside the thesis's appendix B)."""
+    import csv
+
+    with open(path, newline="", encoding="utf-8") as fh:
+        return list(csv.DictReader(fh))
+
+
+def orderings(rows: list[dict[str, Any]], reference: str = "BM5") -> dict[str, dict[str, float]]:
+    """Kendall's τ-b, per cycle, between the thesis's and our ordering of the designs other
+    than the reference, by ΔSOC_imp and by number of switches (scipy.stats.kendalltau:
+    τ-b counts tied designs, such as the three that never switch, fairly)."""
+    from scipy.stats import kendalltau
+
+    out: dict[str, dict[str, float]] = {}
+    for cyc in sorted({r["cycle"] for r in rows}):
+        rr = [r for r in rows if r["cycle"] == cyc and r["design"] != reference and r["thesis_dsoc_imp_pct"]]
+        out[cyc] = {
+            key: float(kendalltau([float(r[key]) for r in rr], [float(r[f"thesis_{key}"]) for r in rr]).statistic)
+            for key in ("dsoc_imp_pct", "switches")
+        }
+        out[cyc]["designs"] = len(rr)
+    return out
+
+
+def single_motor(rows: list[dict[str, Any]]) -> dict[str, dict[str, tuple[float, float]]]:
+    """ΔSOC_imp (ours, thesis's) of front only (BM3) and rear only (BM4) per cycle:
+    with BM5 (= 0 by definition) the relative positions the thesis reports as BM3 ≈ BM4."""
+    out: dict[str, dict[str, tuple[float, float]]] = {}
+    for r in rows:
+        if r["design"] in ("BM3", "BM4"):
+            out.setdefault(r["cycle"], {})[r["design"]] = (float(r["dsoc_imp_pct"]), float(r["thesis_dsoc_imp_pct"]))
+    return out
+
+
+HELD_OUT_CYCLES = tuple(c for c in THESIS_IMPROVEMENT if c not in {cyc for cyc, _ in THESIS_DSOC})
