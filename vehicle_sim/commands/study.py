@@ -30,10 +30,17 @@ from vehicle_sim.plant.parameters import load_params
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("study", help="the calibration study of chapter 3: designs x cycles -> appendix-B tables, "
                                             "fig. 3.6-3.10, a report against the thesis")
-    p.add_argument("--preset", choices=["chapter3.2", "chapter3.3"],
+    p.add_argument("--preset", choices=["chapter3.2", "chapter3.3", "sync-sensitivity"],
                    help="chapter3.2 (default): BM1-BM20 on NEDC, FTP-75 and the AVL stand-ins, ideal clutch; "
                         "chapter3.3: synchronisation effects and the predictor (BM2, BM13, PRED2/4/6, PERFECT2/4/6 "
-                        "on the four real-life cycles, --sync), tables 3.6-3.8, fig. 3.18/3.19")
+                        "on the four real-life cycles, --sync), tables 3.6-3.8, fig. 3.18/3.19; "
+                        "sync-sensitivity: BM2, BM13, PRED4, PERFECT4 on those cycles and BM2, BM13 on course 2 "
+                        "over a grid of synchronisation time and cost (--to-torque, --sync-power)")
+    p.add_argument("--to-torque", nargs="+", metavar="S", type=positive_float(10.0, "s"),
+                   help="sync-sensitivity: times from a synchronised rotor to torque, settle + engage "
+                        "(default 0.45 1 2; the shipped plant 0.45)")
+    p.add_argument("--sync-power", nargs="+", metavar="W", type=finite_float(0.0, 50000.0, unit="W"),
+                   help="sync-sensitivity: power drawn on top while synchronising and engaging (default 0 3000 10000)")
     p.add_argument("--cycles", nargs="+", metavar="NAME",
                    help="default: NEDC, FTP-75 and the three stand-ins for the AVL cycles")
     p.add_argument("--strategies", nargs="+", metavar="BMx",
@@ -67,6 +74,10 @@ def add_subparser(subparsers) -> None:
 
 
 def _do_study(args: argparse.Namespace) -> int:
+    if args.preset == "sync-sensitivity":
+        return _do_sync_sensitivity(args)
+    if args.to_torque or args.sync_power:
+        raise UsageError("--to-torque and --sync-power belong to --preset sync-sensitivity")
     preset = study.PRESETS.get(args.preset or "chapter3.2")
     args.cycles = args.cycles or preset["cycles"]
     args.strategies = args.strategies or preset["strategies"]
@@ -110,4 +121,47 @@ def _do_study(args: argparse.Namespace) -> int:
                     "runs": [{"cycle": c, "design": d, **m} for (c, d), m in sorted(res.results.items())]})
     else:
         print(study.summary_text(res))
+    return 0
+
+
+def _do_sync_sensitivity(args: argparse.Namespace) -> int:
+    from vehicle_sim.bench.studies import sync_sensitivity as sens
+
+    for flag, given in (("--strategies", args.strategies), ("--sync/--no-sync", args.sync is not None),
+                        ("--alpha/--beta", args.alpha or args.beta), ("--thermal", args.thermal),
+                        ("--no-held-out", args.no_held_out)):
+        if given:
+            raise UsageError(f"{flag} does not apply to --preset sync-sensitivity (it runs its own designs and set-up)")
+    executor = executor_from_args(args)
+    cycles = [canonical_name(c) for c in (args.cycles or sens.CYCLES)]
+    for c in cycles:
+        get_cycle(c)
+    params = load_params(args.params)
+    settle = params.clutch.sync_settle_time_s
+    to_torque = tuple(args.to_torque or sens.TO_TORQUE_S)
+    for t in to_torque:
+        if t <= settle:
+            raise UsageError(f"--to-torque {t:g}: must be above the settle time, {settle:g} s")
+    resolve_calibration(args)
+    out = args.out or Path("out") / f"sync_sensitivity_{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OpenerError(f"cannot write to {out}: {exc.strerror or exc}", EXIT_FAILED) from None
+    cfg = sens.SensitivityConfig(out=out, cycles=cycles, to_torque_s=to_torque,
+                                 sync_power_w=tuple(args.sync_power if args.sync_power is not None else sens.SYNC_POWER_W),
+                                 params_path=str(args.params) if args.params else None,
+                                 ecu_path=str(args.ecu_calibration) if args.ecu_calibration else None,
+                                 map_path=str(args.motor_map) if args.motor_map else None,
+                                 predictor_path=str(args.predictor) if args.predictor else None,
+                                 duration_s=args.duration, seed=args.seed, jobs=args.jobs, figures=not args.no_figures)
+    res = sens.run(cfg, progress=not args.no_progress and not args.json, executor=executor)
+    files = sens.write(res)
+    if args.json:
+        print_json({"wall_s": res.wall_s, "out": str(out), "files": [str(p) for p in files],
+                    "runs": [{"to_torque_s": k[0][0], "sync_power_w": k[0][1], "drive": k[1], "design": k[2],
+                              "driver_seed": k[3], **m} for k, m in sorted(res.runs.items(), key=lambda kv: str(kv[0]))]})
+    else:
+        print(sens.tables_text(res))
+        print("wrote " + ", ".join(str(p) for p in files))
     return 0
