@@ -321,7 +321,9 @@ def test_an_interrupted_export_leaves_the_old_file_and_no_part(signum, status, r
         deadline = time.monotonic() + 60
         while not _leftovers(tmp_path) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.001)
-        assert _leftovers(tmp_path), "the export never began writing"  # it writes for about a second
+        # It writes for about a second; if it ended before, say how (a failure flaked here once, under load).
+        assert _leftovers(tmp_path), ("the export never began writing", proc.poll(),
+                                      proc.stderr.read() if proc.poll() is not None else "")
         proc.send_signal(signum)
         _, err = proc.communicate(timeout=60)
     finally:

@@ -169,6 +169,8 @@ def test_any_number_parses_within_its_bounds_or_is_refused(capsys, option, text)
         _one_line(capsys.readouterr().err, opt.lstrip("-"))
         return
     v = ns[{"--from": "t_from", "--to": "t_to"}.get(opt, opt.lstrip("-").replace("-", "_"))]
+    if isinstance(v, list):  # an option of several values (nargs="+") read from one
+        (v,) = v
     assert isinstance(v, int if kind == I else float) and math.isfinite(v)
     assert (v > lo if lo_open else v >= lo) and v <= hi, (opt, text, v)
 
