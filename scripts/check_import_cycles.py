@@ -9,9 +9,12 @@ cycle here. A package's ``__init__`` is not counted as importing its children.
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 import grimp
+
+from firmware_py.shell import OneLineParser
 
 PACKAGES = ("dbc", "firmware_py", "vehicle_sim")
 
@@ -51,6 +54,7 @@ def cycles(graph) -> list[list[str]]:
 
 
 def main() -> int:
+    OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     graph = grimp.build_graph(*PACKAGES, include_external_packages=False)
     found = cycles(graph)
     for comp in found:

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from firmware_py.shell import OneLineParser
-from vehicle_sim.bench import performance, plots
+from vehicle_sim.bench.offline import performance, plots
 from vehicle_sim.bench.offline.validation import (
     HELD_OUT_CYCLES,
     THESIS_IMPROVEMENT,

@@ -310,9 +310,20 @@ def test_mf4_without_asammdf_says_what_to_install(run_log, tmp_path, root, one_l
     assert os.listdir(tmp_path) == []
 
 
+@pytest.fixture(scope="module")
+def long_log(tmp_path_factory, opener):
+    """120 s of NEDC: an export of it writes for a second or more, long enough to be caught
+    writing (the 10 s log's export had become too quick to catch reliably: it failed so twice running)."""
+    log = tmp_path_factory.mktemp("export_long") / "long.mcap"
+    p = opener("run", "--no-reference", "--cycle", "NEDC", "--duration", "120", "--embedded", "--log", log,
+               timeout=600)
+    assert p.returncode == 0, p.stderr
+    return log
+
+
 @pytest.mark.parametrize("signum, status", [(signal.SIGTERM, 1), (signal.SIGINT, 130)])
-def test_an_interrupted_export_leaves_the_old_file_and_no_part(signum, status, run_log, tmp_path, root):
-    log, _, _ = run_log
+def test_an_interrupted_export_leaves_the_old_file_and_no_part(signum, status, long_log, tmp_path, root):
+    log = long_log
     out = tmp_path / "x.asc"
     out.write_text("mine\n")
     proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "export", str(log), str(out), "--overwrite"],
@@ -321,7 +332,7 @@ def test_an_interrupted_export_leaves_the_old_file_and_no_part(signum, status, r
         deadline = time.monotonic() + 60
         while not _leftovers(tmp_path) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.001)
-        # It writes for about a second; if it ended before, say how (a failure flaked here once, under load).
+        # It writes for a second or more; if it ended before, say how.
         assert _leftovers(tmp_path), ("the export never began writing", proc.poll(),
                                       proc.stderr.read() if proc.poll() is not None else "")
         proc.send_signal(signum)
