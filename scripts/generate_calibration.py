@@ -49,7 +49,7 @@ TEMPS = np.array([20.0, 60.0, 100.0, 140.0])
 def power(motor: PMSM, m_total: float, u: float, w: float, v: float, tf: float, tr: float) -> float | None:
     mf = u * m_total
     mr = m_total - mf
-    lim = motor.max_torque(w, v)
+    lim = motor.max_torque(w, v, ROTOR_C)
     if abs(mf) > lim + 1e-9 or abs(mr) > lim + 1e-9:
         return None
     p = mr * w + motor.loss(mr, w, tr, ROTOR_C, v)
@@ -95,7 +95,7 @@ def threshold_line(motor: PMSM, v: float = 305.0, t: float = 60.0) -> np.ndarray
     out = []
     for rpm in SPEED_RPM:
         w = rpm * RPM
-        m_max1 = motor.max_torque(w, v)
+        m_max1 = motor.max_torque(w, v, t)
         if m_max1 <= 0.0:
             out.append(0.0)
             continue

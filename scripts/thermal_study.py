@@ -219,13 +219,21 @@ def report(out, sens, obsr, nres, scen, keys, wall, loop=None) -> None:
          "| speed | torque | Δη₁ [pp] | Δη₂ [pp] | (Δη₁-Δη₂)/Δη₁ |", "|---|---|---|---|---|"]
     for rpm, r in sens.items():
         L.append(f"| {rpm} rpm | {r['torque_nm']:.0f} Nm | {r['d_eta1_pp']:.2f} | {r['d_eta2_pp']:.2f} | {100 * r['ratio']:.0f} % |")
+    d1 = [r["d_eta1_pp"] for r in sens.values()]
+    d2 = [r["d_eta2_pp"] for r in sens.values()]
+    rotor = ("a hotter rotor *raises* η at every one of these speeds (Δη₂ < 0)" if max(d2) < 0 else
+             "a hotter rotor lowers η at every one of these speeds" if min(d2) > 0 else
+             f"a hotter rotor lowers η at {', '.join(f'{k} rpm' for k, r in sens.items() if r['d_eta2_pp'] > 0)} "
+             f"and raises it at {', '.join(f'{k} rpm' for k, r in sens.items() if r['d_eta2_pp'] <= 0)}")
     L += ["", "The thesis: the rotor about 20 % less sensitive than the stator, both lowering η, and deviations "
-          "\"of more than 5 %\" over the range. Our PMSM model disagrees on both counts: a hotter stator costs "
-          "0.8-0.9 pp (the copper resistance rises 0.39 %/K, but at 30 kW and high speed copper is not the "
-          "dominant loss), and a hotter rotor *raises* η (Δη₂ < 0): the magnet's flux falls with temperature "
-          "(-0.1 %/K), which needs a little more q-current but cuts the iron losses (∝ φ²) and the field-"
-          "weakening current that dominate at high speed (docs/plant.md). The thesis's black-box Simulink map "
-          "does not say which losses it contains; ours follows from the physics it names.", "",
+          "\"of more than 5 %\" over the range. Our PMSM model has smaller deviations: a hotter stator costs "
+          f"{min(d1):.2f}-{max(d1):.2f} pp (the copper resistance rises 0.39 %/K, but at 30 kW and high speed "
+          f"copper is not the dominant loss), and {rotor}. The magnet's flux falls with temperature (-0.1 %/K), "
+          "which needs more q-current per Nm; in field weakening, though, the inverter's voltage limit and not the "
+          "magnet sets the air-gap flux, so the iron loss does not change, and a weaker magnet needs less "
+          "d-current to be weakened, which at high speed and 30 kW can outweigh the extra q-current "
+          "(docs/plant.md). The thesis's black-box Simulink map does not say which losses it contains; ours "
+          "follows from the physics it names.", "",
           "![fig 4.3](fig4_3_sensitivity.png)", "",
           "## Observer validation (§4.5.1, fig. 4.6/4.7)", "",
           "The ECU's observer (eq. 4.6, open loop, rotors held) on each run's torques and speeds against the "

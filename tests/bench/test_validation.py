@@ -28,19 +28,19 @@ from vehicle_sim.driving.cycles import BUILTIN
 
 # Kendall τ-b, ours against the thesis's ordering of the 19 designs other than BM5.
 TAU = {  # cycle: (by ΔSOC_imp, by switches)
-    "nedc": (0.5194, 0.7856),
-    "ftp75": (0.6190, 0.9789),
-    "artemis-urban": (0.8214, 0.8667),
-    "artemis-rural": (0.6071, 0.9850),
-    "artemis-motorway130": (0.5476, 0.8408),
+    "nedc": (0.6627, 0.8194),
+    "ftp75": (0.6548, 0.9120),
+    "artemis-urban": (0.8571, 0.9305),
+    "artemis-rural": (0.6548, 0.9249),
+    "artemis-motorway130": (0.5238, 0.8769),
 }
 # ΔSOC_imp % vs BM5 of front only (BM3) and rear only (BM4): ours (thesis: BM3 ≈ BM4).
 SINGLE_MOTOR = {
-    "nedc": (-2.24, 5.26),
-    "ftp75": (-4.05, 3.13),
-    "artemis-urban": (-8.55, -3.25),
-    "artemis-rural": (-2.17, 4.40),
-    "artemis-motorway130": (-0.86, 7.54),
+    "nedc": (-3.17, 4.13),
+    "ftp75": (-5.61, 1.99),
+    "artemis-urban": (-11.50, -4.96),
+    "artemis-rural": (-3.14, 2.46),
+    "artemis-motorway130": (-1.28, 5.19),
 }
 # The optimal split's gain over 50:50 on the cycles the fit did not use (thesis: 4.58, 4.45, 5.29).
 HELD_OUT_IMPROVEMENT = {"artemis-urban": 3.61, "artemis-rural": 4.51, "artemis-motorway130": 5.13}

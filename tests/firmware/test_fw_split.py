@@ -118,7 +118,7 @@ def test_lookup_against_brute_force_on_random_points(cal, params):
         w = n * RPM
         v = rng.uniform(265, 340)
         tf, tr = rng.uniform(25, 130), rng.uniform(25, 130)
-        m = rng.uniform(1, 2 * motor.max_torque(w, v))
+        m = rng.uniform(1, 2 * motor.max_torque(w, v, 60.0))
         u_tab = lookup(mm.traction, m, n, v, tf, tr)
         lim = envelope_torque(mm.envelope, n, v)
         if max(u_tab, 1 - u_tab) * m > lim or (u_tab == 0 and m > lim):
@@ -127,7 +127,7 @@ def test_lookup_against_brute_force_on_random_points(cal, params):
 
         def p(u):
             mf, mr = u * m, (1 - u) * m
-            if max(mf, mr) > motor.max_torque(w, v) + 1e-9:
+            if max(mf, mr) > motor.max_torque(w, v, 60.0) + 1e-9:
                 return math.inf
             out = mr * w + motor.loss(mr, w, tr, 60.0, v)
             return out + (mf * w + motor.loss(mf, w, tf, 60.0, v) if u > 0 else 0.0)

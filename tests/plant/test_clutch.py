@@ -189,8 +189,8 @@ def test_free_rotor_spins_down_on_its_drag(params):
     mot, p, dt = PMSM(params.pmsm), params.clutch, 0.01
     j = params.pmsm.rotor_inertia_kgm2 + params.driveline.gear_inertia_kgm2
     w0 = 300.0
-    drag = _drag(params, w0, 60.0)  # 0.872 Nm at 300 rad/s and 60 °C
-    assert drag == pytest.approx(0.872144, rel=1e-6)
+    drag = _drag(params, w0, 60.0)  # (0.6 + 1e-4 * 300) 0.96² + 0.08 + 2e-7 * 300² = 0.679 Nm at 60 °C
+    assert drag == pytest.approx(0.678608, rel=1e-6)
     w1, p_el, loss, heat, e_spin, e_sync = free_rotor(Clutch.OPEN, Clutch.OPEN, w0, 250.0, 70.0, 60.0, 400.0,
                                                       mot, j, p, dt, 5.0, 7.0)
     assert w1 == pytest.approx(w0 - drag / j * dt, rel=1e-12)

@@ -17,7 +17,7 @@ def write(tmp_path: Path, text: str) -> Path:
 
 
 def test_shipped_file_loads_with_digest(params):
-    assert params.meta.version == "1.0.0" and len(params.digest) == 16
+    assert params.meta.version == "1.1.0" and len(params.digest) == 16
     assert params.vehicle.mass_kg > 1000 and params.driveline.ratio == pytest.approx(8.52)
 
 

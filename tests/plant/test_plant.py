@@ -85,6 +85,21 @@ def test_torque_commands_are_clamped_to_the_envelope_and_nan_ignored(params):
     assert s.m_front == 0.0
 
 
+def test_a_hot_magnet_gets_the_torque_of_the_current_limit(params):
+    # 150 °C: phi = 0.87, so 305 A give 0.72 * 0.87 * 305 = 191.0 Nm; the plant clamps a
+    # 210 Nm command there and counts the clamp, at 20 km/h (no field weakening)
+    limit = 0.72 * 0.87 * 305.0
+    for temp, expect in ((60.0, 210.0), (150.0, limit)):
+        plant = Plant(params, PlantOptions(sync=False, hold_temperatures_c=temp))
+        s = plant.initial_state()
+        for _ in range(60):
+            s.v = 20 / 3.6
+            s, sens = plant.step(s, PlantInputs(100.0, 0.0, 210.0, 210.0, True, False), 0.01)
+        assert sens.max_torque_rear == pytest.approx(expect, rel=1e-9) == sens.max_torque_front
+        assert s.m_rear == pytest.approx(expect, rel=1e-3), temp
+        assert (s.n_torque_clamped > 0) == (temp == 150.0)
+
+
 def test_voltage_sags_under_load_and_soc_falls(params):
     plant = Plant(params, PlantOptions(sync=False, hold_temperatures_c=60.0))
     s = plant.initial_state()

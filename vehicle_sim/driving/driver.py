@@ -34,7 +34,7 @@ import numpy as np
 
 from vehicle_sim.plant.longitudinal import Longitudinal
 from vehicle_sim.plant.parameters import PlantParams
-from vehicle_sim.plant.pmsm import PMSM
+from vehicle_sim.plant.pmsm import PMSM, T_REF_C
 
 
 def ou_filter(w: np.ndarray, a: float) -> list[float]:
@@ -178,7 +178,7 @@ class Driver:
         force += lon.aero(v_ref) + (f_roll if v_ref > 0.0 else 0.0) + f_grade
         if force >= 0.0:
             w = v * lon.ratio / lon.r
-            full = lon.wheel_force(2.0 * self.motor.max_torque(w, self.v_nom))
+            full = lon.wheel_force(2.0 * self.motor.max_torque(w, self.v_nom, T_REF_C))  # the driver knows the car cold
             pedal = 100.0 * force / full if full > 1.0 else 100.0
             saturated = pedal >= 100.0 and err > 0.0
             brake = 0.0

@@ -25,7 +25,7 @@ class ReferenceController:
 
     def step(self, s: Sensors) -> Commands:
         w = s.w_rear
-        m_max = self.motor.max_torque(w, s.v_dc)
+        m_max = self.motor.max_torque(w, s.v_dc, s.t_rot_r)
         if s.brake_pedal_pct > 0.0:
             m_dem = s.regen_request_nm
         else:

@@ -65,7 +65,7 @@ def _initial_sensors(plant: Plant, s: PlantState) -> Sensors:
         i_dc_front=0.0, i_dc_rear=0.0, p_el_front=0.0, p_el_rear=0.0, v_dc=s.v_dc, i_batt=0.0,
         soc=s.soc, discharge_limit_w=bat.discharge_limit(s.soc), charge_limit_w=bat.charge_limit(s.soc),
         clutch=s.clutch, a_brake_req=0.0, regen_request_nm=0.0, friction_force_n=0.0,
-        max_torque_front=mot.max_torque(0.0, s.v_dc), max_torque_rear=mot.max_torque(0.0, s.v_dc),
+        max_torque_front=mot.max_torque(0.0, s.v_dc, s.t_rot_f), max_torque_rear=mot.max_torque(0.0, s.v_dc, s.t_rot_r),
         ambient_c=plant.ambient,
     )
 

@@ -238,7 +238,7 @@ class Plant:
         else:
             lon = self.lon
             w_r = s.v * lon.ratio / lon.r
-            regen = self._regen_request(s, a_req, w_r, self.motor.max_torque(w_r, s.v_dc))
+            regen = self._regen_request(s, a_req, w_r, self.motor.max_torque(w_r, s.v_dc, s.t_rot_r))
         self._esp_at = (s, brake_pedal_pct, a_req, regen, s.v, s.v_dc, s.soc, s.clutch)
         return a_req, regen
 
@@ -332,10 +332,11 @@ class Plant:
         start of the step. -> (m_front, m_rear, rear envelope, clamped, front energised)."""
         mot = self.motor
         v_dc = s.v_dc
-        m_max_r = mot.max_torque(w_r0, v_dc)
+        m_max_r = mot.max_torque(w_r0, v_dc, s.t_rot_r)
         w_f0 = s.w_front if self._sync else w_r0
-        # A rotor at the axle's speed has the rear's envelope: no need to work it out twice.
-        m_max_f = m_max_r if w_f0 == w_r0 else mot.max_torque(w_f0, v_dc)
+        # A rotor at the axle's speed and the rear's magnet temperature has the rear's limit:
+        # no need to work it out twice.
+        m_max_f = m_max_r if w_f0 == w_r0 and s.t_rot_f == s.t_rot_r else mot.max_torque(w_f0, v_dc, s.t_rot_f)
         alpha = self._alpha if dt == DT else self._lag(dt)
         cmd_r = u.torque_cmd_rear_nm
         if cmd_r != cmd_r:  # NaN: the inverter ignores an unusable command
@@ -478,7 +479,8 @@ class Plant:
         """What the ECUs measure after the step: the new state, plus what only the step saw."""
         mot, bat = self.motor, self.battery
         v_dc1, soc1, w_f1 = ns.v_dc, ns.soc, ns.w_front
-        m_max_r = mot.max_torque(w_r1, v_dc1)
+        m_max_r = mot.max_torque(w_r1, v_dc1, ns.t_rot_r)
+        m_max_f = m_max_r if w_f1 == w_r1 and ns.t_rot_f == ns.t_rot_r else mot.max_torque(w_f1, v_dc1, ns.t_rot_f)
         return Sensors(
             t=ns.t, v=ns.v, accel_pedal_pct=u.accel_pedal_pct, brake_pedal_pct=u.brake_pedal_pct,
             grade_pct=u.grade_pct, w_front=w_f1, w_rear=w_r1, m_front=ns.m_front, m_rear=ns.m_rear,
@@ -490,7 +492,7 @@ class Plant:
             discharge_limit_w=bat.discharge_limit(soc1), charge_limit_w=bat.charge_limit(soc1),
             clutch=ns.clutch, a_brake_req=a_req, regen_request_nm=regen_req,
             friction_force_n=friction,
-            max_torque_front=m_max_r if w_f1 == w_r1 else mot.max_torque(w_f1, v_dc1), max_torque_rear=m_max_r,
+            max_torque_front=m_max_f, max_torque_rear=m_max_r,
             ambient_c=self.ambient,
         )
 

@@ -88,6 +88,7 @@ class PMSMParams:
     inverter_standby_w: float
     inverter_switching_w_per_a: float
     inverter_resistance_ohm: float
+    inverter_current_limit_a: float
 
 
 @dataclass(frozen=True)
@@ -233,6 +234,7 @@ RANGES: dict[str, dict[str, tuple[float, float]]] = {
         "inverter_standby_w": (0.0, 1000.0),     # 100
         "inverter_switching_w_per_a": (0.0, 20.0),  # 2.0
         "inverter_resistance_ohm": (0.0, 0.02),  # 0.002
+        "inverter_current_limit_a": (10.0, 5000.0),  # 305
     },
     "battery": {
         "capacity_ah": (10.0, 1500.0),           # 131

@@ -13,15 +13,28 @@ input acts for a reason:
 * speed drives iron (hysteresis + eddy) and mechanical (friction + windage)
   losses, which a coupled motor pays even at zero torque. A decoupled motor
   with its inverter off pays only iron + mechanical losses, out of its own
-  kinetic energy, and spins down.
+  kinetic energy, and spins down;
+* iron loss follows the d-axis air-gap flux psi_d = psi_m(T_rot) + L_d I_d, not
+  the magnet's: in field weakening the inverter's voltage limit holds
+  w psi_d at the value it had at w_fw, so psi_d falls as 1/w and a hotter
+  (weaker) magnet needs less I_d for the same psi_d. The q-axis flux L_q I_q is
+  left out: neither the thesis nor a datasheet gives L_q, and k_h, k_e are fitted
+  (scripts/calibrate_plant.py) on the cycles' part load, so they carry its mean share;
+* the inverter's phase current is limited to I_max: a hot magnet needs more
+  I_q per Nm, so above the temperature where k_t phi I_max = M_peak the peak
+  torque falls with it.
 
     I_q   = |M| / (k_t * phi),            phi = 1 + a_Br (T_rot - 20 °C)
     w_fw  = w_0 * (V_DC / V_nom) / phi * (1 - c_fw |M| / M_peak)
-    I_d   = I_ch * (1 - w_fw / w)         above w_fw, else 0
+    I_d   = I_ch phi (1 - w_fw / w)       above w_fw, else 0   (I_ch = psi_m0 / L_d)
+    r     = psi_d / psi_m0 = phi min(1, w_fw / w)
     P_cu  = 3 R_20 (1 + a_Cu (T_stat - 20 °C)) (I_q² + I_d²)
-    P_fe  = (k_h w + k_e w²) phi²
+    P_fe  = (k_h w + k_e w²) r²
     P_m   = k_f w + k_w w³
     P_inv = C_0 + k_sw (V_DC / V_nom) I + 3 R_inv I²,   I = sqrt(I_q² + I_d²)
+
+The torque limit is the envelope of fig. 2.5 and, below it, the largest M with
+sqrt(I_q(M)² + I_d(M)²) <= I_max (closed form: I_q and I_d are linear in M).
 
 Electrical power follows the efficiency-map convention P_el = M w + P_loss,
 so eq. 3.2/3.3 give eta in motor and generator mode.
@@ -49,7 +62,7 @@ class PMSM:
     __slots__ = (
         "p", "m_peak", "p_rated", "v_nom", "w_max", "w_taper", "inertia",
         "_kt", "_a_br", "_r3", "_a_cu", "_w0", "_cfw", "_ich", "_kh", "_ke",
-        "_kf", "_kw", "_c0", "_ksw", "_rinv3", "rotor_share",
+        "_kf", "_kw", "_c0", "_ksw", "_rinv3", "rotor_share", "_imax",
     )
 
     def __init__(self, p: PMSMParams) -> None:
@@ -75,6 +88,7 @@ class PMSM:
         self._ksw = p.inverter_switching_w_per_a / p.nominal_dc_voltage_v
         self._rinv3 = 3.0 * p.inverter_resistance_ohm
         self.rotor_share = p.iron_loss_rotor_share
+        self._imax = p.inverter_current_limit_a
 
     # -- envelope (fig. 2.5) ------------------------------------------------
     def max_power(self, v_dc: float) -> float:
@@ -86,8 +100,9 @@ class PMSM:
     def corner_speed(self, v_dc: float) -> float:
         return self.max_power(v_dc) / self.m_peak
 
-    def max_torque(self, omega: float, v_dc: float) -> float:
-        """Torque limit magnitude, the same in motor and generator mode."""
+    def max_torque(self, omega: float, v_dc: float, t_rot: float) -> float:
+        """Torque limit magnitude, the same in motor and generator mode: the envelope
+        of fig. 2.5 at V_DC, and the inverter's current limit at magnet temperature t_rot."""
         w = omega if omega >= 0.0 else -omega
         if w >= self.w_max:
             return 0.0
@@ -95,7 +110,29 @@ class PMSM:
         m = self.m_peak if w * self.m_peak <= p_max else p_max / w
         if w > self.w_taper:
             m *= (self.w_max - w) / (self.w_max - self.w_taper)
-        return m
+        phi = 1.0 + self._a_br * (t_rot - T_REF_C)
+        kt_phi = self._kt * phi
+        w_v = self._w0 * (v_dc / self.v_nom)          # phi * w_fw at zero torque
+        iq = m / kt_phi
+        w_fw = w_v / phi * (1.0 - self._cfw * m)
+        id_ = self._ich * phi * (1.0 - w_fw / w) if w > w_fw and w > 0.0 else 0.0
+        imax = self._imax
+        if iq * iq + id_ * id_ <= imax * imax:
+            return m
+        # The current grows with M (I_q always, I_d in field weakening), so the
+        # limit is the one M on the circle I = I_max: first try I_d = 0.
+        m_i = kt_phi * imax
+        if w <= w_v / phi * (1.0 - self._cfw * m_i):
+            return m_i if m_i < m else m
+        # In field weakening at M: I_d = a + b M, I_q = c M; (c M)² + (a + b M)² = I_max².
+        a = self._ich * (phi - w_v / w)
+        b = self._ich * w_v * self._cfw / w
+        c = 1.0 / kt_phi
+        if a >= imax:  # holding the speed alone takes all the current
+            return 0.0
+        q = c * c + b * b
+        m_i = (-a * b + math.sqrt(a * a * b * b - q * (a * a - imax * imax))) / q
+        return m_i if m_i < m else m
 
     # -- losses ---------------------------------------------------------------
     def losses(self, torque: float, omega: float, t_stat: float, t_rot: float, v_dc: float) -> tuple[float, float, float, float]:
@@ -105,10 +142,15 @@ class PMSM:
         phi = 1.0 + self._a_br * (t_rot - T_REF_C)
         iq = m / (self._kt * phi)
         w_fw = self._w0 * (v_dc / self.v_nom) / phi * (1.0 - self._cfw * m)
-        id_ = self._ich * (1.0 - w_fw / w) if w > w_fw else 0.0
+        if w > w_fw and w > 0.0:  # (w_fw < 0 only beyond 2x any envelope's torque)
+            id_ = self._ich * phi * (1.0 - w_fw / w)
+            r = phi * w_fw / w
+        else:
+            id_ = 0.0
+            r = phi
         i2 = iq * iq + id_ * id_
         p_cu = self._r3 * (1.0 + self._a_cu * (t_stat - T_REF_C)) * i2
-        p_fe = (self._kh + self._ke * w) * w * phi * phi
+        p_fe = (self._kh + self._ke * w) * w * r * r
         p_m = (self._kf + self._kw * w * w) * w
         p_inv = self._c0 + self._ksw * v_dc * math.sqrt(i2) + self._rinv3 * i2
         return p_cu, p_fe, p_m, p_inv
@@ -121,11 +163,13 @@ class PMSM:
         phi = 1.0 + self._a_br * (np.asarray(t_rot, dtype=float) - T_REF_C)
         iq = m / (self._kt * phi)
         w_fw = self._w0 * (v_dc / self.v_nom) / phi * (1.0 - self._cfw * m)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            id_ = np.where(w > w_fw, self._ich * (1.0 - w_fw / np.where(w > 0.0, w, 1.0)), 0.0)
+        fw = w > w_fw
+        ratio = np.where(fw, w_fw / np.where(w > 0.0, w, 1.0), 1.0)
+        id_ = np.where(fw, self._ich * phi * (1.0 - ratio), 0.0)
+        r = phi * ratio
         i2 = iq * iq + id_ * id_
         p_cu = self._r3 * (1.0 + self._a_cu * (t_stat - T_REF_C)) * i2
-        p_fe = (self._kh + self._ke * w) * w * phi * phi
+        p_fe = (self._kh + self._ke * w) * w * r * r
         p_m = (self._kf + self._kw * w * w) * w
         p_inv = self._c0 + self._ksw * v_dc * np.sqrt(i2) + self._rinv3 * i2
         return p_cu + p_fe + p_m + p_inv

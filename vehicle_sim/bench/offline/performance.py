@@ -14,7 +14,7 @@ def full_throttle(params: PlantParams, seconds: float = 120.0, grade_pct: float 
     ts, vs = [0.0], [0.0]
     w = plant.lon
     for _ in range(int(round(seconds / DT))):
-        m_max = plant.motor.max_torque(s.v * w.ratio / w.r, s.v_dc)
+        m_max = plant.motor.max_torque(s.v * w.ratio / w.r, s.v_dc, max(s.t_rot_f, s.t_rot_r))
         # Respect the pack's discharge limit as any controller would.
         wm = s.v * w.ratio / w.r
         lim = plant.battery.discharge_limit(s.soc)

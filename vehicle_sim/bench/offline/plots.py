@@ -27,7 +27,7 @@ def efficiency_map(params: PlantParams, path: Path, t_stat: float = 60.0, t_rot:
     eta = np.full((tq.size, n.size), np.nan)
     for j, rpm in enumerate(n):
         w = rpm * RPM
-        lim = m.max_torque(w, v_dc)
+        lim = m.max_torque(w, v_dc, t_rot)
         for i, q in enumerate(tq):
             if abs(q) <= lim and abs(q) > 0.5:
                 eta[i, j] = m.efficiency(q, w, t_stat, t_rot, v_dc) * 100
@@ -37,7 +37,7 @@ def efficiency_map(params: PlantParams, path: Path, t_stat: float = 60.0, t_rot:
     cs = ax.contour(n, tq, eta, levels=levels, colors="k", linewidths=0.5)
     ax.clabel(cs, fmt="%g", fontsize=7)
     for v, style in ((v_dc, "-"), (v_low, "--")):
-        env = np.array([m.max_torque(rpm * RPM, v) for rpm in n])
+        env = np.array([m.max_torque(rpm * RPM, v, t_rot) for rpm in n])
         ax.plot(n, env, style, color=ps.series_colour(3), lw=1.5, label=f"envelope at V_DC = {v:g} V")
         ax.plot(n, -env, style, color=ps.series_colour(3), lw=1.5)
     ax.axhline(0, color="k", lw=0.5)
@@ -80,7 +80,7 @@ def oracle_split_map(params: PlantParams, path: Path, t: float = 60.0, v_dc: flo
     thr = np.full(n.size, np.nan)
     for j, rpm in enumerate(n):
         w = rpm * RPM
-        lim2 = 2 * m.max_torque(w, v_dc)
+        lim2 = 2 * m.max_torque(w, v_dc, t)
         for i, q in enumerate(tq):
             if q <= lim2:
                 uf[i, j] = best_split(m, q, w, t, t, t, t, v_dc, grid)
@@ -91,7 +91,7 @@ def oracle_split_map(params: PlantParams, path: Path, t: float = 60.0, v_dc: flo
     fig, ax = plt.subplots(figsize=(8, 6))
     pc = ax.pcolormesh(n, tq, uf, shading="auto", cmap="viridis", vmin=0, vmax=0.5)
     ax.plot(n, thr, "-", color=ps.series_colour(3), lw=2, label="threshold line M_threshold(ω)")
-    env = [2 * m.max_torque(r * RPM, v_dc) for r in n]
+    env = [2 * m.max_torque(r * RPM, v_dc, t) for r in n]
     ax.plot(n, env, "-", color=ps.REFERENCE, lw=1, label="2-motor envelope")
     fig.colorbar(pc, ax=ax, label="u_f,opt")
     ax.set_xlabel(ps.label("motor speed n", "rpm"))

@@ -50,12 +50,13 @@ def best_split(motor, m_total: float, w: float, tsf: float, trf: float, tsr: flo
     """argmin over the grid of P_el,front(u M) + P_el,rear((1-u) M); u = 0 leaves the
     front motor decoupled (no power). Candidates outside either envelope are skipped;
     if none fits, the most even split wins."""
-    m_max = motor.max_torque(w, v_dc)
+    m_max_f = motor.max_torque(w, v_dc, trf)
+    m_max_r = m_max_f if trr == trf else motor.max_torque(w, v_dc, trr)
     best_u, best_p = None, 0.0
     for u in grid:
         mf = u * m_total
         mr = m_total - mf
-        if abs(mf) > m_max + 1e-9 or abs(mr) > m_max + 1e-9:
+        if abs(mf) > m_max_f + 1e-9 or abs(mr) > m_max_r + 1e-9:
             continue
         p = mr * w + motor.loss(mr, w, tsr, trr, v_dc)
         if u > 0.0:

@@ -57,7 +57,7 @@ from vehicle_sim.bench.logs.ticks import split_ticks
 from vehicle_sim.bench.rig import session
 from vehicle_sim.bench.rig.config import RigConfig, RigError
 from vehicle_sim.plant.parameters import load_params
-from vehicle_sim.plant.pmsm import PMSM
+from vehicle_sim.plant.pmsm import PMSM, T_REF_C
 
 # The plant's log (PlantPort); a tick is 32 bits: at most 10 digits (int() of a longer one from a log is refused).
 TRACTION_OFF = re.compile(r"since tick (\d{1,10}|None); at tick (\d{1,10}) traction off")
@@ -455,7 +455,8 @@ def torque_deviation(log: str | Path, baseline: str | Path, f0: int, f1: int, co
 
 def _max_torque_fn():
     motor = PMSM(load_params().pmsm)
-    return lambda rpm, v_dc: motor.max_torque(abs(rpm) * RPM, v_dc)
+    # At 20 °C the current limit sits above the envelope: the bound no temperature exceeds.
+    return lambda rpm, v_dc: motor.max_torque(abs(rpm) * RPM, v_dc, T_REF_C)
 
 
 def analyse(out: Outcome, log: Path) -> None:

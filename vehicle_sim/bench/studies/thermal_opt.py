@@ -193,7 +193,8 @@ def build_problem(cycle: str, t_from: float, t_to: float, init, ambient_c: float
     w = v * ratio / r
     mot = PMSM(params.pmsm)
     vdc = float(v_dc if v_dc is not None else params.pmsm.nominal_dc_voltage_v)
-    lim = np.array([mot.max_torque(x, vdc) for x in w])
+    t_rot0 = max(float(init[3]), float(init[4]))   # the hotter magnet at the start bounds both motors
+    lim = np.array([mot.max_torque(x, vdc, t_rot0) for x in w])
     friction = 0.0
     # Braking beyond what the motors can take (both, or the rear alone) goes to the friction brakes.
     cap = np.where(m < 0.0, lim * (2.0 if both_regen else 1.0), 2.0 * lim)
