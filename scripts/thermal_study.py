@@ -261,12 +261,17 @@ def report(out, sens, obsr, nres, scen, keys, wall, loop=None) -> None:
         e_ok = sum(r.eta_err_stator_max_pct <= ov.ETA_TARGET_PCT for r in rs)
         return f"{t_ok} of {len(rs)} runs within ±{ov.TEMP_TARGET_K:g} K, {e_ok} of {len(rs)} within {ov.ETA_TARGET_PCT:g} pp (stator share)"
 
+    at_bound = [n for n, v in (("α", fp.alpha_per_s), ("γ", fp.gamma_per_s), ("δ", fp.delta_per_s))
+                if v >= 0.999 * ov.MAX_RATE_PER_S]
+    bound_note = (f"The rates were bounded at {ov.MAX_RATE_PER_S:g} 1/s and {', '.join(at_bound)} sit on the bound (unbounded, "
+                  "our plant's coolant loop, with its radiator and thermostatic fan, fits best as an instantaneous average "
+                  "of stators and ambient, and the Euler step at ΔT = 1 s lands on the limit of eq. 4.15); "
+                  if at_bound else f"The rates were bounded at {ov.MAX_RATE_PER_S:g} 1/s; none of them reached the bound; ")
     L += ["", f"Fitted by `scipy.optimize.least_squares` on all runs' stator temperatures at ΔT = 1 s (rms {info['rms_k']:.2f} K, "
           f"{info['nfev']} evaluations). Thesis values: {verdict('thesis')}; fitted: {verdict('fitted')}. "
-          f"The rates were bounded at {ov.MAX_RATE_PER_S:g} 1/s (unbounded, our plant's coolant loop, with its "
-          "radiator and thermostatic fan, fits best as an instantaneous average of stators and ambient, and the "
-          "Euler step at ΔT = 1 s lands on the limit of eq. 4.15); the fitted coupling of stator heating to "
-          "|ω M| (β) is lower than the thesis's. The η error "
+          + bound_note
+          + f"the fitted coupling of stator heating to |ω M| (β) is {'lower' if fp.beta_c_per_ws < tp.beta_c_per_ws else 'higher'} "
+          "than the thesis's. The η error "
           f"that remains comes from holding the rotor constant: in these runs our rotors move by "
           f"{min(obsr['rotor_swing_k']):.0f}-{max(obsr['rotor_swing_k']):.0f} K, and "
           "our PMSM's efficiency is sensitive to the rotor (fig. 4.3). The shipped ECU calibration keeps the "
@@ -323,7 +328,8 @@ def report(out, sens, obsr, nres, scen, keys, wall, loop=None) -> None:
           "land within a few Wh, and the optimum shares torque almost equally with a slight shift towards the "
           "cooler motor (the temperatures do approach each other, as in fig. 4.9-4.11). The thesis's 0.5-5 % gains "
           "from thermal awareness need a PMSM whose efficiency moves by > 5 % over its temperature range; ours "
-          "moves by < 1 pp (fig. 4.3 above)."]
+          f"moves by at most {max(max(abs(r['d_eta1_pp']), abs(r['d_eta2_pp'])) for r in sens.values()):.1f} pp "
+          "(fig. 4.3 above)."]
     if gaps:
         L.append(f"- With the clutch in the problem SQP is stuck: the cheapest decision, declutching the front, sits "
                  f"behind a jump its gradient cannot see, from every start; the DP finds it and lies "
