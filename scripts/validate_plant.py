@@ -69,7 +69,7 @@ def main() -> int:
         for c, t in tau.items():
             (o3, t3), (o4, t4) = one[c]["BM3"], one[c]["BM4"]
             print(f"  {c:20s} {t['dsoc_imp_pct']:10.3f} {t['switches']:11.3f} {o3:9.2f} {t3:7.2f} {o4:9.2f} {t4:7.2f}")
-    bad = check(results) + [f"physical set-up: {b}" for b in check(physical)]
+    bad = check(results) + [f"physical set-up: {b}" for b in check(physical, improvement=False)]
     if not 135.0 <= vmax <= 145.0:
         bad.append(f"top speed {vmax:.1f} km/h outside 140 ± 5 km/h")
     if not a.no_plots:

@@ -16,6 +16,7 @@ import dataclasses
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -37,7 +38,7 @@ from vehicle_sim.bench.rig.fault_matrix import (
     scenario,
 )
 
-E2E_ONLY = "tests/data/opener_e2e_only.dbc"
+E2E_ONLY = str(Path(__file__).resolve().parents[1] / "data" / "opener_e2e_only.dbc")  # from any cwd
 WINDOW = range(1500, 2500)       # the attacks' ticks: 15 to 25 s
 LAST_TICK = 3500                 # 35 s of NEDC
 ALL = scenario("attack: all at once (two processes)")

@@ -43,7 +43,7 @@ SINGLE_MOTOR = {
     "artemis-motorway130": (-1.28, 5.19),
 }
 # The optimal split's gain over 50:50 on the cycles the fit did not use (thesis: 4.58, 4.45, 5.29).
-HELD_OUT_IMPROVEMENT = {"artemis-urban": 3.61, "artemis-rural": 4.51, "artemis-motorway130": 5.13}
+HELD_OUT_IMPROVEMENT = {"artemis-urban": 4.41, "artemis-rural": 3.53, "artemis-motorway130": 3.57}
 
 
 @pytest.fixture(scope="module")

@@ -70,8 +70,12 @@ def validate_cycles(params_path: str | None = None, cycles=BUILTIN, options: Pla
         return list(ex.map(_run_cycle, work))
 
 
-def check(results: list[CycleValidation]) -> list[str]:
-    """Every bound of the plant validation (docs/plant.md) that does not hold, as a sentence (empty = all hold)."""
+def check(results: list[CycleValidation], improvement: bool = True) -> list[str]:
+    """Every bound of the plant validation (docs/plant.md) that does not hold, as a sentence (empty = all hold).
+
+    ``improvement=False`` leaves out the oracle's 3-9 % range: for the physical set-up
+    (synchronisation on), where the greedy oracle is blind to what a switch costs and the
+    thesis has no such design, that figure is a comparison, not a bound."""
     bad = []
     by = {r.cycle: r for r in results}
     for (cyc, pol), ref in THESIS_DSOC.items():
@@ -81,7 +85,7 @@ def check(results: list[CycleValidation]) -> list[str]:
                 bad.append(f"{cyc}/{pol}: ΔSOC {got:.3f} % is more than ±10 % from the thesis's {ref:.3f} %")
     for r in results:
         imp = r.improvement_pct
-        if not (IMPROVEMENT_RANGE[0] <= imp <= IMPROVEMENT_RANGE[1]):
+        if improvement and not (IMPROVEMENT_RANGE[0] <= imp <= IMPROVEMENT_RANGE[1]):
             bad.append(f"{r.cycle}: oracle improvement {imp:.2f} % outside {IMPROVEMENT_RANGE}")
         for pol, m in r.metrics.items():
             for key in ("energy_balance_residual_pct", "energy_balance_soc_residual_pct"):
