@@ -46,4 +46,4 @@ def test_the_count_is_alive_where_the_ecu_cannot_keep_inside(calibration, params
     # through: the count this test file asserts zero elsewhere is then not zero.
     r = run_offline(get_cycle("us06").truncated(200.0), ecu_factory(calibration, "BM13"), params,
                     PlantOptions(initial_soc=0.12))
-    assert r.metrics["battery_limit_violations"] > 100
+    assert r.metrics["battery_limit_violations"] > 30   # plant 1.1.0: 61 of 20 000 steps (1.0.0: over 100)

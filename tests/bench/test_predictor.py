@@ -248,7 +248,9 @@ def test_the_ecu_never_imports_a_training_library():
 # -- the command --------------------------------------------------------------------------------
 def test_train_predictor_regenerates_everything_and_the_same_seed_the_same_weights(tmp_path, opener_process):
     def once(out, seed):
-        r = opener_process("train-predictor", "--cycles", "ftp75", "artemis-urban", "--seeds", "0,1", "--duration", "300",
+        # Three seeds: plant 1.1.0's BM2 switches less on these 300 s than 1.0.0's, and two
+        # seeds left 8 samples of the smaller class for the network trained without FTP-75.
+        r = opener_process("train-predictor", "--cycles", "ftp75", "artemis-urban", "--seeds", "0,1,2", "--duration", "300",
                            "--horizons", "2", "--restarts", "2", "--seed", str(seed), "--out", str(out), "--jobs", "2")
         assert r.returncode == 0, r.stderr
         return r

@@ -113,11 +113,24 @@ def test_a_missing_bus_says_how_to_create_it(opener):
     assert "setup_vcan.sh" in p.stderr or "vcan_vm.sh" in p.stderr, p.stderr
 
 
+def _inside_the_chunk_after(data: bytes, offset: int) -> int:
+    """The middle of the first Chunk record (MCAP opcode 0x06) that ends after ``offset``:
+    damage there hits recorded frames, not an index a streaming reader never reads."""
+    pos = 8  # past the magic
+    while pos + 9 <= len(data):
+        op, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
+        end = pos + 9 + length
+        if op == 0x06 and end > offset:
+            return pos + 9 + length // 2
+        pos = end
+    raise AssertionError("the golden log has no chunk after the middle")
+
+
 def test_replay_of_a_corrupted_log_uses_what_is_readable_and_says_where(tmp_path, golden, opener_process):
     """Damaged bytes mid-file (not a cut): everything before them is replayed, the damage is
     named, nothing is lost silently."""
     data = bytearray(golden.read_bytes())
-    mid = len(data) // 2
+    mid = _inside_the_chunk_after(data, len(data) // 2)
     for i in range(mid, mid + 64):
         data[i] ^= 0xA5
     f = tmp_path / "corrupt.mcap"
