@@ -468,6 +468,9 @@ def load_codec(path: str | Path | None = None) -> Codec:
 # test), and the energy manager.
 RIG_PLANT_NODES = ("VEHICLE", "INV_F", "INV_R", "BMS", "ESP", "CLUTCH")
 RIG_EM_NODE = "EM"
+XCP_MESSAGES = ("XCP_Cmd", "XCP_Res")
+"""XCP on CAN (firmware_py/xcp.py): a calibration tool's commands and the EM's answers and DAQ data. On
+demand, not cyclic; no input of the EM's step and no output of it: the rig's readers of ticks leave them out."""
 
 # Message -> (who sends it, the signals the rig's code reads or writes by name). "plant": a plant
 # node sends it and the EM does not (the ECU's inputs: firmware_py.signals.Inputs and the

@@ -26,6 +26,7 @@ from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime, state_record
 from firmware_py.shell import MAX_DURATION_S, OneLineParser, add_debug_arg, positive_float, run_main
+from firmware_py.xcp import ecu_slave
 
 
 def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser:
@@ -49,6 +50,9 @@ def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser
                     help="lock-step: exit after S seconds without frames")
     ap.add_argument("--no-rt-priority", action="store_true", help="real time: do not ask for SCHED_FIFO / mlockall")
     ap.add_argument("--emit-state", action="store_true", help="write the internal state per step as JSON lines to stdout")
+    ap.add_argument("--xcp", action="store_true",
+                    help="answer an XCP master (pyxcp, CANape, INCA) on the DBC's XCP_Cmd/XCP_Res ids: calibrate and "
+                         "measure this ECU while it runs (docs/xcp.md; the A2L: opener a2l)")
     ap.add_argument("--fault", action="append", metavar="SPEC",
                     help="inject a fault into what this node sends (see dbc/faults.py; repeatable)")
     ap.add_argument("--scenario", type=Path, metavar="FILE", help="TOML file of [[fault]] entries")
@@ -92,6 +96,15 @@ class StateWriter:
         self.t.join(timeout=10)
 
 
+def _calibration_sink(writer, log):
+    """Every calibration change: a line on stderr, and to the recorder with the state (JSON lines)."""
+    def sink(rec: dict) -> None:
+        log(f"ecu: xcp: tick {rec['tick']}: {rec['symbol']} {rec['old']:g} -> {rec['new']:g}")
+        if writer is not None:
+            writer({"_xcp": rec})
+    return sink
+
+
 def main(argv: list[str] | None = None, prog: str = "python -m firmware_py") -> int:
     args = build_parser(prog).parse_args(argv)
     return run_main("ecu", _run, args, debug=args.debug)
@@ -123,7 +136,13 @@ def _run(args: argparse.Namespace) -> int:
         bus = FaultyBus(bus, faults, "ecu", codec, lambda: clock["rt"].now_s if clock["rt"] else 0.0, log=log,
                         bus_clock=lambda: clock["rt"].bus_time() if clock["rt"] else 0.0)
         log("ecu: injecting " + ", ".join(f.describe() for f in bus.faults))
-    rt = EcuRuntime(EnergyManager(cal, design.name), codec, bus, state_sink=writer, log=log, secoc=secoc)
+    em = EnergyManager(cal, design.name)
+    xcp = ecu_slave(em) if args.xcp else None
+    rt = EcuRuntime(em, codec, bus, state_sink=writer, log=log, secoc=secoc, xcp=xcp,
+                    calibration_sink=_calibration_sink(writer, log) if xcp is not None else None)
+    if xcp is not None:
+        log(f"ecu: XCP on CAN: commands on 0x{codec['XCP_Cmd'].frame_id:X}, answers on 0x{codec['XCP_Res'].frame_id:X}, "
+            f"A2L {xcp.layout.a2l_name}.a2l (opener a2l)")
     clock["rt"] = rt
     if isinstance(bus, FaultyBus):
         bus.secoc = secoc

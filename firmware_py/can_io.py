@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import fields
 
-from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, Codec, MessageCodec
+from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, XCP_MESSAGES, Codec, MessageCodec
 from dbc.e2e import E2EReceiver
 from dbc.lockstep import ack_data
 from dbc.units import TICK_S
@@ -35,7 +35,9 @@ def input_messages(codec: Codec) -> tuple[MessageCodec, ...]:
 
 
 def output_messages(codec: Codec) -> tuple[MessageCodec, ...]:
-    return tuple(m for m in codec.messages if NODE in m.senders and m.name != "EM_Ack" and not m.handshake)
+    """What the EM sends after a step (the ack, the handshake and XCP's answers are sent on their own)."""
+    return tuple(m for m in codec.messages if NODE in m.senders and m.name != "EM_Ack" and not m.handshake
+                 and m.name not in XCP_MESSAGES)
 
 
 class InputAssembler:

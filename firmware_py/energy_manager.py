@@ -83,6 +83,7 @@ class EnergyManager:
         self.margin = e.battery.power_margin
         self.eta_guess = e.battery.efficiency_guess
         self.obs_p = e.observer
+        self.derating = e.derating
         self.sup = e.supervision
         self.reset()
 
@@ -112,8 +113,8 @@ class EnergyManager:
         env_f = env_r = envelope_torque(env, n_r, v_dc)
         tf = _worst(inp.front_stator_c, ob.t_front, op.plausible_min_c, op.plausible_max_c)
         tr = _worst(inp.rear_stator_c, ob.t_rear, op.plausible_min_c, op.plausible_max_c)
-        der_f = derate_factor(self.cal.ecu.derating, tf)
-        der_r = derate_factor(self.cal.ecu.derating, tr)
+        der_f = derate_factor(self.derating, tf)
+        der_r = derate_factor(self.derating, tr)
         if der_f < 1.0 or der_r < 1.0:
             flags |= LIMIT_DERATING
         lim_f, lim_r = env_f * der_f, env_r * der_r

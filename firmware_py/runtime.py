@@ -38,6 +38,7 @@ from firmware_py.can_io import TICK_S, InputAssembler, OutputEncoder
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.scheduler import quiet_interpreter, realtime_setup, sleep_until
 from firmware_py.signals import OUTPUT_FIELDS, Outputs
+from firmware_py.xcp import XcpSlave
 
 # The share of the 10 ms period the real-time loop spends reading frames before it steps.
 DRAIN_SHARE = 0.5
@@ -71,8 +72,17 @@ class RunSummary:
 
 class EcuRuntime:
     def __init__(self, em: EnergyManager, codec: Codec, bus, state_sink: Callable[[dict], None] | None = None,
-                 log: Callable[[str], None] | None = None, secoc: SecOC | None = None) -> None:
+                 log: Callable[[str], None] | None = None, secoc: SecOC | None = None,
+                 xcp: XcpSlave | None = None, calibration_sink: Callable[[dict], None] | None = None) -> None:
+        """``xcp``: an XCP slave on the DBC's XCP_Cmd / XCP_Res ids (``firmware_py.xcp``); every change
+        of the calibration it makes goes to ``calibration_sink`` as a record (the log's /xcp/calibration)."""
         self.em = em
+        self.xcp = xcp
+        self.calibration_sink = calibration_sink
+        if xcp is not None:
+            self._xcp_cmd, self._xcp_res = codec["XCP_Cmd"].frame_id, codec["XCP_Res"].frame_id
+        else:
+            self._xcp_cmd = self._xcp_res = None
         self.codec = codec
         self.bus = bus
         self.state_sink = state_sink
@@ -98,7 +108,13 @@ class EcuRuntime:
         else:
             self._tx_total: dict[int, int] = {}
         self.em.reset()
-        self.assembler = InputAssembler(self.codec, self.em.cal.ecu.supervision, self.secoc)
+        self.assembler = InputAssembler(self.codec, self.em.sup, self.secoc)
+        if self.xcp is not None:
+            # The calibration RAM outlives a run: the new supervisor runs on it, and the new run's
+            # log starts with every value that differs from the files (tick 0), so it stands alone.
+            self.xcp.binding.supervisor = self.assembler.supervisor
+            self.xcp.binding.set_supervision()
+            self._xcp_carried = self.xcp.differences()
         self.encoder = OutputEncoder(self.codec, self.secoc)
         self.last_tick: int | None = None
         self.summary: RunSummary | None = None
@@ -135,10 +151,14 @@ class EcuRuntime:
 
     def _step(self, tick: int, now: float, overruns: int = 0) -> Outputs:
         s = self.summary
+        xcp = self.xcp
+        if xcp is not None:
+            self._xcp_apply(tick)
         inp = self.assembler.inputs(now)
         t0 = time.perf_counter()
         out = self.em.step(inp, now)
         dt_us = (time.perf_counter() - t0) * 1e6
+        self._last_inp = inp
         self._step_window.append(dt_us)
         extra = supervision_signals(self.assembler, tick)
         extra["overruns"] = overruns
@@ -157,6 +177,27 @@ class EcuRuntime:
             sp = self.em.split
             self.state_sink((tick, now, inp, out, self.em.strategy, sp.two_motor, sp.last_switch_t))
         return out
+
+    # -- XCP (off the step's path: commands between steps, DTOs after the step's own frames) --
+    def _xcp_apply(self, tick: int) -> None:
+        recs = self.xcp.apply_pending(tick)
+        if self._xcp_carried:
+            for r in self._xcp_carried:
+                r["tick"] = tick
+            recs = self._xcp_carried + recs
+            self._xcp_carried = []
+        if recs and self.calibration_sink is not None:
+            for r in recs:
+                self.calibration_sink(r)
+
+    def _xcp_command(self, msg) -> None:
+        for payload in self.xcp.command(bytes(msg.data)):
+            self._send_counted([(self._xcp_res, payload.ljust(8, b"\x00"))])
+
+    def _xcp_daq(self, tick: int, out: Outputs) -> None:
+        dtos = self.xcp.sample(tick, self._last_inp, out)
+        if dtos:
+            self._send_counted([(self._xcp_res, p.ljust(8, b"\x00")) for p in dtos])
 
     def _foreign(self, msg) -> bool:
         """A frame of no message of this matrix (error, remote, extended id, or FD on a classic
@@ -256,6 +297,9 @@ class EcuRuntime:
         sync = self._sync
         if self._foreign(msg) or self._handshake(msg):
             return
+        if msg.arbitration_id == self._xcp_cmd:
+            self._xcp_command(msg)
+            return
         if msg.arbitration_id != sync.frame_id:
             self._receive(msg, self.last_tick + 1 if self.last_tick is not None else 0)
             return
@@ -291,6 +335,8 @@ class EcuRuntime:
         out = self._step(tick, tick * TICK_S)
         self._send([self.encoder.ack_frame(tick, out.ecu_mode)])
         self.last_tick = tick
+        if self.xcp is not None:
+            self._xcp_daq(tick, out)
 
     # -- real time ---------------------------------------------------------------------
     def run_realtime(self, duration_s: float | None = None, period: float = TICK_S, rt: bool = True) -> RunSummary:
@@ -329,6 +375,9 @@ class EcuRuntime:
                     break
                 if self._foreign(msg) or self._handshake(msg):
                     continue
+                if msg.arbitration_id == self._xcp_cmd:
+                    self._xcp_command(msg)
+                    continue
                 if msg.arbitration_id == sync.frame_id:
                     got = self._read_sync(msg)
                     if got is None:
@@ -345,7 +394,9 @@ class EcuRuntime:
                 break
             self.now_s = k * period
             t_step = time.perf_counter()
-            self._step(k, k * period, s.overruns)
+            out = self._step(k, k * period, s.overruns)
+            if self.xcp is not None:
+                self._xcp_daq(k, out)
             if n >= lat.size:
                 lat = np.concatenate([lat, np.zeros_like(lat)])
                 stp = np.concatenate([stp, np.zeros_like(stp)])

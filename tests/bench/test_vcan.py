@@ -252,3 +252,50 @@ def test_attacks_over_vcan0_are_rejected(tmp_path):
           f"{o.node_rejected.get('plant_foreign')} foreign (plant); {o.wall_s:.0f} s")
     assert o.passed, [(w, d) for w, ok, d in o.checks if not ok]
     assert sum(a["injected"] for a in o.attack["attacks"]) == 6 * 100
+
+
+def test_pyxcp_measures_and_calibrates_the_ecu_over_vcan0(tmp_path, root):
+    """Issue 19 over real SocketCAN: the ECU (python -m firmware_py --xcp) and pyxcp (scripts/xcp_session.py)
+    each with its own socket on vcan0. The session is started first (an emulated guest takes its time to
+    import pyxcp and read the A2L), the run once it says it is connecting. BM13's α/β become 20/5 at one
+    tick K >= 500 (the page switch); the DAQ samples say what /ecu/state says; the log replays byte for
+    byte with the writes applied at K. (The switches against runs with either value: tests/bench/test_xcp_rig.py.)"""
+    pytest.importorskip("pyxcp")
+    pytest.importorskip("pya2l")
+    import orjson
+
+    from vehicle_sim.bench.logs.mcap_log import iter_messages
+    from vehicle_sim.bench.logs.replay import replay_lockstep
+
+    a2l, log, out = tmp_path / "em.a2l", tmp_path / "xcp.mcap", tmp_path / "session.json"
+    subprocess.run([sys.executable, "-m", "vehicle_sim.commands", "a2l", "-o", str(a2l)], check=True, cwd=root,
+                   capture_output=True, timeout=VM_TIMEOUT)
+    sess = subprocess.Popen([sys.executable, str(root / "scripts" / "xcp_session.py"), *BUS, "--a2l", str(a2l),
+                             "--set", "BM13.alpha_nm=20", "--set", "BM13.beta_nm=5", "--at-tick", "500", "--atomic",
+                             "--until-tick", "2000", "--connect-s", "600", "--quiet-s", "60", "--json", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=root)
+    try:
+        for line in sess.stderr:
+            if "connecting" in line:
+                break
+        p = subprocess.run([sys.executable, "-m", "vehicle_sim.commands", "run", "--xcp", "--no-reference", "--cycle",
+                            "nedc", "--duration", "25", "--strategy", "BM13", *BUS, "--ack-timeout", ACK, "--log",
+                            str(log), "--json"], capture_output=True, text=True, cwd=root, timeout=VM_TIMEOUT)
+        s_out, s_err = sess.communicate(timeout=VM_TIMEOUT)
+    finally:
+        if sess.poll() is None:
+            sess.kill()
+    assert p.returncode == 0, p.stderr
+    assert sess.returncode == 0, s_err[-2000:]
+    rec = json.loads(out.read_text())
+    assert rec.get("after") == {"BM13.alpha_nm": 20.0, "BM13.beta_nm": 5.0}, "the session ended before its write was read back"
+    writes = [orjson.loads(d) for _, _, d in iter_messages(log, {"/xcp/calibration"})]
+    assert [w["symbol"] for w in writes] == ["BM13.alpha_nm", "BM13.beta_nm"] and writes[0]["tick"] == writes[1]["tick"] >= 500
+    states = {r["tick"]: r for r in (orjson.loads(d) for _, _, d in iter_messages(log, {"/ecu/state"}))}
+    assert len(rec["samples"]) > 1000
+    for s in rec["samples"]:
+        st = states[s["tick"]]
+        assert s["u_f"] == pytest.approx(st["u_f"], abs=1e-6) and s["torque_cmd_rear_nm"] == pytest.approx(
+            st["torque_cmd_rear_nm"], rel=1e-6, abs=1e-4)
+    cmp, info = replay_lockstep(log)
+    assert cmp.ok and info["calibration_writes"] == 2, cmp.first

@@ -20,7 +20,9 @@ def test_strict_load_and_every_frame_has_a_cycle_time_and_sender():
     assert len(DB.messages) >= 14
     for m in DB.messages:
         event = m.dbc.attributes["GenMsgSendType"].value == "Event" if "GenMsgSendType" in m.dbc.attributes else False
-        assert (m.cycle_time or (event and CODEC[m.name].handshake)) and m.senders, m.name
+        # Without a cycle: the freshness handshake and XCP (a master's commands and their answers, on demand)
+        on_demand = CODEC[m.name].handshake or m.name in ("XCP_Cmd", "XCP_Res")
+        assert (m.cycle_time or (event and on_demand)) and m.senders, m.name
         for s in m.signals:
             assert s.byte_order == "little_endian"
 

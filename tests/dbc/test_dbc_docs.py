@@ -111,7 +111,7 @@ def _edited(tmp_path: Path, old: str, new: str) -> Path:
 def test_the_shipped_matrix_is_documented_and_still_runs_the_rig():
     assert problems(DBC_PATH) == []
     codec, warnings = load_rig_codec()           # the codec still compiles it, and the rig's check passes
-    assert warnings == [] and len(codec.messages) == 20
+    assert warnings == [] and len(codec.messages) == 22
 
 
 def test_it_is_plain_ascii():

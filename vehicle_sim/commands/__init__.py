@@ -23,7 +23,7 @@ from firmware_py.shell import OneLineParser, add_debug_arg, run_main
 # "-" for "_". A command imports only its own module: every module at each start cost a run
 # of `opener simulate` 2.6 s of imports it did not use (analyze's MCAP reader, the rig, tqdm).
 COMMAND_MODULES = ("cycles", "simulate", "run", "study", "optimize", "train_predictor", "track", "analyze",
-                   "ecu", "sim", "replay", "record", "export")
+                   "ecu", "sim", "replay", "record", "export", "a2l")
 PROCESS_MODULES = ("ecu", "sim")  # the two process programs: they take their arguments untouched
 
 

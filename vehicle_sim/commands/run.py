@@ -57,6 +57,10 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--dbc", type=Path, metavar="FILE",
                    help="communication matrix for both nodes and the recorder (default dbc/opener.dbc)")
     add_keys_arg(p)
+    p.add_argument("--xcp", action="store_true",
+                   help="the ECU answers an XCP master (pyxcp, CANape, INCA) on the DBC's XCP ids: measure and calibrate "
+                        "it while the car drives; every calibration change goes into the log (/xcp/calibration) and "
+                        "replays (docs/xcp.md)")
     add_plant_args(p)
     add_calibration_args(p)
     p.add_argument("--live", nargs="?", const=live.DEFAULT_ADDRESS, type=live.address_arg, metavar="HOST:PORT",
@@ -93,7 +97,9 @@ def _do_run(args: argparse.Namespace) -> int:
         fault_args += ["--scenario", str(args.scenario)]
     cfg = RigConfig(passthrough_cycle(args), passthrough_plant(args), cal_args, strategy, args.mode, cfg_bus,
                         log_path, args.ack_timeout, fault_args=fault_args, dbc=args.dbc, overwrite=args.overwrite,
-                        live=args.live, keys=args.keys)
+                        live=args.live, keys=args.keys, xcp=args.xcp)
+    if args.xcp:
+        note += "; XCP on CAN (docs/xcp.md)"
     if not args.json:
         print(f"opener run: {note}", flush=True)
     # A RigError (the run could not go on) ends the command with its code, 1.

@@ -12,6 +12,8 @@ Foxglove plots any signal and checks every message):
   and beside it the number (``ecu_mode_value``, plottable); ``e2e_ok`` where
   the frame is E2E-protected;
 * ``/ecu/state`` - the ECU's internal state after every step;
+* ``/xcp/calibration`` - (a run with ``--xcp``) every change of the calibration
+  the ECU runs on, made over XCP: tick, address, symbol, old and new value, bytes;
 * ``/rig/events`` - run start and end, the nodes' own log lines, recording
   problems, as ``foxglove.Log`` (Foxglove's Log panel);
 * attachments: the DBC the run used and its calibration files; the metadata
@@ -60,7 +62,7 @@ from mcap.records import MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
 from dbc.bus import recv_or_none
-from dbc.codec import default_codec
+from dbc.codec import XCP_MESSAGES, default_codec
 from dbc.errors import EXIT_USAGE, OpenerError
 from dbc.lockstep import FLAG_RETRY, HELLO_TICK, read_sync
 from dbc.units import TICK_S
@@ -70,6 +72,21 @@ from firmware_py.signals import Outputs
 RAW_TOPIC = "/can/raw"
 STATE_TOPIC = "/ecu/state"
 EVENT_TOPIC = "/rig/events"
+CALIBRATION_TOPIC = "/xcp/calibration"
+CALIBRATION_SCHEMA = {
+    "title": "opener/CalibrationWrite",
+    "description": "a change of the calibration the ECU runs on, made over XCP (firmware_py/xcp.py); the step of "
+                   "'tick' is the first to use it",
+    "type": "object",
+    "properties": {
+        "tick": {"type": "integer", "description": "the first step that uses the new value"},
+        "address": {"type": "integer", "description": "the element's address in the ECU's image (the A2L's)"},
+        "symbol": {"type": "string", "description": "the A2L characteristic, [i,j] for an element of a curve or map"},
+        "old": {"type": ["number", "null"]},
+        "new": {"type": ["number", "null"]},
+        "data": {"type": "string", "description": "the element's new bytes, hex (little-endian)"},
+    },
+}
 FRAME_SCHEMA = {
     "title": "can_msgs/Frame",
     "type": "object",
@@ -309,7 +326,7 @@ class McapLog:
     def __init__(self, path: str | Path, codec=None, metadata: dict[str, str] | None = None,
                  flush_interval_s: float = 1.0, bus_name: str = "can0", bus=None, strict: bool = True,
                  on_fail: Callable[[str], None] | None = None, overwrite: bool = False, tick_time: bool = False,
-                 attachments: list[tuple[str, bytes, str]] | None = None, tap=None) -> None:
+                 attachments: list[tuple[str, bytes, str]] | None = None, tap=None, xcp: bool = False) -> None:
         """With ``bus``, the writer thread itself receives from it (one thread, no
         hand-off per frame); producers may still add states and events.
 
@@ -325,7 +342,8 @@ class McapLog:
         docstring), publish_time the receive time. ``attachments``: (name, data,
         media type) stored in the file. ``tap``: a live view, told every channel
         (``tap.channel(topic, schema_name, schema)``) and, from the writer thread,
-        every message (``tap.message(topic, log_time_ns, json_bytes)``)."""
+        every message (``tap.message(topic, log_time_ns, json_bytes)``). ``xcp``: the ECU runs an
+        XCP slave; its calibration changes get their channel (``calibration``)."""
         if codec is None:
             codec = default_codec()
         self.path = Path(path)
@@ -361,11 +379,15 @@ class McapLog:
         self._chan: dict[int, int] = {}
         self._choices: dict[int, tuple] = {}
         for m in codec.messages:
+            self._choices[m.frame_id] = _choices(m)
+            if m.name in XCP_MESSAGES and not xcp:
+                continue  # no channel that no message of the run can fill: XCP's frames come only with --xcp
             self._chan[m.frame_id] = self._channel(f"/can/{m.name}", m.name, _message_schema(m),
                                                    {"frame_id": hex(m.frame_id)})
-            self._choices[m.frame_id] = _choices(m)
         self._state = self._channel(STATE_TOPIC, "opener/EcuState", _state_schema(), {})
         self._events = self._channel(EVENT_TOPIC, "foxglove.Log", LOG_SCHEMA, {})
+        self._cal = self._channel(CALIBRATION_TOPIC, "opener/CalibrationWrite", CALIBRATION_SCHEMA, {}) if xcp else None
+        self.calibration_writes = 0
         now = time.time_ns()
         try:  # written at once (the others are buffered): a full disk shows here
             for name, data, media_type in attachments or ():
@@ -443,6 +465,10 @@ class McapLog:
     def event(self, kind: str, **info: Any) -> None:
         self._q.put((2, time.time_ns(), kind, info))
 
+    def calibration(self, record: dict) -> None:
+        """A calibration change (firmware_py.xcp's record), at its tick's time."""
+        self._q.put((3, time.time_ns(), record))
+
     def close(self) -> None:
         """Write what is queued, the summary, and close the file."""
         if self._closed:
@@ -477,7 +503,7 @@ class McapLog:
         self._add(self._raw, RAW_TOPIC, t, pub, self._seq, raw)
         self.frames += 1
         self.frames_by_id[fid] += 1
-        if dec is not None:
+        if dec is not None and fid in self._chan:   # (an XCP frame in a run without --xcp: /can/raw only)
             self._add(self._chan[fid], topic, t, pub, self._seq, dec)
 
     def _on_frame(self, pub: int, fid: int, data: bytes, ext: bool = False, err: bool = False, fd: bool = False,
@@ -527,6 +553,14 @@ class McapLog:
                 t = self._t0 + TICK_NS * k if type(k) is int and 0 <= k < HELLO_TICK else self._t_sim
             self._add(self._state, STATE_TOPIC, t, pub, self.states, orjson.dumps(rec))
             self.states += 1
+        elif kind == 3:
+            _, pub, rec = item
+            if self._cal is None:
+                return
+            k = rec.get("tick")
+            t = self._t0 + TICK_NS * k if self._tick_time and type(k) is int and 0 <= k < HELLO_TICK else pub
+            self._add(self._cal, CALIBRATION_TOPIC, t, pub, self.calibration_writes, orjson.dumps(rec))
+            self.calibration_writes += 1
         else:
             _, pub, kind_, info = item
             t = self._t_sim if self._tick_time else pub

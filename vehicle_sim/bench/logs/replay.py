@@ -5,7 +5,12 @@ Every plant frame before sync k goes into a fresh ECU, the ECU steps once on
 sync k, and its frames are compared with the ECU frames recorded for tick k
 (those between sync k and ack k): byte for byte first; where bytes differ, the
 decoded signals name the first difference. ``HELLO`` syncs start a new run,
-retried syncs are skipped, as the live ECU does.
+retried syncs are skipped, as the live ECU does. A run calibrated over XCP
+(``opener run --xcp``) logged every change of the ECU's calibration in
+``/xcp/calibration``; the replay's ECU gets each at its tick, before that
+tick's step, through the same memory image (``firmware_py.xcp``), so the
+comparison stays byte for byte. The XCP frames themselves are no input of a
+step and no output of one: they are left out on both sides.
 
 Real time (``--realtime``, over a bus): the plant's frames, syncs included, are
 sent at their recorded times (absolute schedule t0 + Δt_recorded / speed, so no
@@ -23,8 +28,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
+import orjson
 
-from dbc.codec import default_codec
+from dbc.codec import XCP_MESSAGES, default_codec
 from dbc.lockstep import HELLO_TICK as HELLO
 from dbc.lockstep import read_ack, sync_data
 from dbc.secoc import LogSessions, SecOC, load_keys
@@ -34,7 +40,8 @@ from firmware_py.can_io import InputAssembler, OutputEncoder
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.scheduler import sleep_until
 from firmware_py.runtime import supervision_signals
-from vehicle_sim.bench.logs.mcap_log import ReadReport, read_metadata
+from firmware_py.xcp import XcpSlave, ecu_slave
+from vehicle_sim.bench.logs.mcap_log import CALIBRATION_TOPIC, LogError, ReadReport, iter_messages, read_metadata
 from vehicle_sim.bench.logs.ticks import MAX_GAP_S, MAX_RUN_S, split_ticks
 
 
@@ -113,6 +120,9 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
     secoc = SecOC(codec, keys or load_keys(), "ecu") if codec.secured else None
     sessions = LogSessions(secoc) if secoc is not None else None
     asm, enc = InputAssembler(codec, sup, secoc), OutputEncoder(codec, secoc)
+    writes = calibration_writes(path)
+    xcp = _replay_slave(em, asm) if writes else None
+    w = 0
     total_s = len(ticks) * TICK_S
     for i, tf in enumerate(ticks):
         if on_progress is not None and i % PROGRESS_TICKS == 0:
@@ -122,10 +132,22 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
         if tf.new_run:
             em = EnergyManager(cal, design.name)
             asm, enc = InputAssembler(codec, sup, secoc), OutputEncoder(codec, secoc)
+            xcp = _replay_slave(em, asm) if writes else None
         now = tf.tick * TICK_S  # frames of tick k reach the live ECU before its step at k x 10 ms
         for fid, data in tf.inputs:
             if asm.accepts(fid):
                 asm.update(fid, data, now)
+        # The log's calibration changes up to this tick (in log order: a run's come before the next
+        # run's), onto the image, applied whole before the step as the live ECU did.
+        while w < len(writes) and writes[w][0] <= tf.tick:
+            _, address, data, symbol = writes[w]
+            try:
+                xcp.inject(address, data)
+            except ValueError as exc:
+                raise LogError(f"{path}: /xcp/calibration at tick {writes[w][0]} ({symbol}): {exc}") from None
+            w += 1
+        if xcp is not None:
+            xcp.apply_pending(tf.tick)
         out = em.step(asm.inputs(now), now)
         # Runtime statistics (validity, overruns, timing) come from the live process, not the step:
         # take the recorded values so only what the ECU computes is compared.
@@ -141,7 +163,43 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
     if secoc is not None and secoc.sessions == 0 and any(tf.handshake for tf in ticks):
         cmp.notes.append(f"its freshness handshakes do not verify with {secoc.keys.describe()}: recorded with "
                          "other keys? (give them with --keys FILE)")
-    return cmp, {**meta, "strategy": design.name, "ticks_in_log": len(ticks)}
+    if w < len(writes):
+        cmp.notes.append(f"{len(writes) - w} calibration changes of /xcp/calibration are after the log's last tick")
+    return cmp, {**meta, "strategy": design.name, "ticks_in_log": len(ticks), "calibration_writes": len(writes)}
+
+
+MAX_CALIBRATION_WRITES = 1_000_000
+"""Changes a log's /xcp/calibration may hold: a whole split table written element by element is
+3485; a million is far past any session, and bounds what a hostile log makes the replay hold."""
+
+
+def calibration_writes(path) -> list[tuple[int, int, bytes, str]]:
+    """(tick, address, bytes, symbol) of every calibration change the log holds, in log order.
+    A record that is not one (fields missing, of the wrong type, or out of range) is a bad log."""
+    out: list[tuple[int, int, bytes, str]] = []
+    for _, _, data in iter_messages(path, {CALIBRATION_TOPIC}):
+        if len(out) >= MAX_CALIBRATION_WRITES:
+            raise LogError(f"{path}: /xcp/calibration holds more than {MAX_CALIBRATION_WRITES} changes")
+        try:
+            rec = orjson.loads(data)
+            tick, address, hexdata = rec["tick"], rec["address"], rec["data"]
+            symbol = str(rec.get("symbol", ""))[:80]
+            ok = (type(tick) is int and 0 <= tick < HELLO and type(address) is int and 0 <= address < 1 << 32
+                  and isinstance(hexdata, str) and 0 < len(hexdata) <= 16)
+            raw = bytes.fromhex(hexdata) if ok else b""
+        except (orjson.JSONDecodeError, KeyError, TypeError, ValueError):
+            ok = False
+        if not ok or not raw:
+            raise LogError(f"{path}: /xcp/calibration: record {len(out) + 1} is not a calibration change "
+                           "(tick, address, data)")
+        out.append((tick, address, raw, symbol))
+    return out
+
+
+def _replay_slave(em, asm) -> XcpSlave:
+    x = ecu_slave(em)
+    x.binding.supervisor = asm.supervisor
+    return x
 
 
 _RUNTIME_SIGNALS = ("overruns", "lateness_p50_us", "lateness_p99_us", "lateness_max_us",
@@ -182,7 +240,7 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
     rep = ReadReport()
     ticks = split_ticks(path, rep)
     sync = codec["SIM_Sync"]
-    ecu_ids = {m.frame_id for m in codec.messages if "EM" in m.senders}
+    ecu_ids = {m.frame_id for m in codec.messages if "EM" in m.senders and m.name not in XCP_MESSAGES}
     ack_id = codec["EM_Ack"].frame_id
     received: dict[int, list] = {}
     done = threading.Event()

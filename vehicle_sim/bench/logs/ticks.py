@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dbc.codec import default_codec
+from dbc.codec import XCP_MESSAGES, default_codec
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, read_sync
 from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames
 
@@ -80,6 +80,9 @@ def split_ticks(path: str | Path, report: ReadReport | None = None, clock: TickC
     role: dict[int, str] = {m.frame_id: "ecu" for m in codec.messages if "EM" in m.senders}
     role[sync_id], role[ack_id] = "sync", "ack"
     role.update({m.frame_id: "hs" for m in codec.messages if m.handshake})   # (checked first before)
+    # XCP (a calibration tool's commands, the EM's answers and DAQ data): neither an input of a step nor an
+    # output; what it changed is in /xcp/calibration, which replay applies.
+    role.update({m.frame_id: "xcp" for m in codec.messages if m.name in XCP_MESSAGES})
     get_role = role.get
     hs_pending: list = []   # handshakes come before a run's HELLO: kept across it, for the next tick
     ticks: list[TickFrames] = []
@@ -96,6 +99,8 @@ def split_ticks(path: str | Path, report: ReadReport | None = None, clock: TickC
             pending_t.append(t)
         elif kind == "hs":
             hs_pending.append((fid, data))
+        elif kind == "xcp":
+            continue
         elif kind == "sync":
             got = read_sync(codec, data)
             if got is None:

@@ -53,6 +53,7 @@ class RigConfig:
     overwrite: bool = False        # replace an existing log file (else the run refuses it)
     live: tuple[str, int] | None = None  # (host, port): serve the log's channels live (Foxglove WebSocket)
     keys: Path | None = None       # SecOC key file of both nodes (None: the development keys, virtual buses only)
+    xcp: bool = False              # the ECU answers an XCP master (firmware_py.xcp); its writes go to /xcp/calibration
 
     def codec(self):
         if self.dbc is None:
@@ -91,6 +92,8 @@ def log_provenance(cfg: RigConfig) -> tuple[dict[str, str], list[tuple[str, byte
             else "bus receive time", "driven": " ".join(cfg.cycle_args) or "(default cycle)",
             # Which keys, never the keys (nor a hash of them: an offline guess would check against it).
             "secoc_keys": f"key file {cfg.keys.name}" if cfg.keys is not None else "development (dbc/dev_keys.toml)"}
+    if cfg.xcp:
+        meta["xcp"] = "on: calibration changes in /xcp/calibration"
     attachments = []
     for role, path in files:
         try:

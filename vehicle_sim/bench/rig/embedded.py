@@ -18,6 +18,7 @@ from dbc.secoc import node_secoc
 from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime
+from firmware_py.xcp import ecu_slave
 from vehicle_sim.bench.logs import live as live_view
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
 from vehicle_sim.bench.rig import progress as rig_progress
@@ -57,7 +58,8 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live, on_progress=None)
                                                       "topology": "embedded (one process)", "argv": " ".join(sys.argv),
                                                       **cfg.metadata},
                        bus=rec_bus, strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite,
-                       tick_time=cfg.mode == "lockstep", bus_name=channel, attachments=attachments, tap=live)
+                       tick_time=cfg.mode == "lockstep", bus_name=channel, attachments=attachments, tap=live,
+                       xcp=cfg.xcp)
     except RecordingError:  # the log exists: refused before anything ran
         for b in (ecu_bus, plant_bus, rec_bus):
             b.shutdown()
@@ -80,8 +82,9 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live, on_progress=None)
     if attacks:
         buses.append(open_bus(bus_cfg))  # a third node: a connection of its own
         attacker = Attacker(codec, buses[-1], attacks, log=lambda line: mlog.event("attacker", line=line))
-    rt = EcuRuntime(EnergyManager(cal, cfg.strategy), codec, ecu_bus,
-                    state_sink=lambda snap: mlog.state(time.time_ns(), snap), secoc=ecu_secoc)
+    em = EnergyManager(cal, cfg.strategy)
+    rt = EcuRuntime(em, codec, ecu_bus, state_sink=lambda snap: mlog.state(time.time_ns(), snap), secoc=ecu_secoc,
+                    xcp=ecu_slave(em) if cfg.xcp else None, calibration_sink=mlog.calibration)
     holder["rt"] = rt
     # Lock-step: the ECU is served cooperatively from the plant's thread (no thread
     # hand-offs per tick, same frames on the same bus). Real time: its own thread.

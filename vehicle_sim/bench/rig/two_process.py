@@ -182,7 +182,7 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning, on_pr
                                                       **cfg.metadata}, bus=rec_bus,
                        strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite,
                        tick_time=cfg.mode == "lockstep", bus_name=str(cfg.bus.get('channel')), attachments=attachments,
-                       tap=live)
+                       tap=live, xcp=cfg.xcp)
     except RecordingError:  # the log exists: refused before either process starts
         rec_bus.shutdown()
         raise
@@ -192,6 +192,8 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning, on_pr
                "--strategy", cfg.strategy, *cfg.cal_args, *_bus_args(cfg.bus), *cfg.dbc_args, *cfg.fault_args]
     if cfg.mode == "realtime":
         ecu_cmd += ["--idle-timeout", "5"]
+    if cfg.xcp:
+        ecu_cmd.append("--xcp")
     plant_cmd = [sys.executable, "-m", "vehicle_sim", *cfg.cycle_args, *cfg.plant_args, "--mode", cfg.mode,
                  "--report", str(report_file), "--ack-timeout", str(cfg.ack_timeout), *_bus_args(cfg.bus),
                  *cfg.dbc_args, *cfg.fault_args]
@@ -207,6 +209,8 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning, on_pr
                 continue
             if "_summary" in rec:
                 ecu_summary.update(rec["_summary"])
+            elif "_xcp" in rec:
+                mlog.calibration(rec["_xcp"])
             else:
                 mlog.state(time.time_ns(), rec)
 
