@@ -120,6 +120,7 @@ class XcpSlave:
         self.epk = epk
         self.ecu_page = self.xcp_page = PAGE_WORKING
         self.ecu_mode = int(EcuMode.INIT)
+        self._last: tuple | None = None   # (tick, inputs, outputs) of the last step, not yet in self.meas
         self.connected = False
         self.mta = 0
         self.daq: list[DaqList] = []
@@ -202,6 +203,9 @@ class XcpSlave:
             buf = self._page(self.xcp_page)
             return bytes(buf[addr - CAL_BASE:addr - CAL_BASE + n])
         if MEAS_BASE <= addr and addr + n <= MEAS_BASE + len(self.meas):
+            if self._last is not None:
+                self.layout.write_measurements(self.meas, *self._last)
+                self._last = None
             return bytes(self.meas[addr - MEAS_BASE:addr - MEAS_BASE + n])
         if EPK_ADDR <= addr and addr + n <= EPK_ADDR + len(self.ids):
             return bytes(self.ids[addr - EPK_ADDR:addr - EPK_ADDR + n])
@@ -598,7 +602,7 @@ class XcpSlave:
     def sample(self, tick: int, inp, out) -> list[bytes]:
         """After the step of ``tick``: the measurement segment, and the DTOs of every running list."""
         self.ecu_mode = int(out.ecu_mode)
-        self.layout.write_measurements(self.meas, tick, inp, out)
+        self._last = (tick, inp, out)   # the segment is written when something reads it (no cost unread)
         dtos: list[bytes] = []
         for x in self.daq:
             if not x.running:

@@ -10,8 +10,9 @@ repeat so that the machine's noise falls on all three alike:
 * ``off``   - the ECU without XCP;
 * ``idle``  - ``--xcp``, no master on the bus (the slave's presence);
 * ``daq``   - ``--xcp`` and scripts/xcp_session.py in a third process measuring
-  10 signals (FLOAT32 and ULONG: 40 bytes, 6 ODTs, so 6 DTOs a step) on the
-  10 ms event.
+  10 signals (FLOAT32 and ULONG, 4 bytes each: one a DTO, as an ODT holds 7
+  bytes on classical CAN, so 10 DTOs a step) on the 10 ms event, connected
+  before the ECU's first step.
 
 Per run: the ECU's step time p50/p99 (the tick's work: inputs, the step, its
 frames, and with DAQ the sampling and the DTOs; EM_Timing's figure) and its
@@ -33,6 +34,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -63,20 +65,27 @@ def one_run(kind: str, seconds: float, bus: list[str], a2l: Path, tmp: Path) -> 
            "--duration", str(seconds), *bus, "--log", str(log), "--json"]
     if kind != "off":
         cmd.append("--xcp")
-    rig = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     sess = None
     sess_json = tmp / "session.json"
     if kind == "daq":
+        # The master first, the rig once it is connecting: the DAQ list runs from the ECU's first steps.
         sess = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "xcp_session.py"), *bus, "--a2l", str(a2l),
-                                 "--daq", DAQ_SIGNALS, "--max-s", str(seconds + 30), "--quiet-s", "2",
+                                 "--daq", DAQ_SIGNALS, "--max-s", str(seconds + 60), "--quiet-s", "2",
                                  "--json", str(sess_json)],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        for line in sess.stderr:
+            if "connecting" in line:
+                break
+        # keep its stderr drained: a full pipe would stop the master mid-run
+        threading.Thread(target=sess.stderr.read, daemon=True).start()
+    rig = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     out, err = rig.communicate(timeout=seconds * 4 + 120)
     if rig.returncode != 0:
         raise SystemExit(f"bench_xcp: the rig failed: {err.strip().splitlines()[-1] if err.strip() else rig.returncode}")
     daq_samples = None
     if sess is not None:
-        sess.communicate(timeout=120)
+        sess.stdout.read()
+        sess.wait(timeout=120)
         daq_samples = len(json.loads(sess_json.read_text())["samples"]) if sess.returncode == 0 else 0
     rep = json.loads(out)
     load, duration = bus_load(log)

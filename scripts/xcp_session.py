@@ -210,6 +210,12 @@ def _run(args) -> int:
                     policy.stop()
                     rec["after"] = {n: upload(n) for n, _ in sets}
                     x.disconnect()
+                # pyxcp's CAN transport closes the bus without waiting for its listener thread,
+                # which then reads a closed socket once and logs it: end the listener first.
+                x.transport.finish_listener()
+                listener = getattr(x.transport, "listener", None)
+                if listener is not None and listener.is_alive():
+                    listener.join(timeout=1.0)
             except OpenerError as exc:   # said after the master is closed: its exit logs what passes through it
                 failed = exc
         if failed is not None:

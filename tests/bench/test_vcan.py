@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -278,15 +279,19 @@ def test_pyxcp_measures_and_calibrates_the_ecu_over_vcan0(tmp_path, root):
         for line in sess.stderr:
             if "connecting" in line:
                 break
+        rest: list[str] = []
+        drain = threading.Thread(target=lambda: rest.append(sess.stderr.read()), daemon=True)
+        drain.start()   # a full stderr pipe would stop the master mid-run
         p = subprocess.run([sys.executable, "-m", "vehicle_sim.commands", "run", "--xcp", "--no-reference", "--cycle",
                             "nedc", "--duration", "25", "--strategy", "BM13", *BUS, "--ack-timeout", ACK, "--log",
                             str(log), "--json"], capture_output=True, text=True, cwd=root, timeout=VM_TIMEOUT)
-        s_out, s_err = sess.communicate(timeout=VM_TIMEOUT)
+        sess.wait(timeout=VM_TIMEOUT)
+        drain.join(timeout=60)
     finally:
         if sess.poll() is None:
             sess.kill()
     assert p.returncode == 0, p.stderr
-    assert sess.returncode == 0, s_err[-2000:]
+    assert sess.returncode == 0, "".join(rest)[-2000:]
     rec = json.loads(out.read_text())
     assert rec.get("after") == {"BM13.alpha_nm": 20.0, "BM13.beta_nm": 5.0}, "the session ended before its write was read back"
     writes = [orjson.loads(d) for _, _, d in iter_messages(log, {"/xcp/calibration"})]
