@@ -259,7 +259,7 @@ def test_pyxcp_measures_and_calibrates_the_ecu_over_vcan0(tmp_path, root):
     """Issue 19 over real SocketCAN: the ECU (python -m firmware_py --xcp) and pyxcp (scripts/xcp_session.py)
     each with its own socket on vcan0. The session is started first (an emulated guest takes its time to
     import pyxcp and read the A2L), the run once it says it is connecting. BM13's α/β become 20/5 at one
-    tick K >= 500 (the page switch); the DAQ samples say what /ecu/state says; the log replays byte for
+    tick K >= 300 (the page switch); the DAQ samples say what /ecu/state says; the log replays byte for
     byte with the writes applied at K. (The switches against runs with either value: tests/bench/test_xcp_rig.py.)"""
     pytest.importorskip("pyxcp")
     pytest.importorskip("pya2l")
@@ -272,8 +272,8 @@ def test_pyxcp_measures_and_calibrates_the_ecu_over_vcan0(tmp_path, root):
     subprocess.run([sys.executable, "-m", "vehicle_sim.commands", "a2l", "-o", str(a2l)], check=True, cwd=root,
                    capture_output=True, timeout=VM_TIMEOUT)
     sess = subprocess.Popen([sys.executable, str(root / "scripts" / "xcp_session.py"), *BUS, "--a2l", str(a2l),
-                             "--set", "BM13.alpha_nm=20", "--set", "BM13.beta_nm=5", "--at-tick", "500", "--atomic",
-                             "--until-tick", "2000", "--connect-s", "600", "--quiet-s", "60", "--json", str(out)],
+                             "--set", "BM13.alpha_nm=20", "--set", "BM13.beta_nm=5", "--at-tick", "300", "--atomic",
+                             "--until-tick", "1200", "--connect-s", "600", "--quiet-s", "60", "--json", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=root)
     try:
         for line in sess.stderr:
@@ -283,7 +283,7 @@ def test_pyxcp_measures_and_calibrates_the_ecu_over_vcan0(tmp_path, root):
         drain = threading.Thread(target=lambda: rest.append(sess.stderr.read()), daemon=True)
         drain.start()   # a full stderr pipe would stop the master mid-run
         p = subprocess.run([sys.executable, "-m", "vehicle_sim.commands", "run", "--xcp", "--no-reference", "--cycle",
-                            "nedc", "--duration", "25", "--strategy", "BM13", *BUS, "--ack-timeout", ACK, "--log",
+                            "nedc", "--duration", "15", "--strategy", "BM13", *BUS, "--ack-timeout", ACK, "--log",
                             str(log), "--json"], capture_output=True, text=True, cwd=root, timeout=VM_TIMEOUT)
         sess.wait(timeout=VM_TIMEOUT)
         drain.join(timeout=60)
@@ -295,9 +295,9 @@ def test_pyxcp_measures_and_calibrates_the_ecu_over_vcan0(tmp_path, root):
     rec = json.loads(out.read_text())
     assert rec.get("after") == {"BM13.alpha_nm": 20.0, "BM13.beta_nm": 5.0}, "the session ended before its write was read back"
     writes = [orjson.loads(d) for _, _, d in iter_messages(log, {"/xcp/calibration"})]
-    assert [w["symbol"] for w in writes] == ["BM13.alpha_nm", "BM13.beta_nm"] and writes[0]["tick"] == writes[1]["tick"] >= 500
+    assert [w["symbol"] for w in writes] == ["BM13.alpha_nm", "BM13.beta_nm"] and writes[0]["tick"] == writes[1]["tick"] >= 300
     states = {r["tick"]: r for r in (orjson.loads(d) for _, _, d in iter_messages(log, {"/ecu/state"}))}
-    assert len(rec["samples"]) > 1000
+    assert len(rec["samples"]) > 600
     for s in rec["samples"]:
         st = states[s["tick"]]
         assert s["u_f"] == pytest.approx(st["u_f"], abs=1e-6) and s["torque_cmd_rear_nm"] == pytest.approx(

@@ -27,15 +27,20 @@ LAY = Layout(load_calibration())
 ALPHA = LAY.by_name["BM13.alpha_nm"].address
 
 
-def with_calibration(golden: Path, out: Path, records: list[bytes]) -> Path:
-    """``golden``'s schemas, channels, messages and metadata, plus ``records`` on /xcp/calibration."""
+def with_calibration(golden: Path, out: Path, records: list[bytes], keep_s: float | None = None) -> Path:
+    """``golden``'s schemas, channels, messages (its first ``keep_s`` seconds) and metadata, plus
+    ``records`` on /xcp/calibration."""
     with open(golden, "rb") as f, open(out, "wb") as g:
         r = make_reader(f)
         w = Writer(g)
         w.start()
         schemas, channels = {}, {}
         last = 0
+        t0 = None
         for schema, channel, msg in r.iter_messages():
+            t0 = msg.log_time if t0 is None else t0
+            if keep_s is not None and msg.log_time - t0 > keep_s * 1e9:
+                break
             if schema.id not in schemas:
                 schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
             if channel.id not in channels:
@@ -53,7 +58,7 @@ def with_calibration(golden: Path, out: Path, records: list[bytes]) -> Path:
     return out
 
 
-def rec(tick=1000, address=ALPHA, value=20.0, data=None, **kw) -> bytes:
+def rec(tick=0, address=ALPHA, value=20.0, data=None, **kw) -> bytes:
     d = {"tick": tick, "address": address, "symbol": "BM13.alpha_nm", "old": 40.0, "new": value,
          "data": data if data is not None else struct.pack("<d", value).hex()}
     d.update(kw)
@@ -88,9 +93,15 @@ def test_a_logged_change_is_applied_at_its_tick_and_only_from_there(golden, tmp_
     (orjson.dumps([1, 2]), "is not a calibration change"),
 ])
 def test_a_record_that_is_no_change_of_the_image_is_refused_in_one_line(golden, tmp_path, record, why):
-    log = with_calibration(golden, tmp_path / "bad.mcap", [record])
+    log = with_calibration(golden, tmp_path / "bad.mcap", [record], keep_s=1.0)
     with pytest.raises(LogError, match=re.escape(why)):
         replay_lockstep(log)
+
+
+@pytest.mark.parametrize("record", [rec(value=600.0), b"{not json"])
+def test_opener_replay_says_it_in_one_line_and_exits_2(golden, tmp_path, record):
+    log = with_calibration(golden, tmp_path / "bad.mcap", [record], keep_s=1.0)
     p = subprocess.run([sys.executable, "-m", "vehicle_sim.commands", "replay", str(log)], capture_output=True,
                        text=True, timeout=120)
-    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "Traceback" not in p.stderr, p.stderr
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "/xcp/calibration" in p.stderr, p.stderr
+    assert "Traceback" not in p.stderr

@@ -41,6 +41,7 @@ from firmware_py.energy_manager import EnergyManager
 from firmware_py.scheduler import sleep_until
 from firmware_py.runtime import supervision_signals
 from firmware_py.xcp import XcpSlave, ecu_slave
+from firmware_py.xcp_image import Layout
 from vehicle_sim.bench.logs.mcap_log import CALIBRATION_TOPIC, LogError, ReadReport, iter_messages, read_metadata
 from vehicle_sim.bench.logs.ticks import MAX_GAP_S, MAX_RUN_S, split_ticks
 
@@ -112,6 +113,8 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
     cal = load_calibration(ecu_path, map_path)
     design = cal.design(strategy)
     codec = default_codec()
+    writes = calibration_writes(path)
+    _check_writes(path, writes, cal, design.name)   # a bad record is refused before any work
     rep = ReadReport()
     ticks = split_ticks(path, rep)
     cmp = Comparison()
@@ -120,7 +123,6 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
     secoc = SecOC(codec, keys or load_keys(), "ecu") if codec.secured else None
     sessions = LogSessions(secoc) if secoc is not None else None
     asm, enc = InputAssembler(codec, sup, secoc), OutputEncoder(codec, secoc)
-    writes = calibration_writes(path)
     xcp = _replay_slave(em, asm) if writes else None
     w = 0
     total_s = len(ticks) * TICK_S
@@ -194,6 +196,18 @@ def calibration_writes(path) -> list[tuple[int, int, bytes, str]]:
                            "(tick, address, data)")
         out.append((tick, address, raw, symbol))
     return out
+
+
+def _check_writes(path, writes: list, cal, design: str) -> None:
+    """Every record, in order, onto a scratch image: one that is no change of it is a bad log (LogError)."""
+    if not writes:
+        return
+    scratch = XcpSlave(Layout(cal, design), None)
+    for tick, address, data, symbol in writes:
+        try:
+            scratch.inject(address, data)
+        except ValueError as exc:
+            raise LogError(f"{path}: /xcp/calibration at tick {tick} ({symbol}): {exc}") from None
 
 
 def _replay_slave(em, asm) -> XcpSlave:
