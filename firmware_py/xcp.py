@@ -247,8 +247,8 @@ class XcpSlave:
             raise Refused(ERR_ACCESS_DENIED, "outside the image")
         if self.xcp_page != PAGE_WORKING:
             raise Refused(ERR_WRITE_PROTECTED, "the reference page is read-only")
-        if self.ecu_mode == EcuMode.SAFE_STOP:
-            raise Refused(ERR_RES_TEMP_NOT_ACCESSIBLE, "SAFE_STOP")
+        if self.ecu_mode == EcuMode.SAFE_STOP and self.ecu_page == PAGE_WORKING:
+            raise Refused(ERR_RES_TEMP_NOT_ACCESSIBLE, "SAFE_STOP")   # (onto the page the ECU runs on)
         items: list[Item] = []
         a = addr
         while a < addr + n:      # every byte inside a writable item

@@ -77,7 +77,9 @@ def one_run(kind: str, seconds: float, bus: list[str], a2l: Path, tmp: Path) -> 
             if "connecting" in line:
                 break
         # keep its stderr drained: a full pipe would stop the master mid-run
-        threading.Thread(target=sess.stderr.read, daemon=True).start()
+        sess_err: list[str] = []
+        drain = threading.Thread(target=lambda: sess_err.append(sess.stderr.read()), daemon=True)
+        drain.start()
     rig = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     out, err = rig.communicate(timeout=seconds * 4 + 120)
     if rig.returncode != 0:
@@ -86,6 +88,10 @@ def one_run(kind: str, seconds: float, bus: list[str], a2l: Path, tmp: Path) -> 
     if sess is not None:
         sess.stdout.read()
         sess.wait(timeout=120)
+        drain.join(timeout=10)
+        if sess.returncode != 0:
+            lines = "".join(sess_err).strip().splitlines()
+            print(f"  (the master failed: {lines[-1] if lines else sess.returncode})", flush=True)
         daq_samples = len(json.loads(sess_json.read_text())["samples"]) if sess.returncode == 0 else 0
     rep = json.loads(out)
     load, duration = bus_load(log)

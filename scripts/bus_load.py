@@ -8,8 +8,8 @@ arbitration, control, CRC, ACK, EOF, 3 bits interframe space); worst-case
 stuffing adds one bit per 4 in the 34 + 8n stuffed bits, floor((34 + 8n - 1) / 4).
 Event-triggered lock-step frames count at their nominal 10 ms; XCP's frames, on demand, count only
 as --daq-dtos: the DTOs (8-byte frames on XCP_Res) an XCP DAQ list sends per 10 ms step, every
---daq-prescaler-th step (docs/xcp.md: a list of n FLOAT32 signals takes ceil(4n / 7) ODTs at best,
-one DTO each). Exits 1 above --limit %.
+--daq-prescaler-th step (docs/xcp.md: an ODT holds 7 bytes on classical CAN, so each FLOAT32 or ULONG
+signal is a DTO of its own; 1-byte signals can share one). Exits 1 above --limit %.
 """
 
 from __future__ import annotations

@@ -180,6 +180,7 @@ def _run(args) -> int:
                 rec["before"] = {n: upload(n) for n, _ in sets}
                 policy.setup()
                 policy.start()
+                last["t"] = time.monotonic()   # quiet from now on, not since the session began
                 t0 = time.monotonic()
                 written = False
                 gone = False
