@@ -41,6 +41,7 @@ from dbc.codec import default_codec
 from dbc.errors import OpenerError
 from firmware_py.shell import OneLineParser, run_main
 
+MAX_A2L_BYTES = 16 << 20
 TYPES = {"FLOAT64_IEEE": ("F64", "<d", 8), "FLOAT32_IEEE": ("F32", "<f", 4), "UBYTE": ("U8", "<B", 1),
          "UWORD": ("U16", "<H", 2), "ULONG": ("U32", "<I", 4), "SBYTE": ("I8", "<b", 1)}
 
@@ -51,7 +52,10 @@ def read_a2l(path: Path) -> tuple[str, dict[str, tuple[int, str]]]:
     from pya2l import model
 
     if not path.is_file():
-        raise OpenerError(f"{path}: no such file (opener a2l writes it)")
+        raise OpenerError(f"{path}: no such file, or not a file (opener a2l writes it)")
+    if path.stat().st_size > MAX_A2L_BYTES:   # the parser would take minutes and gigabytes on such a file
+        raise OpenerError(f"{path}: {path.stat().st_size} bytes, more than an A2L of this ECU "
+                          f"(at most {MAX_A2L_BYTES >> 20} MiB; opener a2l writes about 115 KB)")
     logging.disable(logging.WARNING)   # pya2ldb logs its progress at INFO whatever its loglevel says
     try:
         s = pya2l.import_a2l(str(path), in_memory=True, progress_bar=False, loglevel="ERROR")
