@@ -81,7 +81,7 @@ def read_a2l(path: Path) -> tuple[str, dict[str, tuple[int, str]]]:
     return epk, out
 
 
-def _app():
+def _app(timeout: float = 1.0):
     """pyxcp's configuration for the rig: the DBC's XCP ids, frames padded to 8 bytes (the DBC's DLC)."""
     from pyxcp.config import create_application_from_config, set_application
 
@@ -89,7 +89,7 @@ def _app():
     app = create_application_from_config({"Transport": {"CAN": {
         "can_id_master": codec["XCP_Cmd"].frame_id, "can_id_slave": codec["XCP_Res"].frame_id,
         "max_dlc_required": True, "padding_value": 0}}}, log_level=logging.WARNING)
-    app.transport.timeout = 0.5
+    app.transport.timeout = timeout
     set_application(app)   # pyxcp's global: without it, a part that asks for it parses sys.argv as its own options
     return app
 
@@ -109,6 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-s", type=float, default=600.0, metavar="S", help="end the session after S seconds")
     ap.add_argument("--quiet-s", type=float, default=3.0, metavar="S", help="end it after S seconds without DAQ data")
     ap.add_argument("--connect-s", type=float, default=60.0, metavar="S", help="how long to wait for the ECU")
+    ap.add_argument("--timeout", type=float, default=1.0, metavar="S",
+                    help="pyxcp's answer timeout (default 1 s; more in an emulated guest: a late answer taken for a "
+                         "lost one is repeated, and the repetition moves the MTA on)")
     ap.add_argument("--json", type=Path, metavar="FILE", help="write the session's record here")
     return ap
 
@@ -148,7 +151,7 @@ def _run(args) -> int:
                   measurements=[(n, syms[n][0], 0, TYPES[syms[n][1]][0]) for n in names])
     from pyxcp.master import Master
 
-    app = _app()
+    app = _app(args.timeout)
     policy = Collect([daq])
     bus = open_bus(resolve(args))
     rec: dict = {"a2l_epk": epk}
@@ -223,6 +226,9 @@ def _run(args) -> int:
                     listener.join(timeout=1.0)
             except OpenerError as exc:   # said after the master is closed: its exit logs what passes through it
                 failed = exc
+            except SystemExit as exc:    # pyxcp's error handler ends a refused command this way
+                failed = OpenerError(f"the ECU refused a command: {getattr(exc, 'error_code', exc)} "
+                                     f"(pyxcp's last command: {getattr(x.transport, 'last_command', '?')})", 1)
         if failed is not None:
             raise failed
     finally:

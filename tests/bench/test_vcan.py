@@ -273,7 +273,8 @@ def test_pyxcp_measures_and_calibrates_the_ecu_over_vcan0(tmp_path, root):
                    capture_output=True, timeout=VM_TIMEOUT)
     sess = subprocess.Popen([sys.executable, str(root / "scripts" / "xcp_session.py"), *BUS, "--a2l", str(a2l),
                              "--set", "BM13.alpha_nm=20", "--set", "BM13.beta_nm=5", "--at-tick", "300", "--atomic",
-                             "--until-tick", "1200", "--connect-s", "600", "--quiet-s", "60", "--json", str(out)],
+                             "--until-tick", "1200", "--connect-s", "600", "--quiet-s", "60", "--timeout", "10",
+                             "--json", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=root)
     try:
         for line in sess.stderr:
@@ -291,7 +292,7 @@ def test_pyxcp_measures_and_calibrates_the_ecu_over_vcan0(tmp_path, root):
         if sess.poll() is None:
             sess.kill()
     assert p.returncode == 0, p.stderr
-    assert sess.returncode == 0, "".join(rest)[-2000:]
+    assert sess.returncode == 0, [ln for ln in "".join(rest).splitlines() if "xcp_session" in ln or "Error" in ln][-10:]
     rec = json.loads(out.read_text())
     assert rec.get("after") == {"BM13.alpha_nm": 20.0, "BM13.beta_nm": 5.0}, "the session ended before its write was read back"
     writes = [orjson.loads(d) for _, _, d in iter_messages(log, {"/xcp/calibration"})]
