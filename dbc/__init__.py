@@ -132,3 +132,14 @@ def _prescan(path: Path, text: str) -> None:
         if not 0 <= start < MAX_SIGNAL_BITS:
             raise DbcError(f"{path}: signal {shown(m.group(1))} starts at bit {shown(m.group(2), 24)}: outside a classic CAN frame "
                            f"(bits 0 to {MAX_SIGNAL_BITS - 1})")
+
+
+def project_version() -> str:
+    """The project's version, from the installed metadata (pyproject.toml is its one source); read
+    when asked, so no package's import pays for the metadata scan."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("opener-hil")
+    except metadata.PackageNotFoundError:  # a source tree never installed (pip install -e . makes it one)
+        return "0+unknown"

@@ -22,6 +22,7 @@ import math
 import socket
 import sys
 import time
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -58,7 +59,7 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
             a.help = f"CAN FD: the data phase's bit rate in bit/s, 1..{MAX_DATA_BITRATE}"
         elif a.dest == "interface":
             a.metavar = "IFACE"  # the usage line, not python-can's two dozen choices (still checked)
-            a.help = f"python-can interface, one of {', '.join(a.choices)} (default socketcan, or python-can's config)"
+            a.help = f"python-can interface, one of {', '.join(a.choices or ())} (default socketcan, or python-can's config)"
         elif a.dest == "channel":
             a.help = "channel (default vcan0; for virtual and udp_multicast: any name / a multicast group)"
         elif a.dest in ("can_filters", "timing"):
@@ -72,7 +73,7 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
 def _quiet(action_cls: type) -> type:
     """python-can's --filter and --timing actions print what they parsed to stdout (a --json
     command's stdout is one JSON object) and let a ValueError out (int('zz', 16)): a traceback."""
-    class Quiet(action_cls):  # type: ignore[misc, valid-type]
+    class Quiet(action_cls):
         def __call__(self, parser, namespace, values, option_string=None):
             try:
                 with contextlib.redirect_stdout(io.StringIO()):
@@ -116,7 +117,7 @@ def configured(args: argparse.Namespace | None = None) -> dict[str, Any] | None:
     """The bus the user named (arguments, then python-can's config sources), or None."""
     named = given(args)
     try:
-        cfg = can.util.load_config(config=dict(named))
+        loaded = can.util.load_config(config=dict(named))
     except can.CanInterfaceNotImplementedError as exc:
         if '"None"' not in str(exc):
             raise BusError(f"bus configuration: {_one_line(exc)}") from None
@@ -124,12 +125,12 @@ def configured(args: argparse.Namespace | None = None) -> dict[str, Any] | None:
             return None  # nothing named anywhere
         named.setdefault("interface", DEFAULT["interface"])
         try:
-            cfg = can.util.load_config(config=dict(named))
+            loaded = can.util.load_config(config=dict(named))
         except Exception as exc2:
             raise BusError(f"bus configuration: {_one_line(exc2)}") from None
     except Exception as exc:
         raise BusError(f"bus configuration: {_one_line(exc)}") from None
-    cfg = dict(cfg)
+    cfg: dict[str, Any] = dict(loaded)
     for key, hi in (("bitrate", MAX_BITRATE), ("data_bitrate", MAX_DATA_BITRATE)):
         rate = cfg.get(key)
         if rate is not None and (isinstance(rate, bool) or not isinstance(rate, int) or not 1 <= rate <= hi):
@@ -237,12 +238,12 @@ def is_virtual(cfg: dict[str, Any] | None) -> bool:
 def virtual_alone(cfg: dict[str, Any] | None) -> bool:
     """Whether ``cfg`` is python-can's virtual bus and no bus of this process is on its channel:
     then nothing can ever be heard on it (the virtual bus reaches only within one process)."""
-    if not is_virtual(cfg):
+    if cfg is None or not is_virtual(cfg):
         return False
     from can.interfaces import virtual
 
     with virtual.channels_lock:
-        return not virtual.channels.get(cfg.get("channel"))
+        return not virtual.channels.get(cfg.get("channel"))  # type: ignore[arg-type]  # a channel is any hashable
 
 
 VIRTUAL_REACH = "python-can's virtual bus reaches only within one process"
@@ -261,9 +262,55 @@ def socketcan_available() -> bool:
     return True
 
 
-def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: int = 4 << 20, recorder: bool = False):
+CAN_INV_FILTER = 0x20000000   # linux/can.h: a filter that passes what does not match (``ID~MASK``)
+STD_MASK = 0x7FF              # an 11-bit identifier, all of it
+
+
+def _passes(fid: int, f: dict[str, Any]) -> bool:
+    """Whether a classic frame with id ``fid`` passes one python-can filter (the kernel's reading)."""
+    can_id, mask = int(f["can_id"]), int(f["can_mask"])
+    if f.get("extended") is True:
+        return False
+    hit = ((can_id ^ fid) & mask & 0x1FFFFFFF) == 0
+    return hit != bool(can_id & CAN_INV_FILTER)
+
+
+def receive_ids(codec, nodes: Iterable[str]) -> set[int]:
+    """The DBC's receive list of ``nodes``: the ids of every message one of whose signals one of
+    them receives, and that none of them sends (``codec``: a dbc.codec Codec, its cantools db)."""
+    nodes = set(nodes)
+    return {m.frame_id for m in codec.db.messages
+            if not nodes & set(m.senders) and any(nodes & set(s.receivers) for s in m.signals)}
+
+
+def passes_filters(fid: int, filters: list[dict[str, Any]] | None) -> bool:
+    """Whether a classic frame with id ``fid`` gets through ``filters`` (none: everything does)."""
+    return not filters or any(_passes(fid, f) for f in filters)
+
+
+def node_filters(consumes: Iterable[int], user: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """The acceptance filters of a node that reads exactly ``consumes`` (11-bit ids), each an exact
+    match on a classic frame; with the user's ``--filter`` both apply: of the node's ids those the
+    user's filters pass (an id the user filtered out stays out). Never empty: a node whose every id
+    was filtered away gets one filter no frame matches rather than none (python-can's "everything")."""
+    ids = sorted({int(i) for i in consumes})
+    if user:
+        ids = [i for i in ids if passes_filters(i, user)]
+    if not ids:
+        return [{"can_id": 0, "can_mask": 0x1FFFFFFF, "extended": True}]  # only extended id 0: nothing of the matrix
+    return [{"can_id": i, "can_mask": STD_MASK, "extended": False} for i in ids]
+
+
+def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: int = 4 << 20, recorder: bool = False,
+             consumes: Iterable[int] | None = None):
     """python-can bus for ``cfg`` (every key a keyword of can.Bus, as create_bus_from_namespace
     passes them); BusError with a one-line reason when it cannot be opened.
+
+    ``consumes``: the ids this node reads (the DBC's receive list of the node): the bus gets them
+    as acceptance filters (``node_filters``: combined with a user's ``--filter``), applied where
+    the interface offers it - SocketCAN in the kernel, other interfaces in their driver or in
+    python-can - so a frame on any other id never reaches the node's code. None (the recorder,
+    tools): the user's filters only, everything else heard.
 
     ``recorder``: a listener that must lose nothing gets its receive buffer past
     net.core.rmem_max where it may. The nodes do not: under a flood a deep queue
@@ -272,6 +319,8 @@ def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: in
     cfg = dict(cfg)
     interface = cfg.pop("interface")
     channel = cfg.pop("channel")
+    if consumes is not None:
+        cfg["can_filters"] = node_filters(consumes, cfg.get("can_filters"))
     # The rig's own: a node that heard its own frames would take them for another's.
     cfg["receive_own_messages"] = receive_own_messages
     if interface == "virtual" and cfg.get("fd") and "protocol" not in cfg:
@@ -292,8 +341,35 @@ def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: in
         raise BusError(f"cannot open {interface}:{channel}: {reason}") from None
     sock = _socket_of(bus)
     if sock is not None and rcvbuf:
-        bus.rcvbuf_bytes = _enlarge_rcvbuf(sock, rcvbuf, force=recorder)
+        bus.rcvbuf_bytes = _enlarge_rcvbuf(sock, rcvbuf, force=recorder)  # type: ignore[attr-defined]  # ours, read by reports
+    if cfg.get("can_filters") and not getattr(bus, "_is_filtered", False):
+        _drain_past_filtered(bus)
     return bus
+
+
+SKIP_MAX = 100_000   # frames a non-blocking read passes over in one call (a flood's queue, at most)
+
+
+def _drain_past_filtered(bus) -> None:
+    """Where python-can filters in software (virtual, udp_multicast; SocketCAN filters in the kernel),
+    its ``recv(0)`` returns None at the first frame the filters refuse, frames waiting behind it or
+    not: a node draining its queue with non-blocking reads would stop at a babbler's first frame.
+    This bus's ``recv(0)`` passes over the refused frames to the next that passes, or None once
+    the queue is empty, as a kernel-filtered socket reads."""
+    orig = bus.recv
+
+    def recv(timeout: float | None = None):
+        if timeout is None or timeout > 0.0:
+            return orig(timeout)
+        for _ in range(SKIP_MAX):
+            msg, already = bus._recv_internal(0.0)
+            if msg is None:
+                return None
+            if already or bus._matches_filters(msg):
+                return msg
+        return None
+
+    bus.recv = recv
 
 
 def _socket_of(bus):
@@ -389,7 +465,7 @@ def frame(arbitration_id: int, data: bytes) -> Frame:
 class SendStats:
     """What a node's send path went through: retries after a full transmit queue, frames given up."""
 
-    __slots__ = ("retries", "dropped", "errors", "congested_until")
+    __slots__ = ("congested_until", "dropped", "errors", "retries")
 
     def __init__(self) -> None:
         self.retries = 0

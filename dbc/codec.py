@@ -40,9 +40,10 @@ name (``RIG_MESSAGES``), before either starts.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping
+from typing import Any
 
 from dbc import CLASSIC_CAN_MAX_BYTES, MAX_SIGNAL_BITS, DbcError, e2e, load_database, shown
 
@@ -146,9 +147,27 @@ def _one_byte_lsb(s, length_bytes: int) -> int | None:
 
 
 class MessageCodec:
-    __slots__ = ("frame_id", "name", "length", "cycle_time_ms", "senders", "signals", "data_id",
-                 "protected", "_enc", "_dec", "_crc_mask", "_counter_shift", "signal_names", "is_extended",
-                 "_motorola", "secured", "handshake", "sec_data_id")
+    __slots__ = (
+        "_counter_shift",
+        "_crc_mask",
+        "_dec",
+        "_enc",
+        "_motorola",
+        "cycle_time_ms",
+        "data_id",
+        "frame_id",
+        "handshake",
+        "is_extended",
+        "length",
+        "name",
+        "protected",
+        "sec_data_id",
+        "sec_id_bytes",
+        "secured",
+        "senders",
+        "signal_names",
+        "signals",
+    )
 
     def __init__(self, msg) -> None:
         self.frame_id = msg.frame_id
@@ -209,6 +228,8 @@ class MessageCodec:
         self.protected = bool(layout)
         self.data_id = data_id if self.protected else None
         self.secured, self.handshake, self.sec_data_id = self._secoc_layout(msg, names, layout)
+        # the SecOCDataId as the MAC's input starts with it (b"" for a message not authenticated)
+        self.sec_id_bytes = self.sec_data_id.to_bytes(2, "big") if self.sec_data_id is not None else b""
         self._counter_shift = 0
         if self.protected:
             crc = next(s for s in msg.signals if s.name == CRC_SIGNAL)
@@ -224,17 +245,18 @@ class MessageCodec:
                     raise DbcError(f"{where}: {sp.name} must be a raw value (scale 1, offset 0, no GenSigSNA)")
             self._counter_shift = lsb
         # (name, shift, mask, signed, scale, offset, raw_min, raw_max, sna[, motorola])
-        enc = [(s.name, sh, (1 << s.length) - 1, s.signed, s.scale, s.offset, s.raw_min, s.raw_max, s.sna,
+        enc: list[tuple] = [(s.name, sh, (1 << s.length) - 1, s.signed, s.scale, s.offset, s.raw_min, s.raw_max, s.sna,
                 s.byte_order != "little_endian")
                for s, sh in zip(specs, shifts) if s.name not in E2E_SIGNALS or not self.protected]
-        dec = [(s.name, sh, (1 << s.length) - 1, (1 << (s.length - 1)) if s.signed else 0, s.scale, s.offset, s.sna,
-                s.byte_order != "little_endian")
-               for s, sh in zip(specs, shifts)]
+        dec: list[tuple] = [(s.name, sh, (1 << s.length) - 1, (1 << (s.length - 1)) if s.signed else 0, s.scale,
+                             s.offset, s.sna, s.byte_order != "little_endian")
+                            for s, sh in zip(specs, shifts)]
         if not self._motorola:  # the plain Intel path keeps its tuples as they always were
             enc = [e[:-1] for e in enc]
             dec = [d[:-1] for d in dec]
-        self._enc = tuple(enc)
-        self._dec = tuple(dec)
+        # the tuples of either path (their length depends on _motorola)
+        self._enc: tuple[tuple[Any, ...], ...] = tuple(enc)
+        self._dec: tuple[tuple[Any, ...], ...] = tuple(dec)
 
     def _secoc_layout(self, msg, names: set[str], e2e_layout: list) -> tuple[bool, bool, int | None]:
         """(secured, handshake, SecOCDataId) of a message, or DbcError for a layout dbc.secoc cannot use."""
@@ -339,7 +361,7 @@ class MessageCodec:
         if self.protected:
             word |= (counter % e2e.COUNTER_MODULO) << self._counter_shift
             body = word.to_bytes(self.length, "little")
-            return bytes((e2e.frame_crc(self.data_id, body[1:]),)) + body[1:]
+            return bytes((e2e.frame_crc(self.data_id or 0, body[1:]),)) + body[1:]
         return word.to_bytes(self.length, "little")
 
     def _encode_words(self, values: Mapping[str, float]) -> int:
@@ -403,7 +425,7 @@ class MessageCodec:
         """None when the frame is intact, else why not ('length' or 'crc')."""
         if len(data) != self.length:
             return "length"
-        if self.protected and data[0] != e2e.frame_crc(self.data_id, bytes(data[1:])):
+        if self.protected and data[0] != e2e.frame_crc(self.data_id or 0, bytes(data[1:])):
             return "crc"
         return None
 

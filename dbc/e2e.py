@@ -23,7 +23,7 @@ try:
 except ImportError:  # pragma: no cover - platforms without a fastcrc wheel
     from crc import Calculator, Crc8
 
-    _crc8 = Calculator(Crc8.SAEJ1850, optimized=True).checksum
+    _crc8 = Calculator(Crc8.SAEJ1850, optimized=True).checksum  # type: ignore[arg-type,assignment]  # crc's stubs: a Crc8 is its Configuration
     CRC_BACKEND = "crc"
 
 COUNTER_MODULO = 16

@@ -26,8 +26,9 @@ in such a message, itself), so the same list can be handed to both:
 | spoof | message | a third node forges the message every tick: ``value`` in its attacked signal, ``frame`` classic / extended / error / fd |
 | replay | message | a third node re-sends authentic frames it recorded before the window, ``per_tick`` a tick (default 2) |
 | forge-stop | - | a third node forges a SIM_Sync STOP (at the start; with an end, every tick until it) |
+| copy | message | a third node re-sends every frame of the message it sees, unchanged, ``times`` times (default 1) |
 
-The last three are attacks: no node of the rig applies them to what it sends;
+The last four are attacks: no node of the rig applies them to what it sends;
 the rig's attacker node (vehicle_sim/bench/rig/attacker.py), on the same bus,
 runs them (``attack_faults``), scheduled by the plant's tick it reads on the
 bus. ``SPOOF_SIGNALS`` names the signal a spoof of a message forges and its
@@ -51,9 +52,10 @@ import math
 import os
 import random
 import signal
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING
 
 import can
 
@@ -61,13 +63,16 @@ from dbc.codec import E2E_SIGNALS, SECOC_SIGNALS
 from dbc.errors import OpenerError
 from dbc.tomlfile import load_toml
 
+if TYPE_CHECKING:
+    from dbc.secoc import SecOC
+
 KINDS = ("drop", "delay", "duplicate", "corrupt", "badcrc", "stale", "freeze", "jump", "nan", "kill", "silence",
-         "busdown", "txfull", "noise", "spoof", "replay", "forge-stop")
+         "busdown", "txfull", "noise", "spoof", "replay", "forge-stop", "copy")
 MESSAGE_KINDS = {"drop", "delay", "duplicate", "corrupt", "badcrc", "stale"}
 SIGNAL_KINDS = {"freeze", "jump", "nan"}
 NODE_KINDS = {"kill", "silence", "txfull"}
 BUS_KINDS = {"busdown", "noise"}
-ATTACK_KINDS = {"spoof", "replay", "forge-stop"}   # run by a third node on the bus, not by the ECU or the plant
+ATTACK_KINDS = {"spoof", "replay", "forge-stop", "copy"}   # run by a third node on the bus, not by the ECU or the plant
 NODES = ("ecu", "plant")
 # What a spoof of a message forges by default: the signal that does the harm, at the value that does it
 # (the rear motor's 210 Nm envelope, the accelerator floored).
@@ -76,6 +81,7 @@ SPOOF_SIGNALS = {"EM_TorqueCmd": ("torque_cmd_rear_nm", 210.0), "VEH_Pedals": ("
 # 29-bit (extended) frame, an error frame or a CAN FD frame - kinds of frame the matrix has no message of.
 FRAME_KINDS = ("classic", "extended", "error", "fd")
 MAX_PER_TICK = 8              # replayed frames per tick: 8 x 100 ticks/s is 800 frames/s, a sixth of the bus
+MAX_COPIES = 10               # copies of each frame seen: a handshake copied ten times is a storm, not a flood
 
 
 class FaultError(OpenerError, ValueError):
@@ -120,6 +126,7 @@ PARAMS: dict[str, dict[str, tuple[float, float, bool, str]]] = {
     "freeze": {"value": (-MAX_SIGNAL_VALUE, MAX_SIGNAL_VALUE, False, "the value held")},
     "spoof": {"value": (-MAX_SIGNAL_VALUE, MAX_SIGNAL_VALUE, False, "the forged signal's value")},
     "replay": {"per_tick": (1, MAX_PER_TICK, True, "recorded frames re-sent a tick")},
+    "copy": {"times": (1, MAX_COPIES, True, "copies of each frame seen")},
 }
 # kind -> {parameter: the words it takes}: parameters that are names, not numbers.
 CHOICES: dict[str, dict[str, tuple[str, ...]]] = {"spoof": {"frame": FRAME_KINDS}}
@@ -161,7 +168,7 @@ def parse_fault(spec: str, codec=None) -> Fault:
     if when:
         a, sep, b = when.partition("-")
         start = _num(where, "start", a)
-        end = _num(where, "end", b) if sep and b else (math.inf if not sep else math.inf)
+        end = _num(where, "end", b) if sep and b else math.inf   # "@5" and "@5-": from 5 s on
         if end <= start:
             raise FaultError(f"{where}: the end {end:g} s is not after the start {start:g} s")
     params = {}
@@ -181,13 +188,13 @@ def _validate(f: Fault, where: str, codec) -> None:
         raise FaultError(f"{where}: {f.kind} needs a node, ecu or plant")
     if (f.kind in BUS_KINDS or f.kind == "forge-stop") and f.target:
         raise FaultError(f"{where}: {f.kind} takes no target")
-    if f.kind in ("spoof", "replay") and not f.target:
+    if f.kind in ("spoof", "replay", "copy") and not f.target:
         raise FaultError(f"{where}: {f.kind} needs a message (e.g. {f.kind}:EM_TorqueCmd)")
     _check_times(f, where)
     _check_params(f, where)
     if codec is None:
         return
-    if (f.kind in MESSAGE_KINDS or f.kind in ("spoof", "replay")) and f.target not in codec.by_name:
+    if (f.kind in MESSAGE_KINDS or f.kind in ("spoof", "replay", "copy")) and f.target not in codec.by_name:
         raise FaultError(f"{where}: no message '{_q(f.target)}' in the DBC")
     if f.kind == "spoof" and not spoof_signal(codec[f.target]):
         raise FaultError(f"{where}: {f.target} has no signal to forge")
@@ -305,7 +312,7 @@ class FaultyBus(can.BusABC):
         # The node's dbc.secoc.SecOC, set by the node once it has one: a frame of an authenticated
         # message that a fault alters is signed again, as its sender would have (a sensor fault is
         # a valid frame with a wrong value), and 'stale' re-sends the last freshness value.
-        self.secoc = None
+        self.secoc: SecOC | None = None   # the node's SecOC, where its frames are re-signed after a change
         super().__init__(channel=getattr(bus, "channel_info", "faulty"))
         self.channel_info = f"{getattr(bus, 'channel_info', bus)} + faults({node})"
 
@@ -429,7 +436,7 @@ class FaultyBus(can.BusABC):
                     self._frozen[key] = f.params.get("value", values[name])
                 values[name] = self._frozen[key]
         self.stats.altered += 1
-        if resign:
+        if resign and self.secoc is not None:
             return bytearray(self.secoc.sign(m, m.encode(values, counter), self.secoc.tx[m.frame_id]))
         return bytearray(m.encode(values, counter))
 
@@ -515,7 +522,7 @@ def _applies(f: Fault, node: str, codec, sends: set[int]) -> bool:
 
 def faults_from_args(specs: list[str] | None, scenario: str | Path | None, codec) -> list[Fault]:
     if len(specs or []) > MAX_FAULTS:
-        raise FaultError(f"{len(specs)} --fault options, more than {MAX_FAULTS}")
+        raise FaultError(f"{len(specs or [])} --fault options, more than {MAX_FAULTS}")
     faults = [parse_fault(s, codec) for s in (specs or [])]
     if scenario:
         faults += load_scenario(scenario, codec)

@@ -18,29 +18,36 @@ says which: ``secoc_fv`` + ``secoc_mac`` signals and a ``SecOCDataId``):
   again (a replay) never verifies, whenever it was recorded;
 * a frame that fails is dropped whole and counted per message and reason:
   ``bad_mac`` (no acceptable freshness value makes the MAC verify: a forgery,
-  or a frame of another session), ``stale`` (these exact bytes were accepted
-  before: a replay), ``no_session`` (it came before any freshness session).
+  a frame of another session, or a genuine one beyond the window), ``stale``
+  (the MAC verifies at a counter already used in this session: a replay), or
+  ``no_session`` (it came before any freshness session).
 
 **The freshness session.** Counters restart with a process, so a restarted
 node must never reuse a (session, counter) pair, and an attacker must not be
 able to make a receiver go back to an old session. Each run starts a new
-session with a three-frame handshake, in which each side contributes a fresh
-random nonce and proves with its MAC that it saw the other's:
+session with a three-frame handshake, in which each side contributes a nonce
+and proves with its MAC that it saw the other's:
 
     plant  SIM_FvSync REQUEST  (N_p, MAC_SIM(REQUEST, N_p, 0))
     EM     EM_FvSync  RESPONSE (N_e, MAC_EM(RESPONSE, N_e, N_p))  -> the plant switches to session N_p ^ N_e
     plant  SIM_FvSync CONFIRM  (N_p, MAC_SIM(CONFIRM, N_p, N_e))  -> the EM switches too
 
-The plant, the lock-step master, always starts it (before its HELLO; in real
-time before its first tick); the EM answers. A replayed REQUEST only gets an
-answer that nobody confirms: the current session stays. A replayed RESPONSE
-or CONFIRM is bound to a nonce that is no longer outstanding and is refused.
-An EM that has no session (it restarted) sends a RESYNC hint; the plant honours
-one only while it has not verified an EM frame for ``RESYNC_QUIET_S``, so a
-replayed hint cannot disturb a working session.
+The plant, the lock-step master, always starts it; the EM answers. Copies of
+any of these frames change nothing (docs/security.md has the state machine):
+the plant re-sends the *same* REQUEST while its attempt is in flight and takes
+only a RESPONSE over its own nonce; the EM's nonce is a function of the
+request's and of an epoch key that turns with every session, so a copied
+REQUEST gets the same answer, and a CONFIRM verifies once.
+
+**Losing sync.** A receiver whose frames of one message keep failing over
+several periods (more than ``ACCEPT_WINDOW`` frames lost) has lost freshness
+sync: the EM says so in a RESYNC hint bound to the session and numbered (a
+copy is refused), the plant - or a plant receiver itself - starts a new
+session at once. An EM without any session sends a session-less hint, honoured
+only when the plant has heard no verified EM frame for ``RESYNC_QUIET_S``.
 
 **Keys** come from a TOML key file (``--keys FILE``, ``load_keys``): one
-AES-128 key per sending node. ``dev_keys.toml`` is the development set,
+AES-128 key per sending node, in a file nobody but its owner may read. ``dev_keys.toml`` is the development set,
 published with the source: used by default only on virtual buses (virtual,
 udp_multicast, vcan*), and named in the run's first line. Keys are never
 printed, logged or attached to a log (``KeySet`` has no repr of them).
@@ -53,13 +60,15 @@ it per frame (0.7 us, against 2.3 us for a new object; scripts/bench_secoc.py).
 from __future__ import annotations
 
 import os
+import re
 import stat
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
-from dbc.codec import AUTHENTIC_BYTES, KIND_SIGNAL, NONCE_SIGNAL, Codec, MessageCodec
+from dbc import DbcError
+from dbc.codec import AUTHENTIC_BYTES, KIND_SIGNAL, NONCE_SIGNAL, RIG_EM_NODE, Codec, MessageCodec, default_codec
 from dbc.errors import OpenerError
 from dbc.tomlfile import check_keys, load_toml
 
@@ -70,9 +79,11 @@ MAX_KEY_FILE_BYTES = 64 << 10
 MAX_KEYS = 64
 
 ACCEPT_WINDOW = 1024     # frames a receiver may have missed: 10 s of a 10 ms message (<= 4 MAC checks a frame)
-REPLAY_MEMORY = 4096     # accepted frames per message remembered to tell a replay (stale) from a forgery
-RESYNC_QUIET_S = 0.5     # the plant honours an EM's resync hint only after this long without a verified EM frame
-HINT_INTERVAL_S = 0.2    # an EM without a session hints at most this often
+REPLAY_MEMORY = 1 << 22  # accepted frames per message and session whose MAC is kept to prove a replay stale (12 MiB, 11 h at 10 ms)
+RESYNC_QUIET_S = 0.5     # the plant honours an EM's session-less resync hint only after this long without a verified EM frame
+HINT_INTERVAL_S = 0.2    # an EM hints at most this often (no session, or freshness sync lost)
+LOST_SYNC_FRAMES = 3     # unverifiable frames of a message with consecutive freshness bytes, over as many of its periods, that mean "sync lost"
+LOST_SYNC_KEPT = 2       # failing freshness bytes a receiver remembers while looking for such a run (one forgery between two)
 
 REQUEST, RESPONSE, CONFIRM, RESYNC = 1, 2, 3, 4
 KIND_NAMES = {REQUEST: "request", RESPONSE: "response", CONFIRM: "confirm", RESYNC: "resync"}
@@ -101,8 +112,39 @@ class KeySet:
         return f"keys from {self.source}"
 
 
-def load_keys(path: str | Path | None = None) -> KeySet:
-    """The key set of a key file (None: the development set); KeyFileError in one line."""
+_KEY_LIKE = re.compile(r"[0-9a-fA-F]{16,}")
+
+
+def _redacted(text: str) -> str:
+    """``text`` with anything that could be key material (a run of 16 or more hex digits) cut out:
+    a refusal may quote a name or a value of the file, never a key."""
+    return _KEY_LIKE.sub("<hex digits withheld>", text)
+
+
+def _node_label(node: str, known: tuple[str, ...]) -> str:
+    if node in known or (node.isidentifier() and len(node) <= 32 and not _KEY_LIKE.search(node)):
+        return node
+    return "with a name that is not a node (a name and key swapped?)"
+
+
+def _is_development_file(p: Path) -> bool:
+    try:
+        return p.resolve() == DEV_KEYS_PATH.resolve()
+    except OSError:
+        return False
+
+
+def load_keys(path: str | Path | None = None, virtual: bool = True) -> KeySet:
+    """The key set of a key file (None: the development set); KeyFileError in one line, never
+    with key material in it. A file readable by group or others is refused (as ssh refuses a
+    private key), unless it is the shipped development file and the bus is ``virtual``."""
+    try:
+        return _load_keys(path, virtual)
+    except KeyFileError as exc:
+        raise KeyFileError(_redacted(str(exc))) from None
+
+
+def _load_keys(path: str | Path | None, virtual: bool) -> KeySet:
     p = Path(path) if path is not None else DEV_KEYS_PATH
     try:
         st = p.stat()
@@ -110,6 +152,10 @@ def load_keys(path: str | Path | None = None) -> KeySet:
         raise KeyFileError(f"{p}: cannot read key file ({exc.strerror or exc})") from None
     if not stat.S_ISREG(st.st_mode):
         raise KeyFileError(f"{p}: not a regular file (a key file is read whole)")
+    mode = stat.S_IMODE(st.st_mode)
+    if mode & 0o077 and not (virtual and _is_development_file(p)):
+        raise KeyFileError(f"{p}: mode {mode:04o}: a key file must not be readable by group or others "
+                           f"(chmod 600 {p})")
     data = load_toml(p, "key file", KeyFileError, max_bytes=MAX_KEY_FILE_BYTES)
     check_keys(data, ("development", "keys"), "", KeyFileError, str(p))
     dev = data.get("development", False)
@@ -122,7 +168,7 @@ def load_keys(path: str | Path | None = None) -> KeySet:
         raise KeyFileError(f"{p}: {len(table)} keys, more than {MAX_KEYS}")
     keys = {}
     for node, text in table.items():
-        name = node if node.isidentifier() and len(node) <= 32 else repr(node)[:34]
+        name = _node_label(node, ("SIM", "VEHICLE", "ESP", "EM"))
         if not isinstance(text, str) or len(text) != 2 * KEY_BYTES:
             raise KeyFileError(f"{p}: key {name}: must be {2 * KEY_BYTES} hex digits (an AES-128 key)")
         try:
@@ -135,7 +181,9 @@ def load_keys(path: str | Path | None = None) -> KeySet:
 def new_key_file(path: str | Path, nodes) -> None:
     """Write a key file of fresh random keys for ``nodes`` (mode 0600; never over an existing file)."""
     text = "# SecOC keys (AES-128), one per sending node: keep this file secret\ndevelopment = false\n\n[keys]\n"
-    text += "".join(f'{n} = "{os.urandom(KEY_BYTES).hex()}"\n' for n in nodes)
+    # XCP: the key of XCP's seed & key (firmware_py/xcp.py), in every key file beside the senders'.
+    names = [*nodes, *(["XCP"] if "XCP" not in nodes else [])]
+    text += "".join(f'{n} = "{os.urandom(KEY_BYTES).hex()}"\n' for n in names)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write(text)
@@ -153,8 +201,8 @@ def keys_for_bus(path: str | Path | None, cfg: dict | None) -> KeySet:
     if path is None and cfg is not None and not is_virtual_bus(cfg):
         raise KeyFileError(f"{cfg.get('interface')}:{cfg.get('channel')} is not a virtual bus: give the SecOC keys "
                            "with --keys FILE (the development keys are public; make a key file with: "
-                           "python -m dbc.secoc new-keys FILE)")
-    return load_keys(path)
+                           "opener keys new FILE)")
+    return load_keys(path, virtual=cfg is None or is_virtual_bus(cfg))
 
 
 def add_keys_arg(p) -> None:
@@ -205,20 +253,57 @@ class _Cmac:
         return c.finalize()[:MAC_BYTES]
 
 
-@dataclass
 class _Rx:
-    latest: int = 0                  # the counter of the last accepted frame of this session
-    seen: set | None = None
-    order: deque | None = None
+    """One secured message's receiver in one freshness session."""
 
-    def __post_init__(self) -> None:
-        self.seen, self.order = set(), deque()
+    __slots__ = ("fails", "first_t", "last_ok_t", "latest", "lost", "macs", "runs")
 
-    def remember(self, data: bytes) -> None:
-        if len(self.order) >= REPLAY_MEMORY:
-            self.seen.discard(self.order.popleft())
-        self.seen.add(data)
-        self.order.append(data)
+    def __init__(self) -> None:
+        self.latest = 0              # the counter of the last accepted frame of this session
+        # The MAC of every accepted counter, in 256 buckets by the FV byte the frame carries (counter
+        # c at 3 * (c >> 8) of bucket c & 0xFF, zeros for counters never seen): a replay from any
+        # time of the session is found by one bytes.find over 1/256 of them (~1 KB for 2474 s).
+        self.macs = [bytearray() for _ in range(256)]
+        self.fails = 0               # frames in a row that did not verify
+        # The failing frames' freshness bytes, each with the length of the run of consecutive bytes it
+        # ends (the last LOST_SYNC_KEPT): a sender beyond the window counts up, a babbler's bytes are
+        # random (a run of 3 from them about once in 16,000 frames with 2 kept; 16 kept: once in 280).
+        self.runs: dict[int, int] = {}
+        self.last_ok_t: float | None = None
+        # when this receiver saw its first frame of the session, on the clock verify is given (the
+        # handshake's may be another: the ECU verifies inputs on its tick clock)
+        self.first_t: float | None = None
+        self.lost = False            # sync loss reported since the last accepted frame
+
+    def accept(self, counter: int, mac: bytes, now: float) -> None:
+        if counter <= REPLAY_MEMORY:
+            bucket = self.macs[counter & 0xFF]
+            gap = 3 * (counter >> 8) - len(bucket)
+            if gap > 0:
+                bucket += bytes(gap)
+            bucket += mac
+        self.latest = counter
+        self.fails = 0
+        self.runs.clear()
+        self.last_ok_t = now
+        self.lost = False
+
+    def failed(self, t: int) -> int:
+        """A frame with freshness byte ``t`` did not verify: the run of consecutive failing bytes it ends."""
+        runs = self.runs
+        run = runs.pop((t - 1) & 0xFF, 0) + 1
+        runs[t] = run
+        if len(runs) > LOST_SYNC_KEPT:
+            del runs[next(iter(runs))]
+        return run
+
+    def used(self, t: int, mac: bytes) -> int | None:
+        """The counter an accepted frame with FV byte ``t`` and this MAC had, if any."""
+        buf = self.macs[t]
+        i = buf.find(mac)
+        while i >= 0 and i % 3:
+            i = buf.find(mac, i + 1)
+        return (i // 3) << 8 | t if i >= 0 else None
 
 
 class SecOC:
@@ -226,12 +311,17 @@ class SecOC:
 
     ``side`` is "plant" or "ecu"; the node sends the secured messages whose sender is
     (plant) or is not (ecu) a plant node, and verifies the others. ``nonce`` is where
-    fresh random numbers come from (``os.urandom``; a replay hands in the log's)."""
+    fresh random numbers come from (``os.urandom``; a replay hands in the log's).
+
+    The handshake's state (docs/security.md, "The handshake as a state machine"): the
+    session in use (``session``; None before the first), the previous one's receivers
+    for the frames still in flight when it changed (``_previous``), and per side the
+    attempt in flight - the plant's outstanding REQUEST nonce (``_attempt``), the EM's
+    answer key (``_epoch``: the EM keeps no table of answered REQUESTs, so no number of
+    copied or replayed REQUESTs can push the genuine one out)."""
 
     def __init__(self, codec: Codec, keys: KeySet, side: str, nonce: Callable[[], int] | None = None,
                  log: Callable[[str], None] | None = None) -> None:
-        from dbc.codec import RIG_EM_NODE
-
         self.codec = codec
         self.keys = keys
         self.side = side
@@ -243,30 +333,46 @@ class SecOC:
         hs = [m for m in codec.messages if m.handshake]
         self.own_sync = next((m for m in hs if ours(m)), None)
         self.peer_sync = next((m for m in hs if not ours(m)), None)
+        if (self.sends or self.verifies) and (self.own_sync is None or self.peer_sync is None):
+            raise DbcError(f"the DBC authenticates {', '.join(sorted(m.name for m in codec.messages if m.secured))} "
+                           "but lacks a freshness handshake message of "
+                           + ("each node" if self.own_sync is None and self.peer_sync is None else
+                              "the energy manager" if (self.own_sync is None) == (side == "ecu") else "the plant")
+                           + " (secoc_mac and fv_kind, fv_nonce: docs/security.md)")
         needed = {s for m in (*self.sends.values(), *self.verifies.values(), *hs) for s in m.senders[:1]}
         missing = sorted(needed - set(keys.keys))
         if missing:
             raise KeyFileError(f"{keys.source}: no key for {', '.join(missing)} (the DBC's authenticated messages "
                                f"are sent by {', '.join(sorted(needed))})")
         self._mac = {n: _Cmac(keys.keys[n]) for n in needed}
+        self._period = {fid: (m.cycle_time_ms or 10) / 1000.0 for fid, m in self.verifies.items()}
         self.session: int | None = None
+        self.session_nonce: int | None = None        # the plant's nonce of the session in use (a copy of its REQUEST)
         self.sessions = 0                           # sessions set up so far
-        self.tx = {fid: 0 for fid in self.sends}     # the counter of the last frame sent, per message
+        self.tx = dict.fromkeys(self.sends, 0)     # the counter of the last frame sent, per message
         self.rx = {fid: _Rx() for fid in self.verifies}
+        self._previous: tuple[int, dict] | None = None   # plant: (session, receivers) before this one, until the EM switched
         self.rejected: dict[str, dict[str, int]] = {}   # message -> reason -> frames
         self.sync_rejected = 0
-        self._init_nonce: int | None = None          # plant: the REQUEST outstanding
-        self._pending: tuple[int, int] | None = None  # ecu: (plant's nonce, our nonce) answered, unconfirmed
+        self._attempt: int | None = None            # plant: the nonce of the REQUEST outstanding
+        self._epoch = _Cmac(os.urandom(KEY_BYTES))   # EM: answers a REQUEST's nonce with a nonce of its own
+        self.responder_nonce: Callable[[int], int] = self._epoch_nonce
         self._last_ok_t = 0.0
         self._last_hint_t: float | None = None
         self.handshakes_answered = 0
+        self.lost_sync: str | None = None            # a message whose receiver lost freshness sync, not yet hinted
+        self.lost_sync_events = 0
+        self._hint_seq = 0                           # EM: lost-sync hints sent in this session
+        self._hints_taken: dict[int, int] = {}       # plant: session -> the last lost-sync hint accepted in it
+        self._resync_reason: str | None = None       # plant: why the attempt in flight was started, if a resync
+        self.resyncs = 0                             # sessions set up because a receiver lost sync
 
     # -- sending -------------------------------------------------------------------
     def _mac_of(self, m: MessageCodec, authentic: bytes, fv: int) -> bytes:
-        return self._mac[m.senders[0]].tag(m.sec_data_id.to_bytes(2, "big") + authentic + fv.to_bytes(8, "big"))
+        return self._mac[m.senders[0]].tag(m.sec_id_bytes + authentic + fv.to_bytes(8, "big"))
 
-    def _fv(self, counter: int) -> int:
-        return ((self.session or 0) << 32) | (counter & 0xFFFFFFFF)
+    def _fv(self, counter: int, session: int | None = None) -> int:
+        return ((self.session if session is None else session) or 0) << 32 | (counter & 0xFFFFFFFF)
 
     def sign(self, m: MessageCodec, data: bytes, counter: int | None = None) -> bytes:
         """The frame with its freshness byte and MAC: the next counter, or ``counter`` (a fault
@@ -278,109 +384,236 @@ class SecOC:
         return auth + bytes((counter & 0xFF,)) + self._mac_of(m, auth, self._fv(counter))
 
     # -- receiving -----------------------------------------------------------------
+    def _ahead(self, m: MessageCodec, st: _Rx, auth: bytes, t: int, mac: bytes, session: int) -> int | None:
+        """The counter ahead of ``st`` within the window with which the frame verifies, if any."""
+        latest = st.latest
+        cand = (latest & ~0xFF) | t
+        if cand <= latest:
+            cand += 0x100
+        while cand - latest <= ACCEPT_WINDOW:
+            if self._mac_of(m, auth, self._fv(cand, session)) == mac:
+                return cand
+            cand += 0x100
+        return None
+
     def verify(self, m: MessageCodec, data: bytes, now: float = 0.0) -> str | None:
         """None for a frame to use, else why it is dropped (bad_mac, stale, no_session)."""
-        st = self.rx[m.frame_id]
+        fid = m.frame_id
+        st = self.rx[fid]
+        if st.first_t is None:
+            st.first_t = now
         if self.session is None:
             why = "no_session"
         else:
             auth, t, mac = bytes(data[:AUTHENTIC_BYTES]), data[AUTHENTIC_BYTES], bytes(data[AUTHENTIC_BYTES + 1:])
+            # The window of _ahead, inlined: this is every genuine frame's path.
             latest = st.latest
             cand = (latest & ~0xFF) | t
             if cand <= latest:
                 cand += 0x100
+            tag, head, session = self._mac[m.senders[0]].tag, m.sec_id_bytes + auth, self.session << 32
             while cand - latest <= ACCEPT_WINDOW:
-                if self._mac_of(m, auth, self._fv(cand)) == mac:
-                    st.latest = cand
-                    st.remember(bytes(data))
+                if tag(head + (session | cand).to_bytes(8, "big")) == mac:
+                    st.accept(cand, mac, now)
                     self._last_ok_t = now
+                    self._previous = None  # the peer is in this session: nothing of the old one is due any more
                     return None
                 cand += 0x100
-            # Why not: the last counter with this low byte that was already used (a frame sent again,
-            # or a sender whose counter is stuck), or bytes accepted before (a replay from further
-            # back) make it stale; anything else is a forgery or a frame of another session.
+            # Make before break, the plant only: it switches at the RESPONSE, the EM at the CONFIRM,
+            # so the EM's frames signed in between are genuine frames of the old session. The EM
+            # needs none: the CONFIRM comes after every frame the plant signed in the old session.
+            prev = self._previous
+            if prev is not None and fid in prev[1]:
+                pst = prev[1][fid]
+                old = self._ahead(m, pst, auth, t, mac, prev[0])
+                if old is not None:
+                    pst.accept(old, mac, now)
+                    self._last_ok_t = now
+                    return None
+            why = "bad_mac"
+            # Stale, not forged, when the sender's counter proves it old: the last counter with this
+            # low byte (a frame sent again, a stuck counter), or any accepted frame of the session
+            # with these FV and MAC bytes (a replay from further back) - the MAC verifies at it.
+            latest = st.latest
             back = latest - ((latest - t) & 0xFF)
-            stale = back > 0 and self._mac_of(m, auth, self._fv(back)) == mac
-            why = "stale" if stale or bytes(data) in st.seen else "bad_mac"
+            if back > 0 and self._mac_of(m, auth, self._fv(back)) == mac:
+                why = "stale"
+            else:
+                old = st.used(t, mac)
+                if old is not None and self._mac_of(m, auth, self._fv(old)) == mac:
+                    why = "stale"
+            if why == "bad_mac":
+                st.fails += 1
+                run = st.failed(t)
+                # (since the last verified frame, or, before any, one period before this receiver's first
+                # frame of the session: a forger's counting-up frames right after a new session, faster
+                # than the sender's period, do not ask for the next one)
+                since = st.last_ok_t if st.last_ok_t is not None else st.first_t - self._period[fid]
+                # (1 ns of slack: tick times are sums of 10 ms steps in floating point)
+                if run >= LOST_SYNC_FRAMES and now - since >= LOST_SYNC_FRAMES * self._period[fid] - 1e-9:
+                    # Frames keep coming, none verifies, over several periods, and their freshness bytes
+                    # count up: a sender beyond the window (a gap, a restarted or sleeping sender), not a
+                    # forger beside a working sender - its genuine frames would verify and reset the runs -
+                    # nor, but rarely, a babbler, however fast, whose bytes are random (_Rx.runs). Raised
+                    # again with every such frame (a hint may be lost; hint() paces them), said once.
+                    self.lost_sync = m.name
+                    if st.lost:
+                        return self._count(m, why)
+                    st.lost = True
+                    self.lost_sync_events += 1
+                    self.log(f"secoc: {m.name}: freshness sync lost ({st.fails} frames in a row do not verify, "
+                             "the last accepted one further back than the window); asking for a new session")
+        return self._count(m, why)
+
+    def _count(self, m: MessageCodec, why: str) -> str:
         r = self.rejected.setdefault(m.name, {})
         r[why] = r.get(why, 0) + 1
         return why
 
     # -- the session handshake -----------------------------------------------------
+    @property
+    def _own(self) -> MessageCodec:
+        """This side's handshake message (the constructor refused a matrix without one)."""
+        assert self.own_sync is not None
+        return self.own_sync
+
+    @property
+    def _peer(self) -> MessageCodec:
+        assert self.peer_sync is not None
+        return self.peer_sync
+
     def _sync_frame(self, kind: int, nonce: int, peer_nonce: int) -> bytes:
-        m = self.own_sync
+        m = self._own
         body = m.encode({KIND_SIGNAL: kind, NONCE_SIGNAL: nonce})[:AUTHENTIC_BYTES + 1]
         return body + self._sync_mac(m, kind, nonce, peer_nonce)
 
     def _sync_mac(self, m: MessageCodec, kind: int, nonce: int, peer_nonce: int) -> bytes:
-        return self._mac[m.senders[0]].tag(m.sec_data_id.to_bytes(2, "big") + bytes((kind,)) + nonce.to_bytes(4, "big")
+        return self._mac[m.senders[0]].tag(m.sec_id_bytes + bytes((kind,)) + nonce.to_bytes(4, "big")
                                            + peer_nonce.to_bytes(4, "big"))
 
+    def _epoch_nonce(self, request_nonce: int) -> int:
+        c = self._epoch._base.copy()
+        c.update(request_nonce.to_bytes(4, "big"))
+        return int.from_bytes(c.finalize()[:4], "little") or 1
+
     def _new_session(self, a: int, b: int) -> None:
+        if self.session is not None and self.side == MASTER:
+            self._previous = (self.session, self.rx)
+            self._hints_taken = {self.session: self._hints_taken.get(self.session, 0)}
         self.session = (a ^ b) or 1
+        self.session_nonce = a
         self.sessions += 1
         for fid in self.tx:
             self.tx[fid] = 0
-        for fid in self.rx:
-            self.rx[fid] = _Rx()
+        self.rx = {fid: _Rx() for fid in self.verifies}
+        self.lost_sync = None
+        self._hint_seq = 0
+        # A CONFIRM answers a RESPONSE of this epoch only: none from before this session verifies again.
+        self._epoch = _Cmac(os.urandom(KEY_BYTES))
 
     def start(self) -> tuple[int, bytes]:
-        """Plant: (id, data) of a REQUEST that starts a new session (the current one stays until answered)."""
-        self._init_nonce = self.nonce()
-        return self.own_sync.frame_id, self._sync_frame(REQUEST, self._init_nonce, 0)
+        """Plant: (id, data) of a REQUEST that starts a new session (the current one stays until answered);
+        while one is outstanding, the same REQUEST again (a retransmission: its answer stays valid)."""
+        if self._attempt is None:
+            self._attempt = self.nonce()
+        return self._own.frame_id, self._sync_frame(REQUEST, self._attempt, 0)
 
     @property
     def starting(self) -> bool:
-        return self._init_nonce is not None
+        return self._attempt is not None
 
     def on_sync(self, data: bytes, now: float = 0.0) -> list[tuple[int, bytes]]:
         """Take in the peer's handshake frame; returns the frames to send in answer."""
-        m = self.peer_sync
+        m = self._peer
         if len(data) != m.length:
             self.sync_rejected += 1
             return []
         kind, nonce = data[0], int.from_bytes(data[1:5], "little")
         mac = bytes(data[AUTHENTIC_BYTES + 1:])
-        out: list[tuple[int, bytes]] = []
         if self.side == MASTER:
-            if kind == RESPONSE and self._init_nonce is not None and mac == self._sync_mac(m, kind, nonce, self._init_nonce):
-                mine = self._init_nonce
-                self._init_nonce = None
+            if kind == RESPONSE and self._attempt is not None and mac == self._sync_mac(m, kind, nonce, self._attempt):
+                mine = self._attempt
+                self._attempt = None
+                why, self._resync_reason = self._resync_reason, None
                 self._new_session(mine, nonce)
-                self.log(f"secoc: freshness session {self.sessions} set up")
+                self.resyncs += why is not None
+                self.log(f"secoc: freshness session {self.sessions} set up" + (f" (resync: {why})" if why else ""))
                 self._last_ok_t = now
-                return [(self.own_sync.frame_id, self._sync_frame(CONFIRM, mine, nonce))]
-            if (kind == RESYNC and mac == self._sync_mac(m, kind, nonce, 0) and self._init_nonce is None
+                return [(self._own.frame_id, self._sync_frame(CONFIRM, mine, nonce))]
+            if kind == RESYNC:
+                return self._on_hint(m, nonce, mac, now)
+        else:
+            if kind == REQUEST and mac == self._sync_mac(m, kind, nonce, 0):
+                if nonce == self.session_nonce:
+                    # A copy of the REQUEST of the session in use: the plant has its answer already.
+                    self.sync_rejected += 1
+                    return []
+                self.handshakes_answered += 1
+                # Stateless: the same REQUEST always gets the same RESPONSE, a copy changes nothing.
+                return [(self._own.frame_id, self._sync_frame(RESPONSE, self.responder_nonce(nonce), nonce))]
+            if kind == CONFIRM and nonce != self.session_nonce:
+                mine = self.responder_nonce(nonce)
+                if mac == self._sync_mac(m, kind, nonce, mine):
+                    self._new_session(nonce, mine)
+                    self.log(f"secoc: freshness session {self.sessions} set up")
+                    return []
+        self.sync_rejected += 1
+        return []
+
+    def _on_hint(self, m: MessageCodec, nonce: int, mac: bytes, now: float) -> list[tuple[int, bytes]]:
+        """Plant: an EM's RESYNC hint. Bound to the session in use (or the one before) with a
+        sequence number above the last: the EM lost freshness sync, a new session at once; not
+        bound (the EM has no session): honoured only after RESYNC_QUIET_S without a verified EM
+        frame, since a copy of it verifies for ever. One attempt at a time either way."""
+        seq, lost = nonce & 0xFFFF, nonce >> 16
+        for session in (self.session, self._previous[0] if self._previous else None):
+            if session is not None and mac == self._sync_mac(m, RESYNC, nonce, session):
+                if seq <= self._hints_taken.get(session, 0):
+                    break  # a copy of a hint already taken
+                self._hints_taken[session] = seq
+                if self._attempt is not None:
+                    return []
+                name = next((x.name for x in self.codec.messages if x.secured and x.sec_data_id == lost), f"id {lost}")
+                self._resync_reason = f"the energy manager lost freshness sync on {name}"
+                self.log(f"secoc: {self._resync_reason}; starting a new freshness session")
+                return [self.start()]
+        else:
+            if (mac == self._sync_mac(m, RESYNC, nonce, 0) and self._attempt is None
                     and (self.session is None or now - self._last_ok_t >= RESYNC_QUIET_S)):
                 self.log("secoc: the energy manager asks for a new freshness session")
                 return [self.start()]
-        else:
-            if kind == REQUEST and mac == self._sync_mac(m, kind, nonce, 0):
-                mine = self.nonce()
-                self._pending = (nonce, mine)
-                self.handshakes_answered += 1
-                return [(self.own_sync.frame_id, self._sync_frame(RESPONSE, mine, nonce))]
-            p = self._pending
-            if kind == CONFIRM and p is not None and nonce == p[0] and mac == self._sync_mac(m, kind, nonce, p[1]):
-                self._pending = None
-                self._new_session(p[0], p[1])
-                self.log(f"secoc: freshness session {self.sessions} set up")
-                return out
         self.sync_rejected += 1
-        return out
+        return []
+
+    def resync_due(self) -> bool:
+        """Plant: one of its receivers lost sync and no attempt is in flight: start one (the master
+        needs no hint). Clears the flag."""
+        if self.lost_sync is None:
+            return False
+        lost, self.lost_sync = self.lost_sync, None
+        if self._attempt is not None:
+            return False
+        self._resync_reason = f"this plant lost freshness sync on {lost}"
+        return True
 
     def hint(self, now: float) -> tuple[int, bytes] | None:
-        """EM: a RESYNC hint when it has no session (at most every HINT_INTERVAL_S), else None."""
-        if self.side == MASTER or self.session is not None:
+        """EM: a RESYNC hint (at most every HINT_INTERVAL_S) when it has no session, or when one of
+        its receivers lost freshness sync (then bound to the session, numbered), else None."""
+        if self.side == MASTER or (self.session is not None and self.lost_sync is None):
             return None
         if self._last_hint_t is not None and now - self._last_hint_t < HINT_INTERVAL_S:
             return None
         self._last_hint_t = now
-        return self.own_sync.frame_id, self._sync_frame(RESYNC, self.nonce(), 0)
+        if self.session is None:
+            return self._own.frame_id, self._sync_frame(RESYNC, self.nonce(), 0)
+        lost = next((x.sec_data_id or 0 for x in self.verifies.values() if x.name == self.lost_sync), 0)
+        self.lost_sync = None
+        self._hint_seq = min(0xFFFF, self._hint_seq + 1)
+        return self._own.frame_id, self._sync_frame(RESYNC, lost << 16 | self._hint_seq, self.session)
 
     # -- reporting -----------------------------------------------------------------
     def totals(self) -> dict[str, int]:
-        t = {r: 0 for r in REASONS}
+        t = dict.fromkeys(REASONS, 0)
         for c in self.rejected.values():
             for k, v in c.items():
                 t[k] += v
@@ -400,7 +633,8 @@ class SecOC:
 
     def report(self) -> dict:
         return {"sessions": self.sessions, "rejected": {k: dict(v) for k, v in self.rejected.items()},
-                "handshake_rejected": self.sync_rejected, "keys": self.keys.describe()}
+                "handshake_rejected": self.sync_rejected, "lost_sync": self.lost_sync_events,
+                "keys": self.keys.describe()}
 
 
 class LogSessions:
@@ -418,21 +652,22 @@ class LogSessions:
         self.ecu = ecu
         self._requests: deque = deque(maxlen=self.KEEP)
         self._responses: deque = deque(maxlen=self.KEEP)
-        self._nonce: int | None = None
-        ecu.nonce = self._recorded_nonce
+        self._answers: dict[int, int] = {}   # request nonce -> the recorded EM's nonce that answered it
+        ecu.responder_nonce = self._recorded_nonce
 
-    def _recorded_nonce(self) -> int:
-        n, self._nonce = self._nonce, None
+    def _recorded_nonce(self, request_nonce: int) -> int:
+        n = self._answers.get(request_nonce)
         return n if n is not None else int.from_bytes(os.urandom(4), "little") or 1
 
-    def on_frame(self, fid: int, data: bytes) -> list[tuple[int, bytes]]:
-        """A handshake frame of the log (either side's); returns what the ECU answered."""
+    def on_frame(self, fid: int, data: bytes, now: float = 0.0) -> list[tuple[int, bytes]]:
+        """A handshake frame of the log (either side's), at ``now`` on the reader's clock (the one
+        it verifies frames with); returns what the ECU answered."""
         plant, em = self.ecu.peer_sync, self.ecu.own_sync
         data = bytes(data)
         if plant is None or em is None or len(data) != em.length:
             return []
         if fid == plant.frame_id and data[0] != REQUEST:
-            return self.ecu.on_sync(data)
+            return self.ecu.on_sync(data, now)
         if fid == plant.frame_id:
             self._requests.append(data)
         elif fid == em.frame_id and data[0] == RESPONSE:
@@ -445,8 +680,10 @@ class LogSessions:
                 if self.ecu._sync_mac(em, RESPONSE, resp_nonce, req_nonce) == resp[AUTHENTIC_BYTES + 1:]:
                     self._responses.remove(resp)
                     self._requests.remove(req)
-                    self._nonce = resp_nonce
-                    return self.ecu.on_sync(req)
+                    self._answers[req_nonce] = resp_nonce
+                    if len(self._answers) > self.KEEP:
+                        del self._answers[next(iter(self._answers))]
+                    return self.ecu.on_sync(req, now)
         return []
 
 
@@ -466,8 +703,6 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m dbc.secoc new-keys FILE``: a key file of fresh keys for every sender of opener.dbc."""
     import argparse
 
-    from dbc.codec import default_codec
-
     ap = argparse.ArgumentParser(prog="python -m dbc.secoc", description="SecOC key files")
     sub = ap.add_subparsers(dest="cmd", required=True)
     nk = sub.add_parser("new-keys", help="write a key file of fresh random keys (mode 0600)")
@@ -479,7 +714,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.exit(2, f"python -m dbc.secoc: error: {args.file} exists: a key file is never overwritten\n")
     except OSError as exc:
         ap.exit(2, f"python -m dbc.secoc: error: {args.file}: {exc.strerror or exc}\n")
-    print(f"wrote {args.file}: keys for {', '.join(secured_senders(default_codec()))}")
+    print(f"wrote {args.file}: keys for {', '.join(secured_senders(default_codec()))} and XCP's seed & key")
     return 0
 
 

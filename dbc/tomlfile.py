@@ -26,13 +26,9 @@ from __future__ import annotations
 
 import re
 import sys
+import tomllib
 from pathlib import Path
 from typing import Any
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - exercised on 3.10 only
-    import tomli as tomllib
 
 # The largest shipped TOML file is firmware_py/cal/ecu.toml, 7.4 kB; 256 KiB is 35x that.
 # tomllib is pure Python: the slowest 256 KiB found (one array of 128 000 numbers) parses

@@ -10,6 +10,7 @@ In lock-step it waits for the plant's ticks (start the plant with
 from __future__ import annotations
 
 import argparse
+import math
 import queue
 import signal
 import sys
@@ -23,10 +24,11 @@ from dbc.codec import load_rig_codec
 from dbc.faults import FaultyBus, faults_from_args, node_faults
 from dbc.secoc import add_keys_arg, node_secoc
 from firmware_py.calibration import load_calibration
+from firmware_py.can_io import receive_ids
 from firmware_py.energy_manager import EnergyManager
-from firmware_py.runtime import EcuRuntime, state_record
+from firmware_py.runtime import EcuRuntime, EcuSnapshot, state_record
 from firmware_py.shell import MAX_DURATION_S, OneLineParser, add_debug_arg, positive_float, run_main
-from firmware_py.xcp import ecu_slave
+from firmware_py.xcp import ecu_slave, load_xcp_key, xcp_connection_line
 
 
 def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser:
@@ -80,7 +82,7 @@ class StateWriter:
             rec = self.q.get()
             if rec is None:
                 break
-            if isinstance(rec, tuple):
+            if isinstance(rec, EcuSnapshot):
                 rec = state_record(rec)
             try:
                 out.write(self._dumps(rec) + b"\n")  # orjson writes NaN as null
@@ -105,6 +107,16 @@ def _calibration_sink(writer, log):
     return sink
 
 
+def _timing_text(t: dict[str, float], overruns: int) -> str:
+    """The real-time loop's timing for the end line; a loop that never stepped (stopped during its
+    start) has no percentiles, and says so rather than print nan."""
+    if not math.isfinite(t.get("step_p50_us", math.nan)):
+        return f"no steps timed; overruns {overruns}"
+    return (f"step p50 {t['step_p50_us']:.1f} us p99 {t['step_p99_us']:.1f} us; "
+            f"lateness p50 {t['lateness_p50_us']:.0f} us p99 {t['lateness_p99_us']:.0f} us "
+            f"max {t['lateness_max_us']:.0f} us; overruns {overruns}")
+
+
 def main(argv: list[str] | None = None, prog: str = "python -m firmware_py") -> int:
     args = build_parser(prog).parse_args(argv)
     return run_main("ecu", _run, args, debug=args.debug)
@@ -127,23 +139,26 @@ def _run(args: argparse.Namespace) -> int:
                            f"in one with opener run -i virtual, or share udp_multicast or vcan0 (docs/rig.md)")
         log(f"ecu: warning: {VIRTUAL_REACH}: nothing outside this process reaches {describe(cfg)}; running alone")
     secoc, key_lines = node_secoc(codec, args.keys, cfg, "ecu", log)  # a refused key file starts nothing
-    bus = raw_bus = open_bus(cfg)
+    bus = raw_bus = open_bus(cfg, consumes=receive_ids(codec, args.xcp))  # acceptance filters: the EM's ids only
     for line in key_lines:
         log(line)
     writer = StateWriter(sys.stdout) if args.emit_state else None
-    clock = {"rt": None}
+    # The faults' clock is the runtime's, and the runtime reads the faulty bus: it joins once made.
+    runtime: list[EcuRuntime] = []
     if faults:
-        bus = FaultyBus(bus, faults, "ecu", codec, lambda: clock["rt"].now_s if clock["rt"] else 0.0, log=log,
-                        bus_clock=lambda: clock["rt"].bus_time() if clock["rt"] else 0.0)
+        bus = FaultyBus(bus, faults, "ecu", codec, lambda: runtime[0].now_s if runtime else 0.0, log=log,
+                        bus_clock=lambda: runtime[0].bus_time() if runtime else 0.0)
         log("ecu: injecting " + ", ".join(f.describe() for f in bus.faults))
     em = EnergyManager(cal, design.name)
-    xcp = ecu_slave(em) if args.xcp else None
+    # CAN FD for XCP's DTOs only where --fd says so (udp_multicast's bus is FD-capable either way).
+    xcp = ecu_slave(em, load_xcp_key(args.keys, cfg), log=lambda s: log(f"ecu: xcp: {s}"),
+                    bitrate=int(cfg.get("bitrate") or 500_000), fd=bool(cfg.get("fd")),
+                    data_bitrate=cfg.get("data_bitrate")) if args.xcp else None
     rt = EcuRuntime(em, codec, bus, state_sink=writer, log=log, secoc=secoc, xcp=xcp,
                     calibration_sink=_calibration_sink(writer, log) if xcp is not None else None)
     if xcp is not None:
-        log(f"ecu: XCP on CAN: commands on 0x{codec['XCP_Cmd'].frame_id:X}, answers on 0x{codec['XCP_Res'].frame_id:X}, "
-            f"A2L {xcp.layout.a2l_name}.a2l (opener a2l)")
-    clock["rt"] = rt
+        log(xcp_connection_line("ecu: XCP on CAN", cfg, codec, xcp))
+    runtime.append(rt)
     if isinstance(bus, FaultyBus):
         bus.secoc = secoc
 
@@ -170,18 +185,19 @@ def _run(args: argparse.Namespace) -> int:
                              "send_retries": rt.send_stats.retries, "send_dropped": rt.send_stats.dropped,
                              "send_errors": dict(rt.send_stats.errors), "rx_errors": dict(rt.rx_errors),
                              "rejected_sync": summary.rejected_sync,
+                             "cmac_skipped": {hex(k): v for k, v in summary.cmac_skipped.items()},
                              "secoc": secoc.report() if secoc is not None else None,
                              "faults": bus.stats.as_dict() if isinstance(bus, FaultyBus) else {},
                              "tx_by_id": {hex(k): v for k, v in summary.tx_by_id.items()},
                              "rx_frames": summary.rx_frames, "rx_queue_drops": drops, "duplicates": summary.duplicates, "gaps": summary.gaps,
                              "overruns": summary.overruns, "rt_note": summary.rt_note, **t}})
         writer.close()
-    msg = (f"ecu: {summary.steps} steps ({summary.stopped_by}); rx {summary.rx_frames} tx {summary.tx_frames} frames; "
-           f"step p50 {t['step_p50_us']:.1f} us p99 {t['step_p99_us']:.1f} us")
+    msg = f"ecu: {summary.steps} steps ({summary.stopped_by}); rx {summary.rx_frames} tx {summary.tx_frames} frames; "
     if summary.mode == "realtime":
-        msg += (f"; lateness p50 {t['lateness_p50_us']:.0f} us p99 {t['lateness_p99_us']:.0f} us "
-                f"max {t['lateness_max_us']:.0f} us; overruns {summary.overruns}")
+        msg += _timing_text(t, summary.overruns)
     else:
+        # Lock-step paces the step by the plant's ticks, not a clock: its steps are not timed.
+        msg += "steps not timed (lock-step)"
         msg += f"; repeated ticks {summary.duplicates}, missed ticks {summary.gaps}"
     if drops:
         msg += f"; {drops} frames lost at the full receive queue"

@@ -145,9 +145,9 @@ def _check_header(zf: zipfile.ZipFile, info: zipfile.ZipInfo, what: str) -> None
     with zf.open(info) as fp:
         version = npy.read_magic(fp)
         if version == (1, 0):
-            shape, fortran, dtype = npy.read_array_header_1_0(fp)
+            shape, _fortran, dtype = npy.read_array_header_1_0(fp)
         elif version == (2, 0):
-            shape, fortran, dtype = npy.read_array_header_2_0(fp)
+            shape, _fortran, dtype = npy.read_array_header_2_0(fp)
         else:
             raise CalibrationError(f"{what}: .npy format version {version[0]}.{version[1]} (1.0 or 2.0 expected)")
         offset = fp.tell()
@@ -159,7 +159,7 @@ def _check_header(zf: zipfile.ZipFile, info: zipfile.ZipInfo, what: str) -> None
         raise CalibrationError(f"{what}: {len(shape)} dimensions, at most {MAX_NDIM}")
     count = math.prod(shape)   # Python ints: no overflow, whatever the header claims
     nbytes = count * dtype.itemsize
-    if nbytes > MAX_MEMBER_BYTES or dtype.kind == "U" and nbytes > MAX_META_BYTES:
+    if nbytes > MAX_MEMBER_BYTES or (dtype.kind == "U" and nbytes > MAX_META_BYTES):
         raise CalibrationError(f"{what}: shape {shape} of {dtype} is {nbytes} bytes, "
                                f"at most {MAX_META_BYTES if dtype.kind == 'U' else MAX_MEMBER_BYTES}")
     if offset + nbytes != info.file_size:

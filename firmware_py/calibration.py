@@ -24,6 +24,7 @@ tighter where the physics bounds it). The .npz tables are read through
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import re
@@ -204,6 +205,76 @@ MAX_TEXT_CHARS = 200       # a meta field or a design's description: the shipped
 MAX_SIGNAL_ABS = 1e6       # a plausible bound or a substitute: beyond the physical range of every DBC signal
 # A design name is a --strategy value and a column of every report: a letter or digit, then
 # letters, digits, '_' or '-' (BM13T, PRED4, THERMAL).
+# -- the safety envelope ------------------------------------------------------------
+# What no calibration may cross, whoever writes it: this loader for a file, the XCP slave
+# (firmware_py/xcp_image.py) for a write into the running ECU. Each bound keeps one property
+# of the car; the shipped calibration lies inside every one (tests/firmware/test_envelope.py).
+#
+# Input supervision: how long a lost input is driven on and how fast the torque then goes.
+# With the shipped 3 / 10 periods and 0.1 s, a lost 10 ms pedal frame stops the car's
+# torque within 0.2 s; the hard limits allow at most 0.4 s (20 periods + 0.2 s): a
+# calibration may tighten supervision, never turn it into a 19 s coast on a stale pedal.
+MISS_PERIODS_MAX = 5.0
+FAIL_PERIODS_MAX = 20.0
+SAFE_STOP_RAMP_MAX_S = 0.2
+RECOVER_RAMP_MIN_S = 0.1       # torque back after recovery: a ramp, never a step
+# Stator derating must reach zero torque by class N insulation's 200 degC, over a band of at
+# least 5 K (a narrower one is a torque step at one temperature).
+DERATING_ZERO_MAX_C = 200.0
+DERATING_BAND_MIN_K = 5.0
+# The pedal map: no torque at 0 % pedal, never less torque for more pedal, and at most twice
+# the pedal's share (a small pedal travel never asks for the full torque). Not "strictly
+# rising": the shipped map has a 0-2 % dead band of zero torque, which is the safe side.
+PEDAL_MAX_GAIN = 2.0
+# The physical range of each sensed input signal: what its DBC signal can carry
+# (dbc/opener.dbc's [min|max]; tests/firmware/test_envelope.py compares). A plausible range
+# wider than it is no check at all.
+SENSOR_RANGES: dict[str, tuple[float, float]] = {
+    "accel_pedal_pct": (0.0, 102.375), "brake_pedal_pct": (0.0, 102.375), "vehicle_speed_kmh": (0.0, 655.35),
+    "road_grade_pct": (-40.96, 40.94), "ambient_c": (-40.0, 62.3),
+    "front_speed_rpm": (-16384.0, 16383.5), "rear_speed_rpm": (-16384.0, 16383.5),
+    "front_torque_nm": (-409.6, 409.55), "rear_torque_nm": (-409.6, 409.55),
+    "front_dc_current_a": (-819.2, 819.1), "rear_dc_current_a": (-819.2, 819.1),
+    "front_motor_state": (0.0, 15.0), "rear_motor_state": (0.0, 15.0),
+    "front_stator_c": (-50.0, 359.4), "front_rotor_c": (-50.0, 359.4),
+    "rear_stator_c": (-50.0, 359.4), "rear_rotor_c": (-50.0, 359.4),
+    "battery_voltage_v": (0.0, 409.4), "battery_current_a": (-1638.4, 1638.3), "battery_soc_pct": (0.0, 102.2),
+    "discharge_limit_kw": (0.0, 204.7), "charge_limit_kw": (0.0, 204.7), "clutch_state": (0.0, 7.0),
+    "rear_clutch_closed": (0.0, 1.0), "brake_decel_request_ms2": (0.0, 10.22), "regen_request_nm": (-819.2, 819.1),
+    "friction_brake_active": (0.0, 1.0),
+}
+STATOR_RANGE_C = SENSOR_RANGES["front_stator_c"]
+
+
+def pedal_violation(px, py) -> str | None:
+    """Why a pedal map (axis %, torque fractions) is outside the envelope, or None."""
+    if py[0] != 0.0:
+        return "pedal.torque_fraction: must be 0 at 0 % pedal (no torque without the accelerator)"
+    if any(b < a for a, b in itertools.pairwise(py)):
+        return "pedal.torque_fraction: must never fall as the pedal rises"
+    for p, y in zip(px, py):
+        if not 0.0 <= y <= min(1.0, PEDAL_MAX_GAIN * p / 100.0):
+            return (f"pedal.torque_fraction: {y:g} at {p:g} % pedal is above {PEDAL_MAX_GAIN:g} x the pedal's share "
+                    "(and 1)")
+    return None
+
+
+def derating_violation(start: float, zero: float) -> str | None:
+    if zero - start < DERATING_BAND_MIN_K:
+        return f"derating.stator_zero_c must be at least {DERATING_BAND_MIN_K:g} K above derating.stator_start_c"
+    if zero > DERATING_ZERO_MAX_C:
+        return f"derating.stator_zero_c must be at most {DERATING_ZERO_MAX_C:g} degC"
+    return None
+
+
+def plausible_violation(sig: str, lo: float, hi: float) -> str | None:
+    phys = SENSOR_RANGES.get(sig)
+    if phys is not None and (lo < phys[0] or hi > phys[1]):
+        return (f"supervision.plausible.{sig}: [{lo:g}, {hi:g}] is wider than the signal's physical range "
+                f"[{phys[0]:g}, {phys[1]:g}]")
+    return None
+
+
 _DESIGN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,31}")
 _MESSAGE_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,63}")
 
@@ -310,20 +381,26 @@ def parse_ecu(data: dict, src: str) -> EcuCalibration:
     px, py = _list(src, "pedal", ped, "pedal_pct"), _list(src, "pedal", ped, "torque_fraction")
     if len(px) != len(py):
         raise CalibrationError(f"{src}: pedal.torque_fraction: has {len(py)} values, pedal.pedal_pct has {len(px)}")
-    if any(b <= a for a, b in zip(px, px[1:])):
+    if any(b <= a for a, b in itertools.pairwise(px)):
         raise CalibrationError(f"{src}: pedal.pedal_pct: must be strictly increasing")
     if px[0] > 0.0 or px[-1] < 100.0:
         raise CalibrationError(f"{src}: pedal.pedal_pct: must cover 0 to 100 %")
     if px[0] < 0.0 or px[-1] > 100.0:
         raise CalibrationError(f"{src}: pedal.pedal_pct: must lie within 0 to 100 %")
-    if any(not 0.0 <= y <= 1.0 for y in py) or any(b < a for a, b in zip(py, py[1:])):
+    if any(not 0.0 <= y <= 1.0 for y in py) or any(b < a for a, b in itertools.pairwise(py)):
         raise CalibrationError(f"{src}: pedal.torque_fraction: must rise monotonically within [0, 1]")
+    why = pedal_violation(px, py)
+    if why:
+        raise CalibrationError(f"{src}: {why}")
     der = _table(src, data, "derating")
     # Stator temperatures: the thesis's machines run from -40 °C; class N insulation ends at 200 °C.
     d0 = _num(src, "derating", der, "stator_start_c", -40.0, 250.0)
     d1 = _num(src, "derating", der, "stator_zero_c", -40.0, 250.0)
     if d1 <= d0:
         raise CalibrationError(f"{src}: derating.stator_zero_c: must be above derating.stator_start_c")
+    why = derating_violation(d0, d1)
+    if why:
+        raise CalibrationError(f"{src}: {why}")
     obs = _table(src, data, "observer")
     o = ObserverParams(
         alpha_per_s=_num(src, "observer", obs, "alpha_per_s", 0.0, 0.05, lo_open=True),        # 3.85e-3
@@ -341,6 +418,9 @@ def parse_ecu(data: dict, src: str) -> EcuCalibration:
     )
     if o.plausible_max_c <= o.plausible_min_c:
         raise CalibrationError(f"{src}: observer.plausible_max_c: must be above observer.plausible_min_c")
+    if o.plausible_min_c < STATOR_RANGE_C[0] or o.plausible_max_c > STATOR_RANGE_C[1]:
+        raise CalibrationError(f"{src}: observer.plausible_min_c/max_c: wider than the stator sensor's physical range "
+                               f"[{STATOR_RANGE_C[0]:g}, {STATOR_RANGE_C[1]:g}]")
     bat = _table(src, data, "battery")
     b = BatteryCal(power_margin=_num(src, "battery", bat, "power_margin", 0.1, 1.0),          # 0.95
                    efficiency_guess=_num(src, "battery", bat, "efficiency_guess", 0.1, 1.0))  # 0.90
@@ -379,8 +459,8 @@ def _signal_table(src: str, sup: dict, key: str) -> dict:
 def _parse_supervision(src: str, data: dict) -> SupervisionCal:
     sup = _table(src, data, "supervision")
     # In periods of each message's DBC cycle time: shipped 3 / 10 / 20.
-    miss = _num(src, "supervision", sup, "miss_periods", 1.0, 100.0)
-    fail = _num(src, "supervision", sup, "fail_periods", 1.0, 1000.0)
+    miss = _num(src, "supervision", sup, "miss_periods", 1.0, MISS_PERIODS_MAX)
+    fail = _num(src, "supervision", sup, "fail_periods", 1.0, FAIL_PERIODS_MAX)
     if fail <= miss:
         raise CalibrationError(f"{src}: supervision.fail_periods: must be above supervision.miss_periods")
     safe, subst = _names(src, "supervision", sup, "safe_stop"), _names(src, "supervision", sup, "substitute")
@@ -393,6 +473,9 @@ def _parse_supervision(src: str, data: dict) -> SupervisionCal:
         rng = _list(src, "supervision.plausible", pl_t, k, -MAX_SIGNAL_ABS, MAX_SIGNAL_ABS)
         if len(rng) != 2 or rng[1] <= rng[0]:
             raise CalibrationError(f"{src}: supervision.plausible.{k}: expected [min, max] with min < max")
+        why = plausible_violation(k, *rng)
+        if why:
+            raise CalibrationError(f"{src}: {why}")
         plausible[k] = rng
     subs_t = _signal_table(src, sup, "substitutes")
     subs = {k: _num(src, "supervision.substitutes", subs_t, k, -MAX_SIGNAL_ABS, MAX_SIGNAL_ABS) for k in subs_t}
@@ -403,8 +486,8 @@ def _parse_supervision(src: str, data: dict) -> SupervisionCal:
     return SupervisionCal(
         miss_periods=miss, fail_periods=fail,
         recover_periods=_num(src, "supervision", sup, "recover_periods", 1.0, 1000.0),
-        safe_stop_ramp_s=_num(src, "supervision", sup, "safe_stop_ramp_s", 0.0, 10.0, lo_open=True),  # 0.1
-        recover_ramp_s=_num(src, "supervision", sup, "recover_ramp_s", 0.0, 10.0, lo_open=True),      # 0.5
+        safe_stop_ramp_s=_num(src, "supervision", sup, "safe_stop_ramp_s", 0.0, SAFE_STOP_RAMP_MAX_S, lo_open=True),  # 0.1
+        recover_ramp_s=_num(src, "supervision", sup, "recover_ramp_s", RECOVER_RAMP_MIN_S, 10.0),                  # 0.5
         safe_stop=safe, substitute=subst, substitutes=subs, plausible=plausible,
     )
 
@@ -461,7 +544,9 @@ def _split_table(src: str, arrays: dict, prefix: str, uf_grid: tuple[float, ...]
         raise CalibrationError(f"{src}: {prefix}_u_f: values must lie in [0, 1]")
     if _off_grid(u, np.asarray(uf_grid, dtype=float)):
         raise CalibrationError(f"{src}: {prefix}_u_f: values must lie on the u_f grid {uf_grid[0]:g}..{uf_grid[-1]:g}")
-    return SplitTable(*axes, u_f=u.astype(float), axes_lists=tuple(a.tolist() for a in axes))
+    torque, speed, voltage, t_front, t_rear = axes
+    return SplitTable(torque, speed, voltage, t_front, t_rear, u_f=u.astype(float),
+                      axes_lists=tuple(a.tolist() for a in axes))
 
 
 def parse_motor_map(arrays: dict, src: str) -> MotorMap:
@@ -478,7 +563,7 @@ def parse_motor_map(arrays: dict, src: str) -> MotorMap:
     grid = meta["uf_grid"]
     if (not isinstance(grid, list) or not 2 <= len(grid) <= MAX_UF_GRID
             or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in grid)
-            or any(b <= a for a, b in zip(grid, grid[1:])) or grid[0] < 0 or grid[-1] > 1):
+            or any(b <= a for a, b in itertools.pairwise(grid)) or grid[0] < 0 or grid[-1] > 1):
         raise CalibrationError(f"{src}: meta.uf_grid: expected 2 to {MAX_UF_GRID} increasing values in [0, 1]")
     env = meta["envelope"]
     if not isinstance(env, dict):
@@ -510,7 +595,7 @@ def load_motor_map(path: str | Path | None = None) -> MotorMap:
 
 def save_motor_map(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
     meta = {"format": MAP_FORMAT, **meta}
-    np.savez_compressed(path, meta=np.array(json.dumps(meta, sort_keys=True)), **arrays)
+    np.savez_compressed(path, meta=np.array(json.dumps(meta, sort_keys=True)), **arrays)  # type: ignore[arg-type]  # numpy's stub: **kwds are arrays
 
 
 def load_calibration(ecu_path: str | Path | None = None, map_path: str | Path | None = None,

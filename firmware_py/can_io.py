@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from dataclasses import fields
 
-from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, XCP_MESSAGES, Codec, MessageCodec
+from dbc.bus import receive_ids as dbc_receive_ids
+from dbc.codec import AUTHENTIC_BYTES, COUNTER_SIGNAL, CRC_SIGNAL, XCP_MESSAGES, Codec, MessageCodec
 from dbc.e2e import E2EReceiver
 from dbc.lockstep import ack_data
 from dbc.units import TICK_S
@@ -38,6 +39,61 @@ def output_messages(codec: Codec) -> tuple[MessageCodec, ...]:
     """What the EM sends after a step (the ack, the handshake and XCP's answers are sent on their own)."""
     return tuple(m for m in codec.messages if NODE in m.senders and m.name != "EM_Ack" and not m.handshake
                  and m.name not in XCP_MESSAGES)
+
+
+def receive_ids(codec: Codec, xcp: bool = False) -> set[int]:
+    """The ids the EM reads: the DBC's receive list of the EM (its inputs, SIM_Sync, the plant's
+    handshake frame), XCP's command id only with an XCP slave. The ECU's acceptance filters
+    (dbc.bus.open_bus ``consumes``): a frame on any other id never reaches its code."""
+    ids = dbc_receive_ids(codec, (NODE,))
+    if not xcp and "XCP_Cmd" in {m.name for m in codec.messages}:
+        ids.discard(codec["XCP_Cmd"].frame_id)
+    return ids
+
+
+# The MAC checks a flood on an authenticated id can make the ECU do: per id, per tick (and per
+# 10 ms of wall time, for a lock-step tick that does not come), at most CMAC_NEAR frames whose
+# freshness byte is one of the next CMAC_NEAR_FV counters (the tick's genuine frame is one of
+# them unless frames were lost) and CMAC_FAR others are verified; a frame past that is dropped
+# unverified and counted. A forged frame costs up to ~6 CMACs (the acceptance window, then the
+# stale test): bounded at (CMAC_NEAR + CMAC_FAR) x 6 per id and tick, ~0.6 ms on a host.
+CMAC_NEAR = 4
+CMAC_NEAR_FV = 4
+CMAC_FAR = 2
+
+
+class CmacBudget:
+    """Which frames on authenticated ids get their MAC verified this tick (see CMAC_NEAR)."""
+
+    def __init__(self, codec: Codec, secoc) -> None:
+        self.secoc = secoc
+        self.secured = {m.frame_id for m in codec.messages if m.secured} if secoc is not None else set()
+        self.tick: int | None = None
+        self.t0 = 0.0
+        self.near: dict[int, int] = {}
+        self.far: dict[int, int] = {}
+        self.dropped: dict[int, int] = {}    # frames dropped unverified over the budget, by id
+
+    def admit(self, fid: int, data: bytes, tick: int, now: float) -> bool:
+        """Whether to verify this frame (``now``: monotonic seconds)."""
+        if fid not in self.secured:
+            return True
+        secoc = self.secoc
+        st = secoc.rx.get(fid) if secoc.session is not None else None
+        if st is None or len(data) <= AUTHENTIC_BYTES:
+            return True  # no session (refused at once, no MAC computed) or too short (refused by its length)
+        if tick != self.tick or now - self.t0 >= TICK_S:
+            self.tick, self.t0 = tick, now
+            self.near.clear()
+            self.far.clear()
+        near = 1 <= ((data[AUTHENTIC_BYTES] - st.latest) & 0xFF) <= CMAC_NEAR_FV
+        used, cap = (self.near, CMAC_NEAR) if near else (self.far, CMAC_FAR)
+        n = used.get(fid, 0)
+        if n >= cap:
+            self.dropped[fid] = self.dropped.get(fid, 0) + 1
+            return False
+        used[fid] = n + 1
+        return True
 
 
 class InputAssembler:
@@ -92,7 +148,7 @@ class InputAssembler:
         for k in _INT_FIELDS:
             x = v[k]
             v[k] = int(x) if x == x else -1
-        return Inputs(**v)
+        return Inputs(**v)  # type: ignore[arg-type]  # v holds each field's type (made so just above)
 
     def validity(self) -> int:
         return self.state.validity if self.state is not None else (1 << len(self.messages)) - 1

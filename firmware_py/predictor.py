@@ -69,7 +69,7 @@ class Network:
     b2: float
     x_min: np.ndarray     # (inputs,) normalisation bounds of the training set
     x_max: np.ndarray
-    _scale: np.ndarray = field(default=None, compare=False, repr=False)
+    _scale: np.ndarray = field(default=None, compare=False, repr=False)  # type: ignore[arg-type]  # set by __post_init__
 
     def __post_init__(self) -> None:
         span = np.where(self.x_max > self.x_min, self.x_max - self.x_min, 1.0)
@@ -119,7 +119,7 @@ def save_predictors(path: str | Path, networks: list[Network], meta: dict[str, A
             arrays[f"{k}.{name}"] = np.asarray(getattr(net, name), dtype=float)
         arrays[f"{k}.b2"] = np.array(float(net.b2))
     meta = {"format": FORMAT, "features": list(FEATURES), "networks": index, **meta}
-    np.savez_compressed(path, meta=np.array(json.dumps(meta, sort_keys=True)), **arrays)
+    np.savez_compressed(path, meta=np.array(json.dumps(meta, sort_keys=True)), **arrays)  # type: ignore[arg-type]  # numpy's stub: **kwds are arrays
 
 
 def parse_predictors(arrays: dict[str, np.ndarray], src: str) -> PredictorSet:

@@ -17,7 +17,7 @@ inputs and the time it is handed.
   stale data - and counts them as overruns; so does a wake-up a whole tick
   late. Each tick reads frames for at most half the period, and a frame is
   stamped with the tick it is read in: frames that come faster than the ECU
-  reads them wait in the queue, never hold the step back (issue 13).
+  reads them wait in the queue, never hold the step back.
 """
 
 from __future__ import annotations
@@ -25,8 +25,9 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import NamedTuple
 
 import numpy as np
 
@@ -34,7 +35,8 @@ from dbc.bus import SendStats, frame, recv_or_none, send_with_retry
 from dbc.codec import Codec
 from dbc.lockstep import FLAG_STOP, HELLO_TICK, read_sync
 from dbc.secoc import SecOC, load_keys
-from firmware_py.can_io import TICK_S, InputAssembler, OutputEncoder
+from dbc.units import TICKS_PER_S
+from firmware_py.can_io import TICK_S, CmacBudget, InputAssembler, OutputEncoder
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.scheduler import quiet_interpreter, realtime_setup, sleep_until
 from firmware_py.signals import OUTPUT_FIELDS, Outputs
@@ -56,6 +58,7 @@ class RunSummary:
     rx_frames: int = 0
     foreign: int = 0               # frames with ids (or kinds) the ECU does not read
     rejected_sync: int = 0         # frames on SIM_Sync's id that fail its CRC: not ticks
+    cmac_skipped: dict = field(default_factory=dict)  # frames on authenticated ids over the tick's MAC budget, by id
     tx_frames: int = 0
     tx_by_id: dict = field(default_factory=dict)
     stopped_by: str = ""
@@ -71,7 +74,7 @@ class RunSummary:
 
 
 class EcuRuntime:
-    def __init__(self, em: EnergyManager, codec: Codec, bus, state_sink: Callable[[dict], None] | None = None,
+    def __init__(self, em: EnergyManager, codec: Codec, bus, state_sink: Callable[[EcuSnapshot], None] | None = None,
                  log: Callable[[str], None] | None = None, secoc: SecOC | None = None,
                  xcp: XcpSlave | None = None, calibration_sink: Callable[[dict], None] | None = None) -> None:
         """``xcp``: an XCP slave on the DBC's XCP_Cmd / XCP_Res ids (``firmware_py.xcp``); every change
@@ -79,10 +82,10 @@ class EcuRuntime:
         self.em = em
         self.xcp = xcp
         self.calibration_sink = calibration_sink
+        self._xcp_cmd: int | None = None
+        self._xcp_res = -1   # XCP_Res's id where there is a slave (its frames are sent only then)
         if xcp is not None:
             self._xcp_cmd, self._xcp_res = codec["XCP_Cmd"].frame_id, codec["XCP_Res"].frame_id
-        else:
-            self._xcp_cmd = self._xcp_res = None
         self.codec = codec
         self.bus = bus
         self.state_sink = state_sink
@@ -99,21 +102,24 @@ class EcuRuntime:
         self.now_s = 0.0  # the ECU's own time (tick x 10 ms): the clock of injected faults
         self.rx_errors: dict[str, int] = {}   # receive errors (a link that went down), by kind
         self._sync_seen: tuple[int, float] | None = None  # (plant tick, monotonic time it came)
+        self.cmac_budget = CmacBudget(codec, secoc)  # the MAC checks a flood on an authenticated id may cost
         self._new_run()
 
     def _new_run(self) -> None:
-        if getattr(self, "encoder", None) is not None:
-            for k, v in self.encoder.sent.items():
+        encoder: OutputEncoder | None = getattr(self, "encoder", None)
+        if encoder is not None:
+            for k, v in encoder.sent.items():
                 self._tx_total[k] = self._tx_total.get(k, 0) + v
         else:
             self._tx_total: dict[int, int] = {}
         self.em.reset()
         self.assembler = InputAssembler(self.codec, self.em.sup, self.secoc)
-        if self.xcp is not None:
+        if self.xcp is not None and self.xcp.binding is not None:
             # The calibration RAM outlives a run: the new supervisor runs on it, and the new run's
             # log starts with every value that differs from the files (tick 0), so it stands alone.
             self.xcp.binding.supervisor = self.assembler.supervisor
             self.xcp.binding.set_supervision()
+        if self.xcp is not None:
             self._xcp_carried = self.xcp.differences()
         self.encoder = OutputEncoder(self.codec, self.secoc)
         self.last_tick: int | None = None
@@ -162,7 +168,7 @@ class EcuRuntime:
         self._step_window.append(dt_us)
         extra = supervision_signals(self.assembler, tick)
         extra["overruns"] = overruns
-        if tick % 100 == 0 and (self._lat_window or self._step_window):
+        if tick % TICKS_PER_S == 0 and (self._lat_window or self._step_window):
             # The last second's figures for EM_Timing; plain sorting of 100 samples, no numpy in the loop.
             lat = sorted(self._lat_window) or [0.0]
             stp = sorted(self._step_window) or [0.0]
@@ -175,12 +181,17 @@ class EcuRuntime:
         if self.state_sink is not None:
             # Snapshot only; the sink turns it into a record off the control thread.
             sp = self.em.split
-            self.state_sink((tick, now, inp, out, self.em.strategy, sp.two_motor, sp.last_switch_t))
+            self.state_sink(EcuSnapshot(tick, now, out, self.em.strategy, sp.two_motor, sp.last_switch_t))
         return out
 
     # -- XCP (off the step's path: commands between steps, DTOs after the step's own frames) --
+    def _slave(self) -> XcpSlave:
+        """The XCP slave: the XCP paths run only where there is one (``_xcp_cmd`` is set then)."""
+        assert self.xcp is not None
+        return self.xcp
+
     def _xcp_apply(self, tick: int) -> None:
-        recs = self.xcp.apply_pending(tick)
+        recs = self._slave().apply_pending(tick)
         if self._xcp_carried:
             for r in self._xcp_carried:
                 r["tick"] = tick
@@ -191,13 +202,26 @@ class EcuRuntime:
                 self.calibration_sink(r)
 
     def _xcp_command(self, msg) -> None:
-        for payload in self.xcp.command(bytes(msg.data)):
+        for payload in self._slave().command(bytes(msg.data)):
             self._send_counted([(self._xcp_res, payload.ljust(8, b"\x00"))])
 
     def _xcp_daq(self, tick: int, out: Outputs) -> None:
-        dtos = self.xcp.sample(tick, self._last_inp, out)
-        if dtos:
+        xcp = self._slave()
+        dtos = xcp.sample(tick, self._last_inp, out)
+        if not dtos:
+            return
+        if not xcp.fd:
             self._send_counted([(self._xcp_res, p.ljust(8, b"\x00")) for p in dtos])
+            return
+        # CAN FD: each DTO an FD frame of the least valid length (bit-rate switch where the bus has a data rate).
+        sent = self.encoder.sent
+        for p in dtos:
+            msg = frame(self._xcp_res, xcp.dto_frame(p))
+            msg.is_fd, msg.bitrate_switch = True, xcp.data_bitrate != xcp.bitrate
+            send_with_retry(self.bus, msg, self.send_stats)
+        sent[self._xcp_res] = sent.get(self._xcp_res, 0) + len(dtos)
+        if self.summary is not None:
+            self.summary.tx_frames += len(dtos)
 
     def _foreign(self, msg) -> bool:
         """A frame of no message of this matrix (error, remote, extended id, or FD on a classic
@@ -210,7 +234,7 @@ class EcuRuntime:
 
     def _handshake(self, msg) -> bool:
         """The plant's freshness handshake frame: answered here. True if ``msg`` was one."""
-        if self._peer_sync is None or msg.arbitration_id != self._peer_sync.frame_id:
+        if self._peer_sync is None or self.secoc is None or msg.arbitration_id != self._peer_sync.frame_id:
             return False
         self._send_counted(self.secoc.on_sync(bytes(msg.data), time.monotonic()))
         return True
@@ -223,8 +247,9 @@ class EcuRuntime:
         self._send(frames)
 
     def _hint(self) -> None:
-        """Without a freshness session (this ECU restarted): ask the plant for one, now and then."""
-        if self.secoc is not None and self.secoc.session is None:
+        """Without a freshness session (this ECU restarted), or with a receiver that lost freshness
+        sync (a gap beyond the window): ask the plant for a new session, now and then."""
+        if self.secoc is not None and (self.secoc.session is None or self.secoc.lost_sync is not None):
             h = self.secoc.hint(time.monotonic())
             if h is not None:
                 self._send_counted([h])
@@ -234,7 +259,10 @@ class EcuRuntime:
         if self._foreign(msg):
             return
         if self.assembler.accepts(fid):
-            if not self.assembler.update(fid, bytes(msg.data), tick_hint * TICK_S):
+            data = bytes(msg.data)
+            if not self.cmac_budget.admit(fid, data, tick_hint, time.monotonic()):
+                return  # over this tick's MAC budget: dropped unverified (counted there)
+            if not self.assembler.update(fid, data, tick_hint * TICK_S):
                 self._hint()
             if self.summary is not None:
                 self.summary.rx_frames += 1
@@ -244,30 +272,35 @@ class EcuRuntime:
     # -- lock-step ---------------------------------------------------------------------
     def run_lockstep(self, exit_on_stop: bool = True, idle_timeout: float | None = None) -> RunSummary:
         """Serve lock-step ticks until the plant stops the run (or a signal/idle timeout)."""
-        self._begin_lockstep(exit_on_stop)
+        summary = self._begin_lockstep(exit_on_stop)
         idle_since = time.monotonic()
         while not self.stop_event.is_set() and not self._ls_done:
             msg = recv_or_none(self.bus, 0.2, self.rx_errors)
             if msg is None:
                 if idle_timeout is not None and time.monotonic() - idle_since > idle_timeout:
-                    self.summary.stopped_by = "idle timeout"
+                    summary.stopped_by = "idle timeout"
                     break
                 continue
             idle_since = time.monotonic()
             self.handle_lockstep(msg)
         return self._end_lockstep()
 
-    def _begin_lockstep(self, exit_on_stop: bool = True) -> None:
+    def _begin_lockstep(self, exit_on_stop: bool = True) -> RunSummary:
         self._sync = self.codec["SIM_Sync"]
         self._exit_on_stop = exit_on_stop
         self._ls_done = False
         self.summary = RunSummary("lockstep")
+        return self.summary
 
     def _end_lockstep(self) -> RunSummary:
-        if not self.summary.stopped_by:
-            self.summary.stopped_by = "signal"
-        self.summary.tx_by_id = self.tx_counts()
-        return self.summary
+        s = self.summary
+        if s is None:   # ended before it began (no frame was ever handled): an empty run
+            s = self._begin_lockstep(self._exit_on_stop if hasattr(self, "_exit_on_stop") else True)
+        if not s.stopped_by:
+            s.stopped_by = "signal"
+        s.tx_by_id = self.tx_counts()
+        s.cmac_skipped = dict(self.cmac_budget.dropped)
+        return s
 
     def pump(self) -> None:
         """Handle every frame already waiting, without blocking: lets a single-threaded
@@ -280,18 +313,29 @@ class EcuRuntime:
                 return
             self.handle_lockstep(msg)
 
-    def _read_sync(self, msg) -> tuple[int, int] | None:
-        """(tick, flags) of a SIM_Sync this ECU may act on: intact, and verified where authenticated."""
+    def _read_sync(self, msg, tick: int | None = None) -> tuple[int, int] | None:
+        """(tick, flags) of a SIM_Sync this ECU may act on: intact, and verified where authenticated
+        (within the MAC budget of ``tick``, the tick being served: by default the one after the last)."""
         data = bytes(msg.data)
         sync = self.codec["SIM_Sync"]
         got = read_sync(self.codec, data)
         if got is not None and sync.secured:
-            if self.secoc.verify(sync, data, time.monotonic()) is not None:
+            if tick is None:
+                tick = self.last_tick + 1 if self.last_tick is not None else 0
+            if not self.cmac_budget.admit(sync.frame_id, data, tick, time.monotonic()):
+                return None  # over the budget: dropped unverified (counted there), not a rejected sync
+            if self.secoc is None or self.secoc.verify(sync, data, time.monotonic()) is not None:
                 got = None
                 self._hint()
         if got is None and self.summary is not None:
             self.summary.rejected_sync += 1  # a forged, replayed or damaged frame on the sync id: not a tick
         return got
+
+    def _running(self) -> RunSummary:
+        """The summary of the lock-step run being served (handle_lockstep runs between
+        _begin_lockstep and _end_lockstep)."""
+        assert self.summary is not None
+        return self.summary
 
     def handle_lockstep(self, msg) -> None:
         sync = self._sync
@@ -317,7 +361,7 @@ class EcuRuntime:
         mode = self.em.last.ecu_mode if self.em.last else 0
         if flags & FLAG_STOP:
             self._send([self.encoder.ack_frame(tick, mode)])
-            self.summary.stopped_by = "stop from the plant"
+            self._running().stopped_by = "stop from the plant"
             if self._exit_on_stop:
                 self._ls_done = True
                 return
@@ -326,11 +370,11 @@ class EcuRuntime:
             self.summary = summary
             return
         if self.last_tick is not None and tick <= self.last_tick:
-            self.summary.duplicates += 1  # our ack was lost: acknowledge again, do not step twice
+            self._running().duplicates += 1  # our ack was lost: acknowledge again, do not step twice
             self._send([self.encoder.ack_frame(tick, mode)])
             return
         if self.last_tick is not None and tick > self.last_tick + 1:
-            self.summary.gaps += tick - self.last_tick - 1
+            self._running().gaps += tick - self.last_tick - 1
         self.now_s = tick * TICK_S
         out = self._step(tick, tick * TICK_S)
         self._send([self.encoder.ack_frame(tick, out.ecu_mode)])
@@ -379,7 +423,7 @@ class EcuRuntime:
                     self._xcp_command(msg)
                     continue
                 if msg.arbitration_id == sync.frame_id:
-                    got = self._read_sync(msg)
+                    got = self._read_sync(msg, k)
                     if got is None:
                         pass
                     elif got[1] & FLAG_STOP and (last_sync is None or 0 <= got[0] - last_sync <= 100):
@@ -410,6 +454,7 @@ class EcuRuntime:
                 s.overruns += skip
                 k += skip
         s.lateness_us, s.step_us = lat[:n], stp[:n]
+        s.cmac_skipped = dict(self.cmac_budget.dropped)
         if not s.stopped_by:
             s.stopped_by = "duration" if n_max is not None and n >= n_max else "signal"
         s.tx_by_id = self.tx_counts()
@@ -421,10 +466,10 @@ def supervision_signals(assembler: InputAssembler, tick: int) -> dict:
 
     A function of the frames received, so a replay computes them as the live ECU did."""
     extra: dict = {"input_validity": assembler.validity()}
-    if tick % 100 == 0 and assembler.secoc is not None:
+    if tick % TICKS_PER_S == 0 and assembler.secoc is not None:
         extra.update(assembler.secoc.diag_signals())  # EM_AuthDiag
     sup = assembler.supervisor
-    if tick % 100 == 0 and sup is not None:
+    if tick % TICKS_PER_S == 0 and sup is not None:
         t = sup.totals()
         extra.update(rejected_crc=t.get("crc", 0), rejected_counter=t.get("counter_repeat", 0) + t.get("counter_jump", 0),
                      rejected_length=t.get("length", 0), implausible=t.get("implausible", 0),
@@ -432,15 +477,23 @@ def supervision_signals(assembler: InputAssembler, tick: int) -> dict:
     return extra
 
 
-def state_record(snapshot: tuple) -> dict:
-    """The ECU's internal state after a step, flat, for the recorder's /ecu/state channel.
+class EcuSnapshot(NamedTuple):
+    """What the runtime hands its state sink after a step: taken on the control thread, made
+    into a record (``state_record``) off it. The inputs are not in it: they are on the bus
+    already (the decoded /can/ channels)."""
+    tick: int
+    now: float
+    outputs: Outputs
+    strategy: str
+    two_motor: bool          # the split's state: both motors driving
+    last_switch_t: float     # when the split last switched (inf: never)
 
-    ``snapshot`` is what the runtime hands its state sink: (tick, now, inputs,
-    outputs, strategy, split two-motor flag, time of the last switch). The
-    inputs themselves are on the bus already (the decoded /can/ channels); the
-    record holds what only the ECU knows: every output, the split state, the
-    observer, and the inputs it derived from (torque demand, speeds used)."""
-    tick, now, inp, out, strategy, two_motor, last_switch = snapshot
+
+def state_record(snapshot: EcuSnapshot) -> dict:
+    """The ECU's internal state after a step, flat, for the recorder's /ecu/state channel: what
+    only the ECU knows - every output (the torque demand and the split among them) and the
+    split's state."""
+    tick, now, out, strategy, two_motor, last_switch = snapshot
     rec = {"tick": tick, "now_s": now, "strategy": strategy}
     for k in OUTPUT_FIELDS:
         rec[k] = getattr(out, k)

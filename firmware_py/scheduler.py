@@ -23,7 +23,9 @@ def realtime_setup(enable: bool = True, priority: int = 10) -> str:
         return "real-time scheduling not requested"
     notes = []
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        # SCHED_RESET_ON_FORK: no process this one starts inherits the real-time policy (a child busy
+        # loop at the same FIFO priority would never yield a CPU); where the flag is unknown, without it.
+        os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0), os.sched_param(priority))
         notes.append(f"SCHED_FIFO priority {priority}")
     except (PermissionError, OSError, AttributeError) as exc:
         notes.append(f"SCHED_FIFO not permitted ({getattr(exc, 'strerror', None) or exc}); normal scheduling")
@@ -49,7 +51,7 @@ def sleep_until(deadline: float) -> float:
             time.sleep(rest - SPIN_S)
 
 
-class quiet_interpreter:
+class quiet_interpreter:  # noqa: N801 - a context manager read as a statement: with quiet_interpreter():
     """What a 10 ms Python loop needs from the interpreter: a short GIL switch
     interval (a helper thread holding the GIL for the default 5 ms would delay
     the control thread by that much), and no cyclic garbage collection during the

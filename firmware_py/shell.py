@@ -11,7 +11,8 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any, NoReturn
 
 from dbc.errors import EXIT_INTERRUPTED, EXIT_OK, OpenerError
 
@@ -21,10 +22,8 @@ def version_line() -> str:
     import platform
     from importlib import metadata
 
-    try:
-        ours = metadata.version("opener-hil")
-    except metadata.PackageNotFoundError:  # run from a source tree that was never installed
-        from firmware_py import __version__ as ours
+    from firmware_py import __version__ as ours
+
     try:
         pycan = metadata.version("python-can")
     except metadata.PackageNotFoundError:
@@ -52,7 +51,7 @@ class OneLineParser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
         self.add_argument("--version", action=_VersionAction, help="print the version and exit")
 
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         # "argument --duration: must be > 0 ..." (a numeric type below) reads "--duration must be > 0 ..."
         flag, sep, rest = message.partition(": must ")
         if sep and flag.startswith("argument ") and ":" not in flag:

@@ -15,8 +15,8 @@ What it answers (everything else: ERR_CMD_UNKNOWN, per the standard):
 
 * standard: CONNECT, DISCONNECT, GET_STATUS, SYNCH, GET_COMM_MODE_INFO, GET_ID
   (types 0 and 1: the A2L's name, uploaded through the MTA), SET_MTA, UPLOAD,
-  SHORT_UPLOAD; no seed & key (the rig's XCP is off unless asked for,
-  docs/xcp.md);
+  SHORT_UPLOAD; GET_SEED and UNLOCK: CAL/PAG and DAQ are locked at CONNECT,
+  the key of a random 16-byte seed is AES-128-CMAC(K_XCP, seed) (docs/xcp.md);
 * calibration: DOWNLOAD (at most 6 bytes a command on classical CAN; no block
   mode), and two pages of segment 0: 0 the working page (RAM) and 1 the
   reference page (the calibration files as loaded, read-only): SET_CAL_PAGE,
@@ -26,14 +26,25 @@ What it answers (everything else: ERR_CMD_UNKNOWN, per the standard):
   START_STOP_SYNCH, GET_DAQ_PROCESSOR_INFO, GET_DAQ_RESOLUTION_INFO,
   GET_DAQ_EVENT_INFO; one event, the 10 ms step (event 0), sampled after the
   step (consistency EVENT: every ODT of a cycle is of the same step); PIDs
-  are absolute ODT numbers; no time stamps, no STIM.
+  are absolute ODT numbers; time stamps (the TIMESTAMP mode bit: the step's
+  tick after the first ODT's PID, 1 = 10 ms); no STIM.
 
-Refusals: an address outside the image (or a gap between its items)
+On CAN FD (``fd=True``, the rig's ``--fd``) a DTO is up to MAX_DTO_FD bytes (an
+FD frame of the least valid length, ``dto_frame_length``), so one ODT carries
+several signals; commands and their answers stay classic 8-byte frames
+(MAX_CTO 8: the ECU's receive path reads classic frames only).
+
+Budgets: DAQ lists that would send more than DAQ_MAX_FRAMES_PER_STEP DTOs a
+step or DAQ_MAX_BUS_SHARE of the bus are refused at START; commands above
+CMD_RATE_PER_S get ERR_CMD_BUSY once and then no answer.
+
+Refusals: a command of a locked resource ERR_ACCESS_LOCKED; an address outside the image (or a gap between its items)
 ERR_ACCESS_DENIED; a read-only item, the reference page, or the measurement
 segment ERR_WRITE_PROTECTED; a value outside the A2L's limits (or breaking a
-constraint between values) ERR_OUT_OF_RANGE; any calibration change while the
-ECU is in SAFE_STOP ERR_RES_TEMP_NOT_ACCESSIBLE: a write then could change
-the very supervision that holds the car at zero torque.
+constraint between values) ERR_OUT_OF_RANGE (the safety envelope, firmware_py/calibration.py); any calibration
+change while the ECU is in SAFE_STOP ERR_RES_TEMP_NOT_ACCESSIBLE (a write then could change
+the very supervision that holds the car at zero torque), except the way back to the
+reference page (COPY_CAL_PAGE 1 -> 0, SET_CAL_PAGE to 1), which is always allowed.
 
 A change of what the ECU uses (a completed DOWNLOAD on the page it runs on,
 a page switch, a copy onto it) takes effect at the next step, whole, and is
@@ -43,32 +54,82 @@ and new value, the tick): the record the log keeps and replay applies.
 
 from __future__ import annotations
 
+import hmac
+import os
 import struct
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from dbc.secoc import KeyFileError, keys_for_bus, load_keys
 from firmware_py.signals import EcuMode
 from firmware_py.xcp_image import CAL_BASE, EPK_ADDR, MEAS_BASE, TYPES, EcuBinding, Item, Layout, check_active
 
 MAX_CTO = 8
 MAX_DTO = 8
+MAX_DTO_FD = 64
+FD_LENGTHS = (8, 12, 16, 20, 24, 32, 48, 64)   # the CAN FD frame lengths above classic's 8
 PAGE_WORKING, PAGE_REFERENCE = 0, 1
 EVENT_NAME = b"step_10ms"
 EVENT_NAME_ADDR = EPK_ADDR + 0x100
 MAX_DAQ = 16          # DAQ lists
-MAX_ODT_TOTAL = 252   # PIDs 0x00..0xFB (0xFC.. are the response and error packets)
+# ODTs that may be allocated in all: a DAQ configuration's ODTs are its frames per cycle, and
+# the budget below lets at most DAQ_MAX_FRAMES_PER_STEP of them out a step; 64 is that times
+# a prescaler of about 6 (what ten 4-byte signals need on classical CAN), never 252 ODTs a step.
+MAX_ODT_TOTAL = 64
 MAX_ENTRIES = 7       # per ODT: a DTO holds 7 bytes after its PID
+MAX_ENTRIES_FD = 16   # on CAN FD: 63 bytes after the PID
+
+# DAQ time stamps: the tick of the step sampled (the ECU's own clock: lock-step the plant's tick,
+# real time its 10 ms loop's count), unit 1 ms x 10 ticks = 10 ms. Two bytes on classical CAN (a
+# FLOAT32 still fits the first ODT beside it; wraps after 655 s, which a master unwraps), four on FD.
+TS_UNIT_1MS = 6
+TS_TICKS = 10
+TS_BYTES, TS_BYTES_FD = 2, 4
+
+# The DAQ budget: what running lists may send, checked at START (a configuration legal list
+# by list is refused when the lists together are over it). Frames per 10 ms step (the
+# prescaler divides), and the share of the bus: the matrix takes 29.1 % of 500 kbit/s
+# (scripts/bus_load.py) and is designed to stay under 35 %, so DAQ gets the 5 % between.
+DAQ_MAX_FRAMES_PER_STEP = 10.0
+DAQ_MAX_BUS_SHARE = 0.05
+# On CAN FD the matrix is the same 29.1 % (classic frames) and the whole bus is to stay under
+# 30 %: DAQ gets 0.9 %. Its frames' data phase at the bus's data bit rate (DATA_BITRATE_FD if
+# none is named: the usual 2 Mbit/s), the rest at the nominal one.
+DAQ_MAX_BUS_SHARE_FD = 0.009
+DATA_BITRATE_FD = 2_000_000
+STEP_S = 0.01
+DTO_BITS = 135        # an 8-byte classical frame, 11-bit id, worst-case stuffing (scripts/bus_load.py)
+
+# The command budget: a master waits for each answer, which in real time comes in the next
+# tick's read window, so an honest one sends at most about 100 commands a second; DAQ set-up
+# comes in a burst of some 40. Beyond the bucket a command is not executed: the first gets
+# ERR_CMD_BUSY (pyxcp waits and repeats), the rest of a flood get nothing (no frame sent for
+# a frame received), so a flood costs the ECU its reading only.
+CMD_RATE_PER_S = 200.0
+CMD_BURST = 64
+
+# Seed & key (resource protection): CAL/PAG and DAQ are locked at CONNECT; the key of a
+# 16-byte random seed is AES-128-CMAC(K_XCP, seed), the keys file's XCP entry.
+RES_CALPAG, RES_DAQ = 0x01, 0x04
+PROTECTED = RES_CALPAG | RES_DAQ
+SEED_BYTES = KEY_BYTES = 16
+UNLOCK_TRIES = 3      # wrong keys in a row before GET_SEED is refused ...
+LOCKOUT_S = 10.0      # ... for this long
 
 # Packet identifiers and error codes (XCP part 2, protocol layer).
 RES, ERR = 0xFF, 0xFE
 ERR_CMD_SYNCH = 0x00
+ERR_CMD_BUSY = 0x10
 ERR_DAQ_ACTIVE = 0x11
 ERR_CMD_UNKNOWN = 0x20
 ERR_CMD_SYNTAX = 0x21
 ERR_OUT_OF_RANGE = 0x22
 ERR_WRITE_PROTECTED = 0x23
 ERR_ACCESS_DENIED = 0x24
+ERR_ACCESS_LOCKED = 0x25
 ERR_PAGE_NOT_VALID = 0x26
 ERR_MODE_NOT_VALID = 0x27
 ERR_SEGMENT_NOT_VALID = 0x28
@@ -78,7 +139,7 @@ ERR_MEMORY_OVERFLOW = 0x30
 ERR_RES_TEMP_NOT_ACCESSIBLE = 0x33
 
 
-class Refused(Exception):
+class Refused(Exception):  # noqa: N818 - not an error of the slave: its answer, an error packet
     """A command answered with an error packet."""
 
     def __init__(self, code: int, why: str = "") -> None:
@@ -104,8 +165,50 @@ class DaqList:
     counter: int = 0
 
 
+def unlock_key(seed: bytes, key: bytes) -> bytes:
+    """The UNLOCK key of a seed: AES-128-CMAC(K_XCP, seed), all 16 bytes (what a master computes)."""
+    from cryptography.hazmat.primitives import cmac
+    from cryptography.hazmat.primitives.ciphers import algorithms
+
+    c = cmac.CMAC(algorithms.AES(key))
+    c.update(seed)
+    return c.finalize()
+
+
 class XcpSlave:
-    def __init__(self, layout: Layout, binding: EcuBinding | None) -> None:
+    def __init__(self, layout: Layout, binding: EcuBinding | None, key: bytes | None = None,
+                 clock: Callable[[], float] = time.monotonic, log: Callable[[str], None] | None = None,
+                 bitrate: int = 500_000, fd: bool = False, data_bitrate: int | None = None) -> None:
+        """``key``: K_XCP (16 bytes); None: the development keys file's (virtual buses only: the
+        process entry point chooses). ``log``: every unlock and refusal, one line each. ``fd``: the
+        bus is CAN FD (DTOs up to 64 bytes, at ``data_bitrate`` in the data phase)."""
+        if key is None:
+            key = load_keys().keys["XCP"]
+        if len(key) != KEY_BYTES:
+            raise ValueError("K_XCP must be 16 bytes (AES-128)")
+        self._key = key
+        self.clock = clock
+        self.log = log or (lambda s: None)
+        self.bitrate = bitrate
+        self.fd = fd
+        self.data_bitrate = (data_bitrate or DATA_BITRATE_FD) if fd else bitrate
+        self.max_dto = MAX_DTO_FD if fd else MAX_DTO
+        self.max_entries = MAX_ENTRIES_FD if fd else MAX_ENTRIES
+        self.ts_bytes = TS_BYTES_FD if fd else TS_BYTES
+        self.daq_max_share = DAQ_MAX_BUS_SHARE_FD if fd else DAQ_MAX_BUS_SHARE
+        self.locked = PROTECTED
+        self._seed: bytes | None = None        # the seed of the GET_SEED sequence under way
+        self._seed_res = 0
+        self._seed_sent = 0
+        self._key_got: bytearray | None = None
+        self._key_len = 0
+        self._bad_keys = 0
+        self._lockout_until = -1e300
+        self._tokens = float(CMD_BURST)
+        self._t_tokens = clock()
+        self._busy_said = False
+        self.dropped = 0                       # commands of a flood not answered
+        self._said: dict[str, tuple[float, int]] = {}
         self.layout = layout
         self.binding = binding
         self.reference = bytes(layout.reference)          # page 1: the calibration as loaded
@@ -141,6 +244,34 @@ class XcpSlave:
         return self._page(self.ecu_page)
 
     # -- the command processor ---------------------------------------------------------
+    def event(self, kind: str, text: str) -> None:
+        """One line to the log; a kind said more than 5 times a second is summed up instead."""
+        now = self.clock()
+        t0, n = self._said.get(kind, (now, 0))
+        if now - t0 >= 1.0:
+            if n > 5:
+                self.log(f"{kind}: {n - 5} more in {now - t0:.1f} s")
+            t0, n = now, 0
+        self._said[kind] = (t0, n + 1)
+        if n < 5:
+            self.log(text)
+
+    def _admit(self) -> bool | None:
+        """True: execute; False: ERR_CMD_BUSY; None: drop (the rest of a flood)."""
+        now = self.clock()
+        self._tokens = min(float(CMD_BURST), self._tokens + (now - self._t_tokens) * CMD_RATE_PER_S)
+        self._t_tokens = now
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            self._busy_said = False
+            return True
+        self.dropped += 1
+        if self._busy_said:
+            return None
+        self._busy_said = True
+        self.event("busy", f"commands above {CMD_RATE_PER_S:g}/s: ERR_CMD_BUSY, the rest dropped")
+        return False
+
     def command(self, data: bytes) -> list[bytes]:
         """The packets that answer one command (none while disconnected, per the standard)."""
         if not data:
@@ -148,14 +279,26 @@ class XcpSlave:
         pid = data[0]
         if not self.connected and pid != 0xFF:
             return []
+        admit = self._admit()
+        if admit is None:
+            return []
+        if admit is False:
+            return [bytes((ERR, ERR_CMD_BUSY))]
         self.commands += 1
         try:
             handler = _HANDLERS.get(pid)
             if handler is None:
                 raise Refused(ERR_CMD_UNKNOWN)
+            need = _NEEDS.get(pid, 0)
+            if need & self.locked:
+                raise Refused(ERR_ACCESS_LOCKED, f"{_NAMES.get(pid, hex(pid))} needs "
+                                                 f"{'CAL/PAG' if need == RES_CALPAG else 'DAQ'} unlocked (seed & key)")
             res = handler(self, data)
         except Refused as r:
             self.refused += 1
+            if r.code != ERR_CMD_UNKNOWN:
+                self.event(f"refused-{r.code:#x}", f"refused {_NAMES.get(pid, hex(pid))}: "
+                                                  f"{_ERR_NAMES.get(r.code, hex(r.code))}" + (f" ({r})" if str(r) else ""))
             return [bytes((ERR, r.code))]
         except (IndexError, struct.error):
             self.refused += 1
@@ -165,12 +308,21 @@ class XcpSlave:
     def _connect(self, d: bytes) -> bytes:
         if len(d) >= 2 and d[1] not in (0, 1):
             raise Refused(ERR_OUT_OF_RANGE)
+        if not self.connected:
+            # A new session starts locked. A CONNECT within one (a second node's, or the master's
+            # own repeat) changes nothing: XCP on CAN cannot tell two masters apart.
+            self.locked = PROTECTED
+            self._seed = self._key_got = None
         self.connected = True
         # resources CAL/PAG and DAQ; Intel byte order, byte granularity, optional commands (bit 7)
-        return bytes((RES, 0x05, 0x80, MAX_CTO)) + struct.pack("<H", MAX_DTO) + bytes((1, 1))
+        return bytes((RES, 0x05, 0x80, MAX_CTO)) + struct.pack("<H", self.max_dto) + bytes((1, 1))
 
     def _disconnect(self, d: bytes) -> bytes:
+        if any(x.running for x in self.daq):
+            self.event("disconnect", "DISCONNECT: the running DAQ lists stopped")
         self.connected = False
+        self.locked = PROTECTED
+        self._seed = self._key_got = None
         self._stop_all()
         self.stage[:] = self.working   # bytes of an element left half-written are dropped
         self.dirty[:] = bytes(len(self.dirty))
@@ -178,7 +330,69 @@ class XcpSlave:
 
     def _status(self, d: bytes) -> bytes:
         running = any(x.running for x in self.daq)
-        return bytes((RES, 0x40 if running else 0x00, 0x00, 0x00, 0x00, 0x00))
+        return bytes((RES, 0x40 if running else 0x00, self.locked, 0x00, 0x00, 0x00))
+
+    # -- seed & key --------------------------------------------------------------------
+    def _get_seed(self, d: bytes) -> bytes:
+        mode, res = d[1], d[2]
+        if mode == 0:
+            if self.clock() < self._lockout_until:
+                raise Refused(ERR_RES_TEMP_NOT_ACCESSIBLE,
+                              f"{UNLOCK_TRIES} wrong keys: no seed for {self._lockout_until - self.clock():.0f} s")
+            if res not in (RES_CALPAG, RES_DAQ, 0x08, 0x10):
+                raise Refused(ERR_OUT_OF_RANGE, "not one resource")
+            if not res & self.locked:
+                self._seed = None
+                return bytes((RES, 0))   # unprotected or unlocked: no seed, as the standard says
+            self._seed, self._seed_res, self._seed_sent = os.urandom(SEED_BYTES), res, 0
+            self._key_got = None
+        elif mode == 1:
+            if self._seed is None or self._seed_sent == 0:
+                raise Refused(ERR_SEQUENCE, "GET_SEED(remaining) without GET_SEED(first)")
+        else:
+            raise Refused(ERR_OUT_OF_RANGE)
+        left = SEED_BYTES - self._seed_sent
+        part = self._seed[self._seed_sent:self._seed_sent + MAX_CTO - 2]
+        self._seed_sent += len(part)
+        return bytes((RES, left)) + part
+
+    def _unlock(self, d: bytes) -> bytes:
+        n = d[1]
+        if self._seed is None or self._seed_sent < SEED_BYTES:
+            raise Refused(ERR_SEQUENCE, "UNLOCK without the whole seed of a GET_SEED")
+        if self._key_got is None:
+            if n != KEY_BYTES:
+                self._wrong_key("a key of the wrong length")
+            self._key_got, self._key_len = bytearray(), n
+        elif n != self._key_len - len(self._key_got):
+            self._wrong_key("UNLOCK's remaining length does not follow")
+        part = bytes(d[2:2 + min(n, MAX_CTO - 2)])
+        if len(part) < min(n, MAX_CTO - 2):
+            raise Refused(ERR_CMD_SYNTAX)
+        self._key_got += part
+        if len(self._key_got) < KEY_BYTES:
+            return bytes((RES, self.locked))
+        seed, got, res = self._seed, bytes(self._key_got), self._seed_res
+        self._seed = self._key_got = None      # a seed answers one key only
+        if not hmac.compare_digest(got, unlock_key(seed, self._key)):
+            self._wrong_key("wrong key")
+        self._bad_keys = 0
+        self.locked &= ~res
+        self.event("unlock", f"unlocked {'CAL/PAG' if res == RES_CALPAG else 'DAQ'}")
+        return bytes((RES, self.locked))
+
+    def _wrong_key(self, why: str) -> None:
+        """Refused, and the session ends (the standard: ERR_ACCESS_LOCKED, then DISCONNECTED)."""
+        self._seed = self._key_got = None
+        self._bad_keys += 1
+        if self._bad_keys >= UNLOCK_TRIES:
+            self._bad_keys = 0
+            self._lockout_until = self.clock() + LOCKOUT_S
+            self.event("lockout", f"{UNLOCK_TRIES} wrong keys: GET_SEED refused for {LOCKOUT_S:g} s")
+        self._stop_all()
+        self.connected = False
+        self.locked = PROTECTED
+        raise Refused(ERR_ACCESS_LOCKED, why)
 
     def _synch(self, d: bytes) -> bytes:
         raise Refused(ERR_CMD_SYNCH)
@@ -199,15 +413,15 @@ class XcpSlave:
         return bytes((RES,))
 
     def _read(self, addr: int, n: int) -> bytes:
-        if CAL_BASE <= addr and addr + n <= CAL_BASE + len(self.working):
+        if addr >= CAL_BASE and addr + n <= CAL_BASE + len(self.working):
             buf = self._page(self.xcp_page)
             return bytes(buf[addr - CAL_BASE:addr - CAL_BASE + n])
-        if MEAS_BASE <= addr and addr + n <= MEAS_BASE + len(self.meas):
+        if addr >= MEAS_BASE and addr + n <= MEAS_BASE + len(self.meas):
             if self._last is not None:
                 self.layout.write_measurements(self.meas, *self._last)
                 self._last = None
             return bytes(self.meas[addr - MEAS_BASE:addr - MEAS_BASE + n])
-        if EPK_ADDR <= addr and addr + n <= EPK_ADDR + len(self.ids):
+        if addr >= EPK_ADDR and addr + n <= EPK_ADDR + len(self.ids):
             return bytes(self.ids[addr - EPK_ADDR:addr - EPK_ADDR + n])
         raise Refused(ERR_ACCESS_DENIED, "outside the image")
 
@@ -241,7 +455,7 @@ class XcpSlave:
         """DOWNLOAD's work: stage the bytes; commit every element they complete, or refuse them all."""
         n = len(data)
         lay = self.layout
-        if not (CAL_BASE <= addr and addr + n <= CAL_BASE + len(self.working)):
+        if not (addr >= CAL_BASE and addr + n <= CAL_BASE + len(self.working)):
             if MEAS_BASE <= addr < MEAS_BASE + len(self.meas) or EPK_ADDR <= addr < EPK_ADDR + len(self.ids):
                 raise Refused(ERR_WRITE_PROTECTED, "a measurement or identification")
             raise Refused(ERR_ACCESS_DENIED, "outside the image")
@@ -377,7 +591,8 @@ class XcpSlave:
         buf = self.effective
         if self.binding is not None:
             for it in self._pending_items.values():
-                it.apply(self.binding, self.layout.value(buf, it))
+                if it.apply is not None:   # (every writable item has its apply)
+                    it.apply(self.binding, self.layout.value(buf, it))
         recs = self._pending_writes
         for r in recs:
             r["tick"] = tick
@@ -403,7 +618,9 @@ class XcpSlave:
         if page not in (PAGE_WORKING, PAGE_REFERENCE):
             raise Refused(ERR_PAGE_NOT_VALID)
         if mode & 0x01 and page != self.ecu_page:
-            if self.ecu_mode == EcuMode.SAFE_STOP:
+            # In SAFE_STOP the ECU may go to the reference page (the shipped, checked calibration),
+            # never from it to a page written since.
+            if self.ecu_mode == EcuMode.SAFE_STOP and page != PAGE_REFERENCE:
                 raise Refused(ERR_RES_TEMP_NOT_ACCESSIBLE, "SAFE_STOP")
             before = bytes(self.effective)
             self.ecu_page = page
@@ -430,8 +647,8 @@ class XcpSlave:
             raise Refused(ERR_WRITE_PROTECTED, "the reference page is read-only")
         if sp == dp:
             return bytes((RES,))
-        if self.ecu_page == PAGE_WORKING and self.ecu_mode == EcuMode.SAFE_STOP:
-            raise Refused(ERR_RES_TEMP_NOT_ACCESSIBLE, "SAFE_STOP")
+        # Reference -> working is allowed in SAFE_STOP too: it returns to the shipped, checked
+        # calibration, the engineer's way back from a write that stopped the car.
         before = bytes(self.effective)
         self.working[:] = self.reference
         self.stage[:] = self.reference
@@ -493,7 +710,7 @@ class XcpSlave:
             raise Refused(ERR_SEQUENCE)
         if odt >= len(dl.odts):
             raise Refused(ERR_OUT_OF_RANGE, "no such ODT")
-        if n > MAX_ENTRIES:
+        if n > self.max_entries:
             raise Refused(ERR_MEMORY_OVERFLOW)
         dl.odts[odt].entries = [[0, 0] for _ in range(n)]
         self._alloc = 3
@@ -518,10 +735,10 @@ class XcpSlave:
         o = self.daq[i].odts[odt]
         if entry >= len(o.entries):
             raise Refused(ERR_OUT_OF_RANGE, "past the ODT's last entry")
-        if bit != 0xFF or ext != 0 or not 1 <= size <= MAX_DTO - 1:
+        if bit != 0xFF or ext != 0 or not 1 <= size <= self.max_dto - 1:
             raise Refused(ERR_OUT_OF_RANGE)
         others = sum(s for j, (_, s) in enumerate(o.entries) if j != entry)
-        if others + size > MAX_DTO - 1:
+        if others + size > self.max_dto - 1:
             raise Refused(ERR_DAQ_CONFIG, "the ODT would not fit a DTO")
         self._read(addr, size)   # a readable address, or ERR_ACCESS_DENIED
         o.entries[entry] = [addr, size]
@@ -535,7 +752,7 @@ class XcpSlave:
         prescaler, priority = d[6], d[7]
         if dl.running:
             raise Refused(ERR_DAQ_ACTIVE)
-        if mode & 0x02 or mode & 0x10 or mode & 0x20:   # STIM, time stamps, PID off: not supported
+        if mode & 0x02 or mode & 0x20:   # STIM, PID off: not supported
             raise Refused(ERR_MODE_NOT_VALID)
         if event != 0 or prescaler < 1:
             raise Refused(ERR_OUT_OF_RANGE)
@@ -544,7 +761,7 @@ class XcpSlave:
 
     def _get_daq_list_mode(self, d: bytes) -> bytes:
         dl = self._daq_list(d)
-        mode = (0x40 if dl.running else 0) | (0x01 if dl.selected else 0) | (dl.mode & 0x0C)
+        mode = (0x40 if dl.running else 0) | (0x01 if dl.selected else 0) | (dl.mode & 0x1C)
         return bytes((RES, mode, 0, 0)) + struct.pack("<H", dl.event or 0) + bytes((dl.prescaler, dl.priority))
 
     def _pids(self) -> None:
@@ -562,7 +779,12 @@ class XcpSlave:
             if dl.event is None or not dl.odts or any(s == 0 for o in dl.odts for _, s in o.entries) \
                     or any(not o.entries for o in dl.odts):
                 raise Refused(ERR_DAQ_CONFIG, "DAQ list not configured")
+            if self._dto_sizes(dl)[0] > self.max_dto:
+                raise Refused(ERR_DAQ_CONFIG, f"the first ODT and its {self.ts_bytes}-byte time stamp do not fit "
+                                              f"a {self.max_dto}-byte DTO")
         self._pids()
+        if mode == 1:
+            self._check_budget([x for x in self.daq if x.running or x is dl])
         if mode == 0:
             dl.running = False
         elif mode == 1:
@@ -576,6 +798,8 @@ class XcpSlave:
         if mode == 0:
             self._stop_all()
         elif mode in (1, 2):
+            if mode == 1:
+                self._check_budget([x for x in self.daq if x.running or x.selected])
             for x in self.daq:
                 if x.selected:
                     x.running, x.counter = mode == 1, 0
@@ -584,12 +808,37 @@ class XcpSlave:
             raise Refused(ERR_MODE_NOT_VALID)
         return bytes((RES,))
 
+    def _dto_sizes(self, x: DaqList) -> list[int]:
+        """The bytes of each DTO of a list: PID, the time stamp in the first where asked, the entries."""
+        return [1 + (self.ts_bytes if j == 0 and x.mode & 0x10 else 0) + sum(s for _, s in o.entries)
+                for j, o in enumerate(x.odts)]
+
+    def frame_bits(self, n: int) -> float:
+        """A DTO of ``n`` bytes on this bus, in bit times of the nominal bit rate (worst-case stuffing)."""
+        if not self.fd:
+            return float(DTO_BITS)
+        return fd_frame_bits(dto_frame_length(n, True), self.bitrate, self.data_bitrate)
+
+    def daq_load(self, lists: list[DaqList]) -> tuple[float, float]:
+        """(frames per step, share of the bus) that ``lists`` send running together."""
+        frames = sum(len(x.odts) / max(1, x.prescaler) for x in lists)
+        bits = sum(sum(self.frame_bits(n) for n in self._dto_sizes(x)) / max(1, x.prescaler) for x in lists)
+        return frames, bits / STEP_S / self.bitrate
+
+    def _check_budget(self, lists: list[DaqList]) -> None:
+        frames, share = self.daq_load(lists)
+        if frames > DAQ_MAX_FRAMES_PER_STEP or share > self.daq_max_share:
+            raise Refused(ERR_OUT_OF_RANGE, f"DAQ over budget: {frames:.2f} frames a step, {100 * share:.1f} % of the "
+                                            f"bus (at most {DAQ_MAX_FRAMES_PER_STEP:g} and {100 * self.daq_max_share:g} %: "
+                                            "a larger prescaler, or fewer signals)")
+
     def _daq_processor_info(self, d: bytes) -> bytes:
-        # dynamic configuration, prescaler; absolute ODT numbers as PIDs
-        return bytes((RES, 0x03)) + struct.pack("<HH", MAX_DAQ, 1) + bytes((0, 0x00))
+        # dynamic configuration, prescaler, TIMESTAMP_SUPPORTED; absolute ODT numbers as PIDs
+        return bytes((RES, 0x13)) + struct.pack("<HH", MAX_DAQ, 1) + bytes((0, 0x00))
 
     def _daq_resolution_info(self, d: bytes) -> bytes:
-        return bytes((RES, 1, MAX_DTO - 1, 1, 0, 0, 0, 0))
+        # granularity and max entry size (DAQ, STIM); time stamp: size and unit (not fixed), ticks a unit
+        return bytes((RES, 1, self.max_dto - 1, 1, 0, self.ts_bytes | TS_UNIT_1MS << 4)) + struct.pack("<H", TS_TICKS)
 
     def _daq_event_info(self, d: bytes) -> bytes:
         if struct.unpack_from("<H", d, 2)[0] != 0:
@@ -611,14 +860,65 @@ class XcpSlave:
             if (x.counter - 1) % x.prescaler:
                 continue
             for j, o in enumerate(x.odts):
-                dtos.append(bytes((x.first_pid + j,)) + b"".join(self._read(a, s) for a, s in o.entries))
+                head = bytes((x.first_pid + j,))
+                if j == 0 and x.mode & 0x10:
+                    head += (tick % (1 << 8 * self.ts_bytes)).to_bytes(self.ts_bytes, "little")
+                dtos.append(head + b"".join(self._read(a, s) for a, s in o.entries))
         return dtos
 
+    def dto_frame(self, payload: bytes) -> bytes:
+        """A DTO padded with 0 to its frame: 8 bytes on classical CAN, the least FD length on FD."""
+        return payload.ljust(dto_frame_length(len(payload), self.fd), b"\x00")
 
-def ecu_slave(em) -> XcpSlave:
+
+def dto_frame_length(n: int, fd: bool) -> int:
+    """The frame length a packet of ``n`` bytes is padded to: 8 (classical CAN, and FD up to 8), else the
+    least CAN FD length that holds it."""
+    if not fd or n <= 8:
+        return 8
+    return next(x for x in FD_LENGTHS if x >= n)
+
+
+def fd_frame_bits(n: int, bitrate: int, data_bitrate: int) -> float:
+    """A CAN FD frame of ``n`` data bytes (11-bit id, bit-rate switch), worst-case stuffing, in bit times of
+    the nominal ``bitrate``: SOF to BRS (17 bits, stuffed) and ACK to the interframe space (12) nominal; ESI,
+    DLC and data (stuffed), the stuff count (4) and CRC (17 up to 16 bytes, else 21) with their fixed stuff
+    bits, and the CRC delimiter at ``data_bitrate``."""
+    arb = 17 + (17 - 1) // 4 + 12
+    dyn = 5 + 8 * n
+    crc = 17 if n <= 16 else 21
+    data = dyn + (dyn - 1) // 4 + 4 + crc + (4 + crc + 3) // 4 + 1
+    return arb + data * bitrate / data_bitrate
+
+
+def load_xcp_key(keys_path, bus_cfg: dict | None) -> bytes:
+    """K_XCP: the XCP entry of ``--keys FILE``, or of the development keys on a virtual bus
+    (dbc.secoc.keys_for_bus's rule); KeyFileError in one line."""
+    keys = keys_for_bus(keys_path, bus_cfg)
+    if "XCP" not in keys.keys:
+        raise KeyFileError(f"{keys.source}: no XCP key in [keys] (XCP = \"32 hex digits\": the key of XCP's "
+                           "seed & key, docs/xcp.md)")
+    return keys.keys["XCP"]
+
+
+def xcp_connection_line(head: str, cfg: dict | None, codec, slave: XcpSlave) -> str:
+    """What a master needs to reach this slave, in one line for stderr."""
+    iface = (cfg or {}).get("interface", "virtual")
+    chan = (cfg or {}).get("channel", "")
+    line = (f"{head}: -i {iface} -c {chan} (bitrate {int((cfg or {}).get('bitrate') or 500_000)}), commands on "
+            f"0x{codec['XCP_Cmd'].frame_id:X}, answers on 0x{codec['XCP_Res'].frame_id:X}, MAX_CTO {MAX_CTO} MAX_DTO "
+            f"{slave.max_dto}{' (CAN FD DTOs)' if slave.fd else ''}; A2L: opener a2l {slave.layout.a2l_name}.a2l (EPK {slave.layout.epk}); seed & key "
+            "AES-128-CMAC with the keys file's XCP key")
+    if cfg is None or iface == "virtual":
+        line += ("; this bus is inside this process, no external master can reach it: run with -i udp_multicast "
+                 "(scripts/xcp_rig.sh) or -i socketcan -c vcan0")
+    return line
+
+
+def ecu_slave(em, key: bytes | None = None, **kw) -> XcpSlave:
     """The slave of an EnergyManager: its image (the design it runs as strategy.active) bound to it.
     The runtime hands the binding its input supervisor at each run's start."""
-    return XcpSlave(Layout(em.cal, em.design.name), EcuBinding(em))
+    return XcpSlave(Layout(em.cal, em.design.name), EcuBinding(em), key, **kw)
 
 
 _HANDLERS = {
@@ -630,4 +930,17 @@ _HANDLERS = {
     0xDF: XcpSlave._get_daq_list_mode, 0xDE: XcpSlave._start_stop_daq_list, 0xDD: XcpSlave._start_stop_synch,
     0xDA: XcpSlave._daq_processor_info, 0xD9: XcpSlave._daq_resolution_info, 0xD7: XcpSlave._daq_event_info,
     0xD6: XcpSlave._free_daq, 0xD5: XcpSlave._alloc_daq, 0xD4: XcpSlave._alloc_odt, 0xD3: XcpSlave._alloc_odt_entry,
+    0xF8: XcpSlave._get_seed, 0xF7: XcpSlave._unlock,
 }
+# The resource a command needs unlocked. Reading (UPLOAD, GET_ID, GET_CAL_PAGE, the info
+# commands) is open: the EPK check and the values before a write need no key.
+_NEEDS = {0xF0: RES_CALPAG, 0xEB: RES_CALPAG, 0xE4: RES_CALPAG,
+          **dict.fromkeys((226, 225, 224, 222, 221, 214, 213, 212, 211), RES_DAQ)}
+_NAMES = {0xF0: "DOWNLOAD", 0xEB: "SET_CAL_PAGE", 0xE4: "COPY_CAL_PAGE", 0xE2: "SET_DAQ_PTR", 0xE1: "WRITE_DAQ",
+          0xE0: "SET_DAQ_LIST_MODE", 0xDE: "START_STOP_DAQ_LIST", 0xDD: "START_STOP_SYNCH", 0xD6: "FREE_DAQ",
+          0xD5: "ALLOC_DAQ", 0xD4: "ALLOC_ODT", 0xD3: "ALLOC_ODT_ENTRY", 0xF8: "GET_SEED", 0xF7: "UNLOCK",
+          0xF6: "SET_MTA", 0xF5: "UPLOAD", 0xF4: "SHORT_UPLOAD", 0xFF: "CONNECT"}
+_ERR_NAMES = {ERR_OUT_OF_RANGE: "ERR_OUT_OF_RANGE", ERR_WRITE_PROTECTED: "ERR_WRITE_PROTECTED",
+              ERR_ACCESS_DENIED: "ERR_ACCESS_DENIED", ERR_ACCESS_LOCKED: "ERR_ACCESS_LOCKED",
+              ERR_RES_TEMP_NOT_ACCESSIBLE: "ERR_RES_TEMP_NOT_ACCESSIBLE", ERR_SEQUENCE: "ERR_SEQUENCE",
+              ERR_DAQ_CONFIG: "ERR_DAQ_CONFIG", ERR_MEMORY_OVERFLOW: "ERR_MEMORY_OVERFLOW", ERR_CMD_SYNTAX: "ERR_CMD_SYNTAX"}

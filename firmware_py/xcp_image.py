@@ -33,11 +33,12 @@ from __future__ import annotations
 
 import hashlib
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Callable
 
 import numpy as np
 
+from firmware_py import calibration as envelope
 from firmware_py.calibration import Calibration, MotorMap, SplitTable
 from firmware_py.signals import EcuMode
 
@@ -71,7 +72,7 @@ class Item:
     group: str = ""                  # items checked together (validators)
     address: int = 0
     initial: np.ndarray | None = field(default=None, repr=False)
-    apply: Callable[["EcuBinding", np.ndarray], None] | None = field(default=None, repr=False)
+    apply: Callable[[EcuBinding, np.ndarray], None] | None = field(default=None, repr=False)
 
     @property
     def count(self) -> int:
@@ -134,6 +135,13 @@ def _scalar(name, value, unit, lo, hi, desc, apply, dtype="FLOAT64_IEEE", group=
                 group=group, vtab=vtab)
 
 
+def _slice_setter(tname: str, iv: int, jf: int, jr: int) -> Callable[[EcuBinding, np.ndarray], None]:
+    """The apply of one (V_DC, T_stat,f, T_stat,r) slice of a split table."""
+    def apply(b: EcuBinding, vals: np.ndarray) -> None:
+        _set_slice(b, tname, iv, jf, jr, vals)
+    return apply
+
+
 def _design_items(cal: Calibration, active: str) -> list[Item]:
     names = list(cal.ecu.designs)
     out = [_scalar("strategy.active", names.index(active), "", 0, len(names) - 1,
@@ -185,10 +193,12 @@ def _calibration_items(cal: Calibration, active: str) -> list[Item]:
 
     def derate(key):
         return lambda b, v: setattr(b.em, "derating", replace(b.em.derating, **{key: float(v[0])}))
-    items += [_scalar("derating.stator_start_c", e.derating.stator_start_c, "degC", -40.0, 250.0,
+    zmax = envelope.DERATING_ZERO_MAX_C
+    items += [_scalar("derating.stator_start_c", e.derating.stator_start_c, "degC", -40.0, zmax - envelope.DERATING_BAND_MIN_K,
                       "stator derating: full torque below", derate("stator_start_c"), group="derating"),
-              _scalar("derating.stator_zero_c", e.derating.stator_zero_c, "degC", -40.0, 250.0,
-                      "stator derating: no torque above (above stator_start_c)", derate("stator_zero_c"), group="derating"),
+              _scalar("derating.stator_zero_c", e.derating.stator_zero_c, "degC", -40.0, zmax,
+                      f"stator derating: no torque above (at least {envelope.DERATING_BAND_MIN_K:g} K above "
+                      "stator_start_c; safety envelope)", derate("stator_zero_c"), group="derating"),
               _scalar("battery.power_margin", e.battery.power_margin, "-", 0.1, 1.0,
                       "share of the BMS power limits the EM plans to use", lambda b, v: setattr(b.em, "margin", float(v[0]))),
               _scalar("battery.efficiency_guess", e.battery.efficiency_guess, "-", 0.1, 1.0,
@@ -208,23 +218,37 @@ def _calibration_items(cal: Calibration, active: str) -> list[Item]:
                   "max_deviation_k": (1e-9, 250.0, "K", "a stator reading this far from the estimate is implausible"),
                   "stuck_time_s": (1e-9, 3600.0, "s", "a stator reading unchanged this long is stuck")}
     for k, (lo, hi, unit, desc) in obs_ranges.items():
-        items.append(_scalar(f"observer.{k}", getattr(o, k), unit, lo, hi, f"thermal observer: {desc}",
-                             lambda b, v, k=k: setattr(b.em, "obs_p", replace(b.em.obs_p, **{k: float(v[0])})),
-                             group="observer"))
+        it = _scalar(f"observer.{k}", getattr(o, k), unit, lo, hi, f"thermal observer: {desc}",
+                     lambda b, v, k=k: setattr(b.em, "obs_p", replace(b.em.obs_p, **{k: float(v[0])})),
+                     group="observer")
+        if k.startswith("plausible_"):
+            # The stator sensor's plausibility is the sensor's, not a tuning: narrowed, it fails a
+            # good sensor; widened, it passes a broken one. Read-only over XCP (the file sets it).
+            it.writable = False
+            it.description += " (READ_ONLY: safety envelope)"
+        items.append(it)
     s = e.supervision
-    for k, lo, hi, unit, desc in (("miss_periods", 1.0, 100.0, "-", "input missing after this many of its cycle times (degraded)"),
-                                  ("fail_periods", 1.0, 1000.0, "-", "input failed after this many (above miss_periods)"),
+    # The upper limits are the safety envelope's hard limits (firmware_py/calibration.py).
+    for k, lo, hi, unit, desc in (("miss_periods", 1.0, envelope.MISS_PERIODS_MAX, "-",
+                                   "input missing after this many of its cycle times (degraded)"),
+                                  ("fail_periods", 1.0, envelope.FAIL_PERIODS_MAX, "-",
+                                   "input failed after this many (above miss_periods)"),
                                   ("recover_periods", 1.0, 1000.0, "-", "input valid again after this many"),
-                                  ("safe_stop_ramp_s", 1e-3, 10.0, "s", "torque ramp to zero in SAFE_STOP"),
-                                  ("recover_ramp_s", 1e-3, 10.0, "s", "torque ramp back in after recovery")):
+                                  ("safe_stop_ramp_s", 1e-3, envelope.SAFE_STOP_RAMP_MAX_S, "s",
+                                   "torque ramp to zero in SAFE_STOP"),
+                                  ("recover_ramp_s", envelope.RECOVER_RAMP_MIN_S, 10.0, "s",
+                                   "torque ramp back in after recovery")):
         items.append(_scalar(f"supervision.{k}", getattr(s, k), unit, lo, hi, f"input supervision: {desc}",
                              lambda b, v, k=k: b.set_supervision(**{k: float(v[0])}), group="supervision"))
     for sig, (lo, hi) in s.plausible.items():
+        phys = envelope.SENSOR_RANGES.get(sig, (-1e6, 1e6))
         for j, end in enumerate(("min", "max")):
-            items.append(_scalar(f"supervision.plausible.{sig}.{end}", (lo, hi)[j], "", -1e6, 1e6,
-                                 f"input supervision: {sig} is implausible {'below' if j == 0 else 'above'}",
-                                 lambda b, v, sig=sig, j=j: b.set_supervision(plausible=_range(b.em.sup.plausible, sig, j, float(v[0]))),
-                                 group=f"plausible.{sig}"))
+            # READ_ONLY: a plausible range narrowed by 0.1 % stops a healthy car (SAFE_STOP), widened
+            # it drives on a broken sensor; it is the sensor's, set by the checked file only.
+            items.append(Item(f"supervision.plausible.{sig}.{end}", "VALUE", "FLOAT64_IEEE", (), "", phys[0], phys[1],
+                              f"input supervision: {sig} is implausible {'below' if j == 0 else 'above'} "
+                              "(READ_ONLY: safety envelope)", writable=False,
+                              initial=np.array([(lo, hi)[j]], float), group=f"plausible.{sig}"))
     mm = cal.motor_map
     items.append(Item("M_threshold.speed_rpm", "AXIS_PTS", "FLOAT64_IEEE", mm.threshold_speed_rpm.shape, "rpm", 0.0, 20000.0,
                       "threshold line axis: speed n", writable=False, initial=mm.threshold_speed_rpm.astype(float)))
@@ -245,16 +269,8 @@ def _calibration_items(cal: Calibration, active: str) -> list[Item]:
                                       f"u_f,opt over (M_2EM, n) at V_DC = {v:g} V, T_stat,f = {tf:g} degC, "
                                       f"T_stat,r = {tr:g} degC ({tname}, ch. 3.1)", axes=(tax, nax),
                                       initial=np.ascontiguousarray(t.u_f[:, :, iv, jf, jr]),
-                                      apply=lambda b, vals, tname=tname, iv=iv, jf=jf, jr=jr: _set_slice(b, tname, iv, jf, jr, vals)))
+                                      apply=_slice_setter(tname, iv, jf, jr)))
     return items
-
-
-def _range(plaus: dict, sig: str, j: int, x: float) -> dict:
-    out = dict(plaus)
-    r = list(out[sig])
-    r[j] = x
-    out[sig] = tuple(r)
-    return out
 
 
 def _set_threshold(b: EcuBinding, v: np.ndarray) -> None:
@@ -316,8 +332,8 @@ def _place(items: list[Item], base: int) -> int:
 
 def _cross_checks(group: str, get: Callable[[str], float]) -> str | None:
     """The constraints between values of one group (what calibration.py checks when it loads the file)."""
-    if group == "derating" and get("derating.stator_zero_c") <= get("derating.stator_start_c"):
-        return "derating.stator_zero_c must stay above derating.stator_start_c"
+    if group == "derating":
+        return envelope.derating_violation(get("derating.stator_start_c"), get("derating.stator_zero_c"))
     if group == "observer" and get("observer.plausible_max_c") <= get("observer.plausible_min_c"):
         return "observer.plausible_max_c must stay above observer.plausible_min_c"
     if group == "supervision" and get("supervision.fail_periods") <= get("supervision.miss_periods"):
@@ -374,15 +390,16 @@ class Layout:
         return np.frombuffer(bytes(buf[off:off + it.size]), dtype=TYPES[it.dtype][0]).astype(float)
 
     def check_group(self, group: str, buf) -> str | None:
-        if group == "pedal":   # the pedal map rises (calibration.py refuses a file whose map does not)
+        if group == "pedal":   # the envelope's pedal map, as calibration.py checks a file's
             y = self.value(buf, self.by_name["pedal.torque_fraction"])
-            return "pedal.torque_fraction must rise with the pedal" if np.any(np.diff(y) < 0) else None
+            x = self.value(buf, self.by_name["pedal.pedal_pct"])
+            return envelope.pedal_violation(x.tolist(), y.tolist())
         return _cross_checks(group, lambda name: float(self.value(buf, self.by_name[name])[0]))
 
     # -- measurements ------------------------------------------------------------------
     def write_measurements(self, buf: bytearray, tick: int, inp, out) -> None:
         """The measurement segment after a step (``buf`` is the segment, MEAS_BASE at 0)."""
-        vals = [tick & 0xFFFFFFFF]
+        vals: list[int | float] = [tick & 0xFFFFFFFF]
         vals += [int(getattr(out, k)) if k in ("switch_count", "ecu_mode", "split_mode", "limit_flags",
                                                   "front_clutch_close") else float(getattr(out, k)) for k in _OUT_FIELDS]
         vals += [float(getattr(inp, k)) for k in _IN_FIELDS]

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Issue 15's attacks before and after SecOC: each attack alone, on the E2E-only matrix and on the authenticated one.
+"""The attack bench's attacks before and after SecOC: each attack alone, on the E2E-only matrix and on the authenticated one.
 
     python scripts/attack_figures.py [--out FILE.md] [--workdir DIR] [--json]
 

@@ -62,7 +62,7 @@ def main() -> None:
         p99 = statistics.median(r[1] for r in rows)
         mx = statistics.median(r[2] for r in rows)
         print(f"{s:9s} {med:10.1f} {p99:8.1f} {mx:8.1f} {p99 / 100:15.2f}")
-    print("target: median <= 80 us, p99 <= 200 us (issue 17: p99 stays <= 20 us)")
+    print("target: median <= 80 us, p99 <= 200 us")
 
 
 if __name__ == "__main__":

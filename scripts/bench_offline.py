@@ -3,7 +3,7 @@
 
     python scripts/bench_offline.py [--repeats 3] [--log NEDC.mcap] [--no-study] [--study-repeats N]
 
-Rows (issue 17's targets, measured on the project's 2-core machine):
+Rows (the offline commands' speed targets, measured on the project's 2-core machine):
 
 1. ``opener simulate --cycle ftp75 --strategy BM13 --no-reference``: wall time of
    the whole command (interpreter start to exit) and its peak RSS (target <= 5 s,
@@ -17,7 +17,14 @@ Rows (issue 17's targets, measured on the project's 2-core machine):
 3. the default ``opener study`` (20 designs x 5 cycles, local executor, target
    <= 300 s), beside its 100 runs' loop time summed and shared over the cores;
 4. the ECU's step time, p99 over a full FTP-75 (``scripts/bench_ecu.py``, BM13;
-   it stays <= 20 us), beside the median.
+   it stays <= 20 us), beside the median;
+5. (``--formats``) the log formats side by side: the same NEDC drive recorded by
+   ``opener run`` in format 1 (/can/raw one message a frame, ``OPENER_LOG_LAYOUT=frame``)
+   and format 2 (one message a tick), and for each: its size and message-index bytes
+   (all, and /can/raw's) per frame, ``opener replay``, ``opener analyze`` and ``opener
+   export`` to each of the six formats, beside ``opener simulate`` of the same cycle and
+   strategy (the targets are ratios to it: replay and export <= 1x, analyze <= 0.5x), and
+   the recorder's CPU per frame (the same frames fed to McapLog in each layout).
 
 Every figure is the median of ``--repeats`` runs (the study's of
 ``--study-repeats``: 1 by default, it takes minutes). Run it on a quiet machine;
@@ -51,7 +58,8 @@ def measured(argv: list[str], timeout: float = 3600) -> tuple[float, float, str]
         "t = time.perf_counter()\n"
         "p = subprocess.Popen(sys.argv[1:], stdout=open(os.environ['BENCH_OUT'], 'w'))\n"
         "_, status, ru = os.wait4(p.pid, 0)\n"
-        "print(json.dumps({'wall': time.perf_counter() - t, 'rss_kb': ru.ru_maxrss, 'rc': os.waitstatus_to_exitcode(status)}))\n"
+        "print(json.dumps({'wall': time.perf_counter() - t, 'rss_kb': ru.ru_maxrss, 'rc': os.waitstatus_to_exitcode(status),\n"
+        "                  'cpu': ru.ru_utime + ru.ru_stime}))\n"
     )
     with tempfile.NamedTemporaryFile("r", suffix=".out") as f:
         p = subprocess.run([sys.executable, "-c", wrapper, *argv], capture_output=True, text=True, cwd=ROOT,
@@ -61,7 +69,20 @@ def measured(argv: list[str], timeout: float = 3600) -> tuple[float, float, str]
         r = json.loads(p.stdout)
         if r["rc"] != 0:
             raise SystemExit(f"bench: {' '.join(argv[2:6])} ... exited {r['rc']}: {p.stderr.strip()[-300:]}")
+        LAST_CPU[:] = [r["cpu"]]
         return r["wall"], r["rss_kb"] / 1024.0, Path(f.name).read_text()
+
+
+LAST_CPU: list[float] = [0.0]   # the CPU seconds (user + system) of the last ``measured`` command
+
+
+def timed(n: int, argv: list[str]) -> tuple[float, float]:
+    """(wall s, CPU s) of ``argv``, medians of n: on a shared machine the CPU time is the steadier figure."""
+    walls, cpus = [], []
+    for _ in range(n):
+        walls.append(measured(argv)[0])
+        cpus.append(LAST_CPU[0])
+    return statistics.median(walls), statistics.median(cpus)
 
 
 def opener(*args: str) -> list[str]:
@@ -87,12 +108,14 @@ def main() -> int:
     ap.add_argument("--log", type=Path, help="a full NEDC log of opener run to replay and analyze (default: record one)")
     ap.add_argument("--no-study", action="store_true", help="skip the default study (minutes)")
     ap.add_argument("--study-repeats", type=int, default=1, help="runs of the default study (default 1)")
-    ap.add_argument("--only", choices=("simulate", "logs", "study", "ecu"), action="append",
+    ap.add_argument("--formats", action="store_true", help="row 5: format 1 against format 2 (minutes)")
+    ap.add_argument("--duration", type=float, help="row 5: s of NEDC to drive (default all of it, 1180 s)")
+    ap.add_argument("--only", choices=("simulate", "logs", "study", "ecu", "formats"), action="append",
                     help="run only these rows (repeatable)")
     a = ap.parse_args()
     if a.repeats < 1 or a.study_repeats < 1:
         ap.error("--repeats and --study-repeats must be >= 1")
-    rows = set(a.only or ("simulate", "logs", "study", "ecu"))
+    rows = set(a.only or ("simulate", "logs", "study", "ecu", *(("formats",) if a.formats else ())))
     if a.no_study:
         rows.discard("study")
     n = a.repeats
@@ -132,7 +155,7 @@ def main() -> int:
         walls, loops = [], []
         for i in range(a.study_repeats):
             out = tmp / f"study{i}"
-            wall, rss, o = measured(opener("study", "--out", str(out), "--no-progress", "--json"))
+            wall, rss, _o = measured(opener("study", "--out", str(out), "--no-progress", "--json"))
             walls.append(wall)
             loops.append(_study_loop_s(out))
         jobs = os.cpu_count() or 1
@@ -147,7 +170,104 @@ def main() -> int:
             raise SystemExit(f"bench: bench_ecu.py failed: {(p.stderr.strip().splitlines() or ['?'])[-1]}")
         print(f"  4. ECU step over FTP-75, BM13: p99 {float(line[2]):.1f} us (stays <= 20 us), median {float(line[1]):.1f} us, "
               f"max {float(line[3]):.1f} us")
+    if "formats" in rows:
+        formats_row(tmp, n, a.duration)
     return 0
+
+
+EXPORTS = (".asc", ".blf", ".log", ".trc", ".csv", ".mf4")
+
+
+def formats_row(tmp: Path, n: int, duration: float | None) -> None:
+    """Row 5: one drive recorded in each format, every reader timed on both, beside simulate."""
+    from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_messages
+
+    cut = ["--duration", str(duration)] if duration else []
+    sim, sim_cpu = timed(n, opener("simulate", "--cycle", "nedc", "--strategy", "BM13", *cut, "--no-reference",
+                                   "--no-progress", "--json"))
+    logs = {}
+    for fmt, layout in (("format 1", "frame"), ("format 2", "tick")):
+        log = tmp / f"nedc_{layout}.mcap"
+        os.environ["OPENER_LOG_LAYOUT"] = layout   # (the recorder's, inherited by opener run)
+        try:
+            _, _, out = measured(opener("run", "--cycle", "nedc", "--strategy", "BM13", *cut, "--embedded",
+                                        "--no-reference", "--no-progress", "--log", str(log), "--json"))
+        finally:
+            del os.environ["OPENER_LOG_LAYOUT"]
+        logs[fmt] = (log, json.loads(out))
+    print(f"  5. NEDC{f' {duration:.0f} s' if duration else ''} BM13, medians of {n}; simulate {sim:.2f} s wall, "
+          f"{sim_cpu:.2f} s CPU (the ratios below: wall to wall, CPU to CPU)")
+    for fmt, (log, run) in logs.items():
+        rep = ReadReport()
+        for _ in iter_messages(log, {"/none"}, rep):
+            pass
+        frames = rep.topics["/can/raw"] and run["recorded_frames"]
+        idx_all, idx_raw = _index_bytes(log)
+        size = log.stat().st_size
+        t_rep, c_rep = timed(n, opener("replay", str(log), "--no-progress"))
+        t_ana, c_ana = timed(n, opener("analyze", str(log), "--out", str(tmp / f"an_{log.stem}"), "--no-progress",
+                                       "--quiet", "--json"))
+        print(f"     {fmt}: {size / 1e6:.1f} MB, {rep.messages} messages ({rep.topics['/can/raw']} on /can/raw) for "
+              f"{frames} frames, {size / frames:.1f} bytes a frame; message indexes {idx_all / frames:.1f} bytes a "
+              f"frame, /can/raw's {idx_raw / frames:.2f}; run {run['wall_s']:.1f} s")
+        print(f"       replay {t_rep:6.2f} s ({t_rep / sim:4.2f}x), CPU {c_rep:6.2f} s ({c_rep / sim_cpu:4.2f}x)   "
+              f"analyze {t_ana:6.2f} s ({t_ana / sim:4.2f}x), CPU {c_ana:6.2f} s ({c_ana / sim_cpu:4.2f}x)")
+        cells = []
+        for ext in EXPORTS:
+            t, c = timed(n, opener("export", str(log), str(tmp / f"x_{log.stem}{ext}"), "--overwrite",
+                                   "--no-progress"))
+            cells.append(f"{ext} {t:.2f} s ({t / sim:.2f}x; CPU {c:.2f} s, {c / sim_cpu:.2f}x)")
+        print("       export " + ", ".join(cells), flush=True)
+    f1 = _recorder_cpu(logs["format 1"][0], n)
+    print("     recorder CPU a frame (the same frames, McapLog's writer thread and close): " +
+          ", ".join(f"{k} {v:.1f} us" for k, v in f1.items()), flush=True)
+
+
+def _index_bytes(log: Path) -> tuple[int, int]:
+    """(all message-index bytes, /can/raw's) of a finished log, from its records: 15 bytes a
+    channel's index record and 16 an entry (what bench_log.py's summary-based figure counts)."""
+    from mcap.reader import make_reader
+    from mcap.records import MessageIndex
+    from mcap.stream_reader import StreamReader
+
+    with open(log, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    raw = next(c.id for c in summary.channels.values() if c.topic == "/can/raw")
+    total = sum(c.message_index_length for c in summary.chunk_indexes)
+    mine = 0
+    with open(log, "rb") as fh:
+        for rec in StreamReader(fh, skip_magic=False).records:
+            if isinstance(rec, MessageIndex) and rec.channel_id == raw:
+                mine += 15 + 16 * len(rec.records)
+    return total, mine
+
+
+def _recorder_cpu(log: Path, n: int) -> dict[str, float]:
+    """us of CPU a frame for McapLog to record ``log``'s frames (lock-step), in each layout, median of n:
+    the frames queued first, then the writer's thread and close timed (the process's CPU time)."""
+    code = ("import sys, time, os\n"
+            "from vehicle_sim.bench.logs.mcap_log import McapLog, iter_frames\n"
+            "frames = [(t, f, d) for t, f, d, _ in iter_frames(sys.argv[1], publish_time=True)]\n"
+            "best = {}\n"
+            "for layout in ('frame', 'tick'):\n"
+            "    out = sys.argv[2] + layout\n"
+            "    log = McapLog(out, tick_time=True, raw_layout=layout, overwrite=True, flush_interval_s=1e9)\n"
+            "    log._thread.join(0.05)\n"
+            "    c0 = time.process_time()\n"
+            "    for t, f, d in frames: log._q.put((0, t, f, d, False, False, False, False))\n"
+            "    c1 = time.process_time()\n"
+            "    log.close()\n"
+            "    best[layout] = (time.process_time() - c1) / len(frames) * 1e6\n"
+            "    os.remove(out)\n"
+            "print(best['frame'], best['tick'])\n")
+    runs = []
+    for _ in range(n):
+        p = subprocess.run([sys.executable, "-c", code, str(log), str(log.with_suffix(".cpu"))], capture_output=True,
+                           text=True, cwd=ROOT, timeout=3600)
+        if p.returncode != 0:
+            raise SystemExit(f"bench: recorder CPU: {(p.stderr.strip().splitlines() or ['?'])[-1]}")
+        runs.append([float(x) for x in p.stdout.split()])
+    return {"format 1": statistics.median(r[0] for r in runs), "format 2": statistics.median(r[1] for r in runs)}
 
 
 def _study_loop_s(out: Path) -> float:

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Speed of the CAN rig, measured in one run (issue 17's rows).
+"""Speed of the CAN rig, measured in one run (the rig's speed targets).
 
     python scripts/bench_rig.py [--segment 60] [--no-ftp] [--rt-seconds 60] [--repeats 3]
 
@@ -40,7 +40,7 @@ from dbc.bus import default_bus_available, open_bus
 
 try:
     from dbc.bus import frame
-except ImportError:  # a tree from before issue 17 (a "before" measurement with this script)
+except ImportError:  # an older tree without it (a "before" measurement with this script)
     import can
 
     def frame(arbitration_id: int, data: bytes):

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""What the SecOC authentication costs (issue 15, "Cost"), measured in one run.
+"""What the SecOC authentication costs, measured in one run.
 
     python scripts/bench_secoc.py [--repeats 3] [--duration 300] [--segments 3] [--segment 60] [--quick]
 
@@ -147,6 +147,15 @@ def per_frame(on, off, n: int, repeats: int) -> dict[str, float]:
         add("verify_forged", _per_call_us(ecu.verify, [(ped_on, forged)] * n))
         add("decode_on", _per_call_us(cmd_on.decode, [(body,)] * n))
         add("decode_off", _per_call_us(cmd_off.decode, [(cmd_off.encode(cmd_vals, 0),)] * n))
+    # The same late in a long session: a forged frame's stale search runs over the MACs of every
+    # frame of the session with its FV byte (the longest shipped cycle, 2474 s of a 10 ms message).
+    late_plant, late_ecu = session_pair(on)
+    for _ in range(247_400):
+        late_ecu.verify(ped_on, late_plant.sign(ped_on, auth))
+    good = late_plant.sign(ped_on, auth)
+    forged = good[:-MAC_BYTES] + bytes(b ^ 0x5A for b in good[-MAC_BYTES:])
+    for _ in range(repeats):
+        add("verify_forged_late", _per_call_us(late_ecu.verify, [(ped_on, forged)] * n))
     bad = ecu.rejected.get(ped_on.name, {})
     if bad.get("bad_mac", 0) != repeats * n or set(bad) != {"bad_mac"} or rx_on.rejected or rx_off.rejected:
         raise SystemExit(f"bench: the per-frame loops did not verify as meant: {ecu.rejected} {rx_on.rejected} {rx_off.rejected}")
@@ -163,6 +172,7 @@ def print_per_frame(r: dict[str, float], n: int, repeats: int) -> None:
     print(f"   {'SecOC.verify, genuine frame (1 CMAC)':44s} {r['verify_ok']:10.2f} {'-':>10s}")
     print(f"   {'  E2EReceiver.check (on: length + verify)':44s} {r['check_on']:10.2f} {r['check_off']:10.2f}")
     print(f"   {f'SecOC.verify, forged ({cands} FVs + stale: {cands + 1} CMACs)':44s} {r['verify_forged']:10.2f} {'-':>10s}")
+    print(f"   {'  the same after 2474 s of the session':44s} {r['verify_forged_late']:10.2f} {'-':>10s}")
     print(f"   {'decode (codec)':44s} {r['decode_on']:10.2f} {r['decode_off']:10.2f}")
     print(f"   {'the CMAC alone (copy, update 14 B, finalize)':44s} {r['cmac']:10.2f}")
     print(f"   {'  the same with a new CMAC object per frame':44s} {r['cmac_new']:10.2f}")

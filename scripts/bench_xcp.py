@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """What XCP measurement costs the ECU: its 10 ms step with a 10-signal DAQ list running, beside without.
 
-    python scripts/bench_xcp.py [--seconds 30] [--repeats 3]
+    python scripts/bench_xcp.py [--seconds 30] [--repeats 3] [--bus classical|fd|both]
 
 The two-process rig in real time (``opener run --mode realtime``: the ECU on its
 own 10 ms clock, as in the car) on FTP-75, three ways, interleaved repeat by
@@ -11,14 +11,20 @@ repeat so that the machine's noise falls on all three alike:
 * ``idle``  - ``--xcp``, no master on the bus (the slave's presence);
 * ``daq``   - ``--xcp`` and scripts/xcp_session.py in a third process measuring
   10 signals (FLOAT32 and ULONG, 4 bytes each: one a DTO, as an ODT holds 7
-  bytes on classical CAN, so 10 DTOs a step) on the 10 ms event, connected
-  before the ECU's first step.
+  bytes on classical CAN, so 10 DTOs a cycle) on the 10 ms event, connected
+  before the ECU's first step, unlocked with seed & key; at the least prescaler
+  the ECU's DAQ budget allows (6 on classical CAN at 500 kbit/s: 1.67 DTOs a
+  step, 4.5 % of the bus; a prescaler of 1, 27 %, is refused at START).
+
+--bus fd (and both, after the classical runs): the same on a CAN FD bus (``--fd``, the
+rig and the master): the ECU's DTOs are FD frames of up to 64 bytes, the ten signals and their
+time stamp one 48-byte frame, at the least prescaler the FD budget allows (4: 0.8 % of the bus).
 
 Per run: the ECU's step time p50/p99 (the tick's work: inputs, the step, its
 frames, and with DAQ the sampling and the DTOs; EM_Timing's figure) and its
 wake-up lateness p99, its overruns; the bus load at 500 kbit/s of what the run
 put on the bus (every recorded frame, worst-case bit stuffing, scripts/bus_load.py's
-frame_bits). Printed: the median over the repeats, and the DAQ rows' ratio to
+frame_bits; an FD frame with its data phase at 2 Mbit/s, firmware_py/xcp.py's fd_frame_bits). Printed: the median over the repeats, and the DAQ rows' ratio to
 ``off`` measured in the same run.
 
 Bus: vcan0 where it exists, else udp_multicast in a private network namespace
@@ -27,6 +33,7 @@ Bus: vcan0 where it exists, else udp_multicast in a private network namespace
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import shutil
@@ -60,6 +67,7 @@ def bus_args() -> list[str] | None:
 
 
 def one_run(kind: str, seconds: float, bus: list[str], a2l: Path, tmp: Path) -> dict:
+    """One real-time run of ``kind`` (off, idle, daq) on ``bus`` (the rig's and the master's bus arguments)."""
     log = tmp / f"{kind}-{time.monotonic_ns()}.mcap"
     cmd = [sys.executable, "-m", "vehicle_sim.commands", "run", "--mode", "realtime", "--no-reference", "--cycle", "ftp75",
            "--duration", str(seconds), *bus, "--log", str(log), "--json"]
@@ -106,12 +114,19 @@ def bus_load(log: Path, bitrate: int = 500_000) -> tuple[float, float]:
 
     sizes: Counter = Counter()
     t0 = t1 = None
-    for t, _fid, data, _ in iter_frames(log):
-        sizes[len(data)] += 1
+    for t, _fid, data, d in iter_frames(log):
+        sizes[(len(data), bool(d.get("is_fd")))] += 1
         t0 = t if t0 is None else t0
         t1 = t
     dur = (t1 - t0) / 1e9 if t0 is not None and t1 > t0 else float("nan")
-    bits = sum(frame_bits(n) * c for n, c in sizes.items())
+    bits = 0.0
+    for (n, fd), c in sizes.items():
+        if fd:   # an FD frame: its data phase at the usual 2 Mbit/s (imported only where the log has one)
+            from firmware_py.xcp import DATA_BITRATE_FD, fd_frame_bits
+
+            bits += fd_frame_bits(n, bitrate, DATA_BITRATE_FD) * c
+        else:
+            bits += frame_bits(n) * c
     return 100.0 * bits / dur / bitrate, dur
 
 
@@ -119,7 +134,11 @@ def main() -> int:
     ap = OneLineParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=30.0, help="length of each real-time run (s)")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--bus", choices=("classical", "fd", "both"), default="both",
+                    help="classical CAN, CAN FD (--fd), or both one after the other")
     a = ap.parse_args()
+    if a.seconds <= 0 or a.repeats < 1:
+        ap.error("--seconds above 0 and --repeats at least 1")
     bus = bus_args()
     if bus is None:
         if os.geteuid() != 0 or not shutil.which("unshare"):
@@ -134,18 +153,29 @@ def main() -> int:
         a2l = tmp / "em.a2l"
         subprocess.run([sys.executable, "-m", "vehicle_sim.commands", "a2l", "-o", str(a2l)], check=True, cwd=ROOT,
                        capture_output=True)
-        runs: dict[str, list[dict]] = {"off": [], "idle": [], "daq": []}
-        for r in range(a.repeats):
-            for kind in runs:
-                res = one_run(kind, a.seconds, bus, a2l, tmp)
-                runs[kind].append(res)
-                print(f"  repeat {r + 1} {kind:4s}: step p50 {res['step_p50_us']:.1f} us p99 {res['step_p99_us']:.1f} us, "
-                      f"lateness p99 {res['lateness_p99_us']:.0f} us, overruns {res['overruns']}, bus load "
-                      f"{res['bus_load_pct']:.1f} %" + (f", {res['daq_samples']} DAQ samples" if kind == "daq" else ""),
-                      flush=True)
+        for name, extra in (("classical CAN", []), ("CAN FD", ["--fd"])):
+            if a.bus != "both" and (a.bus == "fd") != bool(extra):
+                continue
+            print(f"{name}:", flush=True)
+            report(a, [*bus, *extra], name, a2l, tmp)
+    return 0
+
+
+def report(a: argparse.Namespace, bus: list[str], name: str, a2l: Path, tmp: Path) -> None:
+    """The three kinds of run, interleaved repeat by repeat, on ``bus``; their medians and ratios printed."""
+    runs: dict[str, list[dict]] = {"off": [], "idle": [], "daq": []}
+    for r in range(a.repeats):
+        for kind in runs:
+            res = one_run(kind, a.seconds, bus, a2l, tmp)
+            runs[kind].append(res)
+            print(f"  repeat {r + 1} {kind:4s}: step p50 {res['step_p50_us']:.1f} us p99 {res['step_p99_us']:.1f} us, "
+                  f"lateness p99 {res['lateness_p99_us']:.0f} us, overruns {res['overruns']}, bus load "
+                  f"{res['bus_load_pct']:.1f} %" + (f", {res['daq_samples']} DAQ samples" if kind == "daq" else ""),
+                  flush=True)
     med = {k: {f: statistics.median(x[f] for x in v) for f in ("step_p50_us", "step_p99_us", "lateness_p99_us",
                                                                   "overruns", "bus_load_pct")} for k, v in runs.items()}
-    print(f"\nbench_xcp: real time, FTP-75, {a.seconds:g} s a run, {a.repeats} repeats (medians), bus {' '.join(bus)}")
+    print(f"\nbench_xcp: {name}, real time, FTP-75, {a.seconds:g} s a run, {a.repeats} repeats (medians), "
+          f"bus {' '.join(bus)}")
     print(f"{'':28s} {'step p50 us':>12s} {'step p99 us':>12s} {'lateness p99 us':>16s} {'overruns':>9s} {'bus load %':>11s}")
     names = {"off": "without XCP", "idle": "--xcp, no master", "daq": "--xcp, 10-signal DAQ list"}
     for k, m in med.items():
@@ -154,8 +184,7 @@ def main() -> int:
     ratios = [d["step_p99_us"] / o["step_p99_us"] for d, o in zip(runs["daq"], runs["off"])]
     print(f"step p99 with the DAQ list / without XCP, per repeat: {', '.join(f'{x:.2f}' for x in ratios)}; "
           f"median {statistics.median(ratios):.2f}; the DAQ list's p99 is {med['daq']['step_p99_us'] / 1e4:.1%} of "
-          "the 10 ms period")
-    return 0
+          "the 10 ms period\n", flush=True)
 
 
 if __name__ == "__main__":

@@ -315,7 +315,18 @@ def _frame(fid: int, data: bytes, t_ns: int = 0) -> bytes:
                        "dlc": len(data), "data": base64.b64encode(data).decode()}).encode()
 
 
-EXPORTABLE = ("SIM_Sync tick 2^32-2", "course name ../../escape")  # MCAP cases with valid frames
+def _tick(t_ns: int, frames: list[tuple[int, bytes]] | None = None, raw_frames: list | None = None) -> bytes:
+    """A /can/raw message of format 2 (one message a tick), as McapLog writes it."""
+    import json
+
+    fs = raw_frames if raw_frames is not None else [{"t": t_ns + i, "id": fid, "data": base64.b64encode(data).decode()}
+                                                     for i, (fid, data) in enumerate(frames or [])]
+    return json.dumps({"header": {"stamp": {"sec": t_ns // 10 ** 9, "nsec": t_ns % 10 ** 9}, "frame_id": "can0"},
+                       "tick_time": True, "frames": fs}, separators=(",", ":")).encode()
+
+
+EXPORTABLE = ("SIM_Sync tick 2^32-2", "course name ../../escape", "ticks: frames out of tick order",
+              "ticks: a flood without syncs")  # MCAP cases with valid frames
 
 
 def mcap_cases(d: Path, big: bool = True) -> list[Case]:
@@ -340,6 +351,17 @@ def mcap_cases(d: Path, big: bool = True) -> list[Case]:
         "course name ../../escape": _log_with(d, "log_path.mcap", [_frame(0x10, sync_data(codec, 0))],
                                               {"course": "../../escaped", "strategy": "../../escaped2"}),
     }
+    # format 2 (a tick's frames a message): counts and orders that lie
+    sync = codec["SIM_Sync"].frame_id
+    files["ticks: a million frames"] = _log_with(d, "log_tick_million.mcap", [
+        _tick(0, raw_frames=[{}] * 1_000_000), _tick(0, raw_frames=[{"id": 16, "t": 0, "data": ""}] * 5_000)])
+    files["ticks: frames out of tick order"] = _log_with(d, "log_tick_order.mcap", [
+        _tick(10_000_000 * (5 - k), [(sync, sync_data(codec, 5 - k)), (0x100, bytes(8))]) for k in range(5)])
+    files["ticks: a flood without syncs"] = _log_with(d, "log_tick_flood.mcap", [
+        _tick(0, [(0x5A5, bytes([i & 0xFF] * 8)) for i in range(1024)]) for _ in range(200)])
+    files["ticks: frames not a list"] = _log_with(d, "log_tick_notlist.mcap", [
+        b'{"tick_time":true,"frames":{"id":16}}', b'{"tick_time":"yes","frames":[]}',
+        b'{"frames":[1,"x",null,{"id":16,"t":-1,"data":"AA=="}]}'])
     # a chunk that says it inflates to 1 TiB
     lie = bytearray(golden)
     i = lie.find(b"\x06", 8)  # the first record after the header is the header (0x01); find the first chunk

@@ -43,7 +43,7 @@ def main() -> int:
     t0 = time.perf_counter()
     results = validate_cycles(str(a.params) if a.params else None, jobs=a.jobs)
     print(f"plant {params.meta.name} {params.meta.version} ({params.source}, sha256 {params.digest})\n")
-    print(format_tables(results, params))
+    print(format_tables(results))
     vmax = performance.top_speed_kmh(params)
     t100 = performance.acceleration_time_s(params)
     print("")

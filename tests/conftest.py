@@ -183,3 +183,32 @@ def one_line_error():
     """``one_line_error(result, *fragments)``: a non-zero exit, one line on stderr that
     contains every fragment, no traceback."""
     return _assert_one_line_error
+
+
+# -- the quick loop: ``pytest -m "not rig"`` ------------------------------------------------
+# A test is "rig" when it starts a process, a rig or a whole drive: everything in tests/bench,
+# tests/commands and tests/validation (rigs, command lines, studies), and elsewhere every test
+# that uses a fixture which starts a process, or is marked slow or vcan. What is left is the
+# pure code of the ECU, the plant and the matrix, tested in this process.
+_RIG_FOLDERS = ("bench", "commands", "validation")
+_PROCESS_FIXTURES = {"opener_process", "bomb_runs"}   # fixtures that start processes
+_STARTS_PROCESS = ("subprocess.", "Popen(", "multiprocessing", "unshare", "sys.executable")
+
+
+def _starts_process(item) -> bool:
+    import inspect
+
+    fn = getattr(item, "function", None)
+    try:
+        src = inspect.getsource(fn) if fn is not None else ""
+    except (OSError, TypeError):
+        return False
+    return any(s in src for s in _STARTS_PROCESS)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        parts = Path(str(item.fspath)).relative_to(_ROOT / "tests").parts
+        if (parts[0] in _RIG_FOLDERS or _PROCESS_FIXTURES & set(getattr(item, "fixturenames", ()))
+                or item.get_closest_marker("slow") or item.get_closest_marker("vcan") or _starts_process(item)):
+            item.add_marker(pytest.mark.rig)

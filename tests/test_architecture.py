@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from typing import ClassVar
 
 
 def test_no_import_cycle_between_the_projects_modules(root):
@@ -19,10 +20,74 @@ def test_the_cycle_finder_finds_a_cycle_hidden_three_modules_deep(root):
     spec.loader.exec_module(mod)
 
     class Graph:  # the two calls of grimp's graph that the finder uses
-        edges = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": set()}
-        modules = set(edges)
+        edges: ClassVar[dict[str, set[str]]] = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": set()}
+        modules: ClassVar[set[str]] = set(edges)
 
         def find_modules_directly_imported_by(self, m):
             return self.edges[m]
 
     assert mod.cycles(Graph()) == [["a", "b", "c"]]
+
+
+def _picture(root) -> list[list[str]]:
+    """The layers of docs/architecture.md's picture of the packages, top to bottom: each a list
+    of the packages drawn side by side on one row ("studies | rig" under vehicle_sim.bench)."""
+    import re
+
+    text = (root / "docs" / "architecture.md").read_text()
+    block = text.split("## The packages and what each may import", 1)[1].split("```", 2)[1]
+    rows: list[list[str]] = []
+    parent = ""
+    for line in block.splitlines():
+        m = re.match(r"^ (\S+)\s{2,}", line)            # a package at the left margin
+        sub = re.match(r"^   ([a-z_]+(?: \| [a-z_]+)*)\s{2,}", line)   # subpackages under the last one
+        if m and not line.startswith("  "):
+            parent = m.group(1)
+            rows.append([parent])
+        elif sub:
+            if rows and rows[-1] == [parent]:
+                rows.pop()   # the parent is drawn by its rows of subpackages
+            rows.append([f"{parent}.{s}" for s in sub.group(1).split(" | ")])
+    return rows
+
+
+def test_the_architecture_picture_names_every_package_and_no_layer_imports_one_drawn_above(root):
+    """docs/architecture.md's picture against the import graph: every package and module under
+    vehicle_sim (and the bench's sub-packages) is drawn, and no module imports one drawn on a row
+    above its own (rows side by side may not import each other either: studies | rig)."""
+    import grimp
+
+    rows = _picture(root)
+    drawn = [p for row in rows for p in row]
+    assert drawn[-2:] == ["firmware_py", "dbc"], drawn
+    for pkg in (root / "vehicle_sim").iterdir():
+        name = pkg.stem
+        if (pkg.is_dir() and (pkg / "__init__.py").exists()) or (pkg.suffix == ".py" and name not in ("__init__", "__main__")):
+            assert any(d == f"vehicle_sim.{name}" or d.startswith(f"vehicle_sim.{name}.") for d in drawn), name
+    for sub in (root / "vehicle_sim" / "bench").iterdir():
+        if sub.is_dir() and (sub / "__init__.py").exists():
+            assert f"vehicle_sim.bench.{sub.name}" in drawn, sub.name
+
+    graph = grimp.build_graph("dbc", "firmware_py", "vehicle_sim")
+
+    def row_of(module: str) -> int | None:
+        best = None
+        for i, row in enumerate(rows):
+            for p in row:
+                if (module == p or module.startswith(p + ".")) and (best is None or len(p) > len(best[1])):
+                    best = (i, p)
+        return None if best is None else best[0]
+
+    upward = []
+    for m in graph.modules:
+        i = row_of(m)
+        for imp in graph.find_modules_directly_imported_by(m):
+            j = row_of(imp)
+            if i is not None and j is not None and j < i:
+                upward.append(f"{m} (row {i}) imports {imp} (row {j})")
+            if i is not None and j == i and rows[i] != [p for p in rows[i] if m.startswith(p)]:
+                side = [p for p in rows[i] if m == p or m.startswith(p + ".")]
+                other = [p for p in rows[i] if imp == p or imp.startswith(p + ".")]
+                if side and other and side != other:
+                    upward.append(f"{m} imports {imp}, drawn beside it")
+    assert not upward, upward

@@ -2,4 +2,10 @@
 
 import dbc  # noqa: F401  # python-can imported without asammdf first (dbc/pycan.py)
 
-__version__ = "0.1.0"
+
+def __getattr__(name: str) -> str:
+    # The version has one source, pyproject.toml, read from the installed metadata when asked
+    # (not at import: the ECU's start does not pay for the metadata scan).
+    if name == "__version__":
+        return dbc.project_version()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -11,8 +11,8 @@ from pathlib import Path
 from dbc.errors import UsageError
 from firmware_py.shell import MAX_DURATION_S, finite_float, positive_float, seed_int
 from vehicle_sim.driving.courses import CourseRun, TrackVariation, get_course, load_course_file
-from vehicle_sim.driving.cycles import BUILTIN, get_cycle, load_cycle_file
-from vehicle_sim.plant.model import PlantOptions
+from vehicle_sim.driving.cycles import BUILTIN, Cycle, get_cycle, load_cycle_file
+from vehicle_sim.plant.model import SETUPS, PlantOptions, thesis_options
 from vehicle_sim.plant.parameters import load_params
 
 # The plant's set-up from the command line (every program that runs the plant spells these alike).
@@ -39,7 +39,7 @@ def add_cycle_args(p: argparse.ArgumentParser, required: bool = True) -> None:
     g.add_argument("--course-file", metavar="FILE", type=Path, help="a course of your own (TOML segments, as "
                                                                     "vehicle_sim/data/courses/)")
     p.add_argument("--driver-seed", metavar="N", type=seed_int(), default=0,
-                   help="courses: the seed of this run's driver (late start, braking, slower sections)")
+                   help="courses: the seed of this run's driver (late start, braking, slower sections; default 0)")
     p.add_argument("--no-variation", action="store_true", help="courses: the nominal driver, no variation")
     p.add_argument("--duration", metavar="S", type=positive_float(MAX_DURATION_S, "s"),
                    help="drive only the first S seconds")
@@ -49,7 +49,7 @@ def resolve_cycle(args: argparse.Namespace):
     if getattr(args, "course", None) or getattr(args, "course_file", None):
         course = load_course_file(args.course_file) if args.course_file else get_course(args.course)
         var = TrackVariation.none() if args.no_variation else TrackVariation(seed=args.driver_seed)
-        cyc = CourseRun(course, var)
+        cyc: Cycle | CourseRun = CourseRun(course, var)
     else:
         cyc = load_cycle_file(args.cycle_file) if args.cycle_file else get_cycle(args.cycle)
     if getattr(args, "duration", None) is not None:
@@ -57,12 +57,25 @@ def resolve_cycle(args: argparse.Namespace):
     return cyc
 
 
+SETUP_HELP = ("the plant's set-up: physical (default: every effect our physics has) or thesis (the thesis's "
+              "assumptions: efficiency maps with no draw at zero torque, eq. 3.4; 60 °C held, fig. 3.1; ideal "
+              "clutch, §3.2; no auxiliaries, p. 80; docs/thesis_setup.md)")
+
+
+def add_setup_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--setup", choices=SETUPS, default="physical", help=SETUP_HELP)
+
+
 def add_plant_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file (default: the shipped prototype)")
-    p.add_argument("--sync", dest="sync", action=argparse.BooleanOptionalAction, default=True,
-                   help="model the front clutch's speed synchronisation (default on; --no-sync: ideal clutch of thesis §3.2)")
+    add_setup_arg(p)
+    # None: the set-up's own (physical on; thesis off, the ideal clutch of §3.2).
+    p.add_argument("--sync", dest="sync", action=argparse.BooleanOptionalAction, default=None,
+                   help="model the front clutch's speed synchronisation (default on, --setup thesis off; "
+                        "--no-sync: ideal clutch of thesis §3.2; --setup thesis --sync: its §3.3.3 model)")
     p.add_argument("--hold-temperatures", metavar="C", type=finite_float(*HELD_TEMPERATURE_C, unit="°C"), default=None,
-                   help="hold all motor temperatures at C °C (thesis ch. 3 uses 60) instead of running the thermal plant")
+                   help="hold all motor temperatures at C °C (thesis ch. 3 uses 60, as --setup thesis does) instead "
+                        "of running the thermal plant")
     p.add_argument("--ambient", metavar="C", type=finite_float(*AMBIENT_C, unit="°C"), default=None,
                    help="ambient temperature (default from the parameter file)")
     p.add_argument("--soc", metavar="X", type=soc_fraction(), default=None, help="initial state of charge, 0-1")
@@ -77,6 +90,15 @@ def resolve_plant(args: argparse.Namespace):
     params = load_params(args.params)
     if args.soc is not None and not (0.0 < args.soc <= 1.0):
         raise UsageError(f"--soc must lie in (0, 1], got {args.soc:g}")
-    opts = PlantOptions(sync=args.sync, hold_temperatures_c=args.hold_temperatures,
+    return params, plant_options(args)
+
+
+def plant_options(args: argparse.Namespace) -> PlantOptions:
+    """The plant's options from add_plant_args's arguments: the set-up, with what was given explicitly on top."""
+    setup = getattr(args, "setup", None) or "physical"
+    sync = args.sync
+    if setup == "thesis":
+        held = {} if args.hold_temperatures is None else {"hold_temperatures_c": args.hold_temperatures}
+        return thesis_options(sync=sync, ambient_c=args.ambient, initial_soc=args.soc, **held)
+    return PlantOptions(sync=True if sync is None else sync, hold_temperatures_c=args.hold_temperatures,
                         ambient_c=args.ambient, initial_soc=args.soc)
-    return params, opts

@@ -1,4 +1,4 @@
-"""Issue 15's attack bench: a third node on the bus (vehicle_sim/bench/rig/attacker.py) runs each
+"""The attack bench: a third node on the bus (vehicle_sim/bench/rig/attacker.py) runs each
 attack for 10 s in the middle of a 35 s NEDC run (15 to 25 s), on python-can's virtual bus (the
 embedded rig) and on udp_multicast between two processes in a private network namespace; over
 SocketCAN vcan0 it runs in test_vcan.py. Every figure is read back from the run's MCAP log: the
@@ -67,8 +67,8 @@ def _events(log) -> list[str]:
     return [json.loads(d).get("event") for _, _, d in iter_messages(log, {EVENT_TOPIC})]
 
 
-def assert_repelled(log, baseline_log, every_tick: bool = True):
-    """Everything issue 15 asks of an attack on the authenticated matrix, read from the log alone.
+def assert_repelled(log, baseline_log, every_tick: bool = True, filtered: bool = False):
+    """Everything asked of an attack on the authenticated matrix, read from the log alone.
     ``every_tick``: the attacker saw every tick of the window (one process: it is pumped before the
     ECU; a process of its own on a loaded machine may fall behind and miss some)."""
     attack, rejected = attack_events(log)
@@ -88,10 +88,16 @@ def assert_repelled(log, baseline_log, every_tick: bool = True):
     assert rejected["ecu"]["VEH_Pedals"] == {"bad_mac": inj["spoof", "VEH_Pedals", "classic"]}
     assert rejected["ecu"]["SIM_Sync"] == {"bad_mac": inj["forge-stop", "SIM_Sync", "classic"]}
     other = sum(n for (_, _, frame), n in inj.items() if frame != "classic")
-    assert rejected["plant_foreign"] == other and rejected["ecu_foreign"] >= other
+    # never read: two processes, each node behind its acceptance filters, count what gets through (at most
+    # these); one process, on the embedded rig's unfiltered buses, every one (the ECU also the classic frames
+    # it does not read)
+    if filtered:
+        assert rejected["plant_foreign"] <= other and rejected["ecu_foreign"] <= other
+    else:
+        assert rejected["plant_foreign"] == other and rejected["ecu_foreign"] >= other
     assert rejected["plant_foreign_syncs"] == inj["forge-stop", "SIM_Sync", "classic"]  # the plant saw them too
     assert not rejected["plant"].get("EM_Status") and set(rejected["ecu"]) == {"VEH_Pedals", "SIM_Sync"}
-    # The plant's rear torque in the window as without the attack (the issue: within 1 Nm; lock-step: equal).
+    # The plant's rear torque in the window as without the attack (within 1 Nm; lock-step: equal).
     got, ref = rear_torque_by_tick(log), rear_torque_by_tick(baseline_log)
     # udp_multicast may drop frames at the recorder in bursts (docs/rig.md; test_rig allows 2 %)
     seen = [k for k in WINDOW if k in got]
@@ -124,7 +130,7 @@ def test_every_attack_is_rejected_between_two_processes_over_udp_multicast(tmp_p
     assert "Traceback" not in p.stderr and p.stdout.strip(), p.stderr
     [o] = json.loads(p.stdout)
     assert o["two_process"] and o["passed"], [c for c in o["checks"] if not c["ok"]]
-    assert_repelled(o["log"], baseline, every_tick=False)
+    assert_repelled(o["log"], baseline, every_tick=False, filtered=True)
 
 
 # -- the same bench on the E2E-only matrix: the attacks as they were found ---------------------
@@ -253,7 +259,7 @@ def test_attack_specs():
     ("forge-stop@25-20", "not after the start"),
 ])
 def test_bad_attack_specs_are_one_line_errors(spec, says, opener, one_line_error):
-    with pytest.raises(FaultError, match=".*"):
+    with pytest.raises(FaultError):
         parse_fault(spec, default_codec())
     p = opener("run", "--embedded", "--cycle", "nedc", "--fault", spec, timeout=60)
     assert p.returncode == 2

@@ -4,7 +4,7 @@
   (tests/js/read_mcap.mjs), which reads every message through the summary, the chunk
   indexes and each chunk's message indexes. Before every index was written it threw
   "Encountered a chunk index without message indexes and non-zero start and end times"
-  on our logs; a log written then (tests/data/log_before_issue14.mcap) still makes it throw.
+  on our logs; a log written then (tests/data/log_without_message_indexes.mcap) still makes it throw.
 - The Python ``mcap`` package's seeking reader (its indexed path), and every message
   checked against its channel's JSON schema with ``jsonschema``; /rig/events also against
   Foxglove's own published foxglove.Log schema (``@foxglove/schemas``).
@@ -130,7 +130,8 @@ def test_foxglove_sees_the_attachments_metadata_and_schemas(fresh_fox, root):
     assert len(cal) == 1, sorted(by_name)
 
     meta = fox["metadata"]
-    assert fox["metadata_indexes"] == ["opener"]
+    assert fox["metadata_indexes"] == ["opener", "opener.recording"]   # (the recorder's account, at close)
+    assert meta["log_format"] == "2"
     assert meta["version"] == vehicle_sim.__version__
     assert meta["mode"] == "lockstep"
     assert meta["strategy"] == "BM13"
@@ -142,12 +143,12 @@ def test_foxglove_sees_the_attachments_metadata_and_schemas(fresh_fox, root):
         assert (ch["message_encoding"], ch["schema_encoding"]) == ("json", "jsonschema"), topic
         assert ch["schema_name"], topic
     assert fox["channels"][EVENT_TOPIC]["schema_name"] == "foxglove.Log"
-    assert fox["channels"]["/can/raw"]["schema_name"] == "can_msgs/Frame"
+    assert fox["channels"]["/can/raw"]["schema_name"] == "opener/CanFrames"
     assert fox["channels"]["/can/EM_Status"]["schema_name"] == "EM_Status"
 
 
 def test_an_old_log_throws_in_foxglove_but_our_readers_read_it(node, root, fresh_fox):
-    """tests/data/log_before_issue14.mcap (the golden log until the frames were authenticated)
+    """tests/data/log_without_message_indexes.mcap (the golden log until the frames were authenticated)
     was written before every index was (chunk indexes only). Foxglove's
     indexed reader throws on it, run by hand and here: "Encountered a chunk index without
     message indexes and non-zero start and end times" (exit 1, nothing read) - while it
@@ -155,7 +156,7 @@ def test_an_old_log_throws_in_foxglove_but_our_readers_read_it(node, root, fresh
     Python mcap reader (which needs only the chunk indexes) read all of it."""
     from mcap.reader import make_reader
 
-    golden = root / "tests" / "data" / "log_before_issue14.mcap"
+    golden = root / "tests" / "data" / "log_without_message_indexes.mcap"
 
     p = foxglove_read(node, golden)
     assert p.returncode != 0 and OLD_ERROR in p.stderr, (p.returncode, p.stderr)
@@ -172,6 +173,27 @@ def test_an_old_log_throws_in_foxglove_but_our_readers_read_it(node, root, fresh
             theirs[channel.topic] = theirs.get(channel.topic, 0) + 1
     assert ours == theirs
     assert sum(ours.values()) == summary.statistics.message_count
+
+
+def test_foxglove_reads_both_formats_of_one_drive_with_the_same_decoded_counts(node, tmp_path, opener_process):
+    """The same 10 s lock-step drive recorded in format 1 (a message a frame) and format 2 (a tick's
+    frames a message): Foxglove's indexed reader reads both whole, the decoded channels with the
+    same counts; /can/raw holds the same frames in about a tenth of the messages."""
+    import os
+
+    from vehicle_sim.bench.logs.mcap_log import iter_frames
+
+    old = _run_log(lambda *a, **kw: opener_process(*a, env={**os.environ, "OPENER_LOG_LAYOUT": "frame"}, **kw),
+                   tmp_path / "f1.mcap", "--duration", "10")[0]
+    new = _run_log(opener_process, tmp_path / "f2.mcap", "--duration", "10")[0]
+    a, b = foxglove(node, old), foxglove(node, new)
+    assert a["topics"] == our_topics(old) and b["topics"] == our_topics(new)
+    decoded = lambda fox: {t: n for t, n in fox["topics"].items() if t != "/can/raw"}  # noqa: E731
+    assert decoded(a) == decoded(b) and len(decoded(b)) > 10
+    frames = sum(1 for _ in iter_frames(new))
+    assert frames == sum(1 for _ in iter_frames(old)) == a["topics"]["/can/raw"]
+    assert b["topics"]["/can/raw"] * 5 < frames
+    assert a["channels"]["/can/raw"]["schema_name"] == "can_msgs/Frame"
 
 
 # -- the Python mcap package's indexed path ------------------------------------------

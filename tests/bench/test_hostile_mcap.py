@@ -21,7 +21,7 @@ import sys
 import tempfile
 import time
 import tracemalloc
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -81,7 +81,7 @@ def raw_messages(frames) -> list:
     return [(RAW, t, frame_json(t, fid, data)) for t, fid, data in frames]
 
 
-@lru_cache(maxsize=None)
+@cache
 def golden_head(n_ticks: int = 30) -> tuple:
     """The golden lock-step log's first ``n_ticks`` ticks: (t, id, data) frames and its metadata."""
     ack = CODEC["EM_Ack"].frame_id
@@ -267,7 +267,7 @@ def test_a_bomb_spread_over_many_chunks_stops_at_the_inflation_cap(tmp_path):
     n = 40                                   # 160 MiB from a file of ~50 KB
     f = with_chunk_first(tmp_path / "spread.mcap", one * n)
     assert f.stat().st_size < 200_000
-    got, rep = read_all(f)
+    _got, rep = read_all(f)
     assert rep.truncated and f"more than {ml.MAX_INFLATION}x the file's size" in rep.where
     assert rep.messages <= (ml.MAX_CHUNK_BYTES + ml.MAX_INFLATION * f.stat().st_size) // len(rec)
 
@@ -323,7 +323,7 @@ def test_records_inside_a_chunk_that_lie_about_their_length(tmp_path):
     base = write_mcap(tmp_path / "none.mcap", raw_messages(frames), meta, compression="", chunk_size=1 << 20)
     buf = base.read_bytes()
     at = chunks(buf)[0]
-    _, _, usize, _, clen = struct.unpack_from("<QQQII", buf, at + 9)
+    _, _, _usize, _, clen = struct.unpack_from("<QQQII", buf, at + 9)
     inner = at + 9 + 32 + clen + 8     # the first record inside the (uncompressed) chunk
     for length, why in ((2 ** 64 - 1, "runs past the end of its chunk"), (3, "message record cut short")):
         b = bytearray(buf)
@@ -530,7 +530,8 @@ def test_time_that_does_not_advance_is_one_line(tmp_path):
 def test_a_realtime_replay_cuts_its_schedule_at_a_jump_and_does_not_sleep_for_it(tmp_path):
     frames, meta = golden_head()
     sync = CODEC["SIM_Sync"].frame_id
-    # the 20th sync says tick 10^7 (28 h at 10 ms): the replay must stop before it, not wait
+    # the 20th sync says tick 10^7 (28 h at 10 ms): the replay must not wait for it - a sync a minute
+    # or more from the run's ticks is no tick of the run (ticks.split_ticks), skipped and counted
     k = [i for i, (_, fid, _) in enumerate(frames) if fid == sync][20]
     bad = list(frames)
     bad[k] = (bad[k][0], sync, sync_data(CODEC, 10 ** 7))
@@ -540,11 +541,12 @@ def test_a_realtime_replay_cuts_its_schedule_at_a_jump_and_does_not_sleep_for_it
     bus = can.Bus(interface="virtual", channel=f"hostile-{os.getpid()}-{time.monotonic_ns()}")
     try:
         t = time.monotonic()
-        cmp, info = replay_realtime(log, bus, speed=20.0, collect_s=0.2)
+        cmp, _info = replay_realtime(log, bus, speed=20.0, collect_s=0.2)
         assert time.monotonic() - t < 10
     finally:
         bus.shutdown()
-    assert info["ticks_in_log"] < 25 and any("jumps past" in n for n in cmp.notes), cmp.notes
+    # (unsigned, it is refused before its tick is even looked at: the live ECU took no tick from it either)
+    assert cmp.left_out.get("sync_implausible", 0) + cmp.left_out.get("sync_forged", 0) == 1, (cmp.left_out, cmp.notes)
 
 
 def test_a_realtime_replay_that_mismatches_exits_1(tmp_path):
@@ -611,7 +613,7 @@ HOSTILE_INTS = st.sampled_from([0, 1, 7, 8, 9, 21, 22, 23, 255, 2 ** 16 - 1, 2 *
                                 2 ** 40, 2 ** 63, 2 ** 64 - 1]) | st.integers(0, 2 ** 64 - 1)
 
 
-@lru_cache(maxsize=None)
+@cache
 def base_logs() -> tuple[bytes, ...]:
     d = Path(tempfile.mkdtemp(prefix="hostile-base-"))
     frames, meta = golden_head(12)
@@ -673,7 +675,7 @@ def _every_reader(path: Path) -> None:
     attempt(lambda: ta.analyse([ta.read_run(path, CODEC)]))
 
 
-@lru_cache(maxsize=None)
+@cache
 def _calibration(ecu_path=None, map_path=None):
     from firmware_py.calibration import load_calibration
 
@@ -780,10 +782,11 @@ def test_the_commands_on_the_bombs_under_a_1_5_gib_cap(bombs, tmp_path):
     assert len(results) == len(cmds)
     for r in results:
         assert "Traceback" not in r["err"] and "MemoryError" not in r["err"], r
-        if r["rc"] != 0:   # a one-line error, or (replay) a summary that says MISMATCH: nothing matched
+        if r["rc"] != 0:   # a one-line error, or (replay) a summary that says MISMATCH or INCOMPLETE LOG
             assert r["rc"] in (1, 2)
             errors = [ln for ln in r["err"].splitlines() if ": error: " in ln]
-            assert len(errors) == 1 or (r["rc"] == 1 and "result: MISMATCH" in r["out"] and not errors), r
+            verdict = "result: MISMATCH" in r["out"] or "result: INCOMPLETE LOG" in r["out"]
+            assert len(errors) == 1 or (r["rc"] == 1 and verdict and not errors), r
     by = {(r["argv"][0], r["argv"][1]): r for r in results}
     assert by[("analyze", str(bombs["tick 2^32-2"]))]["rc"] == 0
     assert by[("replay", str(bombs["hostile JSON"]))]["rc"] == 0

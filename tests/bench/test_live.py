@@ -108,8 +108,8 @@ def test_a_run_serves_its_log_live_and_the_viewer_gets_a_subset_of_the_log(tmp_p
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     out: queue.Queue = queue.Queue()
     err: list[str] = []
-    threading.Thread(target=_lines, args=(proc.stdout, out), daemon=True).start()
-    err_thread = threading.Thread(target=lambda: err.extend(proc.stderr), daemon=True)
+    threading.Thread(target=_lines, args=(proc.stderr, out), daemon=True).start()   # status lines: stderr
+    err_thread = threading.Thread(target=lambda: err.extend(proc.stdout), daemon=True)
     err_thread.start()
     said: list[str] = []
     try:
@@ -195,6 +195,13 @@ def test_replay_live_needs_realtime_and_a_good_address(golden, opener, one_line_
     assert p.returncode == 2
 
 
+def _settled(live: LiveView, n: int, timeout: float = 10.0) -> None:
+    """Until the view's forwarding thread has dealt with ``n`` messages (forwarded or thinned)."""
+    deadline = time.monotonic() + timeout
+    while live.forwarded + live.thinned + live.errors < n and time.monotonic() < deadline:
+        time.sleep(0.005)
+
+
 def test_the_pacing_rule_thins_per_topic_and_never_the_events():
     with LiveView("127.0.0.1", 0) as live:
         live.channel("/can/X", "X", {"type": "object"})
@@ -203,17 +210,36 @@ def test_the_pacing_rule_thins_per_topic_and_never_the_events():
         for i in range(2000):
             live.message("/can/X", i, b"{}")
         elapsed = time.monotonic() - t0
-        assert live.forwarded <= BURST + RATE_HZ * elapsed + 1 and live.thinned >= 2000 - live.forwarded
-        assert live.forwarded >= BURST
+        _settled(live, 2000)
+        assert live.forwarded <= BURST + RATE_HZ * elapsed + 1 and live.thinned == 2000 - live.forwarded
+        assert live.forwarded >= BURST and live.queue_full == 0
         before = live.forwarded
         for i in range(2000):
             live.message(EVENT_TOPIC, i, b"{}")
+        _settled(live, 4000)
         assert live.forwarded == before + 2000  # /rig/events: every one
         time.sleep(0.05)  # the bucket refills in wall-clock time
         live.message("/can/X", 1, b"{}")
+        _settled(live, 4001)
         assert live.forwarded == before + 2001
         live.message("/can/nobody", 1, b"{}")  # a topic never advertised: nothing, no error
         assert live.errors == 0
+
+
+def test_the_writer_only_queues_and_a_full_queue_is_thinning():
+    """``message`` costs the writer a bucket decision and an append: with the forwarder held
+    (its share of the CPU used up), what finds the queue full is thinned and counted."""
+    with LiveView("127.0.0.1", 0, queue_max=100, forward_share=0.01) as live:
+        live.channel(EVENT_TOPIC, "foxglove.Log", {"type": "object"})
+        t0 = time.perf_counter()
+        for i in range(20000):
+            live.message(EVENT_TOPIC, i, b"{}")
+        per_message_s = (time.perf_counter() - t0) / 20000
+        assert live.queue_full > 0 and live.thinned == live.queue_full
+        _settled(live, 20000)
+        assert live.forwarded + live.thinned == 20000 and live.errors == 0
+    assert per_message_s < 20e-6, per_message_s  # (about 0.5 us; generous for a loaded machine)
+    assert live.stopped is True
 
 
 def test_frames_fed_to_a_live_view_reach_a_client_exactly_as_the_log_writes_them(golden):
@@ -241,7 +267,7 @@ def test_frames_fed_to_a_live_view_reach_a_client_exactly_as_the_log_writes_them
 
         with _connect(live.url) as ws:
             _, chans = _advertised(ws, {RAW_TOPIC, TORQUE}, time.monotonic() + 30)
-            assert chans[RAW_TOPIC]["schemaName"] == "can_msgs/Frame"
+            assert chans[RAW_TOPIC]["schemaName"] == "opener/CanFrames"
             subs = _subscribe(ws, chans, [RAW_TOPIC, TORQUE])
             got = _collect(ws, subs, 30, time.monotonic() + 60, feed)
     counts = Counter(topic for topic, _, _ in got)

@@ -1,4 +1,4 @@
-"""No run destroys a log, and a recording ends when it is told to (issue: hostile input and data safety).
+"""No run destroys a log, and a recording ends when it is told to (hostile input and data safety).
 
 * default log names cannot collide (time, pid, run number, random token; files opened O_EXCL);
 * an existing --log / record FILE is refused unless --overwrite;
@@ -91,11 +91,11 @@ def test_an_existing_log_is_refused_unless_overwrite(tmp_path, command):
     f.write_bytes(b"a log someone cares about")
     # A node of this process on record's virtual bus: alone on it, record is refused (nothing could send there).
     with can.Bus(interface="virtual", channel="x"):
-        rc, out, err = _in_process(*command, str(f))
+        rc, _out, err = _in_process(*command, str(f))
         assert rc == 2, err
         assert len(err.strip().splitlines()) == 1 and "exists" in err and "--overwrite" in err
         assert f.read_bytes() == b"a log someone cares about"
-        rc, out, err = _in_process(*command, str(f), "--overwrite")
+        rc, _out, err = _in_process(*command, str(f), "--overwrite")
     assert rc == 0, err
     assert f.read_bytes()[:8] == b"\x89MCAP0\r\n" and f.read_bytes()[-8:] == b"\x89MCAP0\r\n"
 

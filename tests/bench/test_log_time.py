@@ -15,15 +15,16 @@ from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, ack_data, sync_data
 from vehicle_sim.bench.logs.mcap_log import (
     EVENT_TOPIC,
     MAX_PENDING_FRAMES,
+    RAW_LAYOUTS,
     RAW_TOPIC,
     STATE_TOPIC,
     TICK_NS,
+    WINDOW_NS,
     McapLog,
     ReadReport,
     event_text,
     iter_frames,
     iter_messages,
-    parse_frame,
 )
 
 CODEC = default_codec()
@@ -60,8 +61,8 @@ def _conversation() -> list[tuple[int, int, bytes, int | None]]:
     return out
 
 
-def _record(path, frames, tick_time=True, states=()):
-    log = McapLog(path, CODEC, tick_time=tick_time, bus_name="vcan0")
+def _record(path, frames, tick_time=True, states=(), layout="tick"):
+    log = McapLog(path, CODEC, tick_time=tick_time, bus_name="vcan0", raw_layout=layout)
     for t, fid, data, _ in frames:
         log.frame(t, fid, data)
     for tick in states:
@@ -72,9 +73,10 @@ def _record(path, frames, tick_time=True, states=()):
     return log
 
 
-def test_a_lock_step_log_tells_simulated_time_and_keeps_the_receive_time(tmp_path):
+@pytest.mark.parametrize("layout", RAW_LAYOUTS)
+def test_a_lock_step_log_tells_simulated_time_and_keeps_the_receive_time(tmp_path, layout):
     frames = _conversation()
-    _record(tmp_path / "ls.mcap", frames, states=(0, 1, 2))
+    _record(tmp_path / "ls.mcap", frames, states=(0, 1, 2), layout=layout)
     got = list(iter_frames(tmp_path / "ls.mcap"))
     received = list(iter_frames(tmp_path / "ls.mcap", publish_time=True))
     # Every frame once, in the order received (the plant's frames wait for their sync, and keep their order).
@@ -92,13 +94,20 @@ def test_a_lock_step_log_tells_simulated_time_and_keeps_the_receive_time(tmp_pat
     assert states == [(t0 + k * TICK_NS, k) for k in (0, 1, 2)]
     # The raw frame's stamp is the log time, its frame_id the bus channel.
     raw = [orjson.loads(d) for _, _, d in iter_messages(tmp_path / "ls.mcap", {RAW_TOPIC})]
+    assert len(raw) == (len(frames) if layout == "frame" else 4)   # format 2: a message a tick, 0 (with the HELLO) to 3
     assert raw[-1]["header"] == {"stamp": {"sec": got[-1][0] // 10**9, "nsec": got[-1][0] % 10**9}, "frame_id": "vcan0"}
 
 
-def test_a_real_time_log_keeps_the_receive_time(tmp_path):
+@pytest.mark.parametrize("layout", RAW_LAYOUTS)
+def test_a_real_time_log_keeps_the_receive_time(tmp_path, layout):
     frames = _conversation()
-    _record(tmp_path / "rt.mcap", frames, tick_time=False)
+    _record(tmp_path / "rt.mcap", frames, tick_time=False, layout=layout)
     assert [t for t, *_ in iter_frames(tmp_path / "rt.mcap")] == [t for t, *_ in frames]
+    assert [t for t, *_ in iter_frames(tmp_path / "rt.mcap", publish_time=True)] == [t for t, *_ in frames]
+    if layout == "tick":   # one message a 10 ms window of receive time, at its first frame's time
+        windows = sorted({t // WINDOW_NS for t, *_ in frames})
+        msgs = [(t, orjson.loads(d)) for _, t, d in iter_messages(tmp_path / "rt.mcap", {RAW_TOPIC})]
+        assert [t // WINDOW_NS for t, _ in msgs] == windows and not any(m["tick_time"] for _, m in msgs)
 
 
 def test_a_new_run_in_the_same_log_starts_after_the_last(tmp_path):
@@ -149,4 +158,5 @@ def test_frames_the_recorder_held_are_written_at_close(tmp_path):
     rr = ReadReport()
     got = list(iter_frames(tmp_path / "cut.mcap", rr))
     assert [fid for _, fid, _, _ in got] == [SYNC, INV_F.frame_id] and not rr.truncated
-    assert isinstance(parse_frame(next(iter_messages(tmp_path / "cut.mcap", {RAW_TOPIC}))[2]), tuple)
+    (msg,) = [orjson.loads(d) for _, _, d in iter_messages(tmp_path / "cut.mcap", {RAW_TOPIC})]
+    assert [f["id"] for f in msg["frames"]] == [SYNC, INV_F.frame_id]

@@ -1,7 +1,8 @@
 """The calibration fit (vehicle_sim/bench/offline/plant_fit.py, scripts/calibrate_plant.py):
 the four thesis numbers it was fitted to are reproduced, as recorded in docs/plant.md.
-This is "the fit reproduces", not validation: tests/bench/test_validation.py holds the
-plant to what the fit never saw."""
+This is "the fit reproduces", not validation: tests/validation/ holds the plant on the
+thesis set-up to what the fit never saw, tests/bench/test_regression_plant.py the physical
+plant to the figures it reached last time."""
 
 import re
 import subprocess

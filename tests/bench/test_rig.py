@@ -7,6 +7,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import can
 import pytest
@@ -31,7 +32,7 @@ def embedded_run(tmp_path_factory, opener_process):
 
 def test_run_reports_like_simulate_plus_log(embedded_run):
     rep, log = embedded_run
-    assert SIM_KEYS <= set(rep)
+    assert set(rep) >= SIM_KEYS
     assert rep["log"] == str(log) and log.exists()
     assert rep["topology"] == "embedded" and rep["bus"].startswith("virtual:")
 
@@ -230,7 +231,7 @@ class DroppingBus(can.BusABC):
         super().shutdown()
 
 
-def _lockstep_with_drops(drop, n_ticks=300):
+def _lockstep_with_drops(drop, n_ticks=300, stall_s=10.0):
     from firmware_py.calibration import load_calibration
     from firmware_py.energy_manager import EnergyManager
     from firmware_py.runtime import EcuRuntime
@@ -250,7 +251,7 @@ def _lockstep_with_drops(drop, n_ticks=300):
     holder = {}
 
     def make(plant):
-        holder["m"] = LockstepMaster(codec, plant_bus, ack_timeout_s=0.3)
+        holder["m"] = LockstepMaster(codec, plant_bus, ack_timeout_s=0.3, stall_s=stall_s)
         return holder["m"]
 
     try:
@@ -285,14 +286,16 @@ def test_a_lost_ack_is_retried_once():
     assert rt.summary.steps == res.series["t"].size  # no tick stepped twice
 
 
-def test_a_second_loss_stops_the_run_naming_the_tick():
+def test_an_ack_lost_for_good_stops_the_run_at_the_deadline_naming_the_tick():
     from vehicle_sim.node.can_node import LockstepError
 
     def drop(msg):
         return msg.arbitration_id == 0x11 and _ack_tick(msg) == 77
 
-    with pytest.raises(LockstepError, match="tick 77"):
-        _lockstep_with_drops(drop)
+    t0 = time.monotonic()
+    with pytest.raises(LockstepError, match=r"tick 77 .*no acknowledgement from the energy manager in 1\.\d s and \d+ retries"):
+        _lockstep_with_drops(drop, stall_s=1.0)
+    assert time.monotonic() - t0 < 10  # at the stall deadline, not before it and not long after
 
 
 @pytest.mark.skipif(not netns_ok(), reason="needs root to make a private network namespace")
@@ -359,7 +362,8 @@ def test_the_rigs_children_end_with_a_rig_killed_by_sigkill(root):
     state = "S"
     while time.monotonic() < t_end:
         try:
-            state = next(ln for ln in open(f"/proc/{child}/status") if ln.startswith("State:")).split()[1]
+            status = Path(f"/proc/{child}/status").read_text()
+            state = next(ln for ln in status.splitlines() if ln.startswith("State:")).split()[1]
         except FileNotFoundError:
             state = "gone"
         if state in ("Z", "X", "gone"):

@@ -25,7 +25,7 @@ def test_the_study_writes_tables_figures_and_a_report(small):
     assert {"results.csv", "tables.md", "report.md", "appendix_b_nedc.csv", "appendix_b_ftp75.csv",
             "fig3_6_operating_points.png", "fig3_9_threshold_dsoc_imp.png", "fig3_10_threshold_switches.png",
             "fig3_7_time_dsoc_imp.png", "fig3_8_time_switches.png"} <= names
-    rows = list(csv.DictReader(open(small.config.out / "results.csv")))
+    rows = list(csv.DictReader((small.config.out / "results.csv").read_text().splitlines()))
     assert len(rows) == 2 * 4  # three designs and the BM5 reference on two cycles
     tables = (small.config.out / "tables.md").read_text()
     assert "Table 3.4: BM13" in tables and "drop of switches vs BM2" in tables

@@ -34,7 +34,7 @@ def test_the_study_writes_its_table_figure_and_csv(small):
     out, res = small
     assert {f.rsplit("/", 1)[-1] for f in res["files"]} == {"sync_sensitivity.csv", "sync_sensitivity.md",
                                                              "fig_sync_sensitivity.png"}
-    rows = list(csv.DictReader(open(out / "sync_sensitivity.csv")))
+    rows = list(csv.DictReader((out / "sync_sensitivity.csv").read_text().splitlines()))
     # 2 points x (5 designs on the cycle + 3 designs x 3 drivers on course 2)
     assert len(rows) == 2 * (5 + 9)
     table = (out / "sync_sensitivity.md").read_text()

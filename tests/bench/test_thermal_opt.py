@@ -104,7 +104,7 @@ def test_held_temperatures_and_the_chapter_3_check(cal):
 
 def test_the_euler_step_of_the_optimiser_honours_eq_4_15(cal):
     o = cal.ecu.observer
-    assert fo.euler_stable(o, to.DT) and to.DT < fo.max_stable_step(o)
+    assert fo.euler_stable(o, to.DT) and fo.max_stable_step(o) > to.DT
 
 
 def test_thermal_lookup_reads_the_table_at_the_temperatures_and_mirrors_for_a_hotter_rear(cal):
@@ -165,7 +165,7 @@ def test_the_fit_recovers_known_parameters_from_data_they_made(cal):
     tr = ov.Trace(run, np.arange(n) * 0.01, m, 0.6 * m, w, w, z + 360, z + 30, z + 50, z + 40, z + 40, z + 30)
     est_f, est_r = ov.open_loop(true, tr)
     tr = dataclasses.replace(tr, t_stat_f=est_f, t_stat_r=est_r)
-    fitted, info = ov.fit([tr], p0, stride=100)
+    fitted, _info = ov.fit([tr], p0, stride=100)
     for k in ("alpha_per_s", "beta_c_per_ws", "gamma_per_s", "delta_per_s"):
         assert getattr(fitted, k) == pytest.approx(getattr(true, k), rel=0.05), k
     r = ov.evaluate(tr, fitted, "fitted")

@@ -299,7 +299,7 @@ def test_a_log_without_the_signals_names_them(tmp_path, one_line_error, opener):
 
 def test_a_truncated_log_is_used_up_to_where_it_ends(track_logs, tmp_path, one_line_error, opener_process, opener):
     reps, _ = track_logs
-    data = open(reps[0]["log"], "rb").read()
+    data = Path(reps[0]["log"]).read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: int(len(data) * 0.6)])
     p = opener_process("analyze", str(cut), reps[1]["log"], "--out", str(tmp_path / "o"), "--json")

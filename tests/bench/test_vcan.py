@@ -110,7 +110,7 @@ def safe_stop_gaps(log):
     for t in onsets:
         gap = 0.0
         for ts in times.values():
-            for a, b in zip(ts, ts[1:]):
+            for a, b in itertools.pairwise(ts):
                 if a < t and b >= t - 0.03:
                     gap = max(gap, b - a)
         out.append((t, gap))
@@ -118,7 +118,7 @@ def safe_stop_gaps(log):
 
 
 @pytest.mark.skipif(SLOW, reason="real time cannot be judged in a software-emulated guest (the plant runs at "
-                    "0.15-0.3x real time and its frames reach the sockets once a second: docs/rig.md, issue 13); "
+                    "0.15-0.3x real time and its frames reach the sockets once a second: docs/rig.md); "
                     "the real-time paths run on the host over udp_multicast")
 def test_realtime_run_completes_without_a_safe_state(tmp_path, opener_process):
     """The ECU waits in INIT (no torque, no fault) until the plant's frames have come, then
@@ -232,7 +232,7 @@ def test_track_runs_over_vcan0_and_analyze_reads_their_logs(tmp_path, opener_pro
 
 
 def test_attacks_over_vcan0_are_rejected(tmp_path):
-    """Issue 15's attack bench over real SocketCAN, cut down for the emulated guest (1 s of attack
+    """The attack bench over real SocketCAN, cut down for the emulated guest (1 s of attack
     in 4 s; the first version, 2 s in 8 with the attack-free run beside it, took 9 min there): the
     attacker a third process with its own socket on vcan0, every injected frame rejected for its
     reason, NORMAL kept, the run to its end despite the forged STOPs. The rear torque against an
@@ -246,7 +246,10 @@ def test_attacks_over_vcan0_are_rejected(tmp_path):
     sc = scenario("attack: all at once (two processes)")
     faults = ("spoof:EM_TorqueCmd@2-3", "replay:EM_TorqueCmd@2-3", "spoof:VEH_Pedals@2-3", "forge-stop@2-3",
               "spoof:EM_TorqueCmd@2-3,frame=extended")
-    sc = dataclasses.replace(sc, faults=faults, duration_s=4.0, expect=dataclasses.replace(sc.expect, torque_kept_nm=None))
+    # (its 29-bit frames never reach the plant: SocketCAN's acceptance filters keep them in the kernel,
+    # so "plant foreign" is not asked for here - the tally's check that both nodes ignored them is)
+    sc = dataclasses.replace(sc, faults=faults, duration_s=4.0, expect=dataclasses.replace(
+        sc.expect, torque_kept_nm=None, rejected=tuple(r for r in sc.expect.rejected if r != "plant foreign")))
     o = run_scenario(sc, {"interface": "socketcan", "channel": "vcan0"}, tmp_path, 20.0 if SLOW else 2.0)
     print(f"\nattacks over vcan0: {[(a['attack'], a['injected']) for a in o.attack.get('attacks', [])]}; "
           f"rejected {o.node_rejected.get('ecu')} (ECU), {o.node_rejected.get('plant')} (plant), "
@@ -256,7 +259,7 @@ def test_attacks_over_vcan0_are_rejected(tmp_path):
 
 
 def test_pyxcp_measures_and_calibrates_the_ecu_over_vcan0(tmp_path, root):
-    """Issue 19 over real SocketCAN: the ECU (python -m firmware_py --xcp) and pyxcp (scripts/xcp_session.py)
+    """XCP calibration over real SocketCAN: the ECU (python -m firmware_py --xcp) and pyxcp (scripts/xcp_session.py)
     each with its own socket on vcan0. The session is started first (an emulated guest takes its time to
     import pyxcp and read the A2L), the run once it says it is connecting. BM13's α/β become 20/5 at one
     tick K >= 300 (the page switch); the DAQ samples say what /ecu/state says; the log replays byte for
@@ -298,10 +301,99 @@ def test_pyxcp_measures_and_calibrates_the_ecu_over_vcan0(tmp_path, root):
     writes = [orjson.loads(d) for _, _, d in iter_messages(log, {"/xcp/calibration"})]
     assert [w["symbol"] for w in writes] == ["BM13.alpha_nm", "BM13.beta_nm"] and writes[0]["tick"] == writes[1]["tick"] >= 300
     states = {r["tick"]: r for r in (orjson.loads(d) for _, _, d in iter_messages(log, {"/ecu/state"}))}
-    assert len(rec["samples"]) > 600
+    # every P-th step (P: the prescaler the ECU's DAQ budget asks for) from the first sample (when the
+    # slow guest's master had its list set up: tick 380 in one run, 661 in another) to the session's
+    # end, a sample lost here and there
+    ticks = [smp["tick"] for smp in rec["samples"]]
+    assert len(ticks) >= 100 and ticks[-1] >= 1100, ticks[:3] + ticks[-3:]
+    assert len(ticks) >= 0.9 * ((ticks[-1] - ticks[0]) / rec["prescaler"] + 1), (len(ticks), rec["prescaler"])
     for s in rec["samples"]:
         st = states[s["tick"]]
         assert s["u_f"] == pytest.approx(st["u_f"], abs=1e-6) and s["torque_cmd_rear_nm"] == pytest.approx(
             st["torque_cmd_rear_nm"], rel=1e-6, abs=1e-4)
     cmp, info = replay_lockstep(log)
     assert cmp.ok and info["calibration_writes"] == 2, cmp.first
+
+
+@pytest.mark.parametrize("ids", ["random", "rig"])
+def test_a_2khz_babbler_on_vcan0_is_ridden_out_and_its_log_replays_identical(tmp_path, opener_process, root, ids):
+    """scripts/babble.py at 2 kHz beside a lock-step run on vcan0 (cangen vcan0 -g 0.5 -I r -L r -D r;
+    or only the rig's own ids with random payloads): the run completes and drives as the same run
+    without the flood, and its log replays identical. SocketCAN applies the nodes' acceptance filters
+    in the kernel, so no frame off the ECU's ids reaches its code.
+
+    In the emulated guest the flood weighs as a much faster one would on a host. On the rig's own ids
+    every node must look at every frame, and the guest's two emulated cores cannot: the nodes' queues
+    overflow (the lock-step retries every tick) and so does the recorder's - then, and only then, the
+    log may lack frames, and replay must say so (the recorder counted them), while every ECU frame it
+    holds still replays identical."""
+    from vehicle_sim.bench.logs.replay import replay_lockstep
+
+    drive = ("--no-reference", "--cycle", "hwfet", "--duration", "3", "--strategy", "BM13", *BUS, "--ack-timeout", ACK)
+    babbler = subprocess.Popen([sys.executable, "scripts/babble.py", *BUS, "--rate", "2000", "--ids", ids],
+                               cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(2 if SLOW else 0.5)
+        assert babbler.poll() is None, babbler.stderr.read() if babbler.stderr else ""
+        p = opener_process("run", *drive, "--log", str(tmp_path / "flood.mcap"), "--json", timeout=VM_TIMEOUT)
+    finally:
+        babbler.terminate()
+        out, _ = babbler.communicate(timeout=60)
+    assert p.returncode == 0, p.stderr[-3000:]
+    sent = json.loads(out.strip().splitlines()[-1])["sent"]
+    calm = opener_process("run", *drive, "--log", str(tmp_path / "calm.mcap"), "--json", timeout=VM_TIMEOUT)
+    assert calm.returncode == 0, calm.stderr[-3000:]
+    flood, quiet = json.loads(p.stdout), json.loads(calm.stdout)
+    cmp, _ = replay_lockstep(tmp_path / "flood.mcap")
+    lack = cmp.completeness
+    node_drops = (flood.get("ecu_rx_queue_drops") or 0) + (flood.get("plant_rx_queue_drops") or 0)
+    print(f"\nvcan0, 2 kHz babbler ({ids} ids), 3 s of HWFET: {sent} babbler frames, wall {flood['wall_s']:.1f} s "
+          f"(calm {quiet['wall_s']:.1f} s), retries {flood['lockstep_retries']}, energy {flood['energy_kwh']:.7f} "
+          f"vs {quiet['energy_kwh']:.7f} kWh; frames the nodes' kernel queues dropped: ECU "
+          f"{flood.get('ecu_rx_queue_drops')}, plant {flood.get('plant_rx_queue_drops')}; replay "
+          f"{cmp.identical}/{cmp.compared} identical, {cmp.result}"
+          f"{' (' + lack.line() + ')' if lack and lack.line() else ''}; left out {cmp.left_out.get('foreign', 0)} "
+          f"foreign, {cmp.left_out.get('sync_forged', 0)} forged syncs; foreign frames that reached the ECU's code "
+          f"{flood['ecu_foreign_frames']}")
+    assert quiet["energy_kwh"] > 0 and flood["ecu_steps"] == quiet["ecu_steps"]
+    # Frames the ECU could take for its inputs though the plant never sent them: on its E2E-only input
+    # ids (VEH_Dynamics, the inverters', the BMS's, the clutch's) a random payload passes the CRC once in
+    # 256, and the alive counter does not tell a forger from the sender - E2E guards against faults, not
+    # against a node that sends. Over the guest's minutes of flood on the rig's own ids some do, and the
+    # drive may then differ; SecOC's ids (pedals, brake, the lock-step's) take none.
+    codec = default_codec()
+    e2e_only = {m.frame_id: m for m in codec.messages
+                if m.protected and not m.secured and m.frame_id in {int(k, 16) for k in flood["plant_tx_by_id"]}}
+    passing: dict[int, int] = {}
+    for _, fid, data, _ in iter_frames(tmp_path / "flood.mcap"):
+        if fid in e2e_only and e2e_only[fid].check(data) is None:
+            passing[fid] = passing.get(fid, 0) + 1
+    forged_inputs = sum(max(0, n - flood["plant_tx_by_id"].get(hex(fid), 0)) for fid, n in passing.items())
+    print(f"  frames on the ECU's E2E-only input ids passing the CRC that the plant did not send: {forged_inputs}")
+    if ids == "random" or (node_drops == 0 and forged_inputs == 0):
+        assert flood["energy_kwh"] == pytest.approx(quiet["energy_kwh"], rel=0.001)
+    else:
+        # A node whose kernel queue overflowed lost genuine frames too (a flood on its own ids cannot be
+        # filtered out), or the ECU took a forged E2E frame: the drive may differ, as an ECU's on a real
+        # bus would. The run says why (the drops and the forged frames, printed above), and replay shows
+        # the ECU did exactly what its log says (below).
+        assert node_drops > 0 or forged_inputs > 0
+    if ids == "random":
+        # The kernel's filters take effect when python-can sets them, just after it binds the socket:
+        # the few frames of the flood that arrive in between reach the ECU's code (and are refused there).
+        assert flood["ecu_foreign_frames"] < 10, flood["ecu_foreign_frames"]
+        # The recorder listens to everything, the flood included, and the recorder gate paces only the
+        # rig's own frames: where the emulated guest runs slow (one CI run: 253 s of wall time for 3 s
+        # of drive, against 35 s in others) the recorder's queue overflows with the flood and may drop
+        # some of the rig's frames too. Then, and only then, the log may lack frames, and replay must
+        # say so (INCOMPLETE, the recorder's count) - never a silent mismatch.
+        if lack is not None and lack.kernel_drops > 0:
+            assert cmp.incomplete, (cmp.result, cmp.first, lack.line())
+        else:
+            assert cmp.ok and cmp.identical == cmp.compared > 0, (cmp.result, cmp.first, lack.line() if lack else None)
+    else:
+        # identical, or INCOMPLETE, saying what it lacks (frames the recorder's queue dropped; over minutes
+        # of flood, a few forgeries that pass the E2E CRC and read as counter gaps); ECU frames that differ
+        # only where the recorder lost some of their inputs: never a mismatch the log does not explain
+        assert cmp.ok or cmp.incomplete, (cmp.result, cmp.first)
+        assert cmp.differing == cmp.missing == 0 or lack.kernel_drops > 0, (cmp.result, cmp.first, lack.line())

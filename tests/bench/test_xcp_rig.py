@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -99,7 +100,7 @@ def _check_session(log: Path, session: dict, offline: dict[str, list[int]], a2l_
     assert writes[1]["tick"] == k >= AT_TICK     # one step takes both (the page switch)
     states = {r["tick"]: r for r in (orjson.loads(d) for _, _, d in iter_messages(log, {"/ecu/state"}))}
     samples = session["samples"]
-    assert len(samples) > 3000
+    assert len(samples) > 1500   # every 3rd step (the DAQ budget) from about tick 600 to 9000
     f32 = lambda v: float(np.float32(v))  # noqa: E731 - the DAQ list carries FLOAT32
     for s in samples:
         st = states[s["tick"]]
@@ -155,3 +156,16 @@ def test_pyxcp_calibrates_the_two_process_rig_over_udp_multicast(tmp_path, a2l, 
     assert rep["topology"] == "two processes"
     epk = _session_module().read_a2l(a2l)[0]
     _check_session(log, json.loads(out.read_text()), offline_switch_ticks, epk)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not netns_ok(), reason=NETNS_WHY)
+def test_scripts_xcp_rig_sh_runs_the_rig_and_a_master_on_a_machine_without_vcan0(tmp_path):
+    """The one command docs/xcp.md shows first: its own namespace, the rig, pyxcp unlocking with the key."""
+    p = subprocess.run([str(ROOT / "scripts" / "xcp_rig.sh"), "25"], capture_output=True, text=True, timeout=300,
+                       cwd=ROOT, env={**os.environ, "XCP_RIG_OUT": str(tmp_path), "PYTHON": sys.executable})
+    assert p.returncode == 0, p.stderr[-2000:]
+    s = json.loads((tmp_path / "xcp_session.json").read_text())
+    assert s["before"] == {"BM13.alpha_nm": 40.0, "BM13.beta_nm": 10.0}
+    assert s["after"] == {"BM13.alpha_nm": 20.0, "BM13.beta_nm": 5.0}
+    assert "Empty AML" not in p.stderr + p.stdout

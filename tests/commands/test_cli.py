@@ -17,7 +17,7 @@ def test_simulate_json_has_the_keys(opener_process):
     p = opener_process("simulate", "--cycle", "nedc", "--duration", "120", "--policy", "oracle", "--json")
     assert p.returncode == 0, p.stderr
     obj = json.loads(p.stdout)
-    assert KEYS <= set(obj)
+    assert set(obj) >= KEYS
     assert obj["cycle"] == "nedc" and obj["policy"] == "oracle" and obj["duration_s"] == 120.0
     assert obj["dsoc_pct"] > 0 and obj["distance_km"] > 0.3
 

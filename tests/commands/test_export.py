@@ -7,6 +7,7 @@ PCAN-View, python-can and asammdf/INCA, read back with python-can (and asammdf i
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
 import os
 import signal
@@ -59,6 +60,37 @@ def _read_back(path: Path) -> list[can.Message]:
 
 def _leftovers(folder: Path) -> list[str]:
     return [p.name for p in folder.iterdir() if p.name.endswith(".part")]
+
+
+def _writing(proc: subprocess.Popen, folder: Path) -> int:
+    """The bytes an export process has written so far into its file in FOLDER: an unnamed
+    one (O_TMPFILE, seen in /proc as ``FOLDER/#inode (deleted)``) or a hidden ``.part``."""
+    most = 0
+    try:
+        fds = os.listdir(f"/proc/{proc.pid}/fd")
+    except OSError:
+        fds = []
+    for fd in fds:
+        try:
+            if os.readlink(f"/proc/{proc.pid}/fd/{fd}").startswith(f"{folder}/#"):
+                most = max(most, os.stat(f"/proc/{proc.pid}/fd/{fd}").st_size)
+        except OSError:   # closed meanwhile
+            continue
+    for name in _leftovers(folder):
+        with contextlib.suppress(OSError):
+            most = max(most, (folder / name).stat().st_size)
+    return most
+
+
+def _catch_writing(proc: subprocess.Popen, folder: Path, at_least: int = 100_000) -> int:
+    """Wait until the export has written AT_LEAST bytes (it writes for a second or more)."""
+    deadline = time.monotonic() + 60
+    while (got := _writing(proc, folder)) < at_least and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.001)
+    # if it ended before, say how
+    assert got >= at_least, ("the export was never caught writing", got, proc.poll(),
+                             proc.stderr.read() if proc.poll() is not None and proc.stderr else "")
+    return got
 
 
 @pytest.fixture(scope="module")
@@ -163,9 +195,9 @@ def test_round_trip_through_logconvert_replays_identical(run_log, tmp_path, open
 def test_a_truncated_log_exports_what_is_readable_and_says_where(run_log, tmp_path, opener):
     log, frames, _ = run_log
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(log.read_bytes()[: log.stat().st_size // 2])
+    cut.write_bytes(log.read_bytes()[:_after_first_chunk(log) + 5])   # (a 10 s log of one tick a message: 1-2 chunks)
     readable = list(iter_frames(cut))
-    assert 0 < len(readable) < len(frames)
+    assert 0 < len(readable) <= len(frames)
     out = tmp_path / "cut.blf"
     p = opener("export", cut, out)
     assert p.returncode == 0, p.stderr
@@ -174,6 +206,14 @@ def test_a_truncated_log_exports_what_is_readable_and_says_where(run_log, tmp_pa
     assert len(lines) == 1 and "warning" in lines[0] and "truncated after" in lines[0], p.stderr
     assert "Traceback" not in p.stderr
     assert len(_read_back(out)) == len(readable)
+
+
+def _after_first_chunk(log: Path) -> int:
+    """The offset just after the log's first chunk record: a cut there leaves that chunk whole."""
+    buf, off = log.read_bytes(), 8
+    while buf[off] != 0x06:
+        off += 9 + int.from_bytes(buf[off + 1:off + 9], "little")
+    return off + 9 + int.from_bytes(buf[off + 1:off + 9], "little")
 
 
 def _frame(fid, data, chan="vcan0", header=True, **flags) -> bytes:
@@ -329,12 +369,7 @@ def test_an_interrupted_export_leaves_the_old_file_and_no_part(signum, status, l
     proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "export", str(log), str(out), "--overwrite"],
                             cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 60
-        while not _leftovers(tmp_path) and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.001)
-        # It writes for a second or more; if it ended before, say how.
-        assert _leftovers(tmp_path), ("the export never began writing", proc.poll(),
-                                      proc.stderr.read() if proc.poll() is not None else "")
+        _catch_writing(proc, tmp_path)
         proc.send_signal(signum)
         _, err = proc.communicate(timeout=60)
     finally:
@@ -345,6 +380,148 @@ def test_an_interrupted_export_leaves_the_old_file_and_no_part(signum, status, l
     assert "interrupted" in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert out.read_text() == "mine\n"
     assert _leftovers(tmp_path) == []
+    assert os.listdir(tmp_path) == ["x.asc"]
+
+
+def _export_process(root: Path, *args, prelude: str = "") -> subprocess.Popen:
+    """``opener export ARGS`` in a fresh interpreter; PRELUDE: Python run before it."""
+    code = (f"import sys\n{prelude}\nfrom vehicle_sim.commands import main\n"
+            f"sys.exit(main({[str(a) for a in args]!r}))")
+    return subprocess.Popen([sys.executable, "-c", code], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def _kill_while_writing(proc: subprocess.Popen, folder: Path) -> int:
+    try:
+        written = _catch_writing(proc, folder)
+        proc.kill()   # SIGKILL: no handler, no finally
+        proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    return written
+
+
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_a_killed_export_leaves_nothing_and_the_next_one_succeeds(overwrite, long_log, run_log, tmp_path, root,
+                                                                  opener):
+    log, frames, _ = run_log
+    out = tmp_path / "x.asc"
+    before = []
+    if overwrite:
+        out.write_text("mine\n")
+        before = ["x.asc"]
+    args = ("export", long_log, out, *(["--overwrite"] if overwrite else []))
+    written = _kill_while_writing(_export_process(root, *args), tmp_path)
+    assert written >= 100_000
+    # nothing under any name: not OUT, not a hidden temporary file
+    assert sorted(os.listdir(tmp_path)) == before
+    if overwrite:
+        assert out.read_text() == "mine\n"
+    p = opener("export", log, out, *(["--overwrite"] if overwrite else []))
+    assert p.returncode == 0, p.stderr
+    assert len(_read_back(out)) == len(frames)
+    assert os.listdir(tmp_path) == ["x.asc"]
+
+
+# as on a file system without O_TMPFILE (NFS, some FUSE ones) or another OS
+_NO_TMPFILE = "from vehicle_sim.bench.logs import export\nexport._Unnamed.make = staticmethod(lambda folder: None)"
+
+
+def test_without_o_tmpfile_the_next_export_removes_what_a_killed_one_left(long_log, run_log, tmp_path, root):
+    log, frames, _ = run_log
+    out = tmp_path / "x.asc"
+    proc = _export_process(root, "export", long_log, out, prelude=_NO_TMPFILE)
+    _kill_while_writing(proc, tmp_path)
+    # the premise: written under a hidden name, which a SIGKILL leaves, naming the process
+    left = _leftovers(tmp_path)
+    assert len(left) == 1 and left[0].startswith(f".x.asc.{proc.pid}@"), left
+    assert os.listdir(tmp_path) == left
+    # one of a live process (pid 1), and one of another export's name: neither is touched
+    live = left[0].replace(f".{proc.pid}@", ".1@")
+    other = left[0].replace(".x.asc.", ".y.asc.")
+    (tmp_path / live).write_text("")
+    (tmp_path / other).write_text("")
+    p = _export_process(root, "export", log, out, prelude=_NO_TMPFILE)
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 0, stderr
+    assert f"exported {len(frames)} frames to {out}" in stdout
+    assert len(_read_back(out)) == len(frames)
+    assert sorted(os.listdir(tmp_path)) == sorted([live, other, "x.asc"])
+
+
+# -- names with line breaks and terminal escapes: shown escaped, never raw ---------------------
+_HOSTILE = ("a\nexported 0 frames to forged.asc", "b\rc", "d\x1b[2Je")
+
+
+def _run_bytes(root: Path, *args) -> subprocess.CompletedProcess:
+    """A fresh ``opener``, its output as the bytes it wrote (text mode would turn a CR into a line break)."""
+    return subprocess.run([sys.executable, "-m", "vehicle_sim.commands", *map(str, args)], capture_output=True,
+                          timeout=120, cwd=root)
+
+
+def _no_control_bytes(b: bytes) -> bool:
+    return all(c >= 0x20 and c != 0x7F for c in b.rstrip(b"\n")) and b.count(b"\n") <= 1
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".csv"])
+def test_a_name_with_control_characters_is_shown_escaped(suffix, run_log, tmp_path, root):
+    log, frames, _ = run_log
+    name = "".join(_HOSTILE) + suffix
+    out = tmp_path / name
+    p = _run_bytes(root, "export", "--no-progress", log, out)
+    assert p.returncode == 0, p.stderr
+    assert p.stderr == b""
+    assert p.stdout.count(b"\n") == 1 and _no_control_bytes(p.stdout), p.stdout
+    shown = (f"$'{tmp_path}/a\\nexported 0 frames to forged.asc" + "b\\rcd\\e[2Je" + f"{suffix}'").encode()
+    assert f"exported {len(frames)} frames to ".encode() + shown in p.stdout, p.stdout
+    # the file has its name as given, and what is shown names it again in a shell
+    assert os.listdir(tmp_path) == [name]
+    back = subprocess.run(["bash", "-c", f"printf %s {shown.decode()}"], capture_output=True, timeout=10)
+    assert back.stdout == os.fsencode(out)
+
+
+def test_bad_input_with_control_characters_is_one_escaped_line(run_log, tmp_path, root):
+    log, _, _ = run_log
+    folder = tmp_path / "out"
+    folder.mkdir()
+    junk = tmp_path / ("junk" + "".join(_HOSTILE) + ".mcap")
+    junk.write_text("not a log\n")
+    existing = folder / ("e" + _HOSTILE[0] + ".asc")
+    existing.write_text("mine\n")
+    before, before_out = set(os.listdir(tmp_path)), set(os.listdir(folder))
+    cases = [
+        ((tmp_path / ("no" + "".join(_HOSTILE) + ".mcap"), folder / "x.asc"), b"cannot read log"),
+        ((junk, folder / "x.asc"), b"not an MCAP file"),
+        ((log, folder / ("x" + _HOSTILE[0] + ".xyz")), b"unknown format"),
+        ((log, folder / ("nodir" + _HOSTILE[0]) / ("x" + _HOSTILE[2] + ".asc")), b"does not exist"),
+        ((log, existing), b"exists: refusing to overwrite"),
+    ]
+    for (src, dst), said in cases:
+        p = _run_bytes(root, "export", "--no-progress", src, dst)
+        assert p.returncode == 2, (src, dst, p.stderr)
+        assert p.stdout == b""
+        assert p.stderr.startswith(b"opener export: error: $'") and said in p.stderr, p.stderr
+        assert p.stderr.count(b"\n") == 1 and _no_control_bytes(p.stderr), p.stderr
+        assert b"Traceback" not in p.stderr
+    # nothing written, in OUT's folder or beside it
+    assert set(os.listdir(tmp_path)) == before and set(os.listdir(folder)) == before_out
+    assert existing.read_text() == "mine\n"
+
+
+@pytest.mark.parametrize("name", ["plain.asc", "with space.asc", "it's.asc", "back\\slash\n.asc", "tab\t\x7f.asc",
+                                  "\u00e9t\u00e9\u2028\u202e.asc", os.fsdecode(b"raw\xff\xfe.asc"), "", "-x"])
+def test_shown_names_the_same_file_in_a_shell(name):
+    from vehicle_sim.bench.logs.export import shown
+
+    text = shown(name)
+    assert text.isprintable()
+    back = subprocess.run(["bash", "-c", f"printf %s {text}"], capture_output=True, timeout=10)
+    assert back.stdout == os.fsencode(name), (name, text)
+    if name == "plain.asc":
+        assert text == name   # a safe name is shown as it is
 
 
 def test_an_asc_file_starts_at_its_first_frame_to_the_millisecond(tmp_path):

@@ -189,11 +189,11 @@ def test_valid_values_still_parse():
 TARGET = {"drop": "VEH_Pedals", "delay": "VEH_Pedals", "duplicate": "VEH_Pedals", "corrupt": "ESP_Brake",
           "badcrc": "INV_R_Status", "stale": "BMS_Status", "freeze": "front_stator_c", "jump": "rear_stator_c",
           "nan": "battery_voltage_v", "kill": "ecu", "silence": "plant", "busdown": "", "txfull": "ecu", "noise": "",
-          "spoof": "EM_TorqueCmd", "replay": "EM_TorqueCmd", "forge-stop": ""}
+          "spoof": "EM_TorqueCmd", "replay": "EM_TorqueCmd", "forge-stop": "", "copy": "SIM_FvSync"}
 assert set(TARGET) == set(KINDS)
 PARAM_BAD = {"ms": ["0", "-5"], "fail": ["0", "2.5", "-1", "1001"], "rate": ["0", "-1", "10001"],
              "seed": ["-1", "1.5", "4294967296"], "delta": ["1000001", "-1e7"], "value": ["1e7", "-1000001"],
-             "per_tick": ["0", "1.5", "-1", "1e6"]}
+             "per_tick": ["0", "1.5", "-1", "1e6"], "times": ["0", "1.5", "-1", "11"]}
 
 
 def _spec(kind: str, when: str = "@1-2", extra: str = "") -> str:

@@ -37,11 +37,15 @@ def test_version_on_stdout_exit_0(program, root):
     assert m[2] == can.__version__
 
 
-def test_package_versions_match_pyproject(root):
+def test_the_version_has_one_source_the_pyproject(root):
+    """No package writes its version down: both read the installed metadata, which pip took from
+    pyproject.toml."""
     import firmware_py
     import vehicle_sim
 
     assert firmware_py.__version__ == vehicle_sim.__version__ == _pyproject_version(root)
+    for pkg in ("firmware_py", "vehicle_sim", "dbc"):
+        assert not re.search(r"^__version__\s*=", (root / pkg / "__init__.py").read_text(), re.M), pkg
 
 
 def _undocumented(parser: argparse.ArgumentParser, name: str) -> list[str]:
@@ -117,7 +121,7 @@ def _options(p: argparse.ArgumentParser) -> list[tuple]:
 
 
 def test_a_command_parsed_alone_is_the_command_of_the_whole_parser():
-    """opener builds only the parser of the command it runs (issue 17: a run skips the other
+    """opener builds only the parser of the command it runs (a run skips the other
     commands' imports); that parser is the same as the one in opener --help's."""
     from vehicle_sim.commands import COMMAND_MODULES, build_parser
 
@@ -132,7 +136,7 @@ def test_a_command_parsed_alone_is_the_command_of_the_whole_parser():
 
 def test_an_offline_run_does_not_import_the_rig_the_logs_or_scipy(root):
     """What `opener simulate` loads: the plant, the ECU and the report, not the MCAP reader, the
-    CAN rig or scipy.signal (seconds of a short run's start, issue 17)."""
+    CAN rig or scipy.signal (seconds of a short run's start)."""
     import subprocess
 
     code = ("import sys\nfrom vehicle_sim.commands import main\n"
@@ -143,3 +147,23 @@ def test_an_offline_run_does_not_import_the_rig_the_logs_or_scipy(root):
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["cycle"] == "nedc"
     assert proc.stderr.strip().splitlines()[-1] == "[]"
+
+
+def test_every_option_that_has_a_default_says_it_in_its_help():
+    """A user reading ``opener CMD --help`` learns what happens without the option: every option
+    whose default is a value (not None, not a flag's False) names it in its help."""
+    import argparse
+
+    from vehicle_sim.commands import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    silent = []
+    for name, p in sub.choices.items():
+        for a in p._actions:
+            if (not a.option_strings or a.help in (None, argparse.SUPPRESS) or a.default in (None, False)
+                    or a.default is argparse.SUPPRESS
+                    or isinstance(a, (argparse._HelpAction, argparse._VersionAction, argparse._StoreTrueAction))):
+                continue
+            if "default" not in a.help:
+                silent.append(f"opener {name} {'/'.join(a.option_strings)} (default {a.default!r})")
+    assert not silent, silent

@@ -21,11 +21,11 @@ from vehicle_sim.plant.model import PlantOptions
 BAR = "s of the cycle"  # the bar's unit: in every frame tqdm draws
 
 
-def _with_pty_stderr(root, *args, timeout=120):
+def _with_pty_stderr(root, *args, timeout=120, columns=120):
     """The command in a fresh interpreter, its stderr a terminal (a pty), its stdout a pipe:
     (return code, stdout, what the terminal got)."""
     master, slave = pty.openpty()
-    env = dict(os.environ, COLUMNS="120")
+    env = dict(os.environ, COLUMNS=str(columns))
     p = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", *args], cwd=root, env=env,
                          stdout=subprocess.PIPE, stderr=slave, stdin=subprocess.DEVNULL)
     os.close(slave)
@@ -75,6 +75,25 @@ def test_the_rig_draws_its_bar_too(root, tmp_path):
     assert code == 0, term
     assert "nedc BM13 lockstep" in term and BAR in term
     assert BAR not in out and "log:" in out
+
+
+@pytest.mark.parametrize("columns", [80, 60])
+def test_the_bar_fits_its_terminal_and_keeps_its_end(root, tmp_path, columns):
+    """Each frame the terminal gets fits its width, ends with the bracket that closes the times,
+    and keeps a bar: where words do not fit, the rate's words, the unit, then the description
+    give way (at 80 columns, "nedc BM13 lockstep ... 5.8x real tim" once lost its end)."""
+    import re
+
+    code, _out, term = _with_pty_stderr(root, "run", "--cycle", "nedc", "--duration", "5", "--embedded",
+                                       "--no-reference", "--log", tmp_path / "p.mcap", columns=columns)
+    assert code == 0, term
+    frames = [re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", f).strip() for f in re.split(r"[\r\n]", term)]
+    frames = [f for f in frames if "%|" in f]
+    assert frames, term
+    for f in frames:
+        assert len(f) <= columns and f.endswith("]") and re.search(r"%\|.{8,}\| ", f), (columns, f)
+    if columns == 80:
+        assert any("nedc BM13 lockstep" in f for f in frames), frames
 
 
 def test_no_bar_where_stderr_is_no_terminal(opener_process):

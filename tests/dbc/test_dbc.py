@@ -65,7 +65,7 @@ def test_e2e_frames_check_and_detect_corruption():
     assert m.check(data[:-1]) == "length"
 
 
-MSGS = [m for m in DB.messages]
+MSGS = list(DB.messages)
 
 
 @settings(max_examples=300, deadline=None)
@@ -83,8 +83,11 @@ def test_fast_codec_equals_cantools(msg, data):
     values = {}
     for s in msg.signals:
         lo, hi = s.minimum, s.maximum
-        values[s.name] = data.draw(st.integers(0, 1000)) / 1000 * (hi - lo) + lo
-    ref_bytes = msg.encode({k: v for k, v in values.items()}, scaling=True, strict=False)
+        # (a 64-bit raw signal's maximum, 2^64 - 1, is 2^64 as a float, one past what cantools encodes:
+        # the value just below it in floats is the top of its range)
+        top = math.nextafter(hi, lo) if s.length > 53 else hi
+        values[s.name] = min(data.draw(st.integers(0, 1000)) / 1000 * (hi - lo) + lo, top)
+    ref_bytes = msg.encode(dict(values.items()), scaling=True, strict=False)
     ours_bytes = codec.encode(values, counter=int(values.get("e2e_counter", 0)))
     if not codec.protected:
         dec_a, dec_b = codec.decode(ours_bytes), msg.decode(ref_bytes, decode_choices=False)

@@ -220,11 +220,17 @@ def test_a_queue_that_never_drains_gives_frames_up_without_blocking(pair):
     p = pair(["txfull:plant,fail=1000"])
     stats = SendStats()
     m = can.Message(arbitration_id=PEDALS.frame_id, data=PEDALS.encode({}, 0), is_extended_id=False)
+    from dbc.bus import BACKOFF_S
+
     t0 = time.perf_counter()
     results = [send_with_retry(p.tx, m, stats) for _ in range(12)]  # one tick of the plant's frames
     dt = time.perf_counter() - t0
     assert not any(results) and stats.dropped == 12
-    assert dt < 0.008  # the first frame waits ~3.7 ms, the rest of the step goes at once
+    # Only the first frame backs off (its retries); the other 11 get one try each: 13 tries in all,
+    # not 12 x (1 + retries). The time, for the reader (a loaded machine stretches it): the first
+    # frame's back-off, the rest at once.
+    assert stats.retries == len(BACKOFF_S) and sum(stats.errors.values()) == len(BACKOFF_S) + 1 + 11, stats.errors
+    assert dt < 12 * sum(BACKOFF_S), dt   # far less than every frame backing off
 
 
 def test_bus_down_fails_sends_at_once_and_reports_once_on_receive(pair):

@@ -251,11 +251,11 @@ def test_a_dbc_without_any_e2e_runs_with_one_warning_line(tmp_path, capsys, monk
     assert not codec.protected and len(warnings) == 1 and "no E2E-protected message" in warnings[0]
     from vehicle_sim.commands import run as run_cmd
 
-    class Started(OpenerError):
+    class StartedError(OpenerError):
         pass
 
     def started(cfg, stop, log=print, **kw):
-        raise Started("the run would start here")
+        raise StartedError("the run would start here")
 
     monkeypatch.setattr(run_cmd.session, "run", started)
     rc, err, _ = _main(["run", "--cycle", "nedc", "--duration", "1", "--embedded", "--dbc", str(p),
@@ -382,7 +382,7 @@ def test_a_mutated_dbc_loads_or_is_refused_in_one_line(tmp_path_factory, text):
     finally:
         assert time.monotonic() - t0 < 5
     for m in codec.messages:  # what loaded encodes and decodes without raising
-        data = m.encode({s: math.nan for s in m.signal_names}, 3)
+        data = m.encode(dict.fromkeys(m.signal_names, math.nan), 3)
         assert len(data) == m.length and set(m.decode(data)) == set(m.signal_names)
 
 

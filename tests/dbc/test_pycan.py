@@ -29,7 +29,7 @@ def test_mf4_is_loaded_where_it_is_asked_for():
 
 
 def test_the_packages_do_not_import_python_can_until_it_is_used():
-    """import_can only arranges how python-can loads (issue 17: a run without a bus skips its
+    """import_can only arranges how python-can loads (a run without a bus skips its
     0.6 s); python-can loaded later still leaves asammdf out, and with its own loader's files."""
     got = _fresh("import sys, dbc, firmware_py, vehicle_sim\nprint('can' in sys.modules)\n"
                  "import can\nfrom can.io import mf4\n"

@@ -93,7 +93,7 @@ def test_a_forger_with_the_next_freshness_byte_never_gets_through():
 
 
 def test_a_frame_copied_to_another_id_does_not_verify_there():
-    plant, ecu = session_pair(CODEC)
+    plant, _ecu = session_pair(CODEC)
     frame = sync_data(CODEC, 7, 0, plant)
     ack = CODEC["EM_Ack"]
     assert plant.verify(ack, frame) == "bad_mac"  # same layout, another SecOCDataId (and another key)
@@ -129,18 +129,16 @@ def test_replayed_handshake_frames_change_nothing():
     ecu.on_sync(conf)
     session = ecu.session
     assert ecu.verify(PEDALS, pedals(plant)) is None
-    # An attacker replays the whole handshake: the ECU answers the old request with a fresh
-    # nonce; the old confirm is bound to the old nonce; the plant wants no response.
-    answer = ecu.on_sync(req)
-    assert len(answer) == 1 and ecu.on_sync(conf) == [] and plant.on_sync(resp) == []
-    assert plant.on_sync(answer[0][1]) == []
+    # An attacker replays the whole handshake: the request of the session in use is not even
+    # answered; the confirm was for an answer of the epoch before; the plant wants no response.
+    assert ecu.on_sync(req) == [] and ecu.on_sync(conf) == [] and plant.on_sync(resp) == []
     assert ecu.session == plant.session == session
     assert ecu.verify(PEDALS, pedals(plant)) is None
-    assert ecu.sync_rejected == 1 and plant.sync_rejected == 2
+    assert ecu.sync_rejected == 2 and plant.sync_rejected == 1
 
 
 def test_forged_handshake_frames_are_refused():
-    plant, ecu = session_pair(CODEC)
+    _plant, ecu = session_pair(CODEC)
     session = ecu.session
     hs = CODEC["SIM_FvSync"]
     for kind in (REQUEST, CONFIRM):
@@ -214,6 +212,7 @@ SECRET = "00112233445566778899aabbccddeeff"
 def test_a_bad_key_file_is_one_line_without_a_key_in_it(tmp_path, text, why):
     p = tmp_path / "k.toml"
     p.write_text(text)
+    p.chmod(0o600)
     with pytest.raises(KeyFileError, match=why) as e:
         load_keys(p)
     assert "\n" not in str(e.value) and SECRET not in str(e.value) and SECRET[:-1] not in str(e.value)
@@ -225,6 +224,7 @@ def test_key_files_that_are_not_files_are_refused(tmp_path):
             load_keys(p)
     big = tmp_path / "big.toml"
     big.write_text("# " + "x" * (70 << 10))
+    big.chmod(0o600)
     with pytest.raises(KeyFileError, match="larger than"):
         load_keys(big)
     if os.path.exists("/dev/zero"):
@@ -235,6 +235,7 @@ def test_key_files_that_are_not_files_are_refused(tmp_path):
 def test_a_key_file_without_a_node_the_matrix_needs_is_refused(tmp_path):
     p = tmp_path / "k.toml"
     p.write_text(f'[keys]\nEM = "{SECRET}"\n')
+    p.chmod(0o600)
     with pytest.raises(KeyFileError, match="no key for ESP, SIM, VEHICLE"):
         SecOC(CODEC, load_keys(p), "plant")
 
@@ -244,7 +245,7 @@ def test_new_keys_writes_a_private_file_and_never_overwrites(tmp_path, capsys):
     assert main(["new-keys", str(p)]) == 0
     assert stat.S_IMODE(p.stat().st_mode) == 0o600
     keys = load_keys(p)
-    assert not keys.development and set(keys.keys) == {"SIM", "VEHICLE", "ESP", "EM"}
+    assert not keys.development and set(keys.keys) == {"SIM", "VEHICLE", "ESP", "EM", "XCP"}   # XCP: seed & key
     before = p.read_bytes()
     with pytest.raises(SystemExit) as e:
         main(["new-keys", str(p)])

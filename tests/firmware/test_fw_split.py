@@ -71,7 +71,7 @@ def test_threshold_time_combines_both(cal):
     n = 3000.0
     f, g = hysteresis_bounds(threshold_torque(mm, n), n, d.alpha_nm, d.beta_nm, mm.envelope.max_speed_rpm)
     torques = [f + 1 if (k // 50) % 2 else g - 1 for k in range(3000)]  # out of the band every 0.5 s
-    u, st = run(d, mm, torques, n)
+    u, _st = run(d, mm, torques, n)
     t_sw = np.nonzero(np.diff(u) != 0)[0] * 0.01
     assert np.min(np.diff(t_sw)) >= d.dt_s - 1e-9
 
@@ -99,7 +99,7 @@ def test_a_demand_one_motor_cannot_carry_forces_two_motors(cal):
 
 
 def test_first_decision_is_not_a_switch(cal):
-    u, st = run(cal.design("BM5"), cal.motor_map, [10.0])
+    _u, st = run(cal.design("BM5"), cal.motor_map, [10.0])
     assert st.switches == 0
 
 

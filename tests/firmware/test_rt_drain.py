@@ -1,4 +1,4 @@
-"""The real-time loop's reading of frames, on a simulated clock (issue 13).
+"""The real-time loop's reading of frames, on a simulated clock.
 
 A frame is stamped with the tick the ECU reads it in. The loop used to read
 until the queue was empty before it stepped: an ECU that reads more slowly
@@ -92,7 +92,7 @@ def run_on_simulated_clock(monkeypatch, frames, read_s, duration_s, late=None, s
     monkeypatch.setattr(rtmod, "sleep_until", sleep_until)
     modes = []
     rt = rtmod.EcuRuntime(EnergyManager(load_calibration(), "BM13"), default_codec(), SlowReader(frames, clock, read_s),
-                          state_sink=lambda snap: modes.append(snap[3].ecu_mode), secoc=secoc)
+                          state_sink=lambda snap: modes.append(snap.outputs.ecu_mode), secoc=secoc)
     s = rt.run_realtime(duration_s, rt=False)
     return s, modes
 

@@ -1,5 +1,6 @@
 """Input supervision of the ECU: E2E checks per frame, timeouts per message, substitutes, safe stop."""
 
+import itertools
 import math
 
 import pytest
@@ -219,7 +220,7 @@ def test_safe_stop_ramps_torque_to_zero_within_100_ms_and_back_in_after_recovery
     assert zero - safe <= round(SUP.safe_stop_ramp_s / 0.01)
     # monotone ramp down, never a step up while stopping
     ramp = [t for _, t in torque[safe:zero + 1]]
-    assert all(b <= a + 1e-9 for a, b in zip(ramp, ramp[1:]))
+    assert all(b <= a + 1e-9 for a, b in itertools.pairwise(ramp))
     back = next(k for k in range(200, 300) if torque[k][0] == EcuMode.NORMAL)
     # ramps in over recover_ramp_s: no jump of the car when the pedal comes back
     assert torque[back][1] < 0.1 * t_normal
@@ -232,5 +233,5 @@ def test_the_dbc_documents_the_validity_bit_order_the_ecu_uses():
     from dbc import load_database
 
     comment = load_database().get_message_by_name("EM_Status2").get_signal_by_name("input_validity").comment
-    documented = dict((int(i), n) for i, n in re.findall(r"(\d+) ([A-Z]+_\w+)", comment))
+    documented = {int(i): n for i, n in re.findall(r"(\d+) ([A-Z]+_\w+)", comment)}
     assert documented == dict(enumerate(m.name for m in input_messages(CODEC)))

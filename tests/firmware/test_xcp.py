@@ -5,16 +5,19 @@ master from PyPI, over a python-can bus against the ECU's own runtime."""
 
 from __future__ import annotations
 
+import importlib.util
 import struct
 import threading
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import can
 import numpy as np
 import pytest
 
 from dbc.codec import default_codec
+from dbc.secoc import load_keys
 from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.signals import EcuMode, Inputs, Outputs
@@ -29,17 +32,48 @@ from firmware_py.xcp import (
     ERR_SEQUENCE,
     ERR_WRITE_PROTECTED,
     ecu_slave,
+    unlock_key,
 )
 from firmware_py.xcp_image import CAL_BASE, MEAS_BASE
 
 CAL = load_calibration()
 
 
+DEV_XCP_KEY = load_keys().keys["XCP"]
+
+
+def unlock(x, resource: int, key: bytes = DEV_XCP_KEY) -> bytes:
+    """GET_SEED (first part, then the remaining ones), UNLOCK with AES-128-CMAC(key, seed) in 6-byte parts:
+    the last answer."""
+    r = cmd(x, 0xF8, 0, resource)
+    assert r[0] == 0xFF, r.hex()
+    total, seed = r[1], r[2:]
+    while len(seed) < total:
+        r = cmd(x, 0xF8, 1, resource)
+        seed += r[2:2 + min(6, total - len(seed))]
+    k = unlock_key(bytes(seed), key)
+    for i in range(0, 16, 6):
+        r = cmd(x, 0xF7, 16 - i, *k[i:i + 6])
+    return r
+
+
+class Clock:
+    """A master that sends a command every 10 ms (one per real-time tick): within the command budget."""
+
+    def __init__(self, dt: float = 0.01) -> None:
+        self.t, self.dt = 0.0, dt
+
+    def __call__(self) -> float:
+        self.t += self.dt
+        return self.t
+
+
 @pytest.fixture
 def ecu():
     em = EnergyManager(CAL, "BM13")
-    x = ecu_slave(em)
+    x = ecu_slave(em, clock=Clock())
     assert x.command(bytes((0xFF, 0))) == [bytes((0xFF, 0x05, 0x80, 8, 8, 0, 1, 1))]
+    assert unlock(x, 0x01) == bytes((0xFF, 0x04)) and unlock(x, 0x04) == bytes((0xFF, 0x00))
     return em, x
 
 
@@ -158,17 +192,25 @@ def test_writes_outside_the_image_to_measurements_and_to_read_only_axes_are_refu
     assert cmd(x, 0xF5, 8) == bytes((0xFE, ERR_OUT_OF_RANGE))          # more than a CTO holds
 
 
-def test_no_calibration_change_while_the_ecu_is_in_safe_stop(ecu):
+def test_no_calibration_change_while_the_ecu_is_in_safe_stop_but_the_reference_page_always(ecu):
     em, x = ecu
+    download(x, addr(x, "BM13.alpha_nm"), struct.pack("<d", 25.0))
+    x.apply_pending(9)
     x.sample(10, Inputs(), Outputs(ecu_mode=int(EcuMode.SAFE_STOP)))
-    assert download(x, addr(x, "supervision.safe_stop_ramp_s"), struct.pack("<d", 5.0))[-1] == \
+    assert download(x, addr(x, "supervision.safe_stop_ramp_s"), struct.pack("<d", 0.15))[-1] == \
         bytes((0xFE, ERR_RES_TEMP_NOT_ACCESSIBLE))
-    assert cmd(x, 0xEB, 0x01, 0, 1) == bytes((0xFE, ERR_RES_TEMP_NOT_ACCESSIBLE))   # nor a page switch
-    assert upload(x, addr(x, "BM13.alpha_nm"), 8) == struct.pack("<d", 40.0)          # reading is fine
+    assert upload(x, addr(x, "BM13.alpha_nm"), 8) == struct.pack("<d", 25.0)          # reading is fine
+    # the way back to the shipped calibration is always open: the copy, and the ECU onto the reference page
+    assert cmd(x, 0xE4, 0, 1, 0, 0) == b"\xff"
+    (rec,) = x.apply_pending(11)
+    assert (rec["symbol"], rec["new"]) == ("BM13.alpha_nm", 40.0) and em.design.alpha_nm == 40.0
+    assert cmd(x, 0xEB, 0x01, 0, 1) == b"\xff"
+    assert cmd(x, 0xEB, 0x01, 0, 0) == bytes((0xFE, ERR_RES_TEMP_NOT_ACCESSIBLE))   # not back off it
     x.sample(11, Inputs(), Outputs(ecu_mode=int(EcuMode.NORMAL)))
-    assert download(x, addr(x, "supervision.safe_stop_ramp_s"), struct.pack("<d", 5.0))[-1] == b"\xff"
+    assert cmd(x, 0xEB, 0x01, 0, 0) == b"\xff"
+    assert download(x, addr(x, "supervision.safe_stop_ramp_s"), struct.pack("<d", 0.15))[-1] == b"\xff"
     x.apply_pending(12)
-    assert em.sup.safe_stop_ramp_s == 5.0
+    assert em.sup.safe_stop_ramp_s == 0.15
 
 
 def test_the_reference_page_and_copying_it_back(ecu):
@@ -215,8 +257,9 @@ def test_the_active_design_and_a_split_table_cell_are_calibratable(ecu):
 
 def test_a_predictive_design_is_refused_by_an_ecu_without_the_predictor():
     em = EnergyManager(replace(CAL, predictors=None), "BM13")
-    x = ecu_slave(em)
+    x = ecu_slave(em, clock=Clock())
     x.command(bytes((0xFF, 0)))
+    unlock(x, 0x01)
     r = download(x, x.layout.by_name["strategy.active"].address, bytes((list(CAL.ecu.designs).index("PRED2"),)))
     assert r == [bytes((0xFE, ERR_OUT_OF_RANGE))] and em.design.name == "BM13"
 
@@ -242,7 +285,7 @@ def test_dynamic_daq_sequence_limits_and_the_dtos_of_the_10ms_event(ecu):
     assert cmd(x, 0xE1, 0xFF, 4, 0, *struct.pack("<I", addr(x, "u_f"))) == bytes((0xFE, ERR_DAQ_CONFIG))  # 8 > 7 bytes
     assert cmd(x, 0xDE, 2, 0, 0) == bytes((0xFE, ERR_DAQ_CONFIG))        # no event yet
     assert cmd(x, 0xE0, 0x00, 0, 0, 1, 0, 1, 0) == bytes((0xFE, ERR_OUT_OF_RANGE))  # event 1: none
-    assert cmd(x, 0xE0, 0x10, 0, 0, 0, 0, 1, 0) == bytes((0xFE, 0x27))   # time stamps: ERR_MODE_NOT_VALID
+    assert cmd(x, 0xE0, 0x02, 0, 0, 0, 0, 1, 0) == bytes((0xFE, 0x27))   # STIM: ERR_MODE_NOT_VALID
     assert cmd(x, 0xE0, 0x00, 0, 0, 0, 0, 2, 0) == b"\xff"               # event 0, every 2nd step
     assert cmd(x, 0xDE, 2, 0, 0) == b"\xff\x00"                           # selected; first PID 0
     assert x.sample(1, Inputs(), Outputs()) == []                         # not started yet
@@ -257,16 +300,26 @@ def test_dynamic_daq_sequence_limits_and_the_dtos_of_the_10ms_event(ecu):
 
 
 # -- pyxcp against the ECU's runtime ----------------------------------------------------
-pyxcp = pytest.importorskip("pyxcp")
 
 
-def _pyxcp_app():
+def _session_module():
+    spec = importlib.util.spec_from_file_location("xcp_session", Path(__file__).resolve().parents[2] / "scripts" /
+                                                  "xcp_session.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _pyxcp_app(k_xcp: bytes | None = None):
     from pyxcp.config import create_application_from_config, set_application
 
     codec = default_codec()
+    general = {"disable_error_handling": True}
+    if k_xcp is not None:
+        general["seed_n_key_function"] = _session_module().seed_n_key(k_xcp)
     app = create_application_from_config({"Transport": {"CAN": {
         "can_id_master": codec["XCP_Cmd"].frame_id, "can_id_slave": codec["XCP_Res"].frame_id,
-        "max_dlc_required": True}}, "General": {"disable_error_handling": True}})
+        "max_dlc_required": True}}, "General": general})
     app.transport.timeout = 1.0
     set_application(app)   # pyxcp's global (its DAQ processor asks for it; otherwise it parses sys.argv)
     return app
@@ -295,12 +348,13 @@ def _serve(ch: str, stop: threading.Event, x) -> None:
 
 
 def test_pyxcp_uploads_downloads_measures_and_gets_the_standard_errors():
+    pytest.importorskip("pyxcp")
     from pyxcp.daq_stim import DaqList, DaqOnlinePolicy
     from pyxcp.master import Master
     from pyxcp.types import XcpResponseError
 
     em = EnergyManager(CAL, "BM13")
-    x = ecu_slave(em)
+    x = ecu_slave(em, clock=Clock())
     lay = x.layout
     ch = f"xcp-{time.monotonic_ns()}"
     stop = threading.Event()
@@ -312,9 +366,11 @@ def test_pyxcp_uploads_downloads_measures_and_gets_the_standard_errors():
         def on_daq_list(self, n, ts0, ts1, payload):
             samples.append(payload)
 
-    app = _pyxcp_app()
+    session = _session_module()
+    app = _pyxcp_app(DEV_XCP_KEY)
     names = ("tick", "u_f", "torque_cmd_front_nm", "torque_cmd_rear_nm")
-    policy = Collect([DaqList(name="em", event_num=0, stim=False, enable_timestamps=False, priority=0, prescaler=1,
+    # 4 FLOAT32/ULONG signals are 4 DTOs a cycle: every 3rd step keeps them within the DAQ budget (5 % of the bus)
+    policy = Collect([DaqList(name="em", event_num=0, stim=False, enable_timestamps=False, priority=0, prescaler=3,
                               measurements=[(n, lay.by_name[n].address, 0, "U32" if n == "tick" else "F32")
                                             for n in names])])
     a = lay.by_name["BM13.alpha_nm"].address
@@ -326,9 +382,13 @@ def test_pyxcp_uploads_downloads_measures_and_gets_the_standard_errors():
             assert m.identifier(0x01) == lay.epk
             m.setMta(a)
             assert struct.unpack("<dd", m.fetch(16)) == (40.0, 10.0)
+            assert m.getStatus().resourceProtectionStatus.calpag    # locked until seed & key
+            session.unlock(m)
+            st = m.getStatus().resourceProtectionStatus
+            assert not st.calpag and not st.daq
             policy.setup()
             policy.start()
-            time.sleep(0.3)
+            time.sleep(0.6)
             m.setMta(a)
             m.download(struct.pack("<d", 22.5)[:6])
             m.download(struct.pack("<d", 22.5)[6:])
@@ -400,10 +460,11 @@ def test_the_a2l_parses_with_pya2ldb_and_says_what_the_image_holds(tmp_path):
 def test_the_pedal_map_stays_rising(ecu):
     em, x = ecu
     it = x.layout.by_name["pedal.torque_fraction"]
-    assert download(x, it.address, struct.pack("<d", 0.9))[-1] == bytes((0xFE, ERR_OUT_OF_RANGE))   # above its next point
-    assert download(x, it.address + 8, struct.pack("<d", 0.4))[-1] == b"\xff"
+    assert download(x, it.address, struct.pack("<d", 0.9))[-1] == bytes((0xFE, ERR_OUT_OF_RANGE))   # torque at 0 %
+    assert download(x, it.address + 8, struct.pack("<d", 0.4))[-1] == bytes((0xFE, ERR_OUT_OF_RANGE))  # 40 % at 2 %
+    assert download(x, it.address + 8, struct.pack("<d", 0.03))[-1] == b"\xff"
     x.apply_pending(1)
-    assert em.pedal_y[1] == 0.4
+    assert em.pedal_y[1] == 0.03
 
 
 def test_a_hostile_master_gets_answers_never_an_exception_nor_a_value_outside_its_limits():
@@ -413,7 +474,7 @@ def test_a_hostile_master_gets_answers_never_an_exception_nor_a_value_outside_it
     from hypothesis import strategies as st
 
     em = EnergyManager(CAL, "BM13")
-    x = ecu_slave(em)
+    x = ecu_slave(em, clock=Clock())
     lay = x.layout
     hot = [lay.by_name[n].address for n in ("BM13.alpha_nm", "strategy.active", "derating.stator_start_c")]
     pid = st.sampled_from([0xFF, 0xFE, 0xFD, 0xFA, 0xF6, 0xF5, 0xF4, 0xF0, 0xEB, 0xEA, 0xE4, 0xE2, 0xE1, 0xE0, 0xDE,
@@ -424,7 +485,10 @@ def test_a_hostile_master_gets_answers_never_an_exception_nor_a_value_outside_it
     @settings(max_examples=300, deadline=None)
     @given(st.lists(packet, max_size=40), st.integers(0, 3))
     def run(packets, mode):
-        x.command(bytes((0xFF, 0)))
+        if not x.connected:
+            x.command(bytes((0xFF, 0)))
+            unlock(x, 0x01)
+            unlock(x, 0x04)
         for p in packets:
             for r in x.command(p):
                 assert 1 <= len(r) <= 8 and r[0] in (0xFF, 0xFE)

@@ -1,5 +1,7 @@
 """Front dog clutch: state sequence, timing, spin-down and synchronisation energy."""
 
+import itertools
+
 import pytest
 
 from vehicle_sim.plant.model import Clutch, Plant, PlantInputs, PlantOptions
@@ -27,7 +29,7 @@ def test_open_spin_down_sync_engage_sequence(plant, params):
     s = plant.initial_state()
     s.v = V
     s.w_front = plant.lon.motor_speed(V)
-    s, warm = cruise(plant, s, True, 20)
+    s, _warm = cruise(plant, s, True, 20)
     assert s.clutch == Clutch.CLOSED and s.m_front > 19.0
 
     # open: torque to zero while the dog teeth travel (0.1 s), then open
@@ -39,7 +41,7 @@ def test_open_spin_down_sync_engage_sequence(plant, params):
     # open: no power drawn, the rotor spins down by its own drag
     s, spin = cruise(plant, s, False, 300)
     w = [st.w_front for st, _ in spin]
-    assert all(b <= a for a, b in zip(w, w[1:])) and w[-1] < w[0] - 20
+    assert all(b <= a for a, b in itertools.pairwise(w)) and w[-1] < w[0] - 20
     assert all(sens.p_el_front == 0.0 for _, sens in spin)
     assert all(st.m_front == 0.0 for st, _ in spin)
 
@@ -81,7 +83,7 @@ def test_sync_request_without_close_holds_speed_but_not_teeth(plant):
     s.v = V
     s.clutch = int(Clutch.OPEN)
     s.w_front = 100.0
-    s, out = cruise(plant, s, False, 100, sync_request=True)
+    s, _out = cruise(plant, s, False, 100, sync_request=True)
     assert s.clutch == Clutch.SYNCHRONISING
     assert abs(s.w_front - plant.lon.motor_speed(V)) < 8.0
 

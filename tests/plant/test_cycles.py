@@ -51,7 +51,7 @@ def test_stand_ins_have_grade_and_close_their_altitude():
 
 def test_resample_to_10ms():
     c = nedc()
-    t, v, g = c.resample(0.01)
+    t, v, _g = c.resample(0.01)
     assert t[1] - t[0] == pytest.approx(0.01) and len(t) == 118001
     assert v[1150] == pytest.approx(15 * (11.5 - 11) / 4 / 3.6)  # on the first ramp, 0 -> 15 km/h over 11-15 s
 

@@ -50,7 +50,7 @@ def test_both_motors_recuperate_option(params):
 @pytest.mark.parametrize("n", [0, 1, 7, 50_000])
 def test_the_pedal_jitter_filter_is_scipys_lfilter_to_the_bit(n):
     """ou_filter stands in for scipy.signal.lfilter([1], [1, -a], w) to spare every run
-    scipy.signal's import (issue 17): the same numbers, bit for bit."""
+    scipy.signal's import: the same numbers, bit for bit."""
     from scipy.signal import lfilter
 
     w = np.random.default_rng(n).standard_normal(n) * 0.1

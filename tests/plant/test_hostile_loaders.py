@@ -19,13 +19,13 @@ import struct
 import subprocess
 import sys
 import time
+import tomllib
 import zipfile
 from dataclasses import fields, is_dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
-import tomllib
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from numpy.lib import format as npy
@@ -341,7 +341,7 @@ def test_property_a_mutated_parameter_file_loads_within_range_or_is_refused(tmp_
     (lambda t: t.replace("alpha_per_s = 3.85e-3", "alpha_per_s = {a = 1}"), "expected a finite number"),
     (lambda t: t.replace("alpha_per_s = 3.85e-3", "alpha_per_s = nan"), "expected a finite number, got nan"),
     (lambda t: t.replace("dt_s = 30.0", "dt_s = 1e9"), "designs.BM6.dt_s: must be <= 600"),
-    (lambda t: t.replace("miss_periods = 3", "miss_periods = 1e300"), "supervision.miss_periods: must be <= 100"),
+    (lambda t: t.replace("miss_periods = 3", "miss_periods = 1e300"), "supervision.miss_periods: must be <= 5"),
     (lambda t: t.replace('description = "front motor only"', "description = [1, 2]"), "designs.BM3.description"),
 ])
 def test_ecu_calibration_typos_and_hostile_values_are_refused(tmp_path, edit, says):
@@ -770,8 +770,8 @@ def _cycle_ok(c: Cycle) -> None:
     assert isinstance(c, Cycle) and 2 <= len(c.time_s) <= cycles.MAX_CYCLE_ROWS
     for a in (c.time_s, c.speed_kmh, c.grade_pct):
         assert a.dtype == np.float64 and np.all(np.isfinite(a))
-    assert 0 <= c.time_s[0] and c.time_s[-1] <= cycles.MAX_CYCLE_S and np.all(np.diff(c.time_s) > 0)
-    assert np.all((0 <= c.speed_kmh) & (c.speed_kmh <= 250)) and np.all(np.abs(c.grade_pct) <= 30)
+    assert c.time_s[0] >= 0 and c.time_s[-1] <= cycles.MAX_CYCLE_S and np.all(np.diff(c.time_s) > 0)
+    assert np.all((c.speed_kmh >= 0) & (c.speed_kmh <= 250)) and np.all(np.abs(c.grade_pct) <= 30)
 
 
 CSV_FIELD = st.one_of(

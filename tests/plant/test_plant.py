@@ -27,7 +27,7 @@ def test_step_is_a_pure_function_of_state_and_inputs(params):
 
 
 def test_the_step_after_esp_request_is_the_step_without_it(params):
-    """The plant reuses ESP-hev's answer of esp_request for the same state and pedal (issue 17):
+    """The plant reuses ESP-hev's answer of esp_request for the same state and pedal:
     a step is bit for bit the same with and without the question asked first, and a state
     changed after the question (a test, a fault injector) is worked out afresh."""
     s0 = Plant(params).initial_state()

@@ -84,7 +84,7 @@ def test_iron_loss_follows_the_d_axis_flux(motor):
     # below field weakening the air-gap flux is the magnet's: P_fe ~ phi²
     w = 200.0
     cold, hot = motor.losses(0.0, w, 20, 20, 305)[1], motor.losses(0.0, w, 20, 120, 305)[1]
-    assert cold == pytest.approx((kh * w + ke * w * w))
+    assert cold == pytest.approx(kh * w + ke * w * w)
     assert hot == pytest.approx((kh * w + ke * w * w) * 0.9 ** 2)
     # above w_fw = 430 rad/s (zero torque, 305 V, 20 °C) w psi_d is held at the voltage limit:
     # psi_d / psi_m0 = 430 / w, and I_d = I_ch (1 - 430 / w)

@@ -23,8 +23,9 @@ from firmware_py.shell import OneLineParser, add_debug_arg, run_main
 # "-" for "_". A command imports only its own module: every module at each start cost a run
 # of `opener simulate` 2.6 s of imports it did not use (analyze's MCAP reader, the rig, tqdm).
 COMMAND_MODULES = ("cycles", "simulate", "run", "study", "optimize", "train_predictor", "track", "analyze",
-                   "ecu", "sim", "replay", "record", "export", "a2l")
+                   "ecu", "sim", "replay", "record", "export", "a2l", "keys")
 PROCESS_MODULES = ("ecu", "sim")  # the two process programs: they take their arguments untouched
+PLOTTING = ("study", "optimize", "train-predictor", "analyze", "track")  # commands that may draw figures
 
 
 def command_module(name: str) -> ModuleType:
@@ -59,4 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     # A known command's name (not an option, not a typo): parse with its parser alone.
     only = name if name in COMMAND_MODULES and argv[lead] == name.replace("_", "-") else None
     args = build_parser(only).parse_args(argv)
+    if args.command in PLOTTING:
+        from vehicle_sim.bench.offline.plotstyle import matplotlib_dirs_usable
+
+        matplotlib_dirs_usable(lambda line: print(f"opener {args.command}: {line}", file=sys.stderr))
     return run_main(f"opener {args.command}", args.func, args, debug=args.debug)

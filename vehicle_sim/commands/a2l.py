@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -21,6 +22,7 @@ def add_subparser(subparsers) -> None:
                     "and measure the ECU over XCP on CAN (python -m firmware_py --xcp, opener run --xcp). It is "
                     "made from the same description as the ECU's memory image, for the calibration given; its "
                     "name is the image's identifier, which GET_ID returns. docs/xcp.md.")
+    p.add_argument("file", type=Path, nargs="?", metavar="FILE", help="where to write it (as -o FILE)")
     p.add_argument("-o", "--output", type=Path, metavar="FILE",
                    help="where to write it (default: <identifier>.a2l in the current directory; - for stdout)")
     p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
@@ -29,6 +31,10 @@ def add_subparser(subparsers) -> None:
 
 
 def _do_a2l(args: argparse.Namespace) -> int:
+    if args.file is not None:
+        if args.output is not None and args.output != args.file:
+            raise OpenerError(f"two files to write: {args.file} and -o {args.output} (name one)")
+        args.output = args.file
     lay = Layout(resolve_calibration(args))
     text = a2l_text(lay, version=__version__)
     if args.output is not None and str(args.output) == "-":
@@ -38,7 +44,13 @@ def _do_a2l(args: argparse.Namespace) -> int:
     if out.is_dir():
         raise OpenerError(f"{out} is a directory: name the file to write (-o FILE)")
     try:
-        with open(out, "w" if args.overwrite else "x", encoding="ascii") as fh:
+        # Never through a symbolic link (it could point anywhere the user may write): O_NOFOLLOW,
+        # and --overwrite replaces the file's contents, not what a link names.
+        flags = os.O_WRONLY | os.O_CREAT | os.O_NOFOLLOW | (os.O_TRUNC if args.overwrite else os.O_EXCL)
+        if out.is_symlink():
+            raise OpenerError(f"{out} is a symbolic link: refusing to write through it (name the file itself)")
+        fd = os.open(out, flags, 0o644)
+        with os.fdopen(fd, "w", encoding="ascii") as fh:
             fh.write(text)
     except FileExistsError:
         raise OpenerError(f"{out} exists: refusing to overwrite it (choose another file, or add --overwrite)") from None

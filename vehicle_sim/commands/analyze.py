@@ -4,6 +4,7 @@ tables 5.1/5.2, fig. 5.2-5.5."""
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from dbc import DbcError
@@ -33,10 +34,10 @@ def add_subparser(subparsers) -> None:
                         "EM_Status.u_f)")
     p.add_argument("--label", action="append", metavar="NAME",
                    help="strategy of each log, in order (default: the log's metadata, else its file name)")
-    p.add_argument("--reference", default="BM5", metavar="NAME", help="the strategy improvements are against (BM5)")
+    p.add_argument("--reference", default="BM5", metavar="NAME", help="the strategy improvements are against (default BM5)")
     p.add_argument("--time", choices=("auto", "sim", "log"), default="auto",
-                   help="time base: sim = lock-step ticks x 10 ms, log = the recorder's time; auto: sim where the "
-                        "log has ticks")
+                   help="time base: sim = lock-step ticks x 10 ms, log = the recorder's time; auto (the default): sim "
+                        "where the log has ticks")
     p.add_argument("--sigma-floor", type=finite_float(*SIGMA_FLOOR_KMH, unit="km/h"), default=0.0, metavar="KMH",
                    help="lower bound on σ (km/h) where runs are nearly identical (default 0, the thesis)")
     p.add_argument("--out", type=Path, metavar="DIR", help=f"tables, CSV, JSON and plots (default analysis/ in {LOG_DIR_RULE})")
@@ -98,6 +99,11 @@ def _do_analyze(args: argparse.Namespace) -> int:
                 bar.update()
         except OSError as exc:
             raise OpenerError(f"cannot write to {out}: {exc.strerror or exc}", EXIT_FAILED) from None
+    # What a log lacks comes first: every figure below is computed across the holes.
+    for r in runs:
+        if r.lacks:
+            print(f"{'INCOMPLETE LOG' if r.incomplete else 'WARNING'}: {r.path}: {r.lacks}",
+                  file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print_json([{"course": a.course, "step_m": a.step_m, "length_m": float(a.s[-1]), "table": a.table(args.reference),
                      "runs": [r.__dict__ for r in a.rows], "notes": a.notes} for a in results])

@@ -6,10 +6,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from dbc.errors import EXIT_FAILED, EXIT_OK
+from dbc.errors import EXIT_FAILED, EXIT_OK, OpenerError
 from vehicle_sim.bench.logs import export
 from vehicle_sim.commands import progress
-from vehicle_sim.commands.options import SignalStop, refuse_existing_log
+from vehicle_sim.commands.options import SignalStop
 
 
 def add_subparser(subparsers) -> None:
@@ -32,17 +32,27 @@ def add_subparser(subparsers) -> None:
 
 
 def _do_export(args: argparse.Namespace) -> int:
+    try:
+        return _export(args)
+    except OpenerError as exc:
+        # the last guard of the one-line error: a message made elsewhere with a name in it
+        exc.args = (export.one_line(str(exc)),)
+        raise
+
+
+def _export(args: argparse.Namespace) -> int:
     # The cheap refusals first, before the log is read: an unusable OUT is bad input (2);
     # a log that cannot be read (LogError) is bad input too, through the top-level handler.
     export.check_format(args.out)
     export.check_out(args.out, args.log)
-    refuse_existing_log(args.out, args.overwrite)
-    with SignalStop() as sig, progress.bar(args, f"export {args.log.name}", None, "of the log") as bar:
+    export.refuse_existing(args.out, args.overwrite)
+    label = f"export {export.shown(args.log.name)}"
+    with SignalStop() as sig, progress.bar(args, label, None, "of the log") as bar:
         res = export.export_log(args.log, args.out, args.time, args.overwrite, sig.event, on_progress=bar)
     if res.stopped:
-        print(f"opener export: interrupted: nothing written to {args.out}", file=sys.stderr)
+        print(f"opener export: interrupted: nothing written to {export.shown(args.out)}", file=sys.stderr)
         return sig.status(EXIT_FAILED)
-    print(res.summary())
+    print(export.one_line(res.summary()))
     for w in res.warnings(args.log):
-        print(f"opener export: warning: {w}", file=sys.stderr)
+        print(f"opener export: warning: {export.one_line(w)}", file=sys.stderr)
     return EXIT_OK

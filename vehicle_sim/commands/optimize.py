@@ -15,6 +15,7 @@ from vehicle_sim.commands.options import add_calibration_args
 from vehicle_sim.driving.cycles import canonical_name, get_cycle
 from vehicle_sim.loop.report import print_json
 from vehicle_sim.options import AMBIENT_C, HELD_TEMPERATURE_C
+from vehicle_sim.plant.model import SETUPS
 from vehicle_sim.plant.parameters import load_params
 
 
@@ -37,12 +38,15 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--recuperation", choices=["both", "rear"],
                    help="which motors recuperate (default: both, §4.6; rear with --hold-temperatures, as ch. 3)")
     p.add_argument("--u0", type=finite_float(0.0, 1.0), default=0.5, metavar="U",
-                   help="SQP's initial u_f in [0, 1] (thesis: 0.5; fig. 4.8: 0.25)")
+                   help="SQP's initial u_f in [0, 1] (default 0.5, the thesis's; fig. 4.8: 0.25)")
     p.add_argument("--declutch", action="store_true",
                    help="u_f = 0 decouples the front motor, as our vehicle does (default: both clutches closed, §4.5.2)")
     p.add_argument("--dp", action="store_true", help="also the global optimum by dynamic programming")
     p.add_argument("--multistart", action="store_true", help="also SQP from several initial guesses, the best kept")
     p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")
+    p.add_argument("--setup", choices=SETUPS, default="physical",
+                   help="physical (default) or thesis: the thesis's EM model, a motor given no torque draws nothing "
+                        "(eq. 3.4) and no inverter current limit (fig. 2.5); docs/thesis_setup.md")
     add_calibration_args(p)
     p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default ./out/optimize_<cycle>_<segment>_<time>)")
     p.add_argument("--no-figures", action="store_true", help="tables and JSON only, no PNG figures")
@@ -89,7 +93,7 @@ def _do_optimize(args: argparse.Namespace) -> int:
         prob = to.build_problem(cycle, t_from, t_to, init, args.ambient, params,
                                 (o.alpha_per_s, o.beta_c_per_ws, o.gamma_per_s, o.delta_per_s),
                                 hold=args.hold_temperatures, u_max=0.5 if args.hold_temperatures else 1.0,
-                                both_regen=regen == "both", declutch=args.declutch)
+                                both_regen=regen == "both", declutch=args.declutch, setup=args.setup)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     steps = opt.phases(args.dp, args.multistart) + ["writing"]

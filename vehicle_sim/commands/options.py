@@ -12,7 +12,10 @@ import argparse
 import math
 import signal
 import threading
+from collections.abc import Callable
 from pathlib import Path
+from types import FrameType
+from typing import Any, Literal
 
 from dbc import bus as busmod
 from dbc.errors import EXIT_INTERRUPTED, UsageError
@@ -34,7 +37,7 @@ class SignalStop:
     def __init__(self) -> None:
         self.event = threading.Event()
         self.signum: int | None = None
-        self._saved: dict[int, object] = {}
+        self._saved: dict[int, Callable[[int, FrameType | None], Any] | int | None] = {}   # signal.signal's
 
     def _on(self, signum, frame) -> None:
         if self.signum is None:
@@ -46,7 +49,7 @@ class SignalStop:
             self._saved[s] = signal.signal(s, self._on)
         return self
 
-    def __exit__(self, *exc) -> bool:
+    def __exit__(self, *exc) -> Literal[False]:
         for s, h in self._saved.items():
             signal.signal(s, h)
         return False
@@ -120,7 +123,7 @@ def choose_bus(args) -> tuple[dict | None, str]:
     python-can's config) is that bus, in this process: it reaches no other. Also a line saying which."""
     virtual_given = busmod.given(args).get("interface") == "virtual"
     named = busmod.configured(args) if not args.embedded or virtual_given else None
-    if busmod.is_virtual(named):
+    if named is not None and busmod.is_virtual(named):
         return named, (f"running the ECU, the plant and the recorder in this process on {busmod.describe(named)} "
                        f"({busmod.VIRTUAL_REACH})")
     if args.embedded or (named is None and not busmod.default_bus_available()):
@@ -144,7 +147,14 @@ def passthrough_cycle(args) -> list[str]:
 
 def passthrough_plant(args) -> list[str]:
     """The plant's set-up (add_plant_args), as the plant process's arguments."""
-    out = ["--sync" if args.sync else "--no-sync"]
+    # The physical set-up's arguments as they always were (a recorded run's stay comparable); any
+    # other set-up by name, with the clutch only where it was given: the plant process resolves
+    # the set-up's own clutch exactly as this process did (vehicle_sim.options.plant_options).
+    setup = getattr(args, "setup", "physical")
+    if setup == "physical":
+        out = ["--no-sync" if args.sync is False else "--sync"]
+    else:
+        out = ["--setup", setup] + ([] if args.sync is None else ["--sync" if args.sync else "--no-sync"])
     for flag, val in (("--params", args.params), ("--hold-temperatures", args.hold_temperatures),
                       ("--ambient", args.ambient), ("--soc", args.soc)):
         if val is not None:

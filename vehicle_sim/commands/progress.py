@@ -14,15 +14,15 @@ import os
 import sys
 import threading
 import time
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 from tqdm import tqdm
 
 REFRESH_S = 0.1  # at most ten redraws a second: the callback costs a clock read between them
 
 # "nedc BM13:  42%|████      | 497/1180 s of the cycle [00:09<00:13, 53x real time]"
-_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s {unit} [{elapsed}<{remaining}{postfix}]"
-_FORMAT_OPEN = "{desc}: {n:.0f} s {unit} [{elapsed}{postfix}]"  # no total known (a course: its end decides)
+_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s{unit} [{elapsed}<{remaining}{postfix}]"
+_FORMAT_OPEN = "{desc}: {n:.0f} s{unit} [{elapsed}{postfix}]"  # no total known (a course: its end decides)
 
 
 def _width() -> dict:
@@ -55,14 +55,56 @@ def wanted(args) -> bool:
     return not getattr(args, "no_progress", False) and sys.stderr.isatty()
 
 
+MIN_BAR = 10   # columns the bar itself keeps; the words give way first (see Bar._fit)
+
+
+def _columns(bar: tqdm) -> int:
+    if bar.ncols:
+        return int(bar.ncols)
+    try:
+        return os.get_terminal_size(sys.stderr.fileno()).columns or 80
+    except (OSError, ValueError):
+        return 80
+
+
 class Bar:
-    """One bar of simulated seconds: done, x real time, time left."""
+    """One bar of simulated seconds: done, x real time, time left.
+
+    Its line never wraps or loses its end: where the terminal is too narrow for every word and a
+    bar of MIN_BAR, "x real time" becomes "x", then "s of the cycle" becomes "s", then the
+    description is cut in its middle (tqdm itself would drop the bar and cut the line's end)."""
 
     def __init__(self, desc: str, total_s: float | None, unit: str = "of the cycle") -> None:
         self._first: tuple[float, float] | None = None  # (wall, simulated) time of the first progress
         self._next = 0.0
-        self._bar = tqdm(total=total_s, desc=desc, unit=unit, file=sys.stderr, leave=False, **_width(),
-                         bar_format=_FORMAT if total_s else _FORMAT_OPEN, mininterval=REFRESH_S)
+        self._desc, self._unit = desc, unit
+        # delay: tqdm draws nothing before the first call (which fits the words first)
+        self._bar = tqdm(total=total_s, desc=desc, unit=" " + unit, file=sys.stderr, leave=False, **_width(),
+                         bar_format=_FORMAT if total_s else _FORMAT_OPEN, mininterval=REFRESH_S, delay=REFRESH_S)
+
+    def _fit(self, rate: str) -> None:
+        """The words for the terminal's width (rate: "5.8x real time")."""
+        bar = self._bar
+        cols = _columns(bar)
+        short_rate = rate.removesuffix(" real time")
+        for desc, unit, postfix in ((self._desc, self._unit, rate), (self._desc, self._unit, short_rate),
+                                    (self._desc, "", short_rate), (None, "", short_rate)):
+            bar.unit, bar.postfix = (" " + unit if unit else ""), postfix
+            if desc is None:   # the description cut to what is left
+                bar.desc = self._desc
+                over = self._text_len(bar) + MIN_BAR - cols
+                keep = max(4, len(self._desc) - over - 1)
+                bar.desc = self._desc[:keep - keep // 2] + "…" + self._desc[len(self._desc) - keep // 2:]
+                return
+            bar.desc = desc
+            if self._text_len(bar) + MIN_BAR <= cols:
+                return
+
+    @staticmethod
+    def _text_len(bar: tqdm) -> int:
+        d = bar.format_dict
+        d["ncols"], d["bar_format"] = None, str(d["bar_format"]).replace("{bar}", "")
+        return len(tqdm.format_meter(**d))
 
     def __call__(self, t_sim_s: float, total_s: float | None = None) -> None:
         now = time.monotonic()
@@ -76,12 +118,13 @@ class Bar:
         bar.n = min(t_sim_s, bar.total) if bar.total else t_sim_s
         # x real time from the first simulated second on: the set-up before it (a process
         # starting, a log opening) is no part of the rate
-        if self._first is None:
-            if t_sim_s > 0:
-                self._first = (now, t_sim_s)
-        elif now > self._first[0]:
+        if self._first is None and t_sim_s > 0:
+            self._first = (now, t_sim_s)
+        rate = ""
+        if self._first is not None and now > self._first[0]:
             x = (t_sim_s - self._first[1]) / (now - self._first[0])
-            bar.set_postfix_str(f"{x:.1f}x real time" if x < 10 else f"{x:.0f}x real time", refresh=False)
+            rate = f"{x:.1f}x real time" if x < 10 else f"{x:.0f}x real time"
+        self._fit(rate)
         bar.refresh()
 
     def close(self) -> None:
@@ -107,7 +150,7 @@ class Later:
     def __init__(self, args, desc: str, total_s: float | None, unit: str = "of the cycle", after=None) -> None:
         """``after``: the bar of the run before, closed as this one starts (one bar at a time: two
         stacked bars closing out of order left the cursor mid-line for the report)."""
-        self._make = (lambda: Bar(desc, total_s, unit)) if wanted(args) else None
+        self._make: Callable[[], Bar] | None = (lambda: Bar(desc, total_s, unit)) if wanted(args) else None
         self._bar: Bar | None = None
         self.after = after
 
@@ -119,6 +162,7 @@ class Later:
         if self._bar is None:
             if self.after is not None:
                 self.after.close()
+            assert self._make is not None  # called only as ``callback``, which is None without a bar to make
             self._bar = self._make()
         self._bar(t_sim_s, total_s)
 

@@ -25,7 +25,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("log", type=Path, metavar="LOG", help="an MCAP log recorded by opener run (or any recorder with the ECU on the bus)")
     p.add_argument("--realtime", action="store_true", help="send the frames over a bus at their recorded times")
     p.add_argument("--speed", type=finite_float(*SPEED), default=1.0, metavar="X",
-                   help="real time: speed factor (2 = twice as fast; 0.01..1000)")
+                   help="real time: speed factor (2 = twice as fast; 0.01..1000; default 1)")
     p.add_argument("--strategy", metavar="BMx", help="ECU design (default: the one recorded in the log)")
     p.add_argument("--live", nargs="?", const=live.DEFAULT_ADDRESS, type=live.address_arg, metavar="HOST:PORT",
                    help=f"with --realtime: serve the frames sent and the ECU's answers live over the Foxglove "
@@ -55,7 +55,7 @@ def _do_replay(args: argparse.Namespace) -> int:
         try:
             with progress.bar(args, f"replay {args.log.name} x{args.speed:g}", None, "of the log") as bar:
                 view = live.start(args.live, progress.say_through(
-                    bar, lambda line: print(f"opener replay: {line}", flush=True)))
+                    bar, lambda line: print(f"opener replay: {line}", flush=True, file=sys.stderr)))
                 cmp, info = replay.replay_realtime(args.log, bus, args.speed, stop, live=view,
                                                    bus_name=str(cfg.get("channel")), keys=keys, on_progress=bar)
         finally:
@@ -71,7 +71,7 @@ def _do_replay(args: argparse.Namespace) -> int:
         mode = "lock-step, in-process"
     if info.get("ticks_in_log", 0) == 0:
         raise UsageError(f"{args.log}: no lock-step ticks in this log (nothing to replay)")
-    if cmp.compared == 0 and cmp.missing == 0:
+    if cmp.compared == 0 and cmp.missing == 0 and not cmp.incomplete:
         # ticks but no frame of the energy manager on either side: a log of the plant
         # alone (or crafted) holds nothing to judge the ECU by, which is not a mismatch
         raise UsageError(f"{args.log}: the log has {info['ticks_in_log']} lock-step ticks but no frame of the energy "

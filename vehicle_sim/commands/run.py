@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -10,7 +11,7 @@ from pathlib import Path
 from dbc import bus as busmod
 from dbc.bus import add_bus_args
 from dbc.codec import load_rig_codec
-from dbc.errors import EXIT_LOG_LOST, EXIT_OK
+from dbc.errors import EXIT_FAILED, EXIT_LOG_LOST, EXIT_OK
 from dbc.faults import faults_from_args
 from dbc.secoc import SecOC, add_keys_arg, keys_for_bus
 from vehicle_sim.bench.logs import live
@@ -48,7 +49,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace the --log file if it exists")
     p.add_argument("--embedded", action="store_true",
                    help="run all three in this process on python-can's virtual bus even where vcan0 exists")
-    p.add_argument("--ack-timeout", type=ack_timeout(), default=2.0, metavar="S", help="lock-step acknowledgement timeout")
+    p.add_argument("--ack-timeout", type=ack_timeout(), default=2.0, metavar="S", help="lock-step: wait this long for the ECU's acknowledgement of a tick before its first retry (default 2)")
     p.add_argument("--fault", action="append", metavar="SPEC",
                    help="inject a fault, e.g. drop:VEH_Pedals@10-11, freeze:front_stator_c@5, kill:ecu@20, or an attack by a "
                         "third node on the bus: spoof:EM_TorqueCmd@15-25[,frame=extended|error|fd], "
@@ -100,6 +101,10 @@ def _do_run(args: argparse.Namespace) -> int:
                         live=args.live, keys=args.keys, xcp=args.xcp)
     if args.xcp:
         note += "; XCP on CAN (docs/xcp.md)"
+        if cfg_bus is None:   # the two-process ECU prints its own connection line (ids, bitrate, A2L, EPK)
+            print("opener run: XCP: the embedded rig's bus is inside this process, no external master can reach "
+                  "it; for a master: scripts/xcp_rig.sh, or -i udp_multicast / -i socketcan -c vcan0 (docs/xcp.md)",
+                  file=sys.stderr, flush=True)
     if not args.json:
         print(f"opener run: {note}", flush=True)
     # A RigError (the run could not go on) ends the command with its code, 1.
@@ -108,19 +113,22 @@ def _do_run(args: argparse.Namespace) -> int:
     # The ΔSOC_imp reference: BM5 offline, in a process of its own while the rig runs.
     ref = None if args.no_reference or strategy == "BM5" else BackgroundReference(
         cyc, params, opts, args.ecu_calibration, args.motor_map)
+    if ref is not None and ref.skipped:
+        # The main job needs only the bus: without the reference there is no ΔSOC_imp, nothing else.
+        print(f"opener run: {ref.skipped}; the run goes on without ΔSOC_imp", file=sys.stderr, flush=True)
     try:
         with SignalStop() as sig, progress.bar(args, f"{cyc.name} {strategy} {args.mode}",
                                                getattr(cyc, "duration_s", None)) as bar:
-            # What the rig says while it runs (the live view's address): one flushed line, on stderr under --json.
-            say = progress.say_through(bar, lambda line: print(f"opener run: {line}", flush=True,
-                                                               file=sys.stderr if args.json else sys.stdout))
+            # What the rig says while it runs (the live view's address): status, so on stderr, one flushed
+            # line each; stdout holds the result alone (the report, or --json's object).
+            say = progress.say_through(bar, lambda line: print(f"opener run: {line}", flush=True, file=sys.stderr))
             rep = session.run(cfg, sig.event, say, on_progress=bar)
     except BaseException:
         if ref is not None:
             ref.cancel()
         raise
     rep["plant"] = f"{params.meta.name} {params.meta.version}"
-    rep["sync"], rep["hold_temperatures_c"] = opts.sync, opts.hold_temperatures_c
+    rep["setup"], rep["sync"], rep["hold_temperatures_c"] = opts.setup, opts.sync, opts.hold_temperatures_c
     dur = rep.get("duration_s") or cyc.duration_s
     rep["real_time_factor"] = dur / rep["wall_s"] if rep.get("wall_s") else None
     if args.strategy is None:
@@ -140,12 +148,13 @@ def _do_run(args: argparse.Namespace) -> int:
         print(f"  frames                     plant sent {rep['plant_tx_frames']}, ECU sent {rep.get('ecu_tx_frames', '?')}, "
               f"recorded {rep['recorded_frames']} (+{rep['recorded_states']} ECU states)")
         if args.mode == "realtime":
-            print(f"  ECU timing                 lateness p50 {rep.get('ecu_lateness_p50_us', float('nan')):.0f} us, "
-                  f"p99 {rep.get('ecu_lateness_p99_us', float('nan')):.0f} us, max {rep.get('ecu_lateness_max_us', float('nan')):.0f} us, "
-                  f"overruns {rep.get('ecu_overruns')}")
+            print(f"  ECU timing                 {ecu_timing(rep)}")
         if rep.get("ecu_rx_queue_drops"):
             print(f"  ECU receive queue          {rep['ecu_rx_queue_drops']} frames dropped by the kernel "
                   "(the ECU was starved longer than its queue lasts)")
+        if rep.get("plant_rx_queue_drops"):
+            print(f"  plant receive queue        {rep['plant_rx_queue_drops']} frames dropped by the kernel "
+                  "(the plant was starved longer than its queue lasts)")
         for line in supervision_lines(rep, args.fault, args.scenario):
             print(line)
         if rep.get("stopped_early"):
@@ -153,31 +162,84 @@ def _do_run(args: argparse.Namespace) -> int:
         if rep.get("recording_error"):
             print(f"  RECORDING: {rep['recording_error']}")
         if rep.get("recorder_missed_frames"):
-            print(f"  RECORDING: the recorder missed {rep['recorder_missed_frames']} frames (its receive queue overflowed)")
+            print(f"  RECORDING: the recorder missed {rep['recorder_missed_frames']} frames the nodes sent "
+                  f"({', '.join(f'{k} {v}' for k, v in (rep.get('recorder_missing_by_node') or {}).items())})")
+        loss = rep.get("recorder_losses")
+        if loss:
+            said = [f"{loss['kernel_drops']} dropped at its receive queue" if loss.get("kernel_drops") else "",
+                    f"{loss['counter_gap_frames']} missing by their counters" if loss.get("counter_gap_frames") else ""]
+            where = f" at {loss['gap_ticks']} ticks ({loss['gap_tick_ranges']})" if loss.get("gap_ticks") else ""
+            print(f"  RECORDING: frames lost: {', '.join(x for x in said if x)}{where}; the log says so "
+                  "(/rig/events, metadata opener.recording), and replay ends INCOMPLETE LOG")
         print(f"log: {rep['log']}" + (" (incomplete)" if rep.get("recording_error") else ""))
+    failed = node_failure(rep)
+    if failed:
+        # After the report (it says what there is): a run whose ECU never drove is no result.
+        print(f"opener run: error: {failed}", file=sys.stderr, flush=True)
+        return EXIT_FAILED
     # The run itself is reported; a log that is missing or cut short is still a failure of the job.
     return EXIT_LOG_LOST if rep.get("recording_error") else sig.status(EXIT_OK)
 
 
-def reference(rep: dict, ref: BackgroundReference | None, strategy: str, args) -> None:
+def _finite(x: object) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+def ecu_timing(rep: dict) -> str:
+    """The real-time ECU's timing line; an ECU that never stepped (or left no summary) has none."""
+    if not _finite(rep.get("ecu_lateness_p50_us")):
+        return f"no steps timed (overruns {rep.get('ecu_overruns', '?')})"
+    return (f"lateness p50 {rep['ecu_lateness_p50_us']:.0f} us, p99 {rep['ecu_lateness_p99_us']:.0f} us, "
+            f"max {rep['ecu_lateness_max_us']:.0f} us, overruns {rep.get('ecu_overruns')}")
+
+
+def node_failure(rep: dict) -> str | None:
+    """Why this run is no result although the plant drove it to its end, in one line, or None:
+    the ECU died, never stepped, or never set up the SecOC session without which the plant sends
+    no authenticated frame (a real-time run went 60 s that way, 0.00 km, and exited 0)."""
+    last = next((ln for ln in reversed(rep.get("ecu_log") or []) if ln.strip()), None)
+    said = f" (its last line: {last})" if last else ""
+    if rep.get("ecu_died"):
+        return f"the ECU process died ({rep['ecu_died']}) before its end{said}"
+    if "ecu_steps" not in rep:
+        return f"the ECU ended without its summary{said}"
+    interrupted = rep.get("stopped_early")  # stopped before the ECU could: Ctrl-C's 130 says it
+    if not rep.get("ecu_steps") and not interrupted:
+        return f"the ECU never stepped{said}"
+    sec = rep.get("plant_secoc")
+    if isinstance(sec, dict) and not sec.get("sessions") and not interrupted:
+        unsent = rep.get("plant_unsent_no_session")
+        return ("the ECU never set up its SecOC session with the plant"
+                + (f": the plant could send {unsent} authenticated frames to no one" if unsent else "")
+                + ": it never answered the handshake")
+    return None
+
+
+def reference(rep: dict, ref: BackgroundReference | None, strategy: str, args: argparse.Namespace) -> None:
     """ΔSOC_imp against BM5 into ``rep`` (or ``reference_why``: why there is none)."""
     rep["reference"] = "BM5"
     if args.no_reference:
         rep["reference_why"] = "--no-reference"
     elif strategy == "BM5":
         rep["dsoc_imp_pct"] = 0.0
-    elif rep.get("stopped_early"):
-        ref.cancel()
-        rep["reference_why"] = "stopped early: the reference covers the whole cycle"
     else:
-        got = ref.result()
-        if isinstance(got, str):
-            rep["reference_why"] = got
+        assert ref is not None  # the command starts one for every run but these two
+        if rep.get("stopped_early"):
+            ref.cancel()
+            rep["reference_why"] = "stopped early: the reference covers the whole cycle"
+        elif node_failure(rep):
+            # Against a reference that drove, a run whose ECU did not "saves" all of its charge (100 %).
+            ref.cancel()
+            rep["reference_why"] = "no result to compare: the ECU did not drive (said below)"
         else:
-            rep["dsoc_imp_pct"] = improvement_pct(rep["dsoc_pct"], got["dsoc_pct"])
-            rep["reference_dsoc_pct"] = got["dsoc_pct"]
-            rep["reference_wall_s"] = got["wall_s"]
-            rep["reference_waited_s"] = got["waited_s"]  # what it added to the command after the rig
+            got = ref.result()
+            if isinstance(got, str):
+                rep["reference_why"] = got
+            else:
+                rep["dsoc_imp_pct"] = improvement_pct(rep["dsoc_pct"], got["dsoc_pct"])
+                rep["reference_dsoc_pct"] = got["dsoc_pct"]
+                rep["reference_wall_s"] = got["wall_s"]
+                rep["reference_waited_s"] = got["waited_s"]  # what it added to the command after the rig
 
 
 def supervision_lines(rep: dict, faults, scenario) -> list[str]:

@@ -20,7 +20,8 @@ def add_subparser(subparsers) -> None:
     g.add_argument("--strategy", metavar="BMx",
                    help="run the real ECU code in-process with this design (BM1-BM20, BM13T, or any in the calibration)")
     g.add_argument("--policy", choices=("fifty", "oracle"), default="fifty",
-                   help="bench reference instead of the ECU: fifty = 50:50, oracle = the plant's own optimum")
+                   help="bench reference instead of the ECU: fifty = 50:50, oracle = the plant's own optimum "
+                        "(default fifty, when no --strategy is given)")
     add_plant_args(p)
     add_calibration_args(p)
     p.add_argument("--no-reference", action="store_true", help="skip the BM5 reference run (no ΔSOC_imp)")

@@ -4,6 +4,7 @@ fig. 3.6-3.10, a report against the thesis."""
 from __future__ import annotations
 
 import argparse
+import sys
 from datetime import datetime
 from pathlib import Path
 
@@ -22,8 +23,8 @@ from vehicle_sim.commands.options import (
 )
 from vehicle_sim.driving.cycles import canonical_name, get_cycle
 from vehicle_sim.loop.report import print_json
-from vehicle_sim.options import AMBIENT_C, HELD_TEMPERATURE_C
-from vehicle_sim.plant.model import PlantOptions
+from vehicle_sim.options import AMBIENT_C, HELD_TEMPERATURE_C, add_setup_arg
+from vehicle_sim.plant.model import PlantOptions, thesis_options
 from vehicle_sim.plant.parameters import load_params
 
 
@@ -54,21 +55,23 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--ambient", metavar="C", type=finite_float(*AMBIENT_C, unit="°C"), default=None,
                    help="ambient temperature [°C] of the thermal plant (with --thermal; default the plant file's)")
     p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")
+    add_setup_arg(p)
     add_calibration_args(p)
     p.add_argument("--jobs", type=jobs_type(), metavar="N", help="parallel runs (default: one per CPU)")
     p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default ./out/study_<time>)")
     p.add_argument("--duration", type=positive_float(MAX_DURATION_S, "s"), metavar="S",
                    help="drive only the first S seconds of each cycle")
-    p.add_argument("--seed", type=seed_int(), default=0, help="the driver's pedal-jitter seed (same seed, same numbers)")
+    p.add_argument("--seed", type=seed_int(), default=0, help="the driver's pedal-jitter seed (same seed, same numbers; default 0)")
     p.add_argument("--alpha", metavar="A:B:STEP", type=grid_type("--alpha"), default=(),
                    help="sweep threshold hysteresis α over a grid (Nm), with --beta: a heat map of ΔSOC_imp and "
-                        "switches/s")
-    p.add_argument("--beta", metavar="A:B:STEP", type=grid_type("--beta"), default=(), help="β grid (Nm), e.g. 0:40:5")
+                        "switches/s (default: no sweep)")
+    p.add_argument("--beta", metavar="A:B:STEP", type=grid_type("--beta"), default=(), help="β grid (Nm), e.g. 0:40:5 (default: no sweep)")
     p.add_argument("--no-held-out", action="store_true",
                    help="predictive designs use the ECU's network on every cycle (default: the one trained without it)")
     add_executor_args(p)
     p.add_argument("--no-figures", action="store_true", help="tables and report only")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar on stderr (there is none anyway where stderr is not a terminal)")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
     p.set_defaults(func=_do_study)
 
@@ -78,7 +81,7 @@ def _do_study(args: argparse.Namespace) -> int:
         return _do_sync_sensitivity(args)
     if args.to_torque or args.sync_power:
         raise UsageError("--to-torque and --sync-power belong to --preset sync-sensitivity")
-    preset = study.PRESETS.get(args.preset or "chapter3.2")
+    preset = study.PRESETS[args.preset or "chapter3.2"]   # (--preset: one of its choices)
     args.cycles = args.cycles or preset["cycles"]
     args.strategies = args.strategies or preset["strategies"]
     args.sync = preset["sync"] if args.sync is None else args.sync
@@ -104,8 +107,11 @@ def _do_study(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OpenerError(f"cannot write to {out}: {exc.strerror or exc}", EXIT_FAILED) from None
-    opts = PlantOptions(sync=args.sync, hold_temperatures_c=None if args.thermal else args.hold_temperatures,
-                        ambient_c=args.ambient)
+    hold = None if args.thermal else args.hold_temperatures
+    if args.setup == "thesis":
+        opts = thesis_options(sync=args.sync, hold_temperatures_c=hold, ambient_c=args.ambient)
+    else:
+        opts = PlantOptions(sync=args.sync, hold_temperatures_c=hold, ambient_c=args.ambient)
     cfg = study.StudyConfig(cycles=list(args.cycles), strategies=strategies, options=opts, jobs=args.jobs, out=out,
                             params_path=str(args.params) if args.params else None,
                             ecu_path=str(args.ecu_calibration) if args.ecu_calibration else None,
@@ -113,7 +119,7 @@ def _do_study(args: argparse.Namespace) -> int:
                             predictor_path=str(args.predictor) if args.predictor else None,
                             duration_s=args.duration, seed=args.seed, figures=not args.no_figures,
                             alphas=alphas, betas=betas, held_out_predictor=not args.no_held_out)
-    res = study.run(cfg, progress=not args.no_progress and not args.json, executor=executor)
+    res = study.run(cfg, progress=not args.no_progress and not args.json and sys.stderr.isatty(), executor=executor)
     study.write(res)
     if args.json:
         print_json({"wall_s": res.wall_s, "out": str(out), "recommended": res.recommended,
@@ -128,6 +134,7 @@ def _do_sync_sensitivity(args: argparse.Namespace) -> int:
     from vehicle_sim.bench.studies import sync_sensitivity as sens
 
     for flag, given in (("--strategies", args.strategies), ("--sync/--no-sync", args.sync is not None),
+                        ("--setup thesis", args.setup != "physical"),
                         ("--alpha/--beta", args.alpha or args.beta), ("--thermal", args.thermal),
                         ("--no-held-out", args.no_held_out)):
         if given:
@@ -155,7 +162,7 @@ def _do_sync_sensitivity(args: argparse.Namespace) -> int:
                                  map_path=str(args.motor_map) if args.motor_map else None,
                                  predictor_path=str(args.predictor) if args.predictor else None,
                                  duration_s=args.duration, seed=args.seed, jobs=args.jobs, figures=not args.no_figures)
-    res = sens.run(cfg, progress=not args.no_progress and not args.json, executor=executor)
+    res = sens.run(cfg, progress=not args.no_progress and not args.json and sys.stderr.isatty(), executor=executor)
     files = sens.write(res)
     if args.json:
         print_json({"wall_s": res.wall_s, "out": str(out), "files": [str(p) for p in files],

@@ -24,7 +24,7 @@ from vehicle_sim.commands.options import (
 )
 from vehicle_sim.driving.courses import get_course, load_course_file, plan_duration_s, speed_plan
 from vehicle_sim.loop.report import print_json
-from vehicle_sim.options import AMBIENT_C, ack_timeout, resolve_plant, soc_fraction
+from vehicle_sim.options import AMBIENT_C, ack_timeout, add_setup_arg, resolve_plant, soc_fraction
 
 MAX_RUNS = 100  # each run drives a whole course in lock-step (minutes); the thesis drove 3
 
@@ -38,12 +38,14 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--strategy", metavar="BMx", required=True, help="ECU design (the thesis: BM5, BM2, BM13)")
     p.add_argument("--runs", type=positive_int(MAX_RUNS), default=3, metavar="N", help="runs (default 3, as the thesis)")
     p.add_argument("--seed", type=seed_int(), default=1, metavar="S",
-                   help="driver seed of the first run; run i gets S+i-1 (same seed, same drivers for every strategy)")
+                   help="driver seed of the first run; run i gets S+i-1 (same seed, same drivers for every strategy; "
+                        "default 1)")
     add_bus_args(p)
     p.add_argument("--embedded", action="store_true", help="all in this process on python-can's virtual bus")
     p.add_argument("--log-dir", type=Path, metavar="DIR", help=f"where the logs go (default track/ in {LOG_DIR_RULE})")
-    p.add_argument("--ack-timeout", type=ack_timeout(), default=2.0, metavar="S", help="lock-step acknowledgement timeout")
+    p.add_argument("--ack-timeout", type=ack_timeout(), default=2.0, metavar="S", help="lock-step: wait this long for the ECU's acknowledgement of a tick before its first retry (default 2)")
     p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")
+    add_setup_arg(p)
     p.add_argument("--ambient", metavar="C", type=finite_float(*AMBIENT_C, unit="°C"), default=None,
                    help="ambient temperature")
     p.add_argument("--soc", metavar="X", type=soc_fraction(), default=None, help="initial state of charge, 0-1")
@@ -62,6 +64,7 @@ def _do_track(args: argparse.Namespace) -> int:
         raise UsageError(f"--seed {args.seed} with --runs {args.runs}: the last run's seed passes {MAX_SEED}")
     cal = resolve_calibration(args)
     strategy = strategy_name(cal, args.strategy)
+    # Chapter 5: "clutch control with synchronization ... was active during all test runs", in either set-up.
     args.sync, args.hold_temperatures, args.ambient, args.soc = True, None, args.ambient, args.soc
     resolve_plant(args)
     bus_cfg, note = choose_bus(args)

@@ -29,14 +29,14 @@ def add_subparser(subparsers) -> None:
                                                                    "artemis-motorway130"],
                    help="default: FTP-75 and the stand-ins for the AVL Urban, Extraurban and Highway cycles")
     p.add_argument("--seeds", default="0,1,2,3,4", metavar="S,S,...", type=number_list(0, MAX_SEED, MAX_LIST, integer=True),
-                   help="driver seeds of the data runs")
+                   help="driver seeds of the data runs (default 0,1,2,3,4)")
     p.add_argument("--horizons", default="2,4,6", metavar="N,N,...", type=number_list(0.0, MAX_HORIZON_S, MAX_LIST,
                                                                                        lo_open=True, unit="s"),
-                   help="prediction intervals N [s]")
-    p.add_argument("--hidden", type=positive_int(MAX_HIDDEN), default=20, help="hidden sigmoid units (thesis: 20)")
+                   help="prediction intervals N [s] (default 2,4,6: the thesis's)")
+    p.add_argument("--hidden", type=positive_int(MAX_HIDDEN), default=20, help="hidden sigmoid units (default 20, the thesis's)")
     p.add_argument("--restarts", type=positive_int(MAX_RESTARTS), default=5,
-                   help="random initialisations per network; the best is kept")
-    p.add_argument("--seed", type=seed_int(), default=0, help="training seed (same seed, same weights)")
+                   help="random initialisations per network; the best is kept (default 5)")
+    p.add_argument("--seed", type=seed_int(), default=0, help="training seed (same seed, same weights; default 0)")
     p.add_argument("--sync", dest="sync", action=argparse.BooleanOptionalAction, default=True,
                    help="data runs with the clutch synchronisation (default on, as §3.3.3)")
     p.add_argument("--params", metavar="FILE", type=Path, help="plant parameter file")

@@ -190,9 +190,9 @@ def load_course_file(path: str | Path) -> Course:
             raise CourseError(f"{w}: the course is longer than {MAX_COURSE_M / 1000:g} km")
         kappa.append(np.full(n, curv) if curv else np.zeros(n))
         grade.append(np.full(n, g))
-    k = _blend(np.concatenate(kappa + [np.zeros(1)]), transition)
+    kap = _blend(np.concatenate(kappa + [np.zeros(1)]), transition)
     gr = _blend(np.concatenate(grade + [grade[-1][-1:]]), grade_blend)
-    return Course(name or path.stem, k, gr, limits, description, str(path))
+    return Course(name or path.stem, kap, gr, limits, description, str(path))
 
 
 def get_course(name: str) -> Course:
@@ -251,10 +251,10 @@ class TrackVariation:
     hesitation_factor: tuple[float, float] = (0.72, 0.88)
 
     @classmethod
-    def none(cls) -> "TrackVariation":
+    def none(cls) -> TrackVariation:
         return cls(0, 0.0, 0.0, 0.0, 0.0, 0.0, 200.0, 0.0)
 
-    def realise(self, course: Course) -> "RunPlan":
+    def realise(self, course: Course) -> RunPlan:
         rng = np.random.default_rng(self.seed)
         lim = course.limits
         delay = float(rng.uniform(0.0, self.start_delay_s)) if self.start_delay_s > 0 else 0.0
@@ -319,7 +319,7 @@ class CourseRun:
     def description(self) -> str:
         return self.course.description
 
-    def truncated(self, duration_s: float) -> "CourseRun":
+    def truncated(self, duration_s: float) -> CourseRun:
         if not duration_s > 0:  # also NaN
             raise CourseError(f"{self.name}: duration must be > 0 s, got {duration_s:g}")
         return replace(self, time_limit_s=duration_s)

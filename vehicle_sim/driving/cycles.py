@@ -75,7 +75,7 @@ class Cycle:
     def max_speed_kmh(self) -> float:
         return float(self.speed_kmh.max())
 
-    def truncated(self, duration_s: float) -> "Cycle":
+    def truncated(self, duration_s: float) -> Cycle:
         """The first ``duration_s`` seconds of the cycle (interpolated at the cut)."""
         if not duration_s > 0:  # also NaN
             raise CycleError(f"{self.name}: duration must be > 0 s, got {duration_s:g}")
@@ -89,7 +89,7 @@ class Cycle:
         return Cycle(f"{self.name}", t, v, g, self.description, self.source, self.stand_in_for,
                      self.notes + (f"first {duration_s:g} s",))
 
-    def repeated(self, times: int) -> "Cycle":
+    def repeated(self, times: int) -> Cycle:
         """The cycle driven ``times`` times back to back (a longer warm-up for thermal runs)."""
         if times < 1:
             raise CycleError(f"{self.name}: repeat count must be >= 1, got {times}")
@@ -138,15 +138,15 @@ def nedc() -> Cycle:
     pts: list[tuple[float, float]] = []
     offset = 0.0
     for _ in range(4):
-        for t, v in ECE15_BREAKPOINTS:
-            if pts and t == 0:
+        for tb, vb in ECE15_BREAKPOINTS:
+            if pts and tb == 0:
                 continue  # shared end/start point of consecutive parts
-            pts.append((offset + t, v))
+            pts.append((offset + tb, vb))
         offset += 195.0
-    for t, v in EUDC_BREAKPOINTS:
-        if t == 0:
+    for tb, vb in EUDC_BREAKPOINTS:
+        if tb == 0:
             continue
-        pts.append((offset + t, v))
+        pts.append((offset + tb, vb))
     bt = np.array([p[0] for p in pts], dtype=float)
     bv = np.array([p[1] for p in pts], dtype=float)
     t = np.arange(0.0, 1180.0 + 0.5, 1.0)

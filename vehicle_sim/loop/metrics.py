@@ -16,6 +16,12 @@ import numpy as np
 
 J_PER_KWH = 3.6e6
 
+# Below these a figure per distance or per time says more about the divisor than the drive (a run
+# stopped at 11 s of NEDC's idle had 698 kWh/100 km over 0.00 km): it is not computed (None), and the
+# reports say "too short to say". 0.1 km is about 10 s of urban driving; 1 s is 100 ticks.
+MIN_DISTANCE_KM = 0.1
+MIN_DURATION_S = 1.0
+
 
 def switch_times(t: np.ndarray, u_f: np.ndarray) -> np.ndarray:
     """Times at which u_f changed (compared after rounding to the 0.001 grid)."""
@@ -25,11 +31,12 @@ def switch_times(t: np.ndarray, u_f: np.ndarray) -> np.ndarray:
 
 
 def switch_metrics(t: np.ndarray, u_f: np.ndarray, duration_s: float) -> dict[str, Any]:
+    """#switches, switches/s (None under MIN_DURATION_S) and min ΔT (None under two switches)."""
     ts = switch_times(t, u_f)
     n = int(ts.size)
     return {
         "switches": n,
-        "switches_per_s": n / duration_s if duration_s > 0 else 0.0,
+        "switches_per_s": n / duration_s if duration_s >= MIN_DURATION_S else None,
         "min_dt_s": round(float(np.min(np.diff(ts))), 6) if n >= 2 else None,
     }
 
@@ -39,7 +46,8 @@ def improvement_pct(dsoc: float, dsoc_ref: float) -> float:
     return (dsoc_ref - dsoc) / dsoc_ref * 100.0 if dsoc_ref else 0.0
 
 
-def run_metrics(series, s0, s1, balance, cycle, plant) -> dict[str, Any]:
+def run_metrics(series: dict[str, np.ndarray], s0: Any, s1: Any, balance: dict[str, float],
+                cycle: Any) -> dict[str, Any]:
     t = series["t"]
     dur = cycle.duration_s
     err = series["v_ref"] - series["v"]
@@ -53,7 +61,7 @@ def run_metrics(series, s0, s1, balance, cycle, plant) -> dict[str, Any]:
         "soc_start_pct": s0.soc * 100.0,
         "soc_end_pct": s1.soc * 100.0,
         "energy_kwh": e_term,
-        "kwh_per_100km": e_term / dist_km * 100.0 if dist_km > 0 else None,
+        "kwh_per_100km": e_term / dist_km * 100.0 if dist_km >= MIN_DISTANCE_KM else None,
         "battery_chemical_kwh": balance["e_batt_chem"] / J_PER_KWH,
         "speed_rms_error_kmh": float(np.sqrt(np.mean(err * err)) * 3.6),
         "speed_max_error_kmh": float(np.max(np.abs(err)) * 3.6),

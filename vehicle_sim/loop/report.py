@@ -7,14 +7,34 @@ import math
 from typing import Any
 
 from vehicle_sim.driving.cycles import Cycle
+from vehicle_sim.loop.metrics import MIN_DISTANCE_KM, MIN_DURATION_S
 
 
-def _fmt(x, spec: str, none: str = "-") -> str:
-    return none if x is None else format(x, spec)
+def plural(n: int, word: str) -> str:
+    """``n`` and ``word``, with an s where n is not 1: "1 sync", "3 syncs", "0 cycles"."""
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
 
 
-def _imp(x) -> str:
+def _fmt(x: float | None, spec: str, none: str = "-") -> str:
+    return none if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
+
+
+def _imp(x: float | None) -> str:
     return _fmt(x, "+.2f")
+
+
+def per_distance(m: dict[str, Any]) -> str:
+    """kWh/100 km, or why not: a per-distance figure over a few metres is noise (metrics.MIN_DISTANCE_KM)."""
+    if m.get("kwh_per_100km") is not None:
+        return f"{m['kwh_per_100km']:.1f} kWh/100 km over {m['distance_km']:.2f} km"
+    return f"kWh/100 km too short to say: {m['distance_km']:.2f} km driven, under {MIN_DISTANCE_KM:g} km"
+
+
+def per_time(m: dict[str, Any], dur: float) -> str:
+    """switches/s, or why not (metrics.MIN_DURATION_S)."""
+    if m.get("switches_per_s") is not None:
+        return f"{m['switches_per_s']:.3f} /s"
+    return f"/s too short to say: {dur:.2f} s, under {MIN_DURATION_S:g} s"
 
 
 def format_report(m: dict[str, Any], cycle: Cycle, label_key: str = "policy") -> str:
@@ -57,16 +77,16 @@ def format_report(m: dict[str, Any], cycle: Cycle, label_key: str = "policy") ->
     min_dt = (f"min ΔT {m['min_dt_s']:.2f} s" if m.get("min_dt_s") is not None
               else "no min ΔT: fewer than two switches")
     lines += [
-        f"  energy from battery        {m['energy_kwh']:.3f} kWh ({_fmt(m['kwh_per_100km'], '.1f')} kWh/100 km over {m['distance_km']:.2f} km)",
-        f"  #switches                  {m['switches']} ({m['switches_per_s']:.3f} /s, {min_dt})",
+        f"  energy from battery        {m['energy_kwh']:.3f} kWh ({per_distance(m)})",
+        f"  #switches                  {m['switches']} ({per_time(m, dur)}, {min_dt})",
         f"  speed tracking             RMS {m['speed_rms_error_kmh']:.2f} km/h, max {m['speed_max_error_kmh']:.2f} km/h",
         f"  wheels                     traction {m['traction_wheel_kwh']:.3f} kWh, recuperated {m['recuperated_wheel_kwh']:.3f} kWh",
         f"  friction brakes            {m['friction_brake_kwh']:.3f} kWh",
-        f"  synchronisation            {m['sync_kwh'] * 1000:.1f} Wh over {m['syncs']} syncs",
+        f"  synchronisation            {m['sync_kwh'] * 1000:.1f} Wh over {plural(m['syncs'], 'sync')}",
         f"  losses                     motors+inverters {m['motor_losses_kwh']:.3f} kWh, gears {m['gear_losses_kwh']:.3f} kWh, battery {m['battery_losses_kwh']:.3f} kWh",
         f"  energy balance residual    {m['energy_balance_residual_pct']:.1e} %",
     ]
-    run_wall = (f"the run {m['wall_s']:.2f} s = {_fmt(m['real_time_factor'], '.0f')}x real time "
+    run_wall = (f"the run {m['wall_s']:.2f} s = {_fmt(m.get('real_time_factor'), '.0f')}x real time "
                 f"({dur:.0f} s simulated)")
     if m.get("wall_total_s") is not None:
         parts = [run_wall]

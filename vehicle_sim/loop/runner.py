@@ -13,8 +13,9 @@ steps once.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -94,7 +95,8 @@ def run_offline(
     plant = Plant(params, options)
     ctrl = make_controller(plant)
     course = isinstance(cycle, CourseRun)
-    if course:
+    drv: CourseDriver | Driver
+    if isinstance(cycle, CourseRun):
         drv = CourseDriver(params, cycle, dt, driver)
         n = drv.max_steps
     else:
@@ -173,14 +175,14 @@ def run_offline(
         del blocks, rows
         series = {name: arr[:, i] for i, name in enumerate(COLUMNS)}
     extra: dict[str, Any] = {}
-    if course:
+    if isinstance(cycle, CourseRun) and isinstance(drv, CourseDriver):
         extra["course_completed"] = drv.done
         extra["start_delay_s"] = drv.plan.start_delay_s
         cycle = driven_cycle(cycle, series) if record and done else cycle.truncated(max(done, 1) * dt)
     elif done < n:
         cycle = cycle.truncated(max(done, 1) * dt)
     balance = plant.energy_balance(state0, state)
-    m = metrics_mod.run_metrics(series, state0, state, balance, cycle, plant) if record else {}
+    m = metrics_mod.run_metrics(series, state0, state, balance, cycle) if record else {}
     m.update(extra)
     return RunResult(cycle.name, getattr(ctrl, "name", type(ctrl).__name__), plant.options, series, m,
                      balance, state, wall, extra)

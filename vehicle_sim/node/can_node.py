@@ -6,8 +6,11 @@ simulation:
 
 * ``LockstepMaster`` - per tick: send the tick's frames and ``SIM_Sync(k)``,
   wait for ``EM_Ack(k)`` (collecting the EM's frames on the way), use its
-  commands. No wall-clock sleep anywhere. A missing ack (lost frame) gets one
-  retry of the sync; a second loss stops the run with an error naming the tick.
+  commands; with a recorder gate, tick k starts only once the recorder holds
+  tick k - WINDOW (``vehicle_sim.node.recorder_gate``). No wall-clock sleep anywhere. A missing ack (a
+  lost sync or ack) is retried with backoff (``RETRY_FIRST_S``, doubling up to the ack timeout)
+  until the deadline (``STALL_S``, 10 s of no answer); only then the run stops, with an error
+  naming the tick, the retries and what was seen on the plant's ids meanwhile.
 * ``RealtimeMaster`` - the plant runs free at 10 ms absolute deadlines and uses
   the latest commands that have arrived.
 """
@@ -17,7 +20,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-from dbc.bus import SendStats, frame, recv_or_none, send_with_retry
+from dbc.bus import SendStats, frame, receive_ids, recv_or_none, rx_queue_drops, send_with_retry
 from dbc.e2e import E2EReceiver
 from dbc.errors import EXIT_FAILED, OpenerError
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, read_sync, sync_data
@@ -30,6 +33,16 @@ from vehicle_sim.plant.model import DT, Sensors
 PLANT_NODES = ("VEHICLE", "INV_F", "INV_R", "BMS", "ESP", "CLUTCH")
 COMMAND_TIMEOUT_TICKS = 3   # as the EM's own inputs: three periods of its 10 ms command frame
 HANDSHAKE_RETRY_S = 0.5     # the plant repeats an unanswered freshness-session request this often
+RETRY_FIRST_S = 0.25        # lock-step: the first retry of an unacknowledged tick after this (or the ack timeout)
+STALL_S = 10.0              # lock-step: a tick unacknowledged this long (or the ack timeout, if longer) stops the run
+
+
+def plant_receive_ids(codec) -> set[int]:
+    """The ids the plant reads (its acceptance filters, dbc.bus.open_bus ``consumes``): the DBC's
+    receive list of its nodes (the EM's commands, status and acknowledgement, the EM's handshake
+    frame), and SIM_Sync, which the plant sends itself but watches: a SIM_Sync it did not send is
+    another node pacing the EM or a forged STOP, named in the report and in a stop's message."""
+    return receive_ids(codec, (*PLANT_NODES, "SIM")) | {codec["SIM_Sync"].frame_id}
 
 
 class LockstepError(OpenerError, RuntimeError):
@@ -48,6 +61,12 @@ class PortStats:
     rx_errors: dict = field(default_factory=dict)   # receive errors (a link that went down), by kind
     foreign: int = 0          # frames not of this matrix: extended ids, error, remote and FD frames
     foreign_syncs: list = field(default_factory=list)   # SIM_Sync (tick, flags) this plant did not send
+    not_em: dict = field(default_factory=dict)   # frames on the plant's ids that were not the EM's, by id
+    retried_ticks: int = 0    # lock-step ticks that needed at least one retry
+    longest_wait_s: float = 0.0   # lock-step: the longest a retried tick waited for its acknowledgement
+
+    def odd(self, fid: int) -> None:
+        self.not_em[fid] = self.not_em.get(fid, 0) + 1
 
     @property
     def tx(self) -> int:
@@ -131,11 +150,12 @@ class PlantPort:
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
             # The matrix is classic 11-bit data frames: anything else is not the EM's (the ECU ignores it too).
             self.stats.foreign += 1
+            self.stats.odd(fid)
             return None
         if fid == self.sync.frame_id:
             self._foreign_sync(bytes(msg.data))
             return None
-        if fid == self.hs_id:
+        if fid == self.hs_id and self.secoc is not None:
             self.send_raw(self.secoc.on_sync(bytes(msg.data), self.tick * DT))
             return None
         if fid not in self._wanted:
@@ -144,15 +164,20 @@ class PlantPort:
         if fid == self.ack_id:
             data = bytes(msg.data)
             ack = read_ack(self.codec, data)
-            if ack is not None and self._ack.secured and self.secoc.verify(self._ack, data, self.tick * DT) is not None:
+            if ack is not None and self._ack.secured and (
+                    self.secoc is None or self.secoc.verify(self._ack, data, self.tick * DT) is not None):
                 ack = None  # forged or replayed: not the EM's acknowledgement
             if ack is None:
                 self.stats.rx_rejected += 1  # not a frame the EM sent: ignore it
+                self.stats.odd(fid)
+                self._resync_if_lost()
                 return None
             return ack[0]
         if fid == self.cmd.frame_id:
             data = bytes(msg.data)
             if self.cmd_e2e.check(data, self.tick * DT) is not None:
+                self.stats.odd(fid)
+                self._resync_if_lost()
                 return None  # rejected as a whole, counted in cmd_e2e.rejected
             d = self.cmd.decode(data)
             self.last_cmd_tick = self.tick
@@ -162,6 +187,7 @@ class PlantPort:
         elif fid == self.status.frame_id:
             data = bytes(msg.data)
             if self.status_e2e.check(data, self.tick * DT) is not None:
+                self.stats.odd(fid)
                 return None  # rejected as a whole, counted in status_e2e.rejected
             d = self.status.decode(data)
             c = self.commands
@@ -180,6 +206,11 @@ class PlantPort:
         if self.secoc is not None:
             self.send_raw([self.secoc.start()])
 
+    def _resync_if_lost(self) -> None:
+        """A receiver of this plant lost freshness sync (dbc.secoc): the master starts a new session."""
+        if self.secoc is not None and self.secoc.resync_due():
+            self.start_session()
+
     @property
     def has_session(self) -> bool:
         return self.secoc is None or self.secoc.session is not None
@@ -188,8 +219,12 @@ class PlantPort:
         """A SIM_Sync on the bus that this plant did not send (its own echo aside): another node paces
         the lock-step, or forged a STOP. Counted, said once, and named when the run then stops."""
         got = read_sync(self.codec, data)
-        if got is None or got in self._sent_syncs:
+        if got is None:
+            self.stats.odd(self.sync.frame_id)  # not a sync at all (its CRC fails): not ours either
             return
+        if got in self._sent_syncs:
+            return
+        self.stats.odd(self.sync.frame_id)
         self.stats.foreign_syncs.append(got)
         if len(self.stats.foreign_syncs) == 1:
             what = "STOP" if got[1] & FLAG_STOP else f"tick {got[0]}"
@@ -224,11 +259,15 @@ class LockstepMaster:
     name = "ecu-over-can"
 
     def __init__(self, codec, bus, ack_timeout_s: float = 2.0, hello_timeout_s: float = 30.0, log=None,
-                 pump=None, secoc=None) -> None:
+                 pump=None, secoc=None, gate=None, stall_s: float = STALL_S) -> None:
+        """``ack_timeout_s``: the longest wait between two retries of a tick; ``stall_s``: how long a
+        tick may go unacknowledged, over all its retries, before the run stops (at least the ack timeout)."""
         self.pump = pump  # a cooperative ECU in the same thread (embedded rig), else None
+        self.gate = gate  # a RecorderGate (vehicle_sim.node.recorder_gate): wait for the recorder, else None
         self.port = PlantPort(codec, bus, secoc)
         self.bus = bus
         self.ack_timeout = ack_timeout_s
+        self.stall = max(stall_s, ack_timeout_s)
         self.hello_timeout = hello_timeout_s
         self.log = log or (lambda s: None)
         self.port.log = self.log
@@ -266,10 +305,10 @@ class LockstepMaster:
         raise LockstepError(f"no energy manager answered within {self.hello_timeout:g} s "
                             "(start it with: python -m firmware_py, on the same bus)")
 
-    def _wait_ack(self, tick: int) -> bool:
+    def _wait_ack(self, tick: int, wait: float | None = None) -> bool:
         if self.pump is not None:
             self.pump()
-        t_end = time.monotonic() + self.ack_timeout
+        t_end = time.monotonic() + (self.ack_timeout if wait is None else wait)
         port, bus = self.port, self.bus
         while True:
             rest = t_end - time.monotonic()
@@ -284,24 +323,69 @@ class LockstepMaster:
             if acked is not None:
                 port.stats.late_acks += 1
 
+    def _ride_out(self, k: int, t_start: float) -> None:
+        """Tick ``k`` unacknowledged after its first wait: SIM_Sync(k, RETRY) again, each wait twice
+        the last (up to the ack timeout), until an ack or the stall deadline. The EM answers a
+        repeated tick with its ack again and never steps twice (firmware_py.runtime), so a
+        retried tick is the same tick in the log and in a replay."""
+        st = self.port.stats
+        seen0, drops0, retries0 = dict(st.not_em), rx_queue_drops(self.bus), st.retries
+        wait = min(RETRY_FIRST_S, self.ack_timeout)
+        st.retried_ticks += 1
+        while True:
+            waited = time.monotonic() - t_start
+            if waited >= self.stall:
+                break
+            wait = min(2 * wait, self.ack_timeout, self.stall - waited)
+            st.retries += 1
+            if st.retries - retries0 == 1:
+                self.log(f"sim: no acknowledgement for tick {k} within {waited:.2g} s; retrying until {self.stall:g} s")
+            self.port.send_sync(k, FLAG_RETRY)
+            if self._wait_ack(k, wait):
+                st.longest_wait_s = max(st.longest_wait_s, time.monotonic() - t_start)
+                return
+        raise LockstepError(f"lock-step stopped at tick {k} ({k * DT:.2f} s): no acknowledgement from the energy "
+                            f"manager in {time.monotonic() - t_start:.1f} s and {st.retries - retries0} retries; "
+                            + self._seen_text(seen0, drops0))
+
+    def _seen_text(self, seen0: dict, drops0: int | None) -> str:
+        """What this plant heard on its ids while the tick waited, said as counted (no guess at why)."""
+        st = self.port.stats
+        names = {m.frame_id: m.name for m in self.port.codec.messages}
+        diff = {fid: n - seen0.get(fid, 0) for fid, n in st.not_em.items() if n > seen0.get(fid, 0)}
+        parts = [f"{n} on {names.get(fid, 'id')} (0x{fid:X})" for fid, n in sorted(diff.items())]
+        text = ("frames on the plant's ids that were not the energy manager's meanwhile: " + ", ".join(parts)
+                if parts else "no frame on the plant's ids that was not the energy manager's meanwhile")
+        n_sync = diff.get(self.port.sync.frame_id, 0)
+        syncs = st.foreign_syncs
+        if n_sync and syncs:
+            first = syncs[max(0, len(syncs) - n_sync)]
+            text += (f" (SIM_Sync frames this plant did not send among them, the last "
+                     f"{'a STOP' if syncs[-1][1] & FLAG_STOP else 'tick ' + str(syncs[-1][0])}"
+                     f", the first {'a STOP' if first[1] & FLAG_STOP else 'tick ' + str(first[0])})")
+        if not n_sync and syncs:   # before the wait: what may have ended the EM's run (a forged STOP)
+            stops = sum(1 for _, f in syncs if f & FLAG_STOP)
+            text += (f"; earlier in the run: {len(syncs)} SIM_Sync frames this plant did not send ({stops} of them "
+                     f"a STOP; the last {'a STOP' if syncs[-1][1] & FLAG_STOP else 'tick ' + str(syncs[-1][0])})")
+        drops = rx_queue_drops(self.bus)
+        if drops is not None and drops0 is not None and drops > drops0:
+            text += f"; {drops - drops0} frames lost at the plant's full receive queue"
+        return text
+
     def step(self, sens: Sensors) -> Commands:
         if not self.started:
             self.hello()
         k = self.tick
         self.port.tick = k
+        if self.gate is not None:
+            self.gate.before_tick(k)   # the recorder holds tick k - WINDOW: its queue cannot overflow
+        if self.port.secoc is not None and self.port.secoc.starting and k % int(HANDSHAKE_RETRY_S / DT) == 0:
+            self.port.start_session()  # a resync's REQUEST again, until the EM answers
         self.port.send_frames(sens, k)
+        t_sent = time.monotonic()
         self.port.send_sync(k)
-        if not self._wait_ack(k):
-            self.port.stats.retries += 1
-            self.log(f"sim: no acknowledgement for tick {k} within {self.ack_timeout:g} s; retrying once")
-            self.port.send_sync(k, FLAG_RETRY)
-            if not self._wait_ack(k):
-                forged = self.port.stats.foreign_syncs
-                why = (f"; {len(forged)} SIM_Sync frames this plant did not send were on the bus (the first "
-                       f"{'a STOP' if forged[0][1] & FLAG_STOP else 'tick ' + str(forged[0][0])}): another node "
-                       "is pacing the energy manager" if forged else "")
-                raise LockstepError(f"lock-step stopped at tick {k} ({k * DT:.2f} s): no acknowledgement from the "
-                                    f"energy manager after one retry ({self.ack_timeout:g} s each){why}")
+        if not self._wait_ack(k, min(RETRY_FIRST_S, self.ack_timeout)):
+            self._ride_out(k, t_sent)
         self.tick += 1
         return self.port.commands_for(k)
 
@@ -342,8 +426,9 @@ class RealtimeMaster:
                 break
             self.port.handle(msg)
         port = self.port
-        if port.secoc is not None and port.secoc.session is None and k % int(HANDSHAKE_RETRY_S / self.period) == 0:
-            port.start_session()  # until the EM answers: no authenticated frame goes out before
+        if (port.secoc is not None and (port.secoc.session is None or port.secoc.starting)
+                and k % int(HANDSHAKE_RETRY_S / self.period) == 0):
+            port.start_session()  # until the EM answers (the same REQUEST): no authenticated frame goes out before
         self.port.send_frames(sens, k)
         self.port.send_sync(k)
         self.tick += 1

@@ -12,15 +12,17 @@ cleanly and reports the part driven.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import orjson
 
-from dbc.bus import VIRTUAL_REACH, BusError, add_bus_args, describe, open_bus, resolve, virtual_alone
+from dbc.bus import VIRTUAL_REACH, BusError, add_bus_args, describe, open_bus, resolve, rx_queue_drops, virtual_alone
 from dbc.codec import load_rig_codec
 from dbc.faults import FaultyBus, faults_from_args, node_faults
 from dbc.secoc import add_keys_arg, node_secoc
@@ -29,7 +31,8 @@ from firmware_py.scheduler import quiet_interpreter, realtime_setup
 from firmware_py.shell import OneLineParser, add_debug_arg, positive_float, run_main
 from vehicle_sim.loop.report import format_report, print_json
 from vehicle_sim.loop.runner import run_offline
-from vehicle_sim.node.can_node import LockstepMaster, RealtimeMaster
+from vehicle_sim.node.can_node import STALL_S, LockstepMaster, RealtimeMaster, plant_receive_ids
+from vehicle_sim.node.recorder_gate import WINDOW, RecorderGate
 from vehicle_sim.options import ack_timeout, add_cycle_args, add_plant_args, resolve_cycle, resolve_plant
 
 HELLO_TIMEOUT_S = 3600.0  # how long the plant waits for an energy manager: an hour, 120 times the default 30 s
@@ -47,9 +50,16 @@ def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser
     add_keys_arg(ap)
     ap.add_argument("--ack-timeout", type=ack_timeout(), default=2.0, metavar="S",
                     help="lock-step: wait this long for the EM's acknowledgement of a tick (default 2)")
+    ap.add_argument("--stall-timeout", type=positive_float(HELLO_TIMEOUT_S, "s"), default=STALL_S, metavar="S",
+                    help="lock-step: a tick unacknowledged this long over all its retries (backing off up to "
+                         f"--ack-timeout apart) stops the run (default {STALL_S:g}; at least --ack-timeout)")
     ap.add_argument("--hello-timeout", type=positive_float(HELLO_TIMEOUT_S, "s"), default=30.0, metavar="S",
                     help="lock-step: wait this long for an energy manager to answer (default 30)")
     ap.add_argument("--report", type=Path, metavar="FILE", help="also write the report as JSON to FILE")
+    ap.add_argument("--recorder-gate", type=_gate_fd, metavar="FD",
+                    help="lock-step: a pipe the recorder writes the tick of each EM_Ack it holds into (opener run "
+                         "passes it); the plant starts tick k once the recorder holds tick k - "
+                         f"{WINDOW}, so no frame is lost at the recorder (default: none, no waiting)")
     ap.add_argument("--fault", action="append", metavar="SPEC",
                     help="inject a fault into what this node sends (see dbc/faults.py; repeatable)")
     ap.add_argument("--scenario", type=Path, metavar="FILE", help="TOML file of [[fault]] entries")
@@ -59,11 +69,23 @@ def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser
     return ap
 
 
+def _gate_fd(text: str) -> int:
+    """argparse ``type`` of ``--recorder-gate``: an open file descriptor of this process."""
+    if not text.isascii() or not text.isdigit() or int(text) < 3 or int(text) > 65535:
+        raise argparse.ArgumentTypeError(f"{text!r:.40} is not a file descriptor number (3..65535)")
+    fd = int(text)
+    try:
+        os.fstat(fd)
+    except OSError:
+        raise argparse.ArgumentTypeError(f"file descriptor {fd} is not open in this process") from None
+    return fd
+
+
 def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pump=None, faults=None,
           embedded: bool = False, secoc=None):
     """Run the cycle over the bus; returns (RunResult, master). ``pump``: a cooperative
     ECU served from this thread (the embedded rig). ``faults``: injected into what the plant sends."""
-    holder = {}
+    holder: dict[str, Any] = {}
     if faults:
         bus = FaultyBus(bus, faults, "plant", codec, lambda: holder["m"].tick * TICK_S if "m" in holder else 0.0,
                         embedded=embedded, log=log, owns_bus=False)
@@ -72,7 +94,10 @@ def drive(args, cycle, params, opts, codec, bus, stop: threading.Event, log, pum
 
     def make(plant):
         if args.mode == "lockstep":
-            m = LockstepMaster(codec, bus, args.ack_timeout, args.hello_timeout, log, pump=pump, secoc=secoc)
+            fd = getattr(args, "recorder_gate", None)
+            gate = RecorderGate(fd, log=log) if fd is not None else None
+            m = LockstepMaster(codec, bus, args.ack_timeout, args.hello_timeout, log, pump=pump, secoc=secoc, gate=gate,
+                               stall_s=getattr(args, "stall_timeout", STALL_S))
         else:
             m = RealtimeMaster(codec, bus, log=log, secoc=secoc)
         holder["m"] = m
@@ -107,6 +132,9 @@ def report_dict(res, master, bus_desc: str, mode: str) -> dict:
     m["plant_tx_by_id"] = {hex(k): v for k, v in st.tx_by_id.items()}
     m["plant_rx_by_id"] = {hex(k): v for k, v in st.rx_by_id.items()}
     m["lockstep_retries"] = st.retries
+    m["lockstep_retried_ticks"] = st.retried_ticks
+    m["lockstep_longest_wait_s"] = st.longest_wait_s
+    m["plant_not_em_by_id"] = {hex(k): v for k, v in st.not_em.items()}
     port = master.port
     m["command_rejects"] = dict(port.cmd_e2e.rejected)
     m["status_rejects"] = dict(port.status_e2e.rejected)
@@ -122,6 +150,8 @@ def report_dict(res, master, bus_desc: str, mode: str) -> dict:
     if "plant_faults" in res.extra:
         m["plant_faults"] = res.extra["plant_faults"]
     m["ticks"] = getattr(master, "tick", None)
+    if getattr(master, "gate", None) is not None:
+        m["recorder_gate"] = master.gate.report()
     if mode == "realtime":
         lat = np.array(master.lateness_us) if master.lateness_us else np.zeros(1)
         m["plant_lateness_p50_us"] = float(np.percentile(lat, 50))
@@ -154,7 +184,7 @@ def _run(args: argparse.Namespace) -> int:
                            f"three in one with opener run -i virtual, or share udp_multicast or vcan0 (docs/rig.md)")
         log(f"sim: warning: {VIRTUAL_REACH}: nothing outside this process reaches {describe(cfg)}; driving alone")
     secoc, key_lines = node_secoc(codec, args.keys, cfg, "sim", log)
-    bus = open_bus(cfg)
+    bus = open_bus(cfg, consumes=plant_receive_ids(codec))  # acceptance filters: the plant's ids only
     for line in key_lines:
         log(line)
     stop = threading.Event()
@@ -170,8 +200,10 @@ def _run(args: argparse.Namespace) -> int:
         res, master = drive(args, cycle, params, opts, codec, bus, stop, log, faults=faults,
                             secoc=secoc)  # LockstepError: exit 1
     finally:
+        drops = rx_queue_drops(bus)  # before shutdown closes the socket
         bus.shutdown()
     rep = report_dict(res, master, bus_desc, args.mode)
+    rep["plant_rx_queue_drops"] = drops
     if stop.is_set():
         rep["stopped_early"] = True
     if args.report:

@@ -13,7 +13,7 @@ from vehicle_sim.plant.model import Clutch, Sensors
 MOTOR_OFF, MOTOR_TORQUE, MOTOR_SPEED, MOTOR_FAULT = 0, 1, 2, 3
 
 
-def motor_states(clutch: int, w_front: float) -> tuple[int, int]:
+def motor_states(clutch: int) -> tuple[int, int]:
     """(front, rear) inverter state: the front speed-controls while synchronising/engaging."""
     if clutch in (Clutch.SYNCHRONISING, Clutch.ENGAGING):
         front = MOTOR_SPEED
@@ -25,7 +25,7 @@ def motor_states(clutch: int, w_front: float) -> tuple[int, int]:
 
 
 def sensor_signals(s: Sensors) -> dict[str, float]:
-    front_state, rear_state = motor_states(s.clutch, s.w_front)
+    front_state, rear_state = motor_states(s.clutch)
     return {
         "accel_pedal_pct": s.accel_pedal_pct,
         "brake_pedal_pct": s.brake_pedal_pct,

@@ -9,6 +9,7 @@ the same terminal power, as it does in a real pack.
 from __future__ import annotations
 
 import bisect
+import itertools
 import math
 
 from vehicle_sim.plant.parameters import BatteryParams
@@ -26,7 +27,7 @@ def interp(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
 
 
 class Battery:
-    __slots__ = ("p", "r", "q_as", "ocv_soc", "ocv_v", "lim_soc", "dis_w", "chg_w", "aux_w", "_dis_at", "_chg_at")
+    __slots__ = ("_chg_at", "_dis_at", "aux_w", "chg_w", "dis_w", "lim_soc", "ocv_soc", "ocv_v", "p", "q_as", "r")
 
     def __init__(self, p: BatteryParams) -> None:
         self.p = p
@@ -79,7 +80,7 @@ class Battery:
             soc_low, soc_high, sign = soc_high, soc_low, -1.0
         xs = [soc_low] + [x for x in self.ocv_soc if soc_low < x < soc_high] + [soc_high]
         e = 0.0
-        for a, b in zip(xs, xs[1:]):
+        for a, b in itertools.pairwise(xs):
             e += 0.5 * (self.ocv(a) + self.ocv(b)) * (b - a)
         return sign * e * self.q_as
 

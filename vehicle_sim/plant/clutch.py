@@ -62,7 +62,7 @@ def transition(
     if not sync:
         return (_CLOSED if close else _OPEN), timer, close, True, False
     # The teeth are in for the whole step only if they were in at its start.
-    coupled = clutch == _CLOSED or clutch == _DISENGAGING
+    coupled = clutch in (_CLOSED, _DISENGAGING)
     new = clutch
     started = False
     if clutch == _CLOSED:

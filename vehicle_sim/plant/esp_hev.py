@@ -16,7 +16,7 @@ from vehicle_sim.plant.parameters import EspHevParams
 
 
 class EspHev:
-    __slots__ = ("p", "a_max", "blend_x", "blend_y", "fade_lo", "fade_hi", "both")
+    __slots__ = ("a_max", "blend_x", "blend_y", "both", "fade_hi", "fade_lo", "p")
 
     def __init__(self, p: EspHevParams) -> None:
         self.p = p

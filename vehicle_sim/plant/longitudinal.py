@@ -18,8 +18,17 @@ from vehicle_sim.plant.parameters import DrivelineParams, PMSMParams, VehiclePar
 
 class Longitudinal:
     __slots__ = (
-        "mass", "g", "r", "ratio", "eta", "k_aero", "f_roll", "m_static", "m_axle_motor",
-        "j_motor_side", "_grade_at",
+        "_grade_at",
+        "eta",
+        "f_roll",
+        "g",
+        "j_motor_side",
+        "k_aero",
+        "m_axle_motor",
+        "m_static",
+        "mass",
+        "r",
+        "ratio",
     )
 
     def __init__(self, v: VehicleParams, d: DrivelineParams, m: PMSMParams) -> None:

@@ -37,15 +37,18 @@ closes to rounding error; a drift in it means a bookkeeping bug.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, fields
+from pathlib import Path
 
+from dbc.tomlfile import load_toml
 from dbc.units import TICK_S
 from vehicle_sim.plant.battery import Battery
 from vehicle_sim.plant.clutch import Clutch, free_rotor, transition  # Clutch re-exported: callers import it from here
 from vehicle_sim.plant.esp_hev import EspHev
 from vehicle_sim.plant.longitudinal import Longitudinal
-from vehicle_sim.plant.parameters import PlantParams
+from vehicle_sim.plant.parameters import ParameterError, PlantParams
 from vehicle_sim.plant.pmsm import PMSM
 from vehicle_sim.plant.thermal import ThermalPlant
 
@@ -62,11 +65,24 @@ _NO_HEAT = (0.0, 0.0, 0.0, 0.0)  # (copper, iron, mechanical, inverter) W of a m
 class PlantOptions:
     """How the plant is run (not what it is: that is the parameter file).
 
+    The defaults are the physical set-up. Each switch below turns one physical
+    effect into the assumption the thesis states for its simulations
+    (``thesis_options``, docs/thesis_setup.md):
+
     sync: model the front dog clutch's speed synchronisation and spin-down
         (thesis §3.3.3). Off gives the ideal clutch of thesis §3.2: the front
         motor couples and decouples instantly and costs nothing while open.
     hold_temperatures_c: keep every motor temperature fixed at this value
-        (thesis ch. 3 runs all strategies at 60 °C); None runs the thermal plant.
+        (thesis ch. 3 runs all strategies at 60 °C, fig. 3.1); None runs the thermal plant.
+    idle_losses: a coupled motor given no torque still pays its iron, friction and
+        inverter standby losses. Off is eq. 3.4 of the thesis: a motor's draw is its
+        share of the demand over its efficiency, so a motor given no torque draws
+        nothing (its appendix B has front only = rear only within 0.02 points).
+    current_limit: the inverter's phase-current limit caps the torque of a hot
+        magnet and in field weakening. Off leaves the envelope of fig. 2.5 alone.
+    auxiliaries: the parameter file's auxiliary load is drawn. Off draws none
+        (thesis §4.5.2, p. 80: "no auxiliaries, only traction is taken into account").
+    setup: the name of the set-up these options came from, for reports only.
     """
 
     sync: bool = True
@@ -75,6 +91,40 @@ class PlantOptions:
     ambient_c: float | None = None
     initial_temperatures_c: tuple[float, float, float, float, float] | None = None  # Tf_stat, Tr_stat, T_cool, Tf_rot, Tr_rot
     both_motors_recuperate: bool | None = None
+    idle_losses: bool = True
+    current_limit: bool = True
+    auxiliaries: bool = True
+    setup: str = "physical"
+
+
+SETUPS = ("physical", "thesis")
+THESIS_SETUP_FILE = Path(__file__).resolve().parents[1] / "params" / "thesis_setup.toml"
+THESIS_SWITCHES = ("sync", "hold_temperatures_c", "idle_losses", "current_limit", "auxiliaries")
+
+
+@functools.lru_cache(maxsize=1)
+def thesis_switches() -> dict[str, bool | float]:
+    """The thesis set-up's switches, from vehicle_sim/params/thesis_setup.toml (each cited there)."""
+    table = load_toml(THESIS_SETUP_FILE, "set-up file", ParameterError)["setup"]
+    return {k: table[k] for k in THESIS_SWITCHES}
+
+
+# Below this a motor counts as given no torque: the torque lag (20 ms) never decays to exactly
+# zero, and the same 0.5 Nm is where the ideal clutch already lets the front decouple.
+NO_TORQUE_NM = 0.5
+
+
+def thesis_options(sync: bool | None = None, **overrides) -> PlantOptions:
+    """The thesis's set-up: the plant under the assumptions its simulations state.
+
+    ``sync`` None or False is §3.2's ideal clutch (appendix B); ``sync=True`` is §3.3.3's
+    model with the ~500 ms synchronisation (tables 3.6-3.8). ``overrides`` switch one
+    physical effect back on for a controlled experiment (``idle_losses=True``, ...)."""
+    base: dict = {**thesis_switches(), "setup": "thesis"}
+    if sync is not None:
+        base["sync"] = sync
+    base.update(overrides)
+    return PlantOptions(**base)
 
 
 @dataclass(slots=True)
@@ -176,21 +226,24 @@ class Plant:
     def __init__(self, params: PlantParams, options: PlantOptions | None = None) -> None:
         self.params = params
         self.options = options or PlantOptions()
-        self.motor = PMSM(params.pmsm)          # both motors are identical (thesis ch. 2)
+        o = self.options
+        self.motor = PMSM(params.pmsm, current_limit=o.current_limit)  # both motors are identical (thesis ch. 2)
         self.battery = Battery(params.battery)
+        if not o.auxiliaries:
+            self.battery.aux_w = 0.0
         self.esp = EspHev(params.esp_hev)
         self.lon = Longitudinal(params.vehicle, params.driveline, params.pmsm)
         self.thermal = ThermalPlant(params.thermal)
         self.clutch_params = params.clutch
         self.tau = params.driveline.torque_time_constant_s
         self.j_front = self.lon.j_motor_side
-        o = self.options
         self.ambient = params.thermal.ambient_c if o.ambient_c is None else o.ambient_c
         self.both_regen = params.esp_hev.both_motors_recuperate if o.both_motors_recuperate is None else o.both_motors_recuperate
         # Worked out once instead of every 10 ms. Each is the very expression the
         # step needs, so no figure depends on whether it is cached.
         self._sync = o.sync
         self._hold = o.hold_temperatures_c is not None
+        self._idle = o.idle_losses
         self._rotor_share = params.pmsm.iron_loss_rotor_share
         self._alpha = self._lag(DT)
         # ESP-hev's answer for the last state and brake pedal asked (esp_request): the step for
@@ -419,10 +472,11 @@ class Plant:
         e_spin, e_sync); heats as (copper, iron, mechanical, inverter) in W."""
         mot = self.motor
         v_dc = s.v_dc
-        if w_avg > 0.05 or m_r != 0.0:
+        idle = self._idle
+        if (w_avg > 0.05 or m_r != 0.0) and (idle or not -NO_TORQUE_NM < m_r < NO_TORQUE_NM):
             heat_r = mot.losses(m_r, w_avg, s.t_stat_r, s.t_rot_r, v_dc)
         else:
-            heat_r = _NO_HEAT  # inverter in standby at standstill
+            heat_r = _NO_HEAT  # inverter in standby at standstill (and, eq. 3.4, a motor given no torque)
         loss_r = heat_r[0] + heat_r[1] + heat_r[2] + heat_r[3]
         p_el_r = m_r * w_avg + loss_r
         if not coupled:
@@ -431,12 +485,13 @@ class Plant:
                 mot, self.j_front, self.clutch_params, dt, s.e_spin, s.e_sync,
             )
             return w_f1, p_el_f, p_el_r, loss_f, loss_r, heat_f, heat_r, e_spin, e_sync
-        if energised and (w_avg > 0.05 or m_f != 0.0):
+        if energised and (w_avg > 0.05 or m_f != 0.0) and (idle or not -NO_TORQUE_NM < m_f < NO_TORQUE_NM):
             heat_f = mot.losses(m_f, w_avg, s.t_stat_f, s.t_rot_f, v_dc)
             loss_f = heat_f[0] + heat_f[1] + heat_f[2] + heat_f[3]
             p_el_f = m_f * w_avg + loss_f
         else:
-            heat_f, loss_f, p_el_f = _NO_HEAT, 0.0, 0.0
+            # Off, or (eq. 3.4) given no torque: what little torque is left of the lag is lossless.
+            heat_f, loss_f, p_el_f = _NO_HEAT, 0.0, (0.0 if idle else m_f * w_avg)
         return w_r1, p_el_f, p_el_r, loss_f, loss_r, heat_f, heat_r, s.e_spin, s.e_sync
 
     def _battery(self, s: PlantState, p_el_f: float, p_el_r: float, dt: float) -> tuple[float, float, float, float, int, int, int]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import math
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -156,7 +157,7 @@ class PlantParams:
     source: str = "<built-in>"
     digest: str = ""
 
-    def replace(self, **sections: Any) -> "PlantParams":
+    def replace(self, **sections: Any) -> PlantParams:
         """Copy with whole sections or ``section__key=value`` overrides."""
         changes: dict[str, Any] = {}
         for key, value in sections.items():
@@ -339,7 +340,7 @@ def _check_section(where: str, obj: Any) -> None:
 
 
 def _strictly_increasing(where: str, key: str, xs: tuple[float, ...]) -> None:
-    if any(b <= a for a, b in zip(xs, xs[1:])):
+    if any(b <= a for a, b in itertools.pairwise(xs)):
         raise ParameterError(f"{where}.{key}: must be strictly increasing")
 
 
@@ -367,8 +368,8 @@ def _check_consistency(p: PlantParams) -> None:
         raise ParameterError("pmsm.taper_start_rpm: must be below pmsm.max_speed_rpm")
     if m.fw_torque_factor >= 1.0:
         raise ParameterError("pmsm.fw_torque_factor: must be below 1")
-    t = p.thermal
-    if t.fan_full_c <= t.fan_on_c:
+    th = p.thermal
+    if th.fan_full_c <= th.fan_on_c:
         raise ParameterError("thermal.fan_full_c: must be above thermal.fan_on_c")
 
 

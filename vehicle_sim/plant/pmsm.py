@@ -60,12 +60,34 @@ class PMSM:
     """One PMSM + inverter. Stateless: temperatures and voltage are inputs."""
 
     __slots__ = (
-        "p", "m_peak", "p_rated", "v_nom", "w_max", "w_taper", "inertia",
-        "_kt", "_a_br", "_r3", "_a_cu", "_w0", "_cfw", "_ich", "_kh", "_ke",
-        "_kf", "_kw", "_c0", "_ksw", "_rinv3", "rotor_share", "_imax",
+        "_a_br",
+        "_a_cu",
+        "_c0",
+        "_cfw",
+        "_ich",
+        "_imax",
+        "_ke",
+        "_kf",
+        "_kh",
+        "_ksw",
+        "_kt",
+        "_kw",
+        "_r3",
+        "_rinv3",
+        "_w0",
+        "inertia",
+        "m_peak",
+        "p",
+        "p_rated",
+        "rotor_share",
+        "v_nom",
+        "w_max",
+        "w_taper",
     )
 
-    def __init__(self, p: PMSMParams) -> None:
+    def __init__(self, p: PMSMParams, current_limit: bool = True) -> None:
+        """``current_limit=False``: the envelope of fig. 2.5 alone, as the thesis's black box
+        (eq. 2.8) has it; the inverter's I_max then never binds."""
         self.p = p
         self.m_peak = p.peak_torque_nm
         self.p_rated = p.rated_power_w
@@ -88,7 +110,7 @@ class PMSM:
         self._ksw = p.inverter_switching_w_per_a / p.nominal_dc_voltage_v
         self._rinv3 = 3.0 * p.inverter_resistance_ohm
         self.rotor_share = p.iron_loss_rotor_share
-        self._imax = p.inverter_current_limit_a
+        self._imax = p.inverter_current_limit_a if current_limit else math.inf
 
     # -- envelope (fig. 2.5) ------------------------------------------------
     def max_power(self, v_dc: float) -> float:

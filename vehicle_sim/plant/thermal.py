@@ -17,7 +17,7 @@ from vehicle_sim.plant.parameters import ThermalParams
 
 
 class ThermalPlant:
-    __slots__ = ("p", "cs", "cr", "cc", "gsc", "grs", "grc", "grad", "gfan", "fan_on", "fan_span")
+    __slots__ = ("cc", "cr", "cs", "fan_on", "fan_span", "gfan", "grad", "grc", "grs", "gsc", "p")
 
     def __init__(self, p: ThermalParams) -> None:
         self.p = p

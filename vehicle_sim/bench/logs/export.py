@@ -6,30 +6,54 @@ logging: asammdf, ETAS INCA/MDA; needs the ``mf4`` extra). The frames are
 ``/can/raw``'s (``mcap_log.iter_frames``), in file order, at their log time (a
 lock-step log's simulated time) or their receive time (``publish_time``).
 
-The file is written under a temporary name beside OUT and renamed into place
-once complete, so neither a failure nor an interruption leaves a partial file
-under OUT's name or destroys a file already there.
+Where the file is written until it is complete (``_stage``): a crash - SIGKILL, the
+OOM killer, a power cut - must leave neither a partial file under OUT's name nor a
+temporary one beside it, and a file already at OUT stays untouched unless replaced.
+On Linux the file is an unnamed one in OUT's folder (``O_TMPFILE``): it has no name
+until it is linked to OUT once complete, so a process killed at any point before
+leaves nothing to clean up, and the link fails on an existing name (no overwrite
+without ``--overwrite``, even for a file that appeared while the export ran). The
+writers get ``/proc/self/fd/N`` as their file name: they open it as they would any
+path (the ASC/CSV/TRC/log writers in text mode, BLF seeking back to its header,
+asammdf saving into the open file), so every format's bytes are what they were when
+the writers wrote to a named file. With ``--overwrite`` the complete file is linked
+to a hidden name and renamed over OUT: a named file exists for those microseconds only.
+Where there is no ``O_TMPFILE`` (another OS, or a file system without it: NFS, some
+FUSE ones) or no /proc, the file is written under a hidden name,
+``.OUT.PID@HOST.XXXXXXXX.part``, renamed into place once complete; a crash leaves that
+file, and the next export of the same OUT removes the ones whose process, on this
+host, is gone (a pid in use again keeps its file for a later export to remove; a
+file of a live export, or of another host sharing the folder, is never touched).
+
+Every name shown (OUT, LOG, their folders, in errors too) goes through ``shown``: a
+name with a line break or a terminal escape in it can neither forge a line of the
+command's output nor drive the terminal.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import functools
 import os
 import re
 import secrets
+import shlex
+import socket
 import threading
-import functools
 from collections import Counter
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Callable
+from typing import Any, Protocol
 
 import can
 import numpy as np
 
 from dbc.errors import EXIT_FAILED, OpenerError
 from dbc.pycan import mf4_module
-from vehicle_sim.bench.logs.mcap_log import RAW_TOPIC, ReadReport, iter_frames, read_metadata
+from vehicle_sim.bench.logs.mcap_log import RAW_TOPIC, LogError, ReadReport, iter_frames, read_metadata
 
 MF4_INSTALL = "pip install 'opener-hil[mf4]'"
 MAX_CHANNELS = 255   # distinct buses (header.frame_id) a numbered format gets: MDF's BusChannel is one byte
@@ -39,6 +63,48 @@ _IFACE = re.compile(r"[A-Za-z][A-Za-z0-9_.-]{0,14}")   # a Linux interface name 
 
 class ExportError(OpenerError):
     """An export that cannot be made or finished; the message is one line (exit 2 unless said)."""
+
+
+# -- names as they are shown ---------------------------------------------------------------
+_NAMED_ESCAPES = {"\\": "\\\\", "'": "\\'", "\n": "\\n", "\r": "\\r", "\t": "\\t", "\x1b": "\\e"}
+
+
+def _escaped(c: str) -> str:
+    got = _NAMED_ESCAPES.get(c)
+    if got is not None:
+        return got
+    n = ord(c)
+    if 0xDC80 <= n <= 0xDCFF:   # a byte of a name that is no UTF-8 (os.fsdecode's surrogateescape)
+        return f"\\x{n - 0xDC00:02x}"
+    if c.isprintable():
+        return c
+    if n < 0x80:
+        return f"\\x{n:02x}"
+    return f"\\u{n:04x}" if n <= 0xFFFF else f"\\U{n:08x}"
+
+
+def shown(name: str | os.PathLike, quote_safe: bool = False) -> str:
+    """A file name as the shell would take it back: as it is where that is safe, else
+    quoted; one with a character that is not printable (a line break, an ANSI escape, a
+    byte that is no UTF-8) as bash's ``$'...'`` with escapes. So a name can neither forge a
+    line of output nor reach the terminal as a control sequence, and what is shown can be
+    pasted into a shell to name the same file. ``quote_safe``: quoted even where it is safe
+    (a name inside a sentence)."""
+    text = os.fspath(name)
+    if isinstance(text, bytes):
+        text = os.fsdecode(text)
+    if text.isprintable():
+        quoted = shlex.quote(text)
+        return f"'{quoted}'" if quote_safe and quoted == text else quoted
+    return "$'" + "".join(_escaped(c) for c in text) + "'"
+
+
+def one_line(text: str) -> str:
+    """TEXT with every character that is not printable escaped: the last guard of a line of
+    output whose parts come from elsewhere (another module's message, a log's contents)."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else _escaped(c) for c in text)
 
 
 class _AscWriter(can.ASCWriter):
@@ -65,46 +131,86 @@ class _TrcWriter(can.TRCWriter):
 def _mf4_writer() -> type:
     """python-can's MF4 writer, made where it is first needed: asammdf is loaded only then (dbc/pycan.py)."""
     mf4 = mf4_module()
+    base: Any = mf4.MF4Writer   # a class of a module loaded here, at run time: none mypy can name
 
-    class _Mf4Writer(mf4.MF4Writer):
+    class _Mf4Writer(base):
         """python-can's, with two changes.
 
         It starts the measurement at the time of the export and stores each frame's time
         relative to that: a log's frames would all lie before its start. Here the measurement
         starts at the first frame (UTC, as MDF's header time is).
 
-        It appends each frame to the MDF on its own (asammdf's ``extend``, 1.6 ms a frame
-        here: an hour's log would take longer to export than to record). Here its records
-        are collected and appended in blocks."""
+        It fills a one-record numpy array per frame (a dozen field assignments) and appends it to
+        the MDF on its own (asammdf's ``extend``, 1.6 ms a frame here). Here a frame is a row of
+        Python values, and each BLOCK of them becomes the same records column by column and is
+        appended at once: the same groups, channels and values as python-can's (a test reads both
+        back with asammdf)."""
 
-        BLOCK = 10_000   # frames a group appends at once (about 1 MB)
+        BLOCK = 100_000   # frames a group appends at once (about 8 MB of records)
 
         def __init__(self, file, start_s: float, **kwargs) -> None:
             super().__init__(file, **kwargs)
-            self._mdf.header.start_time = datetime.fromtimestamp(start_s, timezone.utc)
+            self._mdf.header.start_time = datetime.fromtimestamp(start_s, UTC)
             # what a reader adds back: the header keeps microseconds
             self.last_timestamp = self._start_time = self._mdf.header.start_time.timestamp()
-            self._pending: dict[int, list] = {}
-            self._append = self._mdf.extend
-            self._mdf.extend = self._collect  # the writer's one call of it, per frame
+            self._rows: list[list] = [[], [], []]   # data, error, remote frames
+            self._channels: dict = {}
 
-        def _collect(self, index: int, signals) -> None:
-            # python-can hands over fresh one-record arrays each time: kept as they are
-            (times, _), (record, _) = signals
-            got = self._pending.setdefault(index, [])
-            got.append((times, record))
-            if len(got) >= self.BLOCK:
-                self._flush(index)
+        def on_message_received(self, msg: can.Message) -> None:
+            # python-can's on_message_received, field for field
+            ch = msg.channel
+            try:
+                channel = self._channels[ch]
+            except KeyError:
+                channel = self._channels[ch] = mf4.channel2int(ch)
+            t = msg.timestamp
+            if t is None:
+                t = self.last_timestamp
+            elif t > self.last_timestamp:
+                self.last_timestamp = t
+            t -= self._start_time
+            group = 2 if msg.is_remote_frame else 1 if msg.is_error_frame else 0
+            row: tuple[Any, ...]   # a remote frame's is shorter
+            if group == 2:
+                row = (t, channel, msg.arbitration_id, int(msg.is_extended_id), 0 if msg.is_rx else 1, msg.dlc)
+            elif msg.is_fd:
+                row = (t, channel, msg.arbitration_id, int(msg.is_extended_id), 0 if msg.is_rx else 1,
+                       mf4.len2dlc(msg.dlc), bytes(msg.data), int(msg.error_state_indicator), int(msg.bitrate_switch), 1)
+            else:
+                row = (t, channel, msg.arbitration_id, int(msg.is_extended_id), 0 if msg.is_rx else 1, msg.dlc,
+                       bytes(msg.data), 0, 0, 0)
+            rows = self._rows[group]
+            rows.append(row)
+            if len(rows) >= self.BLOCK:
+                self._flush(group)
 
-        def _flush(self, index: int) -> None:
-            got = self._pending.pop(index, [])
-            if got:
-                self._append(index, [(np.concatenate([t for t, _ in got]), None),
-                                     (np.concatenate([r for _, r in got]), None)])
+        def _flush(self, group: int) -> None:
+            rows = self._rows[group]
+            if not rows:
+                return
+            self._rows[group] = []
+            prefix, dtype = (("CAN_DataFrame", mf4.STD_DTYPE), ("CAN_ErrorFrame", mf4.ERR_DTYPE),
+                             ("CAN_RemoteFrame", mf4.RTR_DTYPE))[group]
+            n = len(rows)
+            rec = np.zeros(n, dtype=dtype)
+            cols = list(zip(*rows))
+            rec[f"{prefix}.BusChannel"] = [0 if c is None else c for c in cols[1]]
+            rec[f"{prefix}.ID"] = cols[2]
+            rec[f"{prefix}.IDE"] = cols[3]
+            rec[f"{prefix}.Dir"] = cols[4]
+            rec[f"{prefix}.DLC"] = cols[5]
+            if group != 2:
+                rec[f"{prefix}.DataLength"] = [len(d) for d in cols[6]]
+                rec[f"{prefix}.DataBytes"] = np.frombuffer(b"".join(d.ljust(64, b"\0") for d in cols[6]),
+                                                          dtype=np.uint8).reshape(n, 64)
+                rec[f"{prefix}.ESI"] = cols[7]
+                rec[f"{prefix}.BRS"] = cols[8]
+                rec[f"{prefix}.EDL"] = cols[9]
+            self._mdf.extend(group, [(np.array(cols[0], dtype="<f8"), None), (rec, None)])
 
         def stop(self) -> None:
-            for index in list(self._pending):
-                self._flush(index)
+            for group in range(3):
+                self._flush(group)
             super().stop()
 
     return _Mf4Writer
@@ -142,13 +248,13 @@ def check_format(out: Path) -> Format:
     """OUT's format by its suffix; ExportError for one that is unknown or whose library is missing."""
     fmt = FORMATS.get(out.suffix.lower())
     if fmt is None:
-        said = f"unknown format '{out.suffix}'" if out.suffix else "no suffix to tell the format by"
-        raise ExportError(f"{out}: {said} (supported: {supported()})")
+        said = f"unknown format {shown(out.suffix, quote_safe=True)}" if out.suffix else "no suffix to tell the format by"
+        raise ExportError(f"{shown(out)}: {said} (supported: {supported()})")
     if out.suffix.lower() == ".mf4":
         try:
             _mf4_writer()
         except ImportError:
-            raise ExportError(f"{out}: .mf4 needs asammdf: {MF4_INSTALL}") from None
+            raise ExportError(f"{shown(out)}: .mf4 needs asammdf: {MF4_INSTALL}") from None
     return fmt
 
 
@@ -156,17 +262,25 @@ def check_out(out: Path, log: Path) -> None:
     """OUT can be written: its folder exists, it is not a folder, not LOG itself."""
     parent = out.parent
     if not parent.exists():
-        raise ExportError(f"{out}: folder {parent} does not exist")
+        raise ExportError(f"{shown(out)}: folder {shown(parent)} does not exist")
     if not parent.is_dir():
-        raise ExportError(f"{out}: {parent} is not a folder")
+        raise ExportError(f"{shown(out)}: {shown(parent)} is not a folder")
     if out.is_dir():
-        raise ExportError(f"{out} is a folder")
+        raise ExportError(f"{shown(out)} is a folder")
     try:
         same = out.exists() and log.exists() and os.path.samefile(out, log)
     except OSError:
         same = False
     if same:
-        raise ExportError(f"{out} is the log being exported")
+        raise ExportError(f"{shown(out)} is the log being exported")
+
+
+def refuse_existing(out: Path, overwrite: bool) -> None:
+    """An existing OUT needs --overwrite: said before the log is read (the final link says
+    it too, for a file that appears while the export runs). A device or a FIFO is no file
+    to lose, as for a run's --log."""
+    if not overwrite and out.is_file():
+        raise ExportError(f"{shown(out)} exists: refusing to overwrite a log (choose another file, or add --overwrite)")
 
 
 def _printable(text: str, most: int = 60) -> str:
@@ -243,15 +357,15 @@ class Export:
 
     def summary(self) -> str:
         chan = f"; {self.channels}" if self.channels else ""
-        return (f"exported {_count(self.frames, 'frame')} to {self.out} ({self.fmt.name}, for {self.fmt.opens_in}); "
+        return (f"exported {_count(self.frames, 'frame')} to {shown(self.out)} ({self.fmt.name}, for {self.fmt.opens_in}); "
                 f"time base: {self.time_base}{chan}")
 
     def warnings(self, log: Path) -> list[str]:
         out = []
         if self.report.truncated:
-            out.append(f"{log} is truncated {self.report.where}; exported what was readable")
+            out.append(f"{shown(log)} is truncated {self.report.where}; exported what was readable")
         if self.report.rejected:
-            out.append(f"{log}: {self.report.rejected_text()}")
+            out.append(f"{shown(log)}: {self.report.rejected_text()}")
         if self.dropped:
             kinds = ", ".join(sorted(f"{n} {_KINDS[k]}" for k, n in self.dropped.items()))
             out.append(f"{_count(sum(self.dropped.values()), 'frame')} not written ({kinds}): {self.fmt.name} "
@@ -289,7 +403,8 @@ PROGRESS_FRAMES = 1000  # a lock-step log has ~1150 frames a simulated second
 
 
 def export_log(log: Path, out: Path, base: str = "log", overwrite: bool = False,
-               stop: threading.Event | None = None, on_progress=None) -> Export:
+               stop: threading.Event | None = None,
+               on_progress: Callable[[float], object] | None = None) -> Export:
     """Write LOG's frames to OUT in the format of its suffix. ExportError: OUT unusable, no frame to
     export, or the writing failed (then nothing is left at OUT: a file there before is untouched).
     ``stop`` set: the export ends without a file (``Export.stopped``). LogError: LOG is no MCAP log.
@@ -298,12 +413,21 @@ def export_log(log: Path, out: Path, base: str = "log", overwrite: bool = False,
     check_out(out, log)
     if base not in TIME_BASES:
         raise ExportError(f"time base {base!r:.40}: use one of {', '.join(TIME_BASES)}")
+    _sweep(out)
+    with _shown_log_errors(log):
+        return _export(log, out, fmt, base, overwrite, stop, on_progress)
+
+
+def _export(log: Path, out: Path, fmt: Format, base: str, overwrite: bool, stop: threading.Event | None,
+            on_progress: Callable[[float], object] | None) -> Export:
     res = Export(out, fmt, time_base(log, base))
     chans = _Channels(fmt.channels)
     writer = None
-    tmp: str | None = None
+    staged: _Staged | None = None
     try:
         last = first = None
+        last_header: object = ()
+        channel = None
         for i, (t_ns, fid, data, d) in enumerate(iter_frames(log, res.report, publish_time=base == "receive")):
             if stop is not None and stop.is_set():
                 res.stopped = True
@@ -316,33 +440,35 @@ def export_log(log: Path, out: Path, base: str = "log", overwrite: bool = False,
                 res.held_back += 1
                 t = last
             last = t
-            msg, kind = _message(t, fid, data, d, chans.get(_bus_name(d)))
+            header = d.get("header")
+            if header is not last_header:   # (format 2: the frames of a message share theirs)
+                last_header, channel = header, chans.get(_bus_name(d))
+            msg, kind = _message(t, fid, data, d, channel)
             if kind in fmt.drops:
                 res.dropped[kind] += 1
                 continue
             if writer is None:
                 # made at the first frame: the writers date the file from it, and a log without
                 # frames leaves nothing behind
-                tmp = _temp_beside(out)
-                writer = _open(fmt, tmp, t, out)
+                staged = _stage(out)
+                writer = _open(fmt, staged.path, t, out)
             if fmt.loses_fd_flag and msg.is_fd:
                 res.fd_flag_lost += 1
             try:
                 writer.on_message_received(msg)
             except OSError as exc:
-                raise ExportError(f"cannot write {out}: {exc.strerror or exc}", EXIT_FAILED) from None
+                raise ExportError(f"cannot write {shown(out)}: {exc.strerror or exc}", EXIT_FAILED) from None
             res.frames += 1
         if res.stopped:
             return res
-        if writer is None:
+        if writer is None or staged is None:
             raise ExportError(_nothing(log, res))
         try:
             w, writer = writer, None
             w.stop()
         except OSError as exc:
-            raise ExportError(f"cannot write {out}: {exc.strerror or exc}", EXIT_FAILED) from None
-        _move(tmp, out, overwrite)
-        tmp = None
+            raise ExportError(f"cannot write {shown(out)}: {exc.strerror or exc}", EXIT_FAILED) from None
+        staged.publish(out, overwrite)
         res.channels = chans.text()
         return res
     finally:
@@ -351,11 +477,20 @@ def export_log(log: Path, out: Path, base: str = "log", overwrite: bool = False,
                 writer.stop()
             except Exception:  # noqa: BLE001 - the file is discarded; the error that got here is the one to tell
                 pass
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
+        if staged is not None:
+            staged.close()
+
+
+@contextlib.contextmanager
+def _shown_log_errors(log: Path) -> Iterator[None]:
+    """mcap_log's errors start with the log's name as it is: here as ``shown`` shows it."""
+    try:
+        yield
+    except LogError as exc:
+        msg, raw = str(exc), f"{log}:"
+        if msg.startswith(raw):
+            msg = f"{shown(log)}:{msg[len(raw):]}"
+        raise LogError(one_line(msg), exc.code) from None
 
 
 def _nothing(log: Path, res: Export) -> str:
@@ -364,51 +499,184 @@ def _nothing(log: Path, res: Export) -> str:
         why.append(f"{_count(sum(res.dropped.values()), 'frame')} {res.fmt.name} cannot hold")
     if res.report.truncated:
         why.append(f"the log is truncated {res.report.where}")
-    return f"{log}: no CAN frames on {RAW_TOPIC} to export" + (f" ({'; '.join(why)})" if why else "")
+    return f"{shown(log)}: no CAN frames on {RAW_TOPIC} to export" + (f" ({'; '.join(why)})" if why else "")
 
 
-def _temp_beside(out: Path) -> str:
-    """A new hidden file beside OUT (in its folder, so the rename is atomic), with the
-    permissions a new file gets there (umask), not mkstemp's 0600."""
-    for _ in range(100):
-        tmp = out.parent / f".{out.name}.{secrets.token_hex(4)}.part"
+def _open(fmt: Format, path: str, t0: float, out: Path) -> can.io.generic.MessageWriter:
+    try:
+        return fmt.make(path, t0, out)
+    except OSError as exc:
+        raise ExportError(f"cannot write {shown(out)}: {exc.strerror or exc}") from None
+
+
+def _exists(out: Path) -> ExportError:
+    return ExportError(f"{shown(out)} exists: refusing to overwrite it (choose another file, or add --overwrite)")
+
+
+# -- where the file is written until it is complete (the module's docstring says why) ----------
+class _Staged(Protocol):
+    path: str   # what the writer opens
+
+    def publish(self, out: Path, overwrite: bool) -> None:
+        """The complete file to OUT; ExportError if it cannot be (OUT exists without ``overwrite``)."""
+
+    def close(self) -> None:
+        """Done with it: a file not published is gone."""
+
+
+_HOST = re.sub(r"[^A-Za-z0-9-]", "", socket.gethostname().split(".")[0])[:32] or "host"
+
+
+def _part_name(out: Path) -> str:
+    return f".{out.name}.{os.getpid()}@{_HOST}.{secrets.token_hex(4)}.part"
+
+
+def _alive(pid: int) -> bool:
+    """Whether PID may still be exporting; True where that cannot be told (a file is removed
+    only when its process is known to be gone)."""
+    if pid == os.getpid() or os.name != "posix":   # Windows' os.kill(pid, 0) would kill it
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):   # another user's process; a pid no kernel gives
+        return True
+    return True
+
+
+def _sweep(out: Path) -> None:
+    """Remove the hidden files earlier exports of OUT on this host left when they were killed."""
+    stale = re.compile(re.escape(f".{out.name}.") + r"(\d{1,10})@" + re.escape(_HOST) + r"\.[0-9a-f]{8}\.part")
+    try:
+        names = os.listdir(out.parent)
+    except OSError:
+        return   # the export's own open of the folder says why
+    for name in names:
+        m = stale.fullmatch(name)
+        if m is not None and not _alive(int(m.group(1))):
+            with contextlib.suppress(OSError):   # another export of OUT removed it first
+                os.unlink(out.parent / name)
+
+
+def _stage(out: Path) -> _Staged:
+    return _Unnamed.make(out.parent) or _Named.make(out)
+
+
+class _Unnamed:
+    """An O_TMPFILE file in OUT's folder: it has a name only once complete."""
+
+    def __init__(self, dir_fd: int, fd: int) -> None:
+        self._dir_fd, self._fd = dir_fd, fd
+        self.path = f"/proc/self/fd/{fd}"
+
+    @classmethod
+    def make(cls, folder: Path) -> _Unnamed | None:
+        """None where the system or the folder's file system has no unnamed files."""
+        flag = getattr(os, "O_TMPFILE", 0)
+        if not flag or not os.path.isdir("/proc/self/fd"):
+            return None
         try:
-            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
-            return str(tmp)
-        except FileExistsError:
-            continue
+            dir_fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
         except OSError as exc:
-            raise ExportError(f"cannot write in {out.parent}: {exc.strerror or exc}") from None
-    raise ExportError(f"cannot write in {out.parent}: no free temporary name")
-
-
-def _open(fmt: Format, tmp: str, t0: float, out: Path):
-    try:
-        return fmt.make(tmp, t0, out)
-    except OSError as exc:
-        raise ExportError(f"cannot write {out}: {exc.strerror or exc}") from None
-
-
-def _move(tmp: str, out: Path, overwrite: bool) -> None:
-    """The finished file to OUT: replacing a file only with ``overwrite``, also one that appeared
-    while the export ran (a hard link fails on an existing name; rename would replace it)."""
-    try:
-        if overwrite:
-            os.replace(tmp, out)
-            return
+            raise ExportError(f"cannot write in {shown(folder)}: {exc.strerror or exc}") from None
         try:
-            os.link(tmp, out)
-        except FileExistsError:
-            raise ExportError(f"{out} exists: refusing to overwrite it (choose another file, or add --overwrite)") \
-                from None
-        except OSError:   # a file system without hard links: the check and the rename are two steps
-            if out.exists():
-                raise ExportError(f"{out} exists: refusing to overwrite it (choose another file, or add --overwrite)") \
-                    from None
-            os.replace(tmp, out)
-            return
-        os.unlink(tmp)
-    except ExportError:
-        raise
-    except OSError as exc:
-        raise ExportError(f"cannot write {out}: {exc.strerror or exc}", EXIT_FAILED) from None
+            # 0o666: the permissions a new file gets there (umask), as the writers' own open would give
+            fd = os.open(".", flag | os.O_WRONLY, 0o666, dir_fd=dir_fd)
+        except OSError as exc:
+            os.close(dir_fd)
+            # EOPNOTSUPP: a file system without it; EISDIR/EINVAL: a kernel older than 3.11
+            if exc.errno in (errno.EOPNOTSUPP, errno.EISDIR, errno.EINVAL):
+                return None
+            raise ExportError(f"cannot write in {shown(folder)}: {exc.strerror or exc}") from None
+        return cls(dir_fd, fd)
+
+    def _link(self, name: str) -> None:
+        # a dst_dir_fd makes Python use linkat(AT_SYMLINK_FOLLOW), which links the file the /proc
+        # link stands for; without it, link(2) would link the /proc link itself (EXDEV)
+        os.link(self.path, name, dst_dir_fd=self._dir_fd)
+
+    def publish(self, out: Path, overwrite: bool) -> None:
+        try:
+            if not overwrite:
+                try:
+                    self._link(out.name)   # fails on an existing name, also one made while the export ran
+                except FileExistsError:
+                    raise _exists(out) from None
+                return
+            # link(2) replaces nothing: the file gets a hidden name first, then is renamed over OUT
+            for _ in range(100):
+                part = _part_name(out)
+                try:
+                    self._link(part)
+                    break
+                except FileExistsError:
+                    continue
+            else:
+                raise ExportError(f"cannot write in {shown(out.parent)}: no free temporary name", EXIT_FAILED)
+            try:
+                os.replace(part, out.name, src_dir_fd=self._dir_fd, dst_dir_fd=self._dir_fd)
+            except OSError:
+                with contextlib.suppress(OSError):
+                    os.unlink(part, dir_fd=self._dir_fd)
+                raise
+        except ExportError:
+            raise
+        except OSError as exc:
+            raise ExportError(f"cannot write {shown(out)}: {exc.strerror or exc}", EXIT_FAILED) from None
+
+    def close(self) -> None:
+        for fd in (self._fd, self._dir_fd):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+class _Named:
+    """A hidden file beside OUT, renamed into place once complete (where there is no O_TMPFILE)."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self._left: bool = True
+
+    @classmethod
+    def make(cls, out: Path) -> _Named:
+        for _ in range(100):
+            path = out.parent / _part_name(out)
+            try:
+                # 0o666, not mkstemp's 0600: the permissions a new file gets there (umask)
+                os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+                return cls(str(path))
+            except FileExistsError:
+                continue
+            except OSError as exc:
+                raise ExportError(f"cannot write in {shown(out.parent)}: {exc.strerror or exc}") from None
+        raise ExportError(f"cannot write in {shown(out.parent)}: no free temporary name")
+
+    def publish(self, out: Path, overwrite: bool) -> None:
+        """Replacing a file only with ``overwrite``, also one that appeared while the export ran
+        (a hard link fails on an existing name; rename would replace it)."""
+        try:
+            if overwrite:
+                os.replace(self.path, out)
+                self._left = False
+                return
+            try:
+                os.link(self.path, out)
+            except FileExistsError:
+                raise _exists(out) from None
+            except OSError:   # a file system without hard links: the check and the rename are two steps
+                if out.exists():
+                    raise _exists(out) from None
+                os.replace(self.path, out)
+                self._left = False
+                return
+            # OUT is complete; close() removes the hidden name
+        except ExportError:
+            raise
+        except OSError as exc:
+            raise ExportError(f"cannot write {shown(out)}: {exc.strerror or exc}", EXIT_FAILED) from None
+
+    def close(self) -> None:
+        if self._left:
+            with contextlib.suppress(OSError):
+                os.unlink(self.path)

@@ -53,23 +53,31 @@ import threading
 import time
 import zlib
 from collections import Counter
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import IO, Any, cast
 
 import orjson
 from mcap.records import MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
-from dbc.bus import recv_or_none
+from dbc.bus import recv_or_none, rx_queue_drops
 from dbc.codec import XCP_MESSAGES, default_codec
 from dbc.errors import EXIT_USAGE, OpenerError
-from dbc.lockstep import FLAG_RETRY, HELLO_TICK, read_sync
+from dbc.lockstep import FLAG_RETRY, HELLO_TICK, read_ack, read_sync
 from dbc.units import TICK_S
-from firmware_py.runtime import state_record
+from firmware_py.runtime import EcuSnapshot, state_record
 from firmware_py.signals import Outputs
+from vehicle_sim.bench.logs.authenticity import LogAuthenticity
+from vehicle_sim.bench.logs.losses import MAX_EVIDENCE_S, CounterGaps, tick_ranges
 
 RAW_TOPIC = "/can/raw"
+MAX_TICK_JUMP = round(MAX_EVIDENCE_S / TICK_S)
+"""Ticks a SIM_Sync may jump from the last one and still move the recorder's tick (a minute): a
+farther one is forged or damaged, counted in ``implausible_syncs``."""
+RECORDING_METADATA = "opener.recording"
+"""The metadata record a recorder writes at close: what it recorded and what it knows it lost."""
 STATE_TOPIC = "/ecu/state"
 EVENT_TOPIC = "/rig/events"
 CALIBRATION_TOPIC = "/xcp/calibration"
@@ -103,6 +111,67 @@ FRAME_SCHEMA = {
         "data": {"type": "string", "contentEncoding": "base64"},
     },
 }
+
+FRAMES_SCHEMA_NAME = "opener/CanFrames"
+FRAMES_SCHEMA = {
+    "title": FRAMES_SCHEMA_NAME,
+    "description": "the frames of one lock-step tick (real time: of one 10 ms window), in bus order; in Foxglove "
+                   "/can/raw.frames[:]{id==0x101}.data",
+    "type": "object",
+    "properties": {
+        "header": {"type": "object", "properties": {
+            "stamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
+            "frame_id": {"type": "string", "description": "the bus channel"}}},
+        "tick_time": {"type": "boolean", "description": "true: every frame's log time is the message's (lock-step); "
+                                                        "false: each frame's receive time t"},
+        "frames": {"type": "array", "items": {"type": "object", "properties": {
+            "t": {"type": "integer", "description": "ns, the receive time (wall clock)"},
+            "id": {"type": "integer"},
+            "data": {"type": "string", "contentEncoding": "base64"},
+            "is_extended": {"type": "boolean", "description": "present where true, as the other flags"},
+            "is_fd": {"type": "boolean"},
+            "is_error": {"type": "boolean"},
+            "is_rtr": {"type": "boolean"},
+            "dlc": {"type": "integer", "description": "present where it is not the data's length (a remote frame)"}}}},
+    },
+}
+LOG_FORMAT = "2"
+"""The ``log_format`` of the ``opener`` metadata: 2, /can/raw one ``opener/CanFrames`` message a tick; a log
+without it (format 1) has one ``can_msgs/Frame`` message a frame. The readers read both."""
+RAW_LAYOUTS = ("tick", "frame")
+"""McapLog's ``raw_layout``: tick (format 2), frame (format 1, kept to measure and test against)."""
+MAX_TICK_FRAMES = 1024
+"""Frames one /can/raw message of this writer holds at most (a tick has about 11; a flood without
+syncs is cut into messages of this many)."""
+MAX_FRAMES_PER_MESSAGE = 4096
+"""Frames a reader takes from one /can/raw message: one that claims more is skipped whole (one rejected)."""
+WINDOW_NS = 10_000_000
+"""A real-time log's /can/raw message: the frames of one 10 ms window of receive time."""
+
+
+def frames_json(bus_json: bytes, t: int, tick_time: bool, frames: list) -> bytes:
+    """One /can/raw message (``FRAMES_SCHEMA``) of ``frames``: (receive time, id, data, ext, err, fd, rtr)."""
+    parts: list[bytes] = []
+    add = parts.append
+    b64 = base64.b64encode
+    for pub, fid, data, ext, err, fd, rtr in frames:
+        if ext or err or fd or rtr or type(pub) is not int or type(fid) is not int:
+            d: dict[str, Any] = {"t": int(pub), "id": int(fid), "data": b64(data).decode()}
+            if ext:
+                d["is_extended"] = True
+            if fd:
+                d["is_fd"] = True
+            if err:
+                d["is_error"] = True
+            if rtr:
+                d["is_rtr"] = True
+            add(orjson.dumps(d))
+        else:
+            add(b'{"t":%d,"id":%d,"data":"%s"}' % (pub, fid, b64(data)))
+    sec, nsec = divmod(t, 1_000_000_000)
+    return b'{"header":{"stamp":{"sec":%d,"nsec":%d},"frame_id":%s},"tick_time":%s,"frames":[%s]}' % (
+        sec, nsec, bus_json, b"true" if tick_time else b"false", b",".join(parts))
+
 
 # After close(), the bus recorder takes what the socket still holds from before the close (a recorder
 # that fell behind in an emulated guest may hold seconds of it), for this long at most.
@@ -187,13 +256,15 @@ def raw_record(bus_name: str, t: int, fid: int, data: bytes, ext: bool = False, 
 
 
 def frame_records(codec, bus_name: str, t: int, fid: int, data: bytes, ext: bool = False, err: bool = False,
-                  fd: bool = False, rtr: bool = False, choices: dict[int, tuple] | None = None
-                  ) -> tuple[bytes, str | None, bytes | None]:
+                  fd: bool = False, rtr: bool = False, choices: dict[int, tuple] | None = None,
+                  layout: str = "tick") -> tuple[bytes, str | None, bytes | None]:
     """One frame's JSON records at log time ``t``, as a log writes them: its /can/raw record, and the topic
     and record of its /can/<Message> (None, None: an error or extended frame, or one the DBC does not know or
-    cannot decode). ``choices``: frame id -> ``_choices(m)``, computed once by a writer. McapLog and the live
-    view (``live.LiveView``) both build their messages here, so a viewer gets what the log has."""
-    raw = raw_record(bus_name, t, fid, data, ext, err, fd, rtr)
+    cannot decode). ``choices``: frame id -> ``_choices(m)``, computed once by a writer. ``layout``: "frame",
+    the /can/raw record of format 1 (can_msgs/Frame); "tick", a one-frame ``opener/CanFrames`` message. The
+    recorder builds its decoded messages here; the live view of a replay (``live.LiveView``) all of them."""
+    raw = raw_record(bus_name, t, fid, data, ext, err, fd, rtr) if layout == "frame" else frames_json(
+        orjson.dumps(bus_name), t, False, [(t, fid, data, ext, err, fd, rtr)])
     m = codec.by_id.get(fid)
     if m is None or err or ext:
         return raw, None, None
@@ -203,15 +274,16 @@ def frame_records(codec, bus_name: str, t: int, fid: int, data: bytes, ext: bool
     return raw, f"/can/{m.name}", orjson.dumps(dec)
 
 
-def bus_channels(codec) -> list[tuple[str, str, dict]]:
+def bus_channels(codec, layout: str = "tick") -> list[tuple[str, str, dict]]:
     """(topic, schema name, JSON schema) of the channels ``frame_records`` fills: /can/raw, /can/<Message>."""
-    return [(RAW_TOPIC, "can_msgs/Frame", FRAME_SCHEMA)] + [(f"/can/{m.name}", m.name, _message_schema(m))
-                                                            for m in codec.messages]
+    raw = (RAW_TOPIC, "can_msgs/Frame", FRAME_SCHEMA) if layout == "frame" else (RAW_TOPIC, FRAMES_SCHEMA_NAME,
+                                                                                  FRAMES_SCHEMA)
+    return [raw] + [(f"/can/{m.name}", m.name, _message_schema(m)) for m in codec.messages]
 
 
 def _state_schema() -> dict:
     kinds = {bool: {"type": "boolean"}, int: {"type": "integer"}, float: {"type": "number"}}
-    props = {"tick": {"type": "integer", "description": "the step (lock-step: the plant's tick)"},
+    props: dict[str, dict[str, Any]] = {"tick": {"type": "integer", "description": "the step (lock-step: the plant's tick)"},
              "now_s": {"type": "number", "description": "s, the ECU's time"},
              "strategy": {"type": "string", "description": "the ECU design (BM1, BM2, BM13, ...)"}}
     for f in fields(Outputs):
@@ -277,11 +349,12 @@ def message_adder(w: Writer) -> Callable[[int, int, bytes, int, int], None]:
     writer's open chunk, with the same statistics and message index entries - the same file
     byte for byte (tests/bench/test_mcap_writer.py) - and falls back to ``add_message`` on an
     mcap whose writer is laid out otherwise, or one that does not chunk."""
+    inner = cast(Any, w)  # the writer's private (name-mangled) state: mcap's types do not declare it
     try:
-        stats = w._Writer__statistics
-        chunk = w._Writer__chunk_builder
-        finalize = w._Writer__finalize_chunk
-        chunk_size = w._Writer__chunk_size
+        stats = inner._Writer__statistics
+        chunk = inner._Writer__chunk_builder
+        finalize = inner._Writer__finalize_chunk
+        chunk_size = inner._Writer__chunk_size
         _ = (chunk.record_writer._buffer.tell, stats.channel_message_counts, chunk.message_indices, chunk.num_messages)
     except AttributeError:
         chunk = None
@@ -293,17 +366,13 @@ def message_adder(w: Writer) -> Callable[[int, int, bytes, int, int], None]:
     counts, indices = stats.channel_message_counts, chunk.message_indices
 
     def add(channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
-        if stats.message_count == 0:
-            stats.message_start_time = log_time
-        elif log_time < stats.message_start_time:
+        if stats.message_count == 0 or log_time < stats.message_start_time:
             stats.message_start_time = log_time
         if log_time > stats.message_end_time:
             stats.message_end_time = log_time
         counts[channel_id] += 1
         stats.message_count += 1
-        if chunk.num_messages == 0:
-            chunk.message_start_time = log_time
-        elif log_time < chunk.message_start_time:
+        if chunk.num_messages == 0 or log_time < chunk.message_start_time:
             chunk.message_start_time = log_time
         if log_time > chunk.message_end_time:
             chunk.message_end_time = log_time
@@ -323,10 +392,12 @@ def message_adder(w: Writer) -> Callable[[int, int, bytes, int, int], None]:
 class McapLog:
     """An MCAP file being written by a background thread. Thread-safe producers."""
 
-    def __init__(self, path: str | Path, codec=None, metadata: dict[str, str] | None = None,
+    def __init__(self, path: str | Path, codec=None, metadata: Mapping[str, object] | None = None,
                  flush_interval_s: float = 1.0, bus_name: str = "can0", bus=None, strict: bool = True,
                  on_fail: Callable[[str], None] | None = None, overwrite: bool = False, tick_time: bool = False,
-                 attachments: list[tuple[str, bytes, str]] | None = None, tap=None, xcp: bool = False) -> None:
+                 attachments: list[tuple[str, bytes, str]] | None = None, tap=None, xcp: bool = False,
+                 on_ack: Callable[[int], None] | None = None, raw_layout: str | None = None,
+                 t0_ns: int | None = None, keys=None) -> None:
         """With ``bus``, the writer thread itself receives from it (one thread, no
         hand-off per frame); producers may still add states and events.
 
@@ -343,7 +414,31 @@ class McapLog:
         media type) stored in the file. ``tap``: a live view, told every channel
         (``tap.channel(topic, schema_name, schema)``) and, from the writer thread,
         every message (``tap.message(topic, log_time_ns, json_bytes)``). ``xcp``: the ECU runs an
-        XCP slave; its calibration changes get their channel (``calibration``)."""
+        XCP slave; its calibration changes get their channel (``calibration``). ``on_ack``: told, from
+        the writer thread, the tick of every ``EM_Ack`` as soon as it is in this recorder's hands
+        (the lock-step gate of a two-process run: the plant does not run ahead of the recorder).
+
+        Losses are counted as they happen (``losses``): frames the kernel dropped at the bus's
+        full receive queue (where the bus reports it) and gaps in the counters of the frames
+        recorded (``vehicle_sim.bench.logs.losses``); each second with a loss is an event
+        ``frames-lost`` on /rig/events, and the totals are the metadata record
+        ``opener.recording`` written at close.
+
+        ``raw_layout``: "tick" (the default; ``$OPENER_LOG_LAYOUT`` where set) writes /can/raw as one
+        message a tick (real time: a 10 ms window), "frame" one message a frame, the layout of format 1,
+        kept so that both can be measured and compared from the same frames. ``t0_ns``: the run's
+        start epoch (default now), for a log rewritten from another's frames.
+
+        ``keys``: the run's SecOC keys (dbc.secoc.KeySet), where the matrix authenticates frames: the
+        recorder then follows the run's freshness sessions from the handshakes it records and takes a
+        tick, an ack for the gate and a counter only from frames that verify
+        (vehicle_sim.bench.logs.authenticity): a third node's forged SIM_Sync on a shared bus moves
+        no tick of the log. Every frame is recorded whatever it is. Without keys, frames are
+        believed on the matrix's own check."""
+        raw_layout = raw_layout or os.environ.get("OPENER_LOG_LAYOUT") or "tick"
+        if raw_layout not in RAW_LAYOUTS:
+            raise RecordingError(f"log layout {raw_layout!r:.40}: use one of {', '.join(RAW_LAYOUTS)}", EXIT_USAGE)
+        self._ticked = raw_layout == "tick"
         if codec is None:
             codec = default_codec()
         self.path = Path(path)
@@ -355,10 +450,11 @@ class McapLog:
         self._tap = tap
         # O_EXCL for files; a device or a pipe (/dev/null, a FIFO) exists and is written to.
         excl = not overwrite and (self.path.is_file() or not self.path.exists())
+        self._fh: IO[bytes]   # the file, or (strict=False) a BytesIO where it cannot be written
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)  # (FileExistsError here: a parent is a file)
             try:
-                self._fh = open(self.path, "xb" if excl else "wb")
+                self._fh = open(self.path, "xb" if excl else "wb")  # noqa: SIM115 - open for the log's life, closed by close()
             except FileExistsError:
                 raise RecordingError(f"{self.path} exists: refusing to overwrite a log (choose another file, "
                                      "or add --overwrite)", EXIT_USAGE) from None
@@ -375,13 +471,22 @@ class McapLog:
                          index_types=IndexType.ALL)
         self._w.start(profile="", library="opener")
         self._add_message = message_adder(self._w)
-        self._raw = self._channel(RAW_TOPIC, "can_msgs/Frame", FRAME_SCHEMA, {"bus": bus_name})
+        if self._ticked:
+            self._raw = self._channel(RAW_TOPIC, FRAMES_SCHEMA_NAME, FRAMES_SCHEMA, {"bus": bus_name})
+        else:
+            self._raw = self._channel(RAW_TOPIC, "can_msgs/Frame", FRAME_SCHEMA, {"bus": bus_name})
+        self._bus_json = orjson.dumps(bus_name)
+        self._batch: list = []      # /can/raw's frames not yet written: (receive time, id, data, flags), of one tick
+        self._batch_t = 0           # ... their log time (lock-step), or the window's start (real time)
+        self._raw_messages = 0
         self._chan: dict[int, int] = {}
+        self._topics: dict[int, str] = {}
         self._choices: dict[int, tuple] = {}
         for m in codec.messages:
             self._choices[m.frame_id] = _choices(m)
             if m.name in XCP_MESSAGES and not xcp:
                 continue  # no channel that no message of the run can fill: XCP's frames come only with --xcp
+            self._topics[m.frame_id] = f"/can/{m.name}"
             self._chan[m.frame_id] = self._channel(f"/can/{m.name}", m.name, _message_schema(m),
                                                    {"frame_id": hex(m.frame_id)})
         self._state = self._channel(STATE_TOPIC, "opener/EcuState", _state_schema(), {})
@@ -392,8 +497,11 @@ class McapLog:
         try:  # written at once (the others are buffered): a full disk shows here
             for name, data, media_type in attachments or ():
                 self._w.add_attachment(create_time=now, log_time=now, name=name, media_type=media_type, data=data)
-            if metadata:
-                self._w.add_metadata("opener", {k: str(v) for k, v in metadata.items()})
+            if metadata or self._ticked:
+                meta = {k: str(v) for k, v in (metadata or {}).items()}
+                if self._ticked:
+                    meta["log_format"] = LOG_FORMAT
+                self._w.add_metadata("opener", meta)
         except OSError as exc:
             if strict:
                 self._fh.close()
@@ -407,7 +515,7 @@ class McapLog:
         # The freshness handshake (dbc.secoc) belongs to no tick: written as it comes, so its three
         # frames keep their bus order (the plant's would otherwise wait for the next sync).
         self._hs_ids = {m.frame_id for m in codec.messages if m.handshake}
-        self._t0 = now - now % 1_000_000   # the run's start epoch (whole ms: the ticks read well)
+        self._t0 = now - now % 1_000_000 if t0_ns is None else t0_ns   # the run's start epoch (whole ms: the ticks read well)
         self._tick: int | None = None
         self._t_sim = self._t0
         self._pending: list = []
@@ -421,6 +529,18 @@ class McapLog:
         self.rx_errors: dict[str, int] = {}  # receive errors (the link went down and up), by kind
         self._seq = 0
         self._bus = bus
+        self._on_ack = on_ack
+        self._ack_id = codec.by_name["EM_Ack"].frame_id if "EM_Ack" in codec.by_name else None
+        self._any_sync_id = codec.by_name["SIM_Sync"].frame_id if "SIM_Sync" in codec.by_name else None
+        self.gaps = CounterGaps(codec)
+        self._auth = LogAuthenticity(codec, keys) if keys is not None and codec.secured else None
+        self._rx_tick: int | None = None      # the last SIM_Sync's tick seen, in either mode
+        self._rx_sync_ns = 0                  # ... and when it was received
+        self._acked = -1                      # the last tick told to the gate (on_ack)
+        self.implausible_syncs = 0            # syncs whose tick jumped too far to be the run's
+        self._gaps_said = 0                   # counter-gap frames already told in an event
+        self._drops0 = rx_queue_drops(bus) if bus is not None else None
+        self.kernel_drops: int | None = None if self._drops0 is None else 0
         self._stop_bus = threading.Event()
         self._thread = threading.Thread(target=self._run_bus if bus is not None else self._run, name="mcap-writer",
                                         daemon=True)
@@ -440,12 +560,13 @@ class McapLog:
 
     @failed.setter
     def failed(self, why: str | None) -> None:
-        first = self._failed is None and why is not None
+        was_recording = self._failed is None
         self._failed = why
-        if first and self._on_fail is not None:
+        if was_recording and why is not None and self._on_fail is not None:
             self._on_fail(why)
 
     def _flush(self) -> None:
+        self._write_batch()   # a killed recorder loses at most what came since the last flush, as before
         self._w.flush()
         self.flushed_frames, self.flushed_states = self.frames, self.states  # on the file now (the kernel's at least)
 
@@ -459,7 +580,7 @@ class McapLog:
         self.frame(int(msg.timestamp * 1e9), msg.arbitration_id, bytes(msg.data), msg.is_extended_id,
                    msg.is_error_frame, msg.is_fd, msg.is_remote_frame)
 
-    def state(self, t_ns: int, record: dict) -> None:
+    def state(self, t_ns: int, record: dict | EcuSnapshot) -> None:
         self._q.put((1, t_ns, record))
 
     def event(self, kind: str, **info: Any) -> None:
@@ -480,6 +601,8 @@ class McapLog:
         self._thread.join()
         if self.failed is None:
             try:
+                self._w.add_metadata(RECORDING_METADATA, {k: (orjson.dumps(v).decode() if isinstance(v, dict) else str(v))
+                                                          for k, v in self.losses.items()})
                 self._w.finish()
                 self._fh.flush()
                 self.flushed_frames, self.flushed_states = self.frames, self.states
@@ -497,22 +620,63 @@ class McapLog:
         if self._tap is not None:
             self._tap.message(topic, t, data)
 
+    def _write_batch(self) -> None:
+        """/can/raw's message of the frames held (format 2): at the tick's log time, published at the
+        receive time of its first frame."""
+        b = self._batch
+        if b:
+            self._batch = []
+            self._raw_messages += 1
+            self._add(self._raw, RAW_TOPIC, self._batch_t, b[0][0], self._raw_messages,
+                      frames_json(self._bus_json, self._batch_t, self._tick_time, b))
+
     def _write_frame(self, t: int, pub: int, fid: int, data: bytes, ext: bool, err: bool, fd: bool, rtr: bool) -> None:
         self._seq += 1
-        raw, topic, dec = frame_records(self.codec, self.bus_name, t, fid, data, ext, err, fd, rtr, self._choices)
-        self._add(self._raw, RAW_TOPIC, t, pub, self._seq, raw)
+        if self._ticked:
+            # One message a tick (lock-step: a log time; real time: a 10 ms window of receive time).
+            # The decoded messages below are written at once, so a reader of /can/<Message> sees them as before.
+            b = self._batch
+            if b and (len(b) >= MAX_TICK_FRAMES or (t != self._batch_t if self._tick_time
+                                                    else t // WINDOW_NS != self._batch_t // WINDOW_NS)):
+                self._write_batch()
+                b = self._batch
+            if not b:
+                self._batch_t = t
+            b.append((pub, fid, data, ext, err, fd, rtr))
+            dec = topic = None
+            if fid in self._chan and not (err or ext):
+                m = self.codec.by_id[fid]
+                rec = decoded_record(m, data, self._choices[fid])
+                if rec is not None:
+                    dec, topic = orjson.dumps(rec), self._topics[fid]
+        else:
+            raw, topic, dec = frame_records(self.codec, self.bus_name, t, fid, data, ext, err, fd, rtr, self._choices,
+                                            "frame")
+            self._add(self._raw, RAW_TOPIC, t, pub, self._seq, raw)
         self.frames += 1
         self.frames_by_id[fid] += 1
-        if dec is not None and fid in self._chan:   # (an XCP frame in a run without --xcp: /can/raw only)
+        # (topic: set with dec)
+        if dec is not None and topic is not None and fid in self._chan:   # (an XCP frame in a run without --xcp: /can/raw only)
             self._add(self._chan[fid], topic, t, pub, self._seq, dec)
 
     def _on_frame(self, pub: int, fid: int, data: bytes, ext: bool = False, err: bool = False, fd: bool = False,
                   rtr: bool = False) -> None:
         """One received frame; in simulated time, the plant's wait for the sync that names their tick."""
+        genuine = True
+        if not (ext or err or rtr or fd):
+            new_session = True
+            auth = self._auth
+            if auth is not None:
+                if fid in self._hs_ids:
+                    new_session = auth.on_handshake(fid, data, pub / 1e9)
+                elif fid in auth.secured:
+                    genuine = auth.genuine(fid, data, pub / 1e9)
+            if genuine:
+                self._watch(fid, data, pub, new_session)
         if not self._tick_time:
             self._write_frame(pub, pub, fid, data, ext, err, fd, rtr)
             return
-        if fid == self._sync_id and not (ext or err):
+        if fid == self._sync_id and not (ext or err) and genuine:
             got = read_sync(self.codec, data)
             if got is not None:
                 tick, flags = got
@@ -527,15 +691,85 @@ class McapLog:
                     self._t_sim = self._t0 + TICK_NS * tick   # a retry: the same tick again
                 self._release(self._t_sim)
         elif (fid not in self._ecu_ids and fid not in self._hs_ids) or ext or err:
-            self._pending.append((pub, fid, data, ext, err, fd, rtr))
+            self._pending.append((pub, fid, data, ext, err, fd, rtr, genuine))
             if len(self._pending) >= MAX_PENDING_FRAMES:
                 self._release(self._t_sim)
             return
         self._write_frame(self._t_sim, pub, fid, data, ext, err, fd, rtr)
 
+    def _watch(self, fid: int, data: bytes, pub: int, new_session: bool = True) -> None:
+        """The run's tick, the gate's confirmation and the counters of one frame of the matrix.
+        In real time a frame's tick is the last sync's plus its receive time after it (frames
+        the kernel timestamped before a stall keep their times); in lock-step, where the wall
+        clock says nothing of ticks, the plant's frames before SIM_Sync(k) are tick k's."""
+        tick = self._rx_tick
+        if fid == self._any_sync_id:
+            got = read_sync(self.codec, data)
+            if got is not None:
+                if got[0] == HELLO_TICK:
+                    self.gaps.reset()   # a new run: every sender's counters start anew
+                    self._rx_tick = tick = None
+                    self._acked = -1
+                elif tick is None or abs(got[0] - tick) <= MAX_TICK_JUMP:
+                    self._rx_tick = tick = got[0]
+                    self._rx_sync_ns = pub
+                else:
+                    self.implausible_syncs += 1
+                    return   # a tick far from the run's (forged, damaged): it moves no tick of the recorder's
+        elif fid == self._ack_id:
+            if self._on_ack is not None:
+                got = read_ack(self.codec, data)
+                # Every ack once (a repeat is dropped), whatever its tick: the plant believes none past the
+                # tick it has started, so a forged far tick buys at most the window, and a forged one that
+                # would hold the gate back (an old or a low tick) cannot keep the genuine ones from it.
+                if got is not None and got[0] != self._acked:
+                    self._acked = got[0]
+                    self._on_ack(got[0])
+        elif fid in self._hs_ids:
+            if new_session:
+                self.gaps.reset(secured_only=True)   # a new freshness session: the secured counters restart
+            return
+        if self._tick_time:
+            # the plant's frames are seen when the sync that names their tick releases them (_release)
+            if fid in self._ecu_ids or fid == self._any_sync_id:
+                self.gaps.see(fid, data, tick)
+        else:
+            if tick is not None:
+                tick += round((pub - self._rx_sync_ns) / TICK_NS)
+            self.gaps.see(fid, data, tick, pub)
+
+    def _say_losses(self) -> None:
+        """Once a second (the flush): what was lost since the last time, as one event."""
+        info: dict[str, Any] = {}
+        if self._drops0 is not None:
+            d = rx_queue_drops(self._bus)
+            if d is not None and d - self._drops0 > (self.kernel_drops or 0):
+                info["kernel_drops"] = d - self._drops0 - (self.kernel_drops or 0)
+                self.kernel_drops = d - self._drops0
+        if self.gaps.missing > self._gaps_said:
+            info["counter_gap_frames"] = self.gaps.missing - self._gaps_said
+            self._gaps_said = self.gaps.missing
+        if info:
+            info["at_tick"] = self._rx_tick
+            info["total_kernel_drops"] = self.kernel_drops
+            info["total_counter_gap_frames"] = self.gaps.missing
+            self._write((2, time.time_ns(), "frames-lost", info))
+
+    @property
+    def losses(self) -> dict[str, Any]:
+        """What the recording knows it lost (the ``opener.recording`` metadata, as numbers)."""
+        g = self.gaps
+        by_id = {(self.codec.by_id[f].name if f in self.codec.by_id else hex(f)): n for f, n in sorted(g.by_id.items())}
+        return {"kernel_drops": self.kernel_drops, "counter_gap_frames": g.missing, "gap_ticks": g.tick_count,
+                "gap_tick_ranges": tick_ranges(g.ticks) if g.ticks else "", "counter_gaps_by_message": by_id,
+                "frames": self.frames, "dropped_after_failure": self.dropped, "implausible_syncs": self.implausible_syncs}
+
     def _release(self, t: int) -> None:
+        see, tick = self.gaps.see, self._rx_tick
         for p in self._pending:
-            self._write_frame(t, *p)
+            if p[7] and not (p[3] or p[4] or p[5] or p[6]):
+                see(p[1], p[2], tick)   # a plant frame, at the tick its sync names
+            self._write_frame(t, *p[:7])
         self._pending = []
 
     def _write(self, item) -> None:
@@ -545,7 +779,7 @@ class McapLog:
             self._on_frame(pub, fid, data, ext, err, fd, rtr)
         elif kind == 1:
             _, pub, rec = item
-            if isinstance(rec, tuple):  # an ECU snapshot (embedded rig): made into a record here, off its thread
+            if isinstance(rec, EcuSnapshot):  # an ECU snapshot (embedded rig): made into a record here, off its thread
                 rec = state_record(rec)
             t = pub
             if self._tick_time:
@@ -576,7 +810,7 @@ class McapLog:
         bus, q = self._bus, self._q
         last_flush = time.monotonic()
         ended = False
-        drain_until = None
+        drain_until = 0.0   # read only once ended, which sets it
         while True:
             msg = recv_or_none(bus, 0.02, self.rx_errors)
             if ended and (msg is None or msg.timestamp > self._close_t or time.monotonic() >= drain_until):
@@ -601,6 +835,7 @@ class McapLog:
                         self._write(item)
                 now = time.monotonic()
                 if self.failed is None and now - last_flush >= self.flush_interval_s:
+                    self._say_losses()
                     self._flush()
                     last_flush = now
             except OSError as exc:
@@ -608,6 +843,8 @@ class McapLog:
         if self.failed is None:
             try:
                 self._release(self._t_sim)  # frames after the last sync (a run stopped mid-tick)
+                self.gaps.finish()
+                self._say_losses()
                 self._flush()
             except OSError as exc:
                 self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
@@ -630,6 +867,7 @@ class McapLog:
                     self._write(item)
                 now = time.monotonic()
                 if now - last_flush >= self.flush_interval_s:
+                    self._say_losses()
                     self._flush()
                     last_flush = now
             except OSError as exc:
@@ -639,6 +877,8 @@ class McapLog:
         if self.failed is None:
             try:
                 self._release(self._t_sim)  # frames after the last sync (a run stopped mid-tick)
+                self.gaps.finish()
+                self._say_losses()
                 self._flush()
             except OSError as exc:
                 self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
@@ -693,7 +933,7 @@ class LogError(OpenerError, ValueError):
     """A file that is not a readable MCAP log; the message is one line."""
 
 
-class _Damage(Exception):
+class _Damage(Exception):  # noqa: N818 - not an error: where a damaged file's reading stops
     """Why a read stops (one line); ``ended``: the file is cut there (its writer was killed)."""
 
     def __init__(self, why: str, ended: bool = False) -> None:
@@ -1025,21 +1265,86 @@ def parse_frame(data: bytes) -> tuple[int, bytes, dict] | str:
 
 def iter_frames(path: str | Path, report: ReadReport | None = None, topic: str = RAW_TOPIC,
                 publish_time: bool = False) -> Iterator[tuple[int, int, bytes, dict]]:
-    """(log_time_ns, id, data, frame dict) of every raw frame (``publish_time``: see iter_messages).
-    A message that is not a CAN frame (``parse_frame``) is skipped and counted in ``report.rejected``."""
+    """(log_time_ns, id, data, frame dict) of every raw frame, in file order, of either format: one
+    ``can_msgs/Frame`` a message (format 1) or a tick's frames a message (format 2, ``FRAMES_SCHEMA``;
+    a frame's log time is its message's in a lock-step log, its receive time otherwise). ``publish_time``:
+    the receive time instead (see iter_messages). A message or a frame that is not a CAN frame
+    (``parse_frame``) is skipped and counted in ``report.rejected``, as is a message of more than
+    MAX_FRAMES_PER_MESSAGE frames."""
     rep = report if report is not None else ReadReport()
+    a2b, b64_error = binascii.a2b_base64, (binascii.Error, ValueError)
+    # (t: the record's publish time with ``publish_time``, which in format 2 each frame has itself)
     for _, t, data in iter_messages(path, {topic}, rep, publish_time):
-        got = parse_frame(data)
-        if got.__class__ is str:
-            rep.reject(got)
+        if b'"frames"' not in data:   # format 1: one frame a message
+            got = parse_frame(data)
+            if isinstance(got, str):
+                rep.reject(got)
+                continue
+            yield (t, *got)   # (id, data, frame dict)
             continue
-        fid, payload, d = got
-        yield t, fid, payload, d
+        # Format 2: the frames of a tick. Each is checked as parse_frame checks a frame of format 1;
+        # one that fails is skipped and counted, the others of its message are read.
+        frames = _tick_message(data)
+        if isinstance(frames, str):
+            rep.reject(frames)
+            continue
+        header, tick_time = frames[0], frames[1]
+        for f in frames[2]:
+            if f.__class__ is not dict:
+                rep.reject("a frame that is not a JSON object")
+                continue
+            fid, raw, pub = f.get("id"), f.get("data"), f.get("t")
+            if fid.__class__ is not int or not 0 <= fid <= MAX_CAN_ID:
+                rep.reject(f"id {fid!r:.40} is not a CAN identifier")
+                continue
+            if pub.__class__ is not int or not 0 <= pub < 1 << 64:
+                rep.reject(f"receive time {pub!r:.40} is not a time in ns")
+                continue
+            if raw.__class__ is not str or len(raw) > _MAX_B64_CHARS:
+                rep.reject("data is not base64 of at most 64 bytes")
+                continue
+            try:
+                payload = a2b(raw, strict_mode=True)
+            except b64_error:
+                rep.reject("data is not base64")
+                continue
+            if len(payload) > MAX_CAN_DATA:
+                rep.reject(f"data longer than {MAX_CAN_DATA} bytes")
+                continue
+            dlc = f.get("dlc")
+            if dlc is not None and (type(dlc) is not int or not 0 <= dlc <= MAX_CAN_DATA):
+                rep.reject(f"dlc {dlc!r:.40} is not a length")
+                continue
+            f["header"] = header   # the bus, where a frame of format 1 has it
+            yield (pub if publish_time or not tick_time else t), fid, payload, f
 
 
-def read_metadata(path: str | Path) -> dict[str, str]:
-    """The rig's metadata record ("opener"), also from a truncated file; {} where there is none
-    (or the file cannot be read: its readers say why). Chunks are skipped, not decompressed."""
+def _tick_message(data: bytes) -> tuple[Any, bool, list] | str:
+    """A /can/raw message of format 2 as (header, tick_time, frames), or why it is not one."""
+    if len(data) > MAX_MESSAGE_BYTES:
+        return f"{len(data)} bytes, over the cap of {MAX_MESSAGE_BYTES}"
+    try:
+        d = orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return "not JSON"
+    if d.__class__ is not dict:
+        return "not a JSON object"
+    frames = d.get("frames")
+    if frames.__class__ is not list:
+        return "frames is not a list"
+    if len(frames) > MAX_FRAMES_PER_MESSAGE:
+        return f"a message of {len(frames)} frames, over the cap of {MAX_FRAMES_PER_MESSAGE}"
+    tick_time = d.get("tick_time", False)
+    if tick_time.__class__ is not bool:
+        return "tick_time is not true or false"
+    header = d.get("header")
+    return (header if header.__class__ is dict else {}), tick_time, frames
+
+
+def read_metadata(path: str | Path, name: str = "opener") -> dict[str, str]:
+    """The rig's metadata record ("opener"; or ``name``, e.g. RECORDING_METADATA), also from a
+    truncated file; {} where there is none (or the file cannot be read: its readers say why).
+    Chunks are skipped, not decompressed."""
     try:
         fh, size = _open_log(Path(path))
     except LogError:
@@ -1048,7 +1353,7 @@ def read_metadata(path: str | Path) -> dict[str, str]:
         try:
             for opcode, length in _top_records(fh, size):
                 if opcode == _OP_METADATA and length <= MAX_METADATA_BYTES:
-                    meta = _metadata(_exact(fh, length))
+                    meta = _metadata(_exact(fh, length), name)
                     if meta is not None:
                         return meta
         except (_Damage, struct.error, OSError):
@@ -1056,8 +1361,8 @@ def read_metadata(path: str | Path) -> dict[str, str]:
     return {}
 
 
-def _metadata(buf: bytes) -> dict[str, str] | None:
-    """The key-value pairs of a metadata record named "opener", else None."""
+def _metadata(buf: bytes, want: str = "opener") -> dict[str, str] | None:
+    """The key-value pairs of a metadata record named ``want``, else None."""
     def string(off: int, end: int) -> tuple[str, int]:
         if end - off < 4:
             raise _Damage("a metadata record cut short")
@@ -1071,7 +1376,7 @@ def _metadata(buf: bytes) -> dict[str, str] | None:
             raise _Damage("a metadata string that is not UTF-8") from None
 
     name, off = string(0, len(buf))
-    if name != "opener":
+    if name != want:
         return None
     if len(buf) - off < 4:
         raise _Damage("a metadata record cut short")

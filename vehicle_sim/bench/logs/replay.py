@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,12 +39,20 @@ from dbc.units import TICK_S
 from firmware_py.calibration import load_calibration
 from firmware_py.can_io import InputAssembler, OutputEncoder
 from firmware_py.energy_manager import EnergyManager
-from firmware_py.scheduler import sleep_until
 from firmware_py.runtime import supervision_signals
+from firmware_py.scheduler import sleep_until
 from firmware_py.xcp import XcpSlave, ecu_slave
 from firmware_py.xcp_image import Layout
-from vehicle_sim.bench.logs.mcap_log import CALIBRATION_TOPIC, LogError, ReadReport, iter_messages, read_metadata
-from vehicle_sim.bench.logs.ticks import MAX_GAP_S, MAX_RUN_S, split_ticks
+from vehicle_sim.bench.logs.authenticity import LogAuthenticity
+from vehicle_sim.bench.logs.losses import CounterGaps
+from vehicle_sim.bench.logs.mcap_log import (
+    CALIBRATION_TOPIC,
+    LogError,
+    ReadReport,
+    iter_messages,
+    read_metadata,
+)
+from vehicle_sim.bench.logs.ticks import MAX_GAP_S, MAX_RUN_S, Completeness, TickClock, completeness, split_ticks
 
 
 @dataclass
@@ -56,10 +65,32 @@ class Comparison:
     first: str | None = None
     truncated: str | None = None
     notes: list = field(default_factory=list)   # warnings: frames skipped, a schedule cut
+    completeness: Completeness | None = None    # what the log lacks (None: not looked at)
+    left_out: dict = field(default_factory=dict)   # frames of the log that are no input or output of a step, by kind
+
+    @property
+    def incomplete(self) -> bool:
+        return self.completeness is not None and self.completeness.incomplete
 
     @property
     def ok(self) -> bool:
-        return self.differing == 0 and self.missing == 0 and self.compared > 0
+        return self.differing == 0 and self.missing == 0 and self.compared > 0 and not self.incomplete
+
+    @property
+    def result(self) -> str:
+        c = self.completeness   # (self.incomplete, with c narrowed)
+        if c is not None and c.incomplete:
+            return f"INCOMPLETE LOG ({c.tick_count} ticks with missing frames)"
+        return "identical" if self.ok else "MISMATCH"
+
+
+LEFT_OUT = {"ack": "EM_Ack (the tick's acknowledgement)", "hs": "freshness handshake", "xcp": "XCP",
+            "not_matrix": "not of the matrix (extended, error, remote, FD)", "sync_retry": "retried syncs",
+            "sync_hello": "HELLO syncs", "sync_stop": "STOP syncs", "ack_unmatched": "acks outside a tick (HELLO, STOP, repeated)",
+            "ecu_outside_tick": "ECU frames outside a tick",
+            "foreign": "frames on the ECU's ids beyond what it sends a tick (another node's: the log shows one)",
+            "sync_implausible": "syncs a minute or more from the run's ticks (forged or damaged)",
+            "sync_forged": "syncs that do not verify (forged or replayed)"}
 
 
 def _first_difference(codec, tick: int, fid: int, got: bytes, want: bytes) -> str:
@@ -72,29 +103,50 @@ def _first_difference(codec, tick: int, fid: int, got: bytes, want: bytes) -> st
     return f"tick {tick} ({tick * TICK_S:.2f} s): {m.name} differs: {sig}"
 
 
-def compare_tick(codec, cmp: Comparison, tick: int, produced: list, recorded: list) -> None:
+def compare_tick(codec, cmp: Comparison, tick: int, produced: list, recorded: list, third_node: bool = False,
+                 matched: list | None = None) -> None:
+    """The replay's frames of one tick against the recording's on the ECU's ids.
+
+    The bus is shared: a babbling or copying node's frames on the ECU's ids are in the
+    recording too. A produced frame is matched with an identical recorded one first, else
+    with the first that passes the matrix's own check (length, E2E CRC). Where the log shows
+    a ``third_node`` (frames its receivers refused), a recorded frame left over is another
+    node's: the ECU sends each of its ids at most once a tick, on the schedule its replay
+    keeps, and never a frame that fails the check; such frames are left out and counted
+    (``left_out["foreign"]``). Without one, every frame on the ECU's ids is the ECU's.
+    ``matched``: given, gets the recorded frames the replay reproduced, (id, data)."""
     cmp.ticks += 1
-    by_id: dict[int, list] = {}
+    by_id: dict[int, list[bytes]] = {}
     for fid, data in recorded:
-        by_id.setdefault(fid, []).append(data)
+        by_id.setdefault(fid, []).append(bytes(data))
     for fid, data in produced:
+        data = bytes(data)
         lst = by_id.get(fid)
         if not lst:
             cmp.missing += 1
             if cmp.first is None:
                 cmp.first = f"tick {tick}: the replay sent 0x{fid:x}, the recording has none"
             continue
-        want = lst.pop(0)
         cmp.compared += 1
-        if bytes(data) == bytes(want):
+        if data in lst:
+            lst.remove(data)
             cmp.identical += 1
-        else:
-            cmp.differing += 1
-            if cmp.first is None:
-                cmp.first = _first_difference(codec, tick, fid, bytes(data), bytes(want))
+            if matched is not None:
+                matched.append((fid, data))
+            continue
+        m = codec.by_id.get(fid)
+        # the recorded frame this one stands for: the first that checks (a babbler's rarely does)
+        j = next((i for i, d in enumerate(lst) if m is None or m.check(d) is None), 0)
+        want = lst.pop(j)
+        cmp.differing += 1
+        if cmp.first is None:
+            cmp.first = _first_difference(codec, tick, fid, data, want)
     for fid, rest in by_id.items():
-        if rest:
-            cmp.missing += len(rest)
+        if rest and third_node:
+            cmp.left_out["foreign"] = cmp.left_out.get("foreign", 0) + len(rest)
+            continue
+        for _ in rest:
+            cmp.missing += 1
             if cmp.first is None:
                 cmp.first = f"tick {tick}: the recording has 0x{fid:x}, the replay sent none"
 
@@ -116,8 +168,16 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
     writes = calibration_writes(path)
     _check_writes(path, writes, cal, design.name)   # a bad record is refused before any work
     rep = ReadReport()
-    ticks = split_ticks(path, rep)
+    gaps, clock = CounterGaps(codec), TickClock()
+    tally: Counter[str] = Counter()
+    auth = LogAuthenticity(codec, keys)
+    ticks = split_ticks(path, rep, clock, gaps=gaps, tally=tally, auth=auth)
+    # A third node on the bus (a babbler, a forger, a copier): frames the log's receivers refused.
+    # Only then can a frame on the ECU's ids be another's; without one, every such frame is the ECU's.
+    third_node = sum(auth.refused.values()) > 0
     cmp = Comparison()
+    cmp.completeness = completeness(path, gaps, clock, meta)
+    cmp.left_out = {k: tally[k] for k in LEFT_OUT if tally[k]}
     sup = cal.ecu.supervision
     em = EnergyManager(cal, design.name)
     secoc = SecOC(codec, keys or load_keys(), "ecu") if codec.secured else None
@@ -125,13 +185,16 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
     asm, enc = InputAssembler(codec, sup, secoc), OutputEncoder(codec, secoc)
     xcp = _replay_slave(em, asm) if writes else None
     w = 0
+    previous: dict = {}   # the runtime statistics taken last (_recorded_extra)
     total_s = len(ticks) * TICK_S
     for i, tf in enumerate(ticks):
         if on_progress is not None and i % PROGRESS_TICKS == 0:
             on_progress(i * TICK_S, total_s)
-        for fid, data in tf.handshake if sessions is not None else ():
-            sessions.on_frame(fid, data)
+        if sessions is not None:
+            for fid, data in tf.handshake:
+                sessions.on_frame(fid, data, tf.tick * TICK_S)   # the clock its ECU verifies with
         if tf.new_run:
+            previous = {}
             em = EnergyManager(cal, design.name)
             asm, enc = InputAssembler(codec, sup, secoc), OutputEncoder(codec, secoc)
             xcp = _replay_slave(em, asm) if writes else None
@@ -141,7 +204,7 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
                 asm.update(fid, data, now)
         # The log's calibration changes up to this tick (in log order: a run's come before the next
         # run's), onto the image, applied whole before the step as the live ECU did.
-        while w < len(writes) and writes[w][0] <= tf.tick:
+        while xcp is not None and w < len(writes) and writes[w][0] <= tf.tick:   # (xcp: made wherever there are writes)
             _, address, data, symbol = writes[w]
             try:
                 xcp.inject(address, data)
@@ -154,10 +217,15 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
         # Runtime statistics (validity, overruns, timing) come from the live process, not the step:
         # take the recorded values so only what the ECU computes is compared.
         extra = supervision_signals(asm, tf.tick)
-        extra.update(_recorded_extra(codec, tf.ecu))
+        extra.update(_recorded_extra(codec, tf.ecu, previous, third_node))
         produced = enc.frames(out, extra, tf.tick)
         if tf.acked:  # a tick cut off by a truncated file has no complete answer to compare with
-            compare_tick(codec, cmp, tf.tick, produced, tf.ecu)
+            matched: list | None = [] if third_node else None
+            compare_tick(codec, cmp, tf.tick, produced, tf.ecu, third_node, matched)
+            if matched:   # (only another node's frames make candidates to choose among)
+                _recorded_extra(codec, matched, previous, third_node, into=previous)   # the ECU's, as reproduced
+        elif tf.ecu:
+            cmp.left_out["unacked"] = cmp.left_out.get("unacked", 0) + len(tf.ecu)
     if rep.truncated:
         cmp.truncated = rep.where
     if rep.rejected:
@@ -212,23 +280,48 @@ def _check_writes(path, writes: list, cal, design: str) -> None:
 
 def _replay_slave(em, asm) -> XcpSlave:
     x = ecu_slave(em)
+    assert x.binding is not None  # ecu_slave binds its slave to em
     x.binding.supervisor = asm.supervisor
     return x
 
 
 _RUNTIME_SIGNALS = ("overruns", "lateness_p50_us", "lateness_p99_us", "lateness_max_us",
                     "step_time_p99_us")  # process statistics, not computed from the frames
+_AUTH_DIAG = "EM_AuthDiag"
+"""With a third node on the bus, the ECU's counts of refused frames are what reached it and when
+(its acceptance filters, its MAC budget per tick, frames before its session), which the log -
+the recorder's view of the bus - cannot give again: taken from the recording then, like the
+runtime statistics. Without one they are computed, and compared."""
 
 
-def _recorded_extra(codec, frames) -> dict:
-    extra = {}
+def _recorded_extra(codec, frames, previous: dict, third_node: bool, into: dict | None = None) -> dict:
+    """The runtime statistics of the tick's recorded ECU frames (and EM_AuthDiag's counts with a third
+    node). Where a third node put frames on the same id, the frame nearest the ECU's last reproduced
+    values (zero before the first) is the ECU's: its percentiles move little from one report to the
+    next, and its counts only forward (EM_AuthDiag's, modulo 256), a forger's random bytes anywhere.
+    ``previous``: the values of the ECU's last reproduced frames (``into=previous`` keeps them)."""
+    best: dict[int, tuple[float, dict]] = {}
     for fid, data in frames:
         m = codec.by_id.get(fid)
         if m is None:
             continue
-        if any(s in m.signal_names for s in _RUNTIME_SIGNALS):
-            d = m.decode(data)
-            extra.update({k: d[k] for k in _RUNTIME_SIGNALS if k in d})
+        counts = third_node and m.name == _AUTH_DIAG
+        names = m.signal_names if counts else [k for k in _RUNTIME_SIGNALS if k in m.signal_names]
+        if not names or m.check(data) is not None:
+            continue
+        d = m.decode(data)
+        got = {k: d[k] for k in names}
+        if counts:
+            far = sum((v - previous.get(k, 0)) % 256 for k, v in got.items())
+        else:
+            far = sum(abs(v - previous.get(k, 0)) for k, v in got.items())
+        if fid not in best or far < best[fid][0]:
+            best[fid] = (far, got)
+    extra: dict = {}
+    for _, got in best.values():
+        extra.update(got)
+    if into is not None:
+        into.update(extra)
     return extra
 
 
@@ -252,7 +345,10 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
     if live is not None:
         live.add_bus(codec, bus_name)
     rep = ReadReport()
-    ticks = split_ticks(path, rep)
+    gaps, clock = CounterGaps(codec), TickClock()
+    tally: Counter[str] = Counter()
+    auth = LogAuthenticity(codec, keys)
+    ticks = split_ticks(path, rep, clock, gaps=gaps, tally=tally, auth=auth)
     sync = codec["SIM_Sync"]
     ecu_ids = {m.frame_id for m in codec.messages if "EM" in m.senders and m.name not in XCP_MESSAGES}
     ack_id = codec["EM_Ack"].frame_id
@@ -271,7 +367,8 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
                 live.frame(int(msg.timestamp * 1e9), fid, bytes(msg.data), msg.is_extended_id, msg.is_error_frame,
                            msg.is_fd, msg.is_remote_frame)
             m = codec.by_id.get(fid)
-            if plant is not None and m is not None and m.handshake and fid != plant.own_sync.frame_id:
+            if (plant is not None and m is not None and m.handshake and plant.own_sync is not None
+                    and fid != plant.own_sync.frame_id):
                 for f, d in plant.on_sync(bytes(msg.data)):
                     bus.send(can.Message(arbitration_id=f, data=d, is_extended_id=False))
                 continue
@@ -282,14 +379,16 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
                 pending = []
             elif fid in ecu_ids:
                 data = bytes(msg.data)
-                if plant is not None and m.secured:
+                if plant is not None and m is not None and m.secured:   # (m: every id of ecu_ids is the codec's)
                     data = _authentic(m, data) if plant.verify(m, data) is None else data
                 pending.append((fid, data))
 
     th = threading.Thread(target=listen, daemon=True)
     th.start()
     if plant is not None:
-        bus.send(can.Message(arbitration_id=plant.own_sync.frame_id, data=plant.start()[1], is_extended_id=False))
+        own_sync = plant.own_sync
+        assert own_sync is not None  # SecOC refuses a DBC that authenticates without each node's handshake (DbcError)
+        bus.send(can.Message(arbitration_id=own_sync.frame_id, data=plant.start()[1], is_extended_id=False))
         t_hs = time.monotonic() + HANDSHAKE_WAIT_S
         while plant.session is None and time.monotonic() < t_hs and not (stop is not None and stop.is_set()):
             time.sleep(0.01)
@@ -307,6 +406,8 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
             tf.t_ns = base
     t_rec0 = ticks[0].input_times[0] if ticks and ticks[0].input_times else (ticks[0].t_ns if ticks else 0)
     cmp = Comparison()
+    cmp.completeness = completeness(path, gaps, clock, read_metadata(path))
+    cmp.left_out = {k: tally[k] for k in LEFT_OUT if tally[k]}
     if plant is not None and cmp_note:
         cmp.notes.append(cmp_note)
     ticks = _schedulable(ticks, t_rec0, cmp.notes)
@@ -351,7 +452,8 @@ def replay_realtime(path: str | Path, bus, speed: float = 1.0, stop: threading.E
         rec_extra_ids = {m.frame_id for m in codec.messages if any(s in m.signal_names for s in _RUNTIME_SIGNALS)}
         recorded = [(f, _authentic(codec.by_id[f], d) if plant is not None and f in codec.by_id and codec.by_id[f].secured
                      else d) for f, d in tf.ecu if f not in rec_extra_ids]
-        compare_tick(codec, cmp, tf.tick, [f for f in got if f[0] not in rec_extra_ids], recorded)
+        compare_tick(codec, cmp, tf.tick, [f for f in got if f[0] not in rec_extra_ids], recorded,
+                     sum(auth.refused.values()) > 0)
     if rep.truncated:
         cmp.truncated = rep.where
     return cmp, {"ticks_in_log": len(ticks)}
@@ -382,13 +484,24 @@ def _schedulable(ticks: list, t_rec0: int, notes: list) -> list:
 
 
 def format_summary(cmp: Comparison, info: dict, mode: str) -> str:
-    lines = [f"replay ({mode}) of {info.get('ticks_in_log', 0)} ticks, strategy {info.get('strategy', '?')}:",
-             f"  frames compared {cmp.compared}, identical {cmp.identical}, differing {cmp.differing}, "
-             f"unmatched {cmp.missing}"]
+    lines = []
+    lack = cmp.completeness.line() if cmp.completeness is not None else None
+    if lack:
+        lines.append(("INCOMPLETE LOG: " if cmp.incomplete else "WARNING: the log lacks frames: ") + lack)
+    lines += [f"replay ({mode}) of {info.get('ticks_in_log', 0)} ticks, strategy {info.get('strategy', '?')}:",
+              f"  frames compared {cmp.compared} (the ECU's frames of each acknowledged tick), identical {cmp.identical}, "
+              f"differing {cmp.differing}, unmatched {cmp.missing}"]
+    if cmp.left_out:
+        names = {**LEFT_OUT, "unacked": "ECU frames of ticks never acknowledged"}
+        lines.append("  left out (no input or output of a step): "
+                     + ", ".join(f"{names.get(k, k)} {n}" for k, n in cmp.left_out.items()))
+    if cmp.left_out.get("foreign"):
+        lines.append(f"  WARNING: {cmp.left_out['foreign']} frames on the ECU's ids were not compared: the log holds "
+                     "another node's frames, and on an id without E2E or SecOC a frame cannot say who sent it")
     if cmp.first:
         lines.append(f"  first difference: {cmp.first}")
     if cmp.truncated:
         lines.append(f"  WARNING: the log is truncated {cmp.truncated}; replayed what was readable")
     lines += [f"  WARNING: {n}" for n in cmp.notes]
-    lines.append("  result: " + ("identical" if cmp.ok else "MISMATCH"))
+    lines.append("  result: " + cmp.result)
     return "\n".join(lines)

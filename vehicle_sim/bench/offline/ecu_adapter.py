@@ -7,8 +7,10 @@ the tick time; the ECU itself is unchanged from the process that runs on CAN.
 
 from __future__ import annotations
 
+from typing import Any, cast
+
 from firmware_py.energy_manager import EnergyManager
-from firmware_py.signals import INPUT_FIELDS, Inputs
+from firmware_py.signals import INPUT_FIELDS, Inputs, Outputs
 from vehicle_sim.loop.controller import Commands
 from vehicle_sim.node.signals import sensor_signals
 from vehicle_sim.plant.model import DT, Sensors
@@ -16,7 +18,7 @@ from vehicle_sim.plant.model import DT, Sensors
 
 def sensors_to_inputs(s: Sensors) -> Inputs:
     """The ECU's inputs as the bus would carry them (without the bus's quantisation)."""
-    sig = sensor_signals(s)
+    sig: dict[str, Any] = sensor_signals(s)   # each value of its Inputs field's type (float, int, bool)
     for k in _NOT_INPUTS:
         del sig[k]
     return Inputs(**sig)
@@ -25,7 +27,8 @@ def sensors_to_inputs(s: Sensors) -> Inputs:
 # The sensor signals the ECU does not take (the friction force: the brake ECU's, for the log);
 # dropped from the fresh dict rather than picking the inputs out of it into a second one, a
 # twentieth of a tick's work in the offline loop.
-_NOT_INPUTS = tuple(k for k in sensor_signals(Sensors(*[0.0] * len(Sensors.__slots__))) if k not in INPUT_FIELDS)
+_NOT_INPUTS = tuple(k for k in sensor_signals(Sensors(*cast(Any, [0.0] * len(Sensors.__slots__))))
+                    if k not in INPUT_FIELDS)  # (a zero of each field, the int ones too: only the names are wanted)
 
 
 class EcuController:
@@ -36,7 +39,7 @@ class EcuController:
         self.dt = dt
         self.k = 0
         self.name = em.strategy
-        self.last = None
+        self.last: Outputs | None = None
 
     def step(self, s: Sensors) -> Commands:
         out = self.em.step(sensors_to_inputs(s), self.k * self.dt)

@@ -14,10 +14,13 @@ and closed after it: the same code path as a remote cluster, on one machine.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
+import sys
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 from dbc.errors import OpenerError
 
@@ -28,22 +31,44 @@ class ExecutorError(OpenerError, RuntimeError):
     """The executor cannot run (missing package, unreachable scheduler); one line."""
 
 
-def _worker_ignores_sigint() -> None:
+def _worker_ignores_sigint(parent: int | None = None) -> None:
     # Ctrl-C reaches the whole process group: the parent handles it (and ends the
     # workers); a worker would only print a KeyboardInterrupt traceback of its own.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if parent is not None and sys.platform.startswith("linux"):
+        # Dead with the command (PR_SET_PDEATHSIG): one killed with SIGKILL would leave its
+        # workers computing a study for nobody; gone at once if it died before this line.
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)
+        if os.getppid() != parent:
+            os._exit(0)
+
+
+def _say(line: str) -> None:
+    print(f"opener: {line}", file=sys.stderr, flush=True)
 
 
 class LocalExecutor:
-    def __init__(self, workers: int | None = None) -> None:
+    def __init__(self, workers: int | None = None, say: Callable[[str], None] = _say) -> None:
+        """``say``: where the one line goes when the runs cannot have processes of their own."""
         self.workers = workers or os.cpu_count() or 1
+        self.say = say
 
     def map_unordered(self, fn: Callable, items: Iterable[Any]) -> Iterator[Any]:
         items = list(items)
         if self.workers <= 1 or len(items) <= 1:
             yield from map(fn, items)
             return
-        ex = ProcessPoolExecutor(min(self.workers, len(items)), initializer=_worker_ignores_sigint)
+        try:
+            ex = ProcessPoolExecutor(min(self.workers, len(items)), initializer=_worker_ignores_sigint,
+                                     initargs=(os.getpid(),))
+        except OSError as exc:
+            # The pool's queues are POSIX semaphores: without /dev/shm (a minimal container) they
+            # cannot be made. The same runs one after another in this process give the same
+            # numbers, only later.
+            self.say(f"no process pool ({exc.strerror or exc}: POSIX shared memory, /dev/shm, is needed for one): "
+                     f"the {len(items)} runs go one after another in this process")
+            yield from map(fn, items)
+            return
         try:
             for fut in as_completed([ex.submit(fn, it) for it in items]):
                 yield fut.result()

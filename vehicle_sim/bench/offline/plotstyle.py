@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import zlib
 from pathlib import Path
+from typing import Any
 
 # Okabe-Ito without yellow (#F0E442 vanishes on white) and black (kept for means, references, text).
 OKABE_ITO = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9")
@@ -82,6 +83,7 @@ def apply(matplotlib) -> None:
 def legend_outside(ax, handles=None, labels=None, where: str = "right", offset: float = 0.0, **kw):
     """The legend beside the axes (``right``) or under them (``below``), off the data. ``offset``
     (a share of the axes' width) moves it further right, past a twin axis's labels."""
+    args: tuple[Any, ...]
     if handles is not None:
         args = (handles, labels)
     else:
@@ -101,3 +103,36 @@ def save(fig, path: Path, dpi: int = 110) -> Path:
     fig.savefig(path, dpi=dpi, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def matplotlib_dirs_usable(say) -> None:
+    """Before matplotlib is imported: where its config or cache folder cannot be written (a read-only
+    home, a container without one), point MPLCONFIGDIR at a temporary folder of this process and say so
+    in one line, instead of matplotlib's own two-line warning. The figures are the same; its font
+    cache is built again (about a second)."""
+    import atexit
+    import os
+    import shutil
+    import tempfile
+
+    if os.environ.get("MPLCONFIGDIR"):
+        wanted = [Path(os.environ["MPLCONFIGDIR"])]
+    else:
+        home = Path.home() if os.environ.get("HOME", "") != "" else Path("/nonexistent")
+        wanted = [Path(os.environ.get("XDG_CONFIG_HOME") or home / ".config") / "matplotlib",
+                  Path(os.environ.get("XDG_CACHE_HOME") or home / ".cache") / "matplotlib"]
+    bad = None
+    for d in wanted:
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryFile(dir=d):
+                pass
+        except OSError:
+            bad = d
+            break
+    if bad is None:
+        return
+    tmp = tempfile.mkdtemp(prefix="opener-matplotlib-")
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)
+    os.environ["MPLCONFIGDIR"] = tmp
+    say(f"matplotlib's folder {str(bad)!r} cannot be written: using a temporary one for this run")

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import csv
-import ctypes
-import multiprocessing
 import os
-import signal
+import pickle
+import subprocess
 import sys
+import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -95,28 +94,10 @@ def simulate(cycle: Cycle, params: PlantParams, options: PlantOptions, make_cont
     m["wall_total_s"] = time.perf_counter() - t0  # run + reference + the reports' reductions
     m["real_time_factor"] = m["duration_s"] / res.wall_s if res.wall_s > 0 else None
     m["plant"] = f"{params.meta.name} {params.meta.version}"
+    m["setup"] = options.setup
     m["sync"] = options.sync
     m["hold_temperatures_c"] = options.hold_temperatures_c
     return SimulateOutcome(res, ref, m)
-
-
-def _background_child() -> None:
-    # Below the rig in the scheduler's eyes (it must not take the CPU from a real-time run),
-    # and deaf to the terminal's Ctrl-C: the rig stops, then this is dropped.
-    os.nice(19)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if sys.platform.startswith("linux"):
-        # Dead with its parent (PR_SET_PDEATHSIG): a command killed with SIGKILL cannot end it,
-        # and it would drive a whole cycle on for nobody.
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)
-        if os.getppid() == 1:  # the parent died before the line above
-            os._exit(0)
-    # Nor does it hold the command's stdout and stderr: a reader waiting for their end (a pipe)
-    # would wait for the reference. It says nothing; its result and its errors come back by the pool.
-    null = os.open(os.devnull, os.O_RDWR)
-    for fd in (0, 1, 2):
-        os.dup2(null, fd)
-    os.close(null)
 
 
 def reference_metrics(cycle, params: PlantParams, options: PlantOptions, ecu_path, map_path) -> dict[str, Any]:
@@ -125,38 +106,102 @@ def reference_metrics(cycle, params: PlantParams, options: PlantOptions, ecu_pat
     return {"dsoc_pct": res.metrics["dsoc_pct"], "wall_s": res.wall_s}
 
 
+# The reference's process, up to the moment it may import the bench: dead with the command
+# (PR_SET_PDEATHSIG: a command killed with SIGKILL cannot end it, and it would drive a whole cycle
+# on for nobody), set before the seconds of imports, and gone at once where the command died
+# before it was set (its parent is then no longer the command); below the rig in the scheduler's
+# eyes (it must not take the CPU from a real-time run); deaf to Ctrl-C (the rig stops, then this
+# is dropped).
+_CHILD = """\
+import ctypes, os, signal, sys
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+if sys.platform.startswith("linux"):
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != {parent}:
+        os._exit(0)
+os.nice(19)
+from vehicle_sim.bench.offline.simulate import _reference_main
+_reference_main()
+"""
+
+
+def _reference_main() -> None:
+    """The reference process: its arguments pickled on stdin, its metrics (or its error, one line)
+    pickled on stdout."""
+    args = pickle.loads(sys.stdin.buffer.read())
+    try:
+        got: dict[str, Any] | str = reference_metrics(*args)
+    except Exception as exc:  # noqa: BLE001 - said to the command, which reports the run without ΔSOC_imp
+        got = f"{type(exc).__name__}: {exc}".splitlines()[0]
+    sys.stdout.buffer.write(pickle.dumps(got))
+    sys.stdout.buffer.flush()
+
+
 class BackgroundReference:
     """The BM5 reference of ``opener run``, driven offline in a process of its own while the rig
     runs (the rig's own CPU stays the rig's: niced; a fresh interpreter, not a fork of a process
-    with threads)."""
+    with threads).
+
+    A plain child process with pipes, not a multiprocessing pool: a pool's queues are POSIX
+    semaphores, which need /dev/shm - without it the command ended in a traceback - and it
+    starts a resource tracker process beside the worker. ``skipped``: why there is no reference
+    (it could not be started), one line, else None; the rig runs either way."""
 
     def __init__(self, cycle, params: PlantParams, options: PlantOptions, ecu_path=None, map_path=None) -> None:
-        self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_background_child)
-        self._future = self._pool.submit(reference_metrics, cycle, params, options,
-                                         None if ecu_path is None else str(ecu_path),
-                                         None if map_path is None else str(map_path))
+        self.skipped: str | None = None
+        self._out: tuple[bytes, bytes] | None = None
+        self._error: str | None = None
+        self._proc: subprocess.Popen | None = None
+        self._thread: threading.Thread | None = None
+        try:
+            payload = pickle.dumps((cycle, params, options, None if ecu_path is None else str(ecu_path),
+                                    None if map_path is None else str(map_path)))
+            # Its own session: the terminal's Ctrl-C goes to the rig alone. Its stdio are pipes of
+            # its own: a reader waiting for the end of the command's (a pipe) does not wait for it.
+            self._proc = subprocess.Popen([sys.executable, "-c", _CHILD.format(parent=os.getpid())],
+                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                          start_new_session=True)
+        except (OSError, pickle.PicklingError) as exc:
+            self.skipped = f"BM5 reference skipped: cannot start its process ({getattr(exc, 'strerror', None) or exc})"
+            return
+        # The arguments (a cycle's arrays) may fill the pipe before the child reads them: written,
+        # and the answer read, off the command's thread.
+        self._thread = threading.Thread(target=self._talk, args=(payload,), name="bm5-reference", daemon=True)
+        self._thread.start()
+
+    def _talk(self, payload: bytes) -> None:
+        assert self._proc is not None  # started before this thread
+        try:
+            self._out = self._proc.communicate(payload)
+        except (OSError, ValueError) as exc:  # the process was ended under it (cancel)
+            self._error = str(exc)
 
     def result(self) -> dict[str, Any] | str:
         """The reference's metrics (with ``waited_s``: how long the command waited for it after
         the rig), or why there are none (one line)."""
+        if self.skipped:
+            return self.skipped
+        assert self._thread is not None and self._proc is not None  # both made where nothing was skipped
         t = time.perf_counter()
+        self._thread.join()
+        waited = time.perf_counter() - t
+        out, err = self._out or (b"", b"")
         try:
-            got = self._future.result()
-        except Exception as exc:  # noqa: BLE001 - a reference that failed leaves the run's report without ΔSOC_imp
-            return f"the reference run failed: {type(exc).__name__}: {exc}".splitlines()[0]
-        finally:
-            waited = time.perf_counter() - t
-            self._end()
-        return {**got, "waited_s": waited}
+            got = pickle.loads(out) if out else None
+        except Exception:  # noqa: BLE001 - a truncated answer: the process died mid-write
+            got = None
+        if isinstance(got, dict):
+            return {**got, "waited_s": waited}
+        if isinstance(got, str):
+            return f"the reference run failed: {got}"
+        last = next((ln for ln in reversed(err.decode(errors="replace").splitlines()) if ln.strip()), None)
+        why = last or self._error or f"its process ended with status {self._proc.returncode}"
+        return f"the reference run failed: {why}"
 
     def cancel(self) -> None:
         """A run stopped early (its reference would cover the whole cycle) or failed: drop it."""
-        self._future.cancel()
-        self._end()
-
-    def _end(self) -> None:
         # Ended, not waited for: a niced interpreter's own teardown on a busy machine took seconds.
-        for p in list((getattr(self._pool, "_processes", None) or {}).values()):
-            p.terminate()
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        if self._proc is not None and self._proc.poll() is None:
+            self._proc.kill()
+        if self._thread is not None:
+            self._thread.join(timeout=10)

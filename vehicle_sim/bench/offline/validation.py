@@ -7,6 +7,7 @@ so the comparison uses the same set-up: ``THESIS_SETUP``.
 
 from __future__ import annotations
 
+import csv
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -17,8 +18,11 @@ from vehicle_sim.driving.cycles import BUILTIN, get_cycle
 from vehicle_sim.loop.metrics import improvement_pct
 from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.plant.model import PlantOptions
-from vehicle_sim.plant.parameters import PlantParams, load_params
+from vehicle_sim.plant.parameters import load_params
 
+# The physical plant in the thesis's chapter-3 conditions (60 °C, ideal clutch): what the fit and
+# these bounds use. Not ``--setup thesis`` (vehicle_sim.plant.model.thesis_options), which also
+# charges no idle losses (eq. 3.4): docs/thesis_setup.md, tests/validation/.
 THESIS_SETUP = PlantOptions(sync=False, hold_temperatures_c=60.0)
 
 # Appendix B, basic designs: ΔSOC in % (BM5 = 50:50, BM1 = optimal).
@@ -96,7 +100,7 @@ def check(results: list[CycleValidation], improvement: bool = True) -> list[str]
     return bad
 
 
-def format_tables(results: list[CycleValidation], params: PlantParams) -> str:
+def format_tables(results: list[CycleValidation]) -> str:
     lines = []
     lines.append("ΔSOC against the thesis (appendix B; set-up: temperatures held at 60 °C, ideal clutch)")
     lines.append(f"  {'cycle':8s} {'split':22s} {'thesis %':>9s} {'plant %':>9s} {'diff':>7s}")
@@ -114,7 +118,7 @@ def format_tables(results: list[CycleValidation], params: PlantParams) -> str:
         th = THESIS_IMPROVEMENT.get(r.cycle)
         f = r.metrics["fifty"]
         lines.append(
-            f"  {r.cycle:20s} {('%.2f' % th) if th else '-':>9s} {r.improvement_pct:8.2f} {r.metrics['oracle']['switches']:5d} "
+            f"  {r.cycle:20s} {(f'{th:.2f}') if th else '-':>9s} {r.improvement_pct:8.2f} {r.metrics['oracle']['switches']:5d} "
             f"{f['kwh_per_100km']:10.1f} {f['speed_rms_error_kmh']:9.2f} {max(f['speed_max_error_kmh'], r.metrics['oracle']['speed_max_error_kmh']):9.2f}")
     lines.append("")
     lines.append("Energy balance: battery = traction + all losses + friction braking - recuperation, i.e.")
@@ -134,7 +138,6 @@ def format_tables(results: list[CycleValidation], params: PlantParams) -> str:
 
 def read_study(path) -> list[dict[str, Any]]:
     """The rows of an ``opener study`` results.csv (ours beside the thesis's appendix B)."""
-    import csv
 
     with open(path, newline="", encoding="utf-8") as fh:
         return list(csv.DictReader(fh))

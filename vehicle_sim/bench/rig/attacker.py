@@ -1,4 +1,4 @@
-"""The attacker: a third node on the rig's bus, doing what issue 15's attacker did to the E2E-only matrix.
+"""The attacker: a third node on the rig's bus, doing what the attacks found against the E2E-only matrix did.
 
 It has what any node on the bus has - a connection of its own, the DBC (a communication
 matrix is no secret: ids, layouts, E2E data ids, rates) and every frame the others send -
@@ -31,6 +31,10 @@ The attacks (``opener run --fault``, dbc.faults' grammar):
 * ``forge-stop`` - SIM_Sync(tick, STOP) with the tick just seen: E2E-only, the ECU took it for
   the plant's last tick and the run ended; secured, its MAC does not verify. One frame at the
   start; with an end, one every tick until it.
+* ``copy:MSG`` - every frame of MSG seen, re-sent unchanged ``times`` times (default 1) the
+  moment it is seen: no key needed, and what a copy does to a handshake (SIM_FvSync,
+  EM_FvSync) is the question - before a tick has gone by the window is measured from 0 s, so
+  ``copy:SIM_FvSync@0`` copies the run's first handshake too.
 
 Every injected frame is counted, per attack and message (``report``); the rig puts the
 counts into its report and its log (/rig/events, event "attack-report"), beside what each
@@ -102,6 +106,10 @@ class Attacker:
                 fid = a.message.frame_id
                 self._record_until[fid] = min(self._record_until.get(fid, math.inf), a.fault.start_s)
         self.recorded: dict[int, deque] = {fid: deque(maxlen=RECORD_FRAMES) for fid in self._record_until}
+        self._copies: dict[int, list[_Attack]] = {}
+        for a in self.attacks:
+            if a.fault.kind == "copy":
+                self._copies.setdefault(a.message.frame_id, []).append(a)
         self.tick: int | None = None
         self.send_failures = 0
         self.rx_errors: dict[str, int] = {}
@@ -131,6 +139,8 @@ class Attacker:
                 self.on_tick(tick)
             return
         self.latest[fid] = data
+        if fid in self._copies:
+            self._copy(fid, data)
         until = self._record_until.get(fid)
         if until is not None and (self.tick is None or self.tick * TICK_S < until):
             self.recorded[fid].append(data)
@@ -179,8 +189,22 @@ class Attacker:
                     self.log(f"attacker: {a.name} starts at tick {tick}")
                 a.last_tick = tick
 
+    def _copy(self, fid: int, data: bytes) -> None:
+        t = (self.tick or 0) * TICK_S
+        for a in self._copies[fid]:
+            if not a.fault.active(t):
+                continue
+            for _ in range(int(a.fault.params.get("times", 1))):
+                self._send(a, data)
+            if a.first_tick is None:
+                a.first_tick = self.tick or 0
+                self.log(f"attacker: {a.name} starts at tick {a.first_tick}")
+            a.last_tick = self.tick or 0
+
     def _frames(self, a: _Attack, tick: int) -> list[bytes]:
         m, kind = a.message, a.fault.kind
+        if kind == "copy":
+            return []  # sent as each frame is seen (_copy), not on the tick
         if kind == "replay":
             rec = self.recorded.get(m.frame_id)
             if not rec:
@@ -196,7 +220,9 @@ class Attacker:
         if kind == "forge-stop":
             return [self.forge(m, {"tick": tick, "sync_flags": FLAG_STOP}, base, counter=tick & 0xF)]
         values = m.decode(base)
-        signal, default = spoof_signal(m)
+        forged = spoof_signal(m)
+        assert forged is not None  # a spoof's message has a signal to forge: checked as its fault was read (dbc.faults)
+        signal, default = forged
         values[signal] = a.fault.params.get("value", default)
         return [self.forge(m, values, base)]
 
@@ -259,7 +285,7 @@ def _run(args) -> int:
     codec, _ = load_rig_codec(args.dbc)
     attacks = attack_faults(faults_from_args(args.fault, args.scenario, codec))
     if not attacks:
-        raise FaultError("no attack among the faults (spoof, replay, forge-stop): nothing to run")
+        raise FaultError("no attack among the faults (spoof, replay, forge-stop, copy): nothing to run")
     cfg = resolve(args)
     bus = open_bus(cfg, recorder=True)  # a queue as deep as the recorder's: it must miss no tick
 

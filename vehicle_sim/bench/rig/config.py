@@ -29,6 +29,20 @@ def log_dir() -> Path:
 
 
 
+def recorder_keys(cfg: RigConfig, codec: Codec, bus_cfg: dict | None):
+    """The keys the recorder verifies the run's authenticated frames with (the nodes' keys), or None
+    for a matrix without authentication, or where the keys do not load - the nodes then say why in
+    their one line, and the recorder believes the frames on the matrix's own check."""
+    if not codec.secured:
+        return None
+    from dbc.secoc import KeyFileError, keys_for_bus
+
+    try:
+        return keys_for_bus(cfg.keys, bus_cfg)
+    except (KeyFileError, OSError):
+        return None
+
+
 class RigError(OpenerError, RuntimeError):
     """The rig could not run; the message is one line."""
 

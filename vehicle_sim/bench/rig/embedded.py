@@ -10,7 +10,7 @@ import os
 import sys
 import threading
 import time
-from typing import Any
+from typing import Any, cast
 
 from dbc.bus import describe, open_bus
 from dbc.faults import FaultyBus, attack_faults, faults_from_args, node_faults
@@ -18,12 +18,12 @@ from dbc.secoc import node_secoc
 from firmware_py.calibration import load_calibration
 from firmware_py.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime
-from firmware_py.xcp import ecu_slave
+from firmware_py.xcp import XcpSlave, ecu_slave, load_xcp_key
 from vehicle_sim.bench.logs import live as live_view
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
 from vehicle_sim.bench.rig import progress as rig_progress
 from vehicle_sim.bench.rig.attacker import Attacker
-from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance
+from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance, recorder_keys
 from vehicle_sim.bench.rig.report import finish, node_rejections, say_recording_stopped
 from vehicle_sim.node.can_node import LockstepError
 from vehicle_sim.node.main import build_parser, drive, report_dict
@@ -54,12 +54,13 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live, on_progress=None)
     ecu_bus, plant_bus, rec_bus = (open_bus(bus_cfg) for _ in range(3))
     try:
         provenance, attachments = log_provenance(cfg)
+        assert cfg.log_path is not None  # every caller of a run names its log
         mlog = McapLog(cfg.log_path, codec, metadata={**provenance, "bus": describe(bus_cfg, rec_bus), "mode": cfg.mode, "strategy": cfg.strategy,
                                                       "topology": "embedded (one process)", "argv": " ".join(sys.argv),
-                                                      **cfg.metadata},
+                                                      "faults": " ".join(cfg.fault_args), **cfg.metadata},
                        bus=rec_bus, strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite,
                        tick_time=cfg.mode == "lockstep", bus_name=channel, attachments=attachments, tap=live,
-                       xcp=cfg.xcp)
+                       xcp=cfg.xcp, keys=recorder_keys(cfg, codec, bus_cfg))
     except RecordingError:  # the log exists: refused before anything ran
         for b in (ecu_bus, plant_bus, rec_bus):
             b.shutdown()
@@ -76,7 +77,8 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live, on_progress=None)
     if faults:
         ecu_bus = FaultyBus(ecu_bus, faults, "ecu", codec, lambda: holder["rt"].now_s if "rt" in holder else 0.0,
                             embedded=True, bus_clock=lambda: holder["rt"].bus_time() if "rt" in holder else 0.0)
-        ecu_bus.secoc = ecu_secoc
+        # FaultyBus.secoc is inferred as None (dbc/faults.py assigns None untyped); it holds a SecOC.
+        cast(Any, ecu_bus).secoc = ecu_secoc
     buses = [ecu_bus, plant_bus, rec_bus]
     attacker = None
     if attacks:
@@ -84,7 +86,7 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live, on_progress=None)
         attacker = Attacker(codec, buses[-1], attacks, log=lambda line: mlog.event("attacker", line=line))
     em = EnergyManager(cal, cfg.strategy)
     rt = EcuRuntime(em, codec, ecu_bus, state_sink=lambda snap: mlog.state(time.time_ns(), snap), secoc=ecu_secoc,
-                    xcp=ecu_slave(em) if cfg.xcp else None, calibration_sink=mlog.calibration)
+                    xcp=_xcp_slave(em, cfg, bus_cfg, say) if cfg.xcp else None, calibration_sink=mlog.calibration)
     holder["rt"] = rt
     # Lock-step: the ECU is served cooperatively from the plant's thread (no thread
     # hand-offs per tick, same frames on the same bus). Real time: its own thread.
@@ -161,6 +163,14 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live, on_progress=None)
             rep["ecu_overruns"] = s.overruns
     return finish(rep, mlog, cfg, "embedded")
 
+
+
+def _xcp_slave(em: EnergyManager, cfg: RigConfig, bus_cfg: dict[str, Any], say) -> XcpSlave:
+    """The ECU's XCP slave: the --keys file's XCP key (the development one only where no file is given,
+    on a virtual bus: load_xcp_key's rule), CAN FD DTOs where the bus was named with --fd."""
+    return ecu_slave(em, load_xcp_key(cfg.keys, cfg.bus), log=lambda s: say(f"ecu: xcp: {s}"),
+                     bitrate=int(bus_cfg.get("bitrate") or 500_000), fd=bool(bus_cfg.get("fd")),
+                     data_bitrate=bus_cfg.get("data_bitrate"))
 
 
 def _cal_namespace(cal_args: list[str]) -> dict[str, str]:

@@ -34,7 +34,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict, TypeGuard
 
 import orjson
 
@@ -113,9 +113,14 @@ class Scenario:
 
 
 # What every attack must meet: each injected frame rejected for its reason (none taken), the ECU
-# NORMAL, the run to its end, and the rear torque as without the attack (1 Nm: the issue's bound;
+# NORMAL, the run to its end, and the rear torque as without the attack (1 Nm: the bound we set for an attack;
 # lock-step makes it 0 when nothing was taken).
-ATTACK = {"attack_rejected": True, "torque_kept_nm": 1.0}
+class _AttackExpect(TypedDict):
+    attack_rejected: bool
+    torque_kept_nm: float
+
+
+ATTACK: _AttackExpect = {"attack_rejected": True, "torque_kept_nm": 1.0}
 # The reason a receiver drops each attack's frames, on the authenticated matrix.
 ATTACK_REASONS = {"spoof": "bad_mac", "replay": "stale", "forge-stop": "bad_mac"}
 # Every attack in one run: on the authenticated matrix none disturbs another (each is told apart by
@@ -196,7 +201,7 @@ SCENARIOS: tuple[Scenario, ...] = (
              "the rig reports the dead plant; the log is complete",
              Expect(EcuMode.NORMAL, completed=False, stop_mentions="plant process died", recovers=False),
              processes=True),
-    # Issue 15's attacks, each 10 s by a third node on the bus (attacker.py): as an attacker found
+    # The attacks of the attack bench (tests/bench/test_attacks.py), each 10 s by a third node on the bus (attacker.py): as an attacker found
     # them on the E2E-only matrix (tests/data/opener_e2e_only.dbc), where each one worked.
     Scenario("attack: torque commands spoofed 10 s", ("spoof:EM_TorqueCmd@15-25",),
              "rear 210 Nm with the next freshness byte, a copied MAC: all rejected (plant bad_mac), torque unaffected",
@@ -419,19 +424,21 @@ def attack_tally(attack: dict, rejected: dict, codec: Codec) -> list[tuple[str, 
             ecu_unread += n
     out = []
     for (node, msg), reasons in sorted(want.items()):
-        got = {k: v for k, v in ((rejected.get(node) or {}).get(msg) or {}).items()}
+        got = dict(((rejected.get(node) or {}).get(msg) or {}).items())
         n = sum(reasons.values())
         ok = got == reasons
         out.append((f"{node} rejected every injected {msg} ({n})", ok,
                     f"injected {_counts(reasons)}; {node} rejected {_counts(got) or 'none'}"))
     if foreign:
-        # The plant counts as foreign only frames that are not classic data frames: exactly these. The
-        # ECU counts every frame it does not read besides, and a transport that loops a node's own
-        # frames back (udp_multicast) hands it its own: at least these.
+        # A node behind acceptance filters (its DBC receive list, exact 11-bit ids: the two-process
+        # rig) sees only what gets through them (an FD or remote frame on one of its ids) and counts
+        # it foreign: at most these. The embedded rig's buses are unfiltered: there the ECU counts
+        # these and every classic frame it does not read (the EM's own messages) besides.
         pf, ef = rejected.get("plant_foreign", 0), rejected.get("ecu_foreign", 0)
         out.append((f"both nodes ignored every 29-bit/error/FD frame ({foreign})",
-                    pf == foreign and ef >= foreign + ecu_unread,
-                    f"plant foreign {pf} (expected {foreign}), ECU foreign {ef} (at least {foreign + ecu_unread})"))
+                    pf <= foreign and (ef <= foreign or ef >= foreign + ecu_unread),
+                    f"of {foreign}: plant foreign {pf}, ECU foreign {ef} (filtered: at most {foreign}; "
+                    f"unfiltered: at least {foreign + ecu_unread})"))
     if not rejected:
         out.append(("the log holds what the nodes rejected", False, "no 'rejected' event (the run did not end)"))
     return out
@@ -498,19 +505,19 @@ def analyse(out: Outcome, log: Path) -> None:
     off, back = [], []
     for _, _, data in iter_messages(log, {EVENT_TOPIC}, rr):
         line = event_text(_record(data))
-        if (m := TRACTION_OFF.search(line)) is not None:
-            last_valid = int(m.group(1)) if m.group(1) != "None" else int(m.group(2))
-            off.append((int(m.group(2)), last_valid))
-        elif (m := COMMANDS_BACK.search(line)) is not None:
-            back.append(int(m.group(1)))
+        if (hit := TRACTION_OFF.search(line)) is not None:
+            last_valid = int(hit.group(1)) if hit.group(1) != "None" else int(hit.group(2))
+            off.append((int(hit.group(2)), last_valid))
+        elif (hit := COMMANDS_BACK.search(line)) is not None:
+            back.append(int(hit.group(1)))
     # The plant's reaction time: from its last valid command to the traction off. (In real
     # time each node keeps its own clock, so this, not the fault's nominal start, is the reference.)
     out.plant_timeouts = len(off)
     if off:
         out.plant_safe_at = off[0][0] - off[0][1]
-    off = [a for a, _ in off]
+    off_ticks = [a for a, _ in off]
     # While the traction is off the motors apply none (their torque decays within the inverter's lag).
-    for a in off:
+    for a in off_ticks:
         b = next((x for x in back if x > a), max(applied, default=a))
         # Over the ticks the log holds (not range(a, b): two numbers from a log line must not make a loop).
         pushing = sum(1 for k, tq in applied.items() if a + PLANT_LAG_TICKS <= k < b and any(abs(x) > 0.05 for x in tq))
@@ -587,11 +594,11 @@ def _record(data: bytes) -> dict:
     return rec if isinstance(rec, dict) else {}
 
 
-def _is_int(v) -> bool:
+def _is_int(v: object) -> TypeGuard[int]:
     return type(v) is int
 
 
-def _is_num(v) -> bool:
+def _is_num(v: object) -> TypeGuard[float]:
     return type(v) in (int, float)
 
 
@@ -654,8 +661,12 @@ def judge(out: Outcome) -> None:
         check(f"{TIMING_PREFIX} 10 ms step kept (no overrun during the fault)", out.overruns_in_fault == 0,
               str(out.overruns_in_fault))
     if e.foreign:
-        check("foreign frames counted", out.report.get("ecu_foreign_frames", 0) > 0,
-              str(out.report.get("ecu_foreign_frames")))
+        # two processes: the ECU's acceptance filters keep foreign ids from its code (none to count);
+        # one process, unfiltered: it counts them
+        filtered = out.report.get("topology") == "two processes"
+        check("foreign frames counted (or kept out by the ECU's acceptance filters)",
+              filtered or out.report.get("ecu_foreign_frames", 0) > 0,
+              f"{out.report.get('ecu_foreign_frames')}" + (" (filtered)" if filtered else ""))
     if e.attack_rejected:
         injected = sum(int(a.get("injected") or 0) for a in out.attack.get("attacks", []))
         check("the attacker injected frames", injected > 0, f"{injected} frames")

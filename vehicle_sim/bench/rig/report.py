@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 
+from dbc.bus import passes_filters
 from vehicle_sim.bench.logs.mcap_log import McapLog
 from vehicle_sim.bench.rig.config import RigConfig
 
@@ -25,11 +26,31 @@ def finish(rep: dict, mlog: McapLog, cfg: RigConfig, topology: str) -> dict:
     rep["recorded_states"] = mlog.flushed_states if mlog.failed else mlog.states
     rep["recorded_by_id"] = {hex(k): v for k, v in mlog.frames_by_id.items()}
     sent = rep.get("plant_tx_frames", 0) + rep.get("ecu_tx_frames", 0)
+    user = (cfg.bus or {}).get("can_filters")
+    if user:  # a user's --filter keeps frames from the recorder too: those are not missed, only not asked for
+        sent = sum(n for key in ("plant_tx_by_id", "ecu_tx_by_id") for fid, n in (rep.get(key) or {}).items()
+                   if passes_filters(int(fid, 16), user))
     if not mlog.failed and not cfg.fault_args and "ecu_tx_frames" in rep and rep["recorded_frames"] < sent:
         # Frames on the bus the recorder never saw (its receive queue overflowed): the log is incomplete.
         rep["recorder_missed_frames"] = sent - rep["recorded_frames"]
     if mlog.failed:
         rep["recording_error"] = mlog.failed
+    # Per node: what each sent and the log does not hold (a third node's frames are the recorder's alone to see).
+    by_node = {}
+    for node, key in (("plant", "plant_tx_by_id"), ("ecu", "ecu_tx_by_id")):
+        sent_by_id = rep.get(key) or {}
+        if sent_by_id:
+            by_node[node] = sum(max(0, n - rep["recorded_by_id"].get(fid, 0)) for fid, n in sent_by_id.items()
+                                if passes_filters(int(fid, 16), user))
+    if by_node and not mlog.failed:
+        rep["recorder_missing_by_node"] = by_node
+    loss = mlog.losses
+    # A run with faults drops and forges frames on purpose: its counter gaps are the faults' doing.
+    if loss["kernel_drops"] or (loss["counter_gap_frames"] and not cfg.fault_args):
+        # Seen by the recorder itself: kernel drops at its queue, gaps in the counters of what it holds
+        # (a node's injected faults leave such gaps too; the log's metadata names the faults).
+        rep["recorder_losses"] = {k: loss[k] for k in ("kernel_drops", "counter_gap_frames", "gap_ticks",
+                                                        "gap_tick_ranges", "counter_gaps_by_message")}
     return rep
 
 

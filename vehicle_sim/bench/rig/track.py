@@ -13,9 +13,9 @@ on a real proving ground).
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from vehicle_sim.bench.rig import session
 from vehicle_sim.bench.rig.config import RigConfig, log_dir, run_stamp

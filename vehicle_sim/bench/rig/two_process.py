@@ -24,8 +24,9 @@ from vehicle_sim.bench.logs import live as live_view
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
 from vehicle_sim.bench.rig import progress as rig_progress
 from vehicle_sim.bench.rig.attacker import LISTENING
-from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance
+from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance, recorder_keys
 from vehicle_sim.bench.rig.report import finish, node_rejections, say_recording_stopped
+from vehicle_sim.node.recorder_gate import GateWriter
 
 
 def _bus_args(cfg: dict) -> list[str]:
@@ -34,20 +35,25 @@ def _bus_args(cfg: dict) -> list[str]:
 
 
 
-def _die_with_parent() -> None:
+def _die_with_parent(parent: int | None = None) -> None:
     """In the child, before exec: end with the rig (PR_SET_PDEATHSIG). A rig killed with
     SIGKILL cannot stop its children; without this an ECU and a plant would drive on,
-    unrecorded, holding the bus."""
+    unrecorded, holding the bus. ``parent``: the rig's pid, taken before the fork."""
     if not sys.platform.startswith("linux"):
         return  # elsewhere the children end by their own timeouts (ack, idle)
-
-    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG: a clean stop, as Ctrl-C
-
+    # SIGKILL, not SIGTERM: with the rig gone nobody reads a node's report or state, and a
+    # clean stop only kept the nodes on the bus (a lock-step plant waited its 2 s ack timeout
+    # for an ECU that was gone too); whatever a node does with SIGTERM, this ends it.
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
+    if parent is not None and os.getppid() != parent:
+        os._exit(1)  # the rig died between the fork and the line above: no signal will come
 
 
 def _child_setup(pin):
+    parent = os.getpid()
+
     def setup() -> None:
-        _die_with_parent()
+        _die_with_parent(parent)
         if pin is not None:
             pin()
     return setup
@@ -116,6 +122,7 @@ def _start_attacker(cfg: RigConfig, env: dict, mlog: McapLog, pin) -> tuple[subp
     placement - in lock-step it races the ECU on the nodes' CPU and leaves the recorder's alone (on
     the recorder's, udp_multicast lost a third of the attack window's frames at the recorder); in
     real time it stays off the ECU's CPU, as a node on a real bus would."""
+    assert cfg.bus is not None  # a two-process run has a bus (session.run)
     cmd = [sys.executable, "-m", "vehicle_sim.bench.rig.attacker", *_bus_args(cfg.bus),
            *(["--dbc", str(cfg.dbc)] if cfg.dbc is not None else []), *cfg.fault_args]
     att = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, preexec_fn=_child_setup(pin))
@@ -123,6 +130,7 @@ def _start_attacker(cfg: RigConfig, env: dict, mlog: McapLog, pin) -> tuple[subp
     said: list[str] = []
 
     def pump() -> None:
+        assert att.stderr is not None  # stderr=PIPE
         for line in att.stderr:
             text = line.decode(errors="replace").rstrip()
             said.append(text)
@@ -173,35 +181,50 @@ def _read_report(path: Path) -> dict | None:
 def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning, on_progress=None) -> dict[str, Any]:
     codec = cfg.codec()
     ecu_pre, plant_pre, placement, mine = pinning
-    rec_bus = open_bus(cfg.bus, recorder=True)
+    bus = cfg.bus
+    assert bus is not None  # session.run sends a run here only with a bus
+    rec_bus = open_bus(bus, recorder=True)
+    # Lock-step: the plant starts tick k once this recorder holds tick k - WINDOW (vehicle_sim.node.recorder_gate).
+    gate_r, gate = None, None
+    if cfg.mode == "lockstep":
+        gate_r, gate_w = os.pipe()
+        gate = GateWriter(gate_w)
     try:
         provenance, attachments = log_provenance(cfg)
-        mlog = McapLog(cfg.log_path, codec, metadata={**provenance, "bus": describe(cfg.bus, rec_bus), "mode": cfg.mode, "strategy": cfg.strategy,
-                                                      "topology": "two processes", "argv": " ".join(sys.argv),
+        assert cfg.log_path is not None  # every caller of a run names its log
+        mlog = McapLog(cfg.log_path, codec, metadata={**provenance, "bus": describe(bus, rec_bus), "mode": cfg.mode,
+                                                      "strategy": cfg.strategy, "topology": "two processes",
+                                                      "argv": " ".join(sys.argv),
                                                       "recorder_rcvbuf_bytes": getattr(rec_bus, "rcvbuf_bytes", 0),
-                                                      **cfg.metadata}, bus=rec_bus,
+                                                      "faults": " ".join(cfg.fault_args), **cfg.metadata}, bus=rec_bus,
                        strict=False, on_fail=say_recording_stopped, overwrite=cfg.overwrite,
-                       tick_time=cfg.mode == "lockstep", bus_name=str(cfg.bus.get('channel')), attachments=attachments,
-                       tap=live, xcp=cfg.xcp)
+                       tick_time=cfg.mode == "lockstep", bus_name=str(bus.get('channel')), attachments=attachments,
+                       tap=live, xcp=cfg.xcp, on_ack=gate.confirm if gate is not None else None,
+                       keys=recorder_keys(cfg, codec, bus))
     except RecordingError:  # the log exists: refused before either process starts
         rec_bus.shutdown()
+        if gate is not None:
+            gate.close()
+        if gate_r is not None:  # set with gate
+            os.close(gate_r)
         raise
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     report_file = Path(tempfile.mkstemp(prefix="opener-plant-", suffix=".json")[1])
     ecu_cmd = [sys.executable, "-m", "firmware_py", "--mode", cfg.mode, "--exit-on-stop", "--emit-state",
-               "--strategy", cfg.strategy, *cfg.cal_args, *_bus_args(cfg.bus), *cfg.dbc_args, *cfg.fault_args]
+               "--strategy", cfg.strategy, *cfg.cal_args, *_bus_args(bus), *cfg.dbc_args, *cfg.fault_args]
     if cfg.mode == "realtime":
         ecu_cmd += ["--idle-timeout", "5"]
     if cfg.xcp:
         ecu_cmd.append("--xcp")
     plant_cmd = [sys.executable, "-m", "vehicle_sim", *cfg.cycle_args, *cfg.plant_args, "--mode", cfg.mode,
-                 "--report", str(report_file), "--ack-timeout", str(cfg.ack_timeout), *_bus_args(cfg.bus),
-                 *cfg.dbc_args, *cfg.fault_args]
+                 "--report", str(report_file), "--ack-timeout", str(cfg.ack_timeout), *_bus_args(bus),
+                 *cfg.dbc_args, *cfg.fault_args, *(["--recorder-gate", str(gate_r)] if gate_r is not None else [])]
     ecu = subprocess.Popen(ecu_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, preexec_fn=_child_setup(ecu_pre))
     ecu_summary: dict = {}
     ecu_err: list[str] = []
 
     def pump_state() -> None:
+        assert ecu.stdout is not None  # stdout=PIPE
         for line in ecu.stdout:
             try:
                 rec = orjson.loads(line)
@@ -215,6 +238,7 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning, on_pr
                 mlog.state(time.time_ns(), rec)
 
     def pump_err() -> None:
+        assert ecu.stderr is not None  # stderr=PIPE
         for line in ecu.stderr:
             text = line.decode(errors="replace").rstrip()
             ecu_err.append(text)
@@ -223,6 +247,7 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning, on_pr
     plant_err: list[str] = []
 
     def pump_plant_err() -> None:
+        assert plant.stderr is not None  # stderr=PIPE
         for line in plant.stderr:
             text = line.decode(errors="replace").rstrip()
             plant_err.append(text)
@@ -243,8 +268,15 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning, on_pr
             report_file.unlink(missing_ok=True)
             mlog.close()
             rec_bus.shutdown()
+            if gate is not None:
+                gate.close()
+            if gate_r is not None:  # set with gate
+                os.close(gate_r)
             raise
-    plant = subprocess.Popen(plant_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, preexec_fn=_child_setup(plant_pre))
+    plant = subprocess.Popen(plant_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, preexec_fn=_child_setup(plant_pre),
+                             pass_fds=(gate_r,) if gate_r is not None else ())
+    if gate_r is not None:
+        os.close(gate_r)   # the plant's end now; the plant alone holds it
     threads.append(threading.Thread(target=pump_plant_err, daemon=True))
     threads[-1].start()
     mlog.event("run-start", cycle=" ".join(cfg.cycle_args), strategy=cfg.strategy, mode=cfg.mode)
@@ -277,6 +309,8 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning, on_pr
         mlog.event("run-end", stopped_early=stopped_early)
         mlog.close()  # drains the bus until it goes quiet, then finishes the file
         rec_bus.shutdown()
+        if gate is not None:
+            gate.close()
     if plant.returncode != 0 or plant_rep is None:
         report_file.unlink(missing_ok=True)
         errs = [e for e in plant_err if e.startswith("sim: error:")]
@@ -296,6 +330,7 @@ def _run_two_process(cfg: RigConfig, stop: threading.Event, live, pinning, on_pr
         rep["ecu_rejected"] = ecu_summary.get("rejected", {})
         rep["ecu_foreign_frames"] = ecu_summary.get("foreign", 0)
         rep["ecu_rejected_sync"] = ecu_summary.get("rejected_sync", 0)
+        rep["ecu_cmac_skipped"] = ecu_summary.get("cmac_skipped", {})
         if ecu_summary.get("secoc"):
             rep["ecu_secoc"] = ecu_summary["secoc"]
         rep["ecu_send_retries"] = ecu_summary.get("send_retries", 0)

@@ -50,6 +50,7 @@ from vehicle_sim.bench.studies.designs import (
 )
 from vehicle_sim.driving.cycles import THESIS_SET, canonical_name, get_cycle
 from vehicle_sim.driving.driver import DriverParams
+from vehicle_sim.loop.report import plural
 from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.plant.model import PlantOptions
 from vehicle_sim.plant.parameters import load_params
@@ -127,7 +128,8 @@ def run(cfg: StudyConfig, progress: bool = True, log=lambda s: print(s, file=sys
             for c in cycles for d in designs]
 
     executor = executor or LocalExecutor(cfg.jobs)
-    log(f"opener study: {len(designs)} designs x {len(cycles)} cycles = {len(jobs)} runs on {executor.describe()}")
+    log(f"opener study: {plural(len(designs), 'design')} x {plural(len(cycles), 'cycle')} = "
+        f"{plural(len(jobs), 'run')} on {executor.describe()}")
     # On a terminal a live bar; in a log file a line every 30 s, not one per run.
     bar = tqdm(total=len(jobs), unit="run", disable=not progress, file=sys.stderr, dynamic_ncols=True,
                mininterval=0.2 if sys.stderr.isatty() else 30.0)
@@ -251,7 +253,8 @@ def _write_tables(study: Study, path: Path) -> Path:
 
 
 def _drop(n: int, ref: int) -> float | None:
-    return (n / ref - 1.0) * 100.0 if ref else None
+    """How many fewer switches than ``ref``, in % of ``ref`` (12 -> 6: 50; 12 -> 18: -50)."""
+    return (1.0 - n / ref) * 100.0 if ref else None
 
 
 # -- figures ---------------------------------------------------------------------------
@@ -281,7 +284,9 @@ def _write_figures(study: Study, out: Path) -> list[Path]:
             for c in study.config.cycles:
                 pts = [(i, study.results[(c, d)].get(key)) for i, d in enumerate(group) if (c, d) in study.results]
                 if pts:
-                    ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", color=ps.cycle_colour(c), label=c)
+                    # a value a result lacks (None) is a gap in the line, which matplotlib's types do not allow for
+                    ys: list[Any] = [p[1] for p in pts]
+                    ax.plot([p[0] for p in pts], ys, marker="o", color=ps.cycle_colour(c), label=c)
             ax.set_xticks(range(len(group)), [f"{d}\n{x}" for d, x in zip(group, xlabels)], fontsize=8)
             ax.set_xlabel(xname)
             ax.set_ylabel(ylabel)
@@ -434,7 +439,12 @@ def _write_report(study: Study, path: Path) -> Path:
                   *(["- BM3 (front motor only) costs more here than in the thesis: the rear motor has no clutch and "
                      "spins along, with its iron and friction losses, while the front drives (and recuperation stays "
                      "on the rear, §3.2); in BM4 the front motor is declutched and costs nothing."]
-                    if any(d == "BM3" for _, d in r) else []),
+                    if any(d == "BM3" for _, d in r) and study.config.options.idle_losses else []),
+                  # The thesis set-up charges a motor at zero torque nothing (eq. 3.4): BM3 = BM4 there.
+                  *(["- The thesis set-up (docs/thesis_setup.md): a motor given no torque draws nothing (eq. 3.4), "
+                     "so BM3 = BM4 wherever both can drive the cycle; the differences left are the efficiency map's "
+                     "and the driver's."]
+                    if not study.config.options.idle_losses else []),
                   *(["- A time-hysteresis or predictive design can switch sooner than its ΔT (or N) where one motor "
                      "alone cannot deliver the demand: the ECU then closes the front clutch regardless "
                      "(docs/firmware.md), often on a motorway cycle, so its min ΔT falls below ΔT."]
@@ -480,7 +490,7 @@ def summary_text(study: Study) -> str:
     if all((c, "BM2") in r and (c, "BM13") in r for c in cyc):
         lines.append("  " + "; ".join(f"{c}: BM2 {r[(c, 'BM2')]['switches']} -> BM13 {r[(c, 'BM13')]['switches']} switches"
                                       for c in cyc))
-    best, why = recommend(study)
+    _best, why = recommend(study)
     lines.append(f"  recommended: {why}")
     lines.append(f"  written to {study.config.out}: " + ", ".join(p.name for p in study.files))
     return "\n".join(lines)

@@ -30,6 +30,7 @@ from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
 from vehicle_sim.bench.studies.designs import PERFECT_RE, Job, appendix_b_table, perfect_predictor, setup_text, with_design
 from vehicle_sim.driving.cycles import get_cycle
 from vehicle_sim.driving.driver import DriverParams
+from vehicle_sim.loop.report import plural
 from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.plant.parameters import load_params
 
@@ -107,7 +108,7 @@ def report_lines(study) -> list[str]:
         sync_kwh = [r[(c, "BM2")].get("sync_kwh") or 0.0 for c in cyc]
         out.append("With the synchronisation on, every change to two motors first spins the front motor up to "
                    "axle speed (~0.5 s) before its clutch can close; BM2 pays "
-                   + ", ".join(f"{c} {1000 * e:.0f} Wh ({r[(c, 'BM2')].get('syncs', 0)} syncs)"
+                   + ", ".join(f"{c} {1000 * e:.0f} Wh ({plural(r[(c, 'BM2')].get('syncs', 0), 'sync')})"
                                for c, e in zip(cyc, sync_kwh)) + " for it.")
     for d, label in (("PRED4", "the predictive design (N = 4 s)"), ("PERFECT4", "the perfect prediction (N = 4 s)"),
                      ("BM13", "BM13")):

@@ -181,7 +181,9 @@ def appendix_b_table(results, cycle: str, designs: list[str], descriptions: dict
 def setup_text(cfg) -> str:
     """The set-up of a study (its ``StudyConfig``) in words, for the titles of its tables and reports."""
     o = cfg.options
-    parts = ["clutch synchronisation on" if o.sync else "ideal clutch (no synchronisation)",
+    # The physical set-up's words stay as they were: its reports must not change.
+    parts = [] if o.setup == "physical" else [f"{o.setup} set-up (docs/thesis_setup.md)"]
+    parts += ["clutch synchronisation on" if o.sync else "ideal clutch (no synchronisation)",
              f"temperatures held at {o.hold_temperatures_c:g} °C" if o.hold_temperatures_c is not None
              else "thermal plant running"]
     if cfg.duration_s is not None:

@@ -184,10 +184,10 @@ class Result:
     eta_err_p99_pct: float
     eta_err_stator_max_pct: float   # the stator model's share: rotor as in the plant on both sides
     eta_err_rotor60_max_pct: float  # rotor held at the ECU calibration's value instead
-    est_f: np.ndarray = field(repr=False, default=None)
-    est_r: np.ndarray = field(repr=False, default=None)
-    eta_f: np.ndarray = field(repr=False, default=None)
-    eta_r: np.ndarray = field(repr=False, default=None)
+    est_f: np.ndarray | None = field(repr=False, default=None)
+    est_r: np.ndarray | None = field(repr=False, default=None)
+    eta_f: np.ndarray | None = field(repr=False, default=None)
+    eta_r: np.ndarray | None = field(repr=False, default=None)
 
     @property
     def meets(self) -> bool:

@@ -44,6 +44,7 @@ from vehicle_sim.bench.studies.predictor_data import (
     samples,
 )
 from vehicle_sim.bench.studies.predictor_training import Fit, classification_rate, fit_network
+from vehicle_sim.loop.report import plural
 from vehicle_sim.plant.model import PlantOptions
 
 DEFAULT_CYCLES = ("ftp75", "artemis-urban", "artemis-rural", "artemis-motorway130")  # the thesis's four (no NEDC)
@@ -111,8 +112,8 @@ def run(cfg: TrainConfig, executor, log=lambda s: print(s, file=sys.stderr), on_
     t0 = time.perf_counter()
     tasks = [(c, s, cfg.options, cfg.params_path, cfg.ecu_path, cfg.map_path, cfg.duration_s)
              for c in cfg.cycles for s in cfg.seeds]
-    log(f"opener train-predictor: {len(tasks)} {SOURCE_DESIGN} runs ({len(cfg.cycles)} cycles x "
-        f"{len(cfg.seeds)} seeds, sync {'on' if cfg.options.sync else 'off'}) on {executor.describe()}")
+    log(f"opener train-predictor: {plural(len(tasks), SOURCE_DESIGN + ' run')} ({plural(len(cfg.cycles), 'cycle')} x "
+        f"{plural(len(cfg.seeds), 'seed')}, sync {'on' if cfg.options.sync else 'off'}) on {executor.describe()}")
     def recorded(it):
         for tr in it:
             done(f"trace {tr.cycle} seed {tr.seed}")
@@ -139,16 +140,17 @@ def run(cfg: TrainConfig, executor, log=lambda s: print(s, file=sys.stderr), on_
                 raise TrainingError(f"N = {h:g} s: only {small} samples of the smaller class to train on "
                                     f"({', '.join(train_c)}); drive longer or more seeds")
             rng = _rng(cfg.seed, h, fold)
-            Xb = yb = None
+            test: tuple[np.ndarray, np.ndarray] | None = None   # the left-out cycle's, balanced (c: "" has none)
             if c:
                 Xt, yt = per_cycle[c]
-                Xb, yb = balance(Xt, yt, _rng(cfg.seed, h, 100 + fold))
+                test = balance(Xt, yt, _rng(cfg.seed, h, 100 + fold))
             net, fit = fit_network(X, y, h, c, rng, cfg.hidden, cfg.restarts,
-                                   monitor=(Xb, yb) if c and len(yb) else None)
+                                   monitor=test if test is not None and len(test[1]) else None)
             networks.append(net)
             fits[(h, c)] = fit
             done(f"N = {h:g} s, " + (f"test {c}" if c else "all cycles"))
-            if c:
+            if test is not None:
+                Xb, yb = test
                 loco[(h, c)] = {"rate_balanced": classification_rate(net, Xb, yb),
                                 "rate_all": classification_rate(net, Xt, yt),
                                 "test_samples": int(len(yt)), "test_share_switch": float(np.mean(yt)),

@@ -82,7 +82,7 @@ class _EarlyStop:
         self.best_theta = None
         self.best_iter = 0
         self.it = 0
-        self.history: list[tuple[float, float]] = []
+        self.history: list[tuple[float, ...]] = []   # (train, validation[, test] MSE), as Fit.history
 
     def __call__(self, intermediate_result):
         theta = intermediate_result.x
@@ -118,6 +118,8 @@ def train(X, y, rng, hidden=20, restarts=5, validation=0.2, max_iter=1000, patie
         fit.restart = r
         if best is None or fit.val_mse < best.val_mse:
             best = fit
+    if best is None:   # no restart ran: there is no network to return
+        raise ValueError(f"restarts must be >= 1 (got {restarts})")
     return best
 
 

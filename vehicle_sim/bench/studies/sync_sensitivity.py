@@ -30,6 +30,7 @@ from __future__ import annotations
 import csv
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -172,7 +173,9 @@ def thesis_gains() -> dict[tuple[str, str], float]:
     out = {(c, d): th[(c, d)]["dsoc_imp_pct"] - th[(c, "BM2")]["dsoc_imp_pct"]
            for c in CYCLES for d in COMPARED if (c, d) in th}
     t2 = THESIS_TRACK["course2"]
-    out[("course2", "BM13")] = t2["BM13"][1] - t2["BM2"][1]
+    bm13, bm2 = t2["BM13"][1], t2["BM2"][1]
+    assert bm13 is not None and bm2 is not None  # table 5.2 gives both (only BM5's, the reference, is None)
+    out[("course2", "BM13")] = bm13 - bm2
     return out
 
 
@@ -283,7 +286,8 @@ def _figure(s: Sensitivity, path: Path) -> Path:
 
     cfg, thesis = s.config, thesis_gains()
     over = cfg.cycles[0] if len(cfg.cycles) == 1 else f"mean of {len(cfg.cycles)} cycles"
-    panels = [(f"PERFECT4 − BM2, {over}",
+    # (title, gain at a point, the thesis's gain); the gains np.mean's numpy floats or a float, which no one type holds
+    panels: list[tuple[str, Callable[[Any], Any], Any]] = [(f"PERFECT4 − BM2, {over}",
                lambda pt: np.mean([s.cycle_imp(pt, c, "PERFECT4") - s.cycle_imp(pt, c, "BM2") for c in cfg.cycles]),
                np.mean([thesis[(c, "PERFECT4")] for c in cfg.cycles if (c, "PERFECT4") in thesis])),
               (f"BM13 − BM2, {over}",

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from scipy.linalg import toeplitz
@@ -86,6 +86,9 @@ class Problem:
     friction_wh: float     # braking energy the motors could not take
     dt: float = DT
     declutch: bool = False  # u_f = 0 decouples the front motor (our vehicle): no front losses then
+    # The thesis's set-up (eq. 3.4): a motor given no torque draws nothing, the front at u_f = 0 and
+    # the rear at u_f = 1 alike, as if both could be decoupled.
+    no_draw_at_zero: bool = False
     _G: Any = field(default=None, repr=False)
 
     @property
@@ -135,9 +138,12 @@ class Problem:
         mot, w, m = self.motor, self.w, self.m
         rf, rr = self.init[3], self.init[4]
         lf = mot.loss_array(u * m, w, tf, rf, self.v_dc)
-        if self.declutch:
+        lr = mot.loss_array((1.0 - u) * m, w, tr, rr, self.v_dc)
+        if self.declutch or self.no_draw_at_zero:
             lf = np.where(np.asarray(u) > DECLUTCH_BELOW, lf, 0.0)
-        return m * w + lf + mot.loss_array((1.0 - u) * m, w, tr, rr, self.v_dc)
+        if self.no_draw_at_zero:
+            lr = np.where(np.asarray(u) < 1.0 - DECLUTCH_BELOW, lr, 0.0)
+        return m * w + lf + lr
 
     def energy_wh(self, u: np.ndarray) -> float:
         tf, tr = self.temperatures(u)
@@ -155,8 +161,10 @@ class Problem:
         mf, mr = u * m, (1.0 - u) * m
         dlf = (mot.loss_array(mf + h, w, tf, rf, vdc) - mot.loss_array(mf - h, w, tf, rf, vdc)) / (2 * h)
         dlr = (mot.loss_array(mr + h, w, tr, rr, vdc) - mot.loss_array(mr - h, w, tr, rr, vdc)) / (2 * h)
-        if self.declutch:
+        if self.declutch or self.no_draw_at_zero:
             dlf = np.where(u > DECLUTCH_BELOW, dlf, 0.0)   # the jump at 0 has no gradient: SQP sees one side
+        if self.no_draw_at_zero:
+            dlr = np.where(u < 1.0 - DECLUTCH_BELOW, dlr, 0.0)
         direct = m * (dlf - dlr)
         cf = mot.copper_loss_per_k_array(mf, w, rf, vdc)
         cr = mot.copper_loss_per_k_array(mr, w, rr, vdc)
@@ -167,8 +175,11 @@ class Problem:
 def build_problem(cycle: str, t_from: float, t_to: float, init, ambient_c: float = 25.0,
                   params: PlantParams | None = None, obs=None, hold: bool = False, u_max: float = 1.0,
                   both_regen: bool = True, v_dc: float | None = None, dt: float = DT,
-                  declutch: bool = False) -> Problem:
-    """The segment [t_from, t_to) of ``cycle`` at ΔT = dt, demand by inverse dynamics."""
+                  declutch: bool = False, setup: str = "physical") -> Problem:
+    """The segment [t_from, t_to) of ``cycle`` at ΔT = dt, demand by inverse dynamics.
+
+    ``setup="thesis"``: the thesis's EM model (docs/thesis_setup.md): no draw at zero torque
+    (eq. 3.4) and the envelope of fig. 2.5 without the inverter's current limit."""
     params = params or load_params()
     if obs is None:
         o = load_ecu().observer
@@ -191,7 +202,8 @@ def build_problem(cycle: str, t_from: float, t_to: float, init, ambient_c: float
     r, ratio, eta = lon.r, lon.ratio, lon.eta
     m = np.where(force >= 0.0, force * r / (ratio * eta), force * r * eta / ratio)
     w = v * ratio / r
-    mot = PMSM(params.pmsm)
+    thesis = setup == "thesis"
+    mot = PMSM(params.pmsm, current_limit=not thesis)
     vdc = float(v_dc if v_dc is not None else params.pmsm.nominal_dc_voltage_v)
     t_rot0 = max(float(init[3]), float(init[4]))   # the hotter magnet at the start bounds both motors
     lim = np.array([mot.max_torque(x, vdc, t_rot0) for x in w])
@@ -214,8 +226,10 @@ def build_problem(cycle: str, t_from: float, t_to: float, init, ambient_c: float
         lo = np.where(m < 0.0, 0.0, lo)
         hi = np.where(m < 0.0, 0.0, hi)
     lo = np.minimum(lo, hi)
-    return Problem(cycle, t_from, edges[:-1], v, m, w, lo, hi, tuple(float(x) for x in init), float(ambient_c),
-                   vdc, hold, tuple(obs), mot, both_regen, friction, dt, declutch=declutch)
+    # ``init``: the five temperatures of Problem.init (a length a generator's tuple does not show)
+    init5 = cast("tuple[float, float, float, float, float]", tuple(float(x) for x in init))
+    return Problem(cycle, t_from, edges[:-1], v, m, w, lo, hi, init5, float(ambient_c),
+                   vdc, hold, tuple(obs), mot, both_regen, friction, dt, declutch=declutch, no_draw_at_zero=thesis)
 
 
 # -- solvers -------------------------------------------------------------------------------
@@ -300,9 +314,12 @@ def solve_dp(prob: Problem, du: float = 0.02, n_temp: tuple[int, int, int] = (9,
         U = us[None, :]
         mk, wk = prob.m[k], prob.w[k]
         lf = mot.loss_array(U * mk, wk, sf[:, None], rf, vdc)
-        if prob.declutch:
+        lr = mot.loss_array((1.0 - U) * mk, wk, sr[:, None], rr, vdc)
+        if prob.declutch or prob.no_draw_at_zero:
             lf = np.where(U > DECLUTCH_BELOW, lf, 0.0)
-        P = (mk * wk + lf + mot.loss_array((1.0 - U) * mk, wk, sr[:, None], rr, vdc)) * dt / WH       # (S, nu)
+        if prob.no_draw_at_zero:
+            lr = np.where(U < 1.0 - DECLUTCH_BELOW, lr, 0.0)
+        P = (mk * wk + lf + lr) * dt / WH       # (S, nu)
         if prob.hold or k == n - 1:
             cont = np.zeros_like(P) if k == n - 1 else np.broadcast_to(V_next.ravel()[:, None], P.shape)
         else:
@@ -334,9 +351,11 @@ def solve_dp(prob: Problem, du: float = 0.02, n_temp: tuple[int, int, int] = (9,
     tf, tr = prob.temperatures(u)
     up, um = np.clip(u + h, prob.lo, prob.hi), np.clip(u - h, prob.lo, prob.hi)
     second = np.abs(prob.power(up, tf, tr) - 2 * prob.power(u, tf, tr) + prob.power(um, tf, tr)) / 2
-    if prob.declutch:
+    if prob.declutch or prob.no_draw_at_zero:
         # u_f = 0 (declutched) is a grid point: no quantisation there, and the stencil would straddle the jump.
         second = np.where((u <= DECLUTCH_BELOW) | (um <= DECLUTCH_BELOW), 0.0, second)
+    if prob.no_draw_at_zero:
+        second = np.where((u >= 1.0 - DECLUTCH_BELOW) | (up >= 1.0 - DECLUTCH_BELOW), 0.0, second)
     quant_bound_wh = float(np.sum(second) * dt / WH)
     extra = {"du": du, "grid": [len(a_) for a_ in axes], "value_wh": v0, "resimulated_wh": j_grid,
              "interpolation_gap_wh": j_grid - v0, "quantisation_bound_wh": quant_bound_wh,

@@ -41,8 +41,9 @@ import numpy as np
 from dbc.errors import OpenerError
 from dbc.lockstep import read_sync
 from dbc.units import TICK_S
+from vehicle_sim.bench.logs.losses import CounterGaps
 from vehicle_sim.bench.logs.mcap_log import RAW_TOPIC, LogError, ReadReport, iter_frames, read_metadata
-from vehicle_sim.bench.logs.ticks import MAX_GAP_S, MAX_RUN_S, STOP, TICK, TickClock
+from vehicle_sim.bench.logs.ticks import MAX_GAP_S, MAX_RUN_S, STOP, TICK, TICK_NS, TickClock, completeness
 from vehicle_sim.loop.metrics import J_PER_KWH, switch_times
 
 SIGNALS = {
@@ -100,6 +101,8 @@ class RunLog:
     truncated: str | None = None
     rejected_frames: int = 0
     missing_ticks: int = 0     # lock-step ticks absent from the log (a lossy recorder)
+    lacks: str | None = None   # what the log lacks, one line (vehicle_sim.bench.logs.losses), or None
+    incomplete: bool = False
 
     @property
     def energy_kwh(self) -> float:
@@ -146,6 +149,8 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
     samples: dict[str, tuple[list, list]] = {r: ([], []) for r in signals}
     tick_t: float | None = None
     clock = TickClock()
+    gaps = CounterGaps(codec)   # frames the log lacks, by their counters
+    t_sync = 0
     tick_before: tuple = (0, (0, 0))
     frozen: TickClock | None = None   # the clock where the sim time was cut
     rejected = 0
@@ -162,11 +167,14 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
         if fid == sync_id and time_source != "log":
             got = read_sync(codec, payload)
             if got is not None:
+                gaps.see(fid, payload, got[0], t_ns)
+                t_sync = t_ns
                 before = (clock.missing, clock.worst_gap)
                 if clock.on_sync(*got) in (TICK, STOP):
                     tick_t = got[0] * TD
                     tick_before = before  # the clock's gaps without this tick (if the sim time is cut at it)
             continue
+        gaps.see(fid, payload, None if clock.tick is None else clock.tick + round((t_ns - t_sync) / TICK_NS), t_ns)
         wanted = need.get(fid)
         if wanted is None:
             continue
@@ -198,14 +206,16 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
         for role, sname in wanted:
             samples[role][0].append(t)
             samples[role][1].append(float(dec[sname]))
+    gaps.finish()
     rejected += rr.rejected  # messages on the topic that are no CAN frame at all
     if frames == 0 and not rr.truncated:
         raise AnalysisError(f"{path}: no CAN frames on {topic}"
                             + (f" ({rr.rejected_text(topic)})" if rr.rejected else ""))
     used = "sim" if clock.seen and time_source != "log" else "log"
     col = 1 if used == "sim" else 0
-    if cut[col] is not None:
-        why, keep = cut[col]
+    cut_used = cut[col]
+    if cut_used is not None:
+        why, keep = cut_used
         if col == 1 and frozen is not None:
             clock = frozen
         for role, (ts, vs) in samples.items():
@@ -244,10 +254,11 @@ def read_run(path: str | Path, codec, signals: dict[str, tuple[str, str]] | None
     x = np.concatenate([[0.0], np.cumsum(v[:-1] * TD)])
     ut, uv = series["u_f"]
     meta = read_metadata(path)
+    lack = completeness(path, gaps, clock, meta)
     return RunLog(path, label or _printable(meta.get("strategy", "")) or path.stem, course_slug(meta.get("course", "")),
                   grid - t0, v, p, x,
                   switch_times(ut, uv) - t0, used, rr.where if rr.truncated else None, rejected,
-                  clock.missing if used == "sim" else 0)
+                  clock.missing if used == "sim" else 0, lack.line(), lack.incomplete)
 
 
 def _time_jump(clock: int, t: float, lo: float, hi: float) -> str:
@@ -456,5 +467,13 @@ def stderr_warn(msg: str) -> None:
     print(f"opener analyze: warning: {msg}", file=sys.stderr, flush=True)
 
 
-__all__ = ["AnalysisError", "LogError", "SIGNALS", "read_run", "analyse", "time_to_distance", "group_by_course",
-           "course_slug"]
+__all__ = [
+    "SIGNALS",
+    "AnalysisError",
+    "LogError",
+    "analyse",
+    "course_slug",
+    "group_by_course",
+    "read_run",
+    "time_to_distance",
+]

@@ -1,11 +1,11 @@
-"""Validation of the plant on what its calibration never saw (docs/plant.md, Validation).
+"""Regression: the physical plant's figures as it reached them last time (docs/plant.md).
 
-The fit (tests/bench/test_plant_fit.py) used four numbers of appendix B: ΔSOC of BM5
-and BM1 on NEDC and FTP-75. Everything here is held out: the ordering of the other
-19 designs of appendix B on all five cycles, front only (BM3) against rear only (BM4),
-the optimal split's gain on the three Artemis cycles. The figures asserted are the ones
-the plant reaches; the thesis's are beside them in docs/plant.md. They are asserted
-tightly on purpose: a change of the plant that moves them must say so there.
+These tests catch change, not error. Every figure asserted here is what the physical set-up
+gave when docs/study/results.csv and docs/plant.md were last regenerated, copied from there,
+and asserted tightly on purpose: a change of the plant that moves one must say so in those
+documents and update the snapshot. None of them says the plant agrees with the thesis - several
+record that it does not (front only against rear only, the optimal split's gain on the Artemis
+cycles). Agreement with the thesis, on its own set-up, is tested in tests/validation/.
 
 The appendix-B orderings come from the shipped study (docs/study/results.csv, 100 full
 runs, 9-35 min here); a fresh run of three of its rows shows the table is this code's.
@@ -18,7 +18,6 @@ import pytest
 from vehicle_sim.bench.offline import performance
 from vehicle_sim.bench.offline.validation import (
     HELD_OUT_CYCLES,
-    THESIS_IMPROVEMENT,
     orderings,
     read_study,
     single_motor,
@@ -26,7 +25,8 @@ from vehicle_sim.bench.offline.validation import (
 )
 from vehicle_sim.driving.cycles import BUILTIN
 
-# Kendall τ-b, ours against the thesis's ordering of the 19 designs other than BM5.
+# Kendall τ-b, the physical set-up's ordering against the thesis's, of the 19 designs other than BM5
+# (snapshot of docs/study/results.csv; the thesis set-up's are validated in tests/validation/).
 TAU = {  # cycle: (by ΔSOC_imp, by switches)
     "nedc": (0.6627, 0.8194),
     "ftp75": (0.6548, 0.9120),
@@ -34,7 +34,8 @@ TAU = {  # cycle: (by ΔSOC_imp, by switches)
     "artemis-rural": (0.6548, 0.9249),
     "artemis-motorway130": (0.5238, 0.8769),
 }
-# ΔSOC_imp % vs BM5 of front only (BM3) and rear only (BM4): ours (thesis: BM3 ≈ BM4).
+# ΔSOC_imp % vs BM5 of front only (BM3) and rear only (BM4) on the physical set-up, where they differ
+# (thesis: BM3 ≈ BM4, which the thesis set-up reproduces: tests/validation/).
 SINGLE_MOTOR = {
     "nedc": (-3.17, 4.13),
     "ftp75": (-5.61, 1.99),
@@ -42,7 +43,8 @@ SINGLE_MOTOR = {
     "artemis-rural": (-3.14, 2.46),
     "artemis-motorway130": (-1.28, 5.19),
 }
-# The optimal split's gain over 50:50 on the cycles the fit did not use (thesis: 4.58, 4.45, 5.29).
+# The oracle's gain over 50:50 on the Artemis stand-ins, physical plant, ideal clutch, 60 °C, as last
+# reached (the thesis's AVL cycles gave 4.58, 4.45, 5.29; ours are a snapshot, not a comparison).
 HELD_OUT_IMPROVEMENT = {"artemis-urban": 4.41, "artemis-rural": 3.53, "artemis-motorway130": 3.57}
 
 
@@ -68,7 +70,7 @@ def test_the_shipped_study_is_this_codes(study, opener_process, cycle, design):
     assert sim["switches"] == int(row["switches"])
 
 
-def test_the_orderings_of_appendix_b(study):
+def test_the_shipped_studys_orderings_are_unchanged(study):
     tau = orderings(study)
     assert set(tau) == set(TAU)
     for cycle, (by_dsoc, by_switches) in TAU.items():
@@ -77,22 +79,18 @@ def test_the_orderings_of_appendix_b(study):
         assert tau[cycle]["switches"] == pytest.approx(by_switches, abs=0.0001), cycle
 
 
-def test_front_only_against_rear_only(study):
+def test_the_shipped_studys_single_motor_designs_are_unchanged(study):
     got = single_motor(study)
     for cycle, (bm3, bm4) in SINGLE_MOTOR.items():
-        (ours3, thesis3), (ours4, thesis4) = got[cycle]["BM3"], got[cycle]["BM4"]
-        assert abs(thesis3 - thesis4) < 0.03          # the thesis: BM3 ≈ BM4
+        (ours3, _), (ours4, _) = got[cycle]["BM3"], got[cycle]["BM4"]
         assert (ours3, ours4) == pytest.approx((bm3, bm4), abs=0.005), cycle
-        # Ours: the rear motor, which cannot be decoupled, idles energised behind the front.
-        assert ours4 - ours3 > 5.0
 
 
 @pytest.mark.slow
-def test_the_optimal_split_on_the_cycles_the_fit_did_not_use(results):
+def test_the_oracles_gain_on_the_artemis_cycles_is_unchanged(results):
     by = {r.cycle: r for r in results}
     assert set(HELD_OUT_CYCLES) == set(HELD_OUT_IMPROVEMENT)
     for cycle, ours in HELD_OUT_IMPROVEMENT.items():
-        assert cycle in THESIS_IMPROVEMENT
         assert by[cycle].improvement_pct == pytest.approx(ours, abs=0.005), cycle
 
 
