@@ -4,7 +4,10 @@ The DBC file is the single source of truth for frame ids, signals, scaling,
 cycle times, E2E data ids, alive counters and CRC bytes; no node writes any of
 them down a second time. This package holds the file, a loader with one-line
 errors, a fast codec compiled from it (``codec``), the E2E protection
-(``e2e``) and the python-can bus options both processes share (``bus``).
+(``e2e``), SecOC's protocol (``secoc``) and the lock-step's frames (``lockstep``).
+What both nodes share but is not the matrix lives in two sub-packages: ``bus``
+(options, opening, filters, frame I/O, faults, key files) above the matrix, and
+``common`` (errors, units, TOML reading, CLI helpers, the rate keeper) below it.
 
 A DBC a user hands over (``--dbc FILE``) is hostile until checked: the loader
 reads at most ``MAX_DBC_BYTES`` of a regular file, and before cantools parses
@@ -23,10 +26,10 @@ import re
 import stat
 from pathlib import Path
 
-from dbc.errors import OpenerError
-from dbc.pycan import import_can
+from dbc.common.errors import OpenerError
+from dbc.common.pycan import import_can
 
-import_can()  # before any module of the rig imports python-can (dbc/pycan.py says why)
+import_can()  # before any module of the rig imports python-can (dbc/common/pycan.py says why)
 
 DBC_PATH = Path(__file__).with_name("opener.dbc")
 
@@ -132,14 +135,3 @@ def _prescan(path: Path, text: str) -> None:
         if not 0 <= start < MAX_SIGNAL_BITS:
             raise DbcError(f"{path}: signal {shown(m.group(1))} starts at bit {shown(m.group(2), 24)}: outside a classic CAN frame "
                            f"(bits 0 to {MAX_SIGNAL_BITS - 1})")
-
-
-def project_version() -> str:
-    """The project's version, from the installed metadata (pyproject.toml is its one source); read
-    when asked, so no package's import pays for the metadata scan."""
-    from importlib import metadata
-
-    try:
-        return metadata.version("opener-hil")
-    except metadata.PackageNotFoundError:  # a source tree never installed (pip install -e . makes it one)
-        return "0+unknown"

@@ -491,11 +491,11 @@ def load_codec(path: str | Path | None = None) -> Codec:
 RIG_PLANT_NODES = ("VEHICLE", "INV_F", "INV_R", "BMS", "ESP", "CLUTCH")
 RIG_EM_NODE = "EM"
 XCP_MESSAGES = ("XCP_Cmd", "XCP_Res")
-"""XCP on CAN (firmware_py/xcp.py): a calibration tool's commands and the EM's answers and DAQ data. On
+"""XCP on CAN (firmware_py/xcp/slave.py): a calibration tool's commands and the EM's answers and DAQ data. On
 demand, not cyclic; no input of the EM's step and no output of it: the rig's readers of ticks leave them out."""
 
 # Message -> (who sends it, the signals the rig's code reads or writes by name). "plant": a plant
-# node sends it and the EM does not (the ECU's inputs: firmware_py.signals.Inputs and the
+# node sends it and the EM does not (the ECU's inputs: firmware_py.core.signals.Inputs and the
 # supervision calibration's messages); "em": the EM sends it and no plant node does (the plant reads
 # these signals: vehicle_sim.node.can_node); "sim": the lock-step tick, sent by the plant's master
 # loop itself, by neither (dbc.lockstep).

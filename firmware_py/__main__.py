@@ -19,16 +19,18 @@ from pathlib import Path
 
 import orjson
 
-from dbc.bus import VIRTUAL_REACH, BusError, add_bus_args, describe, open_bus, resolve, rx_queue_drops, virtual_alone
+from dbc.bus.faults import faults_from_args, node_faults
+from dbc.bus.faulty import FaultyBus
+from dbc.bus.keys import add_keys_arg, node_secoc
+from dbc.bus.opening import open_bus, rx_queue_drops
+from dbc.bus.options import VIRTUAL_REACH, BusError, add_bus_args, describe, resolve, virtual_alone
 from dbc.codec import load_rig_codec
-from dbc.faults import FaultyBus, faults_from_args, node_faults
-from dbc.secoc import add_keys_arg, node_secoc
-from firmware_py.calibration import load_calibration
+from dbc.common.cli import MAX_DURATION_S, OneLineParser, add_debug_arg, positive_float, run_main
 from firmware_py.can_io import receive_ids
-from firmware_py.energy_manager import EnergyManager
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime, EcuSnapshot, state_record
-from firmware_py.shell import MAX_DURATION_S, OneLineParser, add_debug_arg, positive_float, run_main
-from firmware_py.xcp import ecu_slave, load_xcp_key, xcp_connection_line
+from firmware_py.xcp.slave import ecu_slave, load_xcp_key, xcp_connection_line
 
 
 def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser:
@@ -56,7 +58,7 @@ def build_parser(prog: str = "python -m firmware_py") -> argparse.ArgumentParser
                     help="answer an XCP master (pyxcp, CANape, INCA) on the DBC's XCP_Cmd/XCP_Res ids: calibrate and "
                          "measure this ECU while it runs (docs/xcp.md; the A2L: opener a2l)")
     ap.add_argument("--fault", action="append", metavar="SPEC",
-                    help="inject a fault into what this node sends (see dbc/faults.py; repeatable)")
+                    help="inject a fault into what this node sends (see dbc/bus/faults.py; repeatable)")
     ap.add_argument("--scenario", type=Path, metavar="FILE", help="TOML file of [[fault]] entries")
     ap.add_argument("--quiet", action="store_true", help="no start-up and end lines on stderr")
     add_debug_arg(ap)

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 from dataclasses import fields
 
-from dbc.bus import receive_ids as dbc_receive_ids
+from dbc.bus.filters import receive_ids as dbc_receive_ids
 from dbc.codec import AUTHENTIC_BYTES, COUNTER_SIGNAL, CRC_SIGNAL, XCP_MESSAGES, Codec, MessageCodec
+from dbc.common.units import TICK_S
 from dbc.e2e import E2EReceiver
 from dbc.lockstep import ack_data
-from dbc.units import TICK_S
-from firmware_py.signals import INPUT_FIELDS, Inputs, Outputs
-from firmware_py.supervision import InputSupervisor, SupervisionState
+from firmware_py.core.signals import INPUT_FIELDS, Inputs, Outputs
+from firmware_py.core.supervision import InputSupervisor, SupervisionState
 
 NODE = "EM"
 _BOOL_FIELDS = {f.name for f in fields(Inputs) if f.type in ("bool", bool)}
@@ -44,7 +44,7 @@ def output_messages(codec: Codec) -> tuple[MessageCodec, ...]:
 def receive_ids(codec: Codec, xcp: bool = False) -> set[int]:
     """The ids the EM reads: the DBC's receive list of the EM (its inputs, SIM_Sync, the plant's
     handshake frame), XCP's command id only with an XCP slave. The ECU's acceptance filters
-    (dbc.bus.open_bus ``consumes``): a frame on any other id never reaches its code."""
+    (dbc.bus.opening.open_bus ``consumes``): a frame on any other id never reaches its code."""
     ids = dbc_receive_ids(codec, (NODE,))
     if not xcp and "XCP_Cmd" in {m.name for m in codec.messages}:
         ids.discard(codec["XCP_Cmd"].frame_id)

@@ -31,16 +31,17 @@ from typing import NamedTuple
 
 import numpy as np
 
-from dbc.bus import SendStats, frame, recv_or_none, send_with_retry
+from dbc.bus.frames import SendStats, frame, recv_or_none, send_with_retry
+from dbc.bus.keys import load_keys
 from dbc.codec import Codec
+from dbc.common.rate import quiet_interpreter, realtime_setup, sleep_until
+from dbc.common.units import TICKS_PER_S
 from dbc.lockstep import FLAG_STOP, HELLO_TICK, read_sync
-from dbc.secoc import SecOC, load_keys
-from dbc.units import TICKS_PER_S
+from dbc.secoc import SecOC
 from firmware_py.can_io import TICK_S, CmacBudget, InputAssembler, OutputEncoder
-from firmware_py.energy_manager import EnergyManager
-from firmware_py.scheduler import quiet_interpreter, realtime_setup, sleep_until
-from firmware_py.signals import OUTPUT_FIELDS, Outputs
-from firmware_py.xcp import XcpSlave
+from firmware_py.core.energy_manager import EnergyManager
+from firmware_py.core.signals import OUTPUT_FIELDS, Outputs
+from firmware_py.xcp.slave import XcpSlave
 
 # The share of the 10 ms period the real-time loop spends reading frames before it steps.
 DRAIN_SHARE = 0.5
@@ -77,7 +78,7 @@ class EcuRuntime:
     def __init__(self, em: EnergyManager, codec: Codec, bus, state_sink: Callable[[EcuSnapshot], None] | None = None,
                  log: Callable[[str], None] | None = None, secoc: SecOC | None = None,
                  xcp: XcpSlave | None = None, calibration_sink: Callable[[dict], None] | None = None) -> None:
-        """``xcp``: an XCP slave on the DBC's XCP_Cmd / XCP_Res ids (``firmware_py.xcp``); every change
+        """``xcp``: an XCP slave on the DBC's XCP_Cmd / XCP_Res ids (``firmware_py.xcp.slave``); every change
         of the calibration it makes goes to ``calibration_sink`` as a record (the log's /xcp/calibration)."""
         self.em = em
         self.xcp = xcp
@@ -92,7 +93,7 @@ class EcuRuntime:
         self.log = log or (lambda s: None)
         if secoc is None and codec.secured:
             # In-process users (tests, benches) that name no keys: the development set. The process
-            # entry point chooses the keys itself (dbc.secoc.keys_for_bus), and says which.
+            # entry point chooses the keys itself (dbc.bus.keys.keys_for_bus), and says which.
             secoc = SecOC(codec, load_keys(), "ecu", log=self.log)
         self.secoc = secoc
         self._peer_sync = secoc.peer_sync if secoc is not None else None

@@ -22,7 +22,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from firmware_py.shell import OneLineParser
+from dbc.common.cli import OneLineParser
 from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, baseline_run, receiver, run_codec, run_scenario, scenario
 
 E2E_ONLY = Path(__file__).resolve().parents[1] / "tests" / "data" / "opener_e2e_only.dbc"

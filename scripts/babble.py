@@ -22,7 +22,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dbc.bus import add_bus_args, frame, open_bus, resolve  # noqa: E402
+from dbc.bus.frames import frame
+from dbc.bus.opening import open_bus  # noqa: E402
+from dbc.bus.options import add_bus_args, resolve
 from dbc.codec import default_codec  # noqa: E402
 
 

@@ -29,11 +29,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import can  # noqa: E402
 
-from dbc.bus import open_bus  # noqa: E402
+from dbc.bus.opening import open_bus  # noqa: E402
 from dbc.codec import default_codec  # noqa: E402
-from firmware_py.calibration import load_calibration  # noqa: E402
 from firmware_py.can_io import receive_ids  # noqa: E402
-from firmware_py.energy_manager import EnergyManager  # noqa: E402
+from firmware_py.core.calibration import load_calibration  # noqa: E402
+from firmware_py.core.energy_manager import EnergyManager  # noqa: E402
 from firmware_py.runtime import EcuRuntime  # noqa: E402
 from vehicle_sim.node.can_node import PlantPort, plant_receive_ids  # noqa: E402
 

@@ -18,9 +18,9 @@ import time
 
 import numpy as np
 
-from firmware_py.calibration import load_calibration
-from firmware_py.energy_manager import EnergyManager
-from firmware_py.shell import OneLineParser
+from dbc.common.cli import OneLineParser
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager
 from vehicle_sim.bench.offline.ecu_adapter import EcuController
 from vehicle_sim.driving.cycles import get_cycle
 from vehicle_sim.loop.runner import run_offline

@@ -47,7 +47,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from firmware_py.shell import OneLineParser  # noqa: E402
+from dbc.common.cli import OneLineParser  # noqa: E402
 
 
 def measured(argv: list[str], timeout: float = 3600) -> tuple[float, float, str]:

@@ -16,7 +16,7 @@ import platform
 import statistics
 import time
 
-from firmware_py.shell import OneLineParser
+from dbc.common.cli import OneLineParser
 from vehicle_sim.bench.offline.simulate import policy_factory
 from vehicle_sim.driving.cycles import get_cycle
 from vehicle_sim.loop.runner import run_offline

@@ -18,10 +18,10 @@ import time
 
 import numpy as np
 
-from firmware_py.calibration import CalibrationError, load_calibration
-from firmware_py.energy_manager import EnergyManager
-from firmware_py.shell import OneLineParser
-from firmware_py.signals import Inputs
+from dbc.common.cli import OneLineParser
+from firmware_py.core.calibration import CalibrationError, load_calibration
+from firmware_py.core.energy_manager import EnergyManager
+from firmware_py.core.signals import Inputs
 
 TARGET_US = 50.0
 

@@ -36,18 +36,18 @@ import tempfile
 import time
 from pathlib import Path
 
-from dbc.bus import default_bus_available, open_bus
+from dbc.bus.opening import default_bus_available, open_bus
 
 try:
-    from dbc.bus import frame
+    from dbc.bus.frames import frame
 except ImportError:  # an older tree without it (a "before" measurement with this script)
     import can
 
     def frame(arbitration_id: int, data: bytes):
         return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
 from dbc.codec import default_codec
+from dbc.common.cli import OneLineParser
 from dbc.lockstep import ack_data, sync_data
-from firmware_py.shell import OneLineParser
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))

@@ -22,7 +22,7 @@ matrix before authentication (E2E CRC + alive counter only).
    its frames go back to the plant the same way. "Tick" = all of that for one
    tick; "em.step" = the control code alone; "frames" = tick - em.step. Not in
    it: the transport (a socket's send/recv syscalls), the recorder. Run as the
-   real-time ECU loop runs (firmware_py.scheduler.quiet_interpreter: no cyclic
+   real-time ECU loop runs (dbc.common.rate.quiet_interpreter: no cyclic
    GC during the loop). Two clocks: wall (perf_counter, what the deadline
    sees) and this thread's CPU time (thread_time: without the time other
    processes of a shared machine took the CPU). p50/p99/max per repeat, the
@@ -65,15 +65,16 @@ from bus_load import frame_bits  # scripts/bus_load.py: this script's directory 
 from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 
+from dbc.bus.keys import load_keys, session_pair
 from dbc.codec import load_rig_codec
+from dbc.common.cli import OneLineParser
+from dbc.common.rate import quiet_interpreter
 from dbc.e2e import E2EReceiver
 from dbc.lockstep import HELLO_TICK
-from dbc.secoc import ACCEPT_WINDOW, MAC_BYTES, load_keys, session_pair
-from firmware_py.calibration import load_calibration
-from firmware_py.energy_manager import EnergyManager
+from dbc.secoc import ACCEPT_WINDOW, MAC_BYTES
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime
-from firmware_py.scheduler import quiet_interpreter
-from firmware_py.shell import OneLineParser
 from vehicle_sim.driving.cycles import get_cycle
 from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.node.can_node import PlantPort

@@ -24,7 +24,7 @@ Per run: the ECU's step time p50/p99 (the tick's work: inputs, the step, its
 frames, and with DAQ the sampling and the DTOs; EM_Timing's figure) and its
 wake-up lateness p99, its overruns; the bus load at 500 kbit/s of what the run
 put on the bus (every recorded frame, worst-case bit stuffing, scripts/bus_load.py's
-frame_bits; an FD frame with its data phase at 2 Mbit/s, firmware_py/xcp.py's fd_frame_bits). Printed: the median over the repeats, and the DAQ rows' ratio to
+frame_bits; an FD frame with its data phase at 2 Mbit/s, firmware_py/xcp/slave.py's fd_frame_bits). Printed: the median over the repeats, and the DAQ rows' ratio to
 ``off`` measured in the same run.
 
 Bus: vcan0 where it exists, else udp_multicast in a private network namespace
@@ -46,8 +46,8 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from dbc.bus import interface_exists, socketcan_available
-from firmware_py.shell import OneLineParser
+from dbc.bus.opening import interface_exists, socketcan_available
+from dbc.common.cli import OneLineParser
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
@@ -122,7 +122,7 @@ def bus_load(log: Path, bitrate: int = 500_000) -> tuple[float, float]:
     bits = 0.0
     for (n, fd), c in sizes.items():
         if fd:   # an FD frame: its data phase at the usual 2 Mbit/s (imported only where the log has one)
-            from firmware_py.xcp import DATA_BITRATE_FD, fd_frame_bits
+            from firmware_py.xcp.protocol import DATA_BITRATE_FD, fd_frame_bits
 
             bits += fd_frame_bits(n, bitrate, DATA_BITRATE_FD) * c
         else:

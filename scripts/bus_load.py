@@ -27,18 +27,12 @@ import argparse
 import sys
 from pathlib import Path
 
-from firmware_py.shell import OneLineParser
+from dbc.common.cli import OneLineParser
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dbc import load_database  # noqa: E402
-from firmware_py.xcp import (  # noqa: E402
-    DAQ_MAX_BUS_SHARE,
-    DAQ_MAX_BUS_SHARE_FD,
-    DATA_BITRATE_FD,
-    dto_frame_length,
-    fd_frame_bits,
-)
+from firmware_py.xcp.protocol import DAQ_MAX_BUS_SHARE, DAQ_MAX_BUS_SHARE_FD, DATA_BITRATE_FD, dto_frame_length, fd_frame_bits
 
 
 def frame_bits(n: int, extended: bool = False) -> int:
@@ -85,7 +79,7 @@ def main() -> int:
               f"   ({a.daq_dtos} {'FD ' if a.fd else ''}DTOs every {a.daq_prescaler} steps"
               + (f", data phase at {a.data_bitrate / 1e6:g} Mbit/s" if a.fd else "") + ")")
         budget = 100 * (DAQ_MAX_BUS_SHARE_FD if a.fd else DAQ_MAX_BUS_SHARE)
-        if load > budget + 1e-9:   # firmware_py/xcp.py's DAQ budget
+        if load > budget + 1e-9:   # firmware_py/xcp/slave.py's DAQ budget
             print(f"(the ECU refuses this DAQ list at START: {load:.2f} % is above its DAQ budget of {budget:g} % of the bus)")
     print(f"total bus load at {a.bitrate / 1000:.0f} kbit/s{' (CAN FD)' if a.fd else ''}, worst-case stuffing: "
           f"{total:.1f} % (limit {a.limit:g} %)")

@@ -25,7 +25,7 @@ import sys
 import time
 from pathlib import Path
 
-from firmware_py.shell import OneLineParser
+from dbc.common.cli import OneLineParser
 from vehicle_sim.bench.offline import plant_fit
 from vehicle_sim.plant.parameters import DEFAULT_PARAMS, ParameterError, load_params
 

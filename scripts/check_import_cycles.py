@@ -14,7 +14,7 @@ import sys
 
 import grimp
 
-from firmware_py.shell import OneLineParser
+from dbc.common.cli import OneLineParser
 
 PACKAGES = ("dbc", "firmware_py", "vehicle_sim")
 

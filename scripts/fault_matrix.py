@@ -24,9 +24,10 @@ import tempfile
 from pathlib import Path
 
 from dbc import DbcError
-from dbc.bus import BusError, add_bus_args, configured, describe, open_bus
+from dbc.bus.opening import open_bus
+from dbc.bus.options import BusError, add_bus_args, configured, describe
 from dbc.codec import load_rig_codec
-from firmware_py.shell import OneLineParser
+from dbc.common.cli import OneLineParser
 from vehicle_sim.bench.logs.mcap_log import LogError, read_metadata
 from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, format_matrix, outcome_dict, run_scenario
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_py.shell import OneLineParser
+from dbc.common.cli import OneLineParser
 
 OUT = Path(__file__).resolve().parents[1] / "vehicle_sim" / "data" / "cycles"
 

@@ -18,7 +18,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from firmware_py.shell import OneLineParser  # noqa: E402
+from dbc.common.cli import OneLineParser  # noqa: E402
 from vehicle_sim.commands import main  # noqa: E402
 
 GOLDEN = ROOT / "tests" / "golden" / "nedc_30s_bm13_lockstep.mcap"

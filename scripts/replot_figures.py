@@ -23,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from firmware_py.shell import OneLineParser  # noqa: E402
+from dbc.common.cli import OneLineParser  # noqa: E402
 from vehicle_sim.bench.studies import chapter3, chapter3_3  # noqa: E402
 from vehicle_sim.plant.model import PlantOptions  # noqa: E402
 
@@ -57,7 +57,7 @@ def plant(folder: Path) -> list[Path]:
     sys.path.insert(0, str(ROOT / "scripts"))
     import generate_calibration
 
-    from firmware_py.calibration import DEFAULT_MAP, load_motor_map
+    from firmware_py.core.calibration import DEFAULT_MAP, load_motor_map
     from vehicle_sim.bench.offline import plots
     from vehicle_sim.plant.parameters import load_params
 

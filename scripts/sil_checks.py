@@ -19,8 +19,8 @@ import sys
 import time
 from pathlib import Path
 
-from firmware_py.calibration import load_calibration
-from firmware_py.shell import OneLineParser
+from dbc.common.cli import OneLineParser
+from firmware_py.core.calibration import load_calibration
 from vehicle_sim.bench.studies.designs import ORACLE, Job, add_improvements, appendix_b_table, run_jobs
 from vehicle_sim.driving.cycles import THESIS_SET
 from vehicle_sim.plant.model import PlantOptions

@@ -27,9 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import dataclasses
 import pickle
 
-from firmware_py import observer as fo
-from firmware_py.calibration import load_calibration  # noqa: E402
-from firmware_py.shell import OneLineParser  # noqa: E402
+from dbc.common.cli import OneLineParser  # noqa: E402
+from firmware_py.core import observer as fo
+from firmware_py.core.calibration import load_calibration  # noqa: E402
 from vehicle_sim.bench.offline import plotstyle as ps  # noqa: E402
 from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
 from vehicle_sim.bench.offline.executors import LocalExecutor  # noqa: E402

@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from firmware_py.shell import OneLineParser
+from dbc.common.cli import OneLineParser
 from vehicle_sim.bench.offline import performance, plots
 from vehicle_sim.bench.offline.validation import (
     HELD_OUT_CYCLES,

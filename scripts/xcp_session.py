@@ -39,10 +39,11 @@ import sys
 import time
 from pathlib import Path
 
-from dbc.bus import add_bus_args, open_bus, resolve
+from dbc.bus.opening import open_bus
+from dbc.bus.options import add_bus_args, resolve
 from dbc.codec import default_codec
-from dbc.errors import OpenerError
-from firmware_py.shell import OneLineParser, run_main
+from dbc.common.cli import OneLineParser, run_main
+from dbc.common.errors import OpenerError
 
 # opener a2l writes about 115 KB, which pya2ldb parses in well under a second; its parser is
 # superlinear (6 MB took 5.5 min and 1 GB), so the cap is 1 MiB: about 9x the ECU's own A2L,
@@ -107,7 +108,7 @@ def read_a2l(path: Path) -> tuple[str, dict[str, tuple[int, str]]]:
 
 def seed_n_key(k_xcp: bytes):
     """pyxcp's ``seed_n_key_function`` for this ECU: the key of a seed is AES-128-CMAC(K_XCP, seed)."""
-    from firmware_py.xcp import unlock_key
+    from firmware_py.xcp.protocol import unlock_key
 
     def seed_n_key_function(resource: int, seed: bytes) -> bytes:
         return unlock_key(bytes(seed), k_xcp)
@@ -136,11 +137,11 @@ def unlock(x, resources: tuple[int, ...] = (0x01, 0x04)) -> None:
 def cross_check(path: Path, epk: str, syms: dict[str, tuple[int, str]]) -> None:
     """Every symbol's address and type against the ECU image the EPK names, before any byte is sent.
 
-    The EPK is a digest of every item's name, type and address (firmware_py/xcp_image.py), but an A2L
+    The EPK is a digest of every item's name, type and address (firmware_py/xcp/image.py), but an A2L
     is text: one edited to move an address keeps its EPK, and a write meant for one value would land
     on another. Where the EPK is the shipped calibration's image, it is rebuilt here and compared."""
-    from firmware_py.calibration import load_calibration
-    from firmware_py.xcp_image import Layout
+    from firmware_py.core.calibration import load_calibration
+    from firmware_py.xcp.image import Layout
 
     lay = Layout(load_calibration())
     if lay.epk != epk:
@@ -232,8 +233,8 @@ def odts(sizes: list[int], payload: int = 7, first: int | None = None) -> list[i
 
 
 def least_prescaler(dtos: list[int], fd: bool = False, bitrate: int = 500_000, data_bitrate: int | None = None) -> int:
-    """The least prescaler the ECU's DAQ budget (firmware_py/xcp.py) lets a list of DTOs of these sizes run with."""
-    from firmware_py.xcp import (
+    """The least prescaler the ECU's DAQ budget (firmware_py/xcp/slave.py) lets a list of DTOs of these sizes run with."""
+    from firmware_py.xcp.protocol import (
         DAQ_MAX_BUS_SHARE,
         DAQ_MAX_BUS_SHARE_FD,
         DAQ_MAX_FRAMES_PER_STEP,
@@ -291,7 +292,8 @@ def _run(args) -> int:
 
     from pyxcp.master import Master
 
-    from firmware_py.xcp import MAX_DTO, MAX_DTO_FD, TS_BYTES, TS_BYTES_FD, load_xcp_key
+    from firmware_py.xcp.protocol import MAX_DTO, MAX_DTO_FD, TS_BYTES, TS_BYTES_FD
+    from firmware_py.xcp.slave import load_xcp_key
 
     cfg = resolve(args)
     fd = bool(cfg.get("fd"))   # the ECU's DTOs are CAN FD where the rig runs with --fd

@@ -40,7 +40,7 @@ def _picture(root) -> list[list[str]]:
     parent = ""
     for line in block.splitlines():
         m = re.match(r"^ (\S+)\s{2,}", line)            # a package at the left margin
-        sub = re.match(r"^   ([a-z_]+(?: \| [a-z_]+)*)\s{2,}", line)   # subpackages under the last one
+        sub = re.match(r"^   ([a-z0-9_]+(?: \| [a-z0-9_]+)*)\s{2,}", line)   # subpackages under the last one
         if m and not line.startswith("  "):
             parent = m.group(1)
             rows.append([parent])
@@ -59,7 +59,13 @@ def test_the_architecture_picture_names_every_package_and_no_layer_imports_one_d
 
     rows = _picture(root)
     drawn = [p for row in rows for p in row]
-    assert drawn[-2:] == ["firmware_py", "dbc"], drawn
+    tail = [d.split(".")[0] for d in drawn if not d.startswith("vehicle_sim")]
+    assert tail == sorted(tail, key=["firmware_py", "dbc"].index) and set(tail) == {"firmware_py", "dbc"}, drawn
+    for top in ("firmware_py", "dbc"):   # every module or sub-package of theirs is drawn, the matrix's one by one
+        for pkg in (root / top).iterdir():
+            name = pkg.stem
+            if (pkg.is_dir() and (pkg / "__init__.py").exists()) or (pkg.suffix == ".py" and name != "__init__"):
+                assert f"{top}.{name}" in drawn, f"{top}.{name}"
     for pkg in (root / "vehicle_sim").iterdir():
         name = pkg.stem
         if (pkg.is_dir() and (pkg / "__init__.py").exists()) or (pkg.suffix == ".py" and name not in ("__init__", "__main__")):
@@ -91,3 +97,24 @@ def test_the_architecture_picture_names_every_package_and_no_layer_imports_one_d
                 if side and other and side != other:
                     upward.append(f"{m} imports {imp}, drawn beside it")
     assert not upward, upward
+
+
+def test_the_ecus_algorithms_load_without_a_bus_library(root):
+    """Every module of firmware_py.core, imported in a fresh interpreter, brings in neither python-can
+    nor the ECU's process shell (its runtime, CAN I/O, XCP slave) nor dbc's bus half: the contract
+    import-linter checks statically, seen at run time (its one ignored import, dbc.common.pycan's of
+    python-can, must stay inside the function that needs it)."""
+
+    mods = sorted(p.stem for p in (root / "firmware_py" / "core").glob("*.py") if p.stem != "__init__")
+    assert {"energy_manager", "split", "predictor", "observer", "supervision"} <= set(mods)
+    probe = (
+        "import importlib, sys\n"
+        f"for m in {mods!r}:\n"
+        "    importlib.import_module('firmware_py.core.' + m)\n"
+        "bad = sorted(n for n in sys.modules if n == 'can' or n.startswith(('can.', 'firmware_py.xcp', "
+        "'firmware_py.runtime', 'firmware_py.can_io', 'dbc.bus')))\n"
+        "print(' '.join(bad))\n"
+    )
+    p = subprocess.run([sys.executable, "-c", probe], cwd=root, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.strip() == "", f"firmware_py.core pulls in: {p.stdout.strip()}"

@@ -8,8 +8,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dbc.errors import UsageError
-from firmware_py.shell import MAX_DURATION_S, finite_float, positive_float, seed_int
+from dbc.common.cli import MAX_DURATION_S, finite_float, positive_float, seed_int
+from dbc.common.errors import UsageError
 from vehicle_sim.driving.courses import CourseRun, TrackVariation, get_course, load_course_file
 from vehicle_sim.driving.cycles import BUILTIN, Cycle, get_cycle, load_cycle_file
 from vehicle_sim.plant.model import SETUPS, PlantOptions, thesis_options

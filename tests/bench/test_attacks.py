@@ -20,11 +20,11 @@ from pathlib import Path
 
 import pytest
 
+from dbc.bus.faults import FaultError, attack_faults, node_faults, parse_fault
+from dbc.bus.keys import session_pair
 from dbc.codec import default_codec
 from dbc.e2e import E2EReceiver
-from dbc.faults import FaultError, attack_faults, node_faults, parse_fault
-from dbc.secoc import session_pair
-from firmware_py.signals import EcuMode
+from firmware_py.core.signals import EcuMode
 from tests.netns import NETNS, netns_ok
 from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, STATE_TOPIC, iter_messages
 from vehicle_sim.bench.rig.attacker import Attacker

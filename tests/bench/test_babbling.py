@@ -13,7 +13,8 @@ import time
 import can
 import pytest
 
-from dbc.bus import node_filters, open_bus
+from dbc.bus.filters import node_filters
+from dbc.bus.opening import open_bus
 from dbc.codec import default_codec
 from dbc.lockstep import FLAG_RETRY, read_sync, sync_data
 from firmware_py.can_io import CMAC_FAR, CMAC_NEAR, receive_ids
@@ -85,8 +86,8 @@ class LossyBus(can.BusABC):
 
 def _drive(drop_plant, seconds: float = 2.0, stall_s: float = 10.0):
     """Lock-step over a virtual bus, the plant's sends going through ``drop_plant``: (result, master, ECU)."""
-    from firmware_py.calibration import load_calibration
-    from firmware_py.energy_manager import EnergyManager
+    from firmware_py.core.calibration import load_calibration
+    from firmware_py.core.energy_manager import EnergyManager
     from firmware_py.runtime import EcuRuntime
     from vehicle_sim.driving.cycles import get_cycle
     from vehicle_sim.loop.runner import run_offline
@@ -162,8 +163,8 @@ def test_a_run_that_really_stops_says_what_was_seen_not_a_guess():
 
     t0 = time.monotonic()
     with pytest.raises(LockstepError) as ei:
-        from firmware_py.calibration import load_calibration
-        from firmware_py.energy_manager import EnergyManager
+        from firmware_py.core.calibration import load_calibration
+        from firmware_py.core.energy_manager import EnergyManager
         from firmware_py.runtime import EcuRuntime
         from vehicle_sim.driving.cycles import get_cycle
         from vehicle_sim.loop.runner import run_offline
@@ -192,8 +193,8 @@ def test_a_run_that_really_stops_says_what_was_seen_not_a_guess():
 
 
 def test_a_flood_of_forged_syncs_costs_a_bounded_number_of_macs_and_the_real_sync_still_steps():
-    from firmware_py.calibration import load_calibration
-    from firmware_py.energy_manager import EnergyManager
+    from firmware_py.core.calibration import load_calibration
+    from firmware_py.core.energy_manager import EnergyManager
     from firmware_py.runtime import EcuRuntime
     from vehicle_sim.node.can_node import PlantPort
 

@@ -3,14 +3,14 @@
 The plant publishes the pack's charge and discharge limits (BMS_Limits) and does not
 enforce them: it counts every 10 ms step whose battery power exceeded the limit it had
 published at the start of that step (a real pack would deliver it, at a cost in life).
-Keeping inside them is the energy manager's job (firmware_py/limits.py, planning within
+Keeping inside them is the energy manager's job (firmware_py/core/limits.py, planning within
 95 % of them); this runs the ECU, BM13 as calibrated, in the physical set-up
 (synchronisation on, thermal plant from 25 °C) from the shipped 80 % SOC.
 """
 
 import pytest
 
-from firmware_py.calibration import load_calibration
+from firmware_py.core.calibration import load_calibration
 from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
 from vehicle_sim.driving import courses
 from vehicle_sim.driving.courses import CourseRun, TrackVariation, get_course

@@ -37,7 +37,7 @@ def test_the_matrix_notices_a_wrong_expectation(tmp_path):
     """The judge is not a rubber stamp: a 1 s pedal loss judged as 'no reaction' fails."""
     import dataclasses
 
-    from firmware_py.signals import EcuMode
+    from firmware_py.core.signals import EcuMode
 
     sc = next(s for s in SCENARIOS if s.name == "pedals lost 1 s")
     wrong = dataclasses.replace(sc, expect=dataclasses.replace(sc.expect, worst_mode=EcuMode.NORMAL))

@@ -32,7 +32,7 @@ from hypothesis import strategies as st
 from mcap.writer import CompressionType, IndexType, Writer
 
 from dbc.codec import default_codec
-from dbc.errors import OpenerError
+from dbc.common.errors import OpenerError
 from dbc.lockstep import FLAG_STOP, HELLO_TICK, sync_data
 from vehicle_sim.bench.logs import mcap_log as ml
 from vehicle_sim.bench.logs.mcap_can import McapReader
@@ -677,7 +677,7 @@ def _every_reader(path: Path) -> None:
 
 @cache
 def _calibration(ecu_path=None, map_path=None):
-    from firmware_py.calibration import load_calibration
+    from firmware_py.core.calibration import load_calibration
 
     return load_calibration(ecu_path, map_path)
 

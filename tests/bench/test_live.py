@@ -280,8 +280,8 @@ def test_frames_fed_to_a_live_view_reach_a_client_exactly_as_the_log_writes_them
 def test_a_realtime_replay_feeds_its_frames_and_the_ecus_answers_into_the_live_view(golden):
     """replay_realtime with ``live``: the plant frames it sends (VEH_Pedals) and the ECU frames it
     receives (EM_TorqueCmd), on python-can's virtual bus with an ECU listening."""
-    from firmware_py.calibration import load_calibration
-    from firmware_py.energy_manager import EnergyManager
+    from firmware_py.core.calibration import load_calibration
+    from firmware_py.core.energy_manager import EnergyManager
     from firmware_py.runtime import EcuRuntime
     from vehicle_sim.bench.logs.replay import replay_realtime
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.optimize import check_grad
 
-from firmware_py.calibration import CalibrationError, Design, load_calibration
-from firmware_py.predictor import FEATURES, Network, load_predictors, normalise, save_predictors
-from firmware_py.split import SplitState, decide
+from firmware_py.core.calibration import CalibrationError, Design, load_calibration
+from firmware_py.core.predictor import FEATURES, Network, load_predictors, normalise, save_predictors
+from firmware_py.core.split import SplitState, decide
 from vehicle_sim.bench.studies.predictor_data import Trace, balance, change_steps, delta_p_targets, minmax, samples
 from vehicle_sim.bench.studies.predictor_training import classification_rate, fit_network, forward, init_theta, mse_and_grad
 
@@ -184,7 +184,7 @@ def _run(cal, torques, predict, horizon=0.5, single_limit=math.inf):
 
 
 def test_a_change_predicted_to_come_back_is_suppressed_for_the_horizon(cal):
-    from firmware_py.split import threshold_torque
+    from firmware_py.core.split import threshold_torque
 
     hi = threshold_torque(cal.motor_map, 2000.0) + 20.0
     torques = [10.0] * 5 + [hi] * 100                 # one request to two motors, held for a second
@@ -199,7 +199,7 @@ def test_a_change_predicted_to_come_back_is_suppressed_for_the_horizon(cal):
 
 
 def test_a_change_predicted_to_last_switches_and_holds_for_the_horizon(cal):
-    from firmware_py.split import threshold_torque
+    from firmware_py.core.split import threshold_torque
 
     hi = threshold_torque(cal.motor_map, 2000.0) + 20.0
     torques = [10.0] * 5 + [hi] * 10 + [10.0] * 60    # back down after 0.1 s
@@ -216,8 +216,8 @@ def test_feasibility_overrides_the_prediction(cal):
 
 
 def test_a_predictive_design_without_weights_is_a_one_line_error(tmp_path):
-    from firmware_py.calibration import Calibration
-    from firmware_py.energy_manager import EnergyManager
+    from firmware_py.core.calibration import Calibration
+    from firmware_py.core.energy_manager import EnergyManager
 
     c = load_calibration()
     with pytest.raises(CalibrationError, match="needs the switch predictor's weights"):
@@ -227,9 +227,9 @@ def test_a_predictive_design_without_weights_is_a_one_line_error(tmp_path):
 def test_the_ecu_never_imports_a_training_library():
     code = (
         "import sys\n"
-        "from firmware_py.calibration import load_calibration\n"
-        "from firmware_py.energy_manager import EnergyManager\n"
-        "from firmware_py.signals import Inputs\n"
+        "from firmware_py.core.calibration import load_calibration\n"
+        "from firmware_py.core.energy_manager import EnergyManager\n"
+        "from firmware_py.core.signals import Inputs\n"
         "import firmware_py.__main__, firmware_py.runtime\n"
         "em = EnergyManager(load_calibration(), 'PRED4')\n"
         "for k in range(300):\n"

@@ -61,7 +61,7 @@ def test_log_holds_every_frame_both_nodes_sent_and_decodes(embedded_run):
 
 
 def test_lockstep_over_the_bus_equals_the_offline_result(embedded_run, params):
-    from firmware_py.calibration import load_calibration
+    from firmware_py.core.calibration import load_calibration
     from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
     from vehicle_sim.driving.cycles import get_cycle
     from vehicle_sim.loop.runner import run_offline
@@ -232,8 +232,8 @@ class DroppingBus(can.BusABC):
 
 
 def _lockstep_with_drops(drop, n_ticks=300, stall_s=10.0):
-    from firmware_py.calibration import load_calibration
-    from firmware_py.energy_manager import EnergyManager
+    from firmware_py.core.calibration import load_calibration
+    from firmware_py.core.energy_manager import EnergyManager
     from firmware_py.runtime import EcuRuntime
     from vehicle_sim.driving.cycles import get_cycle
     from vehicle_sim.loop.runner import run_offline
@@ -309,7 +309,7 @@ def test_two_processes_over_udp_multicast_in_a_private_netns(tmp_path, params, r
     assert p.returncode == 0, p.stderr
     rep = json.loads(p.stdout)
     assert rep["topology"] == "two processes"
-    from firmware_py.calibration import load_calibration
+    from firmware_py.core.calibration import load_calibration
     from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
     from vehicle_sim.driving.cycles import get_cycle
     from vehicle_sim.loop.runner import run_offline
@@ -323,8 +323,8 @@ def test_two_processes_over_udp_multicast_in_a_private_netns(tmp_path, params, r
 
 def test_realtime_replay_onto_a_bus_with_a_lockstep_ecu_listening(golden):
     """--realtime: the plant's frames paced by their recorded times (10x faster), an ECU on the bus answers."""
-    from firmware_py.calibration import load_calibration
-    from firmware_py.energy_manager import EnergyManager
+    from firmware_py.core.calibration import load_calibration
+    from firmware_py.core.energy_manager import EnergyManager
     from firmware_py.runtime import EcuRuntime
     from vehicle_sim.bench.logs.replay import replay_realtime
 

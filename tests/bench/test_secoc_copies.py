@@ -25,7 +25,7 @@ from pathlib import Path
 import pytest
 
 from dbc.codec import default_codec
-from firmware_py.signals import EcuMode
+from firmware_py.core.signals import EcuMode
 from tests.netns import NETNS, NETNS_WHY, netns_ok
 from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, STATE_TOPIC, iter_messages
 from vehicle_sim.bench.rig.fault_matrix import rear_torque_by_tick

@@ -13,8 +13,8 @@ import time
 import can
 
 from dbc.codec import default_codec
-from firmware_py.calibration import load_calibration
-from firmware_py.energy_manager import EnergyManager
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime
 from vehicle_sim.driving.cycles import get_cycle
 from vehicle_sim.loop.runner import run_offline

@@ -117,7 +117,7 @@ def test_an_alpha_beta_sweep_runs_each_grid_point_and_maps_it(tmp_path):
 
 
 def test_sweep_grid_arguments():
-    from dbc.errors import UsageError
+    from dbc.common.errors import UsageError
     from vehicle_sim.commands.options import grid_arg
 
     assert grid_arg("--alpha", "0:40:10") == (0.0, 10.0, 20.0, 30.0, 40.0)
@@ -164,7 +164,7 @@ def test_predictive_table_values_equal_opener_simulate(predictive, opener_proces
 
 
 def test_a_held_out_network_is_used_where_the_file_has_one():
-    from firmware_py.calibration import load_calibration
+    from firmware_py.core.calibration import load_calibration
     from vehicle_sim.bench.studies.designs import Job, _predict_for
 
     cal = load_calibration()

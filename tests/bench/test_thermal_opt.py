@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy.optimize import check_grad
 
-from firmware_py import observer as fo
-from firmware_py.calibration import load_calibration
-from firmware_py.split import thermal_lookup
+from firmware_py.core import observer as fo
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.split import thermal_lookup
 from vehicle_sim.bench.studies import observer_validation as ov
 from vehicle_sim.bench.studies import thermal_opt as to
 from vehicle_sim.plant.parameters import load_params

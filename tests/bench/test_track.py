@@ -79,7 +79,7 @@ def test_driver_variation_is_seeded():
 
 
 def test_a_course_is_driven_to_its_end_and_the_car_stops_there(params, short_course):
-    from firmware_py.calibration import load_calibration
+    from firmware_py.core.calibration import load_calibration
     from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
     from vehicle_sim.loop.runner import run_offline
     from vehicle_sim.plant.model import PlantOptions

@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from dbc.bus import default_bus_available
+from dbc.bus.opening import default_bus_available
 from dbc.codec import default_codec
 from vehicle_sim.bench.logs.mcap_log import LogError, ReadReport, iter_frames, read_metadata
 
@@ -42,7 +42,7 @@ def lockstep_run(tmp_path_factory, opener_process):
 
 
 def test_two_processes_in_lockstep_match_the_offline_result(lockstep_run, params):
-    from firmware_py.calibration import load_calibration
+    from firmware_py.core.calibration import load_calibration
     from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
     from vehicle_sim.driving.cycles import get_cycle
     from vehicle_sim.loop.runner import run_offline

@@ -28,9 +28,10 @@ import can
 import orjson
 import pytest
 
-from dbc.secoc import load_keys
-from firmware_py.calibration import load_calibration
-from firmware_py.xcp import (
+from dbc.bus.keys import load_keys
+from firmware_py.core.calibration import load_calibration
+from firmware_py.xcp.image import Layout
+from firmware_py.xcp.slave import (
     ERR_ACCESS_LOCKED,
     ERR_CMD_BUSY,
     ERR_MEMORY_OVERFLOW,
@@ -38,7 +39,6 @@ from firmware_py.xcp import (
     ERR_WRITE_PROTECTED,
     unlock_key,
 )
-from firmware_py.xcp_image import Layout
 
 CYCLE = ["--cycle", "nedc", "--duration", "20"]   # idle, then the first acceleration
 CAL_LAYOUT = Layout(load_calibration(), "BM13")

@@ -18,8 +18,8 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from firmware_py.calibration import load_calibration
-from firmware_py.xcp_image import Layout
+from firmware_py.core.calibration import load_calibration
+from firmware_py.xcp.image import Layout
 from vehicle_sim.bench.logs.mcap_log import CALIBRATION_SCHEMA, CALIBRATION_TOPIC, LogError
 from vehicle_sim.bench.logs.replay import replay_lockstep
 

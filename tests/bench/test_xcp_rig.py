@@ -70,7 +70,7 @@ def a2l(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def offline_switch_ticks() -> dict[str, list[int]]:
     """The ticks at which an offline BM13 changes mode, with 40/10 and with 20/5 from the start."""
-    from firmware_py.calibration import load_calibration
+    from firmware_py.core.calibration import load_calibration
     from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
     from vehicle_sim.driving.cycles import get_cycle
     from vehicle_sim.loop.runner import run_offline

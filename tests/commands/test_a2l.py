@@ -5,8 +5,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
-from firmware_py.calibration import load_calibration
-from firmware_py.xcp_image import Layout
+from firmware_py.core.calibration import load_calibration
+from firmware_py.xcp.image import Layout
 
 
 def opener(*args, cwd=None):

@@ -19,8 +19,8 @@ import can
 import pytest
 from can.interfaces import virtual
 
-from dbc import bus as busmod
-from firmware_py.shell import OneLineParser
+from dbc.bus.options import add_bus_args, bus_argv, configured
+from dbc.common.cli import OneLineParser
 from tests.netns import netns_ok
 from vehicle_sim.bench.logs.mcap_log import iter_messages, read_metadata
 
@@ -70,14 +70,14 @@ def test_every_command_with_a_bus_takes_python_cans_options(command):
     argv = [*BUS_COMMANDS[command], *ALL_OPTIONS]
     own = {"ecu": ecu_main, "sim": sim_main}.get(command)  # the process programs: opener ecu/sim hand them argv
     ns = own.build_parser().parse_args(argv[1:]) if own else build_parser().parse_args(argv)
-    cfg = busmod.configured(ns)
+    cfg = configured(ns)
     assert cfg["fd"] is True and cfg["data_bitrate"] == 2_000_000 and cfg["bitrate"] == 500_000
     assert cfg["port"] == 43001 and cfg["hop_limit"] == 2 and cfg["can_filters"] == [{"can_id": 0x100, "can_mask": 0x7FC}]
     assert isinstance(cfg["timing"], can.BitTiming)
     # what a child process is handed reads back as the same bus
     p = OneLineParser(prog="child")
-    busmod.add_bus_args(p)
-    assert busmod.configured(p.parse_args(busmod.bus_argv(cfg))) == cfg
+    add_bus_args(p)
+    assert configured(p.parse_args(bus_argv(cfg))) == cfg
 
 
 def test_filter_and_timing_print_nothing_and_a_bad_one_is_one_line(capsys, opener, one_line_error):

@@ -20,7 +20,7 @@ import can
 import pytest
 from mcap.writer import CompressionType, Writer
 
-from dbc.pycan import mf4_module
+from dbc.common.pycan import mf4_module
 from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames
 
 TICK = 0.01

@@ -1,6 +1,6 @@
 """Every numeric option of every program, and every fault parameter, is refused at start when it is
 NaN, infinite, negative, zero or huge where that makes no sense: one line on stderr, exit 2
-(firmware_py.shell's option types, dbc/faults.py's PARAMS). All in this process (vehicle_sim.commands.main),
+(dbc.common.cli's option types, dbc/bus/faults.py's PARAMS). All in this process (vehicle_sim.commands.main),
 so nothing is started: a refused value never gets past argparse or the fault parser.
 """
 
@@ -17,8 +17,8 @@ from hypothesis import strategies as st
 import firmware_py.__main__ as ecu_main
 import vehicle_sim.commands as commands
 import vehicle_sim.node.main as sim_main
+from dbc.bus.faults import KINDS, MAX_FAULTS, PARAMS, Fault, FaultError, faults_from_args, load_scenario, parse_fault
 from dbc.codec import default_codec
-from dbc.faults import KINDS, MAX_FAULTS, PARAMS, Fault, FaultError, faults_from_args, load_scenario, parse_fault
 from vehicle_sim.commands import build_parser, main
 
 CODEC = default_codec()

@@ -110,7 +110,7 @@ def test_no_bar_where_stderr_is_no_terminal(opener_process):
 
 @pytest.fixture(scope="module")
 def cal():
-    from firmware_py.calibration import load_calibration
+    from firmware_py.core.calibration import load_calibration
 
     return load_calibration()
 

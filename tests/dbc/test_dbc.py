@@ -137,7 +137,7 @@ def test_malformed_dbc_is_one_line(tmp_path, one_line_error):
 
 def test_state_enums_agree_with_the_dbc_value_tables():
     """The clutch and ECU-mode codes are defined once, in the DBC; both nodes' enums must match it."""
-    from firmware_py.signals import ClutchState, EcuMode
+    from firmware_py.core.signals import ClutchState, EcuMode
     from vehicle_sim.plant.model import Clutch
 
     clutch = {int(k): str(v) for k, v in DB.get_message_by_name("CLU_Status").get_signal_by_name("clutch_state").choices.items()}

@@ -30,7 +30,7 @@ ENUM_NAME = re.compile(r"_(mode|state|kind)$")
 def _code_enums() -> dict[tuple[str, str], dict[int, str]]:
     """(message, signal) -> the value names the code gives each raw value."""
     from dbc.secoc import KIND_NAMES
-    from firmware_py.signals import ClutchState, EcuMode
+    from firmware_py.core.signals import ClutchState, EcuMode
     from vehicle_sim.node import signals as plant_signals
 
     modes = {m.value: m.name.lower() for m in EcuMode}
@@ -45,7 +45,7 @@ def _code_enums() -> dict[tuple[str, str], dict[int, str]]:
 def _flag_bits() -> dict[tuple[str, str], dict[int, str]]:
     """(message, signal) -> bit number -> the name the code gives that bit."""
     from dbc import lockstep
-    from firmware_py import signals
+    from firmware_py.core import signals
 
     def bits(module, prefix):
         return {getattr(module, n).bit_length() - 1: n[len(prefix):] for n in dir(module) if n.startswith(prefix)}
@@ -143,7 +143,7 @@ def test_the_matrix_before_the_docs_fails_the_check():
     ("bit 2 DISCHARGE: the BMS", "bit 2 the BMS", "EM_Status.limit_flags: bit 2 (DISCHARGE in the code) not described"),
     ("16777215 (0xFFFFFF, all ones) is HELLO: a new run starts", "all ones is a new run",
      "SIM_Sync.tick: the HELLO value 16777215"),
-    ("the EM steps once on them, with now = k x 10 ms (dbc/units.py TICK_S). 16777215",
+    ("the EM steps once on them, with now = k x 10 ms (dbc/common/units.py TICK_S). 16777215",
      "the EM steps once on them. No unit: a flag. 16777215", "SIM_Sync.tick: a flag of 24 bits"),
 ])
 def test_a_matrix_that_lacks_one_thing_fails_the_check_naming_it(tmp_path, old, new, why):

@@ -1,4 +1,4 @@
-"""The fault-injection layer (dbc/faults.py): its syntax, its errors, and what each kind does to real frames."""
+"""The fault-injection layer (dbc/bus/faults.py): its syntax, its errors, and what each kind does to real frames."""
 
 import errno
 import math
@@ -8,11 +8,13 @@ import sys
 import can
 import pytest
 
-from dbc.bus import SendStats, recv_or_none, rx_queue_drops, send_with_retry
+from dbc.bus.faults import Fault, FaultError, load_scenario, parse_fault
+from dbc.bus.faulty import FaultyBus
+from dbc.bus.frames import SendStats, recv_or_none, send_with_retry
+from dbc.bus.keys import session_pair
+from dbc.bus.opening import rx_queue_drops
 from dbc.codec import default_codec
 from dbc.e2e import E2EReceiver
-from dbc.faults import Fault, FaultError, FaultyBus, load_scenario, parse_fault
-from dbc.secoc import session_pair
 
 CODEC = default_codec()
 PEDALS = CODEC["VEH_Pedals"]
@@ -220,7 +222,7 @@ def test_a_queue_that_never_drains_gives_frames_up_without_blocking(pair):
     p = pair(["txfull:plant,fail=1000"])
     stats = SendStats()
     m = can.Message(arbitration_id=PEDALS.frame_id, data=PEDALS.encode({}, 0), is_extended_id=False)
-    from dbc.bus import BACKOFF_S
+    from dbc.bus.frames import BACKOFF_S
 
     t0 = time.perf_counter()
     results = [send_with_retry(p.tx, m, stats) for _ in range(12)]  # one tick of the plant's frames

@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 
 from dbc import MAX_DBC_BYTES, DbcError, load_database
 from dbc.codec import RIG_MESSAGES, RIG_PLANT_NODES, Codec, check_rig, load_codec, load_rig_codec
-from dbc.errors import OpenerError
+from dbc.common.errors import OpenerError
 from dbc.lockstep import HELLO_TICK, ack_data, read_ack, read_sync, sync_data
 from vehicle_sim.commands import main
 
@@ -267,8 +267,8 @@ def test_a_dbc_without_any_e2e_runs_with_one_warning_line(tmp_path, capsys, monk
 
 
 def test_rig_messages_are_what_the_code_uses_by_name():
-    from firmware_py.calibration import load_calibration
-    from firmware_py.signals import INPUT_FIELDS, OUTPUT_FIELDS
+    from firmware_py.core.calibration import load_calibration
+    from firmware_py.core.signals import INPUT_FIELDS, OUTPUT_FIELDS
     from vehicle_sim.node.can_node import PLANT_NODES
 
     assert tuple(RIG_PLANT_NODES) == tuple(PLANT_NODES)
@@ -405,7 +405,7 @@ def test_hostile_dbcs_in_a_child_with_a_memory_cap(tmp_path):
                        capture_output=True, text=True, timeout=60, env=env, cwd=tmp_path)
     assert p.returncode == 2, p.stderr
     _one_line(p.stderr, "tick is 999999999 bits long")
-    loop = ("from dbc import load_database\nfrom dbc.errors import OpenerError\n"
+    loop = ("from dbc import load_database\nfrom dbc.common.errors import OpenerError\n"
             f"for f in {[str(f) for f in files.values()]!r}:\n"
             "    try:\n        load_database(f); print('loaded')\n"
             "    except OpenerError as e:\n        print('refused', e)\n")

@@ -1,4 +1,4 @@
-"""python-can without asammdf in the rig's processes (dbc/pycan.py), MF4 still where it is asked for."""
+"""python-can without asammdf in the rig's processes (dbc/common/pycan.py), MF4 still where it is asked for."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ def test_the_rigs_processes_import_python_can_without_asammdf(package):
 
 def test_mf4_is_loaded_where_it_is_asked_for():
     pytest.importorskip("asammdf")
-    got = _fresh("import sys, firmware_py\nfrom dbc.pycan import mf4_module\n"
+    got = _fresh("import sys, firmware_py\nfrom dbc.common.pycan import mf4_module\n"
                  "m = mf4_module()\nprint(m.asammdf is not None, 'asammdf' in sys.modules)")
     assert got == "True True"
 
@@ -34,5 +34,5 @@ def test_the_packages_do_not_import_python_can_until_it_is_used():
     got = _fresh("import sys, dbc, firmware_py, vehicle_sim\nprint('can' in sys.modules)\n"
                  "import can\nfrom can.io import mf4\n"
                  "print('asammdf' in sys.modules, mf4.asammdf, can.Message(arbitration_id=1).arbitration_id)\n"
-                 "import dbc.pycan\nprint(dbc.pycan._FINDER in sys.meta_path)")
+                 "import dbc.common.pycan\nprint(dbc.common.pycan._FINDER in sys.meta_path)")
     assert got.splitlines() == ["False", "False None 1", "False"]

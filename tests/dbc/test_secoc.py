@@ -11,21 +11,10 @@ import stat
 import pytest
 
 from dbc import DBC_PATH, DbcError
+from dbc.bus.keys import keys_for_bus, load_keys, session_pair
 from dbc.codec import Codec, default_codec
 from dbc.lockstep import read_sync, sync_data
-from dbc.secoc import (
-    ACCEPT_WINDOW,
-    CONFIRM,
-    REQUEST,
-    RESYNC_QUIET_S,
-    KeyFileError,
-    SecOC,
-    _Cmac,
-    keys_for_bus,
-    load_keys,
-    main,
-    session_pair,
-)
+from dbc.secoc import ACCEPT_WINDOW, CONFIRM, REQUEST, RESYNC_QUIET_S, KeyFileError, SecOC, _Cmac
 
 CODEC = default_codec()
 PEDALS = CODEC["VEH_Pedals"]
@@ -240,16 +229,16 @@ def test_a_key_file_without_a_node_the_matrix_needs_is_refused(tmp_path):
         SecOC(CODEC, load_keys(p), "plant")
 
 
-def test_new_keys_writes_a_private_file_and_never_overwrites(tmp_path, capsys):
+def test_opener_keys_new_writes_a_private_file_and_never_overwrites(tmp_path, capsys):
+    from vehicle_sim.commands import main as opener
+
     p = tmp_path / "mine.toml"
-    assert main(["new-keys", str(p)]) == 0
+    assert opener(["keys", "new", str(p)]) == 0
     assert stat.S_IMODE(p.stat().st_mode) == 0o600
     keys = load_keys(p)
     assert not keys.development and set(keys.keys) == {"SIM", "VEHICLE", "ESP", "EM", "XCP"}   # XCP: seed & key
     before = p.read_bytes()
-    with pytest.raises(SystemExit) as e:
-        main(["new-keys", str(p)])
-    assert e.value.code == 2 and p.read_bytes() == before
+    assert opener(["keys", "new", str(p)]) == 2 and p.read_bytes() == before
     assert "never overwritten" in capsys.readouterr().err
     plant, ecu = session_pair(CODEC, keys)
     dev_plant, _ = session_pair(CODEC)

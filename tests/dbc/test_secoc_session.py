@@ -17,22 +17,9 @@ from pathlib import Path
 
 import pytest
 
+from dbc.bus.keys import DEV_KEYS_PATH, keys_for_bus, load_keys, session_pair
 from dbc.codec import default_codec
-from dbc.secoc import (
-    ACCEPT_WINDOW,
-    CONFIRM,
-    DEV_KEYS_PATH,
-    HINT_INTERVAL_S,
-    LOST_SYNC_FRAMES,
-    REQUEST,
-    RESPONSE,
-    RESYNC,
-    KeyFileError,
-    SecOC,
-    keys_for_bus,
-    load_keys,
-    session_pair,
-)
+from dbc.secoc import ACCEPT_WINDOW, CONFIRM, HINT_INTERVAL_S, LOST_SYNC_FRAMES, REQUEST, RESPONSE, RESYNC, KeyFileError, SecOC
 
 CODEC = default_codec()
 PEDALS = CODEC["VEH_Pedals"]

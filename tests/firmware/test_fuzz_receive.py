@@ -13,9 +13,9 @@ from hypothesis import strategies as st
 
 from dbc.codec import default_codec
 from dbc.lockstep import read_ack, read_sync
-from firmware_py.calibration import load_calibration
 from firmware_py.can_io import InputAssembler
-from firmware_py.energy_manager import EnergyManager
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime
 
 CODEC = default_codec()

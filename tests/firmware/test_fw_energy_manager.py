@@ -8,10 +8,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from firmware_py.calibration import load_calibration
-from firmware_py.energy_manager import EnergyManager, pedal_fraction
-from firmware_py.limits import allocate, envelope_torque
-from firmware_py.signals import ClutchState, Inputs
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager, pedal_fraction
+from firmware_py.core.limits import allocate, envelope_torque
+from firmware_py.core.signals import ClutchState, Inputs
 
 CAL = load_calibration()
 FW = pathlib.Path(__file__).resolve().parents[2] / "firmware_py"
@@ -24,7 +24,7 @@ def test_firmware_never_imports_the_plant_or_a_clock():
             if isinstance(node, (ast.Import, ast.ImportFrom)):
                 names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""]
                 assert not any(n.split(".")[0] == "vehicle_sim" for n in names), f
-        if f.name not in ("__main__.py", "runtime.py", "process.py", "scheduler.py", "app.py"):
+        if f.name not in ("__main__.py", "runtime.py"):   # the process shell owns the clock
             src = f.read_text()
             for clock in ("time.time(", "time.monotonic(", "time.perf_counter(", "time.sleep("):
                 assert clock not in src, (f, clock)

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from firmware_py import observer as obs
-from firmware_py.calibration import load_ecu
+from firmware_py.core import observer as obs
+from firmware_py.core.calibration import load_ecu
 
 
 @pytest.fixture(scope="module")

@@ -6,9 +6,9 @@ import random
 import numpy as np
 import pytest
 
-from firmware_py.calibration import load_calibration
-from firmware_py.limits import envelope_torque
-from firmware_py.split import SplitState, decide, feasible_split, hysteresis_bounds, lookup, threshold_torque
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.limits import envelope_torque
+from firmware_py.core.split import SplitState, decide, feasible_split, hysteresis_bounds, lookup, threshold_torque
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +105,7 @@ def test_first_decision_is_not_a_switch(cal):
 
 def test_lookup_against_brute_force_on_random_points(cal, params):
     """The table's choice costs at most a hair more than the true optimum at any point."""
-    from dbc.units import RPM
+    from dbc.common.units import RPM
     from vehicle_sim.bench.offline.policies import U_GRID, best_split
     from vehicle_sim.plant.pmsm import PMSM
 

@@ -14,9 +14,9 @@ import pytest
 
 from dbc.codec import default_codec
 from firmware_py import runtime as rtmod
-from firmware_py.calibration import load_calibration
-from firmware_py.energy_manager import EnergyManager
-from firmware_py.signals import EcuMode
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager
+from firmware_py.core.signals import EcuMode
 from vehicle_sim.bench.logs.mcap_log import iter_frames
 
 
@@ -44,7 +44,8 @@ class SlowReader:
 
 def recorded_secoc(golden):
     """An ECU-side SecOC in the freshness session the golden run's ECU had (its handshake frames)."""
-    from dbc.secoc import LogSessions, SecOC, load_keys
+    from dbc.bus.keys import load_keys
+    from dbc.secoc import LogSessions, SecOC
 
     codec = default_codec()
     secoc = SecOC(codec, load_keys(), "ecu")

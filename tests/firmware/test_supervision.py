@@ -5,13 +5,13 @@ import math
 
 import pytest
 
+from dbc.bus.keys import session_pair
 from dbc.codec import default_codec
 from dbc.e2e import MAX_DELTA_COUNTER, E2EReceiver
-from dbc.secoc import session_pair
-from firmware_py.calibration import load_calibration
 from firmware_py.can_io import InputAssembler, input_messages
-from firmware_py.energy_manager import EnergyManager
-from firmware_py.signals import EcuMode
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager
+from firmware_py.core.signals import EcuMode
 
 CODEC = default_codec()
 CAL = load_calibration()

@@ -1,4 +1,4 @@
-"""The ECU's XCP slave (firmware_py/xcp.py) and its memory image (firmware_py/xcp_image.py).
+"""The ECU's XCP slave (firmware_py/xcp/slave.py) and its memory image (firmware_py/xcp/image.py).
 
 Packet by packet, as the standard writes them, and then with pyxcp, a real XCP
 master from PyPI, over a python-can bus against the ECU's own runtime."""
@@ -16,13 +16,14 @@ import can
 import numpy as np
 import pytest
 
+from dbc.bus.keys import load_keys
 from dbc.codec import default_codec
-from dbc.secoc import load_keys
-from firmware_py.calibration import load_calibration
-from firmware_py.energy_manager import EnergyManager
-from firmware_py.signals import EcuMode, Inputs, Outputs
-from firmware_py.split import lookup
-from firmware_py.xcp import (
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager
+from firmware_py.core.signals import EcuMode, Inputs, Outputs
+from firmware_py.core.split import lookup
+from firmware_py.xcp.image import CAL_BASE, MEAS_BASE
+from firmware_py.xcp.slave import (
     ERR_ACCESS_DENIED,
     ERR_CMD_SYNTAX,
     ERR_CMD_UNKNOWN,
@@ -34,7 +35,6 @@ from firmware_py.xcp import (
     ecu_slave,
     unlock_key,
 )
-from firmware_py.xcp_image import CAL_BASE, MEAS_BASE
 
 CAL = load_calibration()
 
@@ -423,8 +423,8 @@ def test_the_a2l_parses_with_pya2ldb_and_says_what_the_image_holds(tmp_path):
     pya2l = pytest.importorskip("pya2l")
     from pya2l import model
 
-    from firmware_py.a2l import a2l_text
-    from firmware_py.xcp_image import Layout
+    from firmware_py.xcp.a2l import a2l_text
+    from firmware_py.xcp.image import Layout
 
     lay = Layout(CAL)
     p = tmp_path / "em.a2l"

@@ -11,11 +11,11 @@ import struct
 import numpy as np
 import pytest
 
-from dbc.secoc import load_keys
-from firmware_py.calibration import load_calibration
-from firmware_py.energy_manager import EnergyManager
-from firmware_py.signals import EcuMode, Inputs
-from firmware_py.xcp import (
+from dbc.bus.keys import load_keys
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager
+from firmware_py.core.signals import EcuMode, Inputs
+from firmware_py.xcp.slave import (
     ERR_ACCESS_LOCKED,
     ERR_CMD_BUSY,
     ERR_MEMORY_OVERFLOW,
@@ -140,8 +140,8 @@ def test_inside_an_unlocked_session_the_safety_envelope_holds(name):
 
 
 def test_the_calibration_file_loader_refuses_the_same_values(tmp_path):
-    from firmware_py.calfile import CalibrationError
-    from firmware_py.calibration import DEFAULT_ECU, load_ecu
+    from firmware_py.core.calfile import CalibrationError
+    from firmware_py.core.calibration import DEFAULT_ECU, load_ecu
 
     text = DEFAULT_ECU.read_text()
     for old, new in (("torque_fraction = [0.0, 0.0, 1.0]", "torque_fraction = [1.0, 1.0, 1.0]"),
@@ -160,7 +160,7 @@ def test_the_calibration_file_loader_refuses_the_same_values(tmp_path):
 
 def test_the_sensor_ranges_are_the_dbcs():
     from dbc import load_database
-    from firmware_py.calibration import SENSOR_RANGES
+    from firmware_py.core.calibration import SENSOR_RANGES
 
     sigs = {s.name: (s.minimum, s.maximum) for m in load_database().messages for s in m.signals}
     for name, (lo, hi) in SENSOR_RANGES.items():

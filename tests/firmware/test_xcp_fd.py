@@ -11,19 +11,12 @@ import can
 import pytest
 
 from dbc.codec import default_codec
-from firmware_py.calibration import load_calibration
-from firmware_py.energy_manager import EnergyManager
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager
+from firmware_py.core.signals import Inputs, Outputs
 from firmware_py.runtime import EcuRuntime
-from firmware_py.signals import Inputs, Outputs
-from firmware_py.xcp import (
-    ERR_DAQ_CONFIG,
-    ERR_MEMORY_OVERFLOW,
-    ERR_OUT_OF_RANGE,
-    XcpSlave,
-    dto_frame_length,
-    ecu_slave,
-    fd_frame_bits,
-)
+from firmware_py.xcp.protocol import ERR_DAQ_CONFIG, ERR_MEMORY_OVERFLOW, ERR_OUT_OF_RANGE, dto_frame_length, fd_frame_bits
+from firmware_py.xcp.slave import XcpSlave, ecu_slave
 from tests.firmware.test_xcp_attacks import Clock, unlock_frames
 
 CAL = load_calibration()

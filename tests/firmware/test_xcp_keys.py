@@ -7,27 +7,26 @@ import subprocess
 import sys
 from pathlib import Path
 
-from dbc.secoc import load_keys
-from firmware_py.calibration import load_calibration
-from firmware_py.energy_manager import EnergyManager
-from firmware_py.xcp import unlock_key
+from dbc.bus.keys import load_keys
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager
+from firmware_py.xcp.slave import unlock_key
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _new(tmp: Path, how: str) -> Path:
-    f = tmp / f"{how}.toml"
-    cmd = ["-m", "vehicle_sim.commands", "keys", "new", str(f)] if how == "opener" else ["-m", "dbc.secoc", "new-keys",
-                                                                                          str(f)]
-    p = subprocess.run([sys.executable, *cmd], capture_output=True, text=True, cwd=ROOT, timeout=60)
+def _new(tmp: Path, name: str) -> Path:
+    f = tmp / f"{name}.toml"
+    p = subprocess.run([sys.executable, "-m", "vehicle_sim.commands", "keys", "new", str(f)], capture_output=True,
+                       text=True, cwd=ROOT, timeout=60)
     assert p.returncode == 0, p.stderr
     assert "XCP" in p.stdout
     return f
 
 
-def test_opener_keys_new_and_dbc_secoc_new_keys_write_an_xcp_key(tmp_path):
+def test_opener_keys_new_writes_an_xcp_key(tmp_path):
     dev = load_keys().keys["XCP"]
-    got = [load_keys(_new(tmp_path, how), virtual=False).keys for how in ("opener", "secoc")]
+    got = [load_keys(_new(tmp_path, name), virtual=False).keys for name in ("one", "two")]
     for keys in got:
         assert len(keys["XCP"]) == 16 and keys["XCP"] != dev
         assert len(keys) >= 3                      # the senders' SecOC keys beside it

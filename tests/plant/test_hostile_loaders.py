@@ -31,11 +31,11 @@ from hypothesis import strategies as st
 from numpy.lib import format as npy
 
 import vehicle_sim
-from dbc import tomlfile
-from dbc.errors import OpenerError
-from dbc.faults import FaultError, load_scenario
-from firmware_py import calfile
-from firmware_py.calibration import (
+from dbc.bus.faults import FaultError, load_scenario
+from dbc.common import tomlfile
+from dbc.common.errors import OpenerError
+from firmware_py.core import calfile
+from firmware_py.core.calibration import (
     DEFAULT_ECU,
     DEFAULT_MAP,
     SIGNALS,
@@ -45,8 +45,8 @@ from firmware_py.calibration import (
     load_ecu,
     load_motor_map,
 )
-from firmware_py.predictor import DEFAULT_PATH as DEFAULT_PREDICTOR
-from firmware_py.predictor import PredictorSet, load_predictors
+from firmware_py.core.predictor import DEFAULT_PATH as DEFAULT_PREDICTOR
+from firmware_py.core.predictor import PredictorSet, load_predictors
 from vehicle_sim.driving import cycles
 from vehicle_sim.driving.courses import DATA_DIR as COURSE_DIR
 from vehicle_sim.driving.courses import Course, CourseError, load_course_file

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from dbc.units import RPM
+from dbc.common.units import RPM
 from vehicle_sim.plant.pmsm import PMSM
 
 

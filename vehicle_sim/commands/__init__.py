@@ -6,7 +6,7 @@ process programs (``python -m firmware_py``, ``python -m vehicle_sim``) under
 their ``opener`` names: they get their arguments untouched.
 
 Every expected failure (bad cycle, bad parameter file, ...) ends in one line
-on stderr and a non-zero exit (``firmware_py.shell.run_main``); a traceback means
+on stderr and a non-zero exit (``dbc.common.cli.run_main``); a traceback means
 a bug, and ``opener --debug`` shows one for any error.
 """
 
@@ -17,7 +17,7 @@ import importlib
 import sys
 from types import ModuleType
 
-from firmware_py.shell import OneLineParser, add_debug_arg, run_main
+from dbc.common.cli import OneLineParser, add_debug_arg, run_main
 
 # The command modules, in the order of opener --help; a command's name is its module's with
 # "-" for "_". A command imports only its own module: every module at each start cost a run

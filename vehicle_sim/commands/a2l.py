@@ -7,9 +7,9 @@ import os
 import sys
 from pathlib import Path
 
-from dbc.errors import EXIT_OK, OpenerError
-from firmware_py.a2l import a2l_text
-from firmware_py.xcp_image import Layout
+from dbc.common.errors import EXIT_OK, OpenerError
+from firmware_py.xcp.a2l import a2l_text
+from firmware_py.xcp.image import Layout
 from vehicle_sim import __version__
 from vehicle_sim.commands.options import add_calibration_args, resolve_calibration
 

@@ -9,8 +9,8 @@ from pathlib import Path
 
 from dbc import DbcError
 from dbc.codec import load_codec
-from dbc.errors import EXIT_FAILED, OpenerError, UsageError
-from firmware_py.shell import finite_float
+from dbc.common.cli import finite_float
+from dbc.common.errors import EXIT_FAILED, OpenerError, UsageError
 from vehicle_sim.bench.rig.config import LOG_DIR_RULE, log_dir
 from vehicle_sim.bench.studies import track_analysis as ta
 from vehicle_sim.bench.studies.track_report import format_summary, write_outputs

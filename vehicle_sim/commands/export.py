@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from dbc.errors import EXIT_FAILED, EXIT_OK, OpenerError
+from dbc.common.errors import EXIT_FAILED, EXIT_OK, OpenerError
 from vehicle_sim.bench.logs import export
 from vehicle_sim.commands import progress
 from vehicle_sim.commands.options import SignalStop

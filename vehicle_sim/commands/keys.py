@@ -19,8 +19,9 @@ def add_subparser(subparsers) -> None:
 
 
 def _do_keys(args: argparse.Namespace) -> int:
+    from dbc.bus.keys import new_key_file, secured_senders
     from dbc.codec import load_rig_codec
-    from dbc.secoc import KeyFileError, new_key_file, secured_senders
+    from dbc.secoc import KeyFileError
 
     codec, _ = load_rig_codec(args.dbc)
     nodes = secured_senders(codec)

@@ -7,9 +7,9 @@ import argparse
 from datetime import datetime
 from pathlib import Path
 
-from dbc.errors import EXIT_FAILED, OpenerError, UsageError
-from firmware_py.calibration import load_calibration
-from firmware_py.shell import MAX_DURATION_S, finite_float, number_list
+from dbc.common.cli import MAX_DURATION_S, finite_float, number_list
+from dbc.common.errors import EXIT_FAILED, OpenerError, UsageError
+from firmware_py.core.calibration import load_calibration
 from vehicle_sim.commands import progress
 from vehicle_sim.commands.options import add_calibration_args
 from vehicle_sim.driving.cycles import canonical_name, get_cycle

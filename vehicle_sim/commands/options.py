@@ -17,10 +17,11 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, Literal
 
-from dbc import bus as busmod
-from dbc.errors import EXIT_INTERRUPTED, UsageError
-from firmware_py.calibration import load_calibration
-from firmware_py.shell import number_list, positive_int
+from dbc.bus.opening import default_bus_available
+from dbc.bus.options import VIRTUAL_REACH, configured, describe, given, is_virtual, resolve
+from dbc.common.cli import number_list, positive_int
+from dbc.common.errors import EXIT_INTERRUPTED, UsageError
+from firmware_py.core.calibration import load_calibration
 from vehicle_sim.bench.offline.executors import make_executor
 from vehicle_sim.bench.studies.designs import with_design
 
@@ -121,16 +122,16 @@ def choose_bus(args) -> tuple[dict | None, str]:
     exists, else None - the ECU, the plant and the recorder in this process on python-can's
     virtual bus (the same lock-step protocol). A virtual bus named (-i virtual, or in
     python-can's config) is that bus, in this process: it reaches no other. Also a line saying which."""
-    virtual_given = busmod.given(args).get("interface") == "virtual"
-    named = busmod.configured(args) if not args.embedded or virtual_given else None
-    if named is not None and busmod.is_virtual(named):
-        return named, (f"running the ECU, the plant and the recorder in this process on {busmod.describe(named)} "
-                       f"({busmod.VIRTUAL_REACH})")
-    if args.embedded or (named is None and not busmod.default_bus_available()):
+    virtual_given = given(args).get("interface") == "virtual"
+    named = configured(args) if not args.embedded or virtual_given else None
+    if named is not None and is_virtual(named):
+        return named, (f"running the ECU, the plant and the recorder in this process on {describe(named)} "
+                       f"({VIRTUAL_REACH})")
+    if args.embedded or (named is None and not default_bus_available()):
         return None, ("no vcan0 here and no bus named: " if not args.embedded else "") + (
             "running the ECU, the plant and the recorder in this process on python-can's virtual bus")
-    cfg = named or busmod.resolve(args)
-    return cfg, f"ECU and plant as two processes on {busmod.describe(cfg)}"
+    cfg = named or resolve(args)
+    return cfg, f"ECU and plant as two processes on {describe(cfg)}"
 
 
 def passthrough_cycle(args) -> list[str]:

@@ -7,10 +7,10 @@ import sys
 import time
 from pathlib import Path
 
-from dbc import bus as busmod
-from dbc.bus import add_bus_args
-from dbc.errors import EXIT_FAILED, EXIT_OK, EXIT_USAGE
-from firmware_py.shell import MAX_DURATION_S, positive_float
+from dbc.bus.opening import open_bus
+from dbc.bus.options import VIRTUAL_REACH, BusError, add_bus_args, describe, resolve, virtual_alone
+from dbc.common.cli import MAX_DURATION_S, positive_float
+from dbc.common.errors import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
 from vehicle_sim.commands.options import SignalStop, refuse_existing_log
 
@@ -28,14 +28,14 @@ def add_subparser(subparsers) -> None:
 
 def _do_record(args: argparse.Namespace) -> int:
     refuse_existing_log(args.file, args.overwrite)
-    cfg = busmod.resolve(args)
-    if busmod.virtual_alone(cfg):
-        raise busmod.BusError(f"nothing in this process sends on {busmod.describe(cfg)} ({busmod.VIRTUAL_REACH}): "
+    cfg = resolve(args)
+    if virtual_alone(cfg):
+        raise BusError(f"nothing in this process sends on {describe(cfg)} ({VIRTUAL_REACH}): "
                               "it would record 0 frames; record udp_multicast or vcan0, or the rig's own run "
                               "with opener run --log")
-    bus = busmod.open_bus(cfg, recorder=True)
+    bus = open_bus(cfg, recorder=True)
     try:
-        log = McapLog(args.file, metadata={"bus": busmod.describe(cfg, bus), "recorder": "opener record",
+        log = McapLog(args.file, metadata={"bus": describe(cfg, bus), "recorder": "opener record",
                                            "time": "bus receive time"}, bus=bus, overwrite=args.overwrite,
                       bus_name=str(cfg.get("channel")))
     except RecordingError as exc:
@@ -44,7 +44,7 @@ def _do_record(args: argparse.Namespace) -> int:
             raise  # the file appeared meanwhile: refused, as above
         raise RecordingError(str(exc), EXIT_FAILED) from None  # the recording itself failed: 1, not bad input
     with SignalStop() as sig:
-        print(f"opener record: recording {busmod.describe(cfg, bus)} to {args.file} (Ctrl-C to stop)", file=sys.stderr,
+        print(f"opener record: recording {describe(cfg, bus)} to {args.file} (Ctrl-C to stop)", file=sys.stderr,
               flush=True)
         deadline = None if args.duration is None else time.monotonic() + args.duration
         # Wake on the signal at once (the Event), else at the duration's end.

@@ -8,11 +8,11 @@ import sys
 import threading
 from pathlib import Path
 
-from dbc import bus as busmod
-from dbc.bus import add_bus_args
-from dbc.errors import EXIT_FAILED, EXIT_OK, UsageError
-from dbc.secoc import add_keys_arg, keys_for_bus
-from firmware_py.shell import finite_float
+from dbc.bus.keys import add_keys_arg, keys_for_bus
+from dbc.bus.opening import open_bus
+from dbc.bus.options import VIRTUAL_REACH, BusError, add_bus_args, describe, resolve, virtual_alone
+from dbc.common.cli import finite_float
+from dbc.common.errors import EXIT_FAILED, EXIT_OK, UsageError
 from vehicle_sim.bench.logs import live, replay
 from vehicle_sim.commands import progress
 from vehicle_sim.commands.options import add_calibration_args
@@ -42,13 +42,13 @@ def _do_replay(args: argparse.Namespace) -> int:
     if args.live is not None and not args.realtime:
         raise UsageError("--live needs --realtime (a lock-step replay runs in this process, on no bus)")
     if args.realtime:
-        cfg = busmod.resolve(args)
-        if busmod.virtual_alone(cfg):
-            raise busmod.BusError(f"no ECU in another process can answer on {busmod.describe(cfg)} "
-                                  f"({busmod.VIRTUAL_REACH}): replay lock-step (without --realtime), or onto a bus "
+        cfg = resolve(args)
+        if virtual_alone(cfg):
+            raise BusError(f"no ECU in another process can answer on {describe(cfg)} "
+                                  f"({VIRTUAL_REACH}): replay lock-step (without --realtime), or onto a bus "
                                   "python -m firmware_py shares (vcan0, udp_multicast)")
         keys = keys_for_bus(args.keys, cfg)  # the replayer is the plant on that bus: its keys
-        bus = busmod.open_bus(cfg)
+        bus = open_bus(cfg)
         stop = threading.Event()
         signal.signal(signal.SIGINT, lambda *a: stop.set())
         view = None
@@ -62,7 +62,7 @@ def _do_replay(args: argparse.Namespace) -> int:
             if view is not None:
                 view.close()
             bus.shutdown()
-        mode = f"real time x{args.speed:g} on {busmod.describe(cfg, bus)}"
+        mode = f"real time x{args.speed:g} on {describe(cfg, bus)}"
     else:
         keys = keys_for_bus(args.keys, None)
         with progress.bar(args, f"replay {args.log.name}", None, "of the log") as bar:

@@ -8,12 +8,13 @@ import sys
 import time
 from pathlib import Path
 
-from dbc import bus as busmod
-from dbc.bus import add_bus_args
+from dbc.bus.faults import faults_from_args
+from dbc.bus.keys import add_keys_arg, keys_for_bus
+from dbc.bus.opening import open_bus
+from dbc.bus.options import add_bus_args
 from dbc.codec import load_rig_codec
-from dbc.errors import EXIT_FAILED, EXIT_LOG_LOST, EXIT_OK
-from dbc.faults import faults_from_args
-from dbc.secoc import SecOC, add_keys_arg, keys_for_bus
+from dbc.common.errors import EXIT_FAILED, EXIT_LOG_LOST, EXIT_OK
+from dbc.secoc import SecOC
 from vehicle_sim.bench.logs import live
 from vehicle_sim.bench.offline.simulate import JSON_KEYS, BackgroundReference, add_thesis
 from vehicle_sim.bench.rig import session
@@ -109,7 +110,7 @@ def _do_run(args: argparse.Namespace) -> int:
         print(f"opener run: {note}", flush=True)
     # A RigError (the run could not go on) ends the command with its code, 1.
     if cfg_bus is not None:
-        busmod.open_bus(cfg_bus).shutdown()  # one-line error now if it cannot be opened
+        open_bus(cfg_bus).shutdown()  # one-line error now if it cannot be opened
     # The ΔSOC_imp reference: BM5 offline, in a process of its own while the rig runs.
     ref = None if args.no_reference or strategy == "BM5" else BackgroundReference(
         cyc, params, opts, args.ecu_calibration, args.motor_map)

@@ -8,8 +8,8 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
-from dbc.errors import EXIT_FAILED, OpenerError, UsageError
-from firmware_py.shell import MAX_DURATION_S, finite_float, positive_float, seed_int
+from dbc.common.cli import MAX_DURATION_S, finite_float, positive_float, seed_int
+from dbc.common.errors import EXIT_FAILED, OpenerError, UsageError
 from vehicle_sim.bench.studies import chapter3 as study
 from vehicle_sim.commands.options import (
     add_calibration_args,

@@ -6,10 +6,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dbc import bus as busmod
-from dbc.bus import add_bus_args
-from dbc.errors import EXIT_LOG_LOST, EXIT_OK, UsageError
-from firmware_py.shell import MAX_SEED, finite_float, positive_int, seed_int
+from dbc.bus.opening import open_bus
+from dbc.bus.options import add_bus_args
+from dbc.common.cli import MAX_SEED, finite_float, positive_int, seed_int
+from dbc.common.errors import EXIT_LOG_LOST, EXIT_OK, UsageError
 from vehicle_sim.bench.rig.config import LOG_DIR_RULE
 from vehicle_sim.bench.rig.track import TrackRequest, run_track, track_log_dir
 from vehicle_sim.commands import progress
@@ -69,7 +69,7 @@ def _do_track(args: argparse.Namespace) -> int:
     resolve_plant(args)
     bus_cfg, note = choose_bus(args)
     if bus_cfg is not None:
-        busmod.open_bus(bus_cfg).shutdown()  # one-line error now if it cannot be opened
+        open_bus(bus_cfg).shutdown()  # one-line error now if it cannot be opened
     cal_args = passthrough_calibration(args)
     req = TrackRequest(["--course-file", str(args.course_file)] if args.course_file else ["--course", args.course],
                        course.name, strategy, args.runs, args.seed, bus_cfg, args.log_dir or track_log_dir(), cal_args,

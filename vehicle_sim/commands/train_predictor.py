@@ -8,8 +8,8 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
-from dbc.errors import EXIT_FAILED, OpenerError, UsageError
-from firmware_py.shell import MAX_DURATION_S, MAX_SEED, number_list, positive_float, positive_int, seed_int
+from dbc.common.cli import MAX_DURATION_S, MAX_SEED, number_list, positive_float, positive_int, seed_int
+from dbc.common.errors import EXIT_FAILED, OpenerError, UsageError
 from vehicle_sim.commands import progress
 from vehicle_sim.commands.options import add_calibration_args, executor_from_args, jobs_type, resolve_calibration
 from vehicle_sim.driving.cycles import canonical_name, get_cycle

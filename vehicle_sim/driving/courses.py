@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dbc.errors import OpenerError
-from dbc.tomlfile import brief, check_keys, load_toml
+from dbc.common.errors import OpenerError
+from dbc.common.tomlfile import brief, check_keys, load_toml
 from vehicle_sim.driving.driver import ornstein_uhlenbeck
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "courses"
@@ -35,7 +35,7 @@ DS = 1.0  # m: the course's own resolution
 
 MIN_RADIUS_M = 5.0
 MAX_GRADE_PCT = 30.0
-# A course file's caps (it is read through dbc.tomlfile: size, nesting, integer range).
+# A course file's caps (it is read through dbc.common.tomlfile: size, nesting, integer range).
 # The shipped courses are 1.48 and 2.49 km of 19 and 41 segments; a course is one array
 # element per metre, so its length bounds what loading it allocates (and the driver's
 # plan, a Python loop over the metres).

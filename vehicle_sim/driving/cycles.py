@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dbc.errors import OpenerError
-from dbc.units import TICK_S
+from dbc.common.errors import OpenerError
+from dbc.common.units import TICK_S
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "cycles"
 

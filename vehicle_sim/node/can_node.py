@@ -20,12 +20,15 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-from dbc.bus import SendStats, frame, receive_ids, recv_or_none, rx_queue_drops, send_with_retry
+from dbc.bus.filters import receive_ids
+from dbc.bus.frames import SendStats, frame, recv_or_none, send_with_retry
+from dbc.bus.keys import load_keys
+from dbc.bus.opening import rx_queue_drops
+from dbc.common.errors import EXIT_FAILED, OpenerError
+from dbc.common.rate import sleep_until
 from dbc.e2e import E2EReceiver
-from dbc.errors import EXIT_FAILED, OpenerError
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, read_sync, sync_data
-from dbc.secoc import SecOC, load_keys
-from firmware_py.scheduler import sleep_until
+from dbc.secoc import SecOC
 from vehicle_sim.loop.controller import Commands
 from vehicle_sim.node.signals import sensor_signals
 from vehicle_sim.plant.model import DT, Sensors
@@ -38,7 +41,7 @@ STALL_S = 10.0              # lock-step: a tick unacknowledged this long (or the
 
 
 def plant_receive_ids(codec) -> set[int]:
-    """The ids the plant reads (its acceptance filters, dbc.bus.open_bus ``consumes``): the DBC's
+    """The ids the plant reads (its acceptance filters, dbc.bus.opening.open_bus ``consumes``): the DBC's
     receive list of its nodes (the EM's commands, status and acknowledgement, the EM's handshake
     frame), and SIM_Sync, which the plant sends itself but watches: a SIM_Sync it did not send is
     another node pacing the EM or a forged STOP, named in the report and in a stop's message."""

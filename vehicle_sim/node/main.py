@@ -22,13 +22,15 @@ from typing import Any
 import numpy as np
 import orjson
 
-from dbc.bus import VIRTUAL_REACH, BusError, add_bus_args, describe, open_bus, resolve, rx_queue_drops, virtual_alone
+from dbc.bus.faults import faults_from_args, node_faults
+from dbc.bus.faulty import FaultyBus
+from dbc.bus.keys import add_keys_arg, node_secoc
+from dbc.bus.opening import open_bus, rx_queue_drops
+from dbc.bus.options import VIRTUAL_REACH, BusError, add_bus_args, describe, resolve, virtual_alone
 from dbc.codec import load_rig_codec
-from dbc.faults import FaultyBus, faults_from_args, node_faults
-from dbc.secoc import add_keys_arg, node_secoc
-from dbc.units import TICK_S
-from firmware_py.scheduler import quiet_interpreter, realtime_setup
-from firmware_py.shell import OneLineParser, add_debug_arg, positive_float, run_main
+from dbc.common.cli import OneLineParser, add_debug_arg, positive_float, run_main
+from dbc.common.rate import quiet_interpreter, realtime_setup
+from dbc.common.units import TICK_S
 from vehicle_sim.loop.report import format_report, print_json
 from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.node.can_node import STALL_S, LockstepMaster, RealtimeMaster, plant_receive_ids
@@ -61,7 +63,7 @@ def build_parser(prog: str = "python -m vehicle_sim") -> argparse.ArgumentParser
                          "passes it); the plant starts tick k once the recorder holds tick k - "
                          f"{WINDOW}, so no frame is lost at the recorder (default: none, no waiting)")
     ap.add_argument("--fault", action="append", metavar="SPEC",
-                    help="inject a fault into what this node sends (see dbc/faults.py; repeatable)")
+                    help="inject a fault into what this node sends (see dbc/bus/faults.py; repeatable)")
     ap.add_argument("--scenario", type=Path, metavar="FILE", help="TOML file of [[fault]] entries")
     ap.add_argument("--json", action="store_true", help="print the report as one JSON object")
     ap.add_argument("--quiet", action="store_true", help="no report and no start-up lines (errors still print)")

@@ -7,7 +7,7 @@ SOC 0-1) become the bus's (km/h, rpm, kW, %).
 
 from __future__ import annotations
 
-from dbc.units import RAD_S_TO_RPM
+from dbc.common.units import RAD_S_TO_RPM
 from vehicle_sim.plant.model import Clutch, Sensors
 
 MOTOR_OFF, MOTOR_TORQUE, MOTOR_SPEED, MOTOR_FAULT = 0, 1, 2, 3

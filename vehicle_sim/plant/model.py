@@ -42,8 +42,8 @@ import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from dbc.tomlfile import load_toml
-from dbc.units import TICK_S
+from dbc.common.tomlfile import load_toml
+from dbc.common.units import TICK_S
 from vehicle_sim.plant.battery import Battery
 from vehicle_sim.plant.clutch import Clutch, free_rotor, transition  # Clutch re-exported: callers import it from here
 from vehicle_sim.plant.esp_hev import EspHev
@@ -52,7 +52,7 @@ from vehicle_sim.plant.parameters import ParameterError, PlantParams
 from vehicle_sim.plant.pmsm import PMSM
 from vehicle_sim.plant.thermal import ThermalPlant
 
-DT = TICK_S  # s, the fixed step of the rig (dbc.units)
+DT = TICK_S  # s, the fixed step of the rig (dbc.common.units)
 
 
 # The state holds the clutch as a plain int; a module global is far cheaper to

@@ -4,7 +4,7 @@ The parameter file is TOML with one table per subsystem. Every key is
 required; unknown keys are rejected too, because a misspelt key that silently
 falls back to a default is how a plant drifts away from its review.
 
-The file is read through ``dbc.tomlfile`` (size cap, nesting depth, integers
+The file is read through ``dbc.common.tomlfile`` (size cap, nesting depth, integers
 within the float range), and every number must lie in its physically
 sensible range (``RANGES``): a value that is a valid float but breaks the
 physics - a 1e300 Nm motor, a 1e-200 m wheel - is refused, not simulated.
@@ -20,8 +20,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, get_type_hints
 
-from dbc.errors import OpenerError
-from dbc.tomlfile import brief, check_keys, label, parse_toml, read_capped
+from dbc.common.errors import OpenerError
+from dbc.common.tomlfile import brief, check_keys, label, parse_toml, read_capped
 
 DEFAULT_PARAMS = Path(__file__).resolve().parents[1] / "params" / "e4wd_prototype.toml"
 

@@ -50,7 +50,7 @@ import math
 
 import numpy as np
 
-from dbc.units import RPM
+from dbc.common.units import RPM
 from vehicle_sim.plant.parameters import PMSMParams
 
 T_REF_C = 20.0

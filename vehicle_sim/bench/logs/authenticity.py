@@ -20,8 +20,9 @@ from __future__ import annotations
 
 from collections import Counter
 
+from dbc.bus.keys import load_keys
 from dbc.codec import AUTHENTIC_BYTES
-from dbc.secoc import LogSessions, SecOC, _Rx, load_keys
+from dbc.secoc import LogSessions, SecOC, _Rx
 
 
 class LogAuthenticity:

@@ -51,8 +51,8 @@ from typing import Any, Protocol
 import can
 import numpy as np
 
-from dbc.errors import EXIT_FAILED, OpenerError
-from dbc.pycan import mf4_module
+from dbc.common.errors import EXIT_FAILED, OpenerError
+from dbc.common.pycan import mf4_module
 from vehicle_sim.bench.logs.mcap_log import RAW_TOPIC, LogError, ReadReport, iter_frames, read_metadata
 
 MF4_INSTALL = "pip install 'opener-hil[mf4]'"
@@ -129,7 +129,7 @@ class _TrcWriter(can.TRCWriter):
 
 @functools.cache
 def _mf4_writer() -> type:
-    """python-can's MF4 writer, made where it is first needed: asammdf is loaded only then (dbc/pycan.py)."""
+    """python-can's MF4 writer, made where it is first needed: asammdf is loaded only then (dbc/common/pycan.py)."""
     mf4 = mf4_module()
     base: Any = mf4.MF4Writer   # a class of a module loaded here, at run time: none mypy can name
 

@@ -57,7 +57,7 @@ from typing import Any
 
 import orjson
 
-from dbc.errors import EXIT_USAGE, OpenerError
+from dbc.common.errors import EXIT_USAGE, OpenerError
 from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, RAW_TOPIC, bus_channels, frame_records
 
 RATE_HZ = 200.0

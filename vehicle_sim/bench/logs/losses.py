@@ -20,8 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from dbc.codec import AUTHENTIC_BYTES, Codec
+from dbc.common.units import TICK_S
 from dbc.e2e import COUNTER_MODULO
-from dbc.units import TICK_S
 
 TICK_NS = round(TICK_S * 1e9)
 FV_MODULO = 256  # the freshness value's low byte, carried in a secured frame

@@ -62,13 +62,14 @@ import orjson
 from mcap.records import MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
-from dbc.bus import recv_or_none, rx_queue_drops
+from dbc.bus.frames import recv_or_none
+from dbc.bus.opening import rx_queue_drops
 from dbc.codec import XCP_MESSAGES, default_codec
-from dbc.errors import EXIT_USAGE, OpenerError
+from dbc.common.errors import EXIT_USAGE, OpenerError
+from dbc.common.units import TICK_S
 from dbc.lockstep import FLAG_RETRY, HELLO_TICK, read_ack, read_sync
-from dbc.units import TICK_S
+from firmware_py.core.signals import Outputs
 from firmware_py.runtime import EcuSnapshot, state_record
-from firmware_py.signals import Outputs
 from vehicle_sim.bench.logs.authenticity import LogAuthenticity
 from vehicle_sim.bench.logs.losses import MAX_EVIDENCE_S, CounterGaps, tick_ranges
 
@@ -83,7 +84,7 @@ EVENT_TOPIC = "/rig/events"
 CALIBRATION_TOPIC = "/xcp/calibration"
 CALIBRATION_SCHEMA = {
     "title": "opener/CalibrationWrite",
-    "description": "a change of the calibration the ECU runs on, made over XCP (firmware_py/xcp.py); the step of "
+    "description": "a change of the calibration the ECU runs on, made over XCP (firmware_py/xcp/slave.py); the step of "
                    "'tick' is the first to use it",
     "type": "object",
     "properties": {
@@ -587,7 +588,7 @@ class McapLog:
         self._q.put((2, time.time_ns(), kind, info))
 
     def calibration(self, record: dict) -> None:
-        """A calibration change (firmware_py.xcp's record), at its tick's time."""
+        """A calibration change (firmware_py.xcp.slave's record), at its tick's time."""
         self._q.put((3, time.time_ns(), record))
 
     def close(self) -> None:

@@ -8,7 +8,7 @@ decoded signals name the first difference. ``HELLO`` syncs start a new run,
 retried syncs are skipped, as the live ECU does. A run calibrated over XCP
 (``opener run --xcp``) logged every change of the ECU's calibration in
 ``/xcp/calibration``; the replay's ECU gets each at its tick, before that
-tick's step, through the same memory image (``firmware_py.xcp``), so the
+tick's step, through the same memory image (``firmware_py.xcp.slave``), so the
 comparison stays byte for byte. The XCP frames themselves are no input of a
 step and no output of one: they are left out on both sides.
 
@@ -31,18 +31,19 @@ from pathlib import Path
 import can
 import orjson
 
+from dbc.bus.keys import load_keys
 from dbc.codec import XCP_MESSAGES, default_codec
+from dbc.common.rate import sleep_until
+from dbc.common.units import TICK_S
 from dbc.lockstep import HELLO_TICK as HELLO
 from dbc.lockstep import read_ack, sync_data
-from dbc.secoc import LogSessions, SecOC, load_keys
-from dbc.units import TICK_S
-from firmware_py.calibration import load_calibration
+from dbc.secoc import LogSessions, SecOC
 from firmware_py.can_io import InputAssembler, OutputEncoder
-from firmware_py.energy_manager import EnergyManager
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager
 from firmware_py.runtime import supervision_signals
-from firmware_py.scheduler import sleep_until
-from firmware_py.xcp import XcpSlave, ecu_slave
-from firmware_py.xcp_image import Layout
+from firmware_py.xcp.image import Layout
+from firmware_py.xcp.slave import XcpSlave, ecu_slave
 from vehicle_sim.bench.logs.authenticity import LogAuthenticity
 from vehicle_sim.bench.logs.losses import CounterGaps
 from vehicle_sim.bench.logs.mcap_log import (

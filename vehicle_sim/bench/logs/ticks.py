@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dbc.codec import XCP_MESSAGES, default_codec
+from dbc.common.units import TICK_S
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, read_sync
-from dbc.units import TICK_S
 from vehicle_sim.bench.logs.authenticity import LogAuthenticity
 from vehicle_sim.bench.logs.losses import Completeness, CounterGaps
 from vehicle_sim.bench.logs.mcap_log import MAX_TICK_JUMP, RECORDING_METADATA, ReadReport, iter_frames, read_metadata

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from typing import Any, cast
 
-from firmware_py.energy_manager import EnergyManager
-from firmware_py.signals import INPUT_FIELDS, Inputs, Outputs
+from firmware_py.core.energy_manager import EnergyManager
+from firmware_py.core.signals import INPUT_FIELDS, Inputs, Outputs
 from vehicle_sim.loop.controller import Commands
 from vehicle_sim.node.signals import sensor_signals
 from vehicle_sim.plant.model import DT, Sensors

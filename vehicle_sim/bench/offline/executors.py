@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any
 
-from dbc.errors import OpenerError
+from dbc.common.errors import OpenerError
 
 KINDS = ("local", "dask")
 

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dbc.units import RPM  # noqa: E402
+from dbc.common.units import RPM  # noqa: E402
 from vehicle_sim.bench.offline import plotstyle as ps  # noqa: E402
 from vehicle_sim.bench.offline.policies import U_GRID, best_split  # noqa: E402
 from vehicle_sim.driving.cycles import list_cycles  # noqa: E402

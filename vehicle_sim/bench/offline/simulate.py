@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from firmware_py.calibration import load_calibration
+from firmware_py.core.calibration import load_calibration
 from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
 from vehicle_sim.bench.offline.policies import POLICIES
 from vehicle_sim.driving.cycles import Cycle

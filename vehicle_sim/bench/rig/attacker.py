@@ -11,10 +11,10 @@ SIM_Sync(k) and the ECU's answer to it - a node racing the ECU (the embedded rig
 attacker before the ECU, so it always wins the race there; on a shared bus it is a process
 of its own that answers the sync as fast as it can).
 
-The attacks (``opener run --fault``, dbc.faults' grammar):
+The attacks (``opener run --fault``, dbc.bus.faults' grammar):
 
 * ``spoof:MSG`` - one forged MSG a tick: the signals of the latest frame seen, with the
-  attacked signal (dbc.faults.SPOOF_SIGNALS: rear torque 210 Nm, accelerator 100 %) or
+  attacked signal (dbc.bus.faults.SPOOF_SIGNALS: rear torque 210 Nm, accelerator 100 %) or
   ``value``. E2E-only: the next alive counter and a CRC over the matrix's data id, so the
   receiver takes it and then drops the real frame behind it as a repeated counter: on that
   matrix it drove the rear motor to its 210 Nm envelope with the ECU in NORMAL, and took the
@@ -61,12 +61,14 @@ from pathlib import Path
 import can
 import orjson
 
-from dbc.bus import add_bus_args, describe, open_bus, recv_or_none, resolve
+from dbc.bus.faults import Fault, FaultError, attack_faults, faults_from_args, spoof_signal
+from dbc.bus.frames import recv_or_none
+from dbc.bus.opening import open_bus
+from dbc.bus.options import add_bus_args, describe, resolve
 from dbc.codec import AUTHENTIC_BYTES, Codec, MessageCodec, load_rig_codec
-from dbc.faults import Fault, FaultError, attack_faults, faults_from_args, spoof_signal
+from dbc.common.cli import OneLineParser, run_main
+from dbc.common.units import TICK_S
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_sync
-from dbc.units import TICK_S
-from firmware_py.shell import OneLineParser, run_main
 
 RECORD_FRAMES = 500     # authentic frames kept per replayed message: its last 5 s at 10 ms
 ECHO_MEMORY = 256       # frames this node sent that a transport may hand back to it (udp_multicast loops them)
@@ -221,7 +223,7 @@ class Attacker:
             return [self.forge(m, {"tick": tick, "sync_flags": FLAG_STOP}, base, counter=tick & 0xF)]
         values = m.decode(base)
         forged = spoof_signal(m)
-        assert forged is not None  # a spoof's message has a signal to forge: checked as its fault was read (dbc.faults)
+        assert forged is not None  # a spoof's message has a signal to forge: checked as its fault was read (dbc.bus.faults)
         signal, default = forged
         values[signal] = a.fault.params.get("value", default)
         return [self.forge(m, values, base)]

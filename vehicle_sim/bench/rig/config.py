@@ -13,7 +13,7 @@ from pathlib import Path
 import vehicle_sim
 from dbc import DBC_PATH, load_database
 from dbc.codec import Codec, default_codec
-from dbc.errors import EXIT_FAILED, OpenerError
+from dbc.common.errors import EXIT_FAILED, OpenerError
 
 # Where the logs go unless a command is told: $OPENER_LOG_DIR, else logs/ in the working
 # directory - never the package's own folder, which for an installed package is in
@@ -35,7 +35,8 @@ def recorder_keys(cfg: RigConfig, codec: Codec, bus_cfg: dict | None):
     their one line, and the recorder believes the frames on the matrix's own check."""
     if not codec.secured:
         return None
-    from dbc.secoc import KeyFileError, keys_for_bus
+    from dbc.bus.keys import keys_for_bus
+    from dbc.secoc import KeyFileError
 
     try:
         return keys_for_bus(cfg.keys, bus_cfg)
@@ -57,7 +58,7 @@ class RigConfig:
     cal_args: list[str]            # --ecu-calibration, --motor-map, --predictor
     strategy: str
     mode: str = "lockstep"
-    bus: dict | None = None        # the resolved bus config (dbc.bus.configured); None: embedded on a virtual bus of its own
+    bus: dict | None = None        # the resolved bus config (dbc.bus.options.configured); None: embedded on a virtual bus of its own
     log_path: Path | None = None
     ack_timeout: float = 2.0
     quiet: bool = False
@@ -67,7 +68,7 @@ class RigConfig:
     overwrite: bool = False        # replace an existing log file (else the run refuses it)
     live: tuple[str, int] | None = None  # (host, port): serve the log's channels live (Foxglove WebSocket)
     keys: Path | None = None       # SecOC key file of both nodes (None: the development keys, virtual buses only)
-    xcp: bool = False              # the ECU answers an XCP master (firmware_py.xcp); its writes go to /xcp/calibration
+    xcp: bool = False              # the ECU answers an XCP master (firmware_py.xcp.slave); its writes go to /xcp/calibration
 
     def codec(self):
         if self.dbc is None:
@@ -91,8 +92,8 @@ def log_provenance(cfg: RigConfig) -> tuple[dict[str, str], list[tuple[str, byte
     """What a log carries so that it says how it was made: metadata (project version, the
     SHA-256 of the DBC and of each calibration file, what was driven, strategy, mode) and
     the files themselves as attachments (name, data, media type)."""
-    from firmware_py.calibration import DEFAULT_ECU, DEFAULT_MAP
-    from firmware_py.predictor import DEFAULT_PATH as DEFAULT_PREDICTOR
+    from firmware_py.core.calibration import DEFAULT_ECU, DEFAULT_MAP
+    from firmware_py.core.predictor import DEFAULT_PATH as DEFAULT_PREDICTOR
 
     given = {cfg.cal_args[i]: cfg.cal_args[i + 1] for i in range(0, len(cfg.cal_args) - 1, 2)}
     defaults = {"--ecu-calibration": DEFAULT_ECU, "--motor-map": DEFAULT_MAP, "--predictor": DEFAULT_PREDICTOR}

@@ -12,13 +12,15 @@ import threading
 import time
 from typing import Any, cast
 
-from dbc.bus import describe, open_bus
-from dbc.faults import FaultyBus, attack_faults, faults_from_args, node_faults
-from dbc.secoc import node_secoc
-from firmware_py.calibration import load_calibration
-from firmware_py.energy_manager import EnergyManager
+from dbc.bus.faults import attack_faults, faults_from_args, node_faults
+from dbc.bus.faulty import FaultyBus
+from dbc.bus.keys import node_secoc
+from dbc.bus.opening import open_bus
+from dbc.bus.options import describe
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime
-from firmware_py.xcp import XcpSlave, ecu_slave, load_xcp_key
+from firmware_py.xcp.slave import XcpSlave, ecu_slave, load_xcp_key
 from vehicle_sim.bench.logs import live as live_view
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
 from vehicle_sim.bench.rig import progress as rig_progress
@@ -77,7 +79,7 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live, on_progress=None)
     if faults:
         ecu_bus = FaultyBus(ecu_bus, faults, "ecu", codec, lambda: holder["rt"].now_s if "rt" in holder else 0.0,
                             embedded=True, bus_clock=lambda: holder["rt"].bus_time() if "rt" in holder else 0.0)
-        # FaultyBus.secoc is inferred as None (dbc/faults.py assigns None untyped); it holds a SecOC.
+        # FaultyBus.secoc is inferred as None (dbc/bus/faults.py assigns None untyped); it holds a SecOC.
         cast(Any, ecu_bus).secoc = ecu_secoc
     buses = [ecu_bus, plant_bus, rec_bus]
     attacker = None

@@ -39,11 +39,11 @@ from typing import Any, TypedDict, TypeGuard
 import orjson
 
 from dbc import load_database
+from dbc.bus.faults import ATTACK_KINDS, parse_fault
 from dbc.codec import Codec, default_codec
-from dbc.faults import ATTACK_KINDS, parse_fault
+from dbc.common.units import RPM, TICK_S
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_sync
-from dbc.units import RPM, TICK_S
-from firmware_py.signals import EcuMode
+from firmware_py.core.signals import EcuMode
 from vehicle_sim.bench.logs.mcap_log import (
     EVENT_TOPIC,
     STATE_TOPIC,

@@ -9,7 +9,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 
-from dbc.units import TICK_S
+from dbc.common.units import TICK_S
 
 POLL_S = 0.1
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from dbc.bus import passes_filters
+from dbc.bus.filters import passes_filters
 from vehicle_sim.bench.logs.mcap_log import McapLog
 from vehicle_sim.bench.rig.config import RigConfig
 

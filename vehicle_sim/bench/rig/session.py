@@ -15,7 +15,7 @@ from __future__ import annotations
 import threading
 from typing import Any
 
-from dbc.bus import is_virtual
+from dbc.bus.options import is_virtual
 from vehicle_sim.bench.rig.config import RigConfig
 from vehicle_sim.bench.rig.embedded import run_embedded
 from vehicle_sim.bench.rig.two_process import run_two_process

@@ -18,8 +18,9 @@ from typing import Any
 
 import orjson
 
-from dbc.bus import bus_argv, describe, open_bus
-from dbc.faults import attack_faults, faults_from_args
+from dbc.bus.faults import attack_faults, faults_from_args
+from dbc.bus.opening import open_bus
+from dbc.bus.options import bus_argv, describe
 from vehicle_sim.bench.logs import live as live_view
 from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
 from vehicle_sim.bench.rig import progress as rig_progress

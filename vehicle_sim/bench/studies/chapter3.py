@@ -33,8 +33,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from dbc.units import RAD_S_TO_RPM
-from firmware_py.calibration import load_calibration
+from dbc.common.units import RAD_S_TO_RPM
+from firmware_py.core.calibration import load_calibration
 from vehicle_sim.bench.offline import plotstyle as ps
 from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
 from vehicle_sim.bench.offline.executors import LocalExecutor

@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from dbc.units import RAD_S_TO_RPM, TICK_S
-from firmware_py.calibration import CalibrationError, load_calibration
-from firmware_py.predictor import load_predictors
+from dbc.common.units import RAD_S_TO_RPM, TICK_S
+from firmware_py.core.calibration import CalibrationError, load_calibration
+from firmware_py.core.predictor import load_predictors
 from vehicle_sim.bench.offline import plotstyle as ps
 from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
 from vehicle_sim.bench.studies.designs import PERFECT_RE, Job, appendix_b_table, perfect_predictor, setup_text, with_design

@@ -9,7 +9,7 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
-from firmware_py.calibration import Design, load_calibration
+from firmware_py.core.calibration import Design, load_calibration
 from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
 from vehicle_sim.bench.offline.executors import LocalExecutor
 from vehicle_sim.bench.offline.simulate import policy_factory

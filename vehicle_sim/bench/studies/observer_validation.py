@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from dbc.units import TICK_S
-from firmware_py import observer as obs
-from firmware_py.calibration import ObserverParams, load_calibration
+from dbc.common.units import TICK_S
+from firmware_py.core import observer as obs
+from firmware_py.core.calibration import ObserverParams, load_calibration
 from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
 from vehicle_sim.driving.cycles import get_cycle
 from vehicle_sim.driving.driver import DriverParams

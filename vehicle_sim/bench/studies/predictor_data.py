@@ -23,10 +23,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dbc.units import TICK_S as DT
-from firmware_py.calibration import load_calibration
-from firmware_py.energy_manager import EnergyManager
-from firmware_py.predictor import FEATURES, features, normalise  # noqa: F401  (normalise: one definition, the ECU's)
+from dbc.common.units import TICK_S as DT
+from firmware_py.core.calibration import load_calibration
+from firmware_py.core.energy_manager import EnergyManager
+from firmware_py.core.predictor import FEATURES, features, normalise  # noqa: F401  (normalise: one definition, the ECU's)
 from vehicle_sim.bench.offline.ecu_adapter import EcuController, sensors_to_inputs
 from vehicle_sim.driving.cycles import get_cycle
 from vehicle_sim.driving.driver import DriverParams

@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from dbc.errors import EXIT_FAILED, OpenerError
-from dbc.units import TICK_S
-from firmware_py.predictor import FEATURES, Network, save_predictors
+from dbc.common.errors import EXIT_FAILED, OpenerError
+from dbc.common.units import TICK_S
+from firmware_py.core.predictor import FEATURES, Network, save_predictors
 from vehicle_sim.bench.offline import plotstyle as ps
 from vehicle_sim.bench.studies.predictor_data import (
     SOURCE_DESIGN,

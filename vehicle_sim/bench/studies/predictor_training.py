@@ -13,7 +13,7 @@ tracks the validation MSE each iteration, keeps the best weights and stops
 after ``patience`` iterations without improvement.
 
 Only the bench imports this module; the ECU evaluates the exported weights
-with ``firmware_py.predictor`` (numpy only).
+with ``firmware_py.core.predictor`` (numpy only).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import minimize
 
-from firmware_py.predictor import N_FEATURES, Network
+from firmware_py.core.predictor import N_FEATURES, Network
 from vehicle_sim.bench.studies.predictor_data import balance, minmax, normalise
 
 

@@ -33,9 +33,9 @@ import numpy as np
 from scipy.linalg import toeplitz
 from scipy.optimize import minimize
 
-from dbc.units import RAD_S_TO_RPM, TICK_S
-from firmware_py.calibration import load_ecu
-from firmware_py.split import thermal_lookup
+from dbc.common.units import RAD_S_TO_RPM, TICK_S
+from firmware_py.core.calibration import load_ecu
+from firmware_py.core.split import thermal_lookup
 from vehicle_sim.driving.cycles import get_cycle
 from vehicle_sim.plant.longitudinal import Longitudinal
 from vehicle_sim.plant.parameters import PlantParams, load_params

@@ -38,9 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dbc.errors import OpenerError
+from dbc.common.errors import OpenerError
+from dbc.common.units import TICK_S
 from dbc.lockstep import read_sync
-from dbc.units import TICK_S
 from vehicle_sim.bench.logs.losses import CounterGaps
 from vehicle_sim.bench.logs.mcap_log import RAW_TOPIC, LogError, ReadReport, iter_frames, read_metadata
 from vehicle_sim.bench.logs.ticks import MAX_GAP_S, MAX_RUN_S, STOP, TICK, TICK_NS, TickClock, completeness

@@ -24,14 +24,14 @@ from typing import Any
 
 import numpy as np
 
-from dbc.tomlfile import brief
-from firmware_py.calfile import CalibrationError, numeric, read_meta, read_npz
+from dbc.common.tomlfile import brief
+from firmware_py.core.calfile import CalibrationError, numeric, read_meta, read_npz
 
 FEATURES = ("accel_pedal_pct", "torque_demand_nm", "speed_rpm", "road_grade_pct",
             "d_accel_pedal_pct", "d_torque_demand_nm", "d_speed_rpm")
 N_FEATURES = len(FEATURES)
 FORMAT = "opener-predictor/1"
-DEFAULT_PATH = Path(__file__).resolve().parent / "cal" / "predictor.npz"
+DEFAULT_PATH = Path(__file__).resolve().parent.parent / "cal" / "predictor.npz"
 ALL_CYCLES = ""   # the held-out cycle of the network trained on every cycle
 # Caps on what a predictor file may declare (read_npz caps the bytes): the shipped file
 # has 15 networks (3 horizons x 5 held-out choices) of 20 hidden units, horizons 2-6 s.

@@ -2,7 +2,7 @@
 
     text = a2l_text(Layout(load_calibration()))
 
-Every characteristic and measurement of ``firmware_py.xcp_image`` with its
+Every characteristic and measurement of ``firmware_py.xcp.image`` with its
 address, type, unit and limits; the EPK and its address, so a tool can check
 that the A2L is the ECU's (GET_ID returns the same name). Written as text
 here: no maintained Python library writes A2L (pya2ldb, the parser the tests
@@ -17,8 +17,8 @@ MAX_DTO 8 on classical CAN and 64 on CAN FD, and the DAQ time stamp.
 
 from __future__ import annotations
 
-from firmware_py.xcp import MAX_CTO, MAX_DTO, MAX_DTO_FD, TS_BYTES, TS_BYTES_FD, TS_TICKS
-from firmware_py.xcp_image import CAL_BASE, EPK_ADDR, MEAS_BASE, Item, Layout
+from firmware_py.xcp.image import CAL_BASE, EPK_ADDR, MEAS_BASE, Item, Layout
+from firmware_py.xcp.protocol import MAX_CTO, MAX_DTO, MAX_DTO_FD, TS_BYTES, TS_BYTES_FD, TS_TICKS
 
 _TYPE_LETTER = {"FLOAT64_IEEE": "F64", "FLOAT32_IEEE": "F32", "UBYTE": "U8", "UWORD": "U16", "ULONG": "U32", "SBYTE": "S8"}
 

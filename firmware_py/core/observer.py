@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dbc.units import RPM
-from firmware_py.calibration import ObserverParams
+from dbc.common.units import RPM
+from firmware_py.core.calibration import ObserverParams
 
 READING_LSB_K = 0.1     # resolution of the stator temperature signals (dbc/opener.dbc)
 STUCK_MIN_MOVE_K = 5.0

@@ -35,8 +35,8 @@ from dataclasses import dataclass, field
 
 from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, MessageCodec
 from dbc.e2e import E2EReceiver
-from firmware_py.calibration import CalibrationError, SupervisionCal
-from firmware_py.signals import EcuMode
+from firmware_py.core.calibration import CalibrationError, SupervisionCal
+from firmware_py.core.signals import EcuMode
 
 NEVER, OK, MISSING, FAILED = "never", "ok", "missing", "failed"
 

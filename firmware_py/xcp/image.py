@@ -1,8 +1,8 @@
 """The ECU's memory image for XCP: every calibration parameter and measurement at a fixed address.
 
 One description (``Layout``), built from the loaded calibration, gives both the
-byte image the XCP slave reads and writes (``firmware_py.xcp``) and the A2L
-file (``firmware_py.a2l``), so the two cannot disagree. Its digest is the
+byte image the XCP slave reads and writes (``firmware_py.xcp.slave``) and the A2L
+file (``firmware_py.xcp.a2l``), so the two cannot disagree. Its digest is the
 A2L's EPK and part of the name GET_ID returns: a master that holds the A2L of
 a different calibration (other designs, another grid) sees another name.
 
@@ -38,9 +38,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from firmware_py import calibration as envelope
-from firmware_py.calibration import Calibration, MotorMap, SplitTable
-from firmware_py.signals import EcuMode
+from firmware_py.core import calibration as envelope
+from firmware_py.core.calibration import Calibration, MotorMap, SplitTable
+from firmware_py.core.signals import EcuMode
 
 EPK_ADDR = 0x0000F000
 MEAS_BASE = 0x00080000
@@ -228,7 +228,7 @@ def _calibration_items(cal: Calibration, active: str) -> list[Item]:
             it.description += " (READ_ONLY: safety envelope)"
         items.append(it)
     s = e.supervision
-    # The upper limits are the safety envelope's hard limits (firmware_py/calibration.py).
+    # The upper limits are the safety envelope's hard limits (firmware_py/core/calibration.py).
     for k, lo, hi, unit, desc in (("miss_periods", 1.0, envelope.MISS_PERIODS_MAX, "-",
                                    "input missing after this many of its cycle times (degraded)"),
                                   ("fail_periods", 1.0, envelope.FAIL_PERIODS_MAX, "-",

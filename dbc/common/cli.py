@@ -2,8 +2,8 @@
 the one-line argparse, the types every numeric option takes its value through (NaN, infinities and
 values out of the stated range are refused in one line, exit 2), and the top-level error handler.
 
-It lives in ``firmware_py`` because the ECU process may import only ``dbc`` and
-``firmware_py``, and every other program may import ``firmware_py``.
+It lives in ``dbc.common`` because the ECU process may import only ``dbc`` and
+``firmware_py``, and the plant's node none of ``firmware_py``: both sit above ``dbc``.
 """
 
 from __future__ import annotations
@@ -14,7 +14,18 @@ import sys
 from collections.abc import Callable
 from typing import Any, NoReturn
 
-from dbc.errors import EXIT_INTERRUPTED, EXIT_OK, OpenerError
+from dbc.common.errors import EXIT_INTERRUPTED, EXIT_OK, OpenerError
+
+
+def project_version() -> str:
+    """The project's version, from the installed metadata (pyproject.toml is its one source); read
+    when asked, so no package's import pays for the metadata scan."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("opener-hil")
+    except metadata.PackageNotFoundError:  # a source tree never installed (pip install -e . makes it one)
+        return "0+unknown"
 
 
 def version_line() -> str:
@@ -22,13 +33,11 @@ def version_line() -> str:
     import platform
     from importlib import metadata
 
-    from firmware_py import __version__ as ours
-
     try:
         pycan = metadata.version("python-can")
     except metadata.PackageNotFoundError:
         pycan = "?"
-    return f"opener-hil {ours} (python-can {pycan}, Python {platform.python_version()})"
+    return f"opener-hil {project_version()} (python-can {pycan}, Python {platform.python_version()})"
 
 
 class _VersionAction(argparse.Action):

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import math
 
-from dbc.units import RPM
-from firmware_py.calibration import Derating, Envelope
+from dbc.common.units import RPM
+from firmware_py.core.calibration import Derating, Envelope
 
 
 def envelope_torque(env: Envelope, speed_rpm: float, v_dc: float) -> float:

@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 from numpy.lib import format as npy
 
-from dbc.errors import OpenerError
-from dbc.tomlfile import check_tree, label, one_line
+from dbc.common.errors import OpenerError
+from dbc.common.tomlfile import check_tree, label, one_line
 
 # The shipped files are 21 kB (motor_map.npz) and 44 kB (predictor.npz); the largest
 # member is a 2.2 MB split table (85 x 41 x 5 x 4 x 4 float64).

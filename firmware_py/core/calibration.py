@@ -13,7 +13,7 @@ calibration:
   metadata naming the plant parameter file and version they came from.
 
 Every problem is a ``CalibrationError`` whose message is one line naming the
-file and what is wrong. ``ecu.toml`` is read through ``dbc.tomlfile`` (size
+file and what is wrong. ``ecu.toml`` is read through ``dbc.common.tomlfile`` (size
 cap, nesting depth, integers within the float range); every table's keys are
 checked (a misspelt key is refused, never ignored: in ``[supervision]`` it
 would silently drop a safety check) and every number must lie in its sensible
@@ -34,12 +34,12 @@ from typing import Any
 
 import numpy as np
 
-from dbc.tomlfile import brief, check_keys, label, load_toml
-from firmware_py import predictor
-from firmware_py.calfile import CalibrationError, numeric, read_meta, read_npz
-from firmware_py.signals import INPUT_FIELDS
+from dbc.common.tomlfile import brief, check_keys, label, load_toml
+from firmware_py.core import predictor
+from firmware_py.core.calfile import CalibrationError, numeric, read_meta, read_npz
+from firmware_py.core.signals import INPUT_FIELDS
 
-CAL_DIR = Path(__file__).with_name("cal")
+CAL_DIR = Path(__file__).parent.parent / "cal"
 DEFAULT_ECU = CAL_DIR / "ecu.toml"
 DEFAULT_MAP = CAL_DIR / "motor_map.npz"
 MAP_FORMAT = "opener-motor-map/1"
@@ -207,7 +207,7 @@ MAX_SIGNAL_ABS = 1e6       # a plausible bound or a substitute: beyond the physi
 # letters, digits, '_' or '-' (BM13T, PRED4, THERMAL).
 # -- the safety envelope ------------------------------------------------------------
 # What no calibration may cross, whoever writes it: this loader for a file, the XCP slave
-# (firmware_py/xcp_image.py) for a write into the running ECU. Each bound keeps one property
+# (firmware_py/xcp/image.py) for a write into the running ECU. Each bound keeps one property
 # of the car; the shipped calibration lies inside every one (tests/firmware/test_envelope.py).
 #
 # Input supervision: how long a lost input is driven on and how fast the torque then goes.

@@ -31,11 +31,11 @@ One step:
 
 from __future__ import annotations
 
-from dbc.units import TICK_S as DT
-from firmware_py import observer as obs
-from firmware_py.calibration import Calibration, CalibrationError, Design
-from firmware_py.limits import allocate, battery_torque_limits, derate_factor, envelope_torque
-from firmware_py.signals import (
+from dbc.common.units import TICK_S as DT
+from firmware_py.core import observer as obs
+from firmware_py.core.calibration import Calibration, CalibrationError, Design
+from firmware_py.core.limits import allocate, battery_torque_limits, derate_factor, envelope_torque
+from firmware_py.core.signals import (
     LIMIT_CHARGE,
     LIMIT_DERATING,
     LIMIT_DISCHARGE,
@@ -45,7 +45,7 @@ from firmware_py.signals import (
     Inputs,
     Outputs,
 )
-from firmware_py.split import SplitState, decide
+from firmware_py.core.split import SplitState, decide
 
 
 def pedal_fraction(pedal_x: tuple[float, ...], pedal_y: tuple[float, ...], pct: float) -> float:

@@ -2,7 +2,7 @@
 
 Every expected failure - a bad file, a bad option, a bus that is not there, a
 run that could not go on - raises an ``OpenerError`` subclass whose message is
-one line; each program's top-level handler (``firmware_py.shell.run_main``)
+one line; each program's top-level handler (``dbc.common.cli.run_main``)
 prints it and exits with its ``code``. Anything else that escapes is a bug and
 keeps its traceback. It lives in ``dbc`` because that is the bottom layer:
 every package may import it.
