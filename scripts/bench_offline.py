@@ -12,7 +12,7 @@ Rows (the offline commands' speed targets, measured on the project's 2-core mach
 2. ``opener replay`` / ``opener analyze`` of a full NEDC log recorded by ``opener
    run`` (targets <= 8 s / <= 5 s), beside reading every message of the same MCAP
    with the mcap library and nothing else (not a floor: the rig's own reader,
-   ``bench/logs/mcap_log.py``, is faster than the library's; ``--log`` reuses a
+   ``bench/logs/mcap_reader.py``, is faster than the library's; ``--log`` reuses a
    log, else one is recorded first, which takes minutes on a slow machine);
 3. the default ``opener study`` (20 designs x 5 cycles, local executor, target
    <= 300 s), beside its 100 runs' loop time summed and shared over the cores;
@@ -180,7 +180,7 @@ EXPORTS = (".asc", ".blf", ".log", ".trc", ".csv", ".mf4")
 
 def formats_row(tmp: Path, n: int, duration: float | None) -> None:
     """Row 5: one drive recorded in each format, every reader timed on both, beside simulate."""
-    from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_messages
+    from vehicle_sim.bench.logs.mcap_reader import ReadReport, iter_messages
 
     cut = ["--duration", str(duration)] if duration else []
     sim, sim_cpu = timed(n, opener("simulate", "--cycle", "nedc", "--strategy", "BM13", *cut, "--no-reference",
@@ -246,7 +246,8 @@ def _recorder_cpu(log: Path, n: int) -> dict[str, float]:
     """us of CPU a frame for McapLog to record ``log``'s frames (lock-step), in each layout, median of n:
     the frames queued first, then the writer's thread and close timed (the process's CPU time)."""
     code = ("import sys, time, os\n"
-            "from vehicle_sim.bench.logs.mcap_log import McapLog, iter_frames\n"
+            "from vehicle_sim.bench.logs.mcap_reader import iter_frames\n"
+            "from vehicle_sim.bench.logs.mcap_writer import McapLog\n"
             "frames = [(t, f, d) for t, f, d, _ in iter_frames(sys.argv[1], publish_time=True)]\n"
             "best = {}\n"
             "for layout in ('frame', 'tick'):\n"

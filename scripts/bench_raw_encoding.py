@@ -27,7 +27,7 @@ import zstandard
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from vehicle_sim.bench.logs.mcap_log import iter_frames  # noqa: E402
+from vehicle_sim.bench.logs.mcap_reader import iter_frames  # noqa: E402
 
 
 def _proto():

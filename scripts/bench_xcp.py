@@ -110,7 +110,7 @@ def one_run(kind: str, seconds: float, bus: list[str], a2l: Path, tmp: Path) -> 
 
 
 def bus_load(log: Path, bitrate: int = 500_000) -> tuple[float, float]:
-    from vehicle_sim.bench.logs.mcap_log import iter_frames
+    from vehicle_sim.bench.logs.mcap_reader import iter_frames
 
     sizes: Counter = Counter()
     t0 = t1 = None

@@ -28,7 +28,7 @@ from dbc.bus.opening import open_bus
 from dbc.bus.options import BusError, add_bus_args, configured, describe
 from dbc.codec import load_rig_codec
 from dbc.common.cli import OneLineParser
-from vehicle_sim.bench.logs.mcap_log import LogError, read_metadata
+from vehicle_sim.bench.logs.mcap_reader import LogError, read_metadata
 from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, format_matrix, outcome_dict, run_scenario
 
 

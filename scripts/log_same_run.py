@@ -29,7 +29,9 @@ sys.path.insert(0, str(ROOT))
 
 import can  # noqa: E402
 
-from vehicle_sim.bench.logs.mcap_log import RAW_TOPIC, McapLog, iter_frames, iter_messages, read_metadata  # noqa: E402
+from vehicle_sim.bench.logs.mcap_reader import iter_frames, iter_messages, read_metadata  # noqa: E402
+from vehicle_sim.bench.logs.mcap_schema import RAW_TOPIC  # noqa: E402
+from vehicle_sim.bench.logs.mcap_writer import McapLog  # noqa: E402
 
 EXPORTS = (".asc", ".blf", ".log", ".trc", ".csv", ".mf4")
 FLAGS = ("is_extended", "is_fd", "is_error", "is_rtr")

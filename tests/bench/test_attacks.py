@@ -26,7 +26,8 @@ from dbc.codec import default_codec
 from dbc.e2e import E2EReceiver
 from firmware_py.core.signals import EcuMode
 from tests.netns import NETNS, netns_ok
-from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, STATE_TOPIC, iter_messages
+from vehicle_sim.bench.logs.mcap_reader import iter_messages
+from vehicle_sim.bench.logs.mcap_schema import EVENT_TOPIC, STATE_TOPIC
 from vehicle_sim.bench.rig.attacker import Attacker
 from vehicle_sim.bench.rig.fault_matrix import (
     SCENARIOS,

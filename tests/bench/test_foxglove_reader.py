@@ -1,4 +1,4 @@
-"""The field's own readers read our MCAP logs (vehicle_sim/bench/logs/mcap_log.py).
+"""The field's own readers read our MCAP logs (vehicle_sim/bench/logs/mcap_writer.py).
 
 - The Foxglove app's reader: ``@mcap/core``'s ``McapIndexedReader`` in node
   (tests/js/read_mcap.mjs), which reads every message through the summary, the chunk
@@ -25,7 +25,8 @@ from pathlib import Path
 import orjson
 import pytest
 
-from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, ReadReport, iter_messages
+from vehicle_sim.bench.logs.mcap_reader import ReadReport, iter_messages
+from vehicle_sim.bench.logs.mcap_schema import EVENT_TOPIC
 
 JS = Path(__file__).resolve().parents[1] / "js"
 NPM_CI_TIMEOUT_S = 600
@@ -181,7 +182,7 @@ def test_foxglove_reads_both_formats_of_one_drive_with_the_same_decoded_counts(n
     same counts; /can/raw holds the same frames in about a tenth of the messages."""
     import os
 
-    from vehicle_sim.bench.logs.mcap_log import iter_frames
+    from vehicle_sim.bench.logs.mcap_reader import iter_frames
 
     old = _run_log(lambda *a, **kw: opener_process(*a, env={**os.environ, "OPENER_LOG_LAYOUT": "frame"}, **kw),
                    tmp_path / "f1.mcap", "--duration", "10")[0]

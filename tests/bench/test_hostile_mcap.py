@@ -34,7 +34,8 @@ from mcap.writer import CompressionType, IndexType, Writer
 from dbc.codec import default_codec
 from dbc.common.errors import OpenerError
 from dbc.lockstep import FLAG_STOP, HELLO_TICK, sync_data
-from vehicle_sim.bench.logs import mcap_log as ml
+from vehicle_sim.bench.logs import mcap_reader as mr
+from vehicle_sim.bench.logs import mcap_schema as ms
 from vehicle_sim.bench.logs.mcap_can import McapReader
 from vehicle_sim.bench.logs.replay import replay_lockstep, replay_realtime
 from vehicle_sim.bench.logs.ticks import MAX_RUN_S, split_ticks
@@ -44,7 +45,7 @@ from vehicle_sim.commands import main
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = ROOT / "tests" / "golden" / "nedc_30s_bm13_lockstep.mcap"
 CODEC = default_codec()
-RAW = ml.RAW_TOPIC
+RAW = ms.RAW_TOPIC
 MEM_CAP = 3 << 29   # 1.5 GiB of address space for the child processes (an idle one uses ~0.2 GiB)
 PROPS = settings(max_examples=25, deadline=None, derandomize=True, database=None,
                  suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
@@ -86,12 +87,12 @@ def golden_head(n_ticks: int = 30) -> tuple:
     """The golden lock-step log's first ``n_ticks`` ticks: (t, id, data) frames and its metadata."""
     ack = CODEC["EM_Ack"].frame_id
     frames, acks = [], 0
-    for t, fid, data, _ in ml.iter_frames(GOLDEN):
+    for t, fid, data, _ in mr.iter_frames(GOLDEN):
         frames.append((t, fid, data))
         acks += fid == ack
         if acks > n_ticks:
             break
-    return tuple(frames), ml.read_metadata(GOLDEN)
+    return tuple(frames), mr.read_metadata(GOLDEN)
 
 
 def lockstep_log(path: Path, extra=(), compression: str = "zstd", chunk_size: int = 16 * 1024) -> Path:
@@ -157,9 +158,9 @@ def with_chunk_first(path: Path, record: bytes) -> Path:
     return path
 
 
-def read_all(path: Path) -> tuple[list, ml.ReadReport]:
-    rep = ml.ReadReport()
-    return list(ml.iter_frames(path, rep)), rep
+def read_all(path: Path) -> tuple[list, mr.ReadReport]:
+    rep = mr.ReadReport()
+    return list(mr.iter_frames(path, rep)), rep
 
 
 def cli(*argv: str) -> tuple[int, str, str]:
@@ -199,7 +200,7 @@ def test_a_valid_log_reads_whole_and_replays_identical(tmp_path):
         got, rep = read_all(log)
         assert not rep.truncated and rep.rejected == 0
         assert [(t, fid, data) for t, fid, data, _ in got] == list(frames)
-        assert ml.read_metadata(log) == meta
+        assert mr.read_metadata(log) == meta
     cmp, info = replay_lockstep(log)
     assert cmp.ok and cmp.notes == [] and info["ticks_in_log"] >= 30
 
@@ -250,7 +251,7 @@ def test_a_chunk_of_zeros_is_damage_at_its_first_record(tmp_path):
 def test_an_honest_chunk_over_the_cap_is_refused_before_decompressing(tmp_path):
     f = with_chunk_first(tmp_path / "honest.mcap", chunk_record(zstd_rle(3 << 30), 3 << 30))
     (got, rep), peak = peak_bytes(lambda: read_all(f))
-    assert got == [] and rep.truncated and f"over the cap of {ml.MAX_CHUNK_BYTES}" in rep.where
+    assert got == [] and rep.truncated and f"over the cap of {mr.MAX_CHUNK_BYTES}" in rep.where
     assert peak < 16 << 20
 
 
@@ -268,8 +269,8 @@ def test_a_bomb_spread_over_many_chunks_stops_at_the_inflation_cap(tmp_path):
     f = with_chunk_first(tmp_path / "spread.mcap", one * n)
     assert f.stat().st_size < 200_000
     _got, rep = read_all(f)
-    assert rep.truncated and f"more than {ml.MAX_INFLATION}x the file's size" in rep.where
-    assert rep.messages <= (ml.MAX_CHUNK_BYTES + ml.MAX_INFLATION * f.stat().st_size) // len(rec)
+    assert rep.truncated and f"more than {mr.MAX_INFLATION}x the file's size" in rep.where
+    assert rep.messages <= (mr.MAX_CHUNK_BYTES + mr.MAX_INFLATION * f.stat().st_size) // len(rec)
 
 
 def test_an_lz4_chunk_is_bounded_too(tmp_path):
@@ -309,12 +310,12 @@ def test_a_chunk_record_over_the_record_cap_is_not_read(tmp_path):
     f = tmp_path / "sparse.mcap"
     good = lockstep_log(tmp_path / "a.mcap").read_bytes()
     at = chunks(good)[0]
-    size = ml.MAX_RECORD_BYTES + (16 << 20)
+    size = mr.MAX_RECORD_BYTES + (16 << 20)
     with open(f, "wb") as fh:    # a sparse file: the record's claimed bytes exist, and are never read
-        fh.write(good[:at] + struct.pack("<BQ", 0x06, ml.MAX_RECORD_BYTES + 1))
+        fh.write(good[:at] + struct.pack("<BQ", 0x06, mr.MAX_RECORD_BYTES + 1))
         fh.truncate(size)
     (got, rep), peak = peak_bytes(lambda: read_all(f))
-    assert got == [] and rep.truncated and f"over the cap of {ml.MAX_RECORD_BYTES}" in rep.where
+    assert got == [] and rep.truncated and f"over the cap of {mr.MAX_RECORD_BYTES}" in rep.where
     assert peak < 16 << 20
 
 
@@ -362,17 +363,17 @@ def test_channel_topics_and_metadata_that_lie(tmp_path):
         b = bytearray(buf)
         struct.pack_into("<I", b, field_at, 2 ** 32 - 1)
         f.write_bytes(bytes(b))
-        assert ml.read_metadata(f) == {}
+        assert mr.read_metadata(f) == {}
         assert len(read_all(f)[0]) == 50
     b = bytearray(buf)
     struct.pack_into("<Q", b, md + 1, 2 ** 63)
     f.write_bytes(bytes(b))
-    assert ml.read_metadata(f) == {} and read_all(f)[1].truncated
+    assert mr.read_metadata(f) == {} and read_all(f)[1].truncated
 
 
 def test_a_huge_metadata_record_is_skipped_not_read(tmp_path):
     f = write_mcap(tmp_path / "m.mcap", raw_messages(golden_head()[0][:10]), {"course": "x" * (2 << 20)})
-    assert ml.read_metadata(f) == {}
+    assert mr.read_metadata(f) == {}
     assert len(read_all(f)[0]) == 10
 
 
@@ -380,9 +381,9 @@ def test_a_fifo_a_device_or_a_directory_is_refused_without_blocking(tmp_path):
     fifo = tmp_path / "fifo.mcap"
     os.mkfifo(fifo)
     for p, why in ((fifo, "not a regular file"), (Path("/dev/zero"), "not a regular file"), (tmp_path, "cannot read log")):
-        with pytest.raises(ml.LogError, match=why):
+        with pytest.raises(mr.LogError, match=why):
             read_all(p)
-        assert ml.read_metadata(p) == {}
+        assert mr.read_metadata(p) == {}
     rc, _, err = cli("replay", str(fifo))
     assert rc == 2
     assert_one_line(rc, err, "not a regular file")
@@ -459,7 +460,7 @@ JSON_VALUES = st.recursive(
     lambda c: st.lists(c, max_size=5) | st.dictionaries(st.text(max_size=8), c, max_size=5), max_leaves=20)
 FRAME_FIELDS = st.dictionaries(
     st.sampled_from(["id", "data", "dlc", "is_fd", "is_extended", "header"]),
-    JSON_VALUES | st.integers(0, ml.MAX_CAN_ID) | st.binary(max_size=80).map(lambda b: base64.b64encode(b).decode())
+    JSON_VALUES | st.integers(0, mr.MAX_CAN_ID) | st.binary(max_size=80).map(lambda b: base64.b64encode(b).decode())
     | st.lists(st.integers(-5, 300), max_size=70) | st.integers(0, 70), max_size=6)
 
 
@@ -467,13 +468,13 @@ FRAME_FIELDS = st.dictionaries(
 @given(FRAME_FIELDS, JSON_VALUES, st.binary(max_size=200))
 def test_parse_frame_on_anything_returns_a_valid_frame_or_says_why(obj, junk, raw):
     for data in (orjson.dumps(obj), orjson.dumps(junk), raw):
-        got = ml.parse_frame(data)
+        got = mr.parse_frame(data)
         if isinstance(got, str):
             assert got and "\n" not in got
             continue
         fid, payload, d = got
-        assert type(fid) is int and 0 <= fid <= ml.MAX_CAN_ID and len(payload) <= ml.MAX_CAN_DATA
-        assert d.get("dlc") is None or 0 <= d["dlc"] <= ml.MAX_CAN_DATA
+        assert type(fid) is int and 0 <= fid <= mr.MAX_CAN_ID and len(payload) <= mr.MAX_CAN_DATA
+        assert d.get("dlc") is None or 0 <= d["dlc"] <= mr.MAX_CAN_DATA
 
 
 # -- values that would size arrays or sleeps ------------------------------------------------------------
@@ -601,7 +602,7 @@ def test_a_log_cut_anywhere_gives_what_it_holds_and_ends(tmp_path):
         f.write_bytes(full[:cut])
         try:
             got, rep = read_all(f)
-        except ml.LogError as exc:
+        except mr.LogError as exc:
             assert cut < 8 and ("empty" in str(exc) or "not an MCAP" in str(exc))
             continue
         assert rep.truncated and len(got) >= last
@@ -617,7 +618,7 @@ HOSTILE_INTS = st.sampled_from([0, 1, 7, 8, 9, 21, 22, 23, 255, 2 ** 16 - 1, 2 *
 def base_logs() -> tuple[bytes, ...]:
     d = Path(tempfile.mkdtemp(prefix="hostile-base-"))
     frames, meta = golden_head(12)
-    msgs = raw_messages(frames) + [(ml.STATE_TOPIC, frames[-1][0], b'{"tick": 3, "ecu_mode": 1}')]
+    msgs = raw_messages(frames) + [(ms.STATE_TOPIC, frames[-1][0], b'{"tick": 3, "ecu_mode": 1}')]
     return tuple(write_mcap(d / f"b{c}.mcap", msgs, meta, compression=c, chunk_size=3000).read_bytes()
                  for c in ("zstd", ""))
 
@@ -668,8 +669,8 @@ def _every_reader(path: Path) -> None:
         except OpenerError as exc:
             assert "\n" not in str(exc)
     attempt(lambda: read_all(path))
-    assert isinstance(ml.read_metadata(path), dict)
-    attempt(lambda: split_ticks(path, ml.ReadReport()))
+    assert isinstance(mr.read_metadata(path), dict)
+    attempt(lambda: split_ticks(path, mr.ReadReport()))
     attempt(lambda: list(McapReader(str(path))))
     attempt(lambda: replay_lockstep(path))
     attempt(lambda: ta.analyse([ta.read_run(path, CODEC)]))

@@ -32,7 +32,8 @@ websockets_sync = pytest.importorskip("websockets.sync.client")
 
 from dbc.codec import default_codec  # noqa: E402
 from vehicle_sim.bench.logs.live import BURST, RATE_HZ, LiveView, parse_address  # noqa: E402
-from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, RAW_TOPIC, frame_records, iter_frames, iter_messages  # noqa: E402
+from vehicle_sim.bench.logs.mcap_reader import iter_frames, iter_messages  # noqa: E402
+from vehicle_sim.bench.logs.mcap_schema import EVENT_TOPIC, RAW_TOPIC, frame_records  # noqa: E402
 
 SUBPROTOCOLS = ["foxglove.sdk.v1"]
 TORQUE, INV_F = "/can/EM_TorqueCmd", "/can/INV_F_Status"

@@ -37,7 +37,8 @@ websockets_sync = pytest.importorskip("websockets.sync.client")
 websockets_exceptions = pytest.importorskip("websockets.exceptions")
 
 from vehicle_sim.bench.logs.live import LiveView  # noqa: E402
-from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, iter_messages  # noqa: E402
+from vehicle_sim.bench.logs.mcap_reader import iter_messages  # noqa: E402
+from vehicle_sim.bench.logs.mcap_schema import EVENT_TOPIC  # noqa: E402
 
 SUBPROTOCOLS = ["foxglove.sdk.v1"]
 URL_LINE = re.compile(r"live view on (ws://\S+) \(Foxglove")

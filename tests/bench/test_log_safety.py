@@ -22,7 +22,7 @@ import can
 import pytest
 from mcap.reader import make_reader
 
-from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames
+from vehicle_sim.bench.logs.mcap_reader import ReadReport, iter_frames
 from vehicle_sim.bench.rig.config import default_log_path
 from vehicle_sim.commands import main
 

@@ -12,20 +12,9 @@ import pytest
 
 from dbc.codec import default_codec
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, ack_data, sync_data
-from vehicle_sim.bench.logs.mcap_log import (
-    EVENT_TOPIC,
-    MAX_PENDING_FRAMES,
-    RAW_LAYOUTS,
-    RAW_TOPIC,
-    STATE_TOPIC,
-    TICK_NS,
-    WINDOW_NS,
-    McapLog,
-    ReadReport,
-    event_text,
-    iter_frames,
-    iter_messages,
-)
+from vehicle_sim.bench.logs.mcap_reader import ReadReport, iter_frames, iter_messages
+from vehicle_sim.bench.logs.mcap_schema import EVENT_TOPIC, RAW_TOPIC, STATE_TOPIC, event_text
+from vehicle_sim.bench.logs.mcap_writer import MAX_PENDING_FRAMES, RAW_LAYOUTS, TICK_NS, WINDOW_NS, McapLog
 
 CODEC = default_codec()
 SYNC, ACK = CODEC["SIM_Sync"].frame_id, CODEC["EM_Ack"].frame_id

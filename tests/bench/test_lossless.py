@@ -18,7 +18,8 @@ import pytest
 
 from dbc.codec import default_codec
 from tests.netns import NETNS, NETNS_WHY, netns_ok
-from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, RECORDING_METADATA, iter_messages, read_metadata
+from vehicle_sim.bench.logs.mcap_reader import iter_messages, read_metadata
+from vehicle_sim.bench.logs.mcap_schema import EVENT_TOPIC, RECORDING_METADATA
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(not sys.platform.startswith("linux") or not netns_ok(), reason=NETNS_WHY)]
 

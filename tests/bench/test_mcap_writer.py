@@ -1,4 +1,4 @@
-"""The recorder's own way of adding messages to an MCAP file (mcap_log.message_adder) writes
+"""The recorder's own way of adding messages to an MCAP file (mcap_fast.message_adder) writes
 the file the mcap library's ``Writer.add_message`` writes, byte for byte, and the log's
 readers read it."""
 
@@ -10,7 +10,8 @@ import random
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, IndexType, Writer
 
-from vehicle_sim.bench.logs.mcap_log import message_adder, raw_json, raw_record
+from vehicle_sim.bench.logs.mcap_fast import message_adder
+from vehicle_sim.bench.logs.mcap_schema import raw_json, raw_record
 
 
 def _file(fast: bool, messages, chunk_size: int) -> bytes:

@@ -15,7 +15,7 @@ import pytest
 from dbc import load_database
 from dbc.codec import default_codec
 from tests.netns import netns_ok
-from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames, iter_messages
+from vehicle_sim.bench.logs.mcap_reader import ReadReport, iter_frames, iter_messages
 
 SIM_KEYS = {"cycle", "strategy", "duration_s", "distance_km", "dsoc_pct", "energy_kwh", "kwh_per_100km", "switches",
             "switches_per_s", "min_dt_s", "speed_rms_error_kmh", "wall_s", "log"}

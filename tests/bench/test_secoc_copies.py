@@ -27,7 +27,8 @@ import pytest
 from dbc.codec import default_codec
 from firmware_py.core.signals import EcuMode
 from tests.netns import NETNS, NETNS_WHY, netns_ok
-from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, STATE_TOPIC, iter_messages
+from vehicle_sim.bench.logs.mcap_reader import iter_messages
+from vehicle_sim.bench.logs.mcap_schema import EVENT_TOPIC, STATE_TOPIC
 from vehicle_sim.bench.rig.fault_matrix import rear_torque_by_tick
 
 COPIES = ("--fault", "copy:SIM_FvSync@0,times={n}", "--fault", "copy:EM_FvSync@0,times={n}")

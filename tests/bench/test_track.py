@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dbc.codec import default_codec
-from vehicle_sim.bench.logs.mcap_log import McapLog
+from vehicle_sim.bench.logs.mcap_writer import McapLog
 from vehicle_sim.bench.studies import track_analysis as ta
 from vehicle_sim.driving.courses import CourseError, CourseRun, TrackVariation, get_course, load_course_file, speed_plan
 
@@ -256,7 +256,7 @@ def track_logs(tmp_path_factory, opener_process):
 
 
 def test_track_records_one_log_per_run_with_its_driver(track_logs):
-    from vehicle_sim.bench.logs.mcap_log import read_metadata
+    from vehicle_sim.bench.logs.mcap_reader import read_metadata
 
     reps, _ = track_logs
     assert [r["run"] for r in reps] == [1, 2] and [r["driver_seed"] for r in reps] == [3, 4]

@@ -14,7 +14,7 @@ import pytest
 
 from dbc.bus.opening import default_bus_available
 from dbc.codec import default_codec
-from vehicle_sim.bench.logs.mcap_log import LogError, ReadReport, iter_frames, read_metadata
+from vehicle_sim.bench.logs.mcap_reader import LogError, ReadReport, iter_frames, read_metadata
 
 pytestmark = [pytest.mark.vcan,
               pytest.mark.skipif(not default_bus_available(), reason="no SocketCAN vcan0 here (see scripts/vcan_vm.sh)")]
@@ -268,7 +268,7 @@ def test_pyxcp_measures_and_calibrates_the_ecu_over_vcan0(tmp_path, root):
     pytest.importorskip("pya2l")
     import orjson
 
-    from vehicle_sim.bench.logs.mcap_log import iter_messages
+    from vehicle_sim.bench.logs.mcap_reader import iter_messages
     from vehicle_sim.bench.logs.replay import replay_lockstep
 
     a2l, log, out = tmp_path / "em.a2l", tmp_path / "xcp.mcap", tmp_path / "session.json"

@@ -31,7 +31,7 @@ import pytest
 from dbc.bus.keys import load_keys
 from firmware_py.core.calibration import load_calibration
 from firmware_py.xcp.image import Layout
-from firmware_py.xcp.slave import (
+from firmware_py.xcp.protocol import (
     ERR_ACCESS_LOCKED,
     ERR_CMD_BUSY,
     ERR_MEMORY_OVERFLOW,
@@ -138,7 +138,7 @@ def torque_by_tick(log: Path) -> tuple[dict[int, tuple[float, float]], list[int]
 
     The k-th EM_TorqueCmd on the bus is the command of the k-th tick the ECU stepped (/ecu/state's,
     one each in lock-step)."""
-    from vehicle_sim.bench.logs.mcap_log import iter_messages
+    from vehicle_sim.bench.logs.mcap_reader import iter_messages
 
     states = [orjson.loads(d) for _, _, d in iter_messages(log, {"/ecu/state"})]
     cmds = [orjson.loads(d) for _, _, d in iter_messages(log, {"/can/EM_TorqueCmd"})]

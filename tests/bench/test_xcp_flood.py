@@ -55,7 +55,7 @@ def test_a_2khz_short_upload_flood_from_a_third_node_leaves_the_ecu_normal(tmp_p
     # One timeout of each input at most: the run's end, when the plant has stopped and the ECU's clock has
     # not (an attack-free run has the same); the flood's were many, and DEGRADED.
     assert all(reasons.get("timeout", 0) <= 1 for reasons in rep.get("ecu_rejected", {}).values()), rep.get("ecu_rejected")
-    from vehicle_sim.bench.logs.mcap_log import iter_messages
+    from vehicle_sim.bench.logs.mcap_reader import iter_messages
 
     modes = [orjson.loads(d)["ecu_mode"] for _, _, d in iter_messages(log, {"/ecu/state"})]
     normal = [i for i, m in enumerate(modes) if m == 1]

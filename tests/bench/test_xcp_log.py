@@ -20,7 +20,8 @@ from mcap.writer import Writer
 
 from firmware_py.core.calibration import load_calibration
 from firmware_py.xcp.image import Layout
-from vehicle_sim.bench.logs.mcap_log import CALIBRATION_SCHEMA, CALIBRATION_TOPIC, LogError
+from vehicle_sim.bench.logs.mcap_reader import LogError
+from vehicle_sim.bench.logs.mcap_schema import CALIBRATION_SCHEMA, CALIBRATION_TOPIC
 from vehicle_sim.bench.logs.replay import replay_lockstep
 
 LAY = Layout(load_calibration())

@@ -90,7 +90,7 @@ def offline_switch_ticks() -> dict[str, list[int]]:
 
 
 def _check_session(log: Path, session: dict, offline: dict[str, list[int]], a2l_epk: str) -> int:
-    from vehicle_sim.bench.logs.mcap_log import iter_messages
+    from vehicle_sim.bench.logs.mcap_reader import iter_messages
 
     assert session["id"] == a2l_epk and session["before"] == {"BM13.alpha_nm": 40.0, "BM13.beta_nm": 10.0}
     assert session["after"] == {"BM13.alpha_nm": 20.0, "BM13.beta_nm": 5.0}

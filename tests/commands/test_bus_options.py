@@ -22,7 +22,7 @@ from can.interfaces import virtual
 from dbc.bus.options import add_bus_args, bus_argv, configured
 from dbc.common.cli import OneLineParser
 from tests.netns import netns_ok
-from vehicle_sim.bench.logs.mcap_log import iter_messages, read_metadata
+from vehicle_sim.bench.logs.mcap_reader import iter_messages, read_metadata
 
 BUS_COMMANDS = {"run": ["run", "--cycle", "nedc"], "track": ["track", "--course", "1", "--strategy", "BM5"],
                 "replay": ["replay", "x.mcap"], "record": ["record", "x.mcap"], "ecu": ["ecu"],

@@ -21,7 +21,7 @@ import pytest
 from mcap.writer import CompressionType, Writer
 
 from dbc.common.pycan import mf4_module
-from vehicle_sim.bench.logs.mcap_log import ReadReport, iter_frames
+from vehicle_sim.bench.logs.mcap_reader import ReadReport, iter_frames
 
 TICK = 0.01
 SUFFIXES = (".asc", ".blf", ".log", ".trc", ".csv", ".mf4")

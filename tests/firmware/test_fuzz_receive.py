@@ -126,7 +126,8 @@ def test_the_plant_takes_any_traffic(frames):
 @given(frames=st.lists(st.tuples(frame_ids, payloads, st.booleans()), min_size=1, max_size=20))
 @settings(max_examples=60, deadline=None)
 def test_the_recorder_writes_any_traffic(tmp_path_factory, frames):
-    from vehicle_sim.bench.logs.mcap_log import McapLog, ReadReport, iter_frames
+    from vehicle_sim.bench.logs.mcap_reader import ReadReport, iter_frames
+    from vehicle_sim.bench.logs.mcap_writer import McapLog
 
     path = tmp_path_factory.mktemp("fuzz") / "f.mcap"
     log = McapLog(path, CODEC)

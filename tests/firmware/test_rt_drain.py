@@ -17,7 +17,7 @@ from firmware_py import runtime as rtmod
 from firmware_py.core.calibration import load_calibration
 from firmware_py.core.energy_manager import EnergyManager
 from firmware_py.core.signals import EcuMode
-from vehicle_sim.bench.logs.mcap_log import iter_frames
+from vehicle_sim.bench.logs.mcap_reader import iter_frames
 
 
 class SlowReader:

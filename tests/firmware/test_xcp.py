@@ -23,7 +23,7 @@ from firmware_py.core.energy_manager import EnergyManager
 from firmware_py.core.signals import EcuMode, Inputs, Outputs
 from firmware_py.core.split import lookup
 from firmware_py.xcp.image import CAL_BASE, MEAS_BASE
-from firmware_py.xcp.slave import (
+from firmware_py.xcp.protocol import (
     ERR_ACCESS_DENIED,
     ERR_CMD_SYNTAX,
     ERR_CMD_UNKNOWN,
@@ -32,9 +32,9 @@ from firmware_py.xcp.slave import (
     ERR_RES_TEMP_NOT_ACCESSIBLE,
     ERR_SEQUENCE,
     ERR_WRITE_PROTECTED,
-    ecu_slave,
     unlock_key,
 )
+from firmware_py.xcp.slave import ecu_slave
 
 CAL = load_calibration()
 

@@ -15,7 +15,7 @@ from dbc.bus.keys import load_keys
 from firmware_py.core.calibration import load_calibration
 from firmware_py.core.energy_manager import EnergyManager
 from firmware_py.core.signals import EcuMode, Inputs
-from firmware_py.xcp.slave import (
+from firmware_py.xcp.protocol import (
     ERR_ACCESS_LOCKED,
     ERR_CMD_BUSY,
     ERR_MEMORY_OVERFLOW,
@@ -24,9 +24,9 @@ from firmware_py.xcp.slave import (
     ERR_SEQUENCE,
     ERR_WRITE_PROTECTED,
     LOCKOUT_S,
-    ecu_slave,
     unlock_key,
 )
+from firmware_py.xcp.slave import ecu_slave
 
 CAL = load_calibration()
 KEY = load_keys().keys["XCP"]

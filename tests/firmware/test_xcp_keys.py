@@ -10,7 +10,7 @@ from pathlib import Path
 from dbc.bus.keys import load_keys
 from firmware_py.core.calibration import load_calibration
 from firmware_py.core.energy_manager import EnergyManager
-from firmware_py.xcp.slave import unlock_key
+from firmware_py.xcp.protocol import unlock_key
 
 ROOT = Path(__file__).resolve().parents[2]
 

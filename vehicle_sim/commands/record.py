@@ -11,7 +11,7 @@ from dbc.bus.opening import open_bus
 from dbc.bus.options import VIRTUAL_REACH, BusError, add_bus_args, describe, resolve, virtual_alone
 from dbc.common.cli import MAX_DURATION_S, positive_float
 from dbc.common.errors import EXIT_FAILED, EXIT_OK, EXIT_USAGE
-from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
+from vehicle_sim.bench.logs.mcap_writer import McapLog, RecordingError
 from vehicle_sim.commands.options import SignalStop, refuse_existing_log
 
 

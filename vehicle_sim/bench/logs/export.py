@@ -3,7 +3,7 @@
 ``.asc`` and ``.blf`` (Vector CANalyzer/CANoe), ``.log`` (can-utils' candump/canplayer),
 ``.trc`` (PEAK PCAN-View), ``.csv`` (python-can's own) and ``.mf4`` (ASAM MDF 4 bus
 logging: asammdf, ETAS INCA/MDA; needs the ``mf4`` extra). The frames are
-``/can/raw``'s (``mcap_log.iter_frames``), in file order, at their log time (a
+``/can/raw``'s (``mcap_reader.iter_frames``), in file order, at their log time (a
 lock-step log's simulated time) or their receive time (``publish_time``).
 
 Where the file is written until it is complete (``_stage``): a crash - SIGKILL, the
@@ -53,7 +53,8 @@ import numpy as np
 
 from dbc.common.errors import EXIT_FAILED, OpenerError
 from dbc.common.pycan import mf4_module
-from vehicle_sim.bench.logs.mcap_log import RAW_TOPIC, LogError, ReadReport, iter_frames, read_metadata
+from vehicle_sim.bench.logs.mcap_reader import LogError, ReadReport, iter_frames, read_metadata
+from vehicle_sim.bench.logs.mcap_schema import RAW_TOPIC
 
 MF4_INSTALL = "pip install 'opener-hil[mf4]'"
 MAX_CHANNELS = 255   # distinct buses (header.frame_id) a numbered format gets: MDF's BusChannel is one byte
@@ -483,7 +484,7 @@ def _export(log: Path, out: Path, fmt: Format, base: str, overwrite: bool, stop:
 
 @contextlib.contextmanager
 def _shown_log_errors(log: Path) -> Iterator[None]:
-    """mcap_log's errors start with the log's name as it is: here as ``shown`` shows it."""
+    """mcap_reader's errors start with the log's name as it is: here as ``shown`` shows it."""
     try:
         yield
     except LogError as exc:

@@ -58,7 +58,7 @@ from typing import Any
 import orjson
 
 from dbc.common.errors import EXIT_USAGE, OpenerError
-from vehicle_sim.bench.logs.mcap_log import EVENT_TOPIC, RAW_TOPIC, bus_channels, frame_records
+from vehicle_sim.bench.logs.mcap_schema import EVENT_TOPIC, RAW_TOPIC, bus_channels, frame_records
 
 RATE_HZ = 200.0
 """Messages a wall-clock second per topic, on average (the pacing rule above)."""

@@ -17,7 +17,8 @@ from typing import Any
 import can
 from can.io.generic import MessageReader, MessageWriter
 
-from vehicle_sim.bench.logs.mcap_log import LogError, McapLog, ReadReport, iter_frames
+from vehicle_sim.bench.logs.mcap_reader import LogError, ReadReport, iter_frames
+from vehicle_sim.bench.logs.mcap_writer import McapLog
 
 
 def _path(file: Any):

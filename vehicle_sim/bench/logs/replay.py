@@ -46,13 +46,8 @@ from firmware_py.xcp.image import Layout
 from firmware_py.xcp.slave import XcpSlave, ecu_slave
 from vehicle_sim.bench.logs.authenticity import LogAuthenticity
 from vehicle_sim.bench.logs.losses import CounterGaps
-from vehicle_sim.bench.logs.mcap_log import (
-    CALIBRATION_TOPIC,
-    LogError,
-    ReadReport,
-    iter_messages,
-    read_metadata,
-)
+from vehicle_sim.bench.logs.mcap_reader import LogError, ReadReport, iter_messages, read_metadata
+from vehicle_sim.bench.logs.mcap_schema import CALIBRATION_TOPIC
 from vehicle_sim.bench.logs.ticks import MAX_GAP_S, MAX_RUN_S, Completeness, TickClock, completeness, split_ticks
 
 

@@ -22,7 +22,9 @@ from dbc.common.units import TICK_S
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, read_sync
 from vehicle_sim.bench.logs.authenticity import LogAuthenticity
 from vehicle_sim.bench.logs.losses import Completeness, CounterGaps
-from vehicle_sim.bench.logs.mcap_log import MAX_TICK_JUMP, RECORDING_METADATA, ReadReport, iter_frames, read_metadata
+from vehicle_sim.bench.logs.mcap_reader import ReadReport, iter_frames, read_metadata
+from vehicle_sim.bench.logs.mcap_schema import RECORDING_METADATA
+from vehicle_sim.bench.logs.mcap_writer import MAX_TICK_JUMP
 
 HELLO, TICK, RETRY, STOP = "hello", "tick", "retry", "stop"
 TICK_NS = round(TICK_S * 1e9)

@@ -22,7 +22,7 @@ from firmware_py.core.energy_manager import EnergyManager
 from firmware_py.runtime import EcuRuntime
 from firmware_py.xcp.slave import XcpSlave, ecu_slave, load_xcp_key
 from vehicle_sim.bench.logs import live as live_view
-from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
+from vehicle_sim.bench.logs.mcap_writer import McapLog, RecordingError
 from vehicle_sim.bench.rig import progress as rig_progress
 from vehicle_sim.bench.rig.attacker import Attacker
 from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance, recorder_keys

@@ -44,15 +44,8 @@ from dbc.codec import Codec, default_codec
 from dbc.common.units import RPM, TICK_S
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_sync
 from firmware_py.core.signals import EcuMode
-from vehicle_sim.bench.logs.mcap_log import (
-    EVENT_TOPIC,
-    STATE_TOPIC,
-    ReadReport,
-    event_text,
-    iter_frames,
-    iter_messages,
-    read_metadata,
-)
+from vehicle_sim.bench.logs.mcap_reader import ReadReport, iter_frames, iter_messages, read_metadata
+from vehicle_sim.bench.logs.mcap_schema import EVENT_TOPIC, STATE_TOPIC, event_text
 from vehicle_sim.bench.logs.ticks import split_ticks
 from vehicle_sim.bench.rig import session
 from vehicle_sim.bench.rig.config import RigConfig, RigError

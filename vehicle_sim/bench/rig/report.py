@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 
 from dbc.bus.filters import passes_filters
-from vehicle_sim.bench.logs.mcap_log import McapLog
+from vehicle_sim.bench.logs.mcap_writer import McapLog
 from vehicle_sim.bench.rig.config import RigConfig
 
 

@@ -22,7 +22,7 @@ from dbc.bus.faults import attack_faults, faults_from_args
 from dbc.bus.opening import open_bus
 from dbc.bus.options import bus_argv, describe
 from vehicle_sim.bench.logs import live as live_view
-from vehicle_sim.bench.logs.mcap_log import McapLog, RecordingError
+from vehicle_sim.bench.logs.mcap_writer import McapLog, RecordingError
 from vehicle_sim.bench.rig import progress as rig_progress
 from vehicle_sim.bench.rig.attacker import LISTENING
 from vehicle_sim.bench.rig.config import RigConfig, RigError, log_provenance, recorder_keys

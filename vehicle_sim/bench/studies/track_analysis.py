@@ -42,7 +42,8 @@ from dbc.common.errors import OpenerError
 from dbc.common.units import TICK_S
 from dbc.lockstep import read_sync
 from vehicle_sim.bench.logs.losses import CounterGaps
-from vehicle_sim.bench.logs.mcap_log import RAW_TOPIC, LogError, ReadReport, iter_frames, read_metadata
+from vehicle_sim.bench.logs.mcap_reader import LogError, ReadReport, iter_frames, read_metadata
+from vehicle_sim.bench.logs.mcap_schema import RAW_TOPIC
 from vehicle_sim.bench.logs.ticks import MAX_GAP_S, MAX_RUN_S, STOP, TICK, TICK_NS, TickClock, completeness
 from vehicle_sim.loop.metrics import J_PER_KWH, switch_times
 
