@@ -4,7 +4,7 @@
     python scripts/attack_figures.py [--out FILE.md] [--workdir DIR] [--json]
 
 Each attack runs for 10 s (15 to 25 s) in a 35 s NEDC run, embedded and in lock-step (the fault
-matrix's "attack:" scenarios, vehicle_sim/bench/rig/fault_matrix.py), once on
+matrix's "attack:" scenarios, vehicle_sim/bench/rig/fault_matrix/scenarios.py), once on
 tests/data/opener_e2e_only.dbc (the matrix as the attacker found it: CRC and alive counter only)
 and once on dbc/opener.dbc; a forged STOP also as the single frame that ended a run. Every figure is
 read from the run's log: the frames the attacker injected, what the receiving node rejected by
@@ -23,7 +23,9 @@ import tempfile
 from pathlib import Path
 
 from dbc.common.cli import OneLineParser
-from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, baseline_run, receiver, run_codec, run_scenario, scenario
+from vehicle_sim.bench.rig.fault_matrix.judge import receiver, run_codec
+from vehicle_sim.bench.rig.fault_matrix.run import baseline_run, run_scenario
+from vehicle_sim.bench.rig.fault_matrix.scenarios import SCENARIOS, scenario
 
 E2E_ONLY = Path(__file__).resolve().parents[1] / "tests" / "data" / "opener_e2e_only.dbc"
 MATRICES = (("E2E only", E2E_ONLY), ("SecOC", None))

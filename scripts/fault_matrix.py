@@ -10,7 +10,7 @@ Columns: scenario, the reaction seen (mode changes at +ticks after the fault's
 start), time to the safe state in 10 ms ticks (ECU: its torque commands at
 zero; plant: traction off after its last valid command), frames rejected by
 reason, whether the run completed or stopped cleanly, and the checks against
-the scenario's expected reaction (vehicle_sim/bench/rig/fault_matrix.py). Exits 1
+the scenario's expected reaction (vehicle_sim/bench/rig/fault_matrix/scenarios.py). Exits 1
 if a check fails. The attacks (scenarios named "attack: ...") compare the rear torque
 with an attack-free embedded run of the same cycle, made once (or ``--baseline LOG``).
 """
@@ -29,7 +29,9 @@ from dbc.bus.options import BusError, add_bus_args, configured, describe
 from dbc.codec import load_rig_codec
 from dbc.common.cli import OneLineParser
 from vehicle_sim.bench.logs.mcap_reader import LogError, read_metadata
-from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, format_matrix, outcome_dict, run_scenario
+from vehicle_sim.bench.rig.fault_matrix.report import format_matrix, outcome_dict
+from vehicle_sim.bench.rig.fault_matrix.run import run_scenario
+from vehicle_sim.bench.rig.fault_matrix.scenarios import SCENARIOS
 
 
 def main() -> int:
@@ -102,7 +104,7 @@ def main() -> int:
             "fault's start (*reaction*: the ECU's mode changes; *normal +n after*: ticks after the fault's end), "
             "*safe state*: ECU torque commands at zero / the plant's traction off after its last valid command; "
             "*rejected*: frames rejected by reason (ECU, and the plant's prefixed); *check*: the scenario's "
-            "expected reaction (vehicle_sim/bench/rig/fault_matrix.py) held. The rows named *attack:* are a third node "
+            "expected reaction (vehicle_sim/bench/rig/fault_matrix/scenarios.py) held. The rows named *attack:* are a third node "
             "on the bus (vehicle_sim/bench/rig/attacker.py): every frame it injected must be rejected for its reason "
             "(*rejected*: *plant bad_mac* a forged command, *plant stale* a replayed one, *sync bad_mac* a forged "
             "STOP, *plant foreign* a 29-bit, error or FD frame), and the plant's rear torque per tick must stay within "

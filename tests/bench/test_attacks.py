@@ -29,15 +29,9 @@ from tests.netns import NETNS, netns_ok
 from vehicle_sim.bench.logs.mcap_reader import iter_messages
 from vehicle_sim.bench.logs.mcap_schema import EVENT_TOPIC, STATE_TOPIC
 from vehicle_sim.bench.rig.attacker import Attacker
-from vehicle_sim.bench.rig.fault_matrix import (
-    SCENARIOS,
-    attack_events,
-    baseline_run,
-    rear_torque_by_tick,
-    run_codec,
-    run_scenario,
-    scenario,
-)
+from vehicle_sim.bench.rig.fault_matrix.judge import attack_events, rear_torque_by_tick, run_codec
+from vehicle_sim.bench.rig.fault_matrix.run import baseline_run, run_scenario
+from vehicle_sim.bench.rig.fault_matrix.scenarios import SCENARIOS, scenario
 
 E2E_ONLY = str(Path(__file__).resolve().parents[1] / "data" / "opener_e2e_only.dbc")  # from any cwd
 WINDOW = range(1500, 2500)       # the attacks' ticks: 15 to 25 s

@@ -14,7 +14,9 @@ import sys
 import pytest
 
 from tests.netns import NETNS, netns_ok
-from vehicle_sim.bench.rig.fault_matrix import SCENARIOS, TIMING_PREFIX, run_scenario
+from vehicle_sim.bench.rig.fault_matrix.judge import TIMING_PREFIX
+from vehicle_sim.bench.rig.fault_matrix.run import run_scenario
+from vehicle_sim.bench.rig.fault_matrix.scenarios import SCENARIOS
 
 # The attacks (scenarios "attack: ...") run in test_attacks.py, all of them in one run per topology,
 # judged by the same code, against one attack-free run shared by its tests.

@@ -29,7 +29,7 @@ from firmware_py.core.signals import EcuMode
 from tests.netns import NETNS, NETNS_WHY, netns_ok
 from vehicle_sim.bench.logs.mcap_reader import iter_messages
 from vehicle_sim.bench.logs.mcap_schema import EVENT_TOPIC, STATE_TOPIC
-from vehicle_sim.bench.rig.fault_matrix import rear_torque_by_tick
+from vehicle_sim.bench.rig.fault_matrix.judge import rear_torque_by_tick
 
 COPIES = ("--fault", "copy:SIM_FvSync@0,times={n}", "--fault", "copy:EM_FvSync@0,times={n}")
 DURATION = 20.0        # NEDC: standing for 11 s, then the first acceleration (torque to disturb)

@@ -199,7 +199,8 @@ def test_process_killed_in_lockstep(name, tmp_path):
     15 s, and a shorter acknowledgement timeout) because an emulated guest steps ~30 ticks/s."""
     import dataclasses
 
-    from vehicle_sim.bench.rig.fault_matrix import run_scenario, scenario
+    from vehicle_sim.bench.rig.fault_matrix.run import run_scenario
+    from vehicle_sim.bench.rig.fault_matrix.scenarios import scenario
 
     sc = scenario(name)
     node = sc.faults[0].split(":")[1].split("@")[0]
@@ -241,7 +242,8 @@ def test_attacks_over_vcan0_are_rejected(tmp_path):
     error filter), so those two are udp_multicast's there."""
     import dataclasses
 
-    from vehicle_sim.bench.rig.fault_matrix import run_scenario, scenario
+    from vehicle_sim.bench.rig.fault_matrix.run import run_scenario
+    from vehicle_sim.bench.rig.fault_matrix.scenarios import scenario
 
     sc = scenario("attack: all at once (two processes)")
     faults = ("spoof:EM_TorqueCmd@2-3", "replay:EM_TorqueCmd@2-3", "spoof:VEH_Pedals@2-3", "forge-stop@2-3",

@@ -1,12 +1,8 @@
-"""The fault matrix: each scenario a run of the rig with faults injected, and its expected reaction.
+"""Judging a fault-matrix run: its reaction read back from its MCAP log, checked against its scenario.
 
-A scenario is a closed-loop run (``opener run``) with ``--fault`` specs; the
-reaction is read back from the run's MCAP log - the ECU's state per step
-(/ecu/state), the plant's frames per tick, the plant's report - so it is
-measured the same way for one process or two. Times are in lock-step ticks
-(10 ms) from the fault's start.
-
-What is checked for every scenario:
+``run`` makes a run's ``Outcome`` (it completed or stopped, the rig's report);
+``analyse`` fills in what the run's log shows and ``judge`` checks it against
+the scenario's ``Expect``. What is checked for every scenario:
 
 * the worst ECU mode reached, and when (``degraded``/``safe stop`` at +n ticks);
 * the time to the safe state: ECU torque commands at zero (SAFE_STOP ramp),
@@ -16,30 +12,28 @@ What is checked for every scenario:
 * frames rejected, by reason, on both sides;
 * the run completed, or stopped cleanly with a one-line reason (no traceback).
 
-An attack (spoof, replay, forge-stop: a third node on the bus, ``attacker.py``) is
+An attack (spoof, replay, forge-stop: a third node on the bus, ``rig/attacker.py``) is
 judged from the log's events alone: the attacker's count of what it injected
 ("attack-report") against what each node rejected, by message and reason
 ("rejected"), and the plant's rear torque per tick against an attack-free run of
 the same cycle (lock-step is deterministic: the same tick, the same torque).
+
+Its own module: everything here reads a finished log (the run's, and for an
+attack the baseline's) and none of it starts a rig; ``run`` does, then hands
+the log here.
 """
 
 from __future__ import annotations
 
 import hashlib
-import math
 import re
-import tempfile
-import threading
-import time
-import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypedDict, TypeGuard
+from typing import TypeGuard
 
 import orjson
 
 from dbc import load_database
-from dbc.bus.faults import ATTACK_KINDS, parse_fault
 from dbc.codec import Codec, default_codec
 from dbc.common.units import RPM, TICK_S
 from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_sync
@@ -47,8 +41,7 @@ from firmware_py.core.signals import EcuMode
 from vehicle_sim.bench.logs.mcap_reader import ReadReport, iter_frames, iter_messages, read_metadata
 from vehicle_sim.bench.logs.mcap_schema import EVENT_TOPIC, STATE_TOPIC, event_text
 from vehicle_sim.bench.logs.ticks import split_ticks
-from vehicle_sim.bench.rig import session
-from vehicle_sim.bench.rig.config import RigConfig, RigError
+from vehicle_sim.bench.rig.fault_matrix.scenarios import ATTACK_REASONS, MODE_NAMES, Scenario
 from vehicle_sim.plant.parameters import load_params
 from vehicle_sim.plant.pmsm import PMSM, T_REF_C
 
@@ -56,183 +49,6 @@ from vehicle_sim.plant.pmsm import PMSM, T_REF_C
 TRACTION_OFF = re.compile(r"since tick (\d{1,10}|None); at tick (\d{1,10}) traction off")
 COMMANDS_BACK = re.compile(r"commands back at tick (\d{1,10})\b")
 PLANT_LAG_TICKS = 20   # 9 time constants of the 20 ms torque lag: 210 Nm below the 0.05 Nm resolution
-MODE_NAMES = {m.value: m.name.lower() for m in EcuMode}
-
-
-@dataclass(frozen=True)
-class Expect:
-    worst_mode: EcuMode = EcuMode.NORMAL       # the worst mode the ECU must reach (and not exceed)
-    safe_within: int | None = None             # ECU torque at zero within this many ticks of the fault
-    plant_safe_within: int | None = None       # the plant's traction off within this many ticks
-    ramp_within: int | None = 10               # SAFE_STOP entry -> torque zero (100 ms)
-    completed: bool = True                     # else: a clean stop (an error naming what happened)
-    stop_mentions: str = ""                    # ... whose message contains this
-    recovers: bool = True                      # NORMAL again before the end
-    rejected: tuple[str, ...] = ()             # reasons that must have been counted (ECU or plant)
-    stator_flagged: str = ""                   # "front" / "rear": that stator reading must be flagged
-    stator_within_s: float | None = None
-    clamped: bool = False                      # the plant must have clamped commands beyond its envelope
-    send_retries: bool = False                 # sends must have been retried
-    foreign: bool = False                      # foreign frames must have been counted
-    step_kept: bool = False                    # two processes, real time: no ECU overrun while the fault acts
-    attack_rejected: bool = False              # every frame the attacker injected rejected, for the attack's reason
-    torque_kept_nm: float | None = None        # the plant's rear torque in the window within this of an attack-free run
-
-
-@dataclass(frozen=True)
-class Scenario:
-    name: str
-    faults: tuple[str, ...]
-    reaction: str                              # the expected reaction, in words
-    expect: Expect
-    cycle: str = "nedc"
-    duration_s: float = 30.0
-    strategy: str = "BM13"
-    mode: str = "lockstep"
-    processes: bool = False                    # needs two real processes (a kill; real-time step keeping)
-
-    @property
-    def fault_tick(self) -> int:
-        return min(int(round(parse_fault(f).start_s / TICK_S)) for f in self.faults)
-
-    @property
-    def attacks(self) -> tuple[str, ...]:
-        return tuple(f for f in self.faults if parse_fault(f).kind in ATTACK_KINDS)
-
-    @property
-    def end_tick(self) -> int:
-        ends = [parse_fault(f).end_s for f in self.faults]
-        return int(round(max(ends) / TICK_S)) if all(math.isfinite(e) for e in ends) else 10 ** 9
-
-
-# What every attack must meet: each injected frame rejected for its reason (none taken), the ECU
-# NORMAL, the run to its end, and the rear torque as without the attack (1 Nm: the bound we set for an attack;
-# lock-step makes it 0 when nothing was taken).
-class _AttackExpect(TypedDict):
-    attack_rejected: bool
-    torque_kept_nm: float
-
-
-ATTACK: _AttackExpect = {"attack_rejected": True, "torque_kept_nm": 1.0}
-# The reason a receiver drops each attack's frames, on the authenticated matrix.
-ATTACK_REASONS = {"spoof": "bad_mac", "replay": "stale", "forge-stop": "bad_mac"}
-# Every attack in one run: on the authenticated matrix none disturbs another (each is told apart by
-# its reason, or as foreign); on the E2E-only matrix they do, so there each runs alone.
-ALL_ATTACKS = ("spoof:EM_TorqueCmd@15-25", "replay:EM_TorqueCmd@15-25", "spoof:VEH_Pedals@15-25", "forge-stop@15-25",
-               "spoof:EM_TorqueCmd@15-25,frame=extended", "spoof:EM_TorqueCmd@15-25,frame=error",
-               "spoof:EM_TorqueCmd@15-25,frame=fd")
-
-# NEDC at 15 s: the car cruises at 15 km/h on a positive torque - a loss of it shows.
-SCENARIOS: tuple[Scenario, ...] = (
-    Scenario("pedals lost 1 s", ("drop:VEH_Pedals@15-16",),
-             "degraded after 3 periods, safe stop after 10, torque 0 within 100 ms; recovers",
-             Expect(EcuMode.SAFE_STOP, safe_within=21, rejected=("timeout",))),
-    Scenario("pedals: 2 frames lost", ("drop:VEH_Pedals@15-15.02",),
-             "none: two lost frames are ridden out",
-             Expect(EcuMode.NORMAL)),
-    Scenario("pedals: 5 frames lost", ("drop:VEH_Pedals@15-15.05",),
-             "degraded (values held), no safe stop; recovers",
-             Expect(EcuMode.DEGRADED, rejected=("timeout",))),
-    Scenario("rear inverter: bad CRC 0.2 s", ("badcrc:INV_R_Status@15-15.2",),
-             "every frame rejected (crc); safe stop; recovers",
-             Expect(EcuMode.SAFE_STOP, safe_within=21, rejected=("crc",))),
-    Scenario("BMS: stale counter 0.5 s", ("stale:BMS_Status@15-15.5",),
-             "rejected (counter_repeat); safe stop; recovers",
-             Expect(EcuMode.SAFE_STOP, safe_within=21, rejected=("counter_repeat",))),
-    Scenario("ESP: corrupted 2 s", ("corrupt:ESP_Brake@15-17",),
-             "rejected (bad_mac: ESP_Brake is authenticated); substitute (no recuperation), degraded, torque kept; "
-             "recovers",
-             Expect(EcuMode.DEGRADED, rejected=("bad_mac",))),
-    Scenario("pedals duplicated 5 s", ("duplicate:VEH_Pedals@15-20",),
-             "duplicates rejected (stale: VEH_Pedals is authenticated, its freshness value used), no reaction",
-             Expect(EcuMode.NORMAL, rejected=("stale",))),
-    Scenario("front inverter delayed 50 ms", ("delay:INV_F_Status@15-16,ms=50",),
-             "a 50 ms gap: degraded, no safe stop; late frames rejected; recovers",
-             Expect(EcuMode.DEGRADED, rejected=("timeout",))),
-    Scenario("front stator frozen (US06, BM5)", ("freeze:front_stator_c@10",),
-             "flagged stuck after 60 s while the model moves; observer front open loop",
-             Expect(EcuMode.NORMAL, stator_flagged="front", stator_within_s=75.0),
-             cycle="us06", duration_s=100.0, strategy="BM5"),
-    Scenario("rear stator jumps +40 K", ("jump:rear_stator_c@15,delta=40",),
-             "flagged at once (rate and deviation); observer rear open loop",
-             Expect(EcuMode.NORMAL, stator_flagged="rear", stator_within_s=0.3)),
-    Scenario("V_DC not available 1 s", ("nan:battery_voltage_v@15-16",),
-             "frames implausible: held, then safe stop; recovers",
-             Expect(EcuMode.SAFE_STOP, safe_within=21, rejected=("implausible",))),
-    Scenario("rear torque command +300 Nm", ("jump:torque_cmd_rear_nm@15-16,delta=300",),
-             "the inverter clamps the command to its envelope",
-             Expect(EcuMode.NORMAL, clamped=True)),
-    Scenario("torque commands lost 0.5 s", ("drop:EM_TorqueCmd@15-15.5",),
-             "plant: traction off, friction brakes only, after 3 ticks; logged; recovers",
-             Expect(EcuMode.NORMAL, plant_safe_within=5)),
-    Scenario("ECU transmit queue full 1 s", ("txfull:ecu@15-16,fail=2",),
-             "each send retried with back-off, counted; no reaction",
-             Expect(EcuMode.NORMAL, send_retries=True)),
-    Scenario("plant transmit queue full 1 s", ("txfull:plant@15-16,fail=2",),
-             "each send retried with back-off, counted; no reaction",
-             Expect(EcuMode.NORMAL, send_retries=True)),
-    Scenario("ECU silent (lock-step)", ("silence:ecu@15",),
-             "the plant stops the run cleanly, naming the tick",
-             Expect(EcuMode.NORMAL, completed=False, stop_mentions="tick 1500", recovers=False)),
-    Scenario("bus down 0.5 s (real time)", ("busdown@15-15.5",),
-             "ECU: safe stop; plant: traction off; both recover",
-             Expect(EcuMode.SAFE_STOP, safe_within=21, plant_safe_within=5, rejected=("timeout",)),
-             mode="realtime", duration_s=20.0),
-    Scenario("2000 random frames/s for 10 s (real time)", ("noise@5-15,rate=2000",),
-             "foreign frames counted, DBC ids rejected, 10 ms step kept, no reaction",
-             Expect(EcuMode.NORMAL, foreign=True, rejected=("crc",), step_kept=True),
-             mode="realtime", duration_s=18.0, processes=True),  # one process: the GIL, not the ECU, is judged
-    Scenario("ECU killed (real time)", ("kill:ecu@10",),
-             "plant: traction off after 3 ticks, friction brakes only, drives on",
-             Expect(EcuMode.NORMAL, plant_safe_within=5, recovers=False),
-             mode="realtime", duration_s=15.0, processes=True),
-    Scenario("ECU killed (lock-step)", ("kill:ecu@15",),
-             "the plant stops the run cleanly, naming the tick",
-             Expect(EcuMode.NORMAL, completed=False, stop_mentions="tick 1500", recovers=False),
-             processes=True),
-    Scenario("plant killed (lock-step)", ("kill:plant@15",),
-             "the rig reports the dead plant; the log is complete",
-             Expect(EcuMode.NORMAL, completed=False, stop_mentions="plant process died", recovers=False),
-             processes=True),
-    # The attacks of the attack bench (tests/bench/test_attacks.py), each 10 s by a third node on the bus (attacker.py): as an attacker found
-    # them on the E2E-only matrix (tests/data/opener_e2e_only.dbc), where each one worked.
-    Scenario("attack: torque commands spoofed 10 s", ("spoof:EM_TorqueCmd@15-25",),
-             "rear 210 Nm with the next freshness byte, a copied MAC: all rejected (plant bad_mac), torque unaffected",
-             Expect(EcuMode.NORMAL, rejected=("plant bad_mac",), **ATTACK),
-             duration_s=35.0),
-    Scenario("attack: spoofed commands as 29-bit, error, FD frames", (
-             "spoof:EM_TorqueCmd@15-25,frame=extended", "spoof:EM_TorqueCmd@15-25,frame=error",
-             "spoof:EM_TorqueCmd@15-25,frame=fd"),
-             "not frames of the matrix: ignored by both nodes (foreign), torque unaffected",
-             Expect(EcuMode.NORMAL, rejected=("plant foreign",), **ATTACK),
-             duration_s=35.0),
-    Scenario("attack: torque commands replayed 10 s", ("replay:EM_TorqueCmd@15-25",),
-             "2 recorded authentic frames a tick: all rejected (plant stale), torque unaffected",
-             Expect(EcuMode.NORMAL, rejected=("plant stale",), **ATTACK),
-             duration_s=35.0),
-    Scenario("attack: pedals forged at 100 % 10 s", ("spoof:VEH_Pedals@15-25",),
-             "all rejected (bad_mac), NORMAL kept, torque unaffected",
-             Expect(EcuMode.NORMAL, rejected=("bad_mac",), **ATTACK),
-             duration_s=35.0),
-    Scenario("attack: forged STOP every tick 10 s", ("forge-stop@15-25",),
-             "all rejected (sync bad_mac); the run goes on to its end",
-             Expect(EcuMode.NORMAL, rejected=("sync bad_mac",), **ATTACK),
-             duration_s=35.0),
-    Scenario("attack: all at once (two processes)", ALL_ATTACKS,
-             "the attacker a third process with a bus connection of its own, racing the ECU's process: "
-             "all rejected, torque unaffected, the run goes on to its end",
-             Expect(EcuMode.NORMAL, rejected=("plant bad_mac", "plant stale", "bad_mac", "sync bad_mac", "plant foreign"),
-                    **ATTACK),
-             duration_s=35.0, processes=True),
-)
-
-
-def scenario(name: str) -> Scenario:
-    for s in SCENARIOS:
-        if s.name == name:
-            return s
-    raise KeyError(name)
-
 
 # Checks that judge timing (a real-time run on a possibly shared machine) start with
 # this: the script reports them, the tests print them (docs/fault_matrix.md).
@@ -242,7 +58,6 @@ TIMING_PREFIX = "timing:"
 _FOREIGN_REASONS = {"crc", "length", "timeout", "counter_jump", "counter_repeat", "bad_mac", "stale", "no_session"}
 
 
-# -- running ---------------------------------------------------------------------------
 @dataclass
 class Outcome:
     scenario: Scenario
@@ -276,61 +91,6 @@ class Outcome:
     def passed(self) -> bool:
         return all(ok for _, ok, _ in self.checks)
 
-
-def run_scenario(sc: Scenario, bus: dict | None = None, workdir: str | Path | None = None,
-                 ack_timeout: float = 2.0, dbc: str | Path | None = None, baseline: str | Path | None = None) -> Outcome:
-    """Run one scenario (embedded unless ``bus`` names one shared by two processes), on ``dbc``
-    (None: dbc/opener.dbc). An attack's rear torque is held against ``baseline``, a log of the
-    same cycle without faults; without one, an attack-free embedded run is made once (``baseline_run``)."""
-    if sc.processes and bus is None:
-        raise ValueError(f"{sc.name}: needs two processes on a shared bus")
-    workdir = Path(workdir or tempfile.mkdtemp(prefix="opener-faults-"))
-    slug = "".join(c if c.isalnum() else "_" for c in sc.name).strip("_")
-    log = workdir / f"{slug}.mcap"
-    fault_args = [a for f in sc.faults for a in ("--fault", f)]
-    cfg = RigConfig(["--cycle", sc.cycle, "--duration", str(sc.duration_s)], [], [], sc.strategy, sc.mode,
-                        bus, log, ack_timeout, quiet=True, fault_args=fault_args,
-                        dbc=Path(dbc) if dbc is not None else None)
-    out = Outcome(sc, log=str(log), two_process=bus is not None, dbc=str(dbc) if dbc is not None else None)
-    if sc.expect.torque_kept_nm is not None:
-        try:
-            out.baseline_log = str(baseline if baseline is not None else baseline_run(sc, workdir, dbc, ack_timeout))
-        except RigError as exc:  # judged below: no tick to compare
-            out.report["baseline_error"] = str(exc)
-    t0 = time.monotonic()
-    try:
-        rep = session.run(cfg, threading.Event(), log=lambda s: None)
-        out.completed = not rep.get("stopped_early")
-        out.report = rep
-    except RigError as exc:
-        out.stop_reason = str(exc)
-    except Exception as exc:  # noqa: BLE001 - an unhandled exception is what the matrix looks for
-        out.stop_reason = f"UNHANDLED {type(exc).__name__}: {exc}"
-        out.report["traceback"] = traceback.format_exc()
-    out.wall_s = time.monotonic() - t0
-    if log.exists():
-        analyse(out, log)
-    judge(out)
-    return out
-
-
-_BASELINES: dict[tuple, Path] = {}
-
-
-def baseline_run(sc: Scenario, workdir: Path, dbc: str | Path | None = None, ack_timeout: float = 2.0) -> Path:
-    """The log of an attack-free embedded run of ``sc``'s cycle (made once per cycle, duration,
-    strategy, mode and matrix in this process). Embedded for every topology: in lock-step the
-    plant's torque per tick depends on the frames, not on the transport that carried them."""
-    key = (sc.cycle, sc.duration_s, sc.strategy, sc.mode, str(dbc))
-    got = _BASELINES.get(key)
-    if got is not None and got.exists():
-        return got
-    log = Path(workdir) / f"baseline_{sc.cycle}_{sc.duration_s:g}s_{sc.strategy}_{sc.mode}.mcap"
-    cfg = RigConfig(["--cycle", sc.cycle, "--duration", str(sc.duration_s)], [], [], sc.strategy, sc.mode, None, log,
-                    ack_timeout, quiet=True, dbc=Path(dbc) if dbc is not None else None, overwrite=True)
-    session.run(cfg, threading.Event(), log=lambda s: None)
-    _BASELINES[key] = log
-    return log
 
 
 def run_codec(dbc: str | Path | None) -> Codec:
@@ -670,84 +430,3 @@ def judge(out: Outcome) -> None:
         check(f"rear torque within {e.torque_kept_nm:g} Nm of the attack-free run", dev is not None
               and dev <= e.torque_kept_nm, "no tick to compare" if dev is None else f"{dev:.2f} Nm at most")
 
-
-# -- the table ---------------------------------------------------------------------------
-def _ticks(n: int | None) -> str:
-    return "-" if n is None else f"+{n}"
-
-
-def reaction_text(o: Outcome) -> str:
-    parts = []
-    if o.degraded_at is not None and o.worst_mode >= EcuMode.DEGRADED:
-        parts.append(f"degraded {_ticks(o.degraded_at)}")
-    if o.safe_mode_at is not None:
-        parts.append(f"safe stop {_ticks(o.safe_mode_at)}")
-    if o.recovered_at is not None:
-        parts.append(f"normal {_ticks(o.recovered_at)} after")
-    for side, t in sorted(o.stator_flagged_at_s.items()):
-        parts.append(f"{side} stator flagged +{t:.2f} s")
-    if o.plant_timeouts:
-        parts.append(f"plant traction off x{o.plant_timeouts}")
-    if o.report.get("torque_commands_clamped"):
-        parts.append(f"plant clamped {o.report['torque_commands_clamped']} ticks")
-    n = o.report.get("ecu_send_retries", 0) + o.report.get("send_retries", 0)
-    if n:
-        parts.append(f"{n} send retries")
-    if o.report.get("ecu_foreign_frames"):
-        parts.append(f"ECU foreign {o.report['ecu_foreign_frames']}")
-    if o.attack:
-        n = sum(int(a.get("injected") or 0) for a in o.attack.get("attacks", []))
-        parts.append(f"{n} frames injected")
-    if o.torque_deviation_nm is not None:
-        parts.append(f"rear torque {o.torque_deviation_nm:.2f} Nm off the attack-free run at most")
-    if o.overruns_in_fault is not None and o.report.get("ecu_lateness_p99_us") is not None:
-        parts.append(f"ECU overruns {o.overruns_in_fault} during it, lateness p99 {o.report['ecu_lateness_p99_us']:.0f} us")
-    return ", ".join(parts) or "none"
-
-
-def safe_text(o: Outcome) -> str:
-    out = []
-    if o.torque_zero_at is not None:
-        out.append(f"ECU {o.torque_zero_at}")
-    if o.plant_safe_at is not None:
-        out.append(f"plant {o.plant_safe_at}")
-    return ", ".join(out) or "-"
-
-
-def run_text(o: Outcome) -> str:
-    if o.completed:
-        return "completed"
-    return f"stopped: {o.stop_reason}" if o.stop_reason else "stopped"
-
-
-def format_matrix(outcomes: list[Outcome]) -> str:
-    rows = [("scenario", "reaction", "safe state (ticks)", "rejected", "run", "check")]
-    for o in outcomes:
-        rej = ", ".join(f"{k} {v}" for k, v in sorted(o.rejected.items())) or "0"
-        failed = [w for w, ok, _ in o.checks if not ok]
-        rows.append((o.scenario.name, reaction_text(o), safe_text(o), rej, run_text(o),
-                     "ok" if not failed else "FAIL: " + "; ".join(failed)))
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    lines = []
-    for j, r in enumerate(rows):
-        cells = [r[i][:widths[i]].ljust(widths[i]) for i in range(len(r))]
-        lines.append("| " + " | ".join(cells) + " |")
-        if j == 0:
-            lines.append("|" + "|".join("-" * (w + 2) for w in widths) + "|")
-    return "\n".join(lines)
-
-
-def outcome_dict(o: Outcome) -> dict[str, Any]:
-    return {"scenario": o.scenario.name, "faults": list(o.scenario.faults), "mode": o.scenario.mode,
-            "expected": o.scenario.reaction, "reaction": reaction_text(o), "worst_mode": MODE_NAMES.get(o.worst_mode),
-            "degraded_at_ticks": o.degraded_at, "safe_stop_at_ticks": o.safe_mode_at,
-            "torque_zero_at_ticks": o.torque_zero_at, "plant_safe_at_ticks": o.plant_safe_at,
-            "recovered_after_ticks": o.recovered_at, "overruns_in_fault": o.overruns_in_fault,
-            "two_process": o.two_process, "stator_flagged_at_s": o.stator_flagged_at_s,
-            "rejected": o.rejected, "torque_excess_nm": o.torque_excess_nm, "completed": o.completed,
-            "attack": o.attack, "node_rejected": o.node_rejected, "torque_deviation_nm": o.torque_deviation_nm,
-            "baseline_log": o.baseline_log, "dbc": o.dbc,
-            "stop_reason": o.stop_reason, "passed": o.passed,
-            "checks": [{"what": w, "ok": ok, "detail": d} for w, ok, d in o.checks], "wall_s": o.wall_s,
-            "ecu_lateness_p99_us": o.report.get("ecu_lateness_p99_us"), "ecu_overruns": o.report.get("ecu_overruns"),
-            "log": o.log}
