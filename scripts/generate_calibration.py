@@ -32,8 +32,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from dbc.common.units import RPM  # noqa: E402
-from firmware_py.core.calibration import DEFAULT_MAP, load_motor_map, save_motor_map  # noqa: E402
 from firmware_py.core.limits import envelope_torque
+from firmware_py.core.motor_map import DEFAULT_MAP, load_motor_map, save_motor_map  # noqa: E402
 from firmware_py.core.split import hysteresis_bounds, threshold_torque
 from vehicle_sim.plant.parameters import DEFAULT_PARAMS, load_params  # noqa: E402
 from vehicle_sim.plant.pmsm import PMSM  # noqa: E402

@@ -57,7 +57,7 @@ def plant(folder: Path) -> list[Path]:
     sys.path.insert(0, str(ROOT / "scripts"))
     import generate_calibration
 
-    from firmware_py.core.calibration import DEFAULT_MAP, load_motor_map
+    from firmware_py.core.motor_map import DEFAULT_MAP, load_motor_map
     from vehicle_sim.bench.offline import plots
     from vehicle_sim.plant.parameters import load_params
 

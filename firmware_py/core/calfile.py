@@ -1,6 +1,7 @@
-"""What every calibration file shares: the one error type, and the .npz reader with JSON metadata.
+"""What every calibration file shares: the one error type, the .npz reader with JSON metadata, and
+the checks of a table's numbers and keys.
 
-The split tables (``calibration``) and the switch predictor's weights
+The motor map (``motor_map``) and the switch predictor's weights
 (``predictor``) are both .npz files with a ``meta`` array; both load through
 here, so the predictor needs nothing of the calibration module and the
 calibration can bundle the predictor.
@@ -29,7 +30,7 @@ import numpy as np
 from numpy.lib import format as npy
 
 from dbc.common.errors import OpenerError
-from dbc.common.tomlfile import check_tree, label, one_line
+from dbc.common.tomlfile import brief, check_keys, check_tree, label, one_line
 
 # The shipped files are 21 kB (motor_map.npz) and 44 kB (predictor.npz); the largest
 # member is a 2.2 MB split table (85 x 41 x 5 x 4 x 4 float64).
@@ -199,3 +200,29 @@ def read_npz(path: Path, what: str, file_kind: str = "calibration file") -> dict
     except (ValueError, zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, EOFError, NotImplementedError,
             RuntimeError, struct.error) as exc:  # a corrupt zip, deflate stream or .npy header
         raise CalibrationError(f"{path}: not a readable {what} (.npz): {one_line(exc)}") from None
+
+
+# -- checks of a calibration table's values (ecu.toml's tables, the motor map's envelope) --
+def number(src: str, where: str, table: dict, key: str, lo: float | None = None, hi: float | None = None,
+           lo_open: bool = False) -> float:
+    """``table[key]`` as a finite float within [lo, hi] (lo excluded with ``lo_open``), or one line naming it."""
+    if key not in table:
+        raise CalibrationError(f"{src}: missing key {where}.{key}")
+    v = table[key]
+    try:
+        ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(float(v))
+    except OverflowError:  # an integer beyond the float range (a table not read through dbc.common.tomlfile)
+        ok = False
+    if not ok:
+        raise CalibrationError(f"{src}: {where}.{key}: expected a finite number, got {brief(v)}")
+    v = float(v)
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        raise CalibrationError(f"{src}: {where}.{key}: must be {'>' if lo_open else '>='} {lo:g}, got {v:g}")
+    if hi is not None and v > hi:
+        raise CalibrationError(f"{src}: {where}.{key}: must be <= {hi:g}, got {v:g}")
+    return v
+
+
+def allowed_keys(src: str, where: str, table: dict, allowed) -> None:
+    """A key not in ``allowed``: one line naming it and the allowed ones (a typo is never ignored)."""
+    check_keys(table, allowed, where, CalibrationError, src)

@@ -13,7 +13,8 @@ from __future__ import annotations
 import math
 
 from dbc.common.units import RPM
-from firmware_py.core.calibration import Derating, Envelope
+from firmware_py.core.calibration import Derating
+from firmware_py.core.motor_map import Envelope
 
 
 def envelope_torque(env: Envelope, speed_rpm: float, v_dc: float) -> float:

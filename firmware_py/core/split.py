@@ -36,7 +36,8 @@ import bisect
 import math
 from dataclasses import dataclass
 
-from firmware_py.core.calibration import Design, MotorMap, SplitTable
+from firmware_py.core.calibration import Design
+from firmware_py.core.motor_map import MotorMap, SplitTable
 from firmware_py.core.predictor import features
 
 THESIS_TABLE_TEMPERATURE_C = 60.0

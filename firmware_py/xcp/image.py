@@ -39,7 +39,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from firmware_py.core import calibration as envelope
-from firmware_py.core.calibration import Calibration, MotorMap, SplitTable
+from firmware_py.core.calibration import Calibration
+from firmware_py.core.motor_map import MotorMap, SplitTable
 from firmware_py.core.signals import EcuMode
 
 EPK_ADDR = 0x0000F000

@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from firmware_py.core.calibration import DEFAULT_ECU, DEFAULT_MAP, CalibrationError, load_calibration, load_ecu, load_motor_map
+from firmware_py.core.calibration import DEFAULT_ECU, CalibrationError, load_calibration, load_ecu
+from firmware_py.core.motor_map import DEFAULT_MAP, load_motor_map
 
 ECU_TEXT = DEFAULT_ECU.read_text()
 

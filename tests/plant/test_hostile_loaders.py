@@ -35,16 +35,8 @@ from dbc.bus.faults import FaultError, load_scenario
 from dbc.common import tomlfile
 from dbc.common.errors import OpenerError
 from firmware_py.core import calfile
-from firmware_py.core.calibration import (
-    DEFAULT_ECU,
-    DEFAULT_MAP,
-    SIGNALS,
-    CalibrationError,
-    EcuCalibration,
-    MotorMap,
-    load_ecu,
-    load_motor_map,
-)
+from firmware_py.core.calibration import DEFAULT_ECU, SIGNALS, CalibrationError, EcuCalibration, load_ecu
+from firmware_py.core.motor_map import DEFAULT_MAP, MotorMap, load_motor_map
 from firmware_py.core.predictor import DEFAULT_PATH as DEFAULT_PREDICTOR
 from firmware_py.core.predictor import PredictorSet, load_predictors
 from vehicle_sim.driving import cycles

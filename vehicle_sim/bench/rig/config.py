@@ -92,7 +92,8 @@ def log_provenance(cfg: RigConfig) -> tuple[dict[str, str], list[tuple[str, byte
     """What a log carries so that it says how it was made: metadata (project version, the
     SHA-256 of the DBC and of each calibration file, what was driven, strategy, mode) and
     the files themselves as attachments (name, data, media type)."""
-    from firmware_py.core.calibration import DEFAULT_ECU, DEFAULT_MAP
+    from firmware_py.core.calibration import DEFAULT_ECU
+    from firmware_py.core.motor_map import DEFAULT_MAP
     from firmware_py.core.predictor import DEFAULT_PATH as DEFAULT_PREDICTOR
 
     given = {cfg.cal_args[i]: cfg.cal_args[i + 1] for i in range(0, len(cfg.cal_args) - 1, 2)}
