@@ -11,7 +11,7 @@ import pytest
 
 pytest.importorskip("asammdf")
 
-from vehicle_sim.bench.logs import export  # noqa: E402
+from vehicle_sim.bench.logs import writers  # noqa: E402
 
 
 def _frames(n: int) -> list[can.Message]:
@@ -36,9 +36,9 @@ def _read(path) -> list[tuple]:
 
 def test_the_block_writer_reads_back_as_python_cans_own(tmp_path, monkeypatch):
     frames = _frames(2500)
-    mf4 = export.mf4_module()
-    monkeypatch.setattr(export._mf4_writer(), "BLOCK", 1000)   # three blocks of data frames, and the rest
-    ours = export._mf4_writer()(str(tmp_path / "ours.mf4"), frames[0].timestamp)
+    mf4 = writers.mf4_module()
+    monkeypatch.setattr(writers.mf4_writer(), "BLOCK", 1000)   # three blocks of data frames, and the rest
+    ours = writers.mf4_writer()(str(tmp_path / "ours.mf4"), frames[0].timestamp)
     theirs = mf4.MF4Writer(str(tmp_path / "theirs.mf4"))
     for m in frames:
         ours.on_message_received(m)

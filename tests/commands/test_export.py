@@ -527,11 +527,11 @@ def test_shown_names_the_same_file_in_a_shell(name):
 def test_an_asc_file_starts_at_its_first_frame_to_the_millisecond(tmp_path):
     """python-can writes the header's milliseconds unpadded (".81" for 81 ms, read back as 810 ms):
     a measurement whose first frame is in the first 100 ms of a second must still start there."""
-    from vehicle_sim.bench.logs.export import _AscWriter
+    from vehicle_sim.bench.logs.writers import AscWriter
 
     out = tmp_path / "x.asc"
     t0 = 1797446685.081
-    w = _AscWriter(str(out), t0)
+    w = AscWriter(str(out), t0)
     for k in range(3):
         w.on_message_received(can.Message(timestamp=t0 + 0.01 * k, arbitration_id=0x10 + k, data=bytes([k])))
     w.stop()
