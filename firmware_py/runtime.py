@@ -88,6 +88,7 @@ class EcuRuntime:
         if xcp is not None:
             self._xcp_cmd, self._xcp_res = codec["XCP_Cmd"].frame_id, codec["XCP_Res"].frame_id
         self.codec = codec
+        self._sync_id = codec["SIM_Sync"].frame_id
         self.bus = bus
         self.state_sink = state_sink
         self.log = log or (lambda s: None)
@@ -287,7 +288,6 @@ class EcuRuntime:
         return self._end_lockstep()
 
     def _begin_lockstep(self, exit_on_stop: bool = True) -> RunSummary:
-        self._sync = self.codec["SIM_Sync"]
         self._exit_on_stop = exit_on_stop
         self._ls_done = False
         self.summary = RunSummary("lockstep")
@@ -314,15 +314,13 @@ class EcuRuntime:
                 return
             self.handle_lockstep(msg)
 
-    def _read_sync(self, msg, tick: int | None = None) -> tuple[int, int] | None:
+    def _read_sync(self, msg, tick: int) -> tuple[int, int] | None:
         """(tick, flags) of a SIM_Sync this ECU may act on: intact, and verified where authenticated
-        (within the MAC budget of ``tick``, the tick being served: by default the one after the last)."""
+        (within the MAC budget of ``tick``, the tick being served)."""
         data = bytes(msg.data)
         sync = self.codec["SIM_Sync"]
         got = read_sync(self.codec, data)
         if got is not None and sync.secured:
-            if tick is None:
-                tick = self.last_tick + 1 if self.last_tick is not None else 0
             if not self.cmac_budget.admit(sync.frame_id, data, tick, time.monotonic()):
                 return None  # over the budget: dropped unverified (counted there), not a rejected sync
             if self.secoc is None or self.secoc.verify(sync, data, time.monotonic()) is not None:
@@ -338,17 +336,23 @@ class EcuRuntime:
         assert self.summary is not None
         return self.summary
 
-    def handle_lockstep(self, msg) -> None:
-        sync = self._sync
+    def _dispatch(self, msg, tick: int) -> tuple[int, int] | None:
+        """One received frame, as both loops take it, ``tick`` the tick it counts for: a foreign
+        frame counted, the handshake answered, an XCP command served, an input taken; a SIM_Sync
+        this ECU may act on is returned as (tick, flags) for the loop to act on, anything else None."""
         if self._foreign(msg) or self._handshake(msg):
-            return
-        if msg.arbitration_id == self._xcp_cmd:
+            return None
+        fid = msg.arbitration_id
+        if fid == self._xcp_cmd:
             self._xcp_command(msg)
-            return
-        if msg.arbitration_id != sync.frame_id:
-            self._receive(msg, self.last_tick + 1 if self.last_tick is not None else 0)
-            return
-        got = self._read_sync(msg)
+            return None
+        if fid != self._sync_id:
+            self._receive(msg, tick)
+            return None
+        return self._read_sync(msg, tick)
+
+    def handle_lockstep(self, msg) -> None:
+        got = self._dispatch(msg, self.last_tick + 1 if self.last_tick is not None else 0)
         if got is None:
             return
         tick, flags = got
@@ -389,7 +393,6 @@ class EcuRuntime:
             return self._run_realtime(duration_s, period, rt)
 
     def _run_realtime(self, duration_s: float | None, period: float, rt: bool) -> RunSummary:
-        sync = self.codec["SIM_Sync"]
         s = self.summary = RunSummary("realtime", rt_note=realtime_setup(rt))
         self.log(f"ecu: real-time loop, {s.rt_note}")
         n_max = int(round(duration_s / period)) if duration_s else None
@@ -418,22 +421,14 @@ class EcuRuntime:
                 msg = recv_or_none(bus, 0.0, self.rx_errors)
                 if msg is None:
                     break
-                if self._foreign(msg) or self._handshake(msg):
+                got = self._dispatch(msg, k)
+                if got is None:
                     continue
-                if msg.arbitration_id == self._xcp_cmd:
-                    self._xcp_command(msg)
-                    continue
-                if msg.arbitration_id == sync.frame_id:
-                    got = self._read_sync(msg, k)
-                    if got is None:
-                        pass
-                    elif got[1] & FLAG_STOP and (last_sync is None or 0 <= got[0] - last_sync <= 100):
-                        stop = True  # only the plant's own tick stream may end the run
-                    elif got[0] != HELLO_TICK:
-                        last_sync = got[0]
-                        self._sync_seen = (last_sync, time.monotonic())
-                    continue
-                self._receive(msg, k)
+                if got[1] & FLAG_STOP and (last_sync is None or 0 <= got[0] - last_sync <= 100):
+                    stop = True  # only the plant's own tick stream may end the run
+                elif got[0] != HELLO_TICK:
+                    last_sync = got[0]
+                    self._sync_seen = (last_sync, time.monotonic())
             if stop:
                 s.stopped_by = "stop from the plant"
                 break
