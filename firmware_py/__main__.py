@@ -12,19 +12,17 @@ from __future__ import annotations
 import argparse
 import math
 import queue
-import signal
 import sys
 import threading
 from pathlib import Path
 
 import orjson
 
-from dbc.bus.faults import faults_from_args, node_faults
 from dbc.bus.faulty import FaultyBus
-from dbc.bus.keys import add_keys_arg, node_secoc
-from dbc.bus.opening import open_bus, rx_queue_drops
-from dbc.bus.options import VIRTUAL_REACH, BusError, add_bus_args, describe, resolve, virtual_alone
-from dbc.codec import load_rig_codec
+from dbc.bus.keys import add_keys_arg
+from dbc.bus.node import node_log, start_node, stop_on_signals
+from dbc.bus.opening import rx_queue_drops
+from dbc.bus.options import add_bus_args, describe
 from dbc.common.cli import MAX_DURATION_S, OneLineParser, add_debug_arg, positive_float, run_main
 from firmware_py.can_io import receive_ids
 from firmware_py.core.calibration import load_calibration
@@ -125,25 +123,13 @@ def main(argv: list[str] | None = None, prog: str = "python -m firmware_py") -> 
 
 
 def _run(args: argparse.Namespace) -> int:
-    log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    log = node_log(args)
     cal = load_calibration(args.ecu_calibration, args.motor_map, args.predictor)
     design = cal.design(args.strategy)
-    codec, warnings = load_rig_codec(args.dbc)
-    for w in warnings:
-        log(f"ecu: warning: {w}")
-    faults = node_faults(faults_from_args(args.fault, args.scenario, codec))  # the attacks are the rig's third node's
-    cfg = resolve(args)
-    if virtual_alone(cfg):
-        # A lock-step ECU would wait for ticks no plant in another process can send; a real-time
-        # one runs its loop on nothing (a smoke test of the node alone): said, and let run.
-        if args.mode == "lockstep":
-            raise BusError(f"{VIRTUAL_REACH}: no plant in another process can reach {describe(cfg)}; run all three "
-                           f"in one with opener run -i virtual, or share udp_multicast or vcan0 (docs/rig.md)")
-        log(f"ecu: warning: {VIRTUAL_REACH}: nothing outside this process reaches {describe(cfg)}; running alone")
-    secoc, key_lines = node_secoc(codec, args.keys, cfg, "ecu", log)  # a refused key file starts nothing
-    bus = raw_bus = open_bus(cfg, consumes=receive_ids(codec, args.xcp))  # acceptance filters: the EM's ids only
-    for line in key_lines:
-        log(line)
+    node = start_node(args, "ecu", "plant", "running",
+                      consumes=lambda codec: receive_ids(codec, args.xcp))  # acceptance filters: the EM's ids only
+    codec, faults, cfg, secoc = node.codec, node.faults, node.cfg, node.secoc
+    bus = raw_bus = node.bus
     writer = StateWriter(sys.stdout) if args.emit_state else None
     # The faults' clock is the runtime's, and the runtime reads the faulty bus: it joins once made.
     runtime: list[EcuRuntime] = []
@@ -164,11 +150,7 @@ def _run(args: argparse.Namespace) -> int:
     if isinstance(bus, FaultyBus):
         bus.secoc = secoc
 
-    def _stop(signum, frame):
-        rt.stop_event.set()
-
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
+    stop_on_signals(rt.stop_event)
     log(f"ecu: {design.name} on {describe(cfg, raw_bus)}, {args.mode}; waiting for the plant" if args.mode == "lockstep"
         else f"ecu: {design.name} on {describe(cfg, raw_bus)}, real time")
     try:

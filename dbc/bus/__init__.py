@@ -6,7 +6,8 @@
 * ``frames``: the frame type, a send that backs off and a receive that never raises;
 * ``faults``: fault specs and scenarios (``--fault``, ``--scenario``), checked when read;
 * ``faulty``: ``FaultyBus``, the bus wrapper that applies them to what a node sends;
-* ``keys``: the SecOC key files a node runs with.
+* ``keys``: the SecOC key files a node runs with;
+* ``node``: how a node starts on its bus (the steps both processes share).
 
 It sits above dbc's matrix (the DBC, codec, E2E, SecOC's protocol, lock-step frames)
 and below both nodes; import-linter checks both.

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 import threading
 from pathlib import Path
@@ -22,12 +21,11 @@ from typing import Any
 import numpy as np
 import orjson
 
-from dbc.bus.faults import faults_from_args, node_faults
 from dbc.bus.faulty import FaultyBus
-from dbc.bus.keys import add_keys_arg, node_secoc
-from dbc.bus.opening import open_bus, rx_queue_drops
-from dbc.bus.options import VIRTUAL_REACH, BusError, add_bus_args, describe, resolve, virtual_alone
-from dbc.codec import load_rig_codec
+from dbc.bus.keys import add_keys_arg
+from dbc.bus.node import node_log, start_node, stop_on_signals
+from dbc.bus.opening import rx_queue_drops
+from dbc.bus.options import add_bus_args, describe
 from dbc.common.cli import OneLineParser, add_debug_arg, positive_float, run_main
 from dbc.common.rate import quiet_interpreter, realtime_setup
 from dbc.common.units import TICK_S
@@ -170,32 +168,14 @@ def main(argv: list[str] | None = None, prog: str = "python -m vehicle_sim") -> 
 
 
 def _run(args: argparse.Namespace) -> int:
-    log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    log = node_log(args)
     cycle = resolve_cycle(args)
     params, opts = resolve_plant(args)
-    codec, warnings = load_rig_codec(args.dbc)
-    for w in warnings:
-        log(f"sim: warning: {w}")
-    faults = node_faults(faults_from_args(args.fault, args.scenario, codec))  # the attacks are the rig's third node's
-    cfg = resolve(args)
-    if virtual_alone(cfg):
-        # In lock-step the plant would wait --hello-timeout for an energy manager no other
-        # process can be; in real time it drives against nothing (the ECU's commands time out).
-        if args.mode == "lockstep":
-            raise BusError(f"{VIRTUAL_REACH}: no energy manager in another process can reach {describe(cfg)}; run all "
-                           f"three in one with opener run -i virtual, or share udp_multicast or vcan0 (docs/rig.md)")
-        log(f"sim: warning: {VIRTUAL_REACH}: nothing outside this process reaches {describe(cfg)}; driving alone")
-    secoc, key_lines = node_secoc(codec, args.keys, cfg, "sim", log)
-    bus = open_bus(cfg, consumes=plant_receive_ids(codec))  # acceptance filters: the plant's ids only
-    for line in key_lines:
-        log(line)
+    node = start_node(args, "sim", "energy manager", "driving",
+                      consumes=plant_receive_ids)  # acceptance filters: the plant's ids only
+    codec, faults, cfg, secoc, bus = node.codec, node.faults, node.cfg, node.secoc, node.bus
     stop = threading.Event()
-
-    def _stop(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
+    stop_on_signals(stop)
     bus_desc = describe(cfg, bus)  # what was opened (CAN FD read off the bus)
     log(f"sim: {cycle.name} ({cycle.duration_s:.0f} s) on {bus_desc}, {args.mode}")
     try:
