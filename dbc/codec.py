@@ -43,9 +43,13 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dbc import CLASSIC_CAN_MAX_BYTES, MAX_SIGNAL_BITS, DbcError, e2e, load_database, shown
+
+if TYPE_CHECKING:  # for the annotations only: cantools costs ~0.4 s to import (dbc.load_database defers it)
+    from cantools.database.can import Database, Message, Signal
+    from cantools.database.namedsignalvalue import NamedSignalValue
 
 CRC_SIGNAL = "e2e_crc"
 COUNTER_SIGNAL = "e2e_counter"
@@ -73,7 +77,7 @@ class SignalSpec:
     offset: float
     sna: int | None
     unit: str
-    choices: dict | None
+    choices: dict[int, str | NamedSignalValue] | None
     byte_order: str = "little_endian"
 
     @property
@@ -85,7 +89,7 @@ class SignalSpec:
         return (1 << (self.length - 1)) - 1 if self.signed else (1 << self.length) - 1
 
 
-def _v(x) -> str:
+def _v(x: object) -> str:
     """A value read from the DBC, for a one-line message (a 400-digit number is cut short; one of
     more than 4300 digits, which repr() refuses to write, is named by its size)."""
     if isinstance(x, int) and not isinstance(x, bool) and x.bit_length() > 128:
@@ -94,7 +98,7 @@ def _v(x) -> str:
     return r if len(r) <= 40 else r[:40] + "..."
 
 
-def _finite(x) -> bool:
+def _finite(x: object) -> bool:
     """A number a float can hold (an int of 400 digits cannot)."""
     if isinstance(x, bool) or not isinstance(x, (int, float)):
         return False
@@ -104,7 +108,7 @@ def _finite(x) -> bool:
         return False
 
 
-def _as_int(x):
+def _as_int(x: object) -> int | None:
     """x as an int when it is an integral number, else None."""
     if isinstance(x, bool):
         return None
@@ -115,12 +119,13 @@ def _as_int(x):
     return None
 
 
-def _attr(obj, name: str):
-    attrs = obj.dbc.attributes if getattr(obj, "dbc", None) else {}
+def _attr(obj: Message | Signal, name: str) -> Any:
+    # the ignore: getattr has checked that obj.dbc is not None, and mypy does not narrow through getattr
+    attrs = obj.dbc.attributes if getattr(obj, "dbc", None) else {}  # type: ignore[union-attr]
     return attrs[name].value if name in attrs else None
 
 
-def _shift(s, length_bytes: int) -> int:
+def _shift(s: Signal, length_bytes: int) -> int:
     """Where the signal's least significant bit sits: in the frame read as a little-endian
     integer (Intel signals) or as a big-endian one (Motorola). Negative: outside the frame."""
     if s.byte_order == "little_endian":
@@ -129,7 +134,7 @@ def _shift(s, length_bytes: int) -> int:
     return 8 * length_bytes - msb - s.length
 
 
-def _bits(s, shift: int, length_bytes: int) -> int:
+def _bits(s: Signal, shift: int, length_bytes: int) -> int:
     """The frame bits a signal occupies, as a mask over the little-endian frame integer."""
     mask = ((1 << s.length) - 1) << shift
     if s.byte_order == "little_endian":
@@ -137,7 +142,7 @@ def _bits(s, shift: int, length_bytes: int) -> int:
     return int.from_bytes(mask.to_bytes(length_bytes, "big"), "little")
 
 
-def _one_byte_lsb(s, length_bytes: int) -> int | None:
+def _one_byte_lsb(s: Signal, length_bytes: int) -> int | None:
     """Bit position (little-endian frame numbering) of a signal's LSB when it lies in one byte."""
     if s.byte_order == "little_endian":
         lsb = s.start
@@ -169,7 +174,7 @@ class MessageCodec:
         "signals",
     )
 
-    def __init__(self, msg) -> None:
+    def __init__(self, msg: Message) -> None:
         self.frame_id = msg.frame_id
         self.is_extended = msg.is_extended_frame
         self.name = msg.name
@@ -245,10 +250,10 @@ class MessageCodec:
                     raise DbcError(f"{where}: {sp.name} must be a raw value (scale 1, offset 0, no GenSigSNA)")
             self._counter_shift = lsb
         # (name, shift, mask, signed, scale, offset, raw_min, raw_max, sna[, motorola])
-        enc: list[tuple] = [(s.name, sh, (1 << s.length) - 1, s.signed, s.scale, s.offset, s.raw_min, s.raw_max, s.sna,
+        enc: list[tuple[Any, ...]] = [(s.name, sh, (1 << s.length) - 1, s.signed, s.scale, s.offset, s.raw_min, s.raw_max, s.sna,
                 s.byte_order != "little_endian")
                for s, sh in zip(specs, shifts) if s.name not in E2E_SIGNALS or not self.protected]
-        dec: list[tuple] = [(s.name, sh, (1 << s.length) - 1, (1 << (s.length - 1)) if s.signed else 0, s.scale,
+        dec: list[tuple[Any, ...]] = [(s.name, sh, (1 << s.length) - 1, (1 << (s.length - 1)) if s.signed else 0, s.scale,
                              s.offset, s.sna, s.byte_order != "little_endian")
                             for s, sh in zip(specs, shifts)]
         if not self._motorola:  # the plain Intel path keeps its tuples as they always were
@@ -258,7 +263,7 @@ class MessageCodec:
         self._enc: tuple[tuple[Any, ...], ...] = tuple(enc)
         self._dec: tuple[tuple[Any, ...], ...] = tuple(dec)
 
-    def _secoc_layout(self, msg, names: set[str], e2e_layout: list) -> tuple[bool, bool, int | None]:
+    def _secoc_layout(self, msg: Message, names: set[str], e2e_layout: list[str]) -> tuple[bool, bool, int | None]:
         """(secured, handshake, SecOCDataId) of a message, or DbcError for a layout dbc.secoc cannot use."""
         where = f"message {shown(msg.name)}"
         raw_id = _attr(msg, "SecOCDataId")
@@ -302,7 +307,7 @@ class MessageCodec:
         return not handshake, handshake, sec_id
 
     @staticmethod
-    def _signal(msg, s) -> SignalSpec:
+    def _signal(msg: Message, s: Signal) -> SignalSpec:
         sw = f"message {shown(msg.name)}, signal {shown(s.name)}"
         if s.is_float:
             raise DbcError(f"{sw}: float signals are not supported by the rig's codec (integer signals only)")
@@ -433,7 +438,7 @@ class MessageCodec:
 class Codec:
     """Every message of a database, by id and by name."""
 
-    def __init__(self, db) -> None:
+    def __init__(self, db: Database) -> None:
         self.db = db
         self.messages = tuple(MessageCodec(m) for m in db.messages)
         self.by_id: dict[int, MessageCodec] = {}

@@ -16,6 +16,8 @@ against each other.
 
 from __future__ import annotations
 
+from typing import Any, Protocol
+
 try:
     from fastcrc.crc8 import sae_j1850 as _crc8
 
@@ -46,6 +48,25 @@ def counter_step(previous: int, current: int) -> int:
 MAX_DELTA_COUNTER = 3  # up to two lost frames in between: the loss the timeout rides out (3 periods)
 
 
+class _MessageCodec(Protocol):
+    """What a receiver uses of its message's codec: a dbc.codec.MessageCodec, named by its shape
+    because dbc.codec imports this module (an import back would be a cycle)."""
+
+    protected: bool
+    secured: bool
+
+    def check(self, data: bytes) -> str | None: ...
+
+    def counter(self, data: bytes) -> int: ...
+
+
+class _Verifier(Protocol):
+    """What a receiver uses of the node's dbc.secoc.SecOC (which imports dbc.codec; see above)."""
+
+    # m: the MessageCodec verify takes; Any, as SecOC.verify's MessageCodec is narrower than _MessageCodec
+    def verify(self, m: Any, data: bytes, now: float = ...) -> str | None: ...
+
+
 class E2EReceiver:
     """Checks one message's frames: length, CRC, alive counter (AUTOSAR E2E P1 style).
 
@@ -59,7 +80,7 @@ class E2EReceiver:
 
     __slots__ = ("codec", "last", "rejected", "secoc")
 
-    def __init__(self, codec, secoc=None) -> None:
+    def __init__(self, codec: _MessageCodec, secoc: _Verifier | None = None) -> None:
         self.codec = codec
         self.secoc = secoc  # dbc.secoc.SecOC: verifies an authenticated (secured) message
         self.last: int | None = None

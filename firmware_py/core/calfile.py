@@ -23,8 +23,9 @@ import stat
 import struct
 import zipfile
 import zlib
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 from numpy.lib import format as npy
@@ -92,7 +93,7 @@ def numeric(src: str, name: str, a: Any) -> np.ndarray:
     return a
 
 
-def _directory_size(f, size: int, src: str) -> None:
+def _directory_size(f: BinaryIO, size: int, src: str) -> None:
     """Refuse a zip whose end record announces more members or a larger directory than the caps,
     before ``zipfile`` reads that directory into memory (the same search zipfile makes)."""
     tail_len = min(size, _EOCD.size + 0xFFFF)
@@ -203,7 +204,7 @@ def read_npz(path: Path, what: str, file_kind: str = "calibration file") -> dict
 
 
 # -- checks of a calibration table's values (ecu.toml's tables, the motor map's envelope) --
-def number(src: str, where: str, table: dict, key: str, lo: float | None = None, hi: float | None = None,
+def number(src: str, where: str, table: dict[str, Any], key: str, lo: float | None = None, hi: float | None = None,
            lo_open: bool = False) -> float:
     """``table[key]`` as a finite float within [lo, hi] (lo excluded with ``lo_open``), or one line naming it."""
     if key not in table:
@@ -223,6 +224,6 @@ def number(src: str, where: str, table: dict, key: str, lo: float | None = None,
     return v
 
 
-def allowed_keys(src: str, where: str, table: dict, allowed) -> None:
+def allowed_keys(src: str, where: str, table: dict[str, Any], allowed: Iterable[str]) -> None:
     """A key not in ``allowed``: one line naming it and the allowed ones (a typo is never ignored)."""
     check_keys(table, allowed, where, CalibrationError, src)

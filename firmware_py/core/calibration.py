@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import itertools
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -202,7 +203,7 @@ SENSOR_RANGES: dict[str, tuple[float, float]] = {
 STATOR_RANGE_C = SENSOR_RANGES["front_stator_c"]
 
 
-def pedal_violation(px, py) -> str | None:
+def pedal_violation(px: Sequence[float], py: Sequence[float]) -> str | None:
     """Why a pedal map (axis %, torque fractions) is outside the envelope, or None."""
     if py[0] != 0.0:
         return "pedal.torque_fraction: must be 0 at 0 % pedal (no torque without the accelerator)"
@@ -235,7 +236,7 @@ _DESIGN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,31}")
 _MESSAGE_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,63}")
 
 
-def _table(src: str, data: dict, key: str) -> dict:
+def _table(src: str, data: dict[str, Any], key: str) -> dict[str, Any]:
     t = data.get(key)
     if t is None:
         raise CalibrationError(f"{src}: missing section [{key}]")
@@ -244,7 +245,7 @@ def _table(src: str, data: dict, key: str) -> dict:
     return t
 
 
-def _text(src: str, where: str, table: dict, key: str, default: str = "") -> str:
+def _text(src: str, where: str, table: dict[str, Any], key: str, default: str = "") -> str:
     v = table.get(key, default)
     if not isinstance(v, str) or len(v) > MAX_TEXT_CHARS or not v.isprintable():
         raise CalibrationError(f"{src}: {where}.{key}: expected one line of text (at most {MAX_TEXT_CHARS} "
@@ -252,7 +253,7 @@ def _text(src: str, where: str, table: dict, key: str, default: str = "") -> str
     return v
 
 
-def _list(src: str, where: str, table: dict, key: str, lo: float | None = None,
+def _list(src: str, where: str, table: dict[str, Any], key: str, lo: float | None = None,
           hi: float | None = None) -> tuple[float, ...]:
     v = table.get(key)
     if not isinstance(v, list) or len(v) < 2:
@@ -262,7 +263,7 @@ def _list(src: str, where: str, table: dict, key: str, lo: float | None = None,
     return tuple(number(src, where, {f"{key}[{i}]": x}, f"{key}[{i}]", lo, hi) for i, x in enumerate(v))
 
 
-def parse_ecu(data: dict, src: str) -> EcuCalibration:
+def parse_ecu(data: dict[str, Any], src: str) -> EcuCalibration:
     if not isinstance(data, dict):
         raise CalibrationError(f"{src}: not a table of sections")
     for k in _ECU_TABLES:
@@ -363,7 +364,7 @@ def parse_ecu(data: dict, src: str) -> EcuCalibration:
     )
 
 
-def _names(src: str, where: str, table: dict, key: str) -> tuple[str, ...]:
+def _names(src: str, where: str, table: dict[str, Any], key: str) -> tuple[str, ...]:
     v = table.get(key)
     if not isinstance(v, list) or not all(isinstance(x, str) and x for x in v):
         raise CalibrationError(f"{src}: {where}.{key}: expected a list of message names")
@@ -377,7 +378,7 @@ def _names(src: str, where: str, table: dict, key: str) -> tuple[str, ...]:
     return tuple(v)
 
 
-def _signal_table(src: str, sup: dict, key: str) -> dict:
+def _signal_table(src: str, sup: dict[str, Any], key: str) -> dict[str, Any]:
     t = sup.get(key, {})
     if not isinstance(t, dict):
         raise CalibrationError(f"{src}: [supervision.{key}] is not a table")
@@ -388,7 +389,7 @@ def _signal_table(src: str, sup: dict, key: str) -> dict:
     return t
 
 
-def _parse_supervision(src: str, data: dict) -> SupervisionCal:
+def _parse_supervision(src: str, data: dict[str, Any]) -> SupervisionCal:
     sup = _table(src, data, "supervision")
     # In periods of each message's DBC cycle time: shipped 3 / 10 / 20.
     miss = number(src, "supervision", sup, "miss_periods", 1.0, MISS_PERIODS_MAX)

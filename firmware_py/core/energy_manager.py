@@ -33,7 +33,8 @@ from __future__ import annotations
 
 from dbc.common.units import TICK_S as DT
 from firmware_py.core import observer as obs
-from firmware_py.core.calibration import Calibration, CalibrationError, Design
+from firmware_py.core.calfile import CalibrationError
+from firmware_py.core.calibration import Calibration, Design
 from firmware_py.core.limits import allocate, battery_torque_limits, derate_factor, envelope_torque
 from firmware_py.core.signals import (
     LIMIT_CHARGE,
@@ -45,7 +46,7 @@ from firmware_py.core.signals import (
     Inputs,
     Outputs,
 )
-from firmware_py.core.split import SplitState, decide
+from firmware_py.core.split import Predict, SplitState, decide
 
 
 def pedal_fraction(pedal_x: tuple[float, ...], pedal_y: tuple[float, ...], pct: float) -> float:
@@ -62,7 +63,7 @@ def pedal_fraction(pedal_x: tuple[float, ...], pedal_y: tuple[float, ...], pct: 
 
 class EnergyManager:
     def __init__(self, calibration: Calibration, strategy: str | None = None, dt: float = DT,
-                 predict=None) -> None:
+                 predict: Predict | None = None) -> None:
         """``predict(features, now, to_two) -> δ_p`` replaces the calibrated network of a
         predictive design (the bench's perfect-prediction oracle)."""
         self.cal = calibration

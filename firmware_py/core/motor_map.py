@@ -46,7 +46,7 @@ class SplitTable:
     t_front_c: np.ndarray
     t_rear_c: np.ndarray
     u_f: np.ndarray            # shape (len torque, len speed, len voltage, len t_front, len t_rear)
-    axes_lists: tuple = field(default=(), compare=False, repr=False)
+    axes_lists: tuple[list[float], ...] = field(default=(), compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -59,7 +59,7 @@ class MotorMap:
     uf_grid: tuple[float, ...]
     meta: dict[str, Any]
     source: str = ""
-    threshold_lists: tuple = field(default=(), compare=False, repr=False)
+    threshold_lists: tuple[list[float], ...] = field(default=(), compare=False, repr=False)
 
 
 # -- motor_map.npz --------------------------------------------------------------------
@@ -97,7 +97,7 @@ def _off_grid(u: np.ndarray, grid: np.ndarray) -> bool:
     return not np.all(np.minimum(np.abs(flat - grid[lo]), np.abs(flat - grid[hi])) < 1e-9)
 
 
-def _split_table(src: str, arrays: dict, prefix: str, uf_grid: tuple[float, ...]) -> SplitTable:
+def _split_table(src: str, arrays: dict[str, np.ndarray], prefix: str, uf_grid: tuple[float, ...]) -> SplitTable:
     axes = [_axis(src, f"{prefix}_{k}", arrays[f"{prefix}_{k}"]) for k in _TABLE_KEYS[:-1]]
     u = numeric(src, f"{prefix}_u_f", arrays[f"{prefix}_u_f"])
     shape = tuple(a.size for a in axes)
@@ -114,7 +114,7 @@ def _split_table(src: str, arrays: dict, prefix: str, uf_grid: tuple[float, ...]
                       axes_lists=tuple(a.tolist() for a in axes))
 
 
-def parse_motor_map(arrays: dict, src: str) -> MotorMap:
+def parse_motor_map(arrays: dict[str, np.ndarray], src: str) -> MotorMap:
     missing = [k for k in _REQUIRED if k not in arrays]
     if missing:
         raise CalibrationError(f"{src}: missing array '{missing[0]}'")

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from dbc.common.tomlfile import brief
 from firmware_py.core.calfile import CalibrationError, numeric, read_meta, read_npz
@@ -50,10 +51,11 @@ def features(pedal: float, torque: float, speed: float, grade: float,
 def normalise(x: np.ndarray, x_min: np.ndarray, x_max: np.ndarray) -> np.ndarray:
     """Eq. 3.23, per channel; a channel constant in training maps to 0."""
     span = np.where(x_max > x_min, x_max - x_min, 1.0)
-    return (x - x_min) / span
+    xn: np.ndarray = (x - x_min) / span  # numpy's stubs type arithmetic on dtype-Any arrays as Any
+    return xn
 
 
-def _sigmoid(z):
+def _sigmoid(z: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     return 1.0 / (1.0 + np.exp(-z))
 
 
@@ -75,7 +77,7 @@ class Network:
         span = np.where(self.x_max > self.x_min, self.x_max - self.x_min, 1.0)
         object.__setattr__(self, "_scale", 1.0 / span)
 
-    def delta_p(self, x) -> float:
+    def delta_p(self, x: npt.ArrayLike) -> float:
         """δ_p for one feature vector (raw units, FEATURES order)."""
         xn = (np.asarray(x, dtype=float) - self.x_min) * self._scale
         h = _sigmoid(self.w1 @ xn + self.b1)

@@ -34,11 +34,15 @@ from __future__ import annotations
 
 import bisect
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from firmware_py.core.calibration import Design
 from firmware_py.core.motor_map import MotorMap, SplitTable
 from firmware_py.core.predictor import features
+
+# predict(features, now, to_two) -> δ_p: the switch predictor a predictive design asks
+Predict = Callable[[tuple[float, ...], float, bool], float]
 
 THESIS_TABLE_TEMPERATURE_C = 60.0
 
@@ -113,7 +117,7 @@ def hysteresis_bounds(m_thr: float, speed_rpm: float, alpha: float, beta: float,
 def decide(design: Design, mm: MotorMap, st: SplitState, torque: float, speed_rpm: float, v_dc: float,
            t_f: float, t_r: float, now: float, both_regen: bool = False,
            single_limit: float = math.inf, pedal: float = 0.0, grade: float = 0.0,
-           predict=None) -> tuple[float, SplitState]:
+           predict: Predict | None = None) -> tuple[float, SplitState]:
     """u_f for this step and the next state. ``torque`` is the total demand M_2EM;
     ``single_limit`` the most one motor can take now (Nm). The predictive design
     also needs the accelerator ``pedal`` (%), the road ``grade`` (%) and
@@ -155,7 +159,8 @@ def decide(design: Design, mm: MotorMap, st: SplitState, torque: float, speed_rp
 
 
 def _decide_predictive(design: Design, mm: MotorMap, st: SplitState, torque: float, speed_rpm: float,
-                       now: float, single_limit: float, pedal: float, grade: float, predict):
+                       now: float, single_limit: float, pedal: float, grade: float,
+                       predict: Predict | None) -> tuple[float, SplitState]:
     two = st.two_motor
     want = torque >= threshold_torque(mm, speed_rpm)
     hold, n_pred, n_supp = st.hold_until, st.predictions, st.suppressed

@@ -32,11 +32,16 @@ nothing reads a clock.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, MessageCodec
 from dbc.e2e import E2EReceiver
-from firmware_py.core.calibration import CalibrationError, SupervisionCal
+from firmware_py.core.calfile import CalibrationError
+from firmware_py.core.calibration import SupervisionCal
 from firmware_py.core.signals import EcuMode
+
+if TYPE_CHECKING:  # the annotation only: the core runs no SecOC of its own, the node passes its own in
+    from dbc.secoc import SecOC
 
 NEVER, OK, MISSING, FAILED = "never", "ok", "missing", "failed"
 
@@ -61,14 +66,14 @@ class MessageSupervisor:
 class SupervisionState:
     mode: int
     validity: int                    # bit i: input message i valid
-    substitutes: dict = field(default_factory=dict)
+    substitutes: dict[str, float] = field(default_factory=dict)
     stator_valid: tuple[bool, bool] = (True, True)
     cause: str = ""                  # the first message that is not ok
 
 
 class InputSupervisor:
     def __init__(self, messages: tuple[MessageCodec, ...], cal: SupervisionCal, input_fields: set[str],
-                 secoc=None) -> None:
+                 secoc: SecOC | None = None) -> None:
         self.cal = cal
         self.by_id: dict[int, MessageSupervisor] = {}
         self.order: list[MessageSupervisor] = []
@@ -93,7 +98,7 @@ class InputSupervisor:
             ms.status = NEVER
 
     # -- frames --------------------------------------------------------------------------
-    def on_frame(self, fid: int, data: bytes, now: float, values: dict) -> bool:
+    def on_frame(self, fid: int, data: bytes, now: float, values: dict[str, float]) -> bool:
         """Check a frame; if it is accepted, write its valid signals into ``values``.
         Returns whether the frame refreshed the message."""
         ms = self.by_id.get(fid)
@@ -122,7 +127,7 @@ class InputSupervisor:
         cal = self.cal
         bits = 0
         mode = EcuMode.NORMAL
-        subs: dict = {}
+        subs: dict[str, float] = {}
         cause = ""
         for i, ms in enumerate(self.order):
             p = ms.period_s

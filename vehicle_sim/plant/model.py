@@ -41,11 +41,13 @@ import functools
 import math
 from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Any
 
 from dbc.common.tomlfile import load_toml
 from dbc.common.units import TICK_S
 from vehicle_sim.plant.battery import Battery
-from vehicle_sim.plant.clutch import Clutch, free_rotor, transition  # Clutch re-exported: callers import it from here
+from vehicle_sim.plant.clutch import Clutch as Clutch  # re-exported (explicitly, for mypy): callers import it from here
+from vehicle_sim.plant.clutch import free_rotor, transition
 from vehicle_sim.plant.esp_hev import EspHev
 from vehicle_sim.plant.longitudinal import Longitudinal
 from vehicle_sim.plant.parameters import ParameterError, PlantParams
@@ -58,6 +60,7 @@ DT = TICK_S  # s, the fixed step of the rig (dbc.common.units)
 # The state holds the clutch as a plain int; a module global is far cheaper to
 # reach than an enum member, and the step compares it every 10 ms.
 _CLOSED = int(Clutch.CLOSED)
+Heat = tuple[float, float, float, float]  # (copper, iron, mechanical, inverter) W of a motor
 _NO_HEAT = (0.0, 0.0, 0.0, 0.0)  # (copper, iron, mechanical, inverter) W of a motor that is off
 
 
@@ -114,13 +117,13 @@ def thesis_switches() -> dict[str, bool | float]:
 NO_TORQUE_NM = 0.5
 
 
-def thesis_options(sync: bool | None = None, **overrides) -> PlantOptions:
+def thesis_options(sync: bool | None = None, **overrides: Any) -> PlantOptions:
     """The thesis's set-up: the plant under the assumptions its simulations state.
 
     ``sync`` None or False is §3.2's ideal clutch (appendix B); ``sync=True`` is §3.3.3's
     model with the ~500 ms synchronisation (tables 3.6-3.8). ``overrides`` switch one
     physical effect back on for a controlled experiment (``idle_losses=True``, ...)."""
-    base: dict = {**thesis_switches(), "setup": "thesis"}
+    base: dict[str, Any] = {**thesis_switches(), "setup": "thesis"}
     if sync is not None:
         base["sync"] = sync
     base.update(overrides)
@@ -248,7 +251,8 @@ class Plant:
         self._alpha = self._lag(DT)
         # ESP-hev's answer for the last state and brake pedal asked (esp_request): the step for
         # the same state and pedal takes it instead of working it out a second time.
-        self._esp_at: tuple = (None, math.nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
+        self._esp_at: tuple[PlantState | None, float, float, float, float, float, float, int] = (
+            None, math.nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
         self._m_eq_coupled = self.lon.equivalent_mass(True)
         self._m_eq_free = self.lon.equivalent_mass(False)
 
@@ -465,7 +469,7 @@ class Plant:
     def _losses(
         self, s: PlantState, m_f: float, m_r: float, w_avg: float, w_r1: float,
         clutch: int, new_clutch: int, coupled: bool, energised: bool, dt: float,
-    ) -> tuple[float, float, float, float, float, tuple, tuple, float, float]:
+    ) -> tuple[float, float, float, float, float, Heat, Heat, float, float]:
         """Losses and electrical power of both motors over the step, at the
         temperatures and V_DC of its start. -> (front rotor speed at the end,
         p_el front, p_el rear, loss front, loss rear, heat front, heat rear,
@@ -514,7 +518,7 @@ class Plant:
         n_chg = s.n_charge_violation + (1 if -p_term > chg_lim * 1.001 + 1.0 else 0)
         return ocv, i_b, v_dc1, soc1, n_sat, n_dis, n_chg
 
-    def _thermal(self, s: PlantState, heat_f: tuple, heat_r: tuple, dt: float) -> tuple[float, float, float, float, float]:
+    def _thermal(self, s: PlantState, heat_f: Heat, heat_r: Heat, dt: float) -> tuple[float, float, float, float, float]:
         """Every loss as heat into the thermal plant, or the temperatures held
         (thesis ch. 3). -> (T_stat_f, T_rot_f, T_stat_r, T_rot_r, T_cool)."""
         if self._hold:

@@ -49,11 +49,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import numpy.typing as npt
 
 from dbc.common.units import RPM
 from vehicle_sim.plant.parameters import PMSMParams
 
 T_REF_C = 20.0
+
+# loss_array's arguments: arrays (broadcast against each other) or plain numbers
+Floats = npt.NDArray[np.float64] | float
 
 
 class PMSM:
@@ -177,7 +181,7 @@ class PMSM:
         p_inv = self._c0 + self._ksw * v_dc * math.sqrt(i2) + self._rinv3 * i2
         return p_cu, p_fe, p_m, p_inv
 
-    def loss_array(self, torque, omega, t_stat, t_rot, v_dc):
+    def loss_array(self, torque: Floats, omega: Floats, t_stat: Floats, t_rot: Floats, v_dc: Floats) -> npt.NDArray[np.float64]:
         """``loss`` over numpy arrays (broadcast): the optimiser of ch. 4 evaluates thousands at once.
         The same formulas as ``losses``; a test holds the two equal."""
         w = np.abs(omega)
@@ -194,9 +198,11 @@ class PMSM:
         p_fe = (self._kh + self._ke * w) * w * r * r
         p_m = (self._kf + self._kw * w * w) * w
         p_inv = self._c0 + self._ksw * v_dc * np.sqrt(i2) + self._rinv3 * i2
-        return p_cu + p_fe + p_m + p_inv
+        # numpy's stubs type the arithmetic above as Any (np.abs of an array or a number is an array of dtype Any)
+        loss: npt.NDArray[np.float64] = p_cu + p_fe + p_m + p_inv
+        return loss
 
-    def copper_loss_per_k_array(self, torque, omega, t_rot, v_dc):
+    def copper_loss_per_k_array(self, torque: Floats, omega: Floats, t_rot: Floats, v_dc: Floats) -> npt.NDArray[np.float64]:
         """∂loss/∂T_stat (W/K): only the winding resistance depends on the stator temperature."""
         return self.loss_array(torque, omega, T_REF_C + 1.0, t_rot, v_dc) - self.loss_array(torque, omega, T_REF_C, t_rot, v_dc)
 

@@ -32,11 +32,12 @@ from typing import Any
 
 import numpy as np
 
+from dbc.common.tomlfile import parse_toml
 from vehicle_sim.bench.offline.simulate import policy_factory
 from vehicle_sim.bench.offline.validation import THESIS_DSOC, THESIS_SETUP
 from vehicle_sim.driving.cycles import get_cycle
 from vehicle_sim.loop.runner import run_offline
-from vehicle_sim.plant.parameters import DEFAULT_PARAMS, PlantParams, params_from_dict, parse_toml
+from vehicle_sim.plant.parameters import DEFAULT_PARAMS, PlantParams, params_from_dict
 
 
 @dataclass(frozen=True)

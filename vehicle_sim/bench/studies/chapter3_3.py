@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 
 from dbc.common.units import RAD_S_TO_RPM, TICK_S
-from firmware_py.core.calibration import CalibrationError, load_calibration
+from firmware_py.core.calfile import CalibrationError
+from firmware_py.core.calibration import load_calibration
 from firmware_py.core.predictor import load_predictors
 from vehicle_sim.bench.offline import plotstyle as ps
 from vehicle_sim.bench.offline.ecu_adapter import ecu_factory

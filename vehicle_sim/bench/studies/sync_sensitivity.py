@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from dbc.common.tomlfile import parse_toml
 from vehicle_sim.bench.offline import plotstyle as ps
 from vehicle_sim.bench.offline.ecu_adapter import ecu_factory
 from vehicle_sim.bench.offline.executors import LocalExecutor
@@ -49,7 +50,7 @@ from vehicle_sim.driving.cycles import get_cycle
 from vehicle_sim.loop.metrics import improvement_pct
 from vehicle_sim.loop.runner import run_offline
 from vehicle_sim.plant.model import PlantOptions
-from vehicle_sim.plant.parameters import DEFAULT_PARAMS, load_params, params_from_dict, parse_toml
+from vehicle_sim.plant.parameters import DEFAULT_PARAMS, load_params, params_from_dict
 
 CYCLES = ["ftp75", "artemis-urban", "artemis-rural", "artemis-motorway130"]
 CYCLE_DESIGNS = ["BM5", "BM2", "BM13", "PRED4", "PERFECT4"]
