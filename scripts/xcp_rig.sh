@@ -25,10 +25,27 @@ out=${XCP_RIG_OUT:-$here}
 cd "$here"
 "$py" -m vehicle_sim.commands a2l "$out/em.a2l" --overwrite >&2
 mkdir -p "$out/logs"
+ready="$out/.xcp_session.ready"
+rm -f "$ready"
 # shellcheck disable=SC2086 # $bus is two options
 "$py" scripts/xcp_session.py $bus --a2l "$out/em.a2l" --set BM13.alpha_nm=20 --set BM13.beta_nm=5 \
-    --at-tick 1000 --atomic --until-tick "$((seconds * 100 - 300))" --json "$out/xcp_session.json" "$@" &
+    --at-tick 1000 --atomic --until-tick "$((seconds * 100 - 300))" --json "$out/xcp_session.json" \
+    --ready "$ready" "$@" &
 master=$!
+# The rig starts once the master is connecting: a lock-step drive runs faster than real time and
+# does not wait for a master, so on a loaded machine it could end before pyxcp and the A2L are loaded.
+waited=0
+while [ ! -e "$ready" ]; do
+    if ! kill -0 "$master" 2>/dev/null; then wait "$master"; exit $?; fi
+    waited=$((waited + 1))
+    if [ "$waited" -gt 1200 ]; then
+        echo "xcp_rig.sh: the XCP master did not start connecting in 120 s" >&2
+        kill "$master"
+        exit 1
+    fi
+    sleep 0.1
+done
+rm -f "$ready"
 # shellcheck disable=SC2086
 "$py" -m vehicle_sim.commands run --xcp --cycle nedc --duration "$seconds" --no-reference $bus \
     --log "$out/logs/xcp_rig.mcap" --overwrite

@@ -210,6 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="pyxcp's answer timeout (default 1 s; more in an emulated guest: a late answer taken for a "
                          "lost one is repeated, and the repetition moves the MTA on)")
     ap.add_argument("--json", type=Path, metavar="FILE", help="write the session's record here")
+    ap.add_argument("--ready", type=Path, metavar="FILE",
+                    help="create FILE (empty) once the A2L is read and the master starts connecting, for a script "
+                         "that starts the rig then (scripts/xcp_rig.sh; default: none)")
     ap.add_argument("--prescaler", type=int, metavar="P",
                     help="the DAQ list's prescaler (default: the least that keeps the list within the ECU's DAQ budget)")
     ap.add_argument("--keys", type=Path, metavar="FILE",
@@ -314,6 +317,8 @@ def _run(args) -> int:
             try:
                 t_end = time.monotonic() + args.connect_s
                 print(f"xcp_session: {args.a2l.name} read ({len(syms)} symbols); connecting", file=sys.stderr, flush=True)
+                if args.ready is not None:
+                    args.ready.touch()
                 logging.disable(logging.CRITICAL)   # pyxcp logs every unanswered CONNECT with a traceback
                 try:
                     while True:

@@ -32,6 +32,8 @@ from dbc.bus.keys import load_keys
 from firmware_py.core.calibration import load_calibration
 from firmware_py.xcp.image import Layout
 from firmware_py.xcp.protocol import (
+    CMD_BURST,
+    CMD_RATE_PER_S,
     ERR_ACCESS_LOCKED,
     ERR_CMD_BUSY,
     ERR_MEMORY_OVERFLOW,
@@ -255,11 +257,11 @@ def test_a_252_odt_daq_set_up_and_the_largest_legal_one_at_every_step_are_refuse
 
 
 @pytest.mark.slow
-def test_a_2khz_short_upload_flood_is_mostly_unanswered_and_changes_nothing(tmp_path, reference):
+def test_a_2khz_short_upload_flood_gets_no_more_than_the_rate_limit_and_changes_nothing(tmp_path, reference):
     def attack(node: ThirdNode):
         node.connect()
         sent = answered = busy = 0
-        t = time.monotonic()
+        t = t0 = time.monotonic()
         while not node.stop.is_set():
             node.send(0xF4, 4, 0, 0, *struct.pack("<I", 0x80004))
             sent += 1
@@ -271,10 +273,15 @@ def test_a_2khz_short_upload_flood_is_mostly_unanswered_and_changes_nothing(tmp_
                 if m.arbitration_id == RES:
                     answered += 1
                     busy += m.data[0] == 0xFE and m.data[1] == ERR_CMD_BUSY
-        return sent, answered, busy
+        return sent, answered, busy, time.monotonic() - t0
 
     rep, log, _node, got = run_rig(tmp_path, attack)
-    sent, answered, busy = got[0]
-    assert sent > 2000 and busy >= 1 and answered < sent / 2
-    print(f"flood: {sent} commands, {answered} answered ({busy} busy); torque off the reference by "
-          f"{check_against(reference, rep, log):.3f} Nm at most")
+    sent, answered, busy, elapsed = got[0]
+    # The slave's token bucket (wall time): at most a full burst and CMD_RATE_PER_S after it are
+    # executed, whatever the attacker's rate; on a loaded machine the attacker's own loop falls short
+    # of 2 kHz (one CI run: 2521 commands), so the bound is the limiter's, not a share of what was sent.
+    limit = CMD_BURST + CMD_RATE_PER_S * elapsed
+    assert sent > limit, (sent, elapsed, limit)   # the flood was above the limit
+    assert busy >= 1 and answered - busy <= limit + 1, (answered, busy, limit)   # + 1: a command in flight at the end
+    print(f"flood: {sent} commands in {elapsed:.1f} s, {answered} answered ({busy} busy; the limiter allows "
+          f"{limit:.0f}); torque off the reference by {check_against(reference, rep, log):.3f} Nm at most")

@@ -146,9 +146,14 @@ def test_pyxcp_calibrates_the_two_process_rig_over_udp_multicast(tmp_path, a2l, 
     log, out = tmp_path / "xcp2.mcap", tmp_path / "session2.json"
     bus = ["-i", "udp_multicast", "-c", "239.74.163.2"]
     session = " ".join(_session_args(a2l, out, bus))
-    script = (f"{sys.executable} -m vehicle_sim.commands run --xcp --no-reference --cycle nedc --duration {DURATION_S} "
-              f"{' '.join(bus)} --log {log} --json > {tmp_path}/run.json & "
-              f"{sys.executable} {ROOT}/scripts/xcp_session.py {session}; rc=$?; wait; exit $rc")
+    # The master first, the rig once it is connecting (--ready): a lock-step drive does not wait for a
+    # master, and on a loaded machine could end before pyxcp and the A2L are loaded.
+    ready = tmp_path / "ready"
+    script = (f"{sys.executable} {ROOT}/scripts/xcp_session.py {session} --ready {ready} & M=$!; "
+              f"while [ ! -e {ready} ] && kill -0 $M 2>/dev/null; do sleep 0.1; done; "
+              f"{sys.executable} -m vehicle_sim.commands run --xcp --no-reference --cycle nedc --duration {DURATION_S} "
+              f"{' '.join(bus)} --log {log} --json > {tmp_path}/run.json; rr=$?; wait $M; rc=$?; "
+              f"[ $rr -eq 0 ] || exit $rr; exit $rc")
     p = subprocess.run(["unshare", "-n", "sh", "-c", NETNS, "netns", "sh", "-c", script], capture_output=True,
                        text=True, timeout=600, cwd=ROOT)
     assert p.returncode == 0, p.stderr[-2000:]
