@@ -18,6 +18,7 @@ from dbc.bus.opening import open_bus
 from dbc.codec import default_codec
 from dbc.lockstep import FLAG_RETRY, read_sync, sync_data
 from firmware_py.can_io import CMAC_FAR, CMAC_NEAR, receive_ids
+from tests.bench.forged_inputs import forged_e2e_inputs
 from tests.netns import NETNS, NETNS_WHY, netns_ok
 from vehicle_sim.node.can_node import plant_receive_ids
 
@@ -251,14 +252,16 @@ def test_two_processes_ride_out_a_2khz_babbler_over_udp_multicast(tmp_path, root
     """opener run in lock-step beside scripts/babble.py at 2 kHz, in a private network namespace:
     random ids, lengths and data (cangen -I r -L r -D r), or only the rig's own ids with random
     payloads - frames the acceptance filters let through, one in 256 of which passes an E2E CRC,
-    forged SIM_Syncs and acks among them. The run completes and drives as the same run without the
-    flood, and its log replays identical: the recorder and replay take ticks, acks and counters only
-    from frames that verify (vehicle_sim.bench.logs.authenticity)."""
+    forged SIM_Syncs and acks among them. The run completes with the same steps, drives as the same
+    run without the flood unless a genuine frame was lost or a forged one passed E2E (which E2E
+    cannot prevent; tests/bench/forged_inputs.py), and its log replays identical: the recorder and
+    replay take ticks, acks and counters only from frames that verify
+    (vehicle_sim.bench.logs.authenticity)."""
     from vehicle_sim.bench.logs.replay import replay_lockstep
 
     pytest.importorskip("msgpack")
     group = "239.74.163.9"
-    run = (f"{sys.executable} -m vehicle_sim.commands run --no-reference --cycle nedc --duration 4 --strategy BM13 "
+    run = (f"{sys.executable} -m vehicle_sim.commands run --no-reference --cycle hwfet --duration 4 --strategy BM13 "
            f"-i udp_multicast -c {group} --json --log")
     script = (f"{sys.executable} scripts/babble.py -i udp_multicast -c {group} --rate 2000 --ids {ids} >/dev/null & "
               f"B=$!; {run} {tmp_path / 'flood.mcap'} > {tmp_path / 'flood.json'}; rc=$?; kill $B; wait $B; "
@@ -267,12 +270,39 @@ def test_two_processes_ride_out_a_2khz_babbler_over_udp_multicast(tmp_path, root
                        timeout=400, cwd=root)
     assert p.returncode == 0, p.stderr[-2000:]
     flood, calm = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("flood", "calm"))
-    assert flood["energy_kwh"] == pytest.approx(calm["energy_kwh"], rel=0.001)
-    assert flood["ecu_steps"] == calm["ecu_steps"]
+    assert calm["energy_kwh"] > 0 and flood["ecu_steps"] == calm["ecu_steps"]   # HWFET drives from its start
+    node_drops = (flood.get("ecu_rx_queue_drops") or 0) + (flood.get("plant_rx_queue_drops") or 0)
+    forged = forged_e2e_inputs(tmp_path / "flood.mcap", flood)
+    print(f"\nudp_multicast, 2 kHz babbler ({ids} ids): energy {flood['energy_kwh']:.7f} vs {calm['energy_kwh']:.7f} "
+          f"kWh; frames the nodes' queues dropped {node_drops}; frames on the ECU's E2E-only input ids passing "
+          f"their check that the plant did not send {forged}")
+    if node_drops == 0 and forged == 0:
+        assert flood["energy_kwh"] == pytest.approx(calm["energy_kwh"], rel=0.001)
+    # else: a genuine frame was lost at a full queue (a flood on a node's own ids cannot be filtered
+    # out), or the ECU may have taken a forged E2E frame for an input (tests/bench/forged_inputs.py):
+    # the drive may differ, as an ECU's on a real bus would; the replay below shows the ECU did
+    # exactly what its log says.
     if ids == "random":
         assert flood["ecu_foreign_frames"] == 0   # nothing off its ids reached the ECU's code
     assert flood["recorded_frames"] > flood["plant_tx_frames"] + flood["ecu_tx_frames"]   # the babbler's are in it
     cmp, _ = replay_lockstep(tmp_path / "flood.mcap")
-    assert cmp.ok and cmp.identical == cmp.compared > 0, (cmp.result, cmp.first, cmp.left_out)
+    lack = cmp.completeness
+    assert cmp.compared > 0 and cmp.identical > 0, (cmp.result, cmp.first, cmp.left_out)
+    if ids == "random":
+        # Off the rig's ids: nothing the filters let through, so the log holds every frame of the
+        # rig, unless the recorder's own queue overflowed with the flood it listens to (the gate paces
+        # only the rig's frames) - then replay must say INCOMPLETE, never a silent mismatch.
+        if lack is not None and lack.kernel_drops > 0:
+            assert cmp.incomplete, (cmp.result, cmp.first, lack.line())
+        else:
+            assert cmp.ok and cmp.identical == cmp.compared, (cmp.result, cmp.first, cmp.left_out)
+    else:
+        # Identical, or INCOMPLETE saying what it lacks: frames the recorder's queue dropped, and
+        # forgeries that pass the E2E CRC and read as counter gaps (one CI run: 5 ticks, every one of
+        # the 858 compared frames identical); ECU frames that differ only where the recorder lost some
+        # of their inputs - never a mismatch the log does not explain.
+        assert cmp.ok or cmp.incomplete, (cmp.result, cmp.first)
+        assert cmp.differing == cmp.missing == 0 or (lack is not None and lack.kernel_drops > 0), (
+            cmp.result, cmp.first, lack.line() if lack else None)
     if ids == "rig":
         assert cmp.left_out.get("sync_forged", 0) > 0   # forged syncs were in the log, and taken for none

@@ -14,6 +14,7 @@ import pytest
 
 from dbc.bus.opening import default_bus_available
 from dbc.codec import default_codec
+from tests.bench.forged_inputs import forged_e2e_inputs
 from vehicle_sim.bench.logs.mcap_reader import LogError, ReadReport, iter_frames, read_metadata
 
 pytestmark = [pytest.mark.vcan,
@@ -358,19 +359,10 @@ def test_a_2khz_babbler_on_vcan0_is_ridden_out_and_its_log_replays_identical(tmp
           f"foreign, {cmp.left_out.get('sync_forged', 0)} forged syncs; foreign frames that reached the ECU's code "
           f"{flood['ecu_foreign_frames']}")
     assert quiet["energy_kwh"] > 0 and flood["ecu_steps"] == quiet["ecu_steps"]
-    # Frames the ECU could take for its inputs though the plant never sent them: on its E2E-only input
-    # ids (VEH_Dynamics, the inverters', the BMS's, the clutch's) a random payload passes the CRC once in
-    # 256, and the alive counter does not tell a forger from the sender - E2E guards against faults, not
-    # against a node that sends. Over the guest's minutes of flood on the rig's own ids some do, and the
-    # drive may then differ; SecOC's ids (pedals, brake, the lock-step's) take none.
-    codec = default_codec()
-    e2e_only = {m.frame_id: m for m in codec.messages
-                if m.protected and not m.secured and m.frame_id in {int(k, 16) for k in flood["plant_tx_by_id"]}}
-    passing: dict[int, int] = {}
-    for _, fid, data, _ in iter_frames(tmp_path / "flood.mcap"):
-        if fid in e2e_only and e2e_only[fid].check(data) is None:
-            passing[fid] = passing.get(fid, 0) + 1
-    forged_inputs = sum(max(0, n - flood["plant_tx_by_id"].get(hex(fid), 0)) for fid, n in passing.items())
+    # Frames the ECU could take for its inputs though the plant never sent them (tests/bench/forged_inputs.py):
+    # over the guest's minutes of flood on the rig's own ids some pass E2E, and the drive may then differ;
+    # SecOC's ids (pedals, brake, the lock-step's) take none.
+    forged_inputs = forged_e2e_inputs(tmp_path / "flood.mcap", flood)
     print(f"  frames on the ECU's E2E-only input ids passing the CRC that the plant did not send: {forged_inputs}")
     if ids == "random" or (node_drops == 0 and forged_inputs == 0):
         assert flood["energy_kwh"] == pytest.approx(quiet["energy_kwh"], rel=0.001)

@@ -1,0 +1,29 @@
+"""Frames a babbler got past E2E: what a flood test must know before it asserts the drive unchanged.
+
+On the ECU's E2E-only input ids (VEH_Dynamics, the inverters', the BMS's, the clutch's) a random
+payload passes the CRC-8 once in 256, and the alive counter cannot tell a forger from the sender:
+E2E guards against faults, not against a node that sends. A flood on the rig's own ids may so put
+an input into the ECU that the plant never sent, and the drive may then differ, as an ECU's on a
+real bus would. SecOC's ids (pedals, brake, the lock-step's) take none.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from dbc.codec import default_codec
+from vehicle_sim.bench.logs.mcap_reader import iter_frames
+
+
+def forged_e2e_inputs(log: Path, report: dict[str, Any]) -> int:
+    """Frames in ``log`` on the plant's E2E-only (not authenticated) ids that pass their E2E check,
+    beyond the number the plant sent on each (``report``: the run's ``--json``)."""
+    sent = report["plant_tx_by_id"]
+    e2e_only = {m.frame_id: m for m in default_codec().messages
+                if m.protected and not m.secured and hex(m.frame_id) in sent}
+    passing: dict[int, int] = {}
+    for _, fid, data, _ in iter_frames(log):
+        if fid in e2e_only and e2e_only[fid].check(data) is None:
+            passing[fid] = passing.get(fid, 0) + 1
+    return sum(max(0, n - sent.get(hex(fid), 0)) for fid, n in passing.items())
