@@ -112,7 +112,18 @@ class ThirdNode:
         self.bus.shutdown()
 
 
-def run_rig(tmp: Path, attack=None) -> tuple[dict, Path, ThirdNode | None, list]:
+HOLD_S = 120.0   # the longest a finite attack may hold the plant at its first tick
+
+
+def run_rig(tmp: Path, attack=None, hold: bool = True) -> tuple[dict, Path, ThirdNode | None, list]:
+    """One lock-step run with ``attack(node)`` in a thread; its return value in the list.
+
+    With ``hold`` (a finite attack), the plant waits after the ECU's first step, the ECU served all
+    the while, until the attack has returned: a lock-step plant may take as long as it likes between
+    two ticks, and without the wait a loaded machine drives the 20 s to their end before the
+    attacker's thread has had its turn (one CI run: the rig ended during the unlock). The ECU's
+    behaviour does not depend on wall time in lock-step, so the reference needs no hold."""
+    from firmware_py.runtime import EcuRuntime
     from vehicle_sim.bench.rig.config import RigConfig
     from vehicle_sim.bench.rig.embedded import run_embedded
 
@@ -120,13 +131,35 @@ def run_rig(tmp: Path, attack=None) -> tuple[dict, Path, ThirdNode | None, list]
     log = tmp / f"{'attack' if attack else 'reference'}.mcap"
     node = ThirdNode(ch) if attack else None
     got: list = []
+    done = threading.Event()
     th = None
+    pump = EcuRuntime.pump
+
+    def held_pump(rt: EcuRuntime) -> None:
+        pump(rt)
+        if done.is_set() or rt.summary is None or rt.summary.steps < 1:
+            return
+        end = time.monotonic() + HOLD_S
+        while not done.is_set() and time.monotonic() < end:
+            time.sleep(0.001)
+            pump(rt)
+        done.set()   # held once: a hold that timed out lets the run end, and the attack's None fails the test
+
+    def run_attack() -> None:
+        try:
+            got.append(attack(node))
+        finally:
+            done.set()
+
     if attack is not None:
-        th = threading.Thread(target=lambda: got.append(attack(node)), daemon=True)
+        th = threading.Thread(target=run_attack, daemon=True)
         th.start()
     try:
         cfg = RigConfig(CYCLE, [], [], "BM13", bus={"interface": "virtual", "channel": ch}, log_path=log, xcp=True)
-        rep = run_embedded(cfg, threading.Event(), log=lambda s: None)
+        with pytest.MonkeyPatch.context() as mp:
+            if attack is not None and hold:
+                mp.setattr(EcuRuntime, "pump", held_pump)
+            rep = run_embedded(cfg, threading.Event(), log=lambda s: None)
     finally:
         if node is not None:
             node.stop.set()
@@ -275,7 +308,7 @@ def test_a_2khz_short_upload_flood_gets_no_more_than_the_rate_limit_and_changes_
                     busy += m.data[0] == 0xFE and m.data[1] == ERR_CMD_BUSY
         return sent, answered, busy, time.monotonic() - t0
 
-    rep, log, _node, got = run_rig(tmp_path, attack)
+    rep, log, _node, got = run_rig(tmp_path, attack, hold=False)   # for the whole run: nothing to wait for
     sent, answered, busy, elapsed = got[0]
     # The slave's token bucket (wall time): at most a full burst and CMD_RATE_PER_S after it are
     # executed, whatever the attacker's rate; on a loaded machine the attacker's own loop falls short

@@ -123,10 +123,16 @@ def test_pyxcp_calibrates_the_embedded_rig_live_and_the_log_replays_byte_for_byt
     log, out = tmp_path / "xcp.mcap", tmp_path / "session.json"
     session = _session_module()
     rc: list = []
-    th = threading.Thread(target=lambda: rc.append(session.main(_session_args(a2l, out, ["-i", "virtual", "-c", ch]))),
-                          daemon=True)
+    ready = tmp_path / "ready"
+    args = [*_session_args(a2l, out, ["-i", "virtual", "-c", ch]), "--ready", str(ready)]
+    th = threading.Thread(target=lambda: rc.append(session.main(args)), daemon=True)
     th.start()
-    time.sleep(1.0)  # the session reads its A2L first; it keeps asking CONNECT until the rig answers
+    # The master first, the rig once it is connecting (--ready): a lock-step drive does not wait for a
+    # master, and on a loaded machine could end before pyxcp and the A2L are loaded.
+    deadline = time.monotonic() + 120
+    while not ready.exists() and th.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert ready.exists(), rc
     cfg = RigConfig(["--cycle", "nedc", "--duration", str(DURATION_S)], [], [], "BM13",
                     bus={"interface": "virtual", "channel": ch}, log_path=log, xcp=True)
     rep = run_embedded(cfg, threading.Event(), log=lambda s: None)
