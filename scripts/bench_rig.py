@@ -18,7 +18,11 @@ on a noisy machine compare the ratios, not the rates.
    2500 ticks/s, and >= 50 % of the raw rate);
 3. a full FTP-75 in two-process lock-step with recording (target <= 100 s);
 4. real-time wake-up lateness of both processes over --rt-seconds (target p99
-   <= 1 ms, zero overruns, on an otherwise idle machine).
+   <= 1 ms, zero overruns, on an otherwise idle machine);
+5. the same real-time run beside a babbling node (scripts/babble.py at --flood-hz,
+   random ids, then only the rig's own ids with random payloads): the ECU's step
+   lateness p99 and overruns next to row 4's, and the frames the babbler sent
+   (skip with --no-flood).
 
 Every row also says whether the recorder recorded every frame sent.
 """
@@ -43,7 +47,7 @@ try:
 except ImportError:  # an older tree without it (a "before" measurement with this script)
     import can
 
-    def frame(arbitration_id: int, data: bytes):
+    def frame(arbitration_id: int, data: bytes):  # type: ignore[misc]
         return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
 from dbc.codec import default_codec
 from dbc.common.cli import OneLineParser
@@ -97,7 +101,7 @@ def raw_peer(interface: str, channel: str, ticks: int) -> None:
 def raw_rate(interface: str, channel: str, ticks: int = 6000) -> float:
     peer = subprocess.Popen([sys.executable, __file__, "--raw-peer", interface, channel, str(ticks)],
                             stdout=subprocess.PIPE, text=True, cwd=ROOT)
-    assert peer.stdout.readline().strip() == "ready"
+    assert peer.stdout is not None and peer.stdout.readline().strip() == "ready"
     bus = open_bus({"interface": interface, "channel": channel})
     a, _ = frame_pattern()
     msgs = [[frame(i, d) for i, d in tick] for tick in a]
@@ -156,12 +160,28 @@ def recorded(r: dict) -> str:
     return f"recorded {r['recorded_frames']} of {sent} frames"
 
 
+def flooded_run(bus: list[str], ids: str, hz: float, seconds: float, log: Path) -> tuple[dict, int]:
+    """Row 4's real-time run beside scripts/babble.py on the same bus; (the run's report, frames babbled)."""
+    babbler = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "babble.py"), *bus, "--rate", str(hz),
+                                "--ids", ids], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        r = opener("run", "--cycle", "hwfet", "--duration", str(seconds), "--mode", "realtime", *bus, "--log", str(log))
+    finally:
+        babbler.terminate()
+        out, _ = babbler.communicate(timeout=30)
+    log.unlink(missing_ok=True)
+    last = out.strip().splitlines()[-1:] or ["{}"]
+    return r, int(json.loads(last[0]).get("sent", 0))
+
+
 def main() -> int:
     ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--segment", type=float, default=60.0, help="seconds of cycle for the tick-rate runs")
     ap.add_argument("--no-ftp", action="store_true", help="skip the full FTP-75 run")
-    ap.add_argument("--rt-seconds", type=float, default=60.0)
+    ap.add_argument("--rt-seconds", type=float, default=60.0, help="seconds of each real-time run (default 60)")
     ap.add_argument("--repeats", type=int, default=3, help="runs per row; each row prints their median (default 3)")
+    ap.add_argument("--no-flood", action="store_true", help="skip row 5, the real-time run beside a babbling node")
+    ap.add_argument("--flood-hz", type=float, default=2000.0, help="the babbler's frame rate in row 5 (default 2000)")
     ap.add_argument("--raw-peer", nargs=3, help=argparse.SUPPRESS)
     ap.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -236,6 +256,25 @@ def main() -> int:
           f"max {m('ecu_lateness_max_us'):.0f} us, overruns {[r.get('ecu_overruns') for r in rs]}; "
           f"plant p99 {m('plant_lateness_p99_us'):.0f} us, overruns {[r.get('plant_overruns') for r in rs]} "
           f"({rs[-1].get('ecu_rt_note')}; target p99 <= 1 ms, 0 overruns); {recorded(rs[-1])}")
+    if not a.no_flood:
+        calm_step, calm_late = m("ecu_step_p99_us"), m("ecu_lateness_p99_us")
+        print(f"     (row 4's ECU step p99 {calm_step:.0f} us, lateness p99 {calm_late:.1f} us: the calm reference of row 5)")
+        for ids in ("random", "rig"):
+            fl: list[dict] = []
+            sent: list[float] = []
+            for i in range(n):
+                r, babbled = flooded_run(bus, ids, a.flood_hz, a.rt_seconds, tmp / f"fl{ids}{i}.mcap")
+                fl.append(r)
+                sent.append(babbled)
+
+            def f(key: str, rows: list[dict] = fl) -> list[float]:
+                return [r.get(key) or 0 for r in rows]
+            step, late = med(f("ecu_step_p99_us")), med(f("ecu_lateness_p99_us"))
+            print(f"  5. real time beside a {a.flood_hz:g} Hz babbler ({ids} ids; {med(sent):.0f} frames sent): ECU step "
+                  f"p99 {step:.0f} us{spread(f('ecu_step_p99_us'))} ({step / calm_step if calm_step else float('nan'):.2f}x "
+                  f"row 4's), lateness p99 {late:.1f} us{spread(f('ecu_lateness_p99_us'), '{:.1f}')}, overruns "
+                  f"{[r.get('ecu_overruns') for r in fl]}; steps {[r.get('ecu_steps') for r in fl]}; foreign frames "
+                  f"reaching the ECU's code {[r.get('ecu_foreign_frames') for r in fl]}")
     shutil.rmtree(tmp, ignore_errors=True)
     return 0
 
