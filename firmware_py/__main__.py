@@ -131,12 +131,6 @@ def _run(args: argparse.Namespace) -> int:
     codec, faults, cfg, secoc = node.codec, node.faults, node.cfg, node.secoc
     bus = raw_bus = node.bus
     writer = StateWriter(sys.stdout) if args.emit_state else None
-    # The faults' clock is the runtime's, and the runtime reads the faulty bus: it joins once made.
-    runtime: list[EcuRuntime] = []
-    if faults:
-        bus = FaultyBus(bus, faults, "ecu", codec, lambda: runtime[0].now_s if runtime else 0.0, log=log,
-                        bus_clock=lambda: runtime[0].bus_time() if runtime else 0.0)
-        log("ecu: injecting " + ", ".join(f.describe() for f in bus.faults))
     em = EnergyManager(cal, design.name)
     # CAN FD for XCP's DTOs only where --fd says so (udp_multicast's bus is FD-capable either way).
     xcp = ecu_slave(em, load_xcp_key(args.keys, cfg), log=lambda s: log(f"ecu: xcp: {s}"),
@@ -144,11 +138,11 @@ def _run(args: argparse.Namespace) -> int:
                     data_bitrate=cfg.get("data_bitrate")) if args.xcp else None
     rt = EcuRuntime(em, codec, bus, state_sink=writer, log=log, secoc=secoc, xcp=xcp,
                     calibration_sink=_calibration_sink(writer, log) if xcp is not None else None)
+    if faults:
+        bus = rt.inject_faults(faults, log=log)
+        log("ecu: injecting " + ", ".join(f.describe() for f in bus.faults))
     if xcp is not None:
         log(xcp_connection_line("ecu: XCP on CAN", cfg, codec, xcp))
-    runtime.append(rt)
-    if isinstance(bus, FaultyBus):
-        bus.secoc = secoc
 
     stop_on_signals(rt.stop_event)
     log(f"ecu: {design.name} on {describe(cfg, raw_bus)}, {args.mode}; waiting for the plant" if args.mode == "lockstep"

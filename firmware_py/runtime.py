@@ -27,10 +27,12 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
+from dbc.bus.faults import Fault
+from dbc.bus.faulty import FaultyBus
 from dbc.bus.frames import SendStats, frame, recv_or_none, send_with_retry
 from dbc.bus.keys import load_keys
 from dbc.codec import Codec
@@ -106,6 +108,14 @@ class EcuRuntime:
         self._sync_seen: tuple[int, float] | None = None  # (plant tick, monotonic time it came)
         self.cmac_budget = CmacBudget(codec, secoc)  # the MAC checks a flood on an authenticated id may cost
         self._new_run()
+
+    def inject_faults(self, faults: list[Fault], **options: Any) -> FaultyBus:
+        """Put ``faults`` between this ECU and its bus, on its own clocks (``now_s``; ``bus_time`` for
+        the bus-wide ones), its frames re-signed with its SecOC; the faulty bus owns the bus it wraps.
+        ``options``: FaultyBus's (``embedded``, ``log``)."""
+        self.bus = FaultyBus(self.bus, faults, "ecu", self.codec, lambda: self.now_s, bus_clock=self.bus_time,
+                             secoc=self.secoc, **options)
+        return self.bus
 
     def _new_run(self) -> None:
         encoder: OutputEncoder | None = getattr(self, "encoder", None)

@@ -48,7 +48,7 @@ class FaultyBus(can.BusABC):
 
     def __init__(self, bus, faults: list[Fault], node: str, codec, clock: Callable[[], float],
                  embedded: bool = False, log=None, owns_bus: bool = True,
-                 bus_clock: Callable[[], float] | None = None) -> None:
+                 bus_clock: Callable[[], float] | None = None, secoc: SecOC | None = None) -> None:
         self._bus = bus
         self._owns_bus = owns_bus  # False: the caller shuts the wrapped bus down itself
         self.node = node
@@ -68,10 +68,10 @@ class FaultyBus(can.BusABC):
         self._rng = random.Random(int(next((f.params.get("seed", 0) for f in self.faults if f.kind == "noise"), 0)))
         self._killed = False
         self._down_reported = False
-        # The node's dbc.secoc.SecOC, set by the node once it has one: a frame of an authenticated
-        # message that a fault alters is signed again, as its sender would have (a sensor fault is
-        # a valid frame with a wrong value), and 'stale' re-sends the last freshness value.
-        self.secoc: SecOC | None = None   # the node's SecOC, where its frames are re-signed after a change
+        # The node's dbc.secoc.SecOC: a frame of an authenticated message that a fault alters is
+        # signed again, as its sender would have (a sensor fault is a valid frame with a wrong
+        # value), and 'stale' re-sends the last freshness value.
+        self.secoc = secoc
         super().__init__(channel=getattr(bus, "channel_info", "faulty"))
         self.channel_info = f"{getattr(bus, 'channel_info', bus)} + faults({node})"
 

@@ -10,7 +10,7 @@ import os
 import sys
 import threading
 import time
-from typing import Any, cast
+from typing import Any
 
 from dbc.bus.faults import attack_faults, faults_from_args, node_faults
 from dbc.bus.faulty import FaultyBus
@@ -75,12 +75,6 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live, on_progress=None)
     plant_secoc, _ = node_secoc(codec, cfg.keys, bus_cfg, "sim", say)
     for line in lines:
         say(line)
-    holder: dict = {}
-    if faults:
-        ecu_bus = FaultyBus(ecu_bus, faults, "ecu", codec, lambda: holder["rt"].now_s if "rt" in holder else 0.0,
-                            embedded=True, bus_clock=lambda: holder["rt"].bus_time() if "rt" in holder else 0.0)
-        # FaultyBus.secoc is inferred as None (dbc/bus/faults.py assigns None untyped); it holds a SecOC.
-        cast(Any, ecu_bus).secoc = ecu_secoc
     buses = [ecu_bus, plant_bus, rec_bus]
     attacker = None
     if attacks:
@@ -89,7 +83,8 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live, on_progress=None)
     em = EnergyManager(cal, cfg.strategy)
     rt = EcuRuntime(em, codec, ecu_bus, state_sink=lambda snap: mlog.state(time.time_ns(), snap), secoc=ecu_secoc,
                     xcp=_xcp_slave(em, cfg, bus_cfg, say) if cfg.xcp else None, calibration_sink=mlog.calibration)
-    holder["rt"] = rt
+    if faults:
+        buses[0] = rt.inject_faults(faults, embedded=True)   # it owns ecu_bus: shut down with it
     # Lock-step: the ECU is served cooperatively from the plant's thread (no thread
     # hand-offs per tick, same frames on the same bus). Real time: its own thread.
     th = None
@@ -157,8 +152,8 @@ def _run_embedded(cfg: RigConfig, stop: threading.Event, live, on_progress=None)
         rep["ecu_send_retries"] = rt.send_stats.retries
         rep["ecu_send_errors"] = dict(rt.send_stats.errors)
         rep["ecu_rx_errors"] = dict(rt.rx_errors)
-        if isinstance(ecu_bus, FaultyBus):
-            rep["ecu_faults"] = ecu_bus.stats.as_dict()
+        if isinstance(rt.bus, FaultyBus):
+            rep["ecu_faults"] = rt.bus.stats.as_dict()
         if cfg.mode == "realtime":
             t = s.timing()
             rep.update({f"ecu_{k}": v for k, v in t.items()})
