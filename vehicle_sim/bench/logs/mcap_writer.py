@@ -210,7 +210,7 @@ class McapLog:
             if strict:
                 self._fh.close()
                 raise RecordingError(f"cannot write log {self.path}: {exc.strerror or exc}") from None
-            self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
+            self._stopped(exc)
         # Simulated time (lock-step): t0 + tick x 10 ms; the plant's frames wait for the sync naming their tick.
         sync = codec.by_name.get("SIM_Sync") if tick_time else None
         self._tick_time = sync is not None
@@ -543,15 +543,25 @@ class McapLog:
                     self._flush()
                     last_flush = now
             except OSError as exc:
-                self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
-        if self.failed is None:
-            try:
-                self._release(self._t_sim)  # frames after the last sync (a run stopped mid-tick)
-                self.gaps.finish()
-                self._say_losses()
-                self._flush()
-            except OSError as exc:
-                self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
+                self._stopped(exc)
+        self._end()
+
+    def _stopped(self, exc: OSError) -> None:
+        """Disk full or gone: recording stops (the run goes on), and the line says why."""
+        self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
+
+    def _end(self) -> None:
+        """After the last item: the frames after the last sync (a run stopped mid-tick), the end of
+        the gap count, the losses said, a last flush."""
+        if self.failed is not None:
+            return
+        try:
+            self._release(self._t_sim)
+            self.gaps.finish()
+            self._say_losses()
+            self._flush()
+        except OSError as exc:
+            self._stopped(exc)
 
     def _run(self) -> None:
         last_flush = time.monotonic()
@@ -576,13 +586,6 @@ class McapLog:
                     last_flush = now
             except OSError as exc:
                 # Disk full or gone: stop recording, keep the rig running, say so.
-                self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
+                self._stopped(exc)
                 self.dropped += 1
-        if self.failed is None:
-            try:
-                self._release(self._t_sim)  # frames after the last sync (a run stopped mid-tick)
-                self.gaps.finish()
-                self._say_losses()
-                self._flush()
-            except OSError as exc:
-                self.failed = f"recording to {self.path} stopped: {exc.strerror or exc}"
+        self._end()
