@@ -242,9 +242,9 @@ def test_a_zstd_bomb_of_a_few_kb_inflates_no_further_than_its_chunk_declares(tmp
 
 def test_a_chunk_of_zeros_is_damage_at_its_first_record(tmp_path):
     f = with_chunk_first(tmp_path / "zeros.mcap", chunk_record(zstd_rle(32 << 20), 32 << 20))
-    t = time.monotonic()
+    t = time.process_time()
     got, rep = read_all(f)
-    assert time.monotonic() - t < 5       # not 3.7 million empty records parsed one by one
+    assert time.process_time() - t < 5       # not 3.7 million empty records parsed one by one
     assert got == [] and rep.truncated and "opcode 0" in rep.where
 
 

@@ -91,8 +91,14 @@ def test_copied_handshake_frames_change_nothing_in_real_time(opener, tmp_path):
     rep = run(opener, log, *copies(10), duration=6.0, mode="realtime")
     assert rep["attacker"]["injected"] >= 30 and rep["plant_secoc"]["sessions"] == rep["ecu_secoc"]["sessions"] == 1
     m = modes(log)
-    # NEDC stands still for these 6 s: the ECU's NORMAL (the old code never got a session: 0 of 2010).
-    assert sum(v == int(EcuMode.NORMAL) for v in m.values()) >= 0.95 * len(m), m
+    # NEDC stands still for these 6 s: the ECU gets its session and stays NORMAL (the old code never got
+    # one: 0 of 2010 ticks NORMAL). How long the handshake takes is the machine's (one loaded CI run:
+    # 65 ticks), so the copies are judged from the first NORMAL tick on.
+    ticks = sorted(m)
+    first = next((k for k in ticks if m[k] == int(EcuMode.NORMAL)), None)
+    assert first is not None and first - ticks[0] <= 300, m   # a session within 3 s
+    after = [m[k] for k in ticks if k >= first]
+    assert sum(v == int(EcuMode.NORMAL) for v in after) >= 0.95 * len(after), m
     assert rep["ecu_tx_by_id"][CMD_ID] >= 0.95 * rep["ecu_steps"]  # its torque commands went out
 
 

@@ -78,9 +78,12 @@ def test_the_shipped_a2l_reads_in_well_under_a_second(a2l):
     spec = importlib.util.spec_from_file_location("xcp_session", ROOT / "scripts" / "xcp_session.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    t0 = time.monotonic()
+    # CPU time, not wall time: one CI run on a machine shared with other jobs took 7 s of wall time.
+    t0 = time.process_time()
     epk, syms = mod.read_a2l(a2l)
-    assert time.monotonic() - t0 < 5.0 and epk   # 0.3 s unloaded; the bound leaves room for a shared machine.startswith("opener_em_") and "BM13.alpha_nm" in syms
+    cpu = time.process_time() - t0
+    assert cpu < 5.0, cpu   # 0.3 s unloaded; the bound catches a reader gone quadratic, not a busy machine
+    assert epk.startswith("opener_em_") and "BM13.alpha_nm" in syms
     mod.cross_check(a2l, epk, syms)
 
 

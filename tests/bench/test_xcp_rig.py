@@ -124,7 +124,10 @@ def test_pyxcp_calibrates_the_embedded_rig_live_and_the_log_replays_byte_for_byt
     session = _session_module()
     rc: list = []
     ready = tmp_path / "ready"
-    args = [*_session_args(a2l, out, ["-i", "virtual", "-c", ch]), "--ready", str(ready)]
+    # --timeout 5: here the ECU answers from the plant's thread, once a tick, and shares this process's
+    # interpreter with the master; on a loaded machine one answer took over pyxcp's default 1 s, and
+    # the retried GET_ID then read a stale answer's bytes (one CI run: a truncated EPK).
+    args = [*_session_args(a2l, out, ["-i", "virtual", "-c", ch]), "--ready", str(ready), "--timeout", "5"]
     th = threading.Thread(target=lambda: rc.append(session.main(args)), daemon=True)
     th.start()
     # The master first, the rig once it is connecting (--ready): a lock-step drive does not wait for a

@@ -148,10 +148,10 @@ def _one_line(err: str, *fragments: str) -> None:
 def test_each_crafted_dbc_is_refused_in_one_line(tmp_path, name):
     text, says = REFUSED[name]
     p = _write(tmp_path, name, text)
-    t0 = time.monotonic()
+    t0 = time.process_time()
     with pytest.raises(DbcError) as exc:
         load_rig_codec(p)
-    assert time.monotonic() - t0 < 5
+    assert time.process_time() - t0 < 5
     msg = str(exc.value)
     assert "\n" not in msg and str(p) in msg and says in msg, msg
     assert len(msg) < 600, msg
@@ -372,7 +372,7 @@ def mutated(draw):
 def test_a_mutated_dbc_loads_or_is_refused_in_one_line(tmp_path_factory, text):
     p = tmp_path_factory.mktemp("mut") / "m.dbc"
     p.write_text(text, encoding="cp1252", errors="replace")
-    t0 = time.monotonic()
+    t0 = time.process_time()
     try:
         codec = load_codec(p)
         check_rig(codec)
@@ -380,7 +380,7 @@ def test_a_mutated_dbc_loads_or_is_refused_in_one_line(tmp_path_factory, text):
         assert "\n" not in str(exc) and len(str(exc)) < 800, str(exc)
         return
     finally:
-        assert time.monotonic() - t0 < 5
+        assert time.process_time() - t0 < 5
     for m in codec.messages:  # what loaded encodes and decodes without raising
         data = m.encode(dict.fromkeys(m.signal_names, math.nan), 3)
         assert len(data) == m.length and set(m.decode(data)) == set(m.signal_names)

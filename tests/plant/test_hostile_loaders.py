@@ -193,9 +193,9 @@ def test_every_toml_loader_refuses_structural_attacks_in_one_line(tmp_path, load
     text, says = STRUCTURAL[attack]
     f = tmp_path / "x.toml"
     f.write_bytes(text if isinstance(text, bytes) else text.encode())
-    t0 = time.monotonic()
+    t0 = time.process_time()
     refused(load, f, error, says)
-    assert time.monotonic() - t0 < 5.0
+    assert time.process_time() - t0 < 5.0
 
 
 @pytest.mark.parametrize("loader", TOML_LOADERS)
@@ -510,9 +510,9 @@ MAP_ATTACKS = {
 def test_hostile_motor_maps_are_refused_before_allocating(tmp_path, attack):
     make, says = MAP_ATTACKS[attack]
     f = make(tmp_path / "map.npz")
-    t0 = time.monotonic()
+    t0 = time.process_time()
     refused(load_motor_map, f, CalibrationError, says)
-    assert time.monotonic() - t0 < 5.0
+    assert time.process_time() - t0 < 5.0
 
 
 def test_a_directory_or_a_device_is_no_motor_map(tmp_path):
@@ -732,11 +732,11 @@ def test_hostile_cycle_rows_are_refused_with_file_and_line(tmp_path, text, says)
 
 def test_a_50_mb_cycle_file_and_an_endless_one_are_refused_unread(tmp_path):
     f = _cycle(tmp_path, b"time_s,speed_kmh\n0," + b"9" * (50 << 20) + b"\n")
-    t0 = time.monotonic()
+    t0 = time.process_time()
     refused(load_cycle_file, f, CycleError, "larger than")
     if os.path.exists("/dev/zero"):
         refused(load_cycle_file, Path("/dev/zero"), CycleError, "larger than")
-    assert time.monotonic() - t0 < 5.0
+    assert time.process_time() - t0 < 5.0
 
 
 def test_the_row_cap_also_holds_where_the_quick_count_does_not_look(tmp_path, monkeypatch):
