@@ -45,7 +45,7 @@ from dbc.codec import default_codec
 from dbc.common.cli import OneLineParser, run_main
 from dbc.common.errors import OpenerError
 
-# opener a2l writes about 115 KB, which pya2ldb parses in well under a second; its parser is
+# opener a2l writes about 115 KB, which pya2ldb parses in 2-7 s cold on two shared cores; its parser is
 # superlinear (6 MB took 5.5 min and 1 GB), so the cap is 1 MiB: about 9x the ECU's own A2L,
 # parsed in a few seconds. A master never needs more of this ECU.
 MAX_A2L_BYTES = 1 << 20
