@@ -33,11 +33,12 @@ VM_TIMEOUT = 1800
 def lockstep_run(tmp_path_factory, opener_process):
     log = tmp_path_factory.mktemp("vcan") / "lockstep.mcap"
     t0 = time.monotonic()
-    p = opener_process("run", "--no-reference", "--cycle", "hwfet", "--duration", "25", "--strategy", "BM13", *BUS, "--ack-timeout", ACK,
+    # 10 s: every process start costs ~20-50 s in the emulated guest, every 1000 ticks ~40 s
+    p = opener_process("run", "--no-reference", "--cycle", "hwfet", "--duration", "10", "--strategy", "BM13", *BUS, "--ack-timeout", ACK,
                        "--log", str(log), "--json", timeout=VM_TIMEOUT)
     assert p.returncode == 0, p.stderr
     rep = json.loads(p.stdout)
-    print(f"\nvcan0 lock-step, 25 s of HWFET: {time.monotonic() - t0:.0f} s wall, "
+    print(f"\nvcan0 lock-step, 10 s of HWFET: {time.monotonic() - t0:.0f} s wall, "
           f"{rep['plant_tx_frames'] + rep['ecu_tx_frames']} frames")
     return rep, log
 
@@ -51,7 +52,7 @@ def test_two_processes_in_lockstep_match_the_offline_result(lockstep_run, params
 
     rep, _ = lockstep_run
     assert rep["topology"] == "two processes" and rep["bus"] == "socketcan:vcan0"
-    off = run_offline(get_cycle("hwfet").truncated(25), ecu_factory(load_calibration(), "BM13"), params, PlantOptions())
+    off = run_offline(get_cycle("hwfet").truncated(10), ecu_factory(load_calibration(), "BM13"), params, PlantOptions())
     assert rep["energy_kwh"] == pytest.approx(off.metrics["energy_kwh"], rel=0.001)
     assert rep["dsoc_pct"] == pytest.approx(off.metrics["dsoc_pct"], rel=0.001)
     assert rep["lockstep_retries"] == 0
@@ -318,8 +319,20 @@ def test_pyxcp_measures_and_calibrates_the_ecu_over_vcan0(tmp_path, root):
     assert cmp.ok and info["calibration_writes"] == 2, cmp.first
 
 
+BABBLE_DRIVE = ("--no-reference", "--cycle", "hwfet", "--duration", "3", "--strategy", "BM13", *BUS, "--ack-timeout", ACK)
+
+
+@pytest.fixture(scope="module")
+def calm_run(tmp_path_factory, opener_process):
+    """The babbler tests' drive without a flood, run once for both (each run is minutes in the guest)."""
+    log = tmp_path_factory.mktemp("calm") / "calm.mcap"
+    calm = opener_process("run", *BABBLE_DRIVE, "--log", str(log), "--json", timeout=VM_TIMEOUT)
+    assert calm.returncode == 0, calm.stderr[-3000:]
+    return json.loads(calm.stdout)
+
+
 @pytest.mark.parametrize("ids", ["random", "rig"])
-def test_a_2khz_babbler_on_vcan0_is_ridden_out_and_its_log_replays_identical(tmp_path, opener_process, root, ids):
+def test_a_2khz_babbler_on_vcan0_is_ridden_out_and_its_log_replays_identical(tmp_path, opener_process, root, ids, calm_run):
     """scripts/babble.py at 2 kHz beside a lock-step run on vcan0 (cangen vcan0 -g 0.5 -I r -L r -D r;
     or only the rig's own ids with random payloads): the run completes and drives as the same run
     without the flood, and its log replays identical. SocketCAN applies the nodes' acceptance filters
@@ -332,7 +345,7 @@ def test_a_2khz_babbler_on_vcan0_is_ridden_out_and_its_log_replays_identical(tmp
     holds still replays identical."""
     from vehicle_sim.bench.logs.replay import replay_lockstep
 
-    drive = ("--no-reference", "--cycle", "hwfet", "--duration", "3", "--strategy", "BM13", *BUS, "--ack-timeout", ACK)
+    drive = BABBLE_DRIVE
     babbler = subprocess.Popen([sys.executable, "scripts/babble.py", *BUS, "--rate", "2000", "--ids", ids],
                                cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -344,9 +357,7 @@ def test_a_2khz_babbler_on_vcan0_is_ridden_out_and_its_log_replays_identical(tmp
         out, _ = babbler.communicate(timeout=60)
     assert p.returncode == 0, p.stderr[-3000:]
     sent = json.loads(out.strip().splitlines()[-1])["sent"]
-    calm = opener_process("run", *drive, "--log", str(tmp_path / "calm.mcap"), "--json", timeout=VM_TIMEOUT)
-    assert calm.returncode == 0, calm.stderr[-3000:]
-    flood, quiet = json.loads(p.stdout), json.loads(calm.stdout)
+    flood, quiet = json.loads(p.stdout), calm_run
     cmp, _ = replay_lockstep(tmp_path / "flood.mcap")
     lack = cmp.completeness
     node_drops = (flood.get("ecu_rx_queue_drops") or 0) + (flood.get("plant_rx_queue_drops") or 0)
