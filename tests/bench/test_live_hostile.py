@@ -120,6 +120,24 @@ class Run:
         return max(t for _, t, _ in iter_messages(self.log, publish_time=True)) / 1e9
 
 
+def _ports_listening_here() -> set[int]:
+    """The TCP ports this process's own sockets listen on (/proc/net/tcp{,6}, matched by inode)."""
+    inodes = set()
+    for fd in os.listdir("/proc/self/fd"):
+        with contextlib.suppress(OSError):
+            link = os.readlink(f"/proc/self/fd/{fd}")
+            if link.startswith("socket:["):
+                inodes.add(link[8:-1])
+    ports = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with contextlib.suppress(OSError), open(table) as fh:
+            for row in list(fh)[1:]:
+                f = row.split()
+                if f[3] == "0A" and f[9] in inodes:   # 0A: LISTEN
+                    ports.add(int(f[1].rsplit(":", 1)[1], 16))
+    return ports
+
+
 def _advertised(ws, deadline: float) -> dict[str, int]:
     """Channel ids by topic, from the advertisements (one per channel, as the recorder makes
     them) until the last of a run's channels, /rig/events."""
@@ -357,5 +375,6 @@ def test_close_with_no_client_stops_the_server(tmp_path):
     with LiveView("127.0.0.1", 0) as view:
         port = view.port
     assert view.stopped is True
-    with pytest.raises(OSError):
-        socket.create_connection(("127.0.0.1", port), timeout=2).close()
+    # No socket of this process listens on the port any more. (Not "a connection is refused": beside
+    # a second test job another server may have been given the same free port since.)
+    assert port not in _ports_listening_here()

@@ -16,6 +16,7 @@ Everything is read back from the run's report and MCAP log."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import subprocess
 import sys
@@ -168,7 +169,15 @@ def test_a_60_s_pedal_gap_resynchronises_in_lockstep(opener, tmp_path):
 def test_an_11_s_pedal_gap_resynchronises_in_real_time(opener, tmp_path):
     log = tmp_path / "gap.mcap"
     rep = run(opener, log, "--fault", "drop:VEH_Pedals@2-13", duration=14.0, mode="realtime")
-    assert_recovered(rep, log, 200, 1300, offset=20)  # the ECU starts first: ~13 ticks ahead here
+    # Each node counts ticks from its own start, and the ECU starts first: ~13 ticks ahead on an idle
+    # machine, more beside a second job. Measured, not assumed: the ECU's tick when the recorder heard
+    # the first pedal frame after the gap, against the plant's tick of that frame (1300).
+    times = [t for _, t, _ in iter_messages(log, {"/can/VEH_Pedals"})]
+    width, resumed = max((b - a, b) for a, b in itertools.pairwise(times))
+    assert 10.5e9 < width < 11.5e9, width
+    ecu_tick = next(json.loads(d)["tick"] for _, t, d in iter_messages(log, {STATE_TOPIC}) if t >= resumed)
+    assert 0 <= ecu_tick - 1300 <= 100, ecu_tick
+    assert_recovered(rep, log, 200, 1300, offset=ecu_tick - 1300)
 
 
 def test_a_storm_of_this_runs_handshake_frames_mid_run_changes_nothing(opener, tmp_path, attack_free):
