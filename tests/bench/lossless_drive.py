@@ -9,7 +9,9 @@ first tick, a forged SIM_Sync and a forged EM_Ack of a far tick (0xFFFFFE), and 
 an old VEH_Dynamics frame: what a node without keys can put on the bus. ``--third-node HZ``: a third node on the bus
 sending XCP commands (the ECU runs ``--xcp``) until the run's STOP sync, counting what it
 sent. ``--stop-at/--stop-for``: the recorder's process (``opener run``) stopped with SIGSTOP
-for that long - a recorder starved of CPU; the nodes, children of it, run on."""
+``--stop-at`` seconds after the run's first sync, for ``--stop-for`` - a recorder starved of CPU;
+the nodes, children of it, run on. (From the first sync, not from the start: beside a second job
+the interpreters take seconds to start, and a stop before the drive holds nothing up.)"""
 
 from __future__ import annotations
 
@@ -115,8 +117,16 @@ def main() -> int:
         cmd.append("--xcp")
     sent = [0]
     stop = threading.Event()
+    watch = can.Bus(interface="udp_multicast", channel=CHANNEL) if a.stop_for else None
     try:
         rig = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        if watch is not None:   # the run's first sync, before this process forges any
+            sync_id, t_end = default_codec()["SIM_Sync"].frame_id, time.monotonic() + 120
+            while time.monotonic() < t_end and rig.poll() is None:
+                msg = watch.recv(0.1)
+                if msg is not None and msg.arbitration_id == sync_id:
+                    break
+            watch.shutdown()
         th = None
         if a.third_node:
             th = threading.Thread(target=third_node, args=(a.third_node, sent, stop), daemon=True)

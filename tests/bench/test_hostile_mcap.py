@@ -233,9 +233,9 @@ def test_a_zstd_bomb_of_a_few_kb_inflates_no_further_than_its_chunk_declares(tmp
     bomb = zstd_rle(3 << 30, content_size=content_size)          # 98 KB -> 3 GiB of zeros
     assert len(bomb) < 100_000
     f = with_chunk_first(tmp_path / "bomb.mcap", chunk_record(bomb, 1 << 20))
-    t = time.monotonic()
+    t = time.process_time()
     (got, rep), peak = peak_bytes(lambda: read_all(f))
-    assert time.monotonic() - t < 10
+    assert time.process_time() - t < 10
     assert got == [] and rep.truncated and "damaged data there" in rep.where, rep.where
     assert peak < 16 << 20
 
@@ -692,11 +692,11 @@ def test_any_structural_mutation_gives_a_result_or_a_project_error(tmp_path_fact
 
     f = tmp_path_factory.mktemp("mut") / "m.mcap"
     f.write_bytes(data)
-    t = time.monotonic()
+    t = time.process_time()   # CPU, not wall: a second job beside this one is not the readers' cost
     # (the calibration, 0.5 s to load, is the same for every example)
     with contextlib.redirect_stderr(io.StringIO()), mock.patch.object(replay, "load_calibration", _calibration):
         _every_reader(f)
-    assert time.monotonic() - t < 20
+    assert time.process_time() - t < 20
 
 
 @st.composite

@@ -45,7 +45,7 @@ URL_LINE = re.compile(r"live view on (ws://\S+) \(Foxglove")
 SUMMARY = re.compile(r"live view: (\d+) messages forwarded, (\d+) thinned")
 NOT_STOPPED = "live view: the server did not stop within"
 ENDED_WITHIN_S = 1.0  # the brief's bound: run end -> process exit
-RUN = ["run", "--cycle", "nedc", "--duration", "20", "--no-reference", "--no-progress", "--json"]
+RUN = ["run", "--embedded", "--cycle", "nedc", "--duration", "20", "--no-reference", "--no-progress", "--json"]
 
 
 class Run:
@@ -323,7 +323,7 @@ def test_binding_beyond_loopback_says_who_can_watch(tmp_path, root):
 
 @pytest.mark.slow
 def test_a_run_bound_beyond_loopback_warns_on_stderr(tmp_path, opener):
-    p = opener("run", "--cycle", "NEDC", "--duration", "1", "--no-reference", "--no-progress", "--json",
+    p = opener("run", "--embedded", "--cycle", "NEDC", "--duration", "1", "--no-reference", "--no-progress", "--json",
                "--live", "0.0.0.0:0", "--log", tmp_path / "x.mcap")
     assert p.returncode == 0, p.stderr
     warned = [line for line in p.stderr.splitlines() if "every host that can reach this machine" in line]
@@ -366,7 +366,9 @@ print("exit", time.time(), flush=True)
     close_line = next(line for line in p.stdout.splitlines() if line.startswith("close "))
     close_s, stopped = float(close_line.split()[1]), close_line.split()[2]
     assert stopped == "False" and NOT_STOPPED in close_line, p.stdout  # the client held the stop
-    assert close_s < 0.6, close_s
+    # the spec's bound, 1 s (the view waits STOP_TIMEOUT_S, 0.5 s, by design; the rest is the scheduler's
+    # beside a second job): a stop that waited for the client would take the subprocess's 60 s
+    assert close_s < 1.0, close_s
     exit_at = float(next(line for line in p.stdout.splitlines() if line.startswith("exit ")).split()[1])
     assert exited - exit_at < 1.0, (exited - exit_at, time.monotonic() - t0)
 

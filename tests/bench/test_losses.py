@@ -76,13 +76,13 @@ def test_a_gap_just_before_the_end_counts() -> None:
 
 def test_a_claim_of_millions_of_ticks_costs_nothing_and_is_no_gap() -> None:
     # a crafted log: ticks and times that jump by millions between two frames of an id
-    t0 = time.perf_counter()
+    t0 = time.process_time()   # CPU, not wall (a second job beside this one)
     g = CounterGaps(CODEC)
     for i in range(2000):
         k = (i % 2) * 10_000_000 + i
         g.see(DYN.frame_id, _e2e(i * 5), k, k * TICK_NS)
     g.finish()
-    assert time.perf_counter() - t0 < 2.0
+    assert time.process_time() - t0 < 2.0
     assert len(g.ticks) <= MAX_GAP_TICKS_KEPT
     assert g.missing <= 2000 * 15   # at most a counter's turn a frame: never the ticks' millions
 

@@ -154,7 +154,10 @@ def test_sigterm_ends_the_run_cleanly_with_a_report(tmp_path, root):
     log = tmp_path / "term.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "vehicle_sim.commands", "run", "--no-reference", "--cycle", "nedc", "--embedded",
                              "--log", str(log), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=root)
-    time.sleep(8)
+    t_end = time.monotonic() + 120
+    while not (log.exists() and log.stat().st_size > 200_000) and time.monotonic() < t_end:
+        time.sleep(0.2)  # driving and recording (a cold interpreter beside a second job takes a while)
+    time.sleep(1)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err

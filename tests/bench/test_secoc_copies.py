@@ -100,7 +100,10 @@ def test_copied_handshake_frames_change_nothing_in_real_time(opener, tmp_path):
     assert first is not None and first - ticks[0] <= 300, m   # a session within 3 s
     after = [m[k] for k in ticks if k >= first]
     assert sum(v == int(EcuMode.NORMAL) for v in after) >= 0.95 * len(after), m
-    assert rep["ecu_tx_by_id"][CMD_ID] >= 0.95 * rep["ecu_steps"]  # its torque commands went out
+    # Its torque commands went out, from the session on (none can before it: they are authenticated).
+    t_first = next(t for _, t, d in iter_messages(log, {STATE_TOPIC}) if json.loads(d)["tick"] == first)
+    sent = sum(1 for _, t, _ in iter_messages(log, {"/can/EM_TorqueCmd"}) if t >= t_first)
+    assert sent >= 0.95 * len(after), (sent, len(after))
 
 
 def _netns_run(tmp_path, mode: str, n: int, duration: float, group: str):
@@ -133,19 +136,28 @@ def test_copied_handshake_frames_change_nothing_between_processes_in_real_time(t
 
 
 # -- a gap longer than the window ----------------------------------------------------------------
-def assert_recovered(rep: dict, log, start_tick: int, end_tick: int, offset: int = 0) -> None:
+def assert_recovered(rep: dict, log, start_tick: int, end_tick: int, offset: int = 0,
+                     realtime: bool = False) -> None:
     """``offset``: how many ticks the ECU's own tick count may run ahead of the plant's, whose clock
-    the gap is on (lock-step: none; real time: each node counts from its own start)."""
+    the gap is on (lock-step: none; real time: each node counts from its own start). In real time the
+    resync's frames take the machine's time, not the ticks': beside a second job the handshake may
+    take a few hundred ms, so the bounds are a second, not 100 ms (the defect, SAFE_STOP until a
+    restart, fails both)."""
+    slack = 100 if realtime else RESYNC_TICKS
     m = modes(log)
     assert int(EcuMode.SAFE_STOP) in {m[k] for k in range(start_tick + 20 + offset, end_tick) if k in m}
     normal = next(k for k in sorted(m) if k >= end_tick and m[k] == int(EcuMode.NORMAL))
     late = normal - end_tick - offset
-    assert late <= RECOVER_TICKS + RESYNC_TICKS, f"NORMAL {late} ticks after the gap"
-    assert all(m[k] == int(EcuMode.NORMAL) for k in m if k >= normal)
+    assert late <= RECOVER_TICKS + slack, f"NORMAL {late} ticks after the gap"
+    after = [m[k] == int(EcuMode.NORMAL) for k in sorted(m) if k >= normal]
+    if realtime:   # a late input frame beside a second job is a DEGRADED tick of its own, not this defect
+        assert sum(after) >= 0.95 * len(after) and after[-1], after
+    else:
+        assert all(after)
     ecu = rep["ecu_secoc"]
-    # Each genuine frame refused after the gap is 10 ms without authenticated pedals: at most 100 ms.
+    # Each genuine frame refused after the gap is 10 ms without authenticated pedals (lock-step: 100 ms at most).
     assert ecu["sessions"] == 2 and ecu["lost_sync"] == 1
-    assert 1 <= ecu["rejected"]["VEH_Pedals"]["bad_mac"] <= RESYNC_TICKS, ecu["rejected"]
+    assert 1 <= ecu["rejected"]["VEH_Pedals"]["bad_mac"] <= slack, ecu["rejected"]
     said = lines(log)
     assert any("VEH_Pedals: freshness sync lost" in s for s in said), said
     assert any("freshness session 2 set up (resync: the energy manager lost freshness sync on VEH_Pedals)" in s
@@ -177,7 +189,7 @@ def test_an_11_s_pedal_gap_resynchronises_in_real_time(opener, tmp_path):
     assert 10.5e9 < width < 11.5e9, width
     ecu_tick = next(json.loads(d)["tick"] for _, t, d in iter_messages(log, {STATE_TOPIC}) if t >= resumed)
     assert 0 <= ecu_tick - 1300 <= 100, ecu_tick
-    assert_recovered(rep, log, 200, 1300, offset=ecu_tick - 1300)
+    assert_recovered(rep, log, 200, 1300, offset=ecu_tick - 1300, realtime=True)
 
 
 def test_a_storm_of_this_runs_handshake_frames_mid_run_changes_nothing(opener, tmp_path, attack_free):

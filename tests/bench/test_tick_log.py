@@ -141,13 +141,13 @@ def test_a_message_that_claims_a_million_frames_is_skipped_in_bounded_memory(tmp
                                      b'{"tick_time":true,"frames":[' + b",".join([b'{"id":16}'] * 5000) + b"]}", good])
     rep = mr.ReadReport()
     tracemalloc.start()
-    t0 = time.perf_counter()
+    t0 = time.process_time()   # CPU, not wall: a second job beside this one is not the reader's cost
     got = list(mr.iter_frames(log, rep))
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     assert [fid for _, fid, _, _ in got] == [SYNC, SYNC]
     assert rep.rejected == 2 and "over the cap" in rep.rejected_first
-    assert peak < 16 << 20 and time.perf_counter() - t0 < 5
+    assert peak < 16 << 20 and time.process_time() - t0 < 5
 
 
 def test_hostile_frames_inside_a_tick_are_skipped_one_by_one(tmp_path):
@@ -170,9 +170,9 @@ def test_ticks_out_of_order_and_a_flood_without_syncs_are_one_line(tmp_path):
     assert len(list(mr.iter_frames(backwards))) == 10
     flood = _log(tmp_path / "f.mcap", [_tick(0, [(0x5A5, bytes([i & 0xFF] * 8)) for i in range(1024)])
                                        for _ in range(100)])
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     assert sum(1 for _ in mr.iter_frames(flood)) == 102_400
     for log in (backwards, flood):
         rc, err = _cli("replay", str(log), "--no-progress")
         assert rc != 0 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
-    assert time.perf_counter() - t0 < 20
+    assert time.process_time() - t0 < 20

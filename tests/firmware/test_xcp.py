@@ -388,7 +388,9 @@ def test_pyxcp_uploads_downloads_measures_and_gets_the_standard_errors():
             assert not st.calpag and not st.daq
             policy.setup()
             policy.start()
-            time.sleep(0.6)
+            t_end = time.monotonic() + 30   # the samples, not a fixed sleep: beside a second job the serving thread runs late
+            while len(samples) <= 50 and time.monotonic() < t_end:
+                time.sleep(0.05)
             m.setMta(a)
             m.download(struct.pack("<d", 22.5)[:6])
             m.download(struct.pack("<d", 22.5)[6:])

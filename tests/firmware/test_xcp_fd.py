@@ -160,7 +160,9 @@ def test_pyxcp_reads_the_ecus_tick_clock_as_each_samples_time_stamp():
             _session_module().unlock(m)
             policy.setup()
             policy.start()
-            time.sleep(0.5)
+            t_end = time.monotonic() + 30   # the samples, not a fixed sleep: beside a second job the serving thread runs late
+            while len(samples) <= 20 and time.monotonic() < t_end:
+                time.sleep(0.05)
             policy.stop()
             m.disconnect()
     finally:
