@@ -59,6 +59,7 @@ class ThirdNode:
         self.answers: list[bytes] = []
         self.busy = 0                      # ERR_CMD_BUSY answers, waited out and asked again
         self.stop = threading.Event()
+        self.connected = threading.Event()  # the ECU answered this node's CONNECT
 
     def send(self, *b: int) -> None:
         self.bus.send(can.Message(arbitration_id=CMD, data=bytes(b).ljust(8, b"\0"), is_extended_id=False))
@@ -90,6 +91,7 @@ class ThirdNode:
     def connect(self) -> None:
         while not self.stop.is_set():
             if self.ask(0xFF, 0, timeout=0.3) is not None:
+                self.connected.set()
                 return
 
     def unlock(self, res: int, key: bytes) -> bytes | None:
@@ -118,6 +120,11 @@ HOLD_S = 120.0   # the longest a finite attack may hold the plant at its first t
 def run_rig(tmp: Path, attack=None, hold: bool = True) -> tuple[dict, Path, ThirdNode | None, list]:
     """One lock-step run with ``attack(node)`` in a thread; its return value in the list.
 
+    Without ``hold`` (an attack for the whole run) the plant still waits after the ECU's first step
+    until the attacker is connected: beside a second job the drive once ended while the flood's
+    CONNECT was still unanswered, and the flood then went to a rig that was only writing its log
+    (2 answers in 3.9 s).
+
     With ``hold`` (a finite attack), the plant waits after the ECU's first step, the ECU served all
     the while, until the attack has returned: a lock-step plant may take as long as it likes between
     two ticks, and without the wait a loaded machine drives the 20 s to their end before the
@@ -135,15 +142,18 @@ def run_rig(tmp: Path, attack=None, hold: bool = True) -> tuple[dict, Path, Thir
     th = None
     pump = EcuRuntime.pump
 
+    held = threading.Event()
+
     def held_pump(rt: EcuRuntime) -> None:
         pump(rt)
-        if done.is_set() or rt.summary is None or rt.summary.steps < 1:
+        until = done if hold else node.connected   # (node: set with attack)
+        if held.is_set() or until.is_set() or rt.summary is None or rt.summary.steps < 1:
             return
         end = time.monotonic() + HOLD_S
-        while not done.is_set() and time.monotonic() < end:
+        while not until.is_set() and time.monotonic() < end:
             time.sleep(0.001)
             pump(rt)
-        done.set()   # held once: a hold that timed out lets the run end, and the attack's None fails the test
+        held.set()   # held once: a hold that timed out lets the run end, and the attack's None fails the test
 
     def run_attack() -> None:
         try:
@@ -157,7 +167,7 @@ def run_rig(tmp: Path, attack=None, hold: bool = True) -> tuple[dict, Path, Thir
     try:
         cfg = RigConfig(CYCLE, [], [], "BM13", bus={"interface": "virtual", "channel": ch}, log_path=log, xcp=True)
         with pytest.MonkeyPatch.context() as mp:
-            if attack is not None and hold:
+            if attack is not None:
                 mp.setattr(EcuRuntime, "pump", held_pump)
             rep = run_embedded(cfg, threading.Event(), log=lambda s: None)
     finally:
@@ -308,7 +318,7 @@ def test_a_2khz_short_upload_flood_gets_no_more_than_the_rate_limit_and_changes_
                     busy += m.data[0] == 0xFE and m.data[1] == ERR_CMD_BUSY
         return sent, answered, busy, time.monotonic() - t0
 
-    rep, log, _node, got = run_rig(tmp_path, attack, hold=False)   # for the whole run: nothing to wait for
+    rep, log, _node, got = run_rig(tmp_path, attack, hold=False)   # for the whole run: held until connected
     sent, answered, busy, elapsed = got[0]
     # The slave's token bucket (wall time): at most a full burst and CMD_RATE_PER_S after it are
     # executed, whatever the attacker's rate; on a loaded machine the attacker's own loop falls short
