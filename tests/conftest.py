@@ -206,9 +206,26 @@ def _starts_process(item) -> bool:
     return any(s in src for s in _STARTS_PROCESS)
 
 
+# -- what runs alone: ``pytest -m serial`` -------------------------------------------------------
+# The suite runs on two workers (``-n 2 --dist loadfile -m "not serial"``), then these files one
+# test at a time (``-m serial``): real-time loops, XCP masters on a live ECU, live-view servers, SIGSTOP
+# and SIGKILL of a rig. What they assert about time and ordering is about the rig; beside a second
+# job's processes on a two-core machine it was about the neighbour (four fresh-clone runs on two
+# workers failed four different ones of them, each passing alone).
+_SERIAL_FILES = {
+    "bench/test_babbling.py", "bench/test_live.py", "bench/test_live_hostile.py", "bench/test_lossless.py",
+    "bench/test_log_safety.py", "bench/test_log_time.py", "bench/test_rig.py", "bench/test_secoc_copies.py",
+    "bench/test_secoc_restart.py", "bench/test_xcp_attacks_rig.py", "bench/test_xcp_flood.py",
+    "bench/test_xcp_rig.py", "commands/test_run_exits.py", "firmware/test_rt_drain.py", "firmware/test_xcp.py",
+    "firmware/test_xcp_fd.py",
+}
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         parts = Path(str(item.fspath)).relative_to(_ROOT / "tests").parts
+        if "/".join(parts) in _SERIAL_FILES:
+            item.add_marker(pytest.mark.serial)
         if (parts[0] in _RIG_FOLDERS or _PROCESS_FIXTURES & set(getattr(item, "fixturenames", ()))
                 or item.get_closest_marker("slow") or item.get_closest_marker("vcan") or _starts_process(item)):
             item.add_marker(pytest.mark.rig)
