@@ -224,8 +224,8 @@ _SERIAL_FILES = {
 def pytest_collection_modifyitems(config, items):
     for item in items:
         parts = Path(str(item.fspath)).relative_to(_ROOT / "tests").parts
-        if "/".join(parts) in _SERIAL_FILES:
-            item.add_marker(pytest.mark.serial)
+        if "/".join(parts) in _SERIAL_FILES or ("real time" in item.nodeid and parts[-1] == "test_fault_matrix.py"):
+            item.add_marker(pytest.mark.serial)   # the fault matrix's real-time scenarios, too
         if (parts[0] in _RIG_FOLDERS or _PROCESS_FIXTURES & set(getattr(item, "fixturenames", ()))
                 or item.get_closest_marker("slow") or item.get_closest_marker("vcan") or _starts_process(item)):
             item.add_marker(pytest.mark.rig)
