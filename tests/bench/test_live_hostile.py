@@ -377,6 +377,11 @@ def test_close_with_no_client_stops_the_server(tmp_path):
     with LiveView("127.0.0.1", 0) as view:
         port = view.port
     assert view.stopped is True
-    # No socket of this process listens on the port any more. (Not "a connection is refused": beside
-    # a second test job another server may have been given the same free port since.)
+    # No socket of this process listens on the port any more, within a moment: the SDK's ``stop()``
+    # returns when its runtime has been told, and the runtime drops the listener on its own thread
+    # (once in CI it was still listed on the first look). Not "a connection is refused": beside a
+    # second test job another server may have been given the same free port since.
+    deadline = time.monotonic() + 2.0
+    while port in _ports_listening_here() and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert port not in _ports_listening_here()
