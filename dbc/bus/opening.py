@@ -3,20 +3,25 @@
 Opening a bus that is not there is one line saying how to make it, never a traceback.
 A node's bus gets its acceptance filters (dbc.bus.filters); a recorder's gets a receive
 buffer past the kernel's default cap where it may; the frames the kernel dropped at a
-full receive queue can be read back (``rx_queue_drops``) for the run's report.
+full receive queue can be read back (``rx_queue_drops``) for the run's report. A virtual
+bus delivers every frame to every bus on its channel even while another one leaves it.
 """
 
 from __future__ import annotations
 
 import errno
+import queue
 import socket
 import sys
+import time
 from collections.abc import Iterable
+from copy import deepcopy
 from pathlib import Path
 from typing import Any
 
 import can
 import can.cli
+from can.interfaces.virtual import VirtualBus
 
 from dbc.bus.filters import node_filters
 from dbc.bus.options import DEFAULT, BusError, _one_line
@@ -80,7 +85,41 @@ def open_bus(cfg: dict[str, Any], receive_own_messages: bool = False, rcvbuf: in
         bus.rcvbuf_bytes = _enlarge_rcvbuf(sock, rcvbuf, force=recorder)  # type: ignore[attr-defined]  # ours, read by reports
     if cfg.get("can_filters") and not getattr(bus, "_is_filtered", False):
         _drain_past_filtered(bus)
+    if isinstance(bus, VirtualBus) and hasattr(bus, "channel") and hasattr(bus, "queue"):
+        _send_to_every_receiver(bus)
     return bus
+
+
+def _send_to_every_receiver(bus: VirtualBus) -> None:
+    """python-can's ``VirtualBus.send`` (4.x) walks its channel's list of receive queues while
+    another thread may take a queue out of it: ``shutdown`` removes it under a lock the sender
+    does not take, the list shifts under the walk, and the receiver after the leaver misses
+    the frame - the recorder as likely as any. Measured: 1 of 200 000 frames lost with buses
+    joining and leaving the channel; in the embedded rig an in-process XCP master that
+    disconnected cost the log one EM_TorqueCmd, and its replay a false "the recording has
+    none". This bus's ``send`` walks a copy of the list, taken in one step: a receiver that
+    leaves meanwhile is given a frame no one reads, one that joins gets the next frame, as on
+    a wire. The rest is python-can's ``send`` as it is (a copy per receiver, the timestamp,
+    ``is_rx``, CanOperationError when a bounded queue is full)."""
+    def send(msg: can.Message, timeout: float | None = None) -> None:
+        bus._check_if_open()
+        timestamp = msg.timestamp if bus.preserve_timestamps else time.time()
+        all_sent = True
+        for bus_queue in tuple(bus.channel):   # the copy: one C call under the GIL, no other thread between
+            if bus_queue is bus.queue and not bus.receive_own_messages:
+                continue
+            msg_copy = deepcopy(msg)
+            msg_copy.timestamp = timestamp
+            msg_copy.channel = bus.channel_id
+            msg_copy.is_rx = bus_queue is not bus.queue
+            try:
+                bus_queue.put(msg_copy, block=True, timeout=timeout)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
+
+    bus.send = send  # type: ignore[method-assign]
 
 
 SKIP_MAX = 100_000   # frames a non-blocking read passes over in one call (a flood's queue, at most)
