@@ -144,7 +144,7 @@ def test_pyxcp_calibrates_the_embedded_rig_live_and_the_log_replays_byte_for_byt
     epk = session.read_a2l(a2l)[0]
     k = _check_session(log, json.loads(out.read_text()), offline_switch_ticks, epk)
     cmp, info = replay_lockstep(log)
-    assert cmp.ok and cmp.identical == cmp.compared > 2 * 10_000, cmp.first
+    assert cmp.ok and cmp.identical == cmp.compared > 2 * 10_000, (cmp.result, cmp.first, cmp.missing, cmp.left_out)
     assert info["calibration_writes"] == 2 and rep["switches"] == len(
         [t for t in offline_switch_ticks["40/10"] if t < k]) + len([t for t in offline_switch_ticks["20/5"] if t >= k])
 
