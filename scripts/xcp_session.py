@@ -309,7 +309,11 @@ def _run(args) -> int:
                   measurements=[(n, syms[n][0], 0, TYPES[syms[n][1]][0]) for n in names])
     app = _app(args.timeout, load_xcp_key(args.keys, cfg))
     policy = Collect([daq])
-    bus = open_bus(cfg)
+    # The slave's answers and DTOs only, as a master's acceptance filter takes them: pyxcp's listener
+    # is Python, and the rig's traffic (20 frames a tick, thousands of ticks a second in lock-step)
+    # queued in front of an answer held it past pyxcp's timeout - with the master in the rig's own
+    # process, a third of the runs.
+    bus = open_bus(cfg, consumes=[default_codec()["XCP_Res"].frame_id])
     rec: dict = {"a2l_epk": epk, "prescaler": prescaler}
     try:
         failed = None

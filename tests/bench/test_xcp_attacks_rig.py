@@ -55,7 +55,10 @@ class ThirdNode:
     """A node of its own on the rig's bus that speaks raw XCP: a command, then its answer."""
 
     def __init__(self, channel: str) -> None:
-        self.bus = can.Bus(interface="virtual", channel=channel)
+        # The ECU's XCP answers only, as an XCP node filters: unfiltered, the rig's own traffic
+        # (thousands of ticks a second) queued in front of them and slowed the 2 kHz flood below
+        # the limiter's rate on a busy run - an attack that proved nothing.
+        self.bus = can.Bus(interface="virtual", channel=channel, can_filters=[{"can_id": RES, "can_mask": 0x7FF}])
         self.answers: list[bytes] = []
         self.busy = 0                      # ERR_CMD_BUSY answers, waited out and asked again
         self.stop = threading.Event()
