@@ -57,7 +57,11 @@ def test_a_2khz_short_upload_flood_from_a_third_node_leaves_the_ecu_normal(tmp_p
     assert all(reasons.get("timeout", 0) <= 1 for reasons in rep.get("ecu_rejected", {}).values()), rep.get("ecu_rejected")
     from vehicle_sim.bench.logs.mcap_reader import iter_messages
 
-    modes = [orjson.loads(d)["ecu_mode"] for _, _, d in iter_messages(log, {"/ecu/state"})]
+    states = [orjson.loads(d) for _, _, d in iter_messages(log, {"/ecu/state"})]
+    modes = [st["ecu_mode"] for st in states]
     normal = [i for i, m in enumerate(modes) if m == 1]
-    assert len(modes) > 1000 and normal and set(modes[normal[0]:]) == {1}, sorted(set(modes))   # NORMAL throughout
+    # NORMAL throughout; else the first record that is not, with the ECU's report, says why
+    left = next((st for st in states[normal[0]:] if st["ecu_mode"] != 1), None) if normal else None
+    assert len(modes) > 1000 and normal and left is None, (sorted(set(modes)), left, rep.get("ecu_overruns"),
+                                                           rep.get("ecu_rejected"), rep.get("ecu_secoc"))
     print(f"flood: {sent} commands, {answered} answers ({busy} busy); ECU overruns {rep.get('ecu_overruns')}")
