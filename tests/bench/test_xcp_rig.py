@@ -13,7 +13,7 @@ effect in one step. Then:
 * the lock-step replay of the log (which applies /xcp/calibration at K) is byte
   for byte the recorded ECU (embedded rig: the virtual bus loses nothing).
 
-Embedded (one process, python-can's virtual bus, the master in this process)
+Embedded (one process, python-can's virtual bus, the master in the rig's process)
 and two processes over udp_multicast in a private network namespace. The guest's
 vcan0 run is in tests/bench/test_vcan.py."""
 
@@ -24,7 +24,6 @@ import json
 import os
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -114,38 +113,59 @@ def _check_session(log: Path, session: dict, offline: dict[str, list[int]], a2l_
     return k
 
 
+# The master and the embedded rig in one fresh interpreter of their own. Not in pytest's process: there,
+# after an hour of other tests, pyxcp's threads got so little of the interpreter beside the rig's
+# CPU-bound lock-step thread that its commands went out 2-3 s apart and an answer timed out (every run
+# of the serial stage, never the file alone, 7 runs). What in the long-lived interpreter does it was not
+# found; a rig of its own process is what a user runs.
+EMBEDDED_SESSION = r"""
+import json, sys, threading, time
+sys.path.insert(0, sys.argv[1])
+from pathlib import Path
+from tests.bench.test_xcp_rig import DURATION_S, _session_args, _session_module
+from vehicle_sim.bench.rig.config import RigConfig
+from vehicle_sim.bench.rig.embedded import run_embedded
+
+a2l, log, out, ready, res = (Path(a) for a in sys.argv[2:7])
+ch = sys.argv[7]
+session = _session_module()
+rc = []
+# --timeout 5: the ECU answers from the plant's thread, once a tick, sharing this interpreter with the
+# master; on a loaded machine one answer took over pyxcp's default 1 s, and the retried GET_ID then
+# read a stale answer's bytes (one CI run: a truncated EPK).
+args = [*_session_args(a2l, out, ["-i", "virtual", "-c", ch]), "--ready", str(ready), "--timeout", "5"]
+th = threading.Thread(target=lambda: rc.append(session.main(args)), daemon=True)
+th.start()
+# The master first, the rig once it is connecting (--ready): a lock-step drive does not wait for a
+# master, and on a loaded machine could end before pyxcp and the A2L are loaded.
+deadline = time.monotonic() + 120
+while not ready.exists() and th.is_alive() and time.monotonic() < deadline:
+    time.sleep(0.05)
+if not ready.exists():
+    sys.exit(f"the master never got to connecting: {rc}")
+cfg = RigConfig(["--cycle", "nedc", "--duration", str(DURATION_S)], [], [], "BM13",
+                bus={"interface": "virtual", "channel": ch}, log_path=log, xcp=True)
+rep = run_embedded(cfg, threading.Event(), log=lambda s: None)
+th.join(timeout=120)
+res.write_text(json.dumps({"rc": rc, "switches": rep["switches"]}))
+"""
+
+
 def test_pyxcp_calibrates_the_embedded_rig_live_and_the_log_replays_byte_for_byte(tmp_path, a2l, offline_switch_ticks):
     from vehicle_sim.bench.logs.replay import replay_lockstep
-    from vehicle_sim.bench.rig.config import RigConfig
-    from vehicle_sim.bench.rig.embedded import run_embedded
 
-    ch = f"xcp-rig-{time.monotonic_ns()}"
-    log, out = tmp_path / "xcp.mcap", tmp_path / "session.json"
-    session = _session_module()
-    rc: list = []
-    ready = tmp_path / "ready"
-    # --timeout 5: here the ECU answers from the plant's thread, once a tick, and shares this process's
-    # interpreter with the master; on a loaded machine one answer took over pyxcp's default 1 s, and
-    # the retried GET_ID then read a stale answer's bytes (one CI run: a truncated EPK).
-    args = [*_session_args(a2l, out, ["-i", "virtual", "-c", ch]), "--ready", str(ready), "--timeout", "5"]
-    th = threading.Thread(target=lambda: rc.append(session.main(args)), daemon=True)
-    th.start()
-    # The master first, the rig once it is connecting (--ready): a lock-step drive does not wait for a
-    # master, and on a loaded machine could end before pyxcp and the A2L are loaded.
-    deadline = time.monotonic() + 120
-    while not ready.exists() and th.is_alive() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert ready.exists(), rc
-    cfg = RigConfig(["--cycle", "nedc", "--duration", str(DURATION_S)], [], [], "BM13",
-                    bus={"interface": "virtual", "channel": ch}, log_path=log, xcp=True)
-    rep = run_embedded(cfg, threading.Event(), log=lambda s: None)
-    th.join(timeout=120)
-    assert rc == [0]
-    epk = session.read_a2l(a2l)[0]
+    log, out, res = tmp_path / "xcp.mcap", tmp_path / "session.json", tmp_path / "result.json"
+    p = subprocess.run([sys.executable, "-c", EMBEDDED_SESSION, str(ROOT), str(a2l), str(log), str(out),
+                        str(tmp_path / "ready"), str(res), f"xcp-rig-{time.monotonic_ns()}"],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert p.returncode == 0 and res.exists(), (p.stdout[-2000:], p.stderr[-3000:])
+    got = json.loads(res.read_text())
+    assert got["rc"] == [0], (p.stdout[-3000:], p.stderr[-2000:])
+    epk = _session_module().read_a2l(a2l)[0]
     k = _check_session(log, json.loads(out.read_text()), offline_switch_ticks, epk)
     cmp, info = replay_lockstep(log)
     assert cmp.ok and cmp.identical == cmp.compared > 2 * 10_000, (cmp.result, cmp.first, cmp.missing, cmp.left_out)
-    assert info["calibration_writes"] == 2 and rep["switches"] == len(
+    assert info["calibration_writes"] == 2 and got["switches"] == len(
         [t for t in offline_switch_ticks["40/10"] if t < k]) + len([t for t in offline_switch_ticks["20/5"] if t >= k])
 
 
