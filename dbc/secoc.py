@@ -387,6 +387,14 @@ class SecOC:
     def starting(self) -> bool:
         return self._attempt is not None
 
+    def answers(self, data: bytes) -> bool:
+        """EM: whether ``data`` is a REQUEST it answers (verifies, and not of the session in use)."""
+        m = self._peer
+        if self.side == MASTER or len(data) != m.length or data[0] != REQUEST:
+            return False
+        nonce = int.from_bytes(data[1:5], "little")
+        return nonce != self.session_nonce and bytes(data[AUTHENTIC_BYTES + 1:]) == self._sync_mac(m, REQUEST, nonce, 0)
+
     def on_sync(self, data: bytes, now: float = 0.0) -> list[tuple[int, bytes]]:
         """Take in the peer's handshake frame; returns the frames to send in answer."""
         m = self._peer
@@ -508,8 +516,11 @@ class LogSessions:
     holds them, in the EM's RESPONSE frames, so an ECU-side ``SecOC`` fed the log's handshake
     frames through ``on_frame`` comes to the recorded sessions, and signs and verifies as the
     recorded ECU did. A REQUEST is taken in once the RESPONSE that answers it is there (its
-    MAC names the request's nonce): a lock-step log writes the EM's answer first, as the
-    plant's frames wait for their tick."""
+    MAC names the request's nonce; in a log of an older recorder the EM's answer comes first,
+    as the plant's frames waited for their tick). One the ECU refuses is refused where it is:
+    the plant's frames are in the log in the order the ECU took them, its answers where the
+    plant heard them, which may be after the plant's next frames. So the ECU's refusals come
+    out as the live ECU counted them (EM_AuthDiag is compared)."""
 
     KEEP = 8  # unmatched handshake frames kept (a plant repeats an unanswered request)
 
@@ -531,7 +542,9 @@ class LogSessions:
         data = bytes(data)
         if plant is None or em is None or len(data) != em.length:
             return []
-        if fid == plant.frame_id and data[0] != REQUEST:
+        if fid == plant.frame_id and (data[0] != REQUEST or not self.ecu.answers(data)):
+            # A REQUEST the ECU refuses (forged, or a copy of the session in use) is refused where
+            # it is in the log: the plant's frames are in the order the ECU took them.
             return self.ecu.on_sync(data, now)
         if fid == plant.frame_id:
             self._requests.append(data)
@@ -548,6 +561,12 @@ class LogSessions:
                     self._answers[req_nonce] = resp_nonce
                     if len(self._answers) > self.KEEP:
                         del self._answers[next(iter(self._answers))]
+                    if req_nonce == self.ecu.session_nonce:
+                        # A retransmitted REQUEST the ECU answered before the CONFIRM reached it, its
+                        # answer heard after the CONFIRM (the recorder is the plant's ears): answered
+                        # then, not a copy of the session in use now.
+                        self.ecu.handshakes_answered += 1
+                        return []
                     return self.ecu.on_sync(req, now)
         return []
 

@@ -544,3 +544,53 @@ def test_a_secured_matrix_without_a_handshake_message_is_refused_in_one_line(tmp
         with pytest.raises(DbcError) as e:
             SecOC(codec, load_keys(), side)
         assert whose in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
+# -- the sessions again from a recording (dbc.secoc.LogSessions, what replay's ECU gets) -----
+def recorded_at_the_plant(plant_side: list[bytes], lag: int, ecu: SecOC, plant: SecOC) -> list[tuple[str, bytes]]:
+    """The live ECU takes the plant's id's frames in bus order; the log (the plant's recorder)
+    has each of them where it was sent and each ECU answer ``lag`` plant frames after the
+    frame it answers (a slow guest: the plant has retransmitted before the answer is heard).
+    The plant answers a RESPONSE as it hears it (its CONFIRM goes on the bus then)."""
+    log: list[tuple[str, bytes]] = []
+    due: deque = deque()   # (plant frames still to go before it is heard, answer)
+    todo = deque(plant_side)
+    while todo or due:
+        if due and (due[0][0] <= 0 or not todo):
+            _, ans = due.popleft()
+            log.append(("ecu", ans))
+            todo.extendleft(reversed([d for _, d in plant.on_sync(ans)]))   # its CONFIRM, next on the bus
+            continue
+        data = todo.popleft()
+        log.append(("plant", data))
+        due = deque((n - 1, a) for n, a in due)
+        due.extend((lag, out) for _, out in ecu.on_sync(data))
+    return log
+
+
+@pytest.mark.parametrize("lag", [0, 1, 2, 3])
+@pytest.mark.parametrize("then", ["nothing", "a copy of the REQUEST", "a forged REQUEST", "an old run's frames"])
+def test_a_log_gives_replay_the_sessions_and_the_refusals_the_live_ecu_had(lag, then):
+    """What the CI's slow guest showed: the plant retransmitted its REQUEST, heard the ECU's second
+    RESPONSE after it had sent its CONFIRM, and the replay's ECU counted a refusal the live ECU
+    never made (EM_AuthDiag's SIM_FvSync_rejected 1, recorded 0). Against the live ECU's counts,
+    for answers heard 0-3 frames late (the REQUEST three times: the plant's retransmissions, or,
+    once it is answered, a copier's) and whatever a third node sends after."""
+    from dbc.secoc import LogSessions
+
+    plant, live = SecOC(CODEC, load_keys(), "plant"), SecOC(CODEC, load_keys(), "ecu")
+    _, req = plant.start()
+    after = {"nothing": [], "a copy of the REQUEST": [req, req],
+             "a forged REQUEST": [bytes([REQUEST]) + os.urandom(len(req) - 1)],
+             "an old run's frames": [d for to, d in OLD if to == "ecu"]}[then]
+    log = recorded_at_the_plant([req, req, req], lag, live, plant)
+    log += [("plant", d) for d in after]
+    for d in after:
+        live.on_sync(d)
+    assert live.sessions == 1 and plant.session == live.session
+    replayed = SecOC(CODEC, load_keys(), "ecu")
+    follow = LogSessions(replayed)
+    for _to, data in log:
+        follow.on_frame((CODEC["SIM_FvSync"] if _to == "plant" else CODEC["EM_FvSync"]).frame_id, data)
+    assert (replayed.session, replayed.sessions) == (live.session, live.sessions)
+    assert replayed.sync_rejected == live.sync_rejected, log
