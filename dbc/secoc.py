@@ -59,7 +59,6 @@ it per frame (0.7 us, against 2.3 us for a new object; scripts/bench_secoc.py).
 from __future__ import annotations
 
 import os
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -395,6 +394,14 @@ class SecOC:
         nonce = int.from_bytes(data[1:5], "little")
         return nonce != self.session_nonce and bytes(data[AUTHENTIC_BYTES + 1:]) == self._sync_mac(m, REQUEST, nonce, 0)
 
+    def is_response_to(self, data: bytes, request_nonce: int) -> bool:
+        """EM: whether ``data`` is its own RESPONSE to a REQUEST of ``request_nonce`` (the MAC
+        names it; a reader of a log learns so which REQUEST a recorded answer answers)."""
+        m = self._own
+        return (self.side != MASTER and len(data) == m.length and data[0] == RESPONSE
+                and bytes(data[AUTHENTIC_BYTES + 1:]) == self._sync_mac(
+                    m, RESPONSE, int.from_bytes(data[1:5], "little"), request_nonce))
+
     def on_sync(self, data: bytes, now: float = 0.0) -> list[tuple[int, bytes]]:
         """Take in the peer's handshake frame; returns the frames to send in answer."""
         m = self._peer
@@ -508,65 +515,3 @@ class SecOC:
         return {"sessions": self.sessions, "rejected": {k: dict(v) for k, v in self.rejected.items()},
                 "handshake_rejected": self.sync_rejected, "lost_sync": self.lost_sync_events,
                 "keys": self.keys.describe()}
-
-
-class LogSessions:
-    """The ECU's freshness sessions again, from a recording of the bus: for readers of a log
-    that feed its plant frames into an ECU (replay). The ECU's nonces were random; the log
-    holds them, in the EM's RESPONSE frames, so an ECU-side ``SecOC`` fed the log's handshake
-    frames through ``on_frame`` comes to the recorded sessions, and signs and verifies as the
-    recorded ECU did. A REQUEST is taken in once the RESPONSE that answers it is there (its
-    MAC names the request's nonce; in a log of an older recorder the EM's answer comes first,
-    as the plant's frames waited for their tick). One the ECU refuses is refused where it is:
-    the plant's frames are in the log in the order the ECU took them, its answers where the
-    plant heard them, which may be after the plant's next frames. So the ECU's refusals come
-    out as the live ECU counted them (EM_AuthDiag is compared)."""
-
-    KEEP = 8  # unmatched handshake frames kept (a plant repeats an unanswered request)
-
-    def __init__(self, ecu: SecOC) -> None:
-        self.ecu = ecu
-        self._requests: deque = deque(maxlen=self.KEEP)
-        self._responses: deque = deque(maxlen=self.KEEP)
-        self._answers: dict[int, int] = {}   # request nonce -> the recorded EM's nonce that answered it
-        ecu.responder_nonce = self._recorded_nonce
-
-    def _recorded_nonce(self, request_nonce: int) -> int:
-        n = self._answers.get(request_nonce)
-        return n if n is not None else int.from_bytes(os.urandom(4), "little") or 1
-
-    def on_frame(self, fid: int, data: bytes, now: float = 0.0) -> list[tuple[int, bytes]]:
-        """A handshake frame of the log (either side's), at ``now`` on the reader's clock (the one
-        it verifies frames with); returns what the ECU answered."""
-        plant, em = self.ecu.peer_sync, self.ecu.own_sync
-        data = bytes(data)
-        if plant is None or em is None or len(data) != em.length:
-            return []
-        if fid == plant.frame_id and (data[0] != REQUEST or not self.ecu.answers(data)):
-            # A REQUEST the ECU refuses (forged, or a copy of the session in use) is refused where
-            # it is in the log: the plant's frames are in the order the ECU took them.
-            return self.ecu.on_sync(data, now)
-        if fid == plant.frame_id:
-            self._requests.append(data)
-        elif fid == em.frame_id and data[0] == RESPONSE:
-            self._responses.append(data)
-        else:
-            return []
-        for resp in list(self._responses):
-            for req in list(self._requests):
-                resp_nonce, req_nonce = int.from_bytes(resp[1:5], "little"), int.from_bytes(req[1:5], "little")
-                if self.ecu._sync_mac(em, RESPONSE, resp_nonce, req_nonce) == resp[AUTHENTIC_BYTES + 1:]:
-                    self._responses.remove(resp)
-                    self._requests.remove(req)
-                    self._answers[req_nonce] = resp_nonce
-                    if len(self._answers) > self.KEEP:
-                        del self._answers[next(iter(self._answers))]
-                    if req_nonce == self.ecu.session_nonce:
-                        # A retransmitted REQUEST the ECU answered before the CONFIRM reached it, its
-                        # answer heard after the CONFIRM (the recorder is the plant's ears): answered
-                        # then, not a copy of the session in use now.
-                        self.ecu.handshakes_answered += 1
-                        return []
-                    return self.ecu.on_sync(req, now)
-        return []
-

@@ -45,7 +45,8 @@ class SlowReader:
 def recorded_secoc(golden):
     """An ECU-side SecOC in the freshness session the golden run's ECU had (its handshake frames)."""
     from dbc.bus.keys import load_keys
-    from dbc.secoc import LogSessions, SecOC
+    from dbc.secoc import SecOC
+    from dbc.secoc_log import LogSessions
 
     codec = default_codec()
     secoc = SecOC(codec, load_keys(), "ecu")

@@ -8,7 +8,7 @@ CRC, and a ``SIM_Sync`` believed from a forger moves the reader's tick a minute 
 genuine sync after it looks implausible), a forged counter looks like lost frames.
 
 ``LogAuthenticity`` answers "could this frame be its sender's?" in log order. The freshness
-sessions come back from the log's handshakes through ``dbc.secoc.LogSessions``, as replay's
+sessions come back from the log's handshakes through ``dbc.secoc_log.LogSessions``, as replay's
 ECU gets them; each authenticated id then keeps its own receiver (the freshness window of
 ``dbc.secoc``), for the EM's frames as for the plant's. Before the first session no
 authenticated frame is genuine: the live nodes took none then either. A log whose
@@ -22,7 +22,8 @@ from collections import Counter
 
 from dbc.bus.keys import load_keys
 from dbc.codec import AUTHENTIC_BYTES
-from dbc.secoc import LogSessions, SecOC, _Rx
+from dbc.secoc import SecOC, _Rx
+from dbc.secoc_log import LogSessions
 
 
 class LogAuthenticity:

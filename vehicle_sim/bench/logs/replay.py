@@ -37,7 +37,8 @@ from dbc.common.rate import sleep_until
 from dbc.common.units import TICK_S
 from dbc.lockstep import HELLO_TICK as HELLO
 from dbc.lockstep import read_ack, sync_data
-from dbc.secoc import LogSessions, SecOC
+from dbc.secoc import SecOC
+from dbc.secoc_log import LogSessions
 from firmware_py.can_io import InputAssembler, OutputEncoder
 from firmware_py.core.calibration import load_calibration
 from firmware_py.core.energy_manager import EnergyManager
@@ -153,7 +154,7 @@ PROGRESS_TICKS = 50  # on_progress every 0.5 s of the log's simulated time
 def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None, map_path=None,
                     keys=None, on_progress=None) -> tuple[Comparison, dict]:
     """In-process lock-step replay into a fresh EnergyManager. An authenticated log: the ECU's
-    freshness sessions come from the log's handshakes (dbc.secoc.LogSessions), so it verifies
+    freshness sessions come from the log's handshakes (dbc.secoc_log.LogSessions), so it verifies
     the plant's frames and signs its own as the recorded ECU did; ``keys``: a dbc.secoc.KeySet
     (default: the development keys). ``on_progress(t_sim_s, total_s)``: as the ticks are stepped."""
     meta = read_metadata(path)
