@@ -21,15 +21,26 @@ RESPONSE frames. What makes them usable:
 A CONFIRM then verifies in replay exactly when it verified live: with the answer of the epoch
 the ECU is in. A copy of an earlier session's CONFIRM is refused, as it was live.
 
+A keyless third node can also copy an earlier run's whole handshake (same keys): its REQUEST,
+the EM's RESPONSE to it and the CONFIRM. The copied RESPONSE carries a genuine EM MAC, and the
+live ECU answered the copied REQUEST with a nonce of its own epoch, so the log holds two
+answers to one N_p in one epoch. A fresh REQUEST of the plant never has two (its N_p is new, and
+no one without the EM's key can answer it). So a second answer proves the N_p a copy, and no
+CONFIRM naming it is taken. If the copied CONFIRM came before the ECU's own answer was heard,
+replay took it; the answer then proves it a copy, and the session set-up is taken back
+(``SecOC.restore_session_state``). That is exact when the answer is heard before the ECU's next
+authenticated frame is verified, as it is within a tick of lock-step.
+
 Written here rather than taken from a library: AUTOSAR's SecOC leaves freshness management to
 the project, and no reader of recorded SecOC handshakes exists to take.
 
-Bounds (a log is hostile): KEEP REQUESTs waiting for their answer, KEEP answers waiting for
-their REQUEST, the answers of KEEP nonces in KEEP epochs each. A frame costs at most KEEP MACs;
-once every REQUEST has its answer, a flood of RESPONSE-like frames costs none. More than KEEP
-distinct valid REQUESTs (an earlier run's, copied in) between a REQUEST and its answer push it
-out, and so do more than KEEP forged answers in an older recorder's order. The plant's next
-retransmission takes the REQUEST in again.
+Bounds (a log is hostile). MACs a frame: at most 2 KEEP + 1 for an answer not heard before (the
+REQUESTs waiting for theirs, this epoch's answers, the last set-up within UNDO_WINDOW_S), at most
+KEEP for a REQUEST or CONFIRM (the answers heard before their REQUEST); a flood of answer-like
+frames costs none once every REQUEST has its answer and the window is over. Memory: the answers
+of KEPT nonces in KEEP epochs each, KEPT REQUEST arrivals, KEPT nonces proved copies. More than
+KEEP distinct valid REQUESTs (an earlier run's, copied in) between a REQUEST and its answer push
+it out of the waiting list; the answer is then found at the CONFIRM, among the KEEP kept.
 
 Not followed: a restart of the recorded ECU within a run (a new epoch, and no session). The
 log does not say when one happened.
@@ -40,26 +51,44 @@ from __future__ import annotations
 import os
 from collections import OrderedDict, deque
 
-from dbc.secoc import RESPONSE, SecOC
+from dbc.secoc import CONFIRM, RESPONSE, SecOC
+
+KEEP = 16
+KEPT = 1024
+UNDO_WINDOW_S = 30.0
+"""How long after a session set-up the ECU's own answer may still prove its CONFIRM a copy: the
+answer of a slow ECU (an emulated guest's takes seconds) is heard well within it."""
+
+
+def _bounded_add(d: OrderedDict, key, value=None, limit: int = KEPT) -> None:
+    d[key] = value
+    d.move_to_end(key)
+    while len(d) > limit:
+        d.popitem(last=False)
 
 
 class LogSessions:
     """Fed a log's handshake frames in order (``on_frame``), brings an ECU-side ``SecOC`` to the
     recorded ECU's sessions, so that it signs and verifies as that ECU did."""
 
-    KEEP = 16
+    KEEP = KEEP
 
     def __init__(self, ecu: SecOC) -> None:
         self.ecu = ecu
-        self._waiting: OrderedDict[tuple[int, int], None] = OrderedDict()   # (N_p, epoch): no answer heard yet
-        self._unplaced: deque[bytes] = deque(maxlen=self.KEEP)   # answers heard before their REQUEST
+        self._waiting: OrderedDict[tuple[int, int], None] = OrderedDict()   # (N_p, epoch) with no answer heard
+        self._arrived: OrderedDict[tuple[int, int], None] = OrderedDict()   # (N_p, epoch) the ECU answered
+        self._unplaced: deque[bytes] = deque(maxlen=KEEP)   # answers heard before their REQUEST
         self._answers: OrderedDict[int, dict[int, int]] = OrderedDict()    # N_p -> epoch -> N_e
         self._heard: set[int] = set()   # every N_e placed (bounded with _answers): a copy is no news
+        self._this_epoch: list[int] = []   # N_p answered in the epoch the ECU is in
+        self._copied: OrderedDict[int, None] = OrderedDict()   # N_p proved an earlier run's
+        self._last_setup: tuple | None = None   # (N_p, t, the ECU before it, _this_epoch before it)
+        self.undone = 0   # session set-ups taken back (a copied CONFIRM proved so)
         ecu.responder_nonce = self._recorded_nonce
 
     def _recorded_nonce(self, request_nonce: int) -> int:
-        # The recorded answer of the epoch the ECU is in; none: a nonce no CONFIRM can name.
-        n = self._answers.get(request_nonce, {}).get(self.ecu.sessions)
+        # The recorded answer of the epoch the ECU is in; none (or a copied N_p): a nonce no CONFIRM names.
+        n = None if request_nonce in self._copied else self._answers.get(request_nonce, {}).get(self.ecu.sessions)
         return n if n is not None else int.from_bytes(os.urandom(4), "little") or 1
 
     def on_frame(self, fid: int, data: bytes, now: float = 0.0) -> list[tuple[int, bytes]]:
@@ -70,31 +99,64 @@ class LogSessions:
             return []
         data = bytes(data)
         if fid == plant.frame_id:
+            nonce = int.from_bytes(data[1:5], "little")
             if self.ecu.answers(data):
-                self._arrived(int.from_bytes(data[1:5], "little"))
+                self._arrive(nonce)
+            elif len(data) == plant.length and data[0] == CONFIRM:
+                return self._confirm(nonce, data, now)
             return self.ecu.on_sync(data, now)   # where the live ECU took it: refused or not, as it was
         if fid == em.frame_id and len(data) == em.length and data[0] == RESPONSE:
-            self._on_answer(data)
+            self._on_answer(data, now)
         return []
 
-    def _arrived(self, n_p: int) -> None:
+    def _arrive(self, n_p: int) -> None:
         """A REQUEST of ``n_p`` the ECU answers, in the epoch it is in now."""
         epoch = self.ecu.sessions
-        if epoch in self._answers.get(n_p, {}) or (n_p, epoch) in self._waiting:
+        if (n_p, epoch) in self._arrived:
             return   # a retransmission or a copy: the same answer
+        _bounded_add(self._arrived, (n_p, epoch))
+        if not self._from_unplaced(n_p, epoch):
+            _bounded_add(self._waiting, (n_p, epoch), limit=KEEP)
+
+    def _from_unplaced(self, n_p: int, epoch: int) -> bool:
         for ans in self._unplaced:
             if int.from_bytes(ans[1:5], "little") not in self._heard and self.ecu.is_response_to(ans, n_p):
                 self._unplaced.remove(ans)
                 self._place(n_p, epoch, int.from_bytes(ans[1:5], "little"))
-                return
-        self._waiting[(n_p, epoch)] = None
-        if len(self._waiting) > self.KEEP:
-            self._waiting.popitem(last=False)
+                return True
+        return False
 
-    def _on_answer(self, data: bytes) -> None:
+    def _confirm(self, n_p: int, data: bytes, now: float) -> list[tuple[int, bytes]]:
+        epoch = self.ecu.sessions
+        if (n_p, epoch) in self._arrived and epoch not in self._answers.get(n_p, {}):
+            self._waiting.pop((n_p, epoch), None)
+            self._from_unplaced(n_p, epoch)   # its answer heard while the REQUEST was pushed out of waiting
+        before, this_epoch = self.ecu.session_state(), list(self._this_epoch)
+        out = self.ecu.on_sync(data, now)
+        if self.ecu.sessions != before["sessions"]:   # set up: the ECU's epoch turned
+            self._last_setup = (n_p, now, before, this_epoch)
+            self._this_epoch = []
+        return out
+
+    def _on_answer(self, data: bytes, now: float) -> None:
         n_e = int.from_bytes(data[1:5], "little")
         if n_e in self._heard:
             return   # an answer heard again (the second answer to a retransmission, or a copy)
+        last = self._last_setup
+        if last is not None and now - last[1] <= UNDO_WINDOW_S and self.ecu.is_response_to(data, last[0]):
+            # A second answer to the N_p the session in use was set up from: its CONFIRM was a copy.
+            self._last_setup = None
+            self.ecu.restore_session_state(last[2])
+            self._this_epoch = last[3]
+            self.ecu.sync_rejected += 1   # the live ECU refused it
+            self.undone += 1
+            self.ecu.log("secoc: a copied CONFIRM (an earlier run's handshake) taken back")
+            _bounded_add(self._copied, last[0])
+            return
+        for n_p in self._this_epoch:
+            if self.ecu.is_response_to(data, n_p):
+                _bounded_add(self._copied, n_p)   # two answers in one epoch: an earlier run's N_p
+                return
         for n_p, epoch in self._waiting:   # the oldest first, as the ECU answered them
             if self.ecu.is_response_to(data, n_p):
                 del self._waiting[(n_p, epoch)]
@@ -108,8 +170,10 @@ class LogSessions:
         self._answers.move_to_end(n_p)
         per_epoch[epoch] = n_e
         self._heard.add(n_e)
-        while len(per_epoch) > self.KEEP:
+        if epoch == self.ecu.sessions and n_p not in self._this_epoch:
+            self._this_epoch = [*self._this_epoch[-(KEEP - 1):], n_p]
+        while len(per_epoch) > KEEP:
             self._heard.discard(per_epoch.pop(min(per_epoch)))
-        while len(self._answers) > self.KEEP:
+        while len(self._answers) > KEPT:
             _, gone = self._answers.popitem(last=False)
             self._heard.difference_update(gone.values())

@@ -192,9 +192,121 @@ def test_random_logs_of_retransmissions_copies_and_resyncs_replay_as_they_ran():
         assert state(replayed(bus.log)) == state(bus.live), bus.log
 
 
+def old_run() -> tuple[bytes, bytes, bytes, bytes, int]:
+    """An earlier run's handshake as its log has it (same keys), and a pedals frame of its session."""
+    plant, ecu = node("plant"), node("ecu")
+    _, req = plant.start()
+    ((_, resp),) = ecu.on_sync(req)
+    ((_, confirm),) = plant.on_sync(resp)
+    ecu.on_sync(confirm)
+    assert ecu.session is not None
+    return req, resp, confirm, plant.sign(PEDALS, PEDALS.encode({"accel_pedal_pct": 100.0, "brake_pedal_pct": 0.0})), ecu.session
+
+
+def judged(log):
+    from vehicle_sim.bench.logs.authenticity import LogAuthenticity
+
+    judge = LogAuthenticity(CODEC, load_keys())
+    for who, data in log:
+        judge.on_handshake(SIM if who == "plant" else EM, data)
+    return judge
+
+
+@pytest.mark.parametrize("order", ["its answer copied before the ECU's", "its answer copied before its REQUEST",
+                                   "its CONFIRM before the ECU's answer", "before the plant's first handshake"])
+def test_an_earlier_runs_whole_handshake_copied_in_sets_up_nothing(order):
+    """A keyless third node copies an earlier run's REQUEST, RESPONSE and CONFIRM (both ids) into this
+    run. The copied RESPONSE has a genuine EM MAC; the live ECU answered the copied REQUEST with a
+    nonce of its own and refused the CONFIRM. Replay and the authenticity judge took the old run's
+    session, believed its pedals frame and refused the plant's own."""
+    old_req, old_resp, old_confirm, old_pedals, old_session = old_run()
+    plant, live = node("plant"), node("ecu")
+    log: list[tuple[str, bytes]] = []
+
+    def to_ecu(data: bytes) -> list[bytes]:
+        log.append(("plant", data))
+        return [d for _, d in live.on_sync(data)]
+
+    def heard(data: bytes) -> None:
+        log.append(("ecu", data))
+        for _, d in plant.on_sync(data):
+            to_ecu(d)
+
+    def genuine_handshake() -> None:
+        _, req = plant.start()
+        for d in to_ecu(req):
+            heard(d)
+
+    if order != "before the plant's first handshake":
+        genuine_handshake()
+    if order == "its answer copied before the ECU's":
+        (answer,) = to_ecu(old_req)
+        heard(old_resp)
+        heard(answer)
+        to_ecu(old_confirm)
+    elif order == "its answer copied before its REQUEST":
+        heard(old_resp)
+        (answer,) = to_ecu(old_req)
+        heard(answer)
+        to_ecu(old_confirm)
+    else:   # the slow ECU's answer heard only after the copied CONFIRM
+        (answer,) = to_ecu(old_req)
+        heard(old_resp)
+        to_ecu(old_confirm)
+        heard(answer)
+    if order == "before the plant's first handshake":
+        genuine_handshake()
+    assert live.sessions == 1 and live.sync_rejected == 1 and plant.session == live.session
+    again = replayed(log)
+    assert state(again) == state(live) and again.session != old_session, log
+    judge = judged(log)
+    now = plant.sign(PEDALS, PEDALS.encode({"accel_pedal_pct": 10.0, "brake_pedal_pct": 0.0}))
+    assert (live.verify(PEDALS, old_pedals) is None, live.verify(PEDALS, now) is None) == (False, True)
+    assert (judge.genuine(PEDALS.frame_id, old_pedals), judge.genuine(PEDALS.frame_id, now)) == (False, True)
+
+
+def test_answers_to_many_copied_requests_before_the_confirm_do_not_push_the_plants_out():
+    """The plant's answer is heard, then KEEP copied REQUESTs of earlier runs are answered and
+    heard before the plant's CONFIRM gets onto the bus."""
+    earlier = [node("plant").start()[1] for _ in range(4 * LogSessions.KEEP)]
+    plant, live = node("plant"), node("ecu")
+    _, req = plant.start()
+    ((_, resp),) = live.on_sync(req)
+    log = [("plant", req), ("ecu", resp)]
+    ((_, confirm),) = plant.on_sync(resp)
+    for r in earlier:
+        ((_, a),) = live.on_sync(r)
+        log += [("plant", r), ("ecu", a)]
+    live.on_sync(confirm)
+    log.append(("plant", confirm))
+    assert state(replayed(log)) == state(live) and live.sessions == 1
+
+
+def test_a_request_pushed_out_of_the_waiting_list_finds_its_answer_at_the_confirm():
+    """More than KEEP distinct valid REQUESTs between the plant's REQUEST and its late answer, and
+    the plant confirms at once: no retransmission takes the REQUEST in again."""
+    earlier = [node("plant").start()[1] for _ in range(LogSessions.KEEP + 1)]
+    plant, live = node("plant"), node("ecu")
+    _, req = plant.start()
+    log = [("plant", req)]
+    outs = live.on_sync(req)
+    for r in earlier:
+        log.append(("plant", r))
+        outs += live.on_sync(r)
+    log.append(("ecu", outs[0][1]))
+    ((_, confirm),) = plant.on_sync(outs[0][1])
+    live.on_sync(confirm)
+    log.append(("plant", confirm))
+    log += [("ecu", a) for _, a in outs[1:]]
+    assert state(replayed(log)) == state(live) and live.sessions == 1
+
+
 def test_a_flood_of_answer_like_frames_costs_no_mac_once_every_request_is_answered():
     """The recorder follows the sessions live: a flood on EM_FvSync must not take its time (on a
-    hostile log it cost 64 MACs a frame before)."""
+    hostile log it cost 64 MACs a frame before). Within UNDO_WINDOW_S of a set-up a new answer is
+    checked against the N_p it was set up from (one MAC), after that against nothing."""
+    from dbc.secoc_log import UNDO_WINDOW_S
+
     bus = Bus()
     bus.handshake()
     ecu = node("ecu")
@@ -210,10 +322,13 @@ def test_a_flood_of_answer_like_frames_costs_no_mac_once_every_request_is_answer
         return check(data, request_nonce)
 
     ecu.is_response_to = counted  # type: ignore[method-assign]
+    for _ in range(1000):
+        follow.on_frame(EM, bytes([RESPONSE]) + os.urandom(7), now=1.0)
+    assert macs <= 1000 and ecu.session == bus.live.session
+    macs = 0
     for _ in range(5000):
-        follow.on_frame(EM, bytes([RESPONSE]) + os.urandom(7))
+        follow.on_frame(EM, bytes([RESPONSE]) + os.urandom(7), now=UNDO_WINDOW_S + 1.0)
     assert macs == 0 and len(follow._unplaced) <= LogSessions.KEEP and ecu.session == bus.live.session
-    bus2 = Bus()
-    _, req = bus2.plant.start()
-    follow.on_frame(SIM, req)   # a REQUEST arriving: each kept answer tried once, and no more
+    _, req = Bus().plant.start()
+    follow.on_frame(SIM, req, now=UNDO_WINDOW_S + 1.0)   # a REQUEST arriving: each kept answer tried once
     assert macs <= LogSessions.KEEP
