@@ -375,18 +375,6 @@ class SecOC:
         # A CONFIRM answers a RESPONSE of this epoch only: none from before this session verifies again.
         self._epoch = _Cmac(os.urandom(KEY_BYTES))
 
-    _SESSION_FIELDS = ("session", "session_nonce", "sessions", "rx", "lost_sync", "_hint_seq", "_epoch")
-
-    def session_state(self) -> dict:
-        """EM: what setting up a session changes, to take back with ``restore_session_state`` (a reader
-        of a log that took a copied CONFIRM for the plant's, proved a copy by the ECU's own answer)."""
-        return {**{f: getattr(self, f) for f in self._SESSION_FIELDS}, "tx": dict(self.tx)}
-
-    def restore_session_state(self, state: dict) -> None:
-        for f in self._SESSION_FIELDS:
-            setattr(self, f, state[f])
-        self.tx = dict(state["tx"])
-
     def start(self) -> tuple[int, bytes]:
         """Plant: (id, data) of a REQUEST that starts a new session (the current one stays until answered);
         while one is outstanding, the same REQUEST again (a retransmission: its answer stays valid)."""

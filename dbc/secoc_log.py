@@ -26,18 +26,21 @@ the EM's RESPONSE to it and the CONFIRM. The copied RESPONSE carries a genuine E
 live ECU answered the copied REQUEST with a nonce of its own epoch, so the log holds two
 answers to one N_p in one epoch. A fresh REQUEST of the plant never has two (its N_p is new, and
 no one without the EM's key can answer it). So a second answer proves the N_p a copy, and no
-CONFIRM naming it is taken. If the copied CONFIRM came before the ECU's own answer was heard,
-replay took it; the answer then proves it a copy, and the session set-up is taken back
-(``SecOC.restore_session_state``). That is exact when the answer is heard before the ECU's next
-authenticated frame is verified, as it is within a tick of lock-step.
+CONFIRM naming it is taken. Where the copied CONFIRM comes before the ECU's own answer is
+heard, nothing yet tells it from the plant's: replay takes it, and its ECU is in the earlier
+run's session until the plant's next handshake. Replay then reports the run as different (the
+plant's frames do not verify there); it never hides the difference. Taking the set-up back
+once the answer comes was tried, and is not done: the frames of the epoch in between (the
+plant's REQUESTs filed in it, the authenticity judge's receivers, a second copied set-up) would
+all have to be taken back with it.
 
 Written here rather than taken from a library: AUTOSAR's SecOC leaves freshness management to
 the project, and no reader of recorded SecOC handshakes exists to take.
 
-Bounds (a log is hostile). MACs a frame: at most 2 KEEP + 1 for an answer not heard before (the
-REQUESTs waiting for theirs, this epoch's answers, the last set-up within UNDO_WINDOW_S), at most
-KEEP for a REQUEST or CONFIRM (the answers heard before their REQUEST); a flood of answer-like
-frames costs none once every REQUEST has its answer and the window is over. Memory: the answers
+Bounds (a log is hostile). MACs a frame: at most 2 KEEP for an answer not heard before (the
+REQUESTs waiting for theirs, this epoch's answers), at most KEEP for a REQUEST or CONFIRM (the
+answers heard before their REQUEST); a flood of answer-like frames costs none once every REQUEST
+has its answer and a session is set up. Memory: the answers
 of KEPT nonces in KEEP epochs each, KEPT REQUEST arrivals, KEPT nonces proved copies. More than
 KEEP distinct valid REQUESTs (an earlier run's, copied in) between a REQUEST and its answer push
 it out of the waiting list; the answer is then found at the CONFIRM, among the KEEP kept.
@@ -55,9 +58,6 @@ from dbc.secoc import CONFIRM, RESPONSE, SecOC
 
 KEEP = 16
 KEPT = 1024
-UNDO_WINDOW_S = 30.0
-"""How long after a session set-up the ECU's own answer may still prove its CONFIRM a copy: the
-answer of a slow ECU (an emulated guest's takes seconds) is heard well within it."""
 
 
 def _bounded_add(d: OrderedDict, key, value=None, limit: int = KEPT) -> None:
@@ -82,8 +82,6 @@ class LogSessions:
         self._heard: set[int] = set()   # every N_e placed (bounded with _answers): a copy is no news
         self._this_epoch: list[int] = []   # N_p answered in the epoch the ECU is in
         self._copied: OrderedDict[int, None] = OrderedDict()   # N_p proved an earlier run's
-        self._last_setup: tuple | None = None   # (N_p, t, the ECU before it, _this_epoch before it)
-        self.undone = 0   # session set-ups taken back (a copied CONFIRM proved so)
         ecu.responder_nonce = self._recorded_nonce
 
     def _recorded_nonce(self, request_nonce: int) -> int:
@@ -106,7 +104,7 @@ class LogSessions:
                 return self._confirm(nonce, data, now)
             return self.ecu.on_sync(data, now)   # where the live ECU took it: refused or not, as it was
         if fid == em.frame_id and len(data) == em.length and data[0] == RESPONSE:
-            self._on_answer(data, now)
+            self._on_answer(data)
         return []
 
     def _arrive(self, n_p: int) -> None:
@@ -131,28 +129,16 @@ class LogSessions:
         if (n_p, epoch) in self._arrived and epoch not in self._answers.get(n_p, {}):
             self._waiting.pop((n_p, epoch), None)
             self._from_unplaced(n_p, epoch)   # its answer heard while the REQUEST was pushed out of waiting
-        before, this_epoch = self.ecu.session_state(), list(self._this_epoch)
+        before = self.ecu.sessions
         out = self.ecu.on_sync(data, now)
-        if self.ecu.sessions != before["sessions"]:   # set up: the ECU's epoch turned
-            self._last_setup = (n_p, now, before, this_epoch)
+        if self.ecu.sessions != before:   # set up: the ECU's epoch turned
             self._this_epoch = []
         return out
 
-    def _on_answer(self, data: bytes, now: float) -> None:
+    def _on_answer(self, data: bytes) -> None:
         n_e = int.from_bytes(data[1:5], "little")
         if n_e in self._heard:
             return   # an answer heard again (the second answer to a retransmission, or a copy)
-        last = self._last_setup
-        if last is not None and now - last[1] <= UNDO_WINDOW_S and self.ecu.is_response_to(data, last[0]):
-            # A second answer to the N_p the session in use was set up from: its CONFIRM was a copy.
-            self._last_setup = None
-            self.ecu.restore_session_state(last[2])
-            self._this_epoch = last[3]
-            self.ecu.sync_rejected += 1   # the live ECU refused it
-            self.undone += 1
-            self.ecu.log("secoc: a copied CONFIRM (an earlier run's handshake) taken back")
-            _bounded_add(self._copied, last[0])
-            return
         for n_p in self._this_epoch:
             if self.ecu.is_response_to(data, n_p):
                 _bounded_add(self._copied, n_p)   # two answers in one epoch: an earlier run's N_p
