@@ -14,7 +14,7 @@ from dbc.bus.filters import receive_ids as dbc_receive_ids
 from dbc.codec import AUTHENTIC_BYTES, COUNTER_SIGNAL, CRC_SIGNAL, XCP_MESSAGES, Codec, MessageCodec
 from dbc.common.units import TICK_S
 from dbc.e2e import E2EReceiver
-from dbc.lockstep import ack_data
+from dbc.lockstep import ack_data, period_ticks
 from firmware_py.core.signals import INPUT_FIELDS, Inputs, Outputs
 from firmware_py.core.supervision import InputSupervisor, SupervisionState
 
@@ -96,12 +96,33 @@ class CmacBudget:
         return True
 
 
+# Lock-step: the most frames one E2E-only id may bring in one tick before the tick is judged a
+# conflict without looking further (the plant sends one; a flood brings more: memory stays bounded).
+MAX_TICK_FRAMES = 8
+
+
 class InputAssembler:
     """Keeps the latest valid value of every input signal; ``inputs(now)`` is one snapshot.
 
     With a supervision calibration every frame goes through the supervisor
     first (E2E, plausibility; rejected as a whole or not at all), and the
-    snapshot carries the supervision's verdict and substitutes."""
+    snapshot carries the supervision's verdict and substitutes.
+
+    Lock-step arbitration (``hold`` and ``take_tick``). E2E - a CRC-8 and a 4-bit alive
+    counter - guards against faults, not against a node that sends: a random payload on an
+    E2E-only id passes the CRC once in 256, and its counter may be the next one. In lock-step the
+    plant sends a message of n ticks' period (its DBC cycle time) once in the ticks k with
+    k mod n = 0 and in no other (dbc.lockstep), so the frames of one id are kept until the tick's
+    SIM_Sync (authenticated) and judged together:
+
+    * in a tick the message is not due in, every frame of it is refused (``off_schedule``);
+    * in a tick it is due in, against the counter the tick began with: one frame the check would
+      accept is taken exactly as on arrival (the others of the tick go through the check in their
+      order, counted as on arrival); two different ones are a conflict, and none is taken
+      (``conflict``: the signals keep their last value, the counter where it was).
+
+    A forged frame then moves an input only in a tick whose genuine frame was lost. Real time has
+    no tick the plant keeps to, and takes every frame on arrival."""
 
     def __init__(self, codec: Codec, supervision=None, secoc=None) -> None:
         self.codec = codec
@@ -115,6 +136,14 @@ class InputAssembler:
         # Without a supervision calibration the frames are still checked (E2E, SecOC): never used unverified.
         self._e2e = {m.frame_id: E2EReceiver(m, secoc) for m in self.messages} if not supervision else {}
         self.state: SupervisionState | None = None
+        sup = self.supervisor
+        self._receivers: dict[int, E2EReceiver] = (
+            {fid: ms.e2e for fid, ms in sup.by_id.items()} if sup is not None else self._e2e)
+        # E2E-only inputs, held in lock-step, with their period in ticks (as the plant's schedule has it)
+        self._held_period = {m.frame_id: period_ticks(m.cycle_time_ms)
+                             for m in self.messages if m.protected and not m.secured}
+        self._held: dict[int, list[bytes]] = {}
+        self._overflow: dict[int, int] = {}
 
     def accepts(self, frame_id: int) -> bool:
         return frame_id in self.by_id
@@ -134,6 +163,42 @@ class InputAssembler:
         for name in self._fields[frame_id]:
             vals[name] = decoded[name]
         return True
+
+    def hold(self, frame_id: int, data: bytes) -> bool:
+        """Lock-step: keep a frame of an E2E-only input for ``take_tick``; False (nothing kept) for
+        any other id, whose frame the caller takes with ``update``."""
+        if frame_id not in self._held_period:
+            return False
+        frames = self._held.setdefault(frame_id, [])
+        if len(frames) < MAX_TICK_FRAMES:
+            frames.append(data)
+        else:
+            self._overflow[frame_id] = self._overflow.get(frame_id, 0) + 1
+        return True
+
+    def take_tick(self, tick: int, now: float) -> bool:
+        """Lock-step, at the SIM_Sync of ``tick``: the frames held since the last one, judged (see the
+        class) and taken at ``now``, the time they were stamped with on arrival; returns whether
+        every frame was accepted."""
+        held, self._held = self._held, {}
+        overflow, self._overflow = self._overflow, {}
+        ok = True
+        for fid, frames in held.items():
+            n = len(frames) + overflow.get(fid, 0)
+            why = None
+            if tick % self._held_period[fid]:
+                why = "off_schedule"
+            elif n > len(frames) or (n > 1 and len({d for d in frames if self._receivers[fid].acceptable(d)}) > 1):
+                why = "conflict"
+            if why is not None:
+                rej = self._receivers[fid].rejected
+                rej[why] = rej.get(why, 0) + n
+                self.received[fid] += n
+                ok = False
+                continue
+            for d in frames:
+                ok = self.update(fid, d, now) and ok
+        return ok
 
     def inputs(self, now: float = 0.0) -> Inputs:
         v = dict(self.values)

@@ -104,6 +104,7 @@ class EcuRuntime:
         self._msgs: dict = {}
         self.send_stats = SendStats()
         self.now_s = 0.0  # the ECU's own time (tick x 10 ms): the clock of injected faults
+        self._lockstep_inputs = False  # lock-step: E2E-only frames judged per tick (InputAssembler.hold)
         self.rx_errors: dict[str, int] = {}   # receive errors (a link that went down), by kind
         self._sync_seen: tuple[int, float] | None = None  # (plant tick, monotonic time it came)
         self.cmac_budget = CmacBudget(codec, secoc)  # the MAC checks a flood on an authenticated id may cost
@@ -272,6 +273,11 @@ class EcuRuntime:
             return
         if self.assembler.accepts(fid):
             data = bytes(msg.data)
+            if self._lockstep_inputs and self.assembler.hold(fid, data):
+                # E2E-only: judged with the tick's other frames of its id at the SIM_Sync (InputAssembler)
+                if self.summary is not None:
+                    self.summary.rx_frames += 1
+                return
             if not self.cmac_budget.admit(fid, data, tick_hint, time.monotonic()):
                 return  # over this tick's MAC budget: dropped unverified (counted there)
             if not self.assembler.update(fid, data, tick_hint * TICK_S):
@@ -299,6 +305,7 @@ class EcuRuntime:
 
     def _begin_lockstep(self, exit_on_stop: bool = True) -> RunSummary:
         self._exit_on_stop = exit_on_stop
+        self._lockstep_inputs = True
         self._ls_done = False
         self.summary = RunSummary("lockstep")
         return self.summary
@@ -391,6 +398,9 @@ class EcuRuntime:
         if self.last_tick is not None and tick > self.last_tick + 1:
             self._running().gaps += tick - self.last_tick - 1
         self.now_s = tick * TICK_S
+        # The tick's E2E-only frames, at the time they were stamped with on arrival before holding them
+        if not self.assembler.take_tick(tick, ((self.last_tick + 1) if self.last_tick is not None else 0) * TICK_S):
+            self._hint()
         out = self._step(tick, tick * TICK_S)
         self._send([self.encoder.ack_frame(tick, out.ecu_mode)])
         self.last_tick = tick
@@ -404,6 +414,7 @@ class EcuRuntime:
 
     def _run_realtime(self, duration_s: float | None, period: float, rt: bool) -> RunSummary:
         s = self.summary = RunSummary("realtime", rt_note=realtime_setup(rt))
+        self._lockstep_inputs = False
         self.log(f"ecu: real-time loop, {s.rt_note}")
         n_max = int(round(duration_s / period)) if duration_s else None
         lat = np.zeros(n_max if n_max else 1 << 16)

@@ -1,10 +1,12 @@
-"""Frames a babbler got past E2E: what a flood test must know before it asserts the drive unchanged.
+"""Frames a babbler got past E2E, and what the ECU made of them.
 
 On the ECU's E2E-only input ids (VEH_Dynamics, the inverters', the BMS's, the clutch's) a random
 payload passes the CRC-8 once in 256, and the alive counter cannot tell a forger from the sender:
-E2E guards against faults, not against a node that sends. A flood on the rig's own ids may so put
-an input into the ECU that the plant never sent, and the drive may then differ, as an ECU's on a
-real bus would. SecOC's ids (pedals, brake, the lock-step's) take none.
+E2E guards against faults, not against a node that sends. In lock-step the ECU judges a tick's
+frames of one id together (firmware_py.can_io.InputAssembler): a forged frame beside the genuine
+one is a conflict, one outside the message's schedule is refused, so a forged frame moves an input
+only in a tick whose genuine frame was lost (a node's full receive queue). SecOC's ids (pedals,
+brake, the lock-step's) take none at all.
 """
 
 from __future__ import annotations
@@ -27,3 +29,14 @@ def forged_e2e_inputs(log: Path, report: dict[str, Any]) -> int:
         if fid in e2e_only and e2e_only[fid].check(data) is None:
             passing[fid] = passing.get(fid, 0) + 1
     return sum(max(0, n - sent.get(hex(fid), 0)) for fid, n in passing.items())
+
+
+# The reasons an E2E-only frame that passes its CRC is refused for: a tick holding two different
+# acceptable ones, a tick the message is not due in, a counter the receiver does not accept.
+PAST_CRC_REFUSALS = ("conflict", "off_schedule", "counter_repeat", "counter_jump")
+
+
+def refused_past_crc(report: dict[str, Any]) -> int:
+    """Frames the ECU refused though they passed their CRC (``report``: the run's ``--json``)."""
+    return sum(n for per in (report.get("ecu_rejected") or {}).values()
+               for why, n in per.items() if why in PAST_CRC_REFUSALS)

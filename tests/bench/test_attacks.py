@@ -148,15 +148,32 @@ def test_the_bench_sees_spoofed_commands_drive_the_rear_motor_on_the_e2e_only_ma
     assert max(rear[k] for k in range(1500, 1700)) > 200.0
 
 
-def test_the_bench_sees_replays_and_forged_pedals_taken_on_the_e2e_only_matrix(tmp_path, baseline):
-    for name, spec, msg, node in (("attack: torque commands replayed 10 s", "replay:EM_TorqueCmd@15-17", "EM_TorqueCmd",
-                                   "plant"),
-                                  ("attack: pedals forged at 100 % 10 s", "spoof:VEH_Pedals@15-17", "VEH_Pedals", "ecu")):
-        o = _before(name, (spec,), tmp_path / msg, baseline)
-        assert not o.passed
-        assert o.torque_deviation_nm > 50.0, (name, o.torque_deviation_nm)
-        # Nothing the receiver counted is the 'stale' or 'bad_mac' that would say "not authentic".
-        assert not {"stale", "bad_mac"} & set(o.node_rejected[node][msg]), o.node_rejected
+def test_the_bench_sees_replayed_commands_taken_on_the_e2e_only_matrix(tmp_path, baseline):
+    o = _before("attack: torque commands replayed 10 s", ("replay:EM_TorqueCmd@15-17",), tmp_path, baseline)
+    assert not o.passed
+    assert o.torque_deviation_nm > 50.0, o.torque_deviation_nm
+    # Nothing the receiver counted is the 'stale' or 'bad_mac' that would say "not authentic".
+    assert not {"stale", "bad_mac"} & set(o.node_rejected["plant"]["EM_TorqueCmd"]), o.node_rejected
+
+
+def test_forged_pedals_on_the_e2e_only_matrix_are_a_loss_of_the_pedals_not_a_takeover(tmp_path, baseline):
+    """A forger that knows the matrix: the next counter, a valid CRC, 100 % pedal, one frame a tick.
+    On arrival the ECU would take it and drop the real one as the repeat (198.55 Nm off the
+    attack-free run with the ECU NORMAL, before the lock-step's per-tick arbitration). Judged per
+    tick, two different acceptable frames are a conflict: neither is taken, the pedals time out, and
+    the ECU goes to its safe stop - still a failed run (E2E cannot say which frame is real), but no
+    forged pedal ever moves the torque up."""
+    o = _before("attack: pedals forged at 100 % 10 s", ("spoof:VEH_Pedals@15-17",), tmp_path, baseline)
+    assert not o.passed
+    rej = o.node_rejected["ecu"]["VEH_Pedals"]
+    assert rej.get("conflict", 0) >= 200 and "timeout" in rej and not {"stale", "bad_mac"} & set(rej), rej
+    assert o.worst_mode == int(EcuMode.SAFE_STOP)
+    ecu, base = _ecu_modes(o.log), _ecu_modes(baseline)
+    assert all(ecu[k] == base[k] for k in range(1, 1500))   # the same run up to the attack
+    rear, rear0 = rear_torque_by_tick(o.log, run_codec(E2E_ONLY)), rear_torque_by_tick(baseline)
+    # the rear torque never goes above the attack-free run's: the safe stop ramps it down, no forged 100 % pedal
+    assert all(k in rear and k in rear0 for k in range(1500, 1700))
+    assert all(rear[k] <= max(rear0[k], 0.0) + 1.0 for k in range(1500, 1700))
 
 
 def test_the_bench_sees_one_forged_stop_end_the_run_on_the_e2e_only_matrix(tmp_path, baseline):

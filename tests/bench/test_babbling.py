@@ -18,7 +18,7 @@ from dbc.bus.opening import open_bus
 from dbc.codec import default_codec
 from dbc.lockstep import FLAG_RETRY, read_sync, sync_data
 from firmware_py.can_io import CMAC_FAR, CMAC_NEAR, receive_ids
-from tests.bench.forged_inputs import forged_e2e_inputs
+from tests.bench.forged_inputs import forged_e2e_inputs, refused_past_crc
 from tests.netns import NETNS, NETNS_WHY, netns_ok
 from vehicle_sim.node.can_node import plant_receive_ids
 
@@ -253,10 +253,10 @@ def test_two_processes_ride_out_a_2khz_babbler_over_udp_multicast(tmp_path, root
     random ids, lengths and data (cangen -I r -L r -D r), or only the rig's own ids with random
     payloads - frames the acceptance filters let through, one in 256 of which passes an E2E CRC,
     forged SIM_Syncs and acks among them. The run completes with the same steps, drives as the same
-    run without the flood unless a genuine frame was lost or a forged one passed E2E (which E2E
-    cannot prevent; tests/bench/forged_inputs.py), and its log replays identical: the recorder and
-    replay take ticks, acks and counters only from frames that verify
-    (vehicle_sim.bench.logs.authenticity)."""
+    run without the flood (energy within 0.1 %) unless a node's queue lost a genuine frame - a forged
+    frame that passes E2E is refused by the lock-step's per-tick arbitration (tests/bench/forged_inputs.py)
+    - and its log replays identical: the recorder and replay take ticks, acks and counters only from
+    frames that verify (vehicle_sim.bench.logs.authenticity)."""
     from vehicle_sim.bench.logs.replay import replay_lockstep
 
     pytest.importorskip("msgpack")
@@ -276,12 +276,13 @@ def test_two_processes_ride_out_a_2khz_babbler_over_udp_multicast(tmp_path, root
     print(f"\nudp_multicast, 2 kHz babbler ({ids} ids): energy {flood['energy_kwh']:.7f} vs {calm['energy_kwh']:.7f} "
           f"kWh; frames the nodes' queues dropped {node_drops}; frames on the ECU's E2E-only input ids passing "
           f"their check that the plant did not send {forged}")
-    if node_drops == 0 and forged == 0:
+    if node_drops == 0:
+        # every forged frame that passed its CRC was refused (counted by its reason), none taken
+        assert refused_past_crc(flood) >= forged, (forged, flood.get("ecu_rejected"))
         assert flood["energy_kwh"] == pytest.approx(calm["energy_kwh"], rel=0.001)
     # else: a genuine frame was lost at a full queue (a flood on a node's own ids cannot be filtered
-    # out), or the ECU may have taken a forged E2E frame for an input (tests/bench/forged_inputs.py):
-    # the drive may differ, as an ECU's on a real bus would; the replay below shows the ECU did
-    # exactly what its log says.
+    # out), and a forged frame may have stood in for it: the drive may differ, as an ECU's on a real
+    # bus would; the replay below shows the ECU did exactly what its log says.
     if ids == "random":
         assert flood["ecu_foreign_frames"] == 0   # nothing off its ids reached the ECU's code
     assert flood["recorded_frames"] > flood["plant_tx_frames"] + flood["ecu_tx_frames"]   # the babbler's are in it

@@ -616,11 +616,13 @@ HOSTILE_INTS = st.sampled_from([0, 1, 7, 8, 9, 21, 22, 23, 255, 2 ** 16 - 1, 2 *
 
 @cache
 def base_logs() -> tuple[bytes, ...]:
-    d = Path(tempfile.mkdtemp(prefix="hostile-base-"))
+    # The bytes are what the fuzzing needs: the files go with their directory (none left in /tmp).
     frames, meta = golden_head(12)
     msgs = raw_messages(frames) + [(ms.STATE_TOPIC, frames[-1][0], b'{"tick": 3, "ecu_mode": 1}')]
-    return tuple(write_mcap(d / f"b{c}.mcap", msgs, meta, compression=c, chunk_size=3000).read_bytes()
-                 for c in ("zstd", ""))
+    with tempfile.TemporaryDirectory(prefix="hostile-base-") as tmp:
+        d = Path(tmp)
+        return tuple(write_mcap(d / f"b{c}.mcap", msgs, meta, compression=c, chunk_size=3000).read_bytes()
+                     for c in ("zstd", ""))
 
 
 @st.composite

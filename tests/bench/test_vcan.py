@@ -14,7 +14,7 @@ import pytest
 
 from dbc.bus.opening import default_bus_available
 from dbc.codec import default_codec
-from tests.bench.forged_inputs import forged_e2e_inputs
+from tests.bench.forged_inputs import forged_e2e_inputs, refused_past_crc
 from vehicle_sim.bench.logs.mcap_reader import LogError, ReadReport, iter_frames, read_metadata
 
 pytestmark = [pytest.mark.vcan,
@@ -370,19 +370,21 @@ def test_a_2khz_babbler_on_vcan0_is_ridden_out_and_its_log_replays_identical(tmp
           f"foreign, {cmp.left_out.get('sync_forged', 0)} forged syncs; foreign frames that reached the ECU's code "
           f"{flood['ecu_foreign_frames']}")
     assert quiet["energy_kwh"] > 0 and flood["ecu_steps"] == quiet["ecu_steps"]
-    # Frames the ECU could take for its inputs though the plant never sent them (tests/bench/forged_inputs.py):
-    # over the guest's minutes of flood on the rig's own ids some pass E2E, and the drive may then differ;
-    # SecOC's ids (pedals, brake, the lock-step's) take none.
+    # Frames on the ECU's E2E-only input ids that pass their CRC though the plant never sent them
+    # (tests/bench/forged_inputs.py): over the guest's minutes of flood on the rig's own ids some do; the
+    # lock-step's per-tick arbitration refuses each one beside a genuine frame or outside its schedule.
     forged_inputs = forged_e2e_inputs(tmp_path / "flood.mcap", flood)
-    print(f"  frames on the ECU's E2E-only input ids passing the CRC that the plant did not send: {forged_inputs}")
-    if ids == "random" or (node_drops == 0 and forged_inputs == 0):
+    print(f"  frames on the ECU's E2E-only input ids passing the CRC that the plant did not send: {forged_inputs}; "
+          f"refused past their CRC {refused_past_crc(flood)}")
+    if node_drops == 0:
+        assert refused_past_crc(flood) >= forged_inputs, (forged_inputs, flood.get("ecu_rejected"))
         assert flood["energy_kwh"] == pytest.approx(quiet["energy_kwh"], rel=0.001)
     else:
-        # A node whose kernel queue overflowed lost genuine frames too (a flood on its own ids cannot be
-        # filtered out), or the ECU took a forged E2E frame: the drive may differ, as an ECU's on a real
-        # bus would. The run says why (the drops and the forged frames, printed above), and replay shows
-        # the ECU did exactly what its log says (below).
-        assert node_drops > 0 or forged_inputs > 0
+        # A node whose kernel queue overflowed lost genuine frames (a flood on its own ids cannot be
+        # filtered out), and a forged frame may have stood in for one: the drive may differ, as an ECU's
+        # on a real bus would. The run says why (the drops, printed above), and replay shows the ECU did
+        # exactly what its log says (below).
+        assert ids == "rig"
     if ids == "random":
         # The kernel's filters take effect when python-can sets them, just after it binds the socket:
         # the few frames of the flood that arrive in between reach the ECU's code (and are refused there).

@@ -27,7 +27,7 @@ from dbc.bus.opening import rx_queue_drops
 from dbc.common.errors import EXIT_FAILED, OpenerError
 from dbc.common.rate import sleep_until
 from dbc.e2e import E2EReceiver
-from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, read_ack, read_sync, sync_data
+from dbc.lockstep import FLAG_RETRY, FLAG_STOP, HELLO_TICK, period_ticks, read_ack, read_sync, sync_data
 from dbc.secoc import SecOC
 from vehicle_sim.loop.controller import Commands
 from vehicle_sim.node.signals import sensor_signals
@@ -88,7 +88,7 @@ class PlantPort:
         self.hs_id = secoc.peer_sync.frame_id if secoc is not None and secoc.peer_sync is not None else None
         self.unsent_no_session = 0  # authenticated frames not sent for want of a freshness session
         self.messages = tuple(m for m in codec.messages if set(m.senders) & set(PLANT_NODES))
-        self.period = {m.frame_id: max(1, int(round((m.cycle_time_ms or 10) / 10))) for m in self.messages}
+        self.period = {m.frame_id: period_ticks(m.cycle_time_ms) for m in self.messages}   # the lock-step's schedule
         self.counters = {m.frame_id: 0 for m in self.messages}
         self.sync = codec["SIM_Sync"]
         self.ack_id = codec["EM_Ack"].frame_id

@@ -197,8 +197,9 @@ def replay_lockstep(path: str | Path, strategy: str | None = None, ecu_path=None
             xcp = _replay_slave(em, asm) if writes else None
         now = tf.tick * TICK_S  # frames of tick k reach the live ECU before its step at k x 10 ms
         for fid, data in tf.inputs:
-            if asm.accepts(fid):
+            if asm.accepts(fid) and not asm.hold(fid, data):   # E2E-only ones judged with their tick's, as live
                 asm.update(fid, data, now)
+        asm.take_tick(tf.tick, now)
         # The log's calibration changes up to this tick (in log order: a run's come before the next
         # run's), onto the image, applied whole before the step as the live ECU did.
         while xcp is not None and w < len(writes) and writes[w][0] <= tf.tick:   # (xcp: made wherever there are writes)

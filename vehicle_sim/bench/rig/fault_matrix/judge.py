@@ -55,7 +55,8 @@ PLANT_LAG_TICKS = 20   # 9 time constants of the 20 ms torque lag: 210 Nm below 
 TIMING_PREFIX = "timing:"
 # Rejections that say a frame was refused, or came late (a counter jumps after a gap):
 # none of them is a forged frame taken.
-_FOREIGN_REASONS = {"crc", "length", "timeout", "counter_jump", "counter_repeat", "bad_mac", "stale", "no_session"}
+_FOREIGN_REASONS = {"crc", "length", "timeout", "counter_jump", "counter_repeat", "conflict", "off_schedule",
+                    "bad_mac", "stale", "no_session"}
 
 
 @dataclass
