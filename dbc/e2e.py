@@ -89,16 +89,6 @@ class E2EReceiver:
     def reset(self) -> None:
         self.last = None
 
-    def acceptable(self, data: bytes) -> bool:
-        """Whether ``check`` would accept this frame of an E2E-only (unauthenticated) message now:
-        its length, CRC and counter against the last accepted one, without counting anything or
-        moving the counter (the lock-step's per-tick arbitration, firmware_py.can_io)."""
-        if self.codec.secured or self.codec.check(data) is not None:
-            return False
-        if not self.codec.protected or self.last is None:
-            return True
-        return 1 <= counter_step(self.last, self.codec.counter(data)) <= MAX_DELTA_COUNTER
-
     def check(self, data: bytes, now: float = 0.0) -> str | None:
         why = self.codec.check(data)
         if why is None and self.codec.secured:

@@ -110,18 +110,24 @@ class InputAssembler:
 
     Lock-step arbitration (``hold`` and ``take_tick``). E2E - a CRC-8 and a 4-bit alive
     counter - guards against faults, not against a node that sends: a random payload on an
-    E2E-only id passes the CRC once in 256, and its counter may be the next one. In lock-step the
-    plant sends a message of n ticks' period (its DBC cycle time) once in the ticks k with
-    k mod n = 0 and in no other (dbc.lockstep), so the frames of one id are kept until the tick's
-    SIM_Sync (authenticated) and judged together:
+    E2E-only id passes the CRC once in 256, a forger's that knows the matrix every time, and the
+    counter cannot tell either from the sender (a frame taken may move or resynchronise it, so that
+    the next one, forged or genuine, passes or not). In lock-step the plant sends a message of
+    n ticks' period once in the ticks k with k mod n = 0 and in no other (dbc.lockstep), so the
+    frames of one id are kept until the tick's SIM_Sync (authenticated) and judged together:
 
     * in a tick the message is not due in, every frame of it is refused (``off_schedule``);
-    * in a tick it is due in, against the counter the tick began with: one frame the check would
-      accept is taken exactly as on arrival (the others of the tick go through the check in their
-      order, counted as on arrival); two different ones are a conflict, and none is taken
-      (``conflict``: the signals keep their last value, the counter where it was).
+    * two different frames that pass length and CRC are a conflict: none is taken and the
+      counter is not touched (``conflict``; the signals keep their last value) - which of them
+      the sender sent, E2E cannot say;
+    * otherwise (one such frame, its identical copies, frames that fail the check) every frame
+      goes through the check in its order, as on arrival, and is counted as then.
 
-    A forged frame then moves an input only in a tick whose genuine frame was lost. Real time has
+    A refused tick's frames that fail length or CRC are counted for that, as on arrival.
+
+    A forged frame then moves an input only in a tick whose genuine frame was lost (a node's full
+    receive queue). A frame late by a fault lands in another tick: outside its schedule, or
+    beside that tick's frame - refused, so that the message times out as if lost. Real time has
     no tick the plant keeps to, and takes every frame on arrival."""
 
     def __init__(self, codec: Codec, supervision=None, secoc=None) -> None:
@@ -137,7 +143,7 @@ class InputAssembler:
         self._e2e = {m.frame_id: E2EReceiver(m, secoc) for m in self.messages} if not supervision else {}
         self.state: SupervisionState | None = None
         sup = self.supervisor
-        self._receivers: dict[int, E2EReceiver] = (
+        self._receivers: dict[int, E2EReceiver] = (   # where each input's refusals are counted
             {fid: ms.e2e for fid, ms in sup.by_id.items()} if sup is not None else self._e2e)
         # E2E-only inputs, held in lock-step, with their period in ticks (as the plant's schedule has it)
         self._held_period = {m.frame_id: period_ticks(m.cycle_time_ms)
@@ -176,6 +182,11 @@ class InputAssembler:
             self._overflow[frame_id] = self._overflow.get(frame_id, 0) + 1
         return True
 
+    def drop_held(self) -> None:
+        """Real time takes frames on arrival: nothing a lock-step run held is judged."""
+        self._held.clear()
+        self._overflow.clear()
+
     def take_tick(self, tick: int, now: float) -> bool:
         """Lock-step, at the SIM_Sync of ``tick``: the frames held since the last one, judged (see the
         class) and taken at ``now``, the time they were stamped with on arrival; returns whether
@@ -184,20 +195,27 @@ class InputAssembler:
         overflow, self._overflow = self._overflow, {}
         ok = True
         for fid, frames in held.items():
-            n = len(frames) + overflow.get(fid, 0)
+            extra = overflow.get(fid, 0)
+            check = self.by_id[fid].check
+            faults = [check(d) for d in frames]     # length and CRC: None for a frame that passes
             why = None
             if tick % self._held_period[fid]:
                 why = "off_schedule"
-            elif n > len(frames) or (n > 1 and len({d for d in frames if self._receivers[fid].acceptable(d)}) > 1):
+            elif extra or len({d for d, f in zip(frames, faults) if f is None}) > 1:
                 why = "conflict"
-            if why is not None:
-                rej = self._receivers[fid].rejected
-                rej[why] = rej.get(why, 0) + n
-                self.received[fid] += n
-                ok = False
+            if why is None:
+                for d in frames:
+                    ok = self.update(fid, d, now) and ok
                 continue
-            for d in frames:
-                ok = self.update(fid, d, now) and ok
+            # Refused as a whole: a frame that fails length or CRC is counted for that, as on arrival
+            # (EM_Diag's counts do not move); the rest, and the frames past MAX_TICK_FRAMES, for ``why``.
+            rej = self._receivers[fid].rejected
+            for f in faults:
+                rej[f or why] = rej.get(f or why, 0) + 1
+            if extra:
+                rej[why] = rej.get(why, 0) + extra
+            self.received[fid] += len(frames) + extra
+            ok = False
         return ok
 
     def inputs(self, now: float = 0.0) -> Inputs:

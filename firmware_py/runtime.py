@@ -415,6 +415,7 @@ class EcuRuntime:
     def _run_realtime(self, duration_s: float | None, period: float, rt: bool) -> RunSummary:
         s = self.summary = RunSummary("realtime", rt_note=realtime_setup(rt))
         self._lockstep_inputs = False
+        self.assembler.drop_held()
         self.log(f"ecu: real-time loop, {s.rt_note}")
         n_max = int(round(duration_s / period)) if duration_s else None
         lat = np.zeros(n_max if n_max else 1 << 16)

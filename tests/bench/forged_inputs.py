@@ -13,9 +13,14 @@ from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
-from dbc.codec import default_codec
+from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, default_codec
+from dbc.common.units import TICK_S
+from firmware_py.can_io import InputAssembler
+from vehicle_sim.bench.logs import replay
 from vehicle_sim.bench.logs.mcap_reader import iter_frames
+from vehicle_sim.bench.logs.ticks import split_ticks
 
 
 def forged_e2e_inputs(log: Path, report: dict[str, Any]) -> int:
@@ -40,3 +45,46 @@ def refused_past_crc(report: dict[str, Any]) -> int:
     """Frames the ECU refused though they passed their CRC (``report``: the run's ``--json``)."""
     return sum(n for per in (report.get("ecu_rejected") or {}).values()
                for why, n in per.items() if why in PAST_CRC_REFUSALS)
+
+
+def inputs_off_the_calm_run(flood_log: Path, calm_log: Path, tolerance: float = 0.01) -> list[str]:
+    """The frames the flood run's ECU took on its E2E-only input ids whose values are off the calm
+    run's frame of the same id and tick by more than ``tolerance`` of a signal's range: forged values
+    taken. The calm run is the same drive without the flood (lock-step: the same ticks); what the ECU
+    took is what replay's ECU takes from the flood log - the same, where the test has the replay
+    identical. The tolerance leaves the drive room to differ a little (a tick whose input was held
+    in a conflict); a random payload lands within 1 % of every signal of its message rarely."""
+    codec = default_codec()
+    e2e_only = {m.frame_id: m for m in codec.messages if m.protected and not m.secured}
+    calm: dict[tuple[int, int], dict[str, float]] = {}
+    for tf in split_ticks(calm_log):
+        for fid, data in tf.inputs:
+            m = e2e_only.get(fid)
+            if m is not None and m.check(data) is None:
+                calm[(tf.tick, fid)] = m.decode(data)
+    taken: list[tuple[int, int, bytes]] = []
+
+    class Recording(InputAssembler):
+        def update(self, frame_id: int, data: bytes, now: float = 0.0) -> bool:
+            ok = super().update(frame_id, data, now)
+            if ok and frame_id in e2e_only:
+                taken.append((round(now / TICK_S), frame_id, data))
+            return ok
+
+    with mock.patch.object(replay, "InputAssembler", Recording):
+        replay.replay_lockstep(flood_log)
+    off = []
+    for tick, fid, data in taken:
+        m = e2e_only[fid]
+        want = calm.get((tick, fid))
+        if want is None:
+            off.append(f"tick {tick}: {m.name} {data.hex()} (the calm run has none)")
+            continue
+        got = m.decode(data)
+        for sig in m.signals:
+            if sig.name in (CRC_SIGNAL, COUNTER_SIGNAL):
+                continue
+            span = (sig.raw_max - sig.raw_min) * abs(sig.scale)
+            if abs(got[sig.name] - want[sig.name]) > tolerance * span:
+                off.append(f"tick {tick}: {m.name}.{sig.name} {got[sig.name]:g} (calm {want[sig.name]:g})")
+    return off

@@ -156,14 +156,15 @@ def test_the_bench_sees_replayed_commands_taken_on_the_e2e_only_matrix(tmp_path,
     assert not {"stale", "bad_mac"} & set(o.node_rejected["plant"]["EM_TorqueCmd"]), o.node_rejected
 
 
-def test_forged_pedals_on_the_e2e_only_matrix_are_a_loss_of_the_pedals_not_a_takeover(tmp_path, baseline):
-    """A forger that knows the matrix: the next counter, a valid CRC, 100 % pedal, one frame a tick.
-    On arrival the ECU would take it and drop the real one as the repeat (198.55 Nm off the
-    attack-free run with the ECU NORMAL, before the lock-step's per-tick arbitration). Judged per
-    tick, two different acceptable frames are a conflict: neither is taken, the pedals time out, and
-    the ECU goes to its safe stop - still a failed run (E2E cannot say which frame is real), but no
-    forged pedal ever moves the torque up."""
-    o = _before("attack: pedals forged at 100 % 10 s", ("spoof:VEH_Pedals@15-17",), tmp_path, baseline)
+@pytest.mark.parametrize("attack", ["spoof:VEH_Pedals@15-17", "replay:VEH_Pedals@15-17"])
+def test_forged_pedals_on_the_e2e_only_matrix_are_a_loss_of_the_pedals_not_a_takeover(tmp_path, baseline, attack):
+    """A forger that knows the matrix (spoof: the next counter, a valid CRC, 100 % pedal, one frame a
+    tick; replay: the pedals it recorded, two a tick). On arrival the ECU took them and dropped the
+    real ones (spoof: 198.55 Nm off the attack-free run with the ECU NORMAL; replay: up to 116 Nm).
+    Judged per tick, two different frames that pass the CRC are a conflict: none is taken, the
+    pedals time out, and the ECU goes to its safe stop - still a failed run (E2E cannot say which
+    frame is real), but no forged pedal ever moves the torque up."""
+    o = _before("attack: pedals forged at 100 % 10 s", (attack,), tmp_path, baseline)
     assert not o.passed
     rej = o.node_rejected["ecu"]["VEH_Pedals"]
     assert rej.get("conflict", 0) >= 200 and "timeout" in rej and not {"stale", "bad_mac"} & set(rej), rej

@@ -18,7 +18,7 @@ from dbc.bus.opening import open_bus
 from dbc.codec import default_codec
 from dbc.lockstep import FLAG_RETRY, read_sync, sync_data
 from firmware_py.can_io import CMAC_FAR, CMAC_NEAR, receive_ids
-from tests.bench.forged_inputs import forged_e2e_inputs, refused_past_crc
+from tests.bench.forged_inputs import forged_e2e_inputs, inputs_off_the_calm_run, refused_past_crc
 from tests.netns import NETNS, NETNS_WHY, netns_ok
 from vehicle_sim.node.can_node import plant_receive_ids
 
@@ -275,10 +275,10 @@ def test_two_processes_ride_out_a_2khz_babbler_over_udp_multicast(tmp_path, root
     forged = forged_e2e_inputs(tmp_path / "flood.mcap", flood)
     print(f"\nudp_multicast, 2 kHz babbler ({ids} ids): energy {flood['energy_kwh']:.7f} vs {calm['energy_kwh']:.7f} "
           f"kWh; frames the nodes' queues dropped {node_drops}; frames on the ECU's E2E-only input ids passing "
-          f"their check that the plant did not send {forged}")
+          f"their check that the plant did not send {forged}, refused past their CRC {refused_past_crc(flood)}")
     if node_drops == 0:
-        # every forged frame that passed its CRC was refused (counted by its reason), none taken
-        assert refused_past_crc(flood) >= forged, (forged, flood.get("ecu_rejected"))
+        # no forged value taken: every input frame the ECU took is the calm run's of that tick
+        assert inputs_off_the_calm_run(tmp_path / "flood.mcap", tmp_path / "calm.mcap") == []
         assert flood["energy_kwh"] == pytest.approx(calm["energy_kwh"], rel=0.001)
     # else: a genuine frame was lost at a full queue (a flood on a node's own ids cannot be filtered
     # out), and a forged frame may have stood in for it: the drive may differ, as an ECU's on a real

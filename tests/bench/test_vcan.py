@@ -14,7 +14,7 @@ import pytest
 
 from dbc.bus.opening import default_bus_available
 from dbc.codec import default_codec
-from tests.bench.forged_inputs import forged_e2e_inputs, refused_past_crc
+from tests.bench.forged_inputs import forged_e2e_inputs, inputs_off_the_calm_run, refused_past_crc
 from vehicle_sim.bench.logs.mcap_reader import LogError, ReadReport, iter_frames, read_metadata
 
 pytestmark = [pytest.mark.vcan,
@@ -328,7 +328,7 @@ def calm_run(tmp_path_factory, opener_process):
     log = tmp_path_factory.mktemp("calm") / "calm.mcap"
     calm = opener_process("run", *BABBLE_DRIVE, "--log", str(log), "--json", timeout=VM_TIMEOUT)
     assert calm.returncode == 0, calm.stderr[-3000:]
-    return json.loads(calm.stdout)
+    return json.loads(calm.stdout), log
 
 
 @pytest.mark.parametrize("ids", ["random", "rig"])
@@ -357,7 +357,7 @@ def test_a_2khz_babbler_on_vcan0_is_ridden_out_and_its_log_replays_identical(tmp
         out, _ = babbler.communicate(timeout=60)
     assert p.returncode == 0, p.stderr[-3000:]
     sent = json.loads(out.strip().splitlines()[-1])["sent"]
-    flood, quiet = json.loads(p.stdout), calm_run
+    flood, (quiet, calm_log) = json.loads(p.stdout), calm_run
     cmp, _ = replay_lockstep(tmp_path / "flood.mcap")
     lack = cmp.completeness
     node_drops = (flood.get("ecu_rx_queue_drops") or 0) + (flood.get("plant_rx_queue_drops") or 0)
@@ -377,7 +377,8 @@ def test_a_2khz_babbler_on_vcan0_is_ridden_out_and_its_log_replays_identical(tmp
     print(f"  frames on the ECU's E2E-only input ids passing the CRC that the plant did not send: {forged_inputs}; "
           f"refused past their CRC {refused_past_crc(flood)}")
     if node_drops == 0:
-        assert refused_past_crc(flood) >= forged_inputs, (forged_inputs, flood.get("ecu_rejected"))
+        # no forged value taken: every input frame the ECU took is the calm run's of that tick
+        assert inputs_off_the_calm_run(tmp_path / "flood.mcap", calm_log) == []
         assert flood["energy_kwh"] == pytest.approx(quiet["energy_kwh"], rel=0.001)
     else:
         # A node whose kernel queue overflowed lost genuine frames (a flood on its own ids cannot be
@@ -403,4 +404,7 @@ def test_a_2khz_babbler_on_vcan0_is_ridden_out_and_its_log_replays_identical(tmp
         # of flood, a few forgeries that pass the E2E CRC and read as counter gaps); ECU frames that differ
         # only where the recorder lost some of their inputs: never a mismatch the log does not explain
         assert cmp.ok or cmp.incomplete, (cmp.result, cmp.first)
-        assert cmp.differing == cmp.missing == 0 or lack.kernel_drops > 0, (cmp.result, cmp.first, lack.line())
+        # (a frame the ECU's own full queue dropped is in the log, and replay's ECU takes it: where the
+        # ECU's queue dropped frames its steps may differ from the log's, as the run reports)
+        assert cmp.differing == cmp.missing == 0 or lack.kernel_drops > 0 or flood.get("ecu_rx_queue_drops"), (
+            cmp.result, cmp.first, lack.line())

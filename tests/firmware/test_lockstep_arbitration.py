@@ -2,10 +2,11 @@
 
 E2E (CRC-8, a 4-bit alive counter) cannot tell a node that sends from the sender: a forged frame
 that passes the CRC (one random payload in 256, or every frame of a node that knows the matrix)
-with a counter the receiver accepts would be taken on arrival. In lock-step the plant sends a
-message once in each tick it is due in (dbc.lockstep.period_ticks), so the ECU judges a tick's
-frames of one id together at its SIM_Sync: none taken where two differ, none outside the schedule.
-Where a tick holds at most one acceptable frame, it is taken exactly as on arrival.
+with a counter the receiver accepts would be taken on arrival, and one that moves or resyncs the
+counter makes the next frame pass or fail. In lock-step the plant sends a message once in each
+tick it is due in (dbc.lockstep.period_ticks), so the ECU judges a tick's frames of one id
+together at its SIM_Sync: none taken where two pass the CRC and differ, none outside the schedule.
+Where a tick holds at most one such frame, it is taken exactly as on arrival.
 """
 
 from __future__ import annotations
@@ -76,6 +77,25 @@ def test_a_forged_frame_with_a_counter_further_on_conflicts_too():
     assert a.values["vehicle_speed_kmh"] == pytest.approx(50.0)
 
 
+@pytest.mark.parametrize("order", ["forged g+3 after the genuine frame", "forged g+5, g+6 before it"])
+def test_a_forger_that_moves_the_counter_takes_no_tick(order):
+    """Orders an adversary review found: judged against the counter the tick began with, only the
+    genuine frame passes; taken in order, it (or the first forged frame's resync) moves the counter
+    so that the forged frame passes next, and from then on the genuine one is the jump."""
+    a = _assembler()
+    for k in range(3):
+        _tick(a, k, [(DYN.frame_id, _dyn(50.0, k))])
+    for k in range(3, 15):
+        genuine = (DYN.frame_id, _dyn(50.0, k))
+        if order.startswith("forged g+3"):
+            frames = [genuine, (DYN.frame_id, _dyn(200.0, k + 3))]
+        else:
+            frames = [(DYN.frame_id, _dyn(200.0, k + 5)), (DYN.frame_id, _dyn(200.0, k + 6)), genuine]
+        _tick(a, k, frames)
+        assert a.values["vehicle_speed_kmh"] == pytest.approx(50.0), k
+    assert set(_rejected(a, DYN)) == {"conflict"}
+
+
 def test_a_slow_message_outside_its_schedule_is_refused_and_taken_in_its_tick():
     a = _assembler()
     temps = TEMPS.encode({"front_stator_c": 300.0, "front_rotor_c": 300.0}, 1)
@@ -85,6 +105,21 @@ def test_a_slow_message_outside_its_schedule_is_refused_and_taken_in_its_tick():
     assert _rejected(a, TEMPS) == {"off_schedule": 1}
     assert _tick(a, 10, [(TEMPS.frame_id, TEMPS.encode({"front_stator_c": 61.0, "front_rotor_c": 55.0}, 1))])
     assert a.values["front_stator_c"] == pytest.approx(61.0)
+
+
+def test_a_refused_ticks_broken_frames_are_counted_as_on_arrival():
+    """EM_Diag's rejected_crc and rejected_length count what they counted before: a frame that fails
+    length or CRC is counted for that, also in a tick refused as a whole."""
+    a = _assembler()
+    temps = TEMPS.encode({"front_stator_c": 60.0, "front_rotor_c": 50.0}, 1)
+    bad = bytes([temps[0] ^ 0xFF]) + temps[1:]
+    _tick(a, 5, [(TEMPS.frame_id, temps), (TEMPS.frame_id, bad), (TEMPS.frame_id, temps[:2])])
+    assert _rejected(a, TEMPS) == {"off_schedule": 1, "crc": 1, "length": 1}
+    _tick(a, 0, [(DYN.frame_id, _dyn(50.0, 0))])
+    d = _dyn(50.0, 1)
+    _tick(a, 1, [(DYN.frame_id, d), (DYN.frame_id, _dyn(90.0, 1)), (DYN.frame_id, bytes([d[0] ^ 0xFF]) + d[1:])])
+    assert _rejected(a, DYN) == {"conflict": 2, "crc": 1}
+    assert a.supervisor is not None and a.supervisor.totals()["crc"] == 2
 
 
 def test_a_flood_on_one_id_in_one_tick_is_bounded_and_taken_for_nothing():
@@ -113,9 +148,10 @@ def test_only_e2e_only_inputs_are_held():
         "CLU_Status"}
 
 
-# What a tick may hold on one id, none of it two different acceptable frames: the genuine frame (or
-# none: lost), identical copies of it, a frame with a broken CRC, a short one, a counter repeated or
-# jumping - as faults bring them. Then the tick is taken as on arrival, value for value, count for count.
+# What a tick may hold on one id, at most one distinct frame that passes the CRC among it: the genuine
+# frame, identical copies of it, frames with a broken CRC or short ones - or, alone, a frame whose
+# counter repeats or jumps - as faults bring them. Then the tick is taken as on arrival, value for
+# value, count for count.
 _KINDS = st.lists(st.sampled_from(["genuine", "copy", "badcrc", "short", "repeat", "jump"]), max_size=4)
 
 
@@ -140,9 +176,8 @@ def test_a_tick_without_two_acceptable_frames_is_taken_as_on_arrival(ticks, seed
                 frames.append(_dyn(rng.uniform(0, 150), counter - 1))
             else:
                 frames.append(_dyn(rng.uniform(0, 150), counter + 8))
-        acceptable = {d for d in frames if held.supervisor.by_id[DYN.frame_id].e2e.acceptable(d)}
-        if len(acceptable) > 1:
-            continue      # (a repeat or jump after a resync may be acceptable: that is the conflict case)
+        if len({d for d in frames if DYN.check(d) is None}) > 1:
+            continue      # two different frames that pass the CRC: the conflict case, tested above
         for d in frames:
             held.hold(DYN.frame_id, d)
             arrival.update(DYN.frame_id, d, k * TICK_S)
